@@ -1,0 +1,186 @@
+"""The stereo camera on the two-DOF mast: reading ``h`` and its inverse ``g``.
+
+One model, used by the simulator to check its readings and by every filter.
+
+Chain (Eq. (11), with the mast offset d of NOTES.md in place of Eq. (26)'s ``p_R``)::
+
+    m_G = p_R + C_R^G (C_H^R C_C^H m_C + d)
+    C_H^R = Rz(pan)        pan delta_L about the platform z axis      (Eq. (10))
+    C_C^H = Ry(tilt)       tilt phi_L about the pan frame's y axis
+    m_C   = [0, 0, L_a] + l [cos e cos psi, cos e sin psi, sin e]
+
+Departures from the paper, stated in the README:
+
+* Eqs. (8), (27) fix the camera-frame z at ``L_a``; a binocular camera also measures
+  elevation, so a reading is ``z = [range l, azimuth psi, elevation e]`` and e = 0 gives
+  the paper's model back.
+* Eq. (9) tilts about x; our mast nods the camera about the pan frame's y axis so that
+  a positive tilt looks down. Eqs. (9), (10) are passive rotations; these matrices are the
+  active rotations of the MJCF joints, which is what the simulator's camera frame is.
+
+The camera frame C has its origin at the mast pivot (platform origin), x along the view
+direction, z along the stick; the optical centre is at ``[0, 0, L_a]`` in C.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import euler_rate_matrix_inverse, euler_to_matrix, rot_y, rot_z, skew
+
+
+@dataclass(frozen=True)
+class MastGeometry:
+    """Mast geometry from the compiled model: platform offset ``d`` (m, body frame) and
+    stick length ``L_a`` (m)."""
+
+    offset: tuple[float, float, float]
+    stick_length: float
+
+
+def mast_rotation(mast) -> np.ndarray:
+    """``C_H^R C_C^H``: camera-frame axes in the body frame, for ``mast = [pan, tilt]`` (rad)."""
+    return rot_z(mast[0]) @ rot_y(mast[1])
+
+
+def point_to_reading(q) -> np.ndarray:
+    """``[range, azimuth, elevation]`` of point(s) ``q`` (..., 3) relative to the optical
+    centre, in camera-frame axes."""
+    q = np.asarray(q, dtype=float)
+    horiz = np.hypot(q[..., 0], q[..., 1])
+    return np.stack(
+        [np.sqrt(horiz**2 + q[..., 2] ** 2), np.arctan2(q[..., 1], q[..., 0]), np.arctan2(q[..., 2], horiz)],
+        axis=-1,
+    )
+
+
+def reading_to_point(z) -> np.ndarray:
+    """Inverse of :func:`point_to_reading`: point(s) relative to the optical centre."""
+    z = np.asarray(z, dtype=float)
+    l, psi, e = z[..., 0], z[..., 1], z[..., 2]
+    return np.stack([l * np.cos(e) * np.cos(psi), l * np.cos(e) * np.sin(psi), l * np.sin(e)], axis=-1)
+
+
+def landmarks_in_body(pose, landmarks) -> np.ndarray:
+    """Landmarks (..., 3) in the global frame -> body frame of rover ``pose`` (6,)."""
+    C = euler_to_matrix(pose[3:6])
+    return (np.asarray(landmarks) - pose[:3]) @ C
+
+
+def h_body(m_R, mast, geom: MastGeometry) -> np.ndarray:
+    """Reading(s) of body-frame point(s) ``m_R`` (..., 3) for mast angles ``[pan, tilt]``."""
+    M = mast_rotation(mast)
+    q = (np.asarray(m_R) - np.asarray(geom.offset)) @ M
+    q[..., 2] -= geom.stick_length
+    return point_to_reading(q)
+
+
+def h(pose, landmarks, mast, geom: MastGeometry) -> np.ndarray:
+    """Eq. (28) with elevation: reading(s) ``[l, psi, e]`` of global landmark(s) from rover
+    ``pose = [x, y, z, roll, pitch, yaw]`` (m, rad) and mast angles ``[pan, tilt]`` (rad)."""
+    return h_body(landmarks_in_body(pose, landmarks), mast, geom)
+
+
+def g_body(z, mast, geom: MastGeometry) -> np.ndarray:
+    """Inverse observation in the body frame: ``C_H^R C_C^H m_C + d`` (Eqs. (26)-(27))."""
+    m_C = reading_to_point(z)
+    m_C[..., 2] += geom.stick_length
+    return m_C @ mast_rotation(mast).T + np.asarray(geom.offset)
+
+
+def g(z, pose, mast, geom: MastGeometry) -> np.ndarray:
+    """Eq. (26) with d (NOTES.md): global landmark position(s) from reading(s) ``z``."""
+    C = euler_to_matrix(pose[3:6])
+    return np.asarray(pose[:3]) + g_body(z, mast, geom) @ C.T
+
+
+# ---------------------------------------------------------------------------------------
+# Analytic Jacobians of h and g (one landmark at a time), for the filters.
+# ---------------------------------------------------------------------------------------
+
+_E2 = np.array([0.0, 1.0, 0.0])
+_E3 = np.array([0.0, 0.0, 1.0])
+
+
+def point_to_reading_jacobian(q) -> np.ndarray:
+    """``d [l, psi, e] / d q`` (3, 3) of :func:`point_to_reading` for one point ``q``."""
+    qx, qy, qz = q
+    rho2 = qx * qx + qy * qy
+    rho = np.sqrt(rho2)
+    r2 = rho2 + qz * qz
+    r = np.sqrt(r2)
+    return np.array(
+        [
+            [qx / r, qy / r, qz / r],
+            [-qy / rho2, qx / rho2, 0.0],
+            [-qx * qz / (r2 * rho), -qy * qz / (r2 * rho), rho / r2],
+        ]
+    )
+
+
+def reading_to_point_jacobian(z) -> np.ndarray:
+    """``d q / d [l, psi, e]`` (3, 3) of :func:`reading_to_point` for one reading ``z``."""
+    l, psi, e = z
+    ce, se, cp, sp = np.cos(e), np.sin(e), np.cos(psi), np.sin(psi)
+    return np.array(
+        [
+            [ce * cp, -l * ce * sp, -l * se * cp],
+            [ce * sp, l * ce * cp, -l * se * sp],
+            [se, 0.0, l * ce],
+        ]
+    )
+
+
+def mast_rotation_jacobian(mast, v) -> np.ndarray:
+    """``d (mast_rotation(mast) @ v) / d [pan, tilt]`` (3, 2)."""
+    Rz, Ry = rot_z(mast[0]), rot_y(mast[1])
+    Mv = Rz @ (Ry @ v)
+    return np.column_stack([np.cross(_E3, Mv), Rz @ np.cross(_E2, Ry @ v)])
+
+
+def mast_rotation_transpose_jacobian(mast, v) -> np.ndarray:
+    """``d (mast_rotation(mast)^T @ v) / d [pan, tilt]`` (3, 2)."""
+    RzT, RyT = rot_z(mast[0]).T, rot_y(mast[1]).T
+    u = RzT @ v
+    return np.column_stack([-RyT @ (RzT @ np.cross(_E3, v)), -RyT @ np.cross(_E2, u)])
+
+
+def h_jacobians(pose, landmark, mast, geom: MastGeometry):
+    """Reading of one global landmark and its Jacobians (Eq. (34)'s blocks, plus the mast).
+
+    Returns ``(z (3,), H_pose (3, 6), H_landmark (3, 3), H_mast (3, 2))``, with ``z`` equal
+    to :func:`h`. Chain: ``m_R = C^T (m - p)``, ``q = M^T (m_R - d) - [0, 0, L_a]``.
+    """
+    pose = np.asarray(pose, dtype=float)
+    C = euler_to_matrix(pose[3:6])
+    m_R = C.T @ (np.asarray(landmark, dtype=float) - pose[:3])
+    M = mast_rotation(mast)
+    u = m_R - np.asarray(geom.offset)
+    q = M.T @ u
+    q[2] -= geom.stick_length
+    Dz = point_to_reading_jacobian(q)
+    DzM = Dz @ M.T  # d z / d m_R
+    H_landmark = DzM @ C.T
+    H_pose = np.hstack([-H_landmark, DzM @ skew(m_R) @ euler_rate_matrix_inverse(pose[3:6])])
+    H_mast = Dz @ mast_rotation_transpose_jacobian(mast, u)
+    return point_to_reading(q), H_pose, H_landmark, H_mast
+
+
+def g_jacobians(z, pose, mast, geom: MastGeometry):
+    """Inverse observation of one reading and its Jacobians (Eq. (29), plus the mast).
+
+    Returns ``(m_G (3,), G_z (3, 3), G_pose (3, 6), G_mast (3, 2))``, with ``m_G`` equal
+    to :func:`g`.
+    """
+    pose = np.asarray(pose, dtype=float)
+    C = euler_to_matrix(pose[3:6])
+    m_C = reading_to_point(z)
+    m_C[2] += geom.stick_length
+    M = mast_rotation(mast)
+    m_R = M @ m_C + np.asarray(geom.offset)
+    G_z = C @ M @ reading_to_point_jacobian(z)
+    G_pose = np.hstack([np.eye(3), -C @ skew(m_R) @ euler_rate_matrix_inverse(pose[3:6])])
+    G_mast = C @ mast_rotation_jacobian(mast, m_C)
+    return pose[:3] + C @ m_R, G_z, G_pose, G_mast

@@ -1,0 +1,183 @@
+"""Command line: ``rover-testbed simulate | scenarios | export | terrain | ...``.
+
+A thin layer over the library. Bad input raises :class:`InputError` anywhere below; here it
+becomes one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        raise InputError(f"{self.prog}: {message} (see --help)")
+
+
+def _load_scenario_args(args):
+    from .config import load_scenario, validate
+
+    s = load_scenario(args.scenario)
+    if getattr(args, "terrain", None):
+        s.terrain.preset, s.terrain.heightmap = args.terrain, ""
+    if getattr(args, "seed", None) is not None:
+        s.seed = args.seed
+    if getattr(args, "world_seed", None) is not None:
+        s.world_seed = args.world_seed
+    if getattr(args, "duration", None) is not None:
+        s.duration_s = args.duration
+    if getattr(args, "landmarks", None) is not None:
+        s.landmarks.count = args.landmarks
+    if getattr(args, "no_noise", False):
+        s = s.without_noise()
+    try:
+        return validate(s)
+    except InputError as exc:
+        raise InputError(f"command line: {exc}") from None
+
+
+def _simulate(args, s):
+    from .sim.simulate import simulate
+
+    t0 = time.perf_counter()
+    run = simulate(s, progress=not args.quiet)
+    wall = time.perf_counter() - t0
+    return run, wall
+
+
+def _print_sim_summary(run, wall):
+    xy = run.truth_pos[:, :2]
+    dist = float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))
+    seen = len(np.unique(run.cam_landmark))
+    print(f"simulated {run.duration:.1f} s, drove {dist:.1f} m, {len(run.cam_t)} camera frames, "
+          f"{len(run.cam_z)} readings, {seen}/{len(run.landmarks)} landmarks seen, "
+          f"{run.duration / wall:.0f}x real time ({wall:.2f} s wall)")
+
+
+def cmd_simulate(args):
+    s = _load_scenario_args(args)
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise InputError(f"--out: '{out}' must end in .npz")
+    run, wall = _simulate(args, s)
+    run.save(out)
+    _print_sim_summary(run, wall)
+    print(f"wrote {out}")
+
+
+def cmd_scenarios(args):
+    from .config import load_scenario, scenario_presets
+    from .terrain import load_preset_spec, terrain_presets
+
+    print("scenarios (--scenario NAME, or a .toml file):")
+    for name in scenario_presets():
+        s = load_scenario(name)
+        default = "  (default)" if name == "paper" else ""
+        print(f"  {name:<10} {s.description}{default}")
+    print("terrain presets (--terrain NAME):")
+    for name in terrain_presets():
+        print(f"  {name:<10} {load_preset_spec(name).get('description', '')}")
+
+
+def cmd_export(args):
+    from .export import write_tum
+    from .geometry import euler_to_quat
+
+    if args.format != "tum":
+        raise InputError(f"--format: unknown format '{args.format}'; use tum")
+    path = Path(args.file)
+    if args.truth:
+        from .run import load_run
+
+        run = load_run(path)
+        write_tum(args.out, run.truth_t, run.truth_pos, run.truth_quat)
+    else:
+        from .slam.estimates import load_estimates
+
+        est = load_estimates(path)
+        write_tum(args.out, est.t, est.pose[:, :3], euler_to_quat(est.pose[:, 3:]))
+    print(f"wrote {args.out}")
+
+
+def cmd_terrain(args):
+    from .config import load_scenario
+    from .sim.simulate import build_world
+    from .terrain import export_terrain
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".obj", ".ply", ".glb", ".npy"):
+        raise InputError(f"--out: unknown format '{out.suffix}'; use .obj, .ply, .glb or .npy")
+    s = load_scenario(args.scenario)
+    s.terrain.preset, s.terrain.heightmap = args.preset, ""
+    s.world_seed = args.world_seed
+    world = build_world(s)
+    export_terrain(world.terrain, out)
+    hm = world.terrain
+    print(f"wrote {out}: {hm.shape[1]} x {hm.shape[0]} grid at {hm.resolution} m, "
+          f"x from {hm.origin[0]:.1f} m, y from {hm.origin[1]:.1f} m")
+
+
+def _add_scenario_args(p, *, duration=True):
+    p.add_argument("--scenario", default="paper", help="preset name or scenario .toml (default: paper)")
+    p.add_argument("--terrain", help="terrain preset, overriding the scenario's")
+    p.add_argument("--seed", type=int, help="sensor-noise seed (default: the scenario's)")
+    p.add_argument("--world-seed", type=int, help="terrain and landmark seed (default: the scenario's)")
+    if duration:
+        p.add_argument("--duration", type=float, help="simulated time in s (default: the scenario's)")
+    p.add_argument("--landmarks", type=int, help="number of landmarks (default: the scenario's)")
+    p.add_argument("--no-noise", action="store_true", help="switch every sensor noise and bias off")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="rover-testbed", description="MuJoCo physics testbed for planetary-rover SLAM filters.")
+    parser.add_argument("--version", action="version", version=f"rover-testbed {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("simulate", help="simulate a scenario and write a Run (.npz)")
+    _add_scenario_args(p)
+    p.add_argument("--out", default="run.npz", help="Run file to write (default: run.npz)")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("scenarios", help="list the scenario and terrain presets")
+    p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("export", help="write a trajectory in TUM format")
+    p.add_argument("file", help="a Run (.npz, with --truth) or an Estimates file")
+    p.add_argument("--truth", action="store_true", help="export the Run's true trajectory")
+    p.add_argument("--format", default="tum", help="output format (tum)")
+    p.add_argument("--out", required=True, help="file to write")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("terrain", help="export a terrain preset as a mesh or height grid")
+    p.add_argument("preset", help="terrain preset name")
+    p.add_argument("--out", required=True, help="FILE.obj, .ply, .glb or .npy")
+    p.add_argument("--scenario", default="paper", help="scenario that places the map (default: paper)")
+    p.add_argument("--world-seed", type=int, default=0, help="terrain seed (default: 0)")
+    p.set_defaults(func=cmd_terrain)
+    return parser
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        args.func(args)
+    except InputError as exc:
+        print(f"rover-testbed: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rover-testbed: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,325 @@
+"""Scenario settings as dataclasses, loaded from TOML and validated with clear messages.
+
+A scenario file has top-level keys ``name``, ``description``, ``seed`` (sensor noise),
+``world_seed`` (terrain and landmarks), ``duration_s``, ``gravity_m_s2`` and the tables
+``[terrain]``, ``[path]``, ``[landmarks]``, ``[mast]``, ``[imu]``, ``[encoders]``,
+``[mast_sensor]``, ``[camera]``. Degrees appear only here, where people type them; the
+``si`` helpers convert at the edge. Every key is optional; defaults are the paper's
+(Table 1). Unknown keys are errors, so a typo never passes silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import InputError
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SCENARIO_DIR = REPO_ROOT / "scenarios"
+
+
+@dataclass
+class TerrainConfig:
+    """Which terrain: a preset from ``terrains/`` or a user heightmap."""
+
+    preset: str = "paper"
+    heightmap: str = ""  # .npy (metres) or 16-bit .png; overrides preset when set
+    resolution_m: float = 0.25  # grid spacing of a .npy heightmap
+    size_m: list = field(default_factory=list)  # [sx, sy] metric size of a .png heightmap
+    height_range_m: list = field(default_factory=list)  # [lo, hi] heights of a .png's 0 and 65535
+    center_m: list = field(default_factory=list)  # map centre [x, y]; default: the path's centre
+    params: dict = field(default_factory=dict)  # overrides of the preset's generator parameters
+
+
+@dataclass
+class PathConfig:
+    """The planned path the rover's own guidance follows (on the true pose)."""
+
+    kind: str = "circle"  # circle | figure8 | waypoints
+    start_m: list = field(default_factory=lambda: [100.0, 20.0])  # Table 1 initial x-y
+    heading_deg: float = 0.0  # initial heading (0 = +x)
+    radius_m: float = 20.0  # circle radius; figure8 lobe radius
+    lap_time_s: float = 400.0  # one loop in 400 s (Table 1)
+    waypoints_m: list = field(default_factory=list)  # [[x, y], ...] for kind = waypoints
+    speed_m_s: float = 0.3  # waypoint-path speed
+
+
+@dataclass
+class LandmarkConfig:
+    count: int = 200  # Table 1
+    margin_m: float = 25.0  # landmarks lie within this distance of the path's bounding box
+    height_m: float = 0.25  # landmark point height above the local ground (a rock top)
+    rocks: bool = False  # add visual rock meshes (trimesh) at the landmarks
+
+
+@dataclass
+class MastConfig:
+    """Mast scanning schedule: a triangle-wave pan sweep at a fixed tilt."""
+
+    tilt_deg: float = 12.0
+    pan_amplitude_deg: float = 150.0
+    pan_period_s: float = 40.0
+
+
+@dataclass
+class ImuConfig:
+    rate_hz: float = 20.0
+    gyro_noise_deg_s: float = 0.02  # Table 1
+    accel_noise_m_s2: float = 2.0e-3  # Table 1 ("m/s" in the paper)
+    gyro_bias_deg_s: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    accel_bias_m_s2: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass
+class EncoderConfig:
+    rate_hz: float = 20.0
+    noise_deg: float = 0.0  # quantisation-free encoders; slip is the physics' own error
+
+
+@dataclass
+class MastSensorConfig:
+    noise_deg: float = 4.0  # Table 1, "SD of RN of control stick"
+
+
+@dataclass
+class CameraConfig:
+    rate_hz: float = 0.5  # Table 1
+    fov_deg: list = field(default_factory=lambda: [90.0, 60.0])  # [horizontal, vertical]
+    range_min_m: float = 0.5
+    range_max_m: float = 30.0
+    range_noise_m: float = 1.0  # Table 1
+    azimuth_noise_deg: float = 4.0  # Table 1
+    elevation_noise_deg: float = 4.0  # departure: the paper has no elevation
+
+
+@dataclass
+class Scenario:
+    name: str = "paper"
+    description: str = "The paper's experiment: one 400 s circle on gentle terrain, 200 landmarks."
+    seed: int = 0
+    world_seed: int = 0
+    duration_s: float = 400.0
+    gravity_m_s2: float = 9.81
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    path: PathConfig = field(default_factory=PathConfig)
+    landmarks: LandmarkConfig = field(default_factory=LandmarkConfig)
+    mast: MastConfig = field(default_factory=MastConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    encoders: EncoderConfig = field(default_factory=EncoderConfig)
+    mast_sensor: MastSensorConfig = field(default_factory=MastSensorConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+    def without_noise(self) -> "Scenario":
+        """A copy with every sensor noise and bias set to zero."""
+        s = dataclasses.replace(self)
+        s.imu = dataclasses.replace(self.imu, gyro_noise_deg_s=0.0, accel_noise_m_s2=0.0,
+                                    gyro_bias_deg_s=[0.0] * 3, accel_bias_m_s2=[0.0] * 3)
+        s.encoders = dataclasses.replace(self.encoders, noise_deg=0.0)
+        s.mast_sensor = dataclasses.replace(self.mast_sensor, noise_deg=0.0)
+        s.camera = dataclasses.replace(self.camera, range_noise_m=0.0, azimuth_noise_deg=0.0,
+                                       elevation_noise_deg=0.0)
+        return s
+
+    def to_toml(self) -> str:
+        """The scenario as TOML text (what a Run stores; loads back to an equal Scenario)."""
+        top, tables = [], []
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if dataclasses.is_dataclass(v):
+                body, sub = [], []
+                for g in dataclasses.fields(v):
+                    w = getattr(v, g.name)
+                    if isinstance(w, dict):
+                        if w:
+                            sub.append(f"\n[{f.name}.{g.name}]\n" + "".join(f"{k} = {_toml_value(x)}\n" for k, x in w.items()))
+                    else:
+                        body.append(f"{g.name} = {_toml_value(w)}\n")
+                tables.append(f"\n[{f.name}]\n" + "".join(body) + "".join(sub))
+            else:
+                top.append(f"{f.name} = {_toml_value(v)}\n")
+        return "".join(top) + "".join(tables)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _build(cls, data: dict, where: str):
+    """Instantiate dataclass ``cls`` from a TOML table, checking names and types."""
+    if not isinstance(data, dict):
+        raise InputError(f"{where}: expected a table, got {type(data).__name__}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in known:
+            raise InputError(f"{where}.{key}: unknown setting; known ones are {', '.join(known)}")
+        default = getattr(cls(), key)
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = _build(type(default), value, f"{where}.{key}" if where else key)
+            continue
+        kwargs[key] = _coerce(value, default, f"{where}.{key}" if where else key)
+    return cls(**kwargs)
+
+
+def _coerce(value, default, where: str):
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise InputError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise InputError(f"{where}: must be finite, got {value!r}")
+        return float(value)
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise InputError(f"{where}: expected a string, got {value!r}")
+        return value
+    if isinstance(default, list):
+        if not isinstance(value, list):
+            raise InputError(f"{where}: expected a list, got {value!r}")
+        return value
+    if isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise InputError(f"{where}: expected a table, got {value!r}")
+        return value
+    return value
+
+
+def _check_numbers(where: str, values, *, n: int | None = None):
+    if n is not None and len(values) != n:
+        raise InputError(f"{where}: expected {n} numbers, got {len(values)}")
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise InputError(f"{where}: expected numbers, got {v!r}")
+
+
+def validate(s: Scenario) -> Scenario:
+    """Check ranges; raise InputError naming the field and the fix."""
+
+    def positive(where, v):
+        if not v > 0:
+            raise InputError(f"{where}: must be > 0, got {v}; give a positive value")
+
+    def nonneg(where, v):
+        if not v >= 0:
+            raise InputError(f"{where}: must be >= 0, got {v}; noise levels are standard deviations")
+
+    positive("duration_s", s.duration_s)
+    positive("gravity_m_s2", s.gravity_m_s2)
+    for name in ("imu", "encoders", "camera"):
+        positive(f"{name}.rate_hz", getattr(s, name).rate_hz)
+    if s.imu.rate_hz > 200:
+        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz is above the 200 Hz physics rate; use <= 200")
+    if abs(200.0 / s.imu.rate_hz - round(200.0 / s.imu.rate_hz)) > 1e-9:
+        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz must divide the 200 Hz physics rate (e.g. 10, 20, 50)")
+    if s.encoders.rate_hz != s.imu.rate_hz:
+        raise InputError(f"encoders.rate_hz: must equal imu.rate_hz ({s.imu.rate_hz}); both are sampled on the IMU tick")
+    ratio = s.imu.rate_hz / s.camera.rate_hz
+    if s.camera.rate_hz > s.imu.rate_hz or abs(ratio - round(ratio)) > 1e-9:
+        raise InputError(f"camera.rate_hz: {s.camera.rate_hz} Hz must divide imu.rate_hz ({s.imu.rate_hz} Hz)")
+    nonneg("imu.gyro_noise_deg_s", s.imu.gyro_noise_deg_s)
+    nonneg("imu.accel_noise_m_s2", s.imu.accel_noise_m_s2)
+    _check_numbers("imu.gyro_bias_deg_s", s.imu.gyro_bias_deg_s, n=3)
+    _check_numbers("imu.accel_bias_m_s2", s.imu.accel_bias_m_s2, n=3)
+    nonneg("encoders.noise_deg", s.encoders.noise_deg)
+    nonneg("mast_sensor.noise_deg", s.mast_sensor.noise_deg)
+    c = s.camera
+    nonneg("camera.range_noise_m", c.range_noise_m)
+    nonneg("camera.azimuth_noise_deg", c.azimuth_noise_deg)
+    nonneg("camera.elevation_noise_deg", c.elevation_noise_deg)
+    _check_numbers("camera.fov_deg", c.fov_deg, n=2)
+    if not (0 < c.fov_deg[0] < 360 and 0 < c.fov_deg[1] < 180):
+        raise InputError(f"camera.fov_deg: {c.fov_deg} must be within (0, 360) x (0, 180) degrees")
+    nonneg("camera.range_min_m", c.range_min_m)
+    if not c.range_max_m > c.range_min_m:
+        raise InputError(f"camera.range_max_m: must exceed range_min_m ({c.range_min_m}), got {c.range_max_m}")
+    p = s.path
+    if p.kind not in ("circle", "figure8", "waypoints"):
+        raise InputError(f"path.kind: unknown path '{p.kind}'; use circle, figure8 or waypoints")
+    _check_numbers("path.start_m", p.start_m, n=2)
+    positive("path.radius_m", p.radius_m)
+    positive("path.lap_time_s", p.lap_time_s)
+    positive("path.speed_m_s", p.speed_m_s)
+    if p.kind == "waypoints":
+        if len(p.waypoints_m) < 2:
+            raise InputError("path.waypoints_m: a waypoint path needs at least 2 points [[x, y], ...]")
+        for i, w in enumerate(p.waypoints_m):
+            if not isinstance(w, list):
+                raise InputError(f"path.waypoints_m[{i}]: expected [x, y], got {w!r}")
+            _check_numbers(f"path.waypoints_m[{i}]", w, n=2)
+    if s.landmarks.count < 0:
+        raise InputError(f"landmarks.count: must be >= 0, got {s.landmarks.count}")
+    nonneg("landmarks.margin_m", s.landmarks.margin_m)
+    nonneg("landmarks.height_m", s.landmarks.height_m)
+    positive("mast.pan_period_s", s.mast.pan_period_s)
+    if not 0 <= s.mast.pan_amplitude_deg <= 170:
+        raise InputError(f"mast.pan_amplitude_deg: {s.mast.pan_amplitude_deg} must be within [0, 170] (joint range)")
+    if not -45 <= s.mast.tilt_deg <= 45:
+        raise InputError(f"mast.tilt_deg: {s.mast.tilt_deg} must be within [-45, 45] (joint range)")
+    t = s.terrain
+    positive("terrain.resolution_m", t.resolution_m)
+    if t.center_m:
+        _check_numbers("terrain.center_m", t.center_m, n=2)
+    return s
+
+
+def parse_scenario(text: str, where: str) -> Scenario:
+    """Scenario from TOML text; ``where`` names the source in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{where}: not valid TOML ({exc})") from None
+    try:
+        scenario = _build(Scenario, data, "")
+    except InputError as exc:
+        raise InputError(f"{where}: {str(exc).lstrip('.')}") from None
+    try:
+        return validate(scenario)
+    except InputError as exc:
+        raise InputError(f"{where}: {exc}") from None
+
+
+def scenario_presets() -> dict[str, Path]:
+    """Built-in scenario presets: name -> file."""
+    return {p.stem: p for p in sorted(SCENARIO_DIR.glob("*.toml"))}
+
+
+def load_scenario(name_or_file: str) -> Scenario:
+    """A preset name (``rover-testbed scenarios``) or a path to a ``.toml`` file."""
+    presets = scenario_presets()
+    if name_or_file in presets:
+        path = presets[name_or_file]
+    else:
+        path = Path(name_or_file)
+        if path.suffix != ".toml":
+            raise InputError(f"--scenario: unknown preset '{name_or_file}'; use one of {', '.join(presets)} or a .toml file")
+        if not path.is_file():
+            raise InputError(f"--scenario: no such file '{path}'")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read scenario ({exc})") from None
+    scenario = parse_scenario(text, str(path))
+    if scenario.terrain.heightmap and not Path(scenario.terrain.heightmap).is_absolute():
+        scenario.terrain.heightmap = str((path.parent / scenario.terrain.heightmap).resolve())
+    return scenario

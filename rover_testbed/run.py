@@ -1,0 +1,258 @@
+"""The dataset: one ``Run`` holds the truth, the readings and the scenario of a simulation.
+
+Simulation and estimation meet only here. A Run is saved as a NumPy ``.npz`` archive with
+a JSON ``meta`` entry; saving is atomic and loading validates version, fields and shapes.
+
+Streams (times in s from the start of the run, after the rover has settled):
+
+=====================  ==========  =========================================================
+field                  shape       meaning
+=====================  ==========  =========================================================
+truth_t                (T,)        truth times (every IMU tick, 20 Hz, and t = 0)
+truth_pos              (T, 3)      chassis origin in the global frame G (m)
+truth_quat             (T, 4)      attitude C_R^G as quaternion [w, x, y, z]
+truth_euler            (T, 3)      [roll, pitch, yaw] (rad, Z-Y-X), yaw wrapped to [-pi, pi)
+truth_vel              (T, 3)      chassis velocity in G (m/s)
+truth_omega            (T, 3)      body angular velocity in R, mean over the last tick (rad/s)
+truth_wheel_angles     (T, 4)      wheel hinge angles (rad), order of ``WHEELS``
+truth_mast             (T, 2)      mast [pan, tilt] (rad)
+imu_t                  (K,)        IMU times (20 Hz)
+imu_gyro               (K, 3)      gyro, body frame, mean over the 50 ms tick (rad/s)
+imu_accel              (K, 3)      accelerometer specific force, body frame, tick mean (m/s^2)
+enc_t                  (K,)        encoder times (20 Hz)
+enc_angles             (K, 4)      wheel encoder angles (rad), order of ``WHEELS``
+mast_t                 (F,)        mast angle reading times (one per camera frame)
+mast_angles            (F, 2)      measured mast [pan, tilt] (rad)
+cam_t                  (F,)        camera frame times (0.5 Hz)
+cam_frame              (M,)        frame index of each reading (into cam_t)
+cam_landmark           (M,)        landmark id of each reading (known association)
+cam_z                  (M, 3)      reading [range (m), azimuth (rad), elevation (rad)]
+landmarks              (N, 3)      true landmark positions in G (m)
+path                   (P, 2)      planned path, x-y in G (m)
+terrain_heights        (R, C)      terrain height grid (m); row i at y0 + i*res, col j at x0 + j*res
+=====================  ==========  =========================================================
+
+``meta`` (JSON) holds ``format_version``, ``package_version``, ``seed``, ``world_seed``,
+``scenario_toml`` (the resolved scenario as TOML text), ``geometry`` (r_w, B, wheelbase,
+mast offset d, stick length L_a, as read from the compiled MJCF), ``noise`` (the sensor
+standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0] (m) and
+``terrain_resolution`` (m).
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path
+from .camera_model import MastGeometry
+from .errors import InputError
+
+FORMAT_VERSION = 1
+WHEELS = ("front_left", "rear_left", "front_right", "rear_right")
+
+# field name -> (dtype kind, trailing shape, length group). Groups must share a length.
+_SCHEMA: dict[str, tuple[str, tuple, str]] = {
+    "truth_t": ("f", (), "T"),
+    "truth_pos": ("f", (3,), "T"),
+    "truth_quat": ("f", (4,), "T"),
+    "truth_euler": ("f", (3,), "T"),
+    "truth_vel": ("f", (3,), "T"),
+    "truth_omega": ("f", (3,), "T"),
+    "truth_wheel_angles": ("f", (4,), "T"),
+    "truth_mast": ("f", (2,), "T"),
+    "imu_t": ("f", (), "K"),
+    "imu_gyro": ("f", (3,), "K"),
+    "imu_accel": ("f", (3,), "K"),
+    "enc_t": ("f", (), "E"),
+    "enc_angles": ("f", (4,), "E"),
+    "mast_t": ("f", (), "F"),
+    "mast_angles": ("f", (2,), "F"),
+    "cam_t": ("f", (), "F"),
+    "cam_frame": ("i", (), "M"),
+    "cam_landmark": ("i", (), "M"),
+    "cam_z": ("f", (3,), "M"),
+    "landmarks": ("f", (3,), "N"),
+    "path": ("f", (2,), "P"),
+    "terrain_heights": ("f", None, "-"),
+}
+_META_KEYS = ("format_version", "package_version", "seed", "world_seed", "scenario_toml",
+              "geometry", "noise", "terrain_origin", "terrain_resolution")
+
+
+@dataclass(frozen=True)
+class RoverGeometry:
+    """Rover dimensions as read from the compiled MJCF (m)."""
+
+    wheel_radius: float
+    track_width: float
+    wheelbase: float
+    mast_offset: tuple[float, float, float]
+    stick_length: float
+
+    @property
+    def mast(self) -> MastGeometry:
+        return MastGeometry(tuple(self.mast_offset), self.stick_length)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Standard deviations the readings were made with (SI units: m, rad, m/s^2, rad/s)."""
+
+    gyro: float
+    accel: float
+    encoder: float
+    mast: float
+    range: float
+    azimuth: float
+    elevation: float
+
+
+@dataclass
+class Run:
+    """A simulated run: truth, readings and the scenario that made them (see module doc)."""
+
+    truth_t: np.ndarray
+    truth_pos: np.ndarray
+    truth_quat: np.ndarray
+    truth_euler: np.ndarray
+    truth_vel: np.ndarray
+    truth_omega: np.ndarray
+    truth_wheel_angles: np.ndarray
+    truth_mast: np.ndarray
+    imu_t: np.ndarray
+    imu_gyro: np.ndarray
+    imu_accel: np.ndarray
+    enc_t: np.ndarray
+    enc_angles: np.ndarray
+    mast_t: np.ndarray
+    mast_angles: np.ndarray
+    cam_t: np.ndarray
+    cam_frame: np.ndarray
+    cam_landmark: np.ndarray
+    cam_z: np.ndarray
+    landmarks: np.ndarray
+    path: np.ndarray
+    terrain_heights: np.ndarray
+    geometry: RoverGeometry
+    noise: SensorNoise
+    seed: int
+    world_seed: int
+    scenario_toml: str
+    terrain_origin: tuple[float, float]
+    terrain_resolution: float
+    package_version: str = ""
+    format_version: int = FORMAT_VERSION
+    extra: dict = field(default_factory=dict)
+
+    # -- convenience ------------------------------------------------------------------
+    @property
+    def truth_pose(self) -> np.ndarray:
+        """(T, 6) true pose ``[x, y, z, roll, pitch, yaw]``."""
+        return np.hstack([self.truth_pos, self.truth_euler])
+
+    @property
+    def duration(self) -> float:
+        return float(self.truth_t[-1])
+
+    def frame_readings(self, k: int):
+        """``(landmark_ids, z)`` of camera frame ``k``."""
+        sel = self.cam_frame == k
+        return self.cam_landmark[sel], self.cam_z[sel]
+
+    # -- file I/O -----------------------------------------------------------------------
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in _SCHEMA}
+
+    def meta(self) -> dict:
+        return {
+            "format_version": self.format_version,
+            "package_version": self.package_version,
+            "seed": self.seed,
+            "world_seed": self.world_seed,
+            "scenario_toml": self.scenario_toml,
+            "geometry": {k.name: getattr(self.geometry, k.name) for k in fields(RoverGeometry)},
+            "noise": {k.name: getattr(self.noise, k.name) for k in fields(SensorNoise)},
+            "terrain_origin": list(self.terrain_origin),
+            "terrain_resolution": self.terrain_resolution,
+            "extra": self.extra,
+        }
+
+    def save(self, path) -> Path:
+        """Write the Run to ``path`` (.npz) atomically; returns the path."""
+        path = Path(path)
+        validate_arrays(self.arrays(), str(path))
+        with atomic_path(path, suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, meta=np.array(json.dumps(self.meta())), **self.arrays())
+        return path
+
+
+def validate_arrays(arrays: dict, where: str) -> None:
+    """Check dtypes, trailing shapes and shared lengths; raise InputError naming the field."""
+    lengths: dict[str, tuple[int, str]] = {}
+    for name, (kind, trailing, group) in _SCHEMA.items():
+        if name not in arrays:
+            raise InputError(f"{where}: missing field '{name}'; the file is not a complete Run, re-run `rover-testbed simulate`")
+        a = np.asarray(arrays[name])
+        if a.dtype.kind not in ("f", "i", "u") or (kind == "f" and a.dtype.kind != "f"):
+            raise InputError(f"{where}: field '{name}' has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
+        if trailing is None:
+            if a.ndim != 2 or min(a.shape) < 2:
+                raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected a 2-D grid")
+            continue
+        if a.ndim != 1 + len(trailing) or a.shape[1:] != trailing:
+            raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected (n, {', '.join(map(str, trailing))})".replace(", )", ")"))
+        if kind == "f" and not np.all(np.isfinite(a)):
+            raise InputError(f"{where}: field '{name}' holds non-finite values")
+        n = a.shape[0]
+        if group in lengths and lengths[group][0] != n:
+            other = lengths[group][1]
+            raise InputError(f"{where}: field '{name}' has {n} rows but '{other}' has {lengths[group][0]}; they must match")
+        lengths.setdefault(group, (n, name))
+
+
+def load_run(path) -> Run:
+    """Load and validate a Run; any problem raises InputError with one clear line."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such Run file; make one with `rover-testbed simulate --out {path}`")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise InputError(f"{path}: not a readable Run file ({type(exc).__name__}: {exc}); it may be truncated, re-run `rover-testbed simulate`") from None
+    if "meta" not in data:
+        raise InputError(f"{path}: no 'meta' entry; this is not a Run file")
+    try:
+        meta = json.loads(str(data.pop("meta")))
+    except json.JSONDecodeError:
+        raise InputError(f"{path}: the 'meta' entry is not valid JSON; the file is corrupt") from None
+    missing = [k for k in _META_KEYS if k not in meta]
+    if missing:
+        raise InputError(f"{path}: meta lacks {', '.join(missing)}; this is not a Run file")
+    if meta["format_version"] != FORMAT_VERSION:
+        raise InputError(f"{path}: Run format version {meta['format_version']}, this rover-testbed reads version {FORMAT_VERSION}; re-simulate it with this version")
+    validate_arrays(data, str(path))
+    try:
+        geometry = RoverGeometry(**{**meta["geometry"], "mast_offset": tuple(meta["geometry"]["mast_offset"])})
+        noise = SensorNoise(**meta["noise"])
+    except TypeError as exc:
+        raise InputError(f"{path}: meta 'geometry' or 'noise' is malformed ({exc})") from None
+    return Run(
+        **{k: data[k] for k in _SCHEMA},
+        geometry=geometry,
+        noise=noise,
+        seed=int(meta["seed"]),
+        world_seed=int(meta["world_seed"]),
+        scenario_toml=meta["scenario_toml"],
+        terrain_origin=tuple(meta["terrain_origin"]),
+        terrain_resolution=float(meta["terrain_resolution"]),
+        package_version=meta["package_version"],
+        format_version=meta["format_version"],
+        extra=meta.get("extra", {}),
+    )

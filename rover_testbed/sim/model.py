@@ -1,0 +1,99 @@
+"""MJCF assembly: the scene of ``models/`` with the terrain's heightfield, and the rover
+geometry read back from the compiled model (no constants repeated here)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ..run import WHEELS, RoverGeometry
+from ..terrain import Heightmap
+
+MODEL_DIR = Path(__file__).resolve().parent.parent.parent / "models"
+SCENE = MODEL_DIR / "scene.xml"
+
+
+def build_model(hm: Heightmap, gravity: float = 9.81) -> mujoco.MjModel:
+    """Compile the scene with ``hm`` as the heightfield.
+
+    MuJoCo heightfields: data normalised to [0, 1] and scaled by ``size[2]``; the grid
+    spans ``[-size[0], size[0]] x [-size[1], size[1]]`` about the geom position, row ``i``
+    along y. Heights go in as float ``userdata`` through MjSpec (a PNG would be flipped
+    and quantised to 8 bits).
+    """
+    spec = mujoco.MjSpec.from_file(str(SCENE))
+    spec.option.gravity = [0.0, 0.0, -gravity]
+    Z = hm.heights
+    lo, hi = float(Z.min()), float(Z.max())
+    span = hi - lo if hi - lo > 1e-6 else 1.0
+    hf = spec.hfield("terrain")
+    hf.nrow, hf.ncol = Z.shape
+    sx, sy = hm.size
+    hf.size = [sx / 2.0, sy / 2.0, span, 1.0]
+    hf.userdata = ((Z - lo) / span).ravel().tolist()
+    cx, cy = hm.center
+    spec.geom("terrain").pos = [cx, cy, lo]
+    return spec.compile()
+
+
+@dataclass(frozen=True)
+class ModelIds:
+    """Indices into the compiled model, looked up by name once."""
+
+    chassis: int
+    imu_site: int
+    camera_site: int
+    wheel_qpos: np.ndarray
+    wheel_geoms: np.ndarray
+    wheel_act: np.ndarray
+    mast_qpos: np.ndarray
+    mast_act: np.ndarray
+    accel_adr: int
+    gyro_adr: int
+    terrain_geom: int
+
+    @classmethod
+    def of(cls, m: mujoco.MjModel) -> "ModelIds":
+        def nid(kind, name):
+            i = mujoco.mj_name2id(m, kind, name)
+            if i < 0:
+                raise ValueError(f"model has no {kind.name} named '{name}'")
+            return i
+
+        J, A, S = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_SENSOR
+        wheels = [f"wheel_{w}" for w in WHEELS]
+        return cls(
+            chassis=nid(mujoco.mjtObj.mjOBJ_BODY, "chassis"),
+            imu_site=nid(mujoco.mjtObj.mjOBJ_SITE, "imu"),
+            camera_site=nid(mujoco.mjtObj.mjOBJ_SITE, "camera"),
+            wheel_qpos=np.array([m.jnt_qposadr[nid(J, w)] for w in wheels]),
+            wheel_geoms=np.array([nid(mujoco.mjtObj.mjOBJ_GEOM, w) for w in wheels]),
+            wheel_act=np.array([nid(A, w) for w in wheels]),
+            mast_qpos=np.array([m.jnt_qposadr[nid(J, j)] for j in ("mast_pan", "mast_tilt")]),
+            mast_act=np.array([nid(A, j) for j in ("mast_pan", "mast_tilt")]),
+            accel_adr=int(m.sensor_adr[nid(S, "accel")]),
+            gyro_adr=int(m.sensor_adr[nid(S, "gyro")]),
+            terrain_geom=nid(mujoco.mjtObj.mjOBJ_GEOM, "terrain"),
+        )
+
+
+def rover_geometry(m: mujoco.MjModel) -> RoverGeometry:
+    """r_w, B, wheelbase, mast offset d and stick length L_a from the compiled model."""
+    body = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+    geom = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+    fl, rl = m.body_pos[body("wheel_front_left")], m.body_pos[body("wheel_rear_left")]
+    fr = m.body_pos[body("wheel_front_right")]
+    tilt = body("mast_tilt")
+    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "camera")
+    if m.site_bodyid[cam] != tilt or np.any(m.body_pos[body("mast_pan")]) or np.any(m.body_pos[tilt]):
+        raise ValueError("models/rover.xml: the camera site must sit in body mast_tilt, with mast_pan and mast_tilt at the platform origin")
+    return RoverGeometry(
+        wheel_radius=float(m.geom_size[geom("wheel_front_left")][0]),
+        track_width=float(fl[1] - fr[1]),
+        wheelbase=float(fl[0] - rl[0]),
+        mast_offset=tuple(float(v) for v in m.body_pos[body("mast_platform")]),
+        stick_length=float(m.site_pos[cam][2]),
+    )

@@ -1,0 +1,70 @@
+"""Synthetic sensors: noise, and the stereo camera's field of view, range limits and
+terrain occlusion. Noise comes from seeded ``numpy.random.Generator`` streams, one per
+sensor, so switching one sensor's noise off leaves the others' draws unchanged."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera_model import point_to_reading
+from ..config import Scenario
+from ..geometry import wrap_angle
+from ..run import SensorNoise
+from ..terrain import Heightmap
+
+
+def sensor_noise(s: Scenario) -> SensorNoise:
+    """The scenario's noise levels in SI units."""
+    d = math.radians
+    return SensorNoise(
+        gyro=d(s.imu.gyro_noise_deg_s), accel=s.imu.accel_noise_m_s2, encoder=d(s.encoders.noise_deg),
+        mast=d(s.mast_sensor.noise_deg), range=s.camera.range_noise_m,
+        azimuth=d(s.camera.azimuth_noise_deg), elevation=d(s.camera.elevation_noise_deg),
+    )
+
+
+class NoiseStreams:
+    """Independent generators for each sensor, spawned from the scenario seed."""
+
+    def __init__(self, seed: int):
+        imu, enc, mast, cam = np.random.SeedSequence(seed).spawn(4)
+        self.imu = np.random.default_rng(imu)
+        self.encoders = np.random.default_rng(enc)
+        self.mast = np.random.default_rng(mast)
+        self.camera = np.random.default_rng(cam)
+
+
+@dataclass
+class StereoCamera:
+    """Range / azimuth / elevation readings of landmarks, gated by FOV, range and sight."""
+
+    landmarks: np.ndarray  # (N, 3) in G
+    terrain: Heightmap
+    fov: tuple[float, float]  # full horizontal, vertical field of view (rad)
+    range_limits: tuple[float, float]  # (m)
+    sigma: np.ndarray  # [range (m), azimuth (rad), elevation (rad)]
+
+    def true_readings(self, cam_pos: np.ndarray, cam_rot: np.ndarray):
+        """Ids and noise-free readings of the visible landmarks, for a camera at ``cam_pos``
+        (G) with axes ``cam_rot`` (columns: camera x, y, z in G)."""
+        q = (self.landmarks - cam_pos) @ cam_rot
+        z = point_to_reading(q)
+        ok = (
+            (z[:, 0] >= self.range_limits[0]) & (z[:, 0] <= self.range_limits[1])
+            & (np.abs(z[:, 1]) <= self.fov[0] / 2) & (np.abs(z[:, 2]) <= self.fov[1] / 2)
+        )
+        ids = np.flatnonzero(ok)
+        if len(ids):
+            visible = self.terrain.line_of_sight(cam_pos, self.landmarks[ids])
+            ids = ids[visible]
+        return ids, z[ids]
+
+    def read(self, cam_pos, cam_rot, rng: np.random.Generator):
+        """Ids and noisy readings (azimuth and elevation wrapped)."""
+        ids, z = self.true_readings(cam_pos, cam_rot)
+        z = z + rng.standard_normal(z.shape) * self.sigma
+        z[:, 1:] = wrap_angle(z[:, 1:])
+        return ids, z

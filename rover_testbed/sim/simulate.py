@@ -1,0 +1,183 @@
+"""The physics loop: scenario -> MuJoCo simulation -> Run."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .. import __version__
+from ..config import Scenario
+from ..errors import InputError
+from ..geometry import euler_to_quat, matrix_to_euler
+from ..run import Run
+from ..terrain import Heightmap, generate, load_heightmap, place_landmarks
+from .controller import PathFollower, mast_schedule
+from .model import ModelIds, build_model, rover_geometry
+from .paths import Path2D, build_path, check_path_in_map
+from .sensors import NoiseStreams, StereoCamera, sensor_noise
+
+SETTLE_S = 2.0  # the rover settles on its wheels for this long before t = 0
+
+
+@dataclass
+class World:
+    """What a scenario builds before the physics runs."""
+
+    terrain: Heightmap
+    path: Path2D
+    landmarks: np.ndarray
+
+
+def build_world(s: Scenario) -> World:
+    """Terrain, planned path (checked against the map) and landmarks of scenario ``s``."""
+    path = build_path(s.path)
+    center = s.terrain.center_m or list(0.5 * (path.points.min(axis=0) + path.points.max(axis=0)))
+    t = s.terrain
+    if t.heightmap:
+        hm = load_heightmap(t.heightmap, center, t.resolution_m, t.size_m, t.height_range_m)
+    else:
+        hm = generate(t.preset, s.world_seed, center, t.params)
+    check_path_in_map(path, hm)
+    rng = np.random.default_rng([s.world_seed, 0x1A2D])
+    lo = path.points.min(axis=0) - s.landmarks.margin_m
+    hi = path.points.max(axis=0) + s.landmarks.margin_m
+    landmarks = place_landmarks(hm, rng, s.landmarks.count, lo, hi, s.landmarks.height_m)
+    return World(hm, path, landmarks)
+
+
+def place_rover(m, d, ids: ModelIds, hm: Heightmap, xy, yaw: float) -> None:
+    """Put the rover at x-y with heading ``yaw``, wheels just above the ground."""
+    d.qpos[:] = m.qpos0
+    d.qvel[:] = 0.0
+    ground = hm.height_at(xy[0], xy[1])
+    d.qpos[0:3] = [xy[0], xy[1], ground + 0.45]
+    d.qpos[3:7] = euler_to_quat([0.0, 0.0, yaw])
+    mujoco.mj_forward(m, d)
+    # lift until no wheel sits below the terrain under it
+    lowest = min(d.geom_xpos[g][2] - m.geom_size[g][0] - hm.height_at(*d.geom_xpos[g][:2]) for g in ids.wheel_geoms)
+    if lowest < 0.02:
+        d.qpos[2] += 0.02 - lowest
+    mujoco.mj_forward(m, d)
+
+
+def simulate(s: Scenario, progress: bool = False, on_tick=None) -> Run:
+    """Run scenario ``s`` in physics and return the Run.
+
+    Every IMU tick (50 ms at 20 Hz, 10 physics steps of 5 ms) the guidance sets the wheel
+    and mast commands from the true pose; the IMU reports the mean of its sensors over the
+    tick (single-step accelerometer readings carry contact spikes); the encoders report the
+    wheel angles. Every camera tick the camera reports its visible landmarks and the mast
+    sensor its angles. ``on_tick(k, data)`` is called after each tick if given.
+    """
+    world = build_world(s)
+    m = build_model(world.terrain, s.gravity_m_s2)
+    d = mujoco.MjData(m)
+    ids = ModelIds.of(m)
+    geom = rover_geometry(m)
+    dt = m.opt.timestep
+    steps = int(round(1.0 / (s.imu.rate_hz * dt)))
+    tick = steps * dt
+    n_ticks = int(round(s.duration_s / tick))
+    cam_every = int(round(s.imu.rate_hz / s.camera.rate_hz))
+    follower = PathFollower(world.path, geom)
+    noise = sensor_noise(s)
+    streams = NoiseStreams(s.seed)
+    camera = StereoCamera(world.landmarks, world.terrain, (math.radians(s.camera.fov_deg[0]), math.radians(s.camera.fov_deg[1])),
+                          (s.camera.range_min_m, s.camera.range_max_m), np.array([noise.range, noise.azimuth, noise.elevation]))
+    gyro_bias = np.radians(s.imu.gyro_bias_deg_s)
+    accel_bias = np.asarray(s.imu.accel_bias_m_s2, dtype=float)
+
+    heading = world.path.tangent(0.0)
+    place_rover(m, d, ids, world.terrain, world.path.points[0], math.atan2(heading[1], heading[0]))
+    d.ctrl[ids.mast_act] = mast_schedule(s.mast, 0.0)
+    d.qpos[ids.mast_qpos] = d.ctrl[ids.mast_act]
+    for _ in range(int(round(SETTLE_S / dt))):
+        mujoco.mj_step(m, d)
+    if not np.all(np.isfinite(d.qpos)):
+        raise InputError("terrain: the rover could not settle at the start (physics went unstable); choose a gentler start")
+
+    T = n_ticks + 1
+    truth = {k: np.empty((T,) + sh) for k, sh in (
+        ("pos", (3,)), ("quat", (4,)), ("euler", (3,)), ("vel", (3,)), ("omega", (3,)), ("wheel", (4,)), ("mast", (2,)))}
+    imu_gyro, imu_accel, enc = np.empty((n_ticks, 3)), np.empty((n_ticks, 3)), np.empty((n_ticks, 4))
+    cam_t, mast_meas, cam_frame, cam_id, cam_z = [], [], [], [], []
+    wheel0 = d.qpos[ids.wheel_qpos].copy()
+
+    def record(k, omega_mean):
+        truth["pos"][k] = d.xpos[ids.chassis]
+        truth["quat"][k] = d.xquat[ids.chassis]
+        truth["euler"][k] = matrix_to_euler(d.xmat[ids.chassis].reshape(3, 3))
+        truth["vel"][k] = d.qvel[0:3]
+        truth["omega"][k] = omega_mean
+        truth["wheel"][k] = d.qpos[ids.wheel_qpos] - wheel0
+        truth["mast"][k] = d.qpos[ids.mast_qpos]
+
+    def camera_frame(k):
+        cam_pos = d.site_xpos[ids.camera_site].copy()
+        cam_rot = d.site_xmat[ids.camera_site].reshape(3, 3).copy()
+        lm, z = camera.read(cam_pos, cam_rot, streams.camera)
+        cam_t.append(k * tick)
+        mast_meas.append(d.qpos[ids.mast_qpos] + streams.mast.standard_normal(2) * noise.mast)
+        cam_frame.append(np.full(len(lm), len(cam_t) - 1, dtype=np.int32))
+        cam_id.append(lm.astype(np.int32))
+        cam_z.append(z)
+
+    record(0, d.qvel[3:6])
+    camera_frame(0)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_ticks, unit="tick", desc=f"simulate {s.name}", leave=False, mininterval=0.5)
+    wall0 = time.perf_counter()
+    accel_sl = slice(ids.accel_adr, ids.accel_adr + 3)
+    gyro_sl = slice(ids.gyro_adr, ids.gyro_adr + 3)
+    for k in range(1, T):
+        t_start = (k - 1) * tick
+        yaw = math.atan2(d.xmat[ids.chassis][3], d.xmat[ids.chassis][0])
+        v, w = follower.command(t_start, d.xpos[ids.chassis][:2], yaw)
+        d.ctrl[ids.wheel_act] = follower.wheel_rates(v, w)
+        d.ctrl[ids.mast_act] = mast_schedule(s.mast, t_start + tick)
+        acc = np.zeros(3)
+        gyr = np.zeros(3)
+        om = np.zeros(3)
+        for _ in range(steps):
+            mujoco.mj_step(m, d)
+            acc += d.sensordata[accel_sl]
+            gyr += d.sensordata[gyro_sl]
+            om += d.qvel[3:6]
+        if not np.all(np.isfinite(d.qpos)):
+            raise RuntimeError(f"physics went unstable at t = {k * tick:.2f} s")
+        record(k, om / steps)
+        imu_gyro[k - 1] = gyr / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
+        imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
+        enc[k - 1] = truth["wheel"][k] + streams.encoders.standard_normal(4) * noise.encoder
+        if k % cam_every == 0:
+            camera_frame(k)
+        if on_tick is not None:
+            on_tick(k, d)
+        if bar is not None and k % 20 == 0:
+            bar.update(20)
+    wall = time.perf_counter() - wall0
+    if bar is not None:
+        bar.close()
+
+    t = np.arange(T) * tick
+    return Run(
+        truth_t=t, truth_pos=truth["pos"], truth_quat=truth["quat"], truth_euler=truth["euler"],
+        truth_vel=truth["vel"], truth_omega=truth["omega"], truth_wheel_angles=truth["wheel"],
+        truth_mast=truth["mast"],
+        imu_t=t[1:].copy(), imu_gyro=imu_gyro, imu_accel=imu_accel,
+        enc_t=t[1:].copy(), enc_angles=enc,
+        mast_t=np.array(cam_t), mast_angles=np.array(mast_meas).reshape(-1, 2),
+        cam_t=np.array(cam_t), cam_frame=np.concatenate(cam_frame), cam_landmark=np.concatenate(cam_id),
+        cam_z=np.concatenate(cam_z).reshape(-1, 3),
+        landmarks=world.landmarks, path=world.path.points, terrain_heights=world.terrain.heights.astype(np.float32),
+        geometry=geom, noise=noise, seed=s.seed, world_seed=s.world_seed, scenario_toml=s.to_toml(),
+        terrain_origin=tuple(world.terrain.origin), terrain_resolution=world.terrain.resolution,
+        package_version=__version__, extra={"physics_wall_s": wall},
+    )

@@ -1,0 +1,343 @@
+"""Heightfield terrain: seeded generators, user heightmaps, queries and mesh export.
+
+A :class:`Heightmap` is a regular grid of heights (m) in the global frame: row ``i`` lies
+at ``y = y0 + i * res`` and column ``j`` at ``x = x0 + j * res`` (rows run along y, as in
+MuJoCo's heightfields). Heights between grid points are bilinear.
+
+Presets live in ``terrains/<name>.toml``: a ``generator`` name, the map ``size_m`` and
+``resolution_m``, and the generator's parameters. Generators draw from a
+``numpy.random.Generator`` seeded by the scenario's ``world_seed``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+TERRAIN_DIR = Path(__file__).resolve().parent.parent / "terrains"
+
+
+@dataclass
+class Heightmap:
+    """Terrain heights (R, C) in m with grid origin ``(x0, y0)`` and spacing ``res`` (m)."""
+
+    heights: np.ndarray
+    origin: tuple[float, float]
+    resolution: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.heights.shape
+
+    @property
+    def size(self) -> tuple[float, float]:
+        """Metric extent ``(sx, sy)`` in m."""
+        r, c = self.heights.shape
+        return ((c - 1) * self.resolution, (r - 1) * self.resolution)
+
+    @property
+    def center(self) -> np.ndarray:
+        return np.asarray(self.origin) + 0.5 * np.asarray(self.size)
+
+    def contains(self, xy, margin: float = 0.0) -> np.ndarray:
+        """Whether x-y point(s) lie inside the map with ``margin`` m to spare."""
+        xy = np.atleast_2d(xy)
+        lo = np.asarray(self.origin) + margin
+        hi = np.asarray(self.origin) + np.asarray(self.size) - margin
+        return np.all((xy >= lo) & (xy <= hi), axis=1)
+
+    def height_at(self, x, y) -> np.ndarray:
+        """Bilinear terrain height (m) at global x, y (arrays broadcast); clamps at the edge."""
+        H = self.heights
+        u = (np.asarray(x, dtype=float) - self.origin[0]) / self.resolution
+        v = (np.asarray(y, dtype=float) - self.origin[1]) / self.resolution
+        u = np.clip(u, 0.0, H.shape[1] - 1.000001)
+        v = np.clip(v, 0.0, H.shape[0] - 1.000001)
+        j = u.astype(np.intp)
+        i = v.astype(np.intp)
+        fu, fv = u - j, v - i
+        h00, h01 = H[i, j], H[i, j + 1]
+        h10, h11 = H[i + 1, j], H[i + 1, j + 1]
+        return (h00 * (1 - fu) + h01 * fu) * (1 - fv) + (h10 * (1 - fu) + h11 * fu) * fv
+
+    def slope_deg(self) -> np.ndarray:
+        """Local slope angle (deg) at each grid point."""
+        gy, gx = np.gradient(self.heights, self.resolution)
+        return np.degrees(np.arctan(np.hypot(gx, gy)))
+
+    def line_of_sight(self, eye, targets, end_clearance: float = 0.3) -> np.ndarray:
+        """Whether each target (M, 3) is visible from ``eye`` (3,) over the terrain.
+
+        Samples every segment at half the grid spacing against the bilinear surface; the
+        last ``end_clearance`` m before a target are not tested (the target sits on the
+        ground). Agrees with ``mujoco.mj_ray`` on the heightfield (tests/test_sensors.py)
+        at about a thousandth of its cost.
+        """
+        targets = np.atleast_2d(targets)
+        if len(targets) == 0:
+            return np.zeros(0, dtype=bool)
+        seg = targets - eye
+        length = np.linalg.norm(seg, axis=1)
+        step = 0.5 * self.resolution
+        n = max(2, int(np.ceil(length.max() / step)))
+        s = np.linspace(0.0, 1.0, n)[None, :]  # (1, n)
+        usable = (length - end_clearance) / np.maximum(length, 1e-9)
+        frac = s * usable[:, None]  # (M, n) fractions of each segment that are tested
+        pts = eye[None, None, :] + frac[..., None] * seg[:, None, :]
+        ground = self.height_at(pts[..., 0], pts[..., 1])
+        return np.all(pts[..., 2] > ground, axis=1)
+
+    def to_trimesh(self, step: int = 1):
+        """The surface as a ``trimesh.Trimesh`` (every ``step``-th grid point)."""
+        import trimesh
+
+        H = self.heights[::step, ::step]
+        r, c = H.shape
+        xs = self.origin[0] + np.arange(c) * self.resolution * step
+        ys = self.origin[1] + np.arange(r) * self.resolution * step
+        X, Y = np.meshgrid(xs, ys)
+        vertices = np.column_stack([X.ravel(), Y.ravel(), H.ravel()])
+        idx = np.arange(r * c).reshape(r, c)
+        a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+        d, e = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+        faces = np.concatenate([np.column_stack([a, b, e]), np.column_stack([a, e, d])])
+        return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+
+
+# -- generators ------------------------------------------------------------------------
+
+def _grid(size, res):
+    nx = int(round(size[0] / res)) + 1
+    ny = int(round(size[1] / res)) + 1
+    x = np.arange(nx) * res
+    y = np.arange(ny) * res
+    return np.meshgrid(x - x.mean(), y - y.mean())
+
+
+def _spectral(rng, shape, res, beta, cutoff_m):
+    """Isotropic fractal noise: power spectrum ~ k^-beta, wavelengths below ``cutoff_m``
+    removed; zero mean, unit standard deviation."""
+    ky = np.fft.fftfreq(shape[0], d=res)
+    kx = np.fft.rfftfreq(shape[1], d=res)
+    k = np.hypot(ky[:, None], kx[None, :])
+    k[0, 0] = np.inf
+    amp = k ** (-beta / 2.0)
+    amp[k > 1.0 / cutoff_m] = 0.0
+    spec = amp * (rng.standard_normal(amp.shape) + 1j * rng.standard_normal(amp.shape))
+    z = np.fft.irfft2(spec, s=shape)
+    z -= z.mean()
+    return z / (z.std() + 1e-300)
+
+
+def _scale_to_slope(z, res, slope_deg, percentile=99.5):
+    gy, gx = np.gradient(z, res)
+    s = np.percentile(np.hypot(gx, gy), percentile)
+    return z * (math.tan(math.radians(slope_deg)) / max(s, 1e-12))
+
+
+def _add_rocks(rng, Z, res, count, radius_range, height_ratio):
+    """Hemi-ellipsoid rocks at uniform positions; returns their (x, y) grid indices."""
+    r_lo, r_hi = radius_range
+    for _ in range(int(count)):
+        i, j = rng.integers(0, Z.shape[0]), rng.integers(0, Z.shape[1])
+        rad = rng.uniform(r_lo, r_hi)
+        hgt = rad * height_ratio * rng.uniform(0.6, 1.0)
+        n = int(np.ceil(rad / res))
+        i0, i1, j0, j1 = max(i - n, 0), min(i + n + 1, Z.shape[0]), max(j - n, 0), min(j + n + 1, Z.shape[1])
+        yy, xx = np.mgrid[i0:i1, j0:j1]
+        rr = np.hypot(yy - i, xx - j) * res / rad
+        Z[i0:i1, j0:j1] += hgt * np.sqrt(np.clip(1.0 - rr**2, 0.0, None))
+
+
+def gen_flat(rng, size, res):
+    X, _ = _grid(size, res)
+    return np.zeros_like(X)
+
+
+def gen_slope(rng, size, res, slope_deg=10.0, direction_deg=0.0):
+    """A constant incline rising by ``slope_deg`` towards ``direction_deg`` (0 = +x)."""
+    X, Y = _grid(size, res)
+    a = math.radians(direction_deg)
+    return math.tan(math.radians(slope_deg)) * (X * math.cos(a) + Y * math.sin(a))
+
+
+def gen_gentle(rng, size, res, amplitude_m=0.4, min_wavelength_m=15.0, beta=4.0):
+    """Smooth undulations (the paper's gentle terrain): RMS height ``amplitude_m``."""
+    X, _ = _grid(size, res)
+    return amplitude_m * _spectral(rng, X.shape, res, beta, min_wavelength_m)
+
+
+def gen_fractal(rng, size, res, max_slope_deg=20.0, beta=3.0, min_wavelength_m=2.0,
+                rocks_per_100m2=0.5, rock_radius_m=(0.15, 0.45), rock_height_ratio=0.6):
+    """Fractal relief scaled so the 99.5th percentile slope is ``max_slope_deg``, plus rocks."""
+    X, _ = _grid(size, res)
+    Z = _scale_to_slope(_spectral(rng, X.shape, res, beta, min_wavelength_m), res, max_slope_deg)
+    _add_rocks(rng, Z, res, rocks_per_100m2 * size[0] * size[1] / 100.0, rock_radius_m, rock_height_ratio)
+    return Z
+
+
+def gen_craters(rng, size, res, craters_per_1000m2=1.5, radius_m=(1.5, 7.0), radius_exponent=2.0,
+                depth_ratio=0.12, rim_ratio=0.04, base_slope_deg=6.0, rocks_per_100m2=0.3,
+                rock_radius_m=(0.15, 0.4), rock_height_ratio=0.6):
+    """Craters with raised rims at Poisson-process positions (power-law radii), plus rocks."""
+    X, Y = _grid(size, res)
+    Z = _scale_to_slope(_spectral(rng, X.shape, res, 3.0, 4.0), res, base_slope_deg)
+    area = size[0] * size[1]
+    n = rng.poisson(craters_per_1000m2 * area / 1000.0)
+    r_lo, r_hi = radius_m
+    u = rng.uniform(size=n)  # truncated power law N(>R) ~ R^-exponent
+    a = -radius_exponent
+    radii = (r_lo**a + u * (r_hi**a - r_lo**a)) ** (1.0 / a)
+    cx = rng.uniform(X.min(), X.max(), n)
+    cy = rng.uniform(Y.min(), Y.max(), n)
+    for R, x0, y0 in zip(radii, cx, cy):
+        ext = 3.0 * R
+        j0 = max(int((x0 - ext - X[0, 0]) / res), 0)
+        j1 = min(int((x0 + ext - X[0, 0]) / res) + 1, X.shape[1])
+        i0 = max(int((y0 - ext - Y[0, 0]) / res), 0)
+        i1 = min(int((y0 + ext - Y[0, 0]) / res) + 1, X.shape[0])
+        if j1 <= j0 or i1 <= i0:
+            continue
+        r = np.hypot(X[i0:i1, j0:j1] - x0, Y[i0:i1, j0:j1] - y0) / R
+        depth, rim = depth_ratio * R, rim_ratio * R
+        inside = depth * (r**2 - 1.0) + rim
+        outside = rim * np.clip(r, 1.0, None) ** -3
+        Z[i0:i1, j0:j1] += np.where(r < 1.0, inside, outside)
+    _add_rocks(rng, Z, res, rocks_per_100m2 * area / 100.0, rock_radius_m, rock_height_ratio)
+    return Z
+
+
+GENERATORS = {"flat": gen_flat, "slope": gen_slope, "gentle": gen_gentle,
+              "fractal": gen_fractal, "craters": gen_craters}
+
+
+# -- presets and files -------------------------------------------------------------------
+
+def terrain_presets() -> dict[str, Path]:
+    return {p.stem: p for p in sorted(TERRAIN_DIR.glob("*.toml"))}
+
+
+def load_preset_spec(name: str) -> dict:
+    presets = terrain_presets()
+    if name not in presets:
+        raise InputError(f"terrain preset '{name}' is unknown; use one of {', '.join(presets)} or set terrain.heightmap")
+    spec = tomllib.loads(presets[name].read_text())
+    return spec
+
+
+def generate(preset: str, world_seed: int, center, params: dict | None = None) -> Heightmap:
+    """Heightmap of preset ``preset`` centred on x-y ``center``, seeded by ``world_seed``."""
+    spec = load_preset_spec(preset)
+    gen = GENERATORS[spec["generator"]]
+    kwargs = {k: v for k, v in spec.items() if k not in ("generator", "size_m", "resolution_m", "description")}
+    for key, value in (params or {}).items():
+        if key in ("size_m", "resolution_m"):
+            spec[key] = value
+            continue
+        if key not in gen.__code__.co_varnames[3: gen.__code__.co_argcount]:
+            raise InputError(f"terrain.params.{key}: not a parameter of the '{spec['generator']}' generator")
+        kwargs[key] = value
+    size = tuple(float(v) for v in spec["size_m"])
+    res = float(spec["resolution_m"])
+    if not (res > 0 and size[0] >= 2 * res and size[1] >= 2 * res):
+        raise InputError(f"terrain '{preset}': size_m {size} and resolution_m {res} must be positive, with at least 2 cells")
+    rng = np.random.default_rng([world_seed, 0x7E44A1])
+    Z = gen(rng, size, res, **kwargs)
+    origin = (float(center[0]) - size[0] / 2.0, float(center[1]) - size[1] / 2.0)
+    return Heightmap(np.ascontiguousarray(Z, dtype=float), origin, res)
+
+
+def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()) -> Heightmap:
+    """A user heightmap: ``.npy`` of heights in m (rows along y) at ``resolution_m``, or a
+    16-bit ``.png`` with its metric ``size_m = [sx, sy]`` and ``height_range_m = [lo, hi]``
+    (PNG row 0 is the map's far y edge, so rows are flipped)."""
+    path = Path(path)
+    where = f"terrain.heightmap '{path}'"
+    if not path.is_file():
+        raise InputError(f"{where}: no such file")
+    if path.suffix.lower() == ".npy":
+        try:
+            Z = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise InputError(f"{where}: not a readable .npy array ({exc})") from None
+        if Z.ndim != 2 or min(Z.shape) < 2 or Z.dtype.kind not in "fiu":
+            raise InputError(f"{where}: expected a 2-D numeric array of heights in m, got shape {Z.shape} dtype {Z.dtype}")
+        Z = Z.astype(float)
+        res = float(resolution_m)
+    elif path.suffix.lower() == ".png":
+        from PIL import Image, UnidentifiedImageError
+
+        if len(size_m) != 2 or len(height_range_m) != 2:
+            raise InputError(f"{where}: a PNG heightmap needs terrain.size_m = [sx, sy] and terrain.height_range_m = [lo, hi]")
+        try:
+            with Image.open(path) as im:
+                if im.mode not in ("I;16", "I;16B", "I", "L"):
+                    raise InputError(f"{where}: PNG mode {im.mode}; use a 16-bit greyscale PNG")
+                raw = np.array(im)
+        except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+            raise InputError(f"{where}: not a readable PNG ({exc})") from None
+        full = 255.0 if raw.dtype == np.uint8 else 65535.0
+        lo, hi = float(height_range_m[0]), float(height_range_m[1])
+        Z = lo + (hi - lo) * raw[::-1].astype(float) / full
+        if Z.ndim != 2 or min(Z.shape) < 2:
+            raise InputError(f"{where}: expected a 2-D image of at least 2 x 2 pixels")
+        res_x = float(size_m[0]) / (Z.shape[1] - 1)
+        res_y = float(size_m[1]) / (Z.shape[0] - 1)
+        if not (res_x > 0 and abs(res_x - res_y) < 1e-6 * res_x):
+            raise InputError(f"{where}: size_m {list(size_m)} gives unequal x and y spacing for a {Z.shape[1]} x {Z.shape[0]} image; use square cells")
+        res = res_x
+    else:
+        raise InputError(f"{where}: unknown heightmap format '{path.suffix}'; use .npy (metres) or a 16-bit .png")
+    if not np.all(np.isfinite(Z)):
+        raise InputError(f"{where}: holds non-finite heights")
+    size = ((Z.shape[1] - 1) * res, (Z.shape[0] - 1) * res)
+    origin = (float(center[0]) - size[0] / 2.0, float(center[1]) - size[1] / 2.0)
+    return Heightmap(np.ascontiguousarray(Z), origin, res)
+
+
+def place_landmarks(hm: Heightmap, rng, count: int, region_lo, region_hi, height_m: float) -> np.ndarray:
+    """``count`` landmarks uniform in the x-y box [region_lo, region_hi] (clipped to the map),
+    ``height_m`` above the local ground. Returns (count, 3) positions in G (m)."""
+    lo = np.maximum(region_lo, np.asarray(hm.origin) + 1.0)
+    hi = np.minimum(region_hi, np.asarray(hm.origin) + np.asarray(hm.size) - 1.0)
+    xy = rng.uniform(lo, hi, size=(count, 2))
+    z = hm.height_at(xy[:, 0], xy[:, 1]) + height_m
+    return np.column_stack([xy, z])
+
+
+def rock_meshes(landmarks: np.ndarray, rng, height_m: float):
+    """Rock meshes (trimesh icospheres, randomly squashed and jittered) whose tops are at the
+    landmarks; one ``trimesh.Trimesh`` for all of them."""
+    import trimesh
+
+    rocks = []
+    for p in landmarks:
+        rock = trimesh.creation.icosphere(subdivisions=1, radius=1.0)
+        rock.vertices *= rng.uniform(0.6, 1.0, size=3) * max(height_m, 0.05)
+        rock.vertices += rng.normal(0.0, 0.08 * max(height_m, 0.05), size=rock.vertices.shape)
+        rock.vertices += p - np.array([0.0, 0.0, rock.vertices[:, 2].max()])
+        rocks.append(rock)
+    return trimesh.util.concatenate(rocks) if rocks else trimesh.Trimesh()
+
+
+def export_terrain(hm: Heightmap, out) -> Path:
+    """Write the terrain to ``out``: .obj/.ply/.glb (trimesh mesh) or .npy (heights, m)."""
+    from .atomic import atomic_path
+
+    out = Path(out)
+    ext = out.suffix.lower()
+    if ext not in (".obj", ".ply", ".glb", ".npy"):
+        raise InputError(f"--out: unknown format '{out.suffix}'; use .obj, .ply, .glb or .npy")
+    with atomic_path(out) as tmp:
+        if ext == ".npy":
+            with open(tmp, "wb") as fh:
+                np.save(fh, hm.heights)
+        else:
+            hm.to_trimesh().export(str(tmp), file_type=ext[1:])
+    return out
