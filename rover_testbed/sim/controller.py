@@ -30,6 +30,7 @@ class PathFollower:
     k_heading: float = 1.2
     k_along: float = 0.4
     max_yaw_rate: float = 0.6
+    max_accel: float = 0.3  # m/s^2: starts from rest without a jolt
 
     def command(self, t: float, xy: np.ndarray, yaw: float) -> tuple[float, float]:
         """Forward speed (m/s) and yaw rate (rad/s) at time ``t`` s from true x-y and yaw."""
@@ -37,6 +38,7 @@ class PathFollower:
         ref = self.path.point(s_ref)
         along = float(np.dot(ref - xy, self.path.tangent(s_ref)))
         v = float(np.clip(self.path.speed + self.k_along * along, 0.0, 2.5 * self.path.speed))
+        v = min(v, self.max_accel * t)
         if not self.path.loop and s_ref >= self.path.length and np.linalg.norm(ref - xy) < 0.3:
             return 0.0, 0.0
         target = self.path.point(s_ref + self.lookahead)

@@ -16,7 +16,7 @@ MODEL_DIR = Path(__file__).resolve().parent.parent.parent / "models"
 SCENE = MODEL_DIR / "scene.xml"
 
 
-def build_model(hm: Heightmap, gravity: float = 9.81) -> mujoco.MjModel:
+def build_model(hm: Heightmap, gravity: float = 9.81, rocks=None) -> mujoco.MjModel:
     """Compile the scene with ``hm`` as the heightfield.
 
     MuJoCo heightfields: data normalised to [0, 1] and scaled by ``size[2]``; the grid
@@ -36,6 +36,10 @@ def build_model(hm: Heightmap, gravity: float = 9.81) -> mujoco.MjModel:
     hf.userdata = ((Z - lo) / span).ravel().tolist()
     cx, cy = hm.center
     spec.geom("terrain").pos = [cx, cy, lo]
+    if rocks is not None and len(rocks.faces):
+        spec.add_mesh(name="rocks", uservert=rocks.vertices.ravel().tolist(), userface=rocks.faces.ravel().tolist())
+        spec.worldbody.add_geom(name="rocks", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="rocks",
+                                contype=0, conaffinity=0, group=1, rgba=[0.45, 0.4, 0.35, 1.0])
     return spec.compile()
 
 

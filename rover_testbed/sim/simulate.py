@@ -14,7 +14,7 @@ from ..config import Scenario
 from ..errors import InputError
 from ..geometry import euler_to_quat, matrix_to_euler
 from ..run import Run
-from ..terrain import Heightmap, generate, load_heightmap, place_landmarks
+from ..terrain import Heightmap, generate, load_heightmap, place_landmarks, rock_meshes
 from .controller import PathFollower, mast_schedule
 from .model import ModelIds, build_model, rover_geometry
 from .paths import Path2D, build_path, check_path_in_map
@@ -30,6 +30,7 @@ class World:
     terrain: Heightmap
     path: Path2D
     landmarks: np.ndarray
+    rocks: object = None  # trimesh.Trimesh of the rock meshes, when the scenario asks for them
 
 
 def build_world(s: Scenario) -> World:
@@ -46,7 +47,8 @@ def build_world(s: Scenario) -> World:
     lo = path.points.min(axis=0) - s.landmarks.margin_m
     hi = path.points.max(axis=0) + s.landmarks.margin_m
     landmarks = place_landmarks(hm, rng, s.landmarks.count, lo, hi, s.landmarks.height_m)
-    return World(hm, path, landmarks)
+    rocks = rock_meshes(landmarks, rng, s.landmarks.height_m) if s.landmarks.rocks else None
+    return World(hm, path, landmarks, rocks)
 
 
 def place_rover(m, d, ids: ModelIds, hm: Heightmap, xy, yaw: float) -> None:
@@ -74,7 +76,7 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None) -> Run:
     sensor its angles. ``on_tick(k, data)`` is called after each tick if given.
     """
     world = build_world(s)
-    m = build_model(world.terrain, s.gravity_m_s2)
+    m = build_model(world.terrain, s.gravity_m_s2, world.rocks)
     d = mujoco.MjData(m)
     ids = ModelIds.of(m)
     geom = rover_geometry(m)
@@ -97,6 +99,7 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None) -> Run:
     d.qpos[ids.mast_qpos] = d.ctrl[ids.mast_act]
     for _ in range(int(round(SETTLE_S / dt))):
         mujoco.mj_step(m, d)
+    mujoco.mj_kinematics(m, d)
     if not np.all(np.isfinite(d.qpos)):
         raise InputError("terrain: the rover could not settle at the start (physics went unstable); choose a gentler start")
 
@@ -146,10 +149,11 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None) -> Run:
         gyr = np.zeros(3)
         om = np.zeros(3)
         for _ in range(steps):
+            om += d.qvel[3:6]  # the state mj_step evaluates its sensors at
             mujoco.mj_step(m, d)
             acc += d.sensordata[accel_sl]
             gyr += d.sensordata[gyro_sl]
-            om += d.qvel[3:6]
+        mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
         if not np.all(np.isfinite(d.qpos)):
             raise RuntimeError(f"physics went unstable at t = {k * tick:.2f} s")
         record(k, om / steps)

@@ -1,0 +1,118 @@
+"""Score Estimates against a Run's truth: errors, 3-sigma bounds, NEES, counts, timing.
+
+Errors are ``estimate - truth`` in G (m) and in Euler angles (rad, wrapped to [-pi, pi)).
+Truth (20 Hz) is interpolated linearly to the estimate times, Euler angles unwrapped
+first; the grids normally coincide so this is exact there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from .geometry import wrap_angle
+
+NEES_CONFIDENCE = 0.95  # two-sided bounds on the per-step pose NEES
+
+
+def truth_at(run, t) -> np.ndarray:
+    """True pose (len(t), 6) at times ``t`` (s); yaw/roll/pitch unwrapped, interpolated,
+    wrapped. Times outside the truth span take the end values."""
+    t = np.asarray(t, dtype=float)
+    out = np.empty((len(t), 6))
+    for i in range(3):
+        out[:, i] = np.interp(t, run.truth_t, run.truth_pos[:, i])
+        out[:, 3 + i] = wrap_angle(np.interp(t, run.truth_t, np.unwrap(run.truth_euler[:, i])))
+    return out
+
+
+@dataclass
+class PoseErrors:
+    """Per-step pose errors (K, 6), 3-sigma bounds (K, 6), NEES (K,) and its bounds."""
+
+    t: np.ndarray
+    error: np.ndarray
+    sigma3: np.ndarray
+    nees: np.ndarray
+    nees_bounds: tuple[float, float]
+
+
+def pose_errors(run, est) -> PoseErrors:
+    """Errors of ``est.pose`` against the truth, their 3-sigma bounds and the 6-dof NEES
+    ``e^T P^-1 e`` per step (``nan`` where P is singular)."""
+    truth = truth_at(run, est.t)
+    err = np.asarray(est.pose, dtype=float) - truth
+    err[:, 3:] = wrap_angle(err[:, 3:])
+    var = np.diagonal(est.pose_cov, axis1=1, axis2=2)
+    sigma3 = 3.0 * np.sqrt(np.clip(var, 0.0, None))
+    nees = np.full(len(est.t), np.nan)
+    for k in range(len(est.t)):
+        try:
+            L = np.linalg.cholesky(est.pose_cov[k])
+        except np.linalg.LinAlgError:
+            continue
+        a = np.linalg.solve(L, err[k])
+        nees[k] = a @ a
+    alpha = 1.0 - NEES_CONFIDENCE
+    bounds = (float(chi2.ppf(alpha / 2, 6)), float(chi2.ppf(1 - alpha / 2, 6)))
+    return PoseErrors(np.asarray(est.t, dtype=float), err, sigma3, nees, bounds)
+
+
+def landmark_errors(run, est) -> np.ndarray:
+    """Final landmark position errors (N, 3) m, in the order of ``est.landmark_ids``."""
+    ids = np.asarray(est.landmark_ids, dtype=int)
+    if len(ids) == 0:
+        return np.zeros((0, 3))
+    return np.asarray(est.landmark_pos) - np.asarray(run.landmarks)[ids]
+
+
+def _f(x):
+    """float, or None for nan/inf (JSON-able, never NaN)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def summarize(run, est) -> dict:
+    """JSON-able scores of ``est`` on ``run``; no NaN (None where undefined, e.g. no steps).
+
+    Keys: position_error_max_m [x, y, z], position_error_max_norm_m, position_rmse_m
+    (RMS of the 3-D error norm), position_error_final_m, attitude_error_max_deg
+    [roll, pitch, yaw], nees_pose_mean, nees_pose_in_bounds_fraction, nees_pose_bounds,
+    landmark_error_rmse_m, landmark_error_max_m, landmarks_estimated,
+    features_in_state_cumulative, features_in_state_final, readings_used, rejected_readings,
+    diverged, message, steps, duration_s, wall_time_s, step_time_ms_median, filter.
+    """
+    pe = pose_errors(run, est)
+    K = len(pe.t)
+    pos, att = pe.error[:, :3], pe.error[:, 3:]
+    norm = np.linalg.norm(pos, axis=1)
+    finite = pe.nees[np.isfinite(pe.nees)]
+    lo, hi = pe.nees_bounds
+    lm = np.linalg.norm(landmark_errors(run, est), axis=1)
+    none3 = [None, None, None]
+    return {
+        "filter": est.filter_name,
+        "steps": K,
+        "duration_s": _f(pe.t[-1] - run.truth_t[0]) if K else 0.0,
+        "position_error_max_m": [_f(v) for v in np.max(np.abs(pos), axis=0)] if K else none3,
+        "position_error_max_norm_m": _f(norm.max()) if K else None,
+        "position_rmse_m": _f(np.sqrt(np.mean(norm**2))) if K else None,
+        "position_error_final_m": _f(norm[-1]) if K else None,
+        "attitude_error_max_deg": [_f(v) for v in np.degrees(np.max(np.abs(att), axis=0))] if K else none3,
+        "nees_pose_mean": _f(finite.mean()) if len(finite) else None,
+        "nees_pose_in_bounds_fraction": _f(np.mean((finite >= lo) & (finite <= hi))) if len(finite) else None,
+        "nees_pose_bounds": [lo, hi],
+        "landmark_error_rmse_m": _f(np.sqrt(np.mean(lm**2))) if len(lm) else None,
+        "landmark_error_max_m": _f(lm.max()) if len(lm) else None,
+        "landmarks_estimated": int(len(lm)),
+        "features_in_state_cumulative": est.features_in_state_cumulative,
+        "features_in_state_final": int(est.landmarks_in_state[-1]) if K else 0,
+        "readings_used": int(est.readings_used[-1]) if K else 0,
+        "rejected_readings": int(est.rejected_readings),
+        "diverged": bool(est.diverged),
+        "message": est.message,
+        "wall_time_s": _f(np.sum(est.step_wall_time)),
+        "step_time_ms_median": _f(1e3 * np.median(est.step_wall_time)) if K else None,
+    }

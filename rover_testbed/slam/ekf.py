@@ -1,0 +1,125 @@
+"""Standard EKF-SLAM (paper Sec. 3): 6-DOF rover pose + 3-D global landmarks.
+
+State (``StateBuffer`` layout of :mod:`ekf_core`): ``[x_R (6), mast (2), m_1, m_2, ...]``.
+The mast pair is a per-frame temporary (see ``ekf_core.begin_frame``), not a landmark.
+
+* predict (Eqs. (17)-(24)): :func:`motion.motion_step` on the rover block; only P_RR
+  and P_Rm change (:func:`ekf_core.predict_block`), O(n).
+* frame: re-observed landmarks are updated (Eqs. (32)-(37)), new ones augmented
+  (Eqs. (29)-(31)); each reading costs O(n^2).
+
+Measurement noise per reading: ``R = diag(range^2, az^2, el^2)``; the mast-angle noise
+enters through the mast block (``H_mast mast_var H_mast^T`` in S, exactly, with the
+correlation between the frame's readings kept).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera_model import MastGeometry
+from ..geometry import wrap_angle
+from . import ekf_core as core
+from .motion import MotionNoise, StepInput, motion_step
+from .settings import EkfSettings, make_settings
+
+
+def _pick(value, default):
+    return default if value is None else value
+
+
+class EkfSlam:
+    """EKF-SLAM filter; state in plain arrays ``x`` (n,) and ``P`` (n, n)."""
+
+    name = "ekf"
+    Settings = EkfSettings
+
+    def __init__(self, pose0, pose_cov0, geom: MastGeometry, motion_noise: MotionNoise,
+                 R, mast_var: float, gate: float | None = None):
+        x0 = np.concatenate([np.asarray(pose0, dtype=float), np.zeros(2)])
+        P0 = np.zeros((8, 8))
+        P0[core.ROVER, core.ROVER] = pose_cov0
+        self.buf = core.StateBuffer(x0, P0)
+        self.geom = geom
+        self.motion_noise = motion_noise
+        self.R = np.asarray(R, dtype=float)
+        self.mast_var = float(mast_var)
+        self.gate = gate
+        self.slots: dict[int, int] = {}  # landmark id -> index of its x in the state
+        self.features_added = 0  # landmarks ever appended to the state (Estimates doc)
+        self.readings_used = 0  # readings that entered the state (augment or accepted update)
+        self.rejected = 0  # readings rejected by the gate
+
+    # -- construction from a Run -----------------------------------------------------
+    @classmethod
+    def from_run(cls, run, settings=None) -> "EkfSlam":
+        """Filter for ``run``: starts at its true pose at t = 0 (the paper's known initial
+        position) with the tiny covariance of ``settings``."""
+        s = make_settings(cls.Settings, settings)
+        nz = run.noise
+        noise = MotionNoise(
+            speed_sd=s.speed_sd, slip_fraction=s.slip_fraction,
+            encoder_sd=_pick(s.encoder_sd, nz.encoder), wheel_radius=run.geometry.wheel_radius,
+            gyro_sd=_pick(s.gyro_sd, nz.gyro),
+            process_pos_sd=s.process_pos_sd, process_ang_sd=s.process_ang_sd,
+        )
+        R = np.diag([_pick(s.range_sd, nz.range), _pick(s.azimuth_sd, nz.azimuth),
+                     _pick(s.elevation_sd, nz.elevation)]) ** 2
+        gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
+        pose0 = run.truth_pose[0]
+        cov0 = np.diag([s.init_pos_sd**2] * 3 + [s.init_ang_sd**2] * 3)
+        return cls(pose0, cov0, run.geometry.mast, noise, R, _pick(s.mast_sd, nz.mast) ** 2, gate)
+
+    # -- state views -------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        return self.buf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.buf.P
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.buf.x[core.ROVER].copy()
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        return self.buf.P[core.ROVER, core.ROVER].copy()
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.slots)
+
+    def landmark_estimates(self):
+        """``(ids (N,), means (N, 3), covariances (N, 3, 3))`` of the landmarks in state."""
+        ids = np.array(sorted(self.slots), dtype=np.int64)
+        if not len(ids):
+            return ids, np.zeros((0, 3)), np.zeros((0, 3, 3))
+        j = np.array([self.slots[i] for i in ids])
+        rows = j[:, None] + np.arange(3)[None, :]
+        return ids, self.buf.x[rows], self.buf.P[rows[:, :, None], rows[:, None, :]]
+
+    # -- filter steps --------------------------------------------------------------------
+    def predict(self, dt, v, omega) -> None:
+        """Eqs. (17)-(24) over sub-steps ``dt`` (n,) s with speeds ``v`` (n,) m/s and
+        gyro rates ``omega`` (n, 3) rad/s."""
+        step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
+        x_r, F, Q = motion_step(self.buf.x[core.ROVER], step, self.motion_noise)
+        x_r[5] = wrap_angle(x_r[5])
+        core.predict_block(self.buf, core.ROVER, x_r, F, Q)
+        core.check_health(self.buf, "predict", full=False)
+
+    def update_frame(self, mast, ids, z) -> core.FrameStats:
+        """One camera frame: mast reading [pan, tilt] (rad), landmark ids (m,), readings
+        z (m, 3). Returns the frame's counts."""
+        core.begin_frame(self.buf, mast, self.mast_var)
+        stats = core.observe(self.buf, self.slots, ids, z, self.R, self.geom, self.gate)
+        P = self.buf.P
+        P[:] = 0.5 * (P + P.T)
+        self.buf.x[5] = wrap_angle(self.buf.x[5])
+        self.features_added += stats.added
+        self.readings_used += stats.added + stats.updated
+        self.rejected += stats.rejected
+        core.check_health(self.buf, "camera update")
+        return stats

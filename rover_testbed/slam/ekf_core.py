@@ -1,0 +1,228 @@
+"""EKF-SLAM maths on a block-structured state, shared by the standard, submap and
+body-fixed filters (Sec. 3; Sec. 4 applies the same maths to a local block).
+
+Layout of a :class:`StateBuffer` used for SLAM: rover pose at ``0:6``, the two mast angles
+at ``6:8`` (a per-frame temporary, see :func:`begin_frame`), then 3-D landmarks. Every
+function here touches only the blocks it needs, so a prediction costs O(n), an
+augmentation O(n) and an update O(n^2) in the state size n; nothing forms a dense n x n
+Jacobian product (that would be O(n^3)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import camera_model
+from ..geometry import wrap_angle
+
+ROVER = slice(0, 6)
+MAST = slice(6, 8)
+SENSOR = np.arange(8)  # rover pose + mast angles: what h and g depend on besides the landmark
+FIRST_LANDMARK = 8
+
+
+class FilterDiverged(RuntimeError):
+    """The filter's numbers stopped making sense (non-finite, negative variance, S not
+    positive definite). The message says what and where."""
+
+
+class StateBuffer:
+    """State mean ``x`` and covariance ``P`` with room to grow (amortised O(n) appends)."""
+
+    def __init__(self, x0, P0, capacity: int = 64):
+        n = len(x0)
+        cap = max(capacity, 2 * n)
+        self._x = np.zeros(cap)
+        self._P = np.zeros((cap, cap))
+        self.n = n
+        self._x[:n] = x0
+        self._P[:n, :n] = P0
+
+    @property
+    def x(self) -> np.ndarray:
+        """View of the state mean (n,)."""
+        return self._x[: self.n]
+
+    @property
+    def P(self) -> np.ndarray:
+        """View of the covariance (n, n)."""
+        return self._P[: self.n, : self.n]
+
+    def grow(self, k: int) -> slice:
+        """Append ``k`` zero entries; returns their slice."""
+        need = self.n + k
+        if need > len(self._x):
+            cap = max(need, 2 * len(self._x))
+            x, P = np.zeros(cap), np.zeros((cap, cap))
+            x[: self.n] = self.x
+            P[: self.n, : self.n] = self.P
+            self._x, self._P = x, P
+        s = slice(self.n, need)
+        self.n = need
+        self._x[s] = 0.0
+        self._P[s, :need] = 0.0
+        self._P[:need, s] = 0.0
+        return s
+
+
+def predict_block(buf: StateBuffer, r: slice, x_r, F, Q) -> None:
+    """Eq. (20): move block ``r`` to ``x_r``; ``P_rr <- F P_rr F^T + Q``, ``P_rm <- F P_rm``.
+    The landmark block P_mm is untouched (Eq. (13): landmarks are static)."""
+    P = buf.P
+    buf.x[r] = x_r
+    P[r, :] = F @ P[r, :]
+    P[:, r] = P[:, r] @ F.T
+    P[r, r] += Q
+    P[r, r] = 0.5 * (P[r, r] + P[r, r].T)
+
+
+def augment(buf: StateBuffer, idx, m, G_s, G_z, R) -> slice:
+    """Eqs. (29)-(31): append landmark ``m`` (3,) = g(z, x_s) of the state entries ``idx``.
+
+    ``P_mm = G_s P_ss G_s^T + G_z R G_z^T`` and ``P_mx = G_s P_sx``. Returns its slice.
+    """
+    n = buf.n
+    cross = G_s @ buf.P[idx, :]  # (3, n): P_mx
+    s = buf.grow(len(m))
+    P = buf.P
+    buf.x[s] = m
+    P[s, :n] = cross
+    P[:n, s] = cross.T
+    Pmm = cross[:, idx] @ G_s.T + G_z @ R @ G_z.T
+    P[s, s] = 0.5 * (Pmm + Pmm.T)
+    return s
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    accepted: bool
+    nis: float  # normalised innovation squared r^T S^-1 r
+
+
+def update(buf: StateBuffer, idx, H, r, R, gate: float | None = None) -> UpdateResult:
+    """Eqs. (32)-(37) for a measurement whose Jacobian is nonzero only on ``idx``.
+
+    ``H`` is (m, len(idx)), ``r`` the (wrapped) residual, ``R`` its noise. With
+    ``B = P H^T`` (n x m, from the columns ``idx`` only) and ``S = H B_idx + R = L L^T``:
+    ``x += W r`` and ``P -= W S W^T = V V^T`` with ``W = B S^-1``, ``V = B L^-T``.
+    Writing Eq. (36) as ``P - V V^T`` keeps P exactly symmetric at O(n^2); the Joseph
+    form needs ``(I - W H) P (I - W H)^T``, a dense O(n^3) product (its O(n^2) expansion
+    loses the sum-of-PSD-terms property that is its only benefit). Readings whose NIS
+    exceeds ``gate`` are rejected and leave the state untouched.
+    """
+    P = buf.P
+    B = P[:, idx] @ H.T
+    S = H @ B[idx] + R
+    S = 0.5 * (S + S.T)
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        raise FilterDiverged("innovation covariance S is not positive definite") from None
+    a = np.linalg.solve(L, r)  # L^-1 r
+    nis = float(a @ a)
+    if not math.isfinite(nis):
+        raise FilterDiverged("non-finite innovation")
+    if gate is not None and nis > gate:
+        return UpdateResult(False, nis)
+    V = np.linalg.solve(L, B.T).T  # B L^-T
+    buf.x[:] += V @ a  # W r = B S^-1 r = V L^-1 r
+    P -= V @ V.T
+    return UpdateResult(True, nis)
+
+
+def begin_frame(buf: StateBuffer, mast, mast_var: float) -> None:
+    """Put the frame's mast reading into the mast block ``6:8`` as a fresh state with
+    covariance ``mast_var I`` and no correlation.
+
+    All readings of one frame share the same mast-angle error. Carrying it as two state
+    entries during the frame makes the sequential per-landmark updates and augmentations
+    exact (the remaining range/azimuth/elevation noise is independent between readings),
+    at O(n^2) per reading, instead of one stacked update with a dense correlated R
+    (O(n^2 m + m^3) and one gate for the whole frame). Resetting the block here
+    marginalises the previous frame's mast angles, which nothing observes again.
+    """
+    buf.x[MAST] = mast
+    buf.P[MAST, :] = 0.0
+    buf.P[:, MAST] = 0.0
+    buf.P[MAST, MAST] = mast_var * np.eye(2)
+
+
+@dataclass
+class FrameStats:
+    """Counts of one frame's readings: augmented, updated, rejected by the gate."""
+
+    added: int = 0
+    updated: int = 0
+    rejected: int = 0
+
+
+def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeometry,
+            gate: float | None) -> FrameStats:
+    """Process one frame's readings (after :func:`begin_frame`) with known association.
+
+    Re-observed ids are updated first (so new landmarks are initialised from the improved
+    pose), then new ids are augmented; a repeated new id in one frame updates the landmark
+    that its first reading added. ``slots`` maps landmark id -> first state index.
+    """
+    stats = FrameStats()
+    order = sorted(range(len(ids)), key=lambda i: int(ids[i]) not in slots)
+    for i in order:
+        lid = int(ids[i])
+        x = buf.x
+        if lid in slots:
+            j = slots[lid]
+            zh, H_pose, H_lm, H_mast = camera_model.h_jacobians(x[ROVER], x[j : j + 3], x[MAST], geom)
+            res = np.asarray(z[i], dtype=float) - zh
+            res[1:] = wrap_angle(res[1:])  # azimuth, elevation residuals
+            idx = np.concatenate([SENSOR, np.arange(j, j + 3)])
+            ok = update(buf, idx, np.hstack([H_pose, H_mast, H_lm]), res, R, gate).accepted
+            stats.updated += ok
+            stats.rejected += not ok
+        else:
+            m, G_z, G_pose, G_mast = camera_model.g_jacobians(z[i], x[ROVER], x[MAST], geom)
+            slots[lid] = augment(buf, SENSOR, m, np.hstack([G_pose, G_mast]), G_z, R).start
+            stats.added += 1
+    return stats
+
+
+def check_health(buf: StateBuffer, where: str, full: bool = True) -> None:
+    """Raise FilterDiverged if the state or variances are non-finite or a variance is
+    negative (beyond round-off). ``full=False`` checks the rover block only (O(1))."""
+    n = buf.n if full else 6
+    x, d = buf.x[:n], np.diagonal(buf.P)[:n]
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(d))):
+        raise FilterDiverged(f"non-finite state or covariance after {where}")
+    tol = 1e-12 * max(1.0, float(np.max(np.abs(d))))
+    if np.any(d < -tol):
+        raise FilterDiverged(f"negative variance (min {d.min():.3g}) after {where}")
+
+
+def chi2_quantile(p: float, dof: int) -> float:
+    """Chi-square quantile (numpy-free stdlib maths): bisection on the regularised lower
+    incomplete gamma function P(dof/2, x/2), by its power series."""
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {p}")
+    a = dof / 2.0
+
+    def cdf(x: float) -> float:
+        y = x / 2.0
+        term = total = 1.0 / a
+        k = 0
+        while term > 1e-17 * total and k < 10000:
+            k += 1
+            term *= y / (a + k)
+            total += term
+        return math.exp(a * math.log(y) - y - math.lgamma(a)) * total if y > 0 else 0.0
+
+    lo, hi = 0.0, max(10.0, 10.0 * dof)
+    while cdf(hi) < p:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+        if hi - lo < 1e-12 * hi:
+            break
+    return 0.5 * (lo + hi)

@@ -1,0 +1,173 @@
+"""``Estimates``: what a filter produced from a Run, in one shape for every filter.
+
+Per filter step k (every ``period`` s, after that step's camera frames):
+
+=======================  ==========  ====================================================
+field                    shape       meaning
+=======================  ==========  ====================================================
+t                        (K,)        step time (s, Run clock)
+pose                     (K, 6)      [x, y, z, roll, pitch, yaw] of the rover in G (m, rad)
+pose_cov                 (K, 6, 6)   its covariance
+landmarks_in_state       (K,)        landmarks in the filter's state vector at step k
+features_added           (K,)        cumulative features counter (below) after step k
+readings_used            (K,)        cumulative readings that entered the state
+step_wall_time           (K,)        wall time spent on step k, its frames included (s)
+landmark_ids             (N,)        ids of the landmarks estimated at the end
+landmark_pos             (N, 3)      their positions in G (m)
+landmark_cov             (N, 3, 3)   their covariances
+=======================  ==========  ====================================================
+
+**Cumulative features counter** (``features_added``, Fig. 14 / Table 2 "features in
+state"): the running count of landmark insertions into the filter's state vector, i.e.
+of augmentations (Eqs. (29)-(31)). Every time a landmark's 3-D position is appended to a
+state vector (global map or a local submap) the counter goes up by one; it never goes
+down (fusing or dropping duplicates does not subtract). For standard EKF-SLAM with known
+association it equals the number of distinct landmarks seen so far; a submap filter that
+re-initialises a landmark in each submap counts it once per submap. ``landmarks_in_state``
+is the instantaneous state size, the other curve one may want for Fig. 14.
+
+Meta: ``filter_name``, ``settings`` (the filter's settings as a dict), ``diverged`` with
+``message``, ``rejected_readings`` (gate rejections), ``run_seed``, ``package_version``.
+A diverged result holds the steps before the failure.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..atomic import atomic_path
+from ..errors import InputError
+from ..geometry import euler_to_quat
+
+FORMAT_VERSION = 1
+_KIND = "rover_testbed.estimates"
+# field -> (dtype kind, trailing shape, length group)
+_SCHEMA = {
+    "t": ("f", (), "K"),
+    "pose": ("f", (6,), "K"),
+    "pose_cov": ("f", (6, 6), "K"),
+    "landmarks_in_state": ("i", (), "K"),
+    "features_added": ("i", (), "K"),
+    "readings_used": ("i", (), "K"),
+    "step_wall_time": ("f", (), "K"),
+    "landmark_ids": ("i", (), "N"),
+    "landmark_pos": ("f", (3,), "N"),
+    "landmark_cov": ("f", (3, 3), "N"),
+}
+_META = ("format_version", "kind", "filter_name", "settings", "diverged", "message", "rejected_readings")
+
+
+@dataclass
+class Estimates:
+    """A filter's output over a Run (see module doc for every field)."""
+
+    filter_name: str
+    t: np.ndarray
+    pose: np.ndarray
+    pose_cov: np.ndarray
+    landmarks_in_state: np.ndarray
+    features_added: np.ndarray
+    readings_used: np.ndarray
+    step_wall_time: np.ndarray
+    landmark_ids: np.ndarray
+    landmark_pos: np.ndarray
+    landmark_cov: np.ndarray
+    settings: dict = field(default_factory=dict)
+    diverged: bool = False
+    message: str = ""
+    rejected_readings: int = 0
+    run_seed: int | None = None
+    package_version: str = __version__
+
+    @property
+    def features_in_state_cumulative(self) -> int:
+        """Final value of the cumulative features counter (0 for no steps)."""
+        return int(self.features_added[-1]) if len(self.features_added) else 0
+
+    @property
+    def wall_time(self) -> float:
+        """Total filter wall time (s)."""
+        return float(np.sum(self.step_wall_time))
+
+    def arrays(self) -> dict:
+        return {k: getattr(self, k) for k in _SCHEMA}
+
+    def meta(self) -> dict:
+        return {"format_version": FORMAT_VERSION, "kind": _KIND, "filter_name": self.filter_name,
+                "settings": self.settings, "diverged": bool(self.diverged), "message": self.message,
+                "rejected_readings": int(self.rejected_readings), "run_seed": self.run_seed,
+                "package_version": self.package_version}
+
+    def save(self, path) -> Path:
+        """Write to ``path`` (.npz) atomically; returns the path."""
+        path = Path(path)
+        _validate(self.arrays(), str(path))
+        with atomic_path(path, suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, meta=np.array(json.dumps(self.meta())), **self.arrays())
+        return path
+
+    def to_tum(self, path) -> Path:
+        """Trajectory in TUM format ``t x y z qx qy qz qw`` (one line per step), atomic."""
+        path = Path(path)
+        q = euler_to_quat(self.pose[:, 3:6]) if len(self.t) else np.zeros((0, 4))  # [w, x, y, z]
+        table = np.column_stack([self.t, self.pose[:, :3], q[:, 1:4], q[:, 0]])
+        with atomic_path(path) as tmp:
+            np.savetxt(tmp, table, fmt="%.9f", header="t x y z qx qy qz qw")
+        return path
+
+
+def _validate(arrays: dict, where: str) -> None:
+    lengths: dict[str, tuple[int, str]] = {}
+    for name, (kind, trailing, group) in _SCHEMA.items():
+        if name not in arrays:
+            raise InputError(f"{where}: missing field '{name}'; not a complete Estimates file, re-run `rover-testbed slam`")
+        a = np.asarray(arrays[name])
+        if a.dtype.kind not in ("f", "i", "u") or (kind == "f" and a.dtype.kind != "f"):
+            raise InputError(f"{where}: field '{name}' has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
+        if a.ndim != 1 + len(trailing) or a.shape[1:] != trailing:
+            raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected (n{''.join(', ' + str(d) for d in trailing)})")
+        if kind == "f" and not np.all(np.isfinite(a)):
+            raise InputError(f"{where}: field '{name}' holds non-finite values")
+        if group in lengths and lengths[group][0] != a.shape[0]:
+            other, n = lengths[group][1], lengths[group][0]
+            raise InputError(f"{where}: field '{name}' has {a.shape[0]} rows but '{other}' has {n}; they must match")
+        lengths.setdefault(group, (a.shape[0], name))
+
+
+def load_estimates(path) -> Estimates:
+    """Load and validate an Estimates file; any problem raises InputError (one line)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such Estimates file; make one with `rover-testbed slam`")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise InputError(f"{path}: not a readable Estimates file ({type(exc).__name__}); it may be truncated, re-run `rover-testbed slam`") from None
+    try:
+        meta = json.loads(str(data.pop("meta")))
+    except KeyError:
+        raise InputError(f"{path}: no 'meta' entry; this is not an Estimates file") from None
+    except json.JSONDecodeError:
+        raise InputError(f"{path}: the 'meta' entry is not valid JSON; the file is corrupt") from None
+    if not isinstance(meta, dict) or meta.get("kind") != _KIND:
+        raise InputError(f"{path}: not an Estimates file (is it a Run? pass it to `rover-testbed slam` instead)")
+    missing = [k for k in _META if k not in meta]
+    if missing:
+        raise InputError(f"{path}: meta lacks {', '.join(missing)}; the file is corrupt")
+    if meta["format_version"] != FORMAT_VERSION:
+        raise InputError(f"{path}: Estimates format version {meta['format_version']}, this rover-testbed reads {FORMAT_VERSION}; re-run the filter")
+    _validate(data, str(path))
+    return Estimates(
+        filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
+        message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
+        run_seed=meta.get("run_seed"), package_version=str(meta.get("package_version", "")),
+        **{k: data[k] for k in _SCHEMA},
+    )

@@ -1,0 +1,195 @@
+"""Rover motion model of Eq. (12) and its Jacobians (Eqs. (19)-(24)).
+
+State ``x_R = [x, y, z, roll, pitch, yaw]`` (m, rad) in the global frame G. One sub-step
+of length ``dt`` with input ``u = [v, wx, wy, wz]`` (m/s, rad/s, body frame R)::
+
+    p <- p + dt C_R^G(e) [v, 0, 0]       # Eq. (12), position rows
+    e <- e + dt S_w^G(e) omega           # Eq. (12), attitude rows (Eq. (3))
+
+``v`` is the wheel-odometry speed of Eq. (1): ``v = r_w (w_L + w_R) / 2`` equals ``r_w``
+times the mean rate of the four encoder angles. ``omega`` is the 3-axis gyro reading.
+
+Departures from the paper:
+
+* Eq. (16) writes ``T^2 a_R``: dimensionally off (NOTES.md). We integrate Eq. (12) with the
+  velocity from the encoders, and Eq. (22)'s input Jacobian becomes ``dt diag(C e_x, S)``.
+* Eq. (12) is applied once per filter period in the paper; we apply it on every 20 Hz
+  reading (four 0.05 s sub-steps in a 0.2 s period) and chain the sub-step Jacobians:
+  ``F = F_n ... F_1`` and ``G = [F_n..F_2 G_1, ..., G_n]`` (one input block per sub-step).
+* Q_IMU (Eq. (24)) holds an accelerometer SD; our velocity comes from the encoders, so its
+  slot holds the speed SD of :func:`speed_sd` instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import euler_rate_jacobian, euler_rate_matrix, euler_to_matrix, rotate_jacobian
+
+N_INPUT = 4  # [v, wx, wy, wz] per sub-step
+_EX = np.array([1.0, 0.0, 0.0])
+
+
+@dataclass(frozen=True)
+class MotionNoise:
+    """Input and process noise of the motion model (SI units).
+
+    * ``speed_sd`` (m/s): floor on the SD of the encoder speed. The simulator has no
+      noise model for it beyond the encoder angle noise; in physics the dominant error is
+      wheel slip on the terrain, which no reading reveals. It is therefore a filter
+      setting, never derived from the truth.
+    * ``slip_fraction``: extra speed SD proportional to ``|v|`` (slip grows with speed).
+    * ``encoder_sd`` (rad): SD of one encoder angle reading (``run.noise.encoder``); the
+      speed from two readings of four wheels gets ``r_w encoder_sd / (sqrt(2) dt)``.
+      Treated as white per sub-step (conservative: differencing errors telescope).
+    * ``gyro_sd`` (rad/s): SD of one gyro reading (``run.noise.gyro``). A reading is the
+      mean over its 50 ms tick of the true rate, plus noise that is white per reading, so
+      each sub-step's rate error is independent with this SD.
+    * ``process_pos_sd`` (m/sqrt(s)), ``process_ang_sd`` (rad/sqrt(s)): small random-walk
+      process noise Q of Eq. (21), ``Q = diag(pos^2 I3, ang^2 I3) * dT``.
+    """
+
+    speed_sd: float
+    slip_fraction: float
+    encoder_sd: float
+    wheel_radius: float
+    gyro_sd: float
+    process_pos_sd: float
+    process_ang_sd: float
+
+
+@dataclass(frozen=True)
+class StepInput:
+    """Inputs of one prediction over ``(t_start, t_end]``: sub-step lengths ``dt`` (n,) s,
+    speeds ``v`` (n,) m/s and body rates ``omega`` (n, 3) rad/s."""
+
+    t_start: float
+    t_end: float
+    dt: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+
+
+def substep(pose, dt: float, v: float, omega):
+    """One Euler step of Eq. (12). Returns ``(pose', F (6, 6), G (6, 4))``: the Jacobians
+    w.r.t. the pose (Eq. (23)) and the input ``[v, wx, wy, wz]`` (Eq. (22), corrected)."""
+    e = pose[3:6]
+    C = euler_to_matrix(e)
+    S = euler_rate_matrix(e)
+    vb = np.array([v, 0.0, 0.0])
+    out = np.concatenate([pose[:3] + dt * (C @ vb), pose[3:6] + dt * (S @ omega)])
+    F = np.eye(6)
+    F[:3, 3:] = dt * rotate_jacobian(e, vb)
+    F[3:, 3:] += dt * euler_rate_jacobian(e, omega)
+    G = np.zeros((6, N_INPUT))
+    G[:3, 0] = dt * (C @ _EX)
+    G[3:, 1:] = dt * S
+    return out, F, G
+
+
+def predict_pose(pose, dt, v, omega):
+    """Chain :func:`substep` over the sub-steps of one filter period.
+
+    Returns ``(pose', F (6, 6), G (6, 4 n))``; columns ``4i:4i+4`` of G belong to
+    sub-step ``i``'s input. Yaw of ``pose'`` is not wrapped (the filter wraps it).
+    """
+    x = np.asarray(pose, dtype=float).copy()
+    n = len(dt)
+    F = np.eye(6)
+    G = np.zeros((6, N_INPUT * n))
+    for i in range(n):
+        x, Fi, Gi = substep(x, dt[i], v[i], omega[i])
+        G[:, : N_INPUT * i] = Fi @ G[:, : N_INPUT * i]  # earlier inputs pass through F_i
+        G[:, N_INPUT * i : N_INPUT * (i + 1)] = Gi
+        F = Fi @ F
+    return x, F, G
+
+
+def speed_sd(v, dt, noise: MotionNoise):
+    """SD (m/s) of the encoder speed(s) ``v`` over sub-step(s) ``dt``: floor, slip and
+    encoder-angle terms added in quadrature."""
+    v, dt = np.asarray(v, dtype=float), np.asarray(dt, dtype=float)
+    enc = noise.wheel_radius * noise.encoder_sd / (np.sqrt(2.0) * dt)
+    return np.sqrt(noise.speed_sd**2 + (noise.slip_fraction * v) ** 2 + enc**2)
+
+
+def input_covariance(v, dt, noise: MotionNoise) -> np.ndarray:
+    """Q_u (4n, 4n) of Eq. (24): diag(speed var, gyro var x3) per sub-step, independent
+    between sub-steps."""
+    var = np.empty((len(dt), N_INPUT))
+    var[:, 0] = speed_sd(v, dt, noise) ** 2
+    var[:, 1:] = noise.gyro_sd**2
+    return np.diag(var.ravel())
+
+
+def process_noise(period: float, noise: MotionNoise) -> np.ndarray:
+    """Q (6, 6) of Eq. (21): random walk over ``period`` s."""
+    return np.diag([noise.process_pos_sd**2] * 3 + [noise.process_ang_sd**2] * 3) * period
+
+
+def motion_step(pose, step: StepInput, noise: MotionNoise):
+    """Predicted pose, F (Eq. (23)) and Q_RR = G Q_u G^T + Q (Eq. (21))."""
+    x, F, G = predict_pose(pose, step.dt, step.v, step.omega)
+    Q = G @ input_covariance(step.v, step.dt, noise) @ G.T + process_noise(float(np.sum(step.dt)), noise)
+    return x, F, Q
+
+
+# -- readings -> inputs ---------------------------------------------------------------
+
+
+def encoder_speeds(enc_t, enc_angles, wheel_radius: float) -> np.ndarray:
+    """Speed (E,) m/s over each encoder interval ``(enc_t[i-1], enc_t[i]]``, Eq. (1):
+    ``r_w`` times the mean rate of the four wheel angles (left/right mean). The first
+    reading has no predecessor and takes the speed of the second interval."""
+    enc_t = np.asarray(enc_t, dtype=float)
+    mean_angle = np.asarray(enc_angles, dtype=float).mean(axis=1)
+    if len(enc_t) < 2:
+        return np.zeros(len(enc_t))
+    v = np.empty(len(enc_t))
+    v[1:] = wheel_radius * np.diff(mean_angle) / np.diff(enc_t)
+    v[0] = v[1]
+    return v
+
+
+def _reading_index(stamps: np.ndarray, t_end: np.ndarray) -> np.ndarray:
+    """Index of the reading that covers sub-interval ending at ``t_end``: the first stamp
+    at or after it (a reading stamped t_i covers (t_{i-1}, t_i]); clamped to the last."""
+    idx = np.searchsorted(stamps, t_end - 1e-9, side="left")
+    return np.minimum(idx, len(stamps) - 1)
+
+
+def inputs_between(edges, imu_t, imu_gyro, enc_t, enc_speed) -> list[StepInput]:
+    """StepInputs for the consecutive intervals of ``edges`` (s, increasing).
+
+    Each interval is cut at the IMU stamps inside it; every piece takes the gyro reading
+    and encoder speed that cover it (zero-order hold of the tick means).
+    """
+    edges = np.asarray(edges, dtype=float)
+    imu_t = np.asarray(imu_t, dtype=float)
+    out = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        inner = imu_t[(imu_t > a + 1e-9) & (imu_t < b - 1e-9)]
+        cuts = np.concatenate([[a], inner, [b]])
+        ends = cuts[1:]
+        gi = _reading_index(imu_t, ends)
+        ei = _reading_index(np.asarray(enc_t, dtype=float), ends)
+        out.append(StepInput(float(a), float(b), np.diff(cuts), enc_speed[ei], np.asarray(imu_gyro)[gi]))
+    return out
+
+
+def step_inputs(run, period: float = 0.2) -> list[StepInput]:
+    """Per-filter-step inputs of a Run: steps of ``period`` s from ``truth_t[0]`` up to the
+    last IMU/encoder reading, each cut into the 20 Hz readings' sub-steps."""
+    edges = step_times(run, period)
+    v = encoder_speeds(run.enc_t, run.enc_angles, run.geometry.wheel_radius)
+    return inputs_between(edges, run.imu_t, run.imu_gyro, run.enc_t, v)
+
+
+def step_times(run, period: float) -> np.ndarray:
+    """Filter step edges ``t0, t0 + period, ...`` (s) covered by the IMU and encoder data."""
+    t0 = float(run.truth_t[0])
+    t_last = min(float(run.imu_t[-1]), float(run.enc_t[-1]))
+    k = int(np.floor((t_last - t0) / period + 1e-9))
+    return t0 + period * np.arange(k + 1)

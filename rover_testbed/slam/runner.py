@@ -1,0 +1,81 @@
+"""Run any registered filter over a Run's event stream and collect :class:`Estimates`.
+
+A filter class in ``FILTERS`` provides: ``name``, ``Settings`` (a settings dataclass with
+a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega)``,
+``update_frame(mast, ids, z)``, and the read-outs ``pose``, ``pose_cov``, ``n_landmarks``,
+``features_added``, ``readings_used``, ``rejected``, ``landmark_estimates()``. It raises
+``ekf_core.FilterDiverged`` when its numbers go bad.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..errors import InputError
+from .ekf_core import FilterDiverged
+from .estimates import Estimates
+from .events import FrameEvent, filter_events
+from .settings import make_settings
+
+
+def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
+    """Run filter ``name`` over ``run`` (or over ``events``, an iterable of filter events,
+    e.g. from a live source). Divergence stops the run and returns the steps so far with
+    ``diverged=True`` and the reason in ``message``."""
+    from . import FILTERS
+
+    if name not in FILTERS:
+        raise InputError(f"unknown filter '{name}'; choose one of {', '.join(sorted(FILTERS))}")
+    cls = FILTERS[name]
+    s = make_settings(cls.Settings, settings)
+    flt = cls.from_run(run, s)
+    rows: dict[str, list] = {k: [] for k in ("t", "pose", "pose_cov", "n_lm", "added", "used", "wall")}
+    diverged, message = False, ""
+    t_now = float(run.truth_t[0])
+    pending = None  # time of a finished step, recorded once its frames are in
+    tick = time.perf_counter()
+
+    def record(t: float) -> None:
+        nonlocal tick
+        now = time.perf_counter()
+        for key, val in (("t", t), ("pose", flt.pose), ("pose_cov", flt.pose_cov),
+                         ("n_lm", flt.n_landmarks), ("added", flt.features_added),
+                         ("used", flt.readings_used), ("wall", now - tick)):
+            rows[key].append(val)
+        tick = now
+
+    try:
+        for ev in events if events is not None else filter_events(run, s.period):
+            t_now = ev.t
+            if isinstance(ev, FrameEvent):
+                flt.update_frame(ev.mast, ev.ids, ev.z)
+                continue
+            if pending is not None:
+                record(pending)
+                pending = None
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            if ev.record:
+                pending = ev.t
+        if pending is not None:
+            record(pending)
+    except FilterDiverged as exc:
+        diverged, message = True, f"{name} diverged at t = {t_now:.3f} s: {exc}"
+    ids, pos, cov = flt.landmark_estimates()
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))):
+        ids, pos, cov = ids[:0], np.zeros((0, 3)), np.zeros((0, 3, 3))
+    K = len(rows["t"])
+    return Estimates(
+        filter_name=name,
+        t=np.array(rows["t"], dtype=float),
+        pose=np.array(rows["pose"], dtype=float).reshape(K, 6),
+        pose_cov=np.array(rows["pose_cov"], dtype=float).reshape(K, 6, 6),
+        landmarks_in_state=np.array(rows["n_lm"], dtype=np.int64),
+        features_added=np.array(rows["added"], dtype=np.int64),
+        readings_used=np.array(rows["used"], dtype=np.int64),
+        step_wall_time=np.array(rows["wall"], dtype=float),
+        landmark_ids=ids, landmark_pos=pos, landmark_cov=cov,
+        settings=s.to_dict(), diverged=diverged, message=message,
+        rejected_readings=int(flt.rejected), run_seed=int(run.seed),
+    )

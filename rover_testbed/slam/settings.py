@@ -1,0 +1,73 @@
+"""Filter settings: dataclasses in SI units, built from a mapping with clear errors.
+
+Human-facing files may use degrees; converting them is the config loader's job, at the
+edge. Inside, every angle is in rad and every SD in SI units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Mapping
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class EkfSettings:
+    """Settings of the standard EKF-SLAM (and the shared parts of the submap filters).
+
+    ``None`` means "take it from the Run's ``noise`` (the SD the readings were made with)".
+    """
+
+    period: float = 0.2  # s, filter period (Table 1)
+    speed_sd: float = 0.05  # m/s, floor on the encoder-speed SD (wheel slip, see motion.py)
+    slip_fraction: float = 0.05  # extra speed SD per unit |v| (slip grows with speed)
+    process_pos_sd: float = 0.002  # m/sqrt(s), random-walk process noise on position
+    process_ang_sd: float = 1e-4  # rad/sqrt(s), random-walk process noise on attitude
+    init_pos_sd: float = 1e-3  # m, SD of the (known) initial position
+    init_ang_sd: float = 1e-4  # rad, SD of the (known) initial attitude
+    gate_probability: float | None = 0.999  # chi-square gate on the NIS; None: no gate
+    gyro_sd: float | None = None  # rad/s per reading
+    encoder_sd: float | None = None  # rad per encoder angle reading
+    mast_sd: float | None = None  # rad on each of pan and tilt
+    range_sd: float | None = None  # m
+    azimuth_sd: float | None = None  # rad
+    elevation_sd: float | None = None  # rad
+
+    def validate(self) -> None:
+        for f in fields(self):
+            val = getattr(self, f.name)
+            if val is None and f.name in _OPTIONAL:
+                continue
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+                raise InputError(f"filter setting '{f.name}' = {val!r}: expected a finite number")
+            if val < 0 or (val == 0 and f.name == "period"):
+                raise InputError(f"filter setting '{f.name}' = {val!r}: must be {'> 0' if f.name == 'period' else '>= 0'}")
+        if self.gate_probability is not None and not 0.0 < self.gate_probability < 1.0:
+            raise InputError(f"filter setting 'gate_probability' = {self.gate_probability!r}: must be in (0, 1), or none to disable the gate")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_OPTIONAL = {"gate_probability", "gyro_sd", "encoder_sd", "mast_sd", "range_sd", "azimuth_sd", "elevation_sd"}
+
+
+def make_settings(cls, settings=None):
+    """``settings`` as an instance of dataclass ``cls``: None (defaults), an instance, or a
+    mapping of field names (unknown names raise InputError). Validated."""
+    if settings is None:
+        out = cls()
+    elif isinstance(settings, cls):
+        out = settings
+    elif isinstance(settings, Mapping):
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise InputError(f"unknown filter setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        out = cls(**settings)
+    else:
+        raise InputError(f"filter settings must be a mapping or {cls.__name__}, got {type(settings).__name__}")
+    out.validate()
+    return out

@@ -1,0 +1,138 @@
+"""Command line: the happy paths and every bad-input case (one line, exit 2, no file)."""
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from rover_testbed.cli import main
+from rover_testbed.run import load_run
+
+
+def _fails(capsys, argv, out=None, match=""):
+    """Run the CLI expecting a bad-input failure that leaves ``out`` untouched."""
+    if out is not None:
+        out.write_bytes(b"GOOD")
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert "\n" not in err and "Traceback" not in err and err.startswith("rover-testbed: error:")
+    assert match in err, err
+    if out is not None:
+        assert out.read_bytes() == b"GOOD"
+        assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
+    return err
+
+
+def _scenario_file(tmp_path, body, name="s.toml"):
+    p = tmp_path / name
+    p.write_text('name = "t"\nduration_s = 4.0\n' + body)
+    return p
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "run.npz"
+    assert main(["simulate", "--duration", "6", "--quiet", "--out", str(out)]) == 0
+    return out
+
+
+def test_simulate_writes_a_run_and_prints_a_summary(small_run, capsys):
+    run = load_run(small_run)
+    assert run.duration == pytest.approx(6.0)
+    assert len(run.cam_t) == 4  # t = 0, 2, 4, 6 s at 0.5 Hz
+
+
+def test_scenarios_lists_presets(capsys):
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    for name in ("paper", "rough", "craters", "flat", "slope", "figure8"):
+        assert name in out
+    assert "(default)" in out
+
+
+def test_export_truth_tum(small_run, tmp_path):
+    out = tmp_path / "truth.tum"
+    assert main(["export", str(small_run), "--truth", "--format", "tum", "--out", str(out)]) == 0
+    rows = np.loadtxt(out)
+    run = load_run(small_run)
+    assert rows.shape == (len(run.truth_t), 8)
+    np.testing.assert_allclose(rows[:, 1:4], run.truth_pos, atol=1e-8)
+    np.testing.assert_allclose(np.linalg.norm(rows[:, 4:], axis=1), 1.0, atol=1e-8)
+    np.testing.assert_allclose(rows[:, 7], run.truth_quat[:, 0], atol=1e-8)  # qw last
+
+
+@pytest.mark.parametrize("ext", ["obj", "ply", "glb", "npy"])
+def test_terrain_export(tmp_path, ext):
+    out = tmp_path / f"t.{ext}"
+    assert main(["terrain", "rough", "--out", str(out)]) == 0
+    if ext == "npy":
+        H = np.load(out)
+        assert H.shape == (481, 481) and np.ptp(H) > 0.5
+    else:
+        import trimesh
+
+        mesh = trimesh.load(out, force="mesh")
+        assert len(mesh.faces) == 2 * 480 * 480
+
+
+def test_unknown_preset(capsys, tmp_path):
+    _fails(capsys, ["simulate", "--terrain", "nope", "--out", str(tmp_path / "r.npz")], tmp_path / "r.npz", "nope")
+    _fails(capsys, ["simulate", "--scenario", "nope", "--out", str(tmp_path / "r.npz")], tmp_path / "r.npz", "nope")
+    _fails(capsys, ["terrain", "nope", "--out", str(tmp_path / "t.obj")], tmp_path / "t.obj", "nope")
+
+
+def test_negative_noise_and_zero_rate_in_a_scenario_file(capsys, tmp_path):
+    out = tmp_path / "r.npz"
+    p = _scenario_file(tmp_path, "[camera]\nrange_noise_m = -1.0\n")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "camera.range_noise_m")
+    p = _scenario_file(tmp_path, "[imu]\nrate_hz = 0\n")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "imu.rate_hz")
+    p = _scenario_file(tmp_path, "[camera]\nrate_hz = 0.0\n")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "camera.rate_hz")
+    p = _scenario_file(tmp_path, "[camera]\nrange_nosie_m = 1.0\n")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "range_nosie_m")
+    p = _scenario_file(tmp_path, "[camera\n")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "TOML")
+
+
+def test_path_that_leaves_the_map(capsys, tmp_path):
+    out = tmp_path / "r.npz"
+    p = _scenario_file(tmp_path, "[path]\nradius_m = 70.0\n")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "leaves the map")
+    p = _scenario_file(tmp_path, "[path]\nkind = \"waypoints\"\nwaypoints_m = [[120.0, 20.0], [400.0, 20.0]]\n")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "leaves the map")
+
+
+def test_unreadable_or_malformed_heightmap(capsys, tmp_path):
+    out = tmp_path / "r.npz"
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "missing.npy"\n')
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "no such file")
+    (tmp_path / "junk.npy").write_bytes(b"not numpy")
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "junk.npy"\n')
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "junk.npy")
+    np.save(tmp_path / "cube.npy", np.zeros((4, 4, 4)))
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "cube.npy"\n')
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "2-D")
+    nan = np.zeros((500, 500))
+    nan[3, 3] = np.nan
+    np.save(tmp_path / "nan.npy", nan)
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "nan.npy"\n')
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "non-finite")
+    Image.fromarray(np.zeros((10, 10), np.uint16)).save(tmp_path / "h.png")
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "h.png"\n')
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "size_m")
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG broken")
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "bad.png"\nsize_m = [100.0, 100.0]\nheight_range_m = [0.0, 1.0]\n')
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "PNG")
+
+
+def test_truncated_run_file(capsys, small_run, tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(small_run.read_bytes()[:5000])
+    out = tmp_path / "t.tum"
+    _fails(capsys, ["export", str(bad), "--truth", "--out", str(out)], out, "truncated")
+
+
+def test_bad_arguments(capsys, tmp_path):
+    _fails(capsys, ["simulate", "--seed", "abc"], None, "--seed")
+    _fails(capsys, ["frobnicate"], None, "frobnicate")

@@ -1,0 +1,49 @@
+"""Driving: the path follower, and attitude that comes from wheel contact."""
+
+import numpy as np
+
+from rover_testbed.sim.simulate import simulate
+
+from conftest import scenario
+
+
+def _cross_track(run, center=(100.0, 40.0), radius=20.0):
+    return np.linalg.norm(run.truth_pos[:, :2] - np.asarray(center), axis=1) - radius
+
+
+def test_paper_circle_is_followed_within_1m_rms(paper_run):
+    err = _cross_track(paper_run)
+    assert np.sqrt(np.mean(err**2)) < 1.0
+    # one loop in 400 s: the rover ends where it started, having driven the circumference
+    dist = np.sum(np.linalg.norm(np.diff(paper_run.truth_pos[:, :2], axis=0), axis=1))
+    assert abs(dist - 2 * np.pi * 20.0) < 3.0
+    assert np.linalg.norm(paper_run.truth_pos[-1, :2] - paper_run.truth_pos[0, :2]) < 2.0
+
+
+def test_attitude_stays_level_on_flat_ground_while_driving():
+    run = simulate(scenario("flat", duration_s=60.0))
+    assert np.degrees(np.abs(run.truth_euler[:, :2])).max() < 0.5
+    assert np.linalg.norm(run.truth_pos[-1] - run.truth_pos[0]) > 10.0
+
+
+def test_attitude_varies_on_rough_ground():
+    run = simulate(scenario("rough", duration_s=100.0))
+    sd = np.degrees(run.truth_euler[:, :2].std(axis=0))
+    assert np.all(sd > 2.0), f"roll/pitch std {sd} deg"
+    assert np.sqrt(np.mean(_cross_track(run) ** 2)) < 1.0
+
+
+def test_wheel_odometry_slips_on_rough_ground():
+    """The encoder-derived speed differs from the true speed: slip is kept, not hidden."""
+    run = simulate(scenario("rough", duration_s=60.0).without_noise())
+    r = run.geometry.wheel_radius
+    v_odo = r * np.diff(run.enc_angles.mean(axis=1)) / np.diff(run.enc_t)
+    v_true = np.linalg.norm(np.diff(run.truth_pos, axis=0), axis=1)[1:] / np.diff(run.enc_t)
+    rel = np.abs(v_odo - v_true)[200:] / np.maximum(v_true[200:], 0.05)
+    assert np.median(rel) > 0.005
+
+
+def test_figure8_returns_to_its_start():
+    run = simulate(scenario("figure8"), progress=False)
+    assert np.linalg.norm(run.truth_pos[-1, :2] - run.truth_pos[0, :2]) < 2.0
+    assert np.ptp(run.truth_pos[:, 1]) > 40.0  # two 12 m lobes either side of the start

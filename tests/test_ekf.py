@@ -1,0 +1,202 @@
+import copy
+import json
+
+import numpy as np
+import pytest
+from synthetic import make_run
+
+from rover_testbed import camera_model
+from rover_testbed.errors import InputError
+from rover_testbed.geometry import wrap_angle
+from rover_testbed.metrics import summarize
+from rover_testbed.slam import FILTERS, EkfSlam, run_filter
+from rover_testbed.slam import ekf_core as core
+from rover_testbed.slam.events import FrameEvent, filter_events
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return make_run(add_noise=True, seed=3)
+
+
+@pytest.fixture(scope="module")
+def noisy_est(noisy):
+    return run_filter(noisy, "ekf")
+
+
+def filter_at(run, t_stop):
+    """An EKF driven through the events of ``run`` up to ``t_stop`` (s), and the next frame."""
+    flt = EkfSlam.from_run(run)
+    for ev in filter_events(run, 0.2):
+        if ev.t > t_stop and isinstance(ev, FrameEvent):
+            return flt, ev
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+    raise AssertionError("no frame after t_stop")
+
+
+def test_noise_free_run_matches_truth():
+    run = make_run(add_noise=False)
+    est = run_filter(run, "ekf")
+    assert not est.diverged and len(est.t) == 300
+    truth = np.interp(est.t, run.truth_t, run.truth_pos[:, 0])
+    assert np.max(np.abs(est.pose[:, 0] - truth)) < 1e-9
+    s = summarize(run, est)
+    assert s["position_error_max_norm_m"] < 1e-9 and max(s["attitude_error_max_deg"]) < 1e-9
+    assert s["landmark_error_max_m"] < 1e-9
+    assert s["features_in_state_cumulative"] == len(np.unique(run.cam_landmark)) == s["landmarks_estimated"]
+
+
+def test_noisy_loop_is_consistent_and_sigma_drops_at_revisit(noisy, noisy_est):
+    est = noisy_est
+    s = summarize(noisy, est)
+    assert not est.diverged and s["rejected_readings"] == 0
+    assert s["position_error_max_norm_m"] < 0.2
+    assert 2.0 < s["nees_pose_mean"] < 12.0
+    sigma = np.sqrt(est.pose_cov[:, 0, 0] + est.pose_cov[:, 1, 1])
+    before = sigma[(est.t > 20) & (est.t < 48)].max()  # loop closes at 2 pi 4 / 0.5 = 50 s
+    after = sigma[est.t > 52]
+    assert after.max() < 0.8 * before
+    # the covariance grows between frames (prediction) and never drops without a frame
+    frames = set(np.round(noisy.cam_t, 6))
+    for k in range(1, len(est.t)):
+        if not any(est.t[k - 1] < f <= est.t[k] + 1e-9 for f in frames):
+            assert sigma[k] >= sigma[k - 1]
+
+
+def test_covariance_stays_symmetric_psd(noisy):
+    flt = EkfSlam.from_run(noisy)
+    for ev in filter_events(noisy, 0.2):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+            assert np.array_equal(flt.P, flt.P.T)
+            assert np.linalg.eigvalsh(flt.P).min() > -1e-12
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+    assert flt.n_landmarks == len(np.unique(noisy.cam_landmark))
+
+
+def test_gate_rejects_injected_outlier(noisy, noisy_est):
+    bad = copy.deepcopy(noisy)
+    # a re-observation late in the run: its landmark is already in the state
+    seen = set()
+    for i, lid in enumerate(bad.cam_landmark):
+        if lid in seen and bad.cam_t[bad.cam_frame[i]] > 30:
+            break
+        seen.add(lid)
+    bad.cam_z[i, 0] += 3.0  # 60 sigma in range
+    est = run_filter(bad, "ekf")
+    assert est.rejected_readings == noisy_est.rejected_readings + 1
+    assert np.allclose(est.pose, noisy_est.pose, atol=1e-12)
+    ungated = run_filter(bad, "ekf", {"gate_probability": None})
+    assert ungated.rejected_readings == 0
+    assert np.abs(ungated.pose[-1, :3] - noisy_est.pose[-1, :3]).max() > 0.01
+
+
+def dense_update(x, P, H, r, R):
+    """Textbook EKF update with the full (m, n) Jacobian, Joseph form: the reference."""
+    S = H @ P @ H.T + R
+    W = P @ H.T @ np.linalg.inv(S)
+    IKH = np.eye(len(x)) - W @ H
+    return x + W @ r, IKH @ P @ IKH.T + W @ R @ W.T
+
+
+def test_block_update_equals_dense_reference(noisy):
+    flt, frame = filter_at(noisy, 30.0)
+    core.begin_frame(flt.buf, frame.mast, flt.mast_var)
+    lid = next(int(i) for i in frame.ids if int(i) in flt.slots)
+    zi = frame.z[list(frame.ids).index(lid)]
+    j, x0, P0 = flt.slots[lid], flt.x.copy(), flt.P.copy()
+    zh, H_pose, H_lm, H_mast = camera_model.h_jacobians(x0[:6], x0[j : j + 3], x0[6:8], flt.geom)
+    r = zi - zh
+    r[1:] = wrap_angle(r[1:])
+    H = np.zeros((3, len(x0)))
+    H[:, :6], H[:, 6:8], H[:, j : j + 3] = H_pose, H_mast, H_lm
+    x_ref, P_ref = dense_update(x0, P0, H, r, flt.R)
+    idx = np.concatenate([core.SENSOR, np.arange(j, j + 3)])
+    assert core.update(flt.buf, idx, np.hstack([H_pose, H_mast, H_lm]), r, flt.R).accepted
+    assert np.allclose(flt.x, x_ref, rtol=0, atol=1e-12)
+    assert np.allclose(flt.P, P_ref, rtol=0, atol=1e-12)
+
+
+def test_block_predict_and_augment_equal_dense_reference(noisy):
+    flt, frame = filter_at(noisy, 20.0)
+    n, x0, P0 = flt.buf.n, flt.x.copy(), flt.P.copy()
+    rng = np.random.default_rng(0)
+    F, Q = np.eye(6) + 0.1 * rng.normal(size=(6, 6)), 1e-3 * np.eye(6)
+    Ff, Qf = np.eye(n), np.zeros((n, n))
+    Ff[:6, :6], Qf[:6, :6] = F, Q
+    core.predict_block(flt.buf, core.ROVER, x0[:6] + 1.0, F, Q)
+    assert np.allclose(flt.P, Ff @ P0 @ Ff.T + Qf, atol=1e-12)
+    # augmentation: [x; g(x_s, z)] with J = [I; G_s on the sensor columns]
+    P1 = flt.P.copy()
+    G_s, G_z, m = rng.normal(size=(3, 8)), rng.normal(size=(3, 3)), rng.normal(size=3)
+    J = np.vstack([np.eye(n), np.zeros((3, n))])
+    J[n:, :8] = G_s
+    Pref = J @ P1 @ J.T
+    Pref[n:, n:] += G_z @ flt.R @ G_z.T
+    s = core.augment(flt.buf, core.SENSOR, m, G_s, G_z, flt.R)
+    assert s == slice(n, n + 3) and np.allclose(flt.x[n:], m)
+    assert np.allclose(flt.P, Pref, atol=1e-12)
+
+
+def test_frame_update_accounts_for_shared_mast_error(noisy):
+    """With zero residuals (z = h(x)) nothing is relinearised, so the sequential updates
+    with the mast in the state must equal one stacked update whose R has the mast
+    cross-terms, and differ from a stacked update that ignores them."""
+    flt, frame = filter_at(noisy, 30.0)
+    old = [int(i) for i in frame.ids if int(i) in flt.slots]
+    assert len(old) >= 2
+    x0, P0 = flt.x.copy(), flt.P.copy()
+    n, m = len(x0), len(old)
+    H, Hm = np.zeros((3 * m, n)), np.zeros((3 * m, 2))
+    z = []
+    for k, lid in enumerate(old):
+        j = flt.slots[lid]
+        zh, H_pose, H_lm, H_mast = camera_model.h_jacobians(x0[:6], x0[j : j + 3], frame.mast, flt.geom)
+        H[3 * k : 3 * k + 3, :6], H[3 * k : 3 * k + 3, j : j + 3], Hm[3 * k : 3 * k + 3] = H_pose, H_lm, H_mast
+        z.append(zh)
+    flt.gate = None
+    flt.update_frame(frame.mast, np.array(old), np.array(z))
+    R_white = np.kron(np.eye(m), flt.R)
+    keep = np.r_[0:6, 8:n]
+    _, P_ref = dense_update(x0[keep], P0[np.ix_(keep, keep)], H[:, keep], np.zeros(3 * m),
+                            R_white + flt.mast_var * Hm @ Hm.T)
+    assert np.allclose(flt.P[np.ix_(keep, keep)], P_ref, atol=1e-10)
+    assert np.allclose(flt.x, x0)
+    _, P_naive = dense_update(x0[keep], P0[np.ix_(keep, keep)], H[:, keep], np.zeros(3 * m),
+                              R_white + flt.mast_var * np.kron(np.eye(m), np.ones((3, 3))) * (Hm @ Hm.T))
+    assert not np.allclose(P_naive, P_ref, atol=1e-8)
+
+
+def test_divergence_returns_partial_result_without_nan(noisy):
+    bad = copy.deepcopy(noisy)
+    bad.imu_gyro[200, 2] = np.nan  # t = 10.05 s
+    est = run_filter(bad, "ekf")
+    assert est.diverged and "diverged at t = 10.200" in est.message and "predict" in est.message
+    assert len(est.t) == 50 and np.all(np.isfinite(est.pose))
+    s = summarize(bad, est)
+    json.dumps(s, allow_nan=False)
+    assert s["diverged"] and s["steps"] == 50
+
+
+def test_settings_and_registry_errors(noisy):
+    assert FILTERS["ekf"] is EkfSlam
+    with pytest.raises(InputError, match="unknown filter 'nope'"):
+        run_filter(noisy, "nope")
+    with pytest.raises(InputError, match="unknown filter setting"):
+        run_filter(noisy, "ekf", {"speed_sdd": 0.1})
+    with pytest.raises(InputError, match="'speed_sd'"):
+        run_filter(noisy, "ekf", {"speed_sd": -1.0})
+    with pytest.raises(InputError, match="'gate_probability'"):
+        run_filter(noisy, "ekf", {"gate_probability": 1.5})
+
+
+def test_chi2_quantile_matches_scipy():
+    from scipy.stats import chi2
+
+    for dof in (1, 2, 3, 6):
+        for p in (0.025, 0.95, 0.999):
+            assert np.isclose(core.chi2_quantile(p, dof), chi2.ppf(p, dof), rtol=1e-9)

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+from fdiff import numeric_jacobian, random_pose
+
+from rover_testbed import geometry as G
+
+ANG = (3, 4, 5)
+SEEDS = range(8)
+
+
+def same_pose(a, b, tol=1e-9):
+    assert np.allclose(a[:3], b[:3], atol=tol)
+    assert np.allclose(G.euler_to_matrix(a[3:]), G.euler_to_matrix(b[3:]), atol=tol)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_compose_jacobians(seed):
+    rng = np.random.default_rng(seed)
+    a, b = random_pose(rng), random_pose(rng)
+    c, J_a, J_b = G.compose(a, b, jacobians=True)
+    assert np.allclose(c, G.compose(a, b))
+    assert np.allclose(J_a, numeric_jacobian(lambda x: G.compose(x, b), a, angle_rows=ANG), atol=1e-7)
+    assert np.allclose(J_b, numeric_jacobian(lambda x: G.compose(a, x), b, angle_rows=ANG), atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_inverse_jacobian(seed):
+    a = random_pose(np.random.default_rng(seed))
+    inv, J = G.inverse(a, jacobians=True)
+    assert np.allclose(J, numeric_jacobian(G.inverse, a, angle_rows=ANG), atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_point_jacobians(seed):
+    rng = np.random.default_rng(seed)
+    a, p = random_pose(rng), rng.normal(0.0, 3.0, 3)
+    q, J_a, J_p = G.compose_point(a, p, jacobians=True)
+    assert np.allclose(J_a, numeric_jacobian(lambda x: G.compose_point(x, p), a), atol=1e-7)
+    assert np.allclose(J_p, numeric_jacobian(lambda x: G.compose_point(a, x), p), atol=1e-7)
+    back, K_a, K_q = G.inverse_compose_point(a, q, jacobians=True)
+    assert np.allclose(back, p)
+    assert np.allclose(K_a, numeric_jacobian(lambda x: G.inverse_compose_point(x, q), a), atol=1e-7)
+    assert np.allclose(K_q, numeric_jacobian(lambda x: G.inverse_compose_point(a, x), q), atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_rotation_and_rate_jacobians(seed):
+    rng = np.random.default_rng(seed)
+    e, v = random_pose(rng)[3:], rng.normal(size=3)
+    assert np.allclose(G.rotate_jacobian(e, v), numeric_jacobian(lambda x: G.euler_to_matrix(x) @ v, e), atol=1e-7)
+    assert np.allclose(G.rotate_transpose_jacobian(e, v),
+                       numeric_jacobian(lambda x: G.euler_to_matrix(x).T @ v, e), atol=1e-7)
+    assert np.allclose(G.euler_rate_jacobian(e, v), numeric_jacobian(lambda x: G.euler_rate_matrix(x) @ v, e), atol=1e-6)
+    assert np.allclose(G.euler_rate_matrix_inverse(e) @ G.euler_rate_matrix(e), np.eye(3))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_composition_identities(seed):
+    rng = np.random.default_rng(seed)
+    a, b, c = random_pose(rng), random_pose(rng), random_pose(rng)
+    zero = np.zeros(6)
+    same_pose(G.compose(a, G.inverse(a)), zero)
+    same_pose(G.compose(G.inverse(a), a), zero)
+    same_pose(G.inverse(G.inverse(a)), a)
+    same_pose(G.compose(G.compose(a, b), c), G.compose(a, G.compose(b, c)))
+    same_pose(G.inverse(G.compose(a, b)), G.compose(G.inverse(b), G.inverse(a)))
+    p = rng.normal(size=3)
+    assert np.allclose(G.compose_point(G.compose(a, b), p), G.compose_point(a, G.compose_point(b, p)))
+    assert np.allclose(G.compose_point(G.inverse(a), p), G.inverse_compose_point(a, p))
+
+
+def test_compose_is_translation_then_rotation():
+    a = np.array([1.0, 2.0, 3.0, 0.0, 0.0, np.pi / 2])
+    b = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.1])
+    c = G.compose(a, b)
+    assert np.allclose(c, [1.0, 3.0, 3.0, 0.0, 0.0, np.pi / 2 + 0.1])

@@ -1,0 +1,102 @@
+"""The dataset: determinism, save/load, validation."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from rover_testbed.errors import InputError
+from rover_testbed.run import load_run
+from rover_testbed.sim.simulate import simulate
+
+from conftest import scenario
+
+
+@pytest.fixture(scope="module")
+def short_runs():
+    a = simulate(scenario(duration_s=20.0))
+    b = simulate(scenario(duration_s=20.0))
+    c = simulate(scenario(duration_s=20.0, seed=7))
+    return a, b, c
+
+
+def test_same_seed_gives_the_same_run_bit_for_bit(short_runs, tmp_path):
+    a, b, _ = short_runs
+    for name, arr in a.arrays().items():
+        assert np.array_equal(arr, b.arrays()[name]), name
+        assert arr.dtype == b.arrays()[name].dtype
+    # and so do the saved files' contents
+    pa, pb = a.save(tmp_path / "a.npz"), b.save(tmp_path / "b.npz")
+    ra, rb = load_run(pa), load_run(pb)
+    for name in ra.arrays():
+        assert ra.arrays()[name].tobytes() == rb.arrays()[name].tobytes()
+
+
+def test_another_seed_gives_other_noise_on_the_same_world(short_runs):
+    a, _, c = short_runs
+    assert np.array_equal(a.truth_pos, c.truth_pos)  # noise does not steer the rover
+    assert np.array_equal(a.landmarks, c.landmarks)
+    assert not np.array_equal(a.imu_gyro, c.imu_gyro)
+    assert not np.array_equal(a.mast_angles, c.mast_angles)
+
+
+def test_another_world_seed_gives_another_terrain():
+    a = simulate(scenario(duration_s=2.0))
+    b = simulate(scenario(duration_s=2.0, world_seed=5))
+    assert not np.array_equal(a.terrain_heights, b.terrain_heights)
+    assert not np.array_equal(a.landmarks, b.landmarks)
+
+
+def test_save_load_round_trip(short_runs, tmp_path):
+    a = short_runs[0]
+    r = load_run(a.save(tmp_path / "run.npz"))
+    for name, arr in a.arrays().items():
+        np.testing.assert_array_equal(getattr(r, name), arr.astype(getattr(r, name).dtype))
+    assert r.geometry == a.geometry and r.noise == a.noise
+    assert r.scenario_toml == a.scenario_toml and r.seed == a.seed
+    from rover_testbed.config import parse_scenario
+
+    assert parse_scenario(r.scenario_toml, "run") == scenario(duration_s=20.0)
+
+
+def test_truncated_run_file_fails_with_one_line(short_runs, tmp_path):
+    path = short_runs[0].save(tmp_path / "run.npz")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="truncated"):
+        load_run(path)
+
+
+def test_wrong_version_and_missing_field_are_rejected(short_runs, tmp_path):
+    path = short_runs[0].save(tmp_path / "run.npz")
+    with np.load(path) as npz:
+        items = {k: npz[k] for k in npz.files}
+    meta = json.loads(str(items["meta"]))
+    meta["format_version"] = 99
+    bad = dict(items, meta=np.array(json.dumps(meta)))
+    np.savez(tmp_path / "v99.npz", **bad)
+    with pytest.raises(InputError, match="version 99"):
+        load_run(tmp_path / "v99.npz")
+    missing = {k: v for k, v in items.items() if k != "cam_z"}
+    np.savez(tmp_path / "missing.npz", **missing)
+    with pytest.raises(InputError, match="cam_z"):
+        load_run(tmp_path / "missing.npz")
+    wrong = dict(items, imu_gyro=items["imu_gyro"][:-1])
+    np.savez(tmp_path / "short.npz", **wrong)
+    with pytest.raises(InputError, match="imu_gyro"):
+        load_run(tmp_path / "short.npz")
+
+
+def test_failed_save_leaves_the_old_file(short_runs, tmp_path, monkeypatch):
+    path = short_runs[0].save(tmp_path / "run.npz")
+    before = path.read_bytes()
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", boom)
+    with pytest.raises(RuntimeError):
+        short_runs[1].save(path)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz"]

@@ -1,0 +1,126 @@
+"""Sensors: readings against the camera model, gyro against the body rate, occlusion."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from rover_testbed import camera_model
+from rover_testbed.geometry import wrap_angle
+from rover_testbed.sim.model import ModelIds, build_model
+from rover_testbed.sim.sensors import StereoCamera
+from rover_testbed.terrain import Heightmap, generate
+
+
+def _truth_index(run, t):
+    return np.rint(np.asarray(t) / (run.truth_t[1] - run.truth_t[0])).astype(int)
+
+
+def test_noise_free_readings_equal_the_camera_model_at_the_true_pose(quiet_run):
+    run = quiet_run
+    assert len(run.cam_z) > 100
+    idx = _truth_index(run, run.cam_t)
+    pose = run.truth_pose[idx]
+    mast = run.truth_mast[idx]
+    for k in range(len(run.cam_t)):
+        ids, z = run.frame_readings(k)
+        if len(ids) == 0:
+            continue
+        zh = camera_model.h(pose[k], run.landmarks[ids], mast[k], run.geometry.mast)
+        err = z - zh
+        err[:, 1:] = wrap_angle(err[:, 1:])
+        assert np.abs(err).max() < 1e-9
+    # the noise-free mast readings are the true mast angles
+    np.testing.assert_allclose(run.mast_angles, mast, atol=1e-12)
+
+
+def test_noise_free_gyro_equals_the_body_angular_velocity(quiet_run):
+    run = quiet_run
+    np.testing.assert_allclose(run.imu_gyro, run.truth_omega[1:], atol=1e-9)
+    assert np.abs(run.imu_gyro[:, 2]).max() > 0.01  # the rover does turn
+    # encoders with zero noise are the true wheel angles
+    np.testing.assert_allclose(run.enc_angles, run.truth_wheel_angles[1:], atol=1e-12)
+
+
+def test_reading_noise_has_the_configured_spread(paper_run):
+    run = paper_run
+    idx = _truth_index(run, run.cam_t)
+    pose = run.truth_pose[idx][run.cam_frame]
+    mast = run.truth_mast[idx][run.cam_frame]
+    zh = np.array([camera_model.h(p, run.landmarks[i], mm, run.geometry.mast)
+                   for p, i, mm in zip(pose, run.cam_landmark, mast)])
+    err = run.cam_z - zh
+    err[:, 1:] = wrap_angle(err[:, 1:])
+    sd = err.std(axis=0)
+    assert sd[0] == pytest.approx(1.0, rel=0.1)
+    assert sd[1] == pytest.approx(math.radians(4.0), rel=0.1)
+    assert sd[2] == pytest.approx(math.radians(4.0), rel=0.1)
+    mast_err = wrap_angle(run.mast_angles - run.truth_mast[idx])
+    assert mast_err.std() == pytest.approx(math.radians(4.0), rel=0.15)
+    gyro_err = run.imu_gyro - run.truth_omega[1:]
+    assert gyro_err.std() == pytest.approx(math.radians(0.02), rel=0.1)
+
+
+def test_readings_respect_field_of_view_and_range(paper_run):
+    run = paper_run
+    idx = _truth_index(run, run.cam_t)[run.cam_frame]
+    zh = np.array([camera_model.h(run.truth_pose[i], run.landmarks[j], run.truth_mast[i], run.geometry.mast)
+                   for i, j in zip(idx, run.cam_landmark)])
+    assert zh[:, 0].min() >= 0.5 and zh[:, 0].max() <= 30.0
+    assert np.abs(zh[:, 1]).max() <= math.radians(45.0) + 1e-12
+    assert np.abs(zh[:, 2]).max() <= math.radians(30.0) + 1e-12
+
+
+def _ridge_camera():
+    x = np.arange(0, 161) * 0.25 - 20.0
+    H = np.zeros((161, 161))
+    H[:, np.abs(x - 10.0) < 1.0] = 3.0  # a 3 m ridge across x = 10 m
+    hm = Heightmap(H, (-20.0, -20.0), 0.25)
+    landmarks = np.array([[20.0, 0.0, 0.25],  # behind the ridge
+                          [6.0, 2.0, 0.25],  # in plain view, same side
+                          [14.0, 3.0, 5.0]])  # behind the ridge, but high enough to be seen
+    cam = StereoCamera(landmarks, hm, (math.radians(90), math.radians(60)), (0.5, 30.0), np.zeros(3))
+    return cam
+
+
+def test_landmark_behind_a_ridge_is_not_reported_one_in_plain_view_is():
+    cam = _ridge_camera()
+    eye = np.array([0.0, 0.0, 1.5])
+    ids, z = cam.true_readings(eye, np.eye(3))
+    assert 0 not in ids
+    assert 1 in ids
+    assert 2 in ids
+    # from the ridge top both are visible
+    ids, _ = cam.true_readings(np.array([10.0, 0.0, 4.5]), np.eye(3))
+    assert set(ids) >= {0}
+
+
+def test_terrain_occlusion_agrees_with_mj_ray():
+    hm = generate("rough", 3, (0.0, 0.0))
+    m = build_model(hm)
+    d = mujoco.MjData(m)
+    ids = ModelIds.of(m)
+    d.qpos[0:3] = [0, 0, 100]  # rover out of the way
+    mujoco.mj_forward(m, d)
+    m.geom_group[ids.terrain_geom] = 5
+    group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
+    rng = np.random.default_rng(0)
+    geomid = np.zeros(1, np.int32)
+    agree, decisive, n = 0, 0, 400
+    for _ in range(n):
+        e = np.r_[rng.uniform(-40, 40, 2), 0.0]
+        e[2] = hm.height_at(e[0], e[1]) + 1.5
+        t = np.r_[e[:2] + rng.uniform(-25, 25, 2), 0.0]
+        t[2] = hm.height_at(t[0], t[1]) + 0.25
+        ours = hm.line_of_sight(e, t[None])[0]
+        v = t - e
+        L = np.linalg.norm(v)
+        dist = mujoco.mj_ray(m, d, e, v / L, group, 1, -1, geomid)
+        theirs = dist < 0 or dist > L - 0.3
+        agree += ours == theirs
+        if dist < 0 or abs(dist - (L - 0.3)) > 1.0:  # far from grazing: must agree exactly
+            decisive += 1
+            assert ours == theirs, f"eye {e}, target {t}: mj_ray {dist:.3f} of {L:.3f} m"
+    assert decisive > 0.8 * n
+    assert agree / n >= 0.99

@@ -1,0 +1,82 @@
+"""Terrain: presets, user heightmaps, MuJoCo's heightfield conventions, landmarks."""
+
+import mujoco
+import numpy as np
+import pytest
+from PIL import Image
+
+from rover_testbed.sim.model import ModelIds, build_model
+from rover_testbed.terrain import Heightmap, generate, load_heightmap, place_landmarks, terrain_presets
+
+
+def test_presets_exist_and_are_seeded():
+    assert set(terrain_presets()) >= {"flat", "slope", "paper", "rough", "craters"}
+    a, b = generate("rough", 1, (0, 0)), generate("rough", 1, (0, 0))
+    assert np.array_equal(a.heights, b.heights)
+    assert not np.array_equal(a.heights, generate("rough", 2, (0, 0)).heights)
+
+
+def test_preset_character():
+    assert np.ptp(generate("flat", 0, (0, 0)).heights) == 0
+    slope = generate("slope", 0, (0, 0), {"slope_deg": 10.0}).slope_deg()
+    assert np.allclose(slope[2:-2, 2:-2], 10.0, atol=1e-6)
+    assert np.percentile(generate("paper", 0, (0, 0)).slope_deg(), 99) < 8.0  # gentle
+    rough = generate("rough", 0, (0, 0)).slope_deg()
+    assert 15.0 < np.percentile(rough, 99.5) < 25.0  # slopes up to about 20 deg
+    craters = generate("craters", 0, (0, 0)).heights
+    assert craters.min() < -0.3 and craters.max() > 0.2  # bowls and rims
+
+
+def test_heightfield_in_mujoco_matches_the_grid():
+    """Rows run along y, data are normalised and scaled by size[2], offset by geom z."""
+    hm = generate("rough", 4, (30.0, -10.0))
+    m = build_model(hm)
+    d = mujoco.MjData(m)
+    d.qpos[0:3] = [0, 0, 500]
+    mujoco.mj_forward(m, d)
+    ids = ModelIds.of(m)
+    m.geom_group[ids.terrain_geom] = 5
+    group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
+    rng = np.random.default_rng(1)
+    gid = np.zeros(1, np.int32)
+    for i, j in zip(rng.integers(1, 479, 50), rng.integers(1, 479, 50)):
+        x = hm.origin[0] + j * hm.resolution
+        y = hm.origin[1] + i * hm.resolution
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), group, 1, -1, gid)
+        assert 50.0 - dist == pytest.approx(hm.heights[i, j], abs=2e-4)
+
+
+def test_npy_heightmap(tmp_path):
+    H = np.add.outer(np.arange(5) * 0.1, np.zeros(7))  # rises along y (rows)
+    np.save(tmp_path / "h.npy", H)
+    hm = load_heightmap(tmp_path / "h.npy", (0, 0), resolution_m=1.0)
+    assert hm.size == (6.0, 4.0)
+    assert hm.height_at(0.0, 2.0) == pytest.approx(0.4)
+    assert hm.height_at(0.0, -2.0) == pytest.approx(0.0)
+
+
+def test_png_heightmap_rows_are_flipped_and_16_bit(tmp_path):
+    img = np.zeros((5, 5), np.uint16)
+    img[0, :] = 65535  # top row of the image = far (max y) edge of the map
+    img[2, 2] = 1  # one 16-bit step survives
+    Image.fromarray(img).save(tmp_path / "h.png")
+    hm = load_heightmap(tmp_path / "h.png", (0, 0), size_m=(8.0, 8.0), height_range_m=(0.0, 65.535))
+    assert hm.heights[-1, 0] == pytest.approx(65.535)
+    assert hm.heights[0, 0] == pytest.approx(0.0)
+    assert hm.heights[2, 2] == pytest.approx(0.001)
+
+
+def test_landmarks_sit_on_the_surface():
+    hm = generate("craters", 0, (0, 0))
+    rng = np.random.default_rng(0)
+    L = place_landmarks(hm, rng, 200, (-30, -30), (30, 30), 0.25)
+    assert L.shape == (200, 3)
+    assert np.all(np.abs(L[:, :2]) <= 30)
+    np.testing.assert_allclose(L[:, 2], hm.height_at(L[:, 0], L[:, 1]) + 0.25)
+
+
+def test_line_of_sight_over_flat_ground():
+    hm = Heightmap(np.zeros((41, 41)), (-5.0, -5.0), 0.25)
+    eye = np.array([0.0, 0.0, 1.0])
+    assert hm.line_of_sight(eye, np.array([[4.0, 4.0, 0.2]]))[0]
+    assert not hm.line_of_sight(eye, np.array([[4.0, 4.0, -1.0]]))[0]  # under ground
