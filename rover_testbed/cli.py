@@ -125,6 +125,112 @@ def cmd_terrain(args):
           f"x from {hm.origin[0]:.1f} m, y from {hm.origin[1]:.1f} m")
 
 
+def _parse_filters(text: str) -> list[str]:
+    from .slam import FILTERS
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in FILTERS]
+    if not names or unknown:
+        raise InputError(f"--filters: unknown filter '{(unknown or [text])[0]}'; choose from {', '.join(FILTERS)} (comma-separated)")
+    return names
+
+
+def _run_filters(run, names, quiet=False):
+    """Run each filter on ``run``; returns {name: (Estimates, summary dict)}."""
+    from .metrics import summarize
+    from .slam import run_filter
+
+    results = {}
+    for name in names:
+        est = run_filter(run, name)
+        results[name] = (est, summarize(run, est))
+        if est.diverged and not quiet:
+            print(f"warning: {est.message}", file=sys.stderr)
+    return results
+
+
+def _fmt(v, digits=3):
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (list, tuple)):
+        return "/".join(_fmt(x, digits) for x in v)
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+TABLE_ROWS = (
+    ("position_error_max_m", "max |pos error| x/y/z (m)"),
+    ("position_error_max_norm_m", "max pos error norm (m)"),
+    ("position_rmse_m", "position RMSE (m)"),
+    ("attitude_error_max_deg", "max |att error| r/p/y (deg)"),
+    ("nees_pose_mean", "mean pose NEES (dof 6)"),
+    ("nees_pose_in_bounds_fraction", "NEES in 95% bounds"),
+    ("features_in_state_cumulative", "features in state (cum.)"),
+    ("features_in_state_final", "landmarks in state (end)"),
+    ("rejected_readings", "gated readings"),
+    ("diverged", "diverged"),
+    ("wall_time_s", "wall time (s)"),
+    ("step_time_ms_median", "median step (ms)"),
+)
+
+
+def print_table(summaries: dict) -> None:
+    """A summary table: one row per metric, one column per filter."""
+    names = list(summaries)
+    w0 = max(len(label) for _, label in TABLE_ROWS)
+    cols = {n: [_fmt(summaries[n].get(k)) for k, _ in TABLE_ROWS] for n in names}
+    widths = {n: max(len(n), *(len(c) for c in cols[n])) for n in names}
+    print("  ".join([" " * w0] + [n.rjust(widths[n]) for n in names]))
+    for i, (_, label) in enumerate(TABLE_ROWS):
+        print("  ".join([label.ljust(w0)] + [cols[n][i].rjust(widths[n]) for n in names]))
+
+
+def _write_report(path, run, summaries):
+    import json
+
+    from .atomic import atomic_path
+    from .config import parse_scenario
+
+    scenario = parse_scenario(run.scenario_toml, "run")
+    report = {"scenario": scenario.name, "seed": run.seed, "world_seed": run.world_seed,
+              "version": __version__, "filters": summaries}
+    with atomic_path(Path(path)) as tmp:
+        tmp.write_text(json.dumps(report, indent=2))
+    print(f"wrote {path}")
+
+
+def cmd_slam(args):
+    from .run import load_run
+
+    names = _parse_filters(args.filter)
+    if args.out and len(names) != 1:
+        raise InputError("--out: give one --filter when writing an Estimates file")
+    run = load_run(args.run)
+    results = _run_filters(run, names)
+    print_table({n: r[1] for n, r in results.items()})
+    if args.out:
+        results[names[0]][0].save(args.out)
+        print(f"wrote {args.out}")
+    if args.report:
+        _write_report(args.report, run, {n: r[1] for n, r in results.items()})
+
+
+def cmd_run(args):
+    names = _parse_filters(args.filters)
+    s = _load_scenario_args(args)
+    run, wall = _simulate(args, s)
+    _print_sim_summary(run, wall)
+    if args.save_run:
+        run.save(args.save_run)
+    results = _run_filters(run, names)
+    print_table({n: r[1] for n, r in results.items()})
+    if args.report:
+        _write_report(args.report, run, {n: r[1] for n, r in results.items()})
+
+
 def _add_scenario_args(p, *, duration=True):
     p.add_argument("--scenario", default="paper", help="preset name or scenario .toml (default: paper)")
     p.add_argument("--terrain", help="terrain preset, overriding the scenario's")
@@ -146,6 +252,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--out", default="run.npz", help="Run file to write (default: run.npz)")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("slam", help="run a filter on a Run; print the scores")
+    p.add_argument("run", help="a Run file (.npz)")
+    p.add_argument("--filter", default="ekf", help="filter name, or several comma-separated (default: ekf)")
+    p.add_argument("--out", help="Estimates file to write (.npz)")
+    p.add_argument("--report", help="JSON report to write")
+    p.set_defaults(func=cmd_slam)
+
+    p = sub.add_parser("run", help="simulate, run the filters on that Run, print a summary table")
+    _add_scenario_args(p)
+    p.add_argument("--filters", default="ekf", help="comma-separated filter names (default: ekf)")
+    p.add_argument("--report", help="JSON report to write")
+    p.add_argument("--save-run", help="also write the Run (.npz)")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("scenarios", help="list the scenario and terrain presets")
     p.set_defaults(func=cmd_scenarios)

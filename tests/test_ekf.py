@@ -89,10 +89,14 @@ def test_gate_rejects_injected_outlier(noisy, noisy_est):
     bad.cam_z[i, 0] += 3.0  # 60 sigma in range
     est = run_filter(bad, "ekf")
     assert est.rejected_readings == noisy_est.rejected_readings + 1
-    assert np.allclose(est.pose, noisy_est.pose, atol=1e-12)
+    # a rejected reading leaves no trace: same as a run without it
+    dropped = copy.deepcopy(noisy)
+    for name in ("cam_frame", "cam_landmark", "cam_z"):
+        setattr(dropped, name, np.delete(getattr(dropped, name), i, axis=0))
+    assert np.array_equal(est.pose, run_filter(dropped, "ekf").pose)
     ungated = run_filter(bad, "ekf", {"gate_probability": None})
     assert ungated.rejected_readings == 0
-    assert np.abs(ungated.pose[-1, :3] - noisy_est.pose[-1, :3]).max() > 0.01
+    assert np.abs(ungated.pose[:, :3] - noisy_est.pose[:, :3]).max() > 0.01  # it would have pulled the pose
 
 
 def dense_update(x, P, H, r, R):
@@ -165,9 +169,10 @@ def test_frame_update_accounts_for_shared_mast_error(noisy):
     _, P_ref = dense_update(x0[keep], P0[np.ix_(keep, keep)], H[:, keep], np.zeros(3 * m),
                             R_white + flt.mast_var * Hm @ Hm.T)
     assert np.allclose(flt.P[np.ix_(keep, keep)], P_ref, atol=1e-10)
-    assert np.allclose(flt.x, x0)
+    assert np.allclose(flt.x[keep], x0[keep])
+    per_reading = np.kron(np.eye(m), np.ones((3, 3))) * (Hm @ Hm.T)  # drops the cross-reading terms
     _, P_naive = dense_update(x0[keep], P0[np.ix_(keep, keep)], H[:, keep], np.zeros(3 * m),
-                              R_white + flt.mast_var * np.kron(np.eye(m), np.ones((3, 3))) * (Hm @ Hm.T))
+                              R_white + flt.mast_var * per_reading)
     assert not np.allclose(P_naive, P_ref, atol=1e-8)
 
 

@@ -1,0 +1,88 @@
+import copy
+import json
+
+import numpy as np
+import pytest
+from synthetic import make_run
+
+from rover_testbed.geometry import euler_to_quat, wrap_angle
+from rover_testbed.metrics import pose_errors, summarize, truth_at
+from rover_testbed.slam.estimates import Estimates
+
+DELTA = np.array([0.1, -0.2, 0.3, 0.01, -0.02, 0.03])
+SIG = np.array([0.1, 0.1, 0.3, 0.01, 0.02, 0.03])  # DELTA / SIG = [1, -2, 1, 1, -1, 1]: NEES 9
+
+
+@pytest.fixture(scope="module")
+def run():
+    return make_run(duration=4.0, add_noise=False)
+
+
+def hand_estimates(run, t, delta=DELTA, sig=SIG):
+    truth = truth_at(run, t)
+    pose = truth + delta
+    pose[:, 5] = wrap_angle(pose[:, 5]) + 2 * np.pi  # an unwrapped yaw must still score right
+    K = len(t)
+    return Estimates(
+        filter_name="hand", t=np.asarray(t, float), pose=pose, pose_cov=np.tile(np.diag(sig**2), (K, 1, 1)),
+        landmarks_in_state=np.arange(K), features_added=np.arange(K) * 2, readings_used=np.arange(K) * 3,
+        step_wall_time=np.full(K, 0.002), landmark_ids=np.array([0, 2]),
+        landmark_pos=run.landmarks[[0, 2]] + [[0.3, 0.4, 0.0], [0.0, 0.0, -1.0]],
+        landmark_cov=np.tile(np.eye(3), (2, 1, 1)), rejected_readings=4,
+    )
+
+
+def test_truth_interpolation_unwraps_angles(run):
+    r = copy.deepcopy(run)
+    r.truth_euler[:, 2] = wrap_angle(np.pi - 0.5 + 0.02 * np.arange(len(r.truth_t)))  # crosses +-pi
+    t = np.array([0.025, 1.525, 2.0])
+    expect = wrap_angle(np.pi - 0.5 + 0.02 * t / 0.05)
+    assert np.allclose(wrap_angle(truth_at(r, t)[:, 5] - expect), 0.0, atol=1e-12)
+    assert np.allclose(truth_at(r, t)[:, 0], np.interp(t, r.truth_t, r.truth_pos[:, 0]))
+    # on the grid the truth is taken as is
+    assert np.allclose(truth_at(r, r.truth_t[[3, 7]]), r.truth_pose[[3, 7]])
+
+
+def test_pose_errors_on_hand_case(run):
+    t = np.array([0.2, 0.4, 0.625, 1.0])  # one time off the truth grid
+    pe = pose_errors(run, hand_estimates(run, t))
+    assert np.allclose(pe.error, DELTA, atol=1e-12)
+    assert np.allclose(pe.sigma3, 3 * SIG)
+    assert np.allclose(pe.nees, 9.0)
+    assert pe.nees_bounds[0] < 9.0 < pe.nees_bounds[1]
+
+
+def test_summarize_on_hand_case(run):
+    t = 0.2 * np.arange(1, 11)
+    est = hand_estimates(run, t)
+    est.pose[5:, 0] += 0.9  # steps 5..9: x error 1.0 = 10 sigma, NEES 9 + 99 = 108
+    s = summarize(run, est)
+    json.dumps(s, allow_nan=False)
+    assert np.allclose(s["position_error_max_m"], [1.0, 0.2, 0.3])
+    assert np.isclose(s["position_error_max_norm_m"], np.linalg.norm([1.0, 0.2, 0.3]))
+    n_small, n_big = np.linalg.norm(DELTA[:3]), np.linalg.norm([1.0, 0.2, 0.3])
+    assert np.isclose(s["position_rmse_m"], np.sqrt((n_small**2 + n_big**2) / 2))
+    assert np.allclose(s["attitude_error_max_deg"], np.degrees(DELTA[3:].__abs__()))
+    assert np.isclose(s["nees_pose_mean"], (9.0 + 108.0) / 2)
+    assert s["nees_pose_in_bounds_fraction"] == 0.5
+    assert np.isclose(s["landmark_error_max_m"], 1.0) and np.isclose(s["landmark_error_rmse_m"], np.sqrt((0.25 + 1) / 2))
+    assert s["features_in_state_cumulative"] == 18 and s["features_in_state_final"] == 9
+    assert s["rejected_readings"] == 4 and s["diverged"] is False
+    assert np.isclose(s["wall_time_s"], 0.02) and np.isclose(s["step_time_ms_median"], 2.0)
+
+
+def test_summarize_without_steps_has_no_nan(run):
+    est = hand_estimates(run, np.zeros(0))
+    est.diverged, est.message = True, "ekf diverged at t = 0.000 s: test"
+    s = summarize(run, est)
+    json.dumps(s, allow_nan=False)
+    assert s["position_rmse_m"] is None and s["position_error_max_m"] == [None] * 3 and s["diverged"]
+
+
+def test_to_tum_order(run, tmp_path):
+    est = hand_estimates(run, np.array([0.2, 0.4]))
+    rows = np.loadtxt(est.to_tum(tmp_path / "traj.tum"))
+    assert rows.shape == (2, 8)
+    q = euler_to_quat(est.pose[:, 3:])  # [w, x, y, z]
+    assert np.allclose(rows[:, 0], est.t) and np.allclose(rows[:, 1:4], est.pose[:, :3])
+    assert np.allclose(rows[:, 4:7], q[:, 1:]) and np.allclose(rows[:, 7], q[:, 0])
