@@ -205,3 +205,9 @@ def test_chi2_quantile_matches_scipy():
     for dof in (1, 2, 3, 6):
         for p in (0.025, 0.95, 0.999):
             assert np.isclose(core.chi2_quantile(p, dof), chi2.ppf(p, dof), rtol=1e-9)
+
+
+def test_update_raises_on_non_positive_definite_innovation():
+    buf = core.StateBuffer(np.zeros(3), np.eye(3) * 1e-6)
+    with pytest.raises(core.FilterDiverged, match="not positive definite"):
+        core.update(buf, np.arange(3), np.eye(3), np.ones(3), -np.eye(3))

@@ -47,12 +47,21 @@ class FrameEvent:
     z: np.ndarray
 
 
+def _on_grid(times: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Which ``times`` lie on the sorted ``grid`` (within 1 ns)."""
+    if len(grid) < 2:
+        return np.abs(times - grid[0]) <= _TOL
+    i = np.clip(np.searchsorted(grid, times), 1, len(grid) - 1)
+    return np.minimum(np.abs(times - grid[i - 1]), np.abs(times - grid[i])) <= _TOL
+
+
 def frame_events(run) -> list[FrameEvent]:
     """All camera frames of a Run, in time order."""
-    order = np.argsort(run.cam_t, kind="stable")
+    by_frame = np.argsort(run.cam_frame, kind="stable")
+    bounds = np.searchsorted(run.cam_frame[by_frame], np.arange(len(run.cam_t) + 1))
     out = []
-    for k in order:
-        sel = run.cam_frame == k
+    for k in np.argsort(run.cam_t, kind="stable"):
+        sel = by_frame[bounds[k] : bounds[k + 1]]
         out.append(FrameEvent(float(run.cam_t[k]), int(k), np.asarray(run.mast_angles[k], dtype=float),
                               run.cam_landmark[sel], run.cam_z[sel]))
     return out
@@ -70,9 +79,8 @@ def filter_events(run, period: float = 0.2) -> Iterator[PredictEvent | FrameEven
     frames = [f for f in frame_events(run) if f.t <= grid[-1] + _TOL]
     # edges: grid times plus frame times that are not on the grid
     cam = np.array([f.t for f in frames if f.t > grid[0] + _TOL])
-    off_grid = cam[np.min(np.abs(cam[:, None] - grid[None, :]), axis=1) > _TOL] if len(cam) else cam
-    edges = np.unique(np.concatenate([grid, off_grid]))
-    on_grid = np.min(np.abs(edges[:, None] - grid[None, :]), axis=1) <= _TOL
+    edges = np.unique(np.concatenate([grid, cam[~_on_grid(cam, grid)]]))
+    on_grid = _on_grid(edges, grid)
     v = encoder_speeds(run.enc_t, run.enc_angles, run.geometry.wheel_radius)
     steps = inputs_between(edges, run.imu_t, run.imu_gyro, run.enc_t, v)
 

@@ -168,15 +168,17 @@ def inputs_between(edges, imu_t, imu_gyro, enc_t, enc_speed) -> list[StepInput]:
     """
     edges = np.asarray(edges, dtype=float)
     imu_t = np.asarray(imu_t, dtype=float)
-    out = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        inner = imu_t[(imu_t > a + 1e-9) & (imu_t < b - 1e-9)]
-        cuts = np.concatenate([[a], inner, [b]])
-        ends = cuts[1:]
-        gi = _reading_index(imu_t, ends)
-        ei = _reading_index(np.asarray(enc_t, dtype=float), ends)
-        out.append(StepInput(float(a), float(b), np.diff(cuts), enc_speed[ei], np.asarray(imu_gyro)[gi]))
-    return out
+    inner = imu_t[(imu_t > edges[0]) & (imu_t < edges[-1])]
+    cuts = np.unique(np.concatenate([edges, inner]))
+    cuts = cuts[np.concatenate([[True], np.diff(cuts) > 1e-9])]  # stamps within 1 ns of an edge
+    ends = cuts[1:]
+    gyro = np.asarray(imu_gyro)[_reading_index(imu_t, ends)]
+    speed = np.asarray(enc_speed)[_reading_index(np.asarray(enc_t, dtype=float), ends)]
+    dt = np.diff(cuts)
+    # piece j covers (cuts[j], cuts[j+1]]; edge i sits at cuts[pos[i]]
+    pos = np.searchsorted(cuts, edges - 1e-9)
+    return [StepInput(float(a), float(b), dt[i0:i1], speed[i0:i1], gyro[i0:i1])
+            for a, b, i0, i1 in zip(edges[:-1], edges[1:], pos[:-1], pos[1:])]
 
 
 def step_inputs(run, period: float = 0.2) -> list[StepInput]:

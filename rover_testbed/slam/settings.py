@@ -22,7 +22,7 @@ class EkfSettings:
 
     period: float = 0.2  # s, filter period (Table 1)
     speed_sd: float = 0.05  # m/s, floor on the encoder-speed SD (wheel slip, see motion.py)
-    slip_fraction: float = 0.05  # extra speed SD per unit |v| (slip grows with speed)
+    slip_fraction: float = 0.1  # extra speed SD per unit |v| (slip grows with speed)
     process_pos_sd: float = 0.002  # m/sqrt(s), random-walk process noise on position
     process_ang_sd: float = 1e-4  # rad/sqrt(s), random-walk process noise on attitude
     init_pos_sd: float = 1e-3  # m, SD of the (known) initial position

@@ -1,0 +1,137 @@
+"""Sequential map joining (paper Sec. 4.3-4.4): the global map that local submaps join.
+
+The global map holds the pose of the current submap's base ``X_B`` (6, in G) and the
+global landmarks; its covariance never correlates with the local submap's (Eq. (39)), so
+the local filter runs alone and the global rover pose is ``X_B ⊕ x_R^S``.
+
+A join (:meth:`GlobalMap.join`) takes a local submap expressed in its base frame (the
+rover's pose in it and its landmarks, with their joint covariance) and
+
+1. transforms it into G (Eqs. (50)-(55)): ``X_B' = X_B ⊕ x_R^S`` becomes the next base,
+   each local landmark ``m^G = X_B ⊕ m^S``; the covariance is ``A P A^T`` with the
+   pose-composition Jacobians, computed block by block (O(n k + k^2) for n global and
+   k local entries);
+2. fuses the landmarks seen in both maps with the constraint filter (Eqs. (56)-(62)):
+   ``C x = 0`` with C picking ``m_old - m_new`` (Eq. (62)), ``S_c = C P C^T``,
+   ``W_c = P C^T S_c^-1``, ``x_c = x + W_c (0 - C x)`` and ``P_c = P - W_c S_c W_c^T``
+   (Eq. (58) prints a plus: the minus of NOTES.md is right);
+3. removes the duplicates (the new copies, now equal to the old ones) and drops the old
+   base pose, which nothing refers to any more (marginalisation: delete its rows).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import compose, compose_point, euler_to_matrix, wrap_angle
+from .ekf_core import FilterDiverged
+
+
+class GlobalMap:
+    """Global state ``[X_B (6), m_1, m_2, ...]`` (G frame) and its covariance."""
+
+    def __init__(self, base_pose, base_cov):
+        self.x = np.asarray(base_pose, dtype=float).copy()
+        self.P = np.asarray(base_cov, dtype=float).copy()
+        self.ids: list[int] = []  # landmark id of each 3-block after the base
+        self.joins = 0
+        self.fused = 0  # landmarks fused by the constraint filter, over all joins
+
+    @property
+    def base(self) -> np.ndarray:
+        return self.x[:6]
+
+    @property
+    def base_cov(self) -> np.ndarray:
+        return self.P[:6, :6]
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.ids)
+
+    def rover_in_global(self, pose_local, cov_local):
+        """``X_B ⊕ x_R^S`` and its covariance (no cross-covariance, Eq. (39))."""
+        pose, J_b, J_l = compose(self.base, pose_local, jacobians=True)
+        cov = J_b @ self.base_cov @ J_b.T + J_l @ cov_local @ J_l.T
+        return pose, 0.5 * (cov + cov.T)
+
+    def landmark_estimates(self):
+        """``(ids (N,), means (N, 3), covariances (N, 3, 3))`` sorted by id."""
+        if not self.ids:
+            return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
+        order = np.argsort(self.ids)
+        rows = 6 + 3 * order[:, None] + np.arange(3)[None, :]
+        ids = np.asarray(self.ids, dtype=np.int64)[order]
+        return ids, self.x[rows], self.P[rows[:, :, None], rows[:, None, :]]
+
+    def join(self, pose_local, lm_ids, lm_local, P_local) -> None:
+        """Join a local submap: rover pose ``pose_local`` (6) and landmarks ``lm_local``
+        (k, 3) with ids ``lm_ids`` (k,) in the submap's base frame, joint covariance
+        ``P_local`` (6 + 3k)^2 ordered [pose, m_1, ..., m_k]."""
+        lm_ids = [int(i) for i in lm_ids]
+        k = len(lm_ids)
+        lm_local = np.asarray(lm_local, dtype=float).reshape(k, 3)
+        n = len(self.x)  # 6 + 3 * n_global
+        xB, PG = self.x[:6], self.P
+        C_B = euler_to_matrix(xB[3:])
+
+        # -- 1. transform the submap into G (Eqs. (50)-(55)) -------------------------------
+        base_new, J_B, J_l = compose(xB, pose_local, jacobians=True)
+        m_new = np.empty((k, 3))
+        J_Bm = np.empty((3 * k, 6))  # d m_new / d X_B, stacked
+        for i in range(k):
+            m_new[i], J_Bm[3 * i : 3 * i + 3], _ = compose_point(xB, lm_local[i], jacobians=True)
+        # stacked Jacobian of the global rows that depend on X_B: [base_new; m_new]
+        J_top = np.vstack([J_B, J_Bm])  # (6 + 3k, 6)
+        N = n + 3 * k  # new layout: [base_new (6), old landmarks, new landmarks]
+        x = np.empty(N)
+        x[:6] = base_new
+        x[6:n] = self.x[6:]
+        x[n:] = m_new.ravel()
+        P = np.empty((N, N))
+        dep = np.r_[0:6, n:N]  # rows of the new state that depend on X_B and the submap
+        old = np.arange(6, n)
+        # global part: A_G P_G A_G^T
+        P[np.ix_(old, old)] = PG[6:, 6:]
+        cross = J_top @ PG[:6, 6:]  # (6 + 3k, n - 6)
+        P[np.ix_(dep, old)] = cross
+        P[np.ix_(old, dep)] = cross.T
+        PBB = J_top @ PG[:6, :6] @ J_top.T
+        # local part: A_L P_L A_L^T with A_L = blockdiag(J_l, C_B, ..., C_B)
+        A_L = np.zeros((6 + 3 * k, 6 + 3 * k))
+        A_L[:6, :6] = J_l
+        for i in range(k):
+            A_L[6 + 3 * i : 9 + 3 * i, 6 + 3 * i : 9 + 3 * i] = C_B
+        PLL = A_L @ P_local @ A_L.T
+        P[np.ix_(dep, dep)] = PBB + PLL
+        x[5] = wrap_angle(x[5])
+
+        # -- 2. fuse landmarks seen in both maps (Eqs. (56)-(62)) --------------------------
+        slot_old = {lid: 6 + 3 * j for j, lid in enumerate(self.ids)}
+        shared = [(slot_old[lid], n + 3 * i) for i, lid in enumerate(lm_ids) if lid in slot_old]
+        if shared:
+            a = np.concatenate([np.arange(s, s + 3) for s, _ in shared])
+            b = np.concatenate([np.arange(s, s + 3) for _, s in shared])
+            B = P[:, a] - P[:, b]  # P C^T with C = [.. I .. -I ..] (Eq. (62))
+            S = B[a] - B[b]  # C P C^T (Eq. (60))
+            S = 0.5 * (S + S.T)
+            try:
+                L = np.linalg.cholesky(S)
+            except np.linalg.LinAlgError:
+                raise FilterDiverged("join: constraint covariance S_c is not positive definite") from None
+            resid = -(x[a] - x[b])  # b - C x with b = 0
+            V = np.linalg.solve(L, B.T).T  # W_c L, so W_c S_c W_c^T = V V^T
+            x += V @ np.linalg.solve(L, resid)  # Eq. (57)
+            P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md
+            self.fused += len(shared)
+
+        # -- 3. drop duplicates (new copies of shared landmarks) --------------------------
+        drop = {n + 3 * i + c for i, lid in enumerate(lm_ids) if lid in slot_old for c in range(3)}
+        keep = np.array([r for r in range(N) if r not in drop])
+        self.x = x[keep]
+        P = P[np.ix_(keep, keep)]
+        self.P = 0.5 * (P + P.T)
+        self.ids = self.ids + [lid for lid in lm_ids if lid not in slot_old]
+        self.joins += 1
+        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
+            raise FilterDiverged("join produced non-finite values")

@@ -1,0 +1,138 @@
+"""EKF-SLAM with local submaps (paper Sec. 4): sequential map joining.
+
+Each local submap is a standard EKF-SLAM (:class:`~rover_testbed.slam.ekf.EkfSlam`) whose
+frame is the rover's pose when the submap started: the rover starts at its origin with
+zero uncertainty (Eq. (39)), and prediction and updates touch only the local block
+(Eqs. (40)-(49)). When the submap holds ``submap_size`` landmarks it joins the global map
+(:mod:`.joining`, Eqs. (50)-(62)) and a new submap starts at the rover's current pose.
+
+Read-outs for scoring: the global rover pose ``X_B ⊕ x_R^S`` and its covariance at every
+step; ``n_landmarks`` is the size of the filtered (local) state, the paper's "feature
+points contained in the state variables in a single filtering process"; the final
+landmark estimates are the global map joined with the last, unfinished submap.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from .ekf import EkfSlam
+from .joining import GlobalMap
+from .settings import EkfSettings, make_settings
+
+DEFAULT_SUBMAP_SIZE = 30
+
+
+@dataclass(frozen=True)
+class SubmapSettings(EkfSettings):
+    """EKF settings plus the submap size threshold (landmarks in a local map)."""
+
+    submap_size: int = DEFAULT_SUBMAP_SIZE
+
+    def validate(self) -> None:
+        super().validate()
+        if isinstance(self.submap_size, bool) or not isinstance(self.submap_size, int) or self.submap_size < 1:
+            raise InputError(f"filter setting 'submap_size' = {self.submap_size!r}: must be an integer >= 1")
+
+
+def local_block(P, slots: dict, pose_idx, *, order=None):
+    """Ids, state indices and the joint covariance ``[pose, m_1..m_k]`` of a local map
+    whose landmarks start at ``slots[id]`` and whose pose sits at ``pose_idx`` (6,)."""
+    ids = sorted(slots) if order is None else order
+    idx = np.concatenate([np.asarray(pose_idx)] + [np.arange(slots[i], slots[i] + 3) for i in ids])
+    return ids, idx, P[np.ix_(idx, idx)]
+
+
+class JoiningFilter:
+    """What both submap filters share: the global map, the size threshold, the counters
+    summed over finished submaps, and the read-outs in G. A subclass keeps its local map
+    and provides ``_local_pose()`` (rover pose and covariance in the submap's base frame),
+    ``_local_map()`` (rover pose, ids, landmarks and joint covariance in the base frame),
+    ``_reset_local()`` and the counters ``_local_counts()``."""
+
+    Settings = SubmapSettings
+
+    def __init__(self, template: EkfSlam, base_pose, base_cov, submap_size: int):
+        self._template = template  # noise models and geometry for every new submap
+        self.submap_size = int(submap_size)
+        self.glob = GlobalMap(base_pose, base_cov)
+        self._done = {"features_added": 0, "readings_used": 0, "rejected": 0}
+        self._reset_local()
+
+    @classmethod
+    def from_run(cls, run, settings=None):
+        s = make_settings(cls.Settings, settings)
+        template = EkfSlam.from_run(run, s)
+        return cls(template, template.pose, template.pose_cov, s.submap_size)
+
+    def _join_if_full(self) -> None:
+        """Join the local map into the global one once it holds ``submap_size`` landmarks;
+        the joined rover pose becomes the next submap's base."""
+        if self.n_landmarks < self.submap_size:
+            return
+        self.glob.join(*self._local_map())
+        for key, value in self._local_counts().items():
+            self._done[key] += value
+        self._reset_local()
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.glob.rover_in_global(*self._local_pose())[0]
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        return self.glob.rover_in_global(*self._local_pose())[1]
+
+    @property
+    def n_submaps(self) -> int:
+        return self.glob.joins + 1
+
+    def _total(self, key: str) -> int:
+        return self._done[key] + self._local_counts()[key]
+
+    features_added = property(lambda self: self._total("features_added"))
+    readings_used = property(lambda self: self._total("readings_used"))
+    rejected = property(lambda self: self._total("rejected"))
+
+    def landmark_estimates(self):
+        """Global landmarks, with the current submap joined into a copy of the map."""
+        glob = copy.deepcopy(self.glob)
+        if self.n_landmarks:
+            glob.join(*self._local_map())
+        return glob.landmark_estimates()
+
+
+class SubmapSlam(JoiningFilter):
+    """Sequential map joining over local EKF-SLAM submaps."""
+
+    name = "submap"
+
+    def _reset_local(self) -> None:
+        t = self._template
+        self.local = EkfSlam(np.zeros(6), np.zeros((6, 6)), t.geom, t.motion_noise, t.R, t.mast_var, t.gate)
+
+    def _local_pose(self):
+        return self.local.pose, self.local.pose_cov
+
+    def _local_map(self):
+        ids, idx, P = local_block(self.local.P, self.local.slots, np.arange(6))
+        return self.local.x[:6].copy(), ids, self.local.x[idx[6:]].reshape(-1, 3), P
+
+    def _local_counts(self) -> dict:
+        return {key: getattr(self.local, key) for key in self._done}
+
+    @property
+    def n_landmarks(self) -> int:
+        return self.local.n_landmarks
+
+    def predict(self, dt, v, omega) -> None:
+        self.local.predict(dt, v, omega)
+
+    def update_frame(self, mast, ids, z):
+        stats = self.local.update_frame(mast, ids, z)
+        self._join_if_full()
+        return stats
