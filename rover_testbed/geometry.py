@@ -216,3 +216,62 @@ def inverse_compose_point(a, q, jacobians: bool = False):
         return p
     J_a = np.hstack([-Ca.T, rotate_transpose_jacobian(a[3:], d)])
     return p, J_a, Ca.T
+
+
+def skews(V) -> np.ndarray:
+    """``[v]x`` of each row of ``V`` (k, 3) -> (k, 3, 3)."""
+    V = np.asarray(V, dtype=float)
+    out = np.zeros(V.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -V[..., 2], V[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = V[..., 2], -V[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -V[..., 1], V[..., 0]
+    return out
+
+
+def compose_points(a, P):
+    """Batched :func:`compose_point` with Jacobians: points ``P`` (k, 3) in frame ``a`` ->
+    ``(Q (k, 3), J_a (k, 3, 6), J_p (3, 3))``; ``J_p = C_a`` is shared by all points."""
+    a, P = np.asarray(a, dtype=float), np.asarray(P, dtype=float).reshape(-1, 3)
+    Ca, E = euler_to_matrix(a[3:]), euler_rate_matrix_inverse(a[3:])
+    J_a = np.empty((len(P), 3, 6))
+    J_a[:, :, :3] = np.eye(3)
+    J_a[:, :, 3:] = -Ca @ skews(P) @ E  # rotate_jacobian for each point
+    return a[:3] + P @ Ca.T, J_a, Ca
+
+
+def inverse_compose_points(a, Q):
+    """Batched :func:`inverse_compose_point` with Jacobians: parent-frame points ``Q``
+    (k, 3) -> ``(P (k, 3), J_a (k, 3, 6), J_q (3, 3))``; ``J_q = C_a^T`` for all points."""
+    a, Q = np.asarray(a, dtype=float), np.asarray(Q, dtype=float).reshape(-1, 3)
+    Ca, E = euler_to_matrix(a[3:]), euler_rate_matrix_inverse(a[3:])
+    P = (Q - a[:3]) @ Ca  # rows C_a^T (q - p_a)
+    J_a = np.empty((len(Q), 3, 6))
+    J_a[:, :, :3] = -Ca.T
+    J_a[:, :, 3:] = skews(P) @ E  # rotate_transpose_jacobian for each point
+    return P, J_a, Ca.T
+
+
+def so3_exp(phi) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``phi`` (rad): Rodrigues' formula."""
+    phi = np.asarray(phi, dtype=float)
+    th2 = float(phi @ phi)
+    K = skew(phi)
+    if th2 < 1e-12:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = np.sqrt(th2)
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def so3_right_jacobian(phi) -> np.ndarray:
+    """``J_r(phi)``: ``Exp(phi + d) ~= Exp(phi) Exp(J_r(phi) d)`` for small ``d``."""
+    phi = np.asarray(phi, dtype=float)
+    th2 = float(phi @ phi)
+    K = skew(phi)
+    if th2 < 1e-12:
+        a, b = 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
+    else:
+        th = np.sqrt(th2)
+        a, b = (1.0 - np.cos(th)) / th2, (th - np.sin(th)) / (th2 * th)
+    return np.eye(3) - a * K + b * (K @ K)

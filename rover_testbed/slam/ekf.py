@@ -87,6 +87,10 @@ class EkfSlam:
     def pose_cov(self) -> np.ndarray:
         return self.buf.P[core.ROVER, core.ROVER].copy()
 
+    def pose_estimate(self):
+        """Rover pose in G (6,) and its covariance (6, 6)."""
+        return self.pose, self.pose_cov
+
     @property
     def n_landmarks(self) -> int:
         return len(self.slots)

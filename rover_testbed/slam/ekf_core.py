@@ -159,32 +159,89 @@ class FrameStats:
     rejected: int = 0
 
 
+def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R) -> None:
+    """Eqs. (32)-(37) for m readings at once: reading i sees the ``sensor`` entries and
+    the landmark at ``slots_j[i]``; ``H_sensor`` (m, 3, len(sensor)), ``H_lm`` (m, 3, 3),
+    residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each.
+
+    Same maths as :func:`update` with a block-sparse ``H`` (3m columns of ``P H^T`` from
+    the touched entries only), so one rank-3m correction ``P -= V V^T`` replaces m
+    rank-3 ones: the same O(n^2 m) flops in one BLAS pass instead of m passes over P.
+    """
+    m, ns = len(slots_j), len(sensor)
+    idx = np.concatenate([sensor] + [np.arange(j, j + 3) for j in slots_j])
+    H = np.zeros((3 * m, ns + 3 * m))
+    for i in range(m):
+        H[3 * i : 3 * i + 3, :ns] = H_sensor[i]
+        H[3 * i : 3 * i + 3, ns + 3 * i : ns + 3 * i + 3] = H_lm[i]
+    P = buf.P
+    B = P[:, idx] @ H.T
+    S = H @ B[idx] + np.kron(np.eye(m), R)
+    S = 0.5 * (S + S.T)
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        raise FilterDiverged("innovation covariance S is not positive definite") from None
+    a = np.linalg.solve(L, np.asarray(r, dtype=float).ravel())
+    V = np.linalg.solve(L, B.T).T  # B L^-T
+    buf.x[:] += V @ a
+    P -= V @ V.T
+
+
 def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeometry,
-            gate: float | None) -> FrameStats:
+            gate: float | None, sensor=SENSOR) -> FrameStats:
     """Process one frame's readings (after :func:`begin_frame`) with known association.
 
-    Re-observed ids are updated first (so new landmarks are initialised from the improved
-    pose), then new ids are augmented; a repeated new id in one frame updates the landmark
-    that its first reading added. ``slots`` maps landmark id -> first state index.
+    Re-observed ids are gated one by one (NIS against the prior, chi-square ``gate``) and
+    the accepted ones update the state together (:func:`update_stacked`: the frame's mast
+    angles sit in the state, so the readings' remaining noise is independent and the
+    stacked update is the exact EKF update of the whole frame). New ids are then augmented
+    from the updated pose (Eqs. (29)-(31)); a repeated new id in one frame is augmented
+    once. ``slots`` maps landmark id -> first state index. ``sensor`` (8,) holds the
+    state indices of the pose the landmarks are seen from (6) and of the mast angles (2):
+    the rover pose in G for EKF-SLAM, the motion increment for the body-fixed filter.
     """
+    sensor = np.asarray(sensor)
+    pose_idx, mast_idx = sensor[:6], sensor[6:]
     stats = FrameStats()
-    order = sorted(range(len(ids)), key=lambda i: int(ids[i]) not in slots)
-    for i in order:
+    x, P = buf.x, buf.P
+    js, Hs, Hl, res = [], [], [], []
+    for i in range(len(ids)):
         lid = int(ids[i])
-        x = buf.x
+        if lid not in slots:
+            continue
+        j = slots[lid]
+        zh, H_pose, H_lm, H_mast = camera_model.h_jacobians(x[pose_idx], x[j : j + 3], x[mast_idx], geom)
+        r = np.asarray(z[i], dtype=float) - zh
+        r[1:] = wrap_angle(r[1:])  # azimuth, elevation residuals
+        H_s = np.hstack([H_pose, H_mast])
+        if gate is not None:
+            Pss, Psl, Pll = P[np.ix_(sensor, sensor)], P[np.ix_(sensor, np.arange(j, j + 3))], P[j : j + 3, j : j + 3]
+            S = H_s @ Pss @ H_s.T + H_s @ Psl @ H_lm.T + H_lm @ Psl.T @ H_s.T + H_lm @ Pll @ H_lm.T + R
+            try:
+                nis = float(r @ np.linalg.solve(S, r))
+            except np.linalg.LinAlgError:
+                raise FilterDiverged("innovation covariance S is singular") from None
+            if not math.isfinite(nis):
+                raise FilterDiverged("non-finite innovation")
+            if nis > gate:
+                stats.rejected += 1
+                continue
+        js.append(j)
+        Hs.append(H_s)
+        Hl.append(H_lm)
+        res.append(r)
+    if js:
+        update_stacked(buf, sensor, js, np.array(Hs), np.array(Hl), np.array(res), R)
+        stats.updated = len(js)
+    for i in range(len(ids)):
+        lid = int(ids[i])
         if lid in slots:
-            j = slots[lid]
-            zh, H_pose, H_lm, H_mast = camera_model.h_jacobians(x[ROVER], x[j : j + 3], x[MAST], geom)
-            res = np.asarray(z[i], dtype=float) - zh
-            res[1:] = wrap_angle(res[1:])  # azimuth, elevation residuals
-            idx = np.concatenate([SENSOR, np.arange(j, j + 3)])
-            ok = update(buf, idx, np.hstack([H_pose, H_mast, H_lm]), res, R, gate).accepted
-            stats.updated += ok
-            stats.rejected += not ok
-        else:
-            m, G_z, G_pose, G_mast = camera_model.g_jacobians(z[i], x[ROVER], x[MAST], geom)
-            slots[lid] = augment(buf, SENSOR, m, np.hstack([G_pose, G_mast]), G_z, R).start
-            stats.added += 1
+            continue
+        x = buf.x
+        m, G_z, G_pose, G_mast = camera_model.g_jacobians(z[i], x[pose_idx], x[mast_idx], geom)
+        slots[lid] = augment(buf, sensor, m, np.hstack([G_pose, G_mast]), G_z, R).start
+        stats.added += 1
     return stats
 
 

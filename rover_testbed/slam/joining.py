@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import compose, compose_point, euler_to_matrix, wrap_angle
+from ..geometry import compose, compose_points, euler_to_matrix, wrap_angle
 from .ekf_core import FilterDiverged
 
 
@@ -77,10 +77,8 @@ class GlobalMap:
 
         # -- 1. transform the submap into G (Eqs. (50)-(55)) -------------------------------
         base_new, J_B, J_l = compose(xB, pose_local, jacobians=True)
-        m_new = np.empty((k, 3))
-        J_Bm = np.empty((3 * k, 6))  # d m_new / d X_B, stacked
-        for i in range(k):
-            m_new[i], J_Bm[3 * i : 3 * i + 3], _ = compose_point(xB, lm_local[i], jacobians=True)
+        m_new, J_Bm, _ = compose_points(xB, lm_local)
+        J_Bm = J_Bm.reshape(3 * k, 6)  # d m_new / d X_B, stacked
         # stacked Jacobian of the global rows that depend on X_B: [base_new; m_new]
         J_top = np.vstack([J_B, J_Bm])  # (6 + 3k, 6)
         N = n + 3 * k  # new layout: [base_new (6), old landmarks, new landmarks]

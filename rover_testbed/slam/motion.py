@@ -4,7 +4,7 @@ State ``x_R = [x, y, z, roll, pitch, yaw]`` (m, rad) in the global frame G. One 
 of length ``dt`` with input ``u = [v, wx, wy, wz]`` (m/s, rad/s, body frame R)::
 
     p <- p + dt C_R^G(e) [v, 0, 0]       # Eq. (12), position rows
-    e <- e + dt S_w^G(e) omega           # Eq. (12), attitude rows (Eq. (3))
+    C_R^G(e) <- C_R^G(e) Exp(dt omega)   # Eq. (12)'s e += dt S_w^G(e) omega, to first order
 
 ``v`` is the wheel-odometry speed of Eq. (1): ``v = r_w (w_L + w_R) / 2`` equals ``r_w``
 times the mean rate of the four encoder angles. ``omega`` is the 3-axis gyro reading.
@@ -16,6 +16,8 @@ Departures from the paper:
 * Eq. (12) is applied once per filter period in the paper; we apply it on every 20 Hz
   reading (four 0.05 s sub-steps in a 0.2 s period) and chain the sub-step Jacobians:
   ``F = F_n ... F_1`` and ``G = [F_n..F_2 G_1, ..., G_n]`` (one input block per sub-step).
+* The attitude rows integrate the rotation, ``C <- C Exp(dt omega)``, not the Euler
+  angles: the same to first order, and frame-independent (see :func:`substep`).
 * Q_IMU (Eq. (24)) holds an accelerometer SD; our velocity comes from the encoders, so its
   slot holds the speed SD of :func:`speed_sd` instead.
 """
@@ -26,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import euler_rate_jacobian, euler_rate_matrix, euler_to_matrix, rotate_jacobian
+from ..geometry import (euler_rate_matrix, euler_rate_matrix_inverse, euler_to_matrix, matrix_to_euler,
+                        rotate_jacobian, so3_exp, so3_right_jacobian, wrap_angle)
 
 N_INPUT = 4  # [v, wx, wy, wz] per sub-step
-_EX = np.array([1.0, 0.0, 0.0])
 
 
 @dataclass(frozen=True)
@@ -73,19 +75,31 @@ class StepInput:
 
 
 def substep(pose, dt: float, v: float, omega):
-    """One Euler step of Eq. (12). Returns ``(pose', F (6, 6), G (6, 4))``: the Jacobians
-    w.r.t. the pose (Eq. (23)) and the input ``[v, wx, wy, wz]`` (Eq. (22), corrected)."""
+    """One step of Eq. (12). Returns ``(pose', F (6, 6), G (6, 4))``: the Jacobians
+    w.r.t. the pose (Eq. (23)) and the input ``[v, wx, wy, wz]`` (Eq. (22), corrected).
+
+    Position as Eq. (12): ``p += dt C(e) [v, 0, 0]``. Attitude: ``C(e') = C(e) Exp(dt w)``,
+    which is Eq. (12)'s ``e += dt S(e) w`` to first order in dt but, unlike it, does not
+    depend on the frame the pose is written in: the submap and body-fixed filters
+    integrate in local frames, and must agree with EKF-SLAM in G (departure, README).
+    Angles of ``pose'`` stay continuous with ``pose`` (no wrapping).
+    """
     e = pose[3:6]
     C = euler_to_matrix(e)
-    S = euler_rate_matrix(e)
+    phi = dt * np.asarray(omega, dtype=float)
+    R = so3_exp(phi)
+    e2 = matrix_to_euler(C @ R)
+    e2 = e + wrap_angle(e2 - e)  # the same branch as e
     vb = np.array([v, 0.0, 0.0])
-    out = np.concatenate([pose[:3] + dt * (C @ vb), pose[3:6] + dt * (S @ omega)])
+    out = np.concatenate([pose[:3] + dt * (C @ vb), e2])
+    S2 = euler_rate_matrix(e2)
     F = np.eye(6)
     F[:3, 3:] = dt * rotate_jacobian(e, vb)
-    F[3:, 3:] += dt * euler_rate_jacobian(e, omega)
+    # a body-frame perturbation E(e) de of C passes through R as R^T E(e) de
+    F[3:, 3:] = S2 @ R.T @ euler_rate_matrix_inverse(e)
     G = np.zeros((6, N_INPUT))
-    G[:3, 0] = dt * (C @ _EX)
-    G[3:, 1:] = dt * S
+    G[:3, 0] = dt * C[:, 0]
+    G[3:, 1:] = dt * S2 @ so3_right_jacobian(phi)
     return out, F, G
 
 

@@ -2,7 +2,8 @@
 
 A filter class in ``FILTERS`` provides: ``name``, ``Settings`` (a settings dataclass with
 a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega)``,
-``update_frame(mast, ids, z)``, and the read-outs ``pose``, ``pose_cov``, ``n_landmarks``,
+``update_frame(mast, ids, z)``, and the read-outs ``pose_estimate()`` (pose and
+covariance in G), ``n_landmarks``,
 ``features_added``, ``readings_used``, ``rejected``, ``landmark_estimates()``. It raises
 ``ekf_core.FilterDiverged`` when its numbers go bad.
 """
@@ -39,8 +40,9 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
 
     def record(t: float) -> None:
         nonlocal tick
+        pose, pose_cov = flt.pose_estimate()
         now = time.perf_counter()
-        for key, val in (("t", t), ("pose", flt.pose), ("pose_cov", flt.pose_cov),
+        for key, val in (("t", t), ("pose", pose), ("pose_cov", pose_cov),
                          ("n_lm", flt.n_landmarks), ("added", flt.features_added),
                          ("used", flt.readings_used), ("wall", now - tick)):
             rows[key].append(val)

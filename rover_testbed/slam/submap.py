@@ -79,13 +79,12 @@ class JoiningFilter:
             self._done[key] += value
         self._reset_local()
 
-    @property
-    def pose(self) -> np.ndarray:
-        return self.glob.rover_in_global(*self._local_pose())[0]
+    def pose_estimate(self):
+        """Rover pose in G, ``X_B ⊕ x_R^S``, and its covariance."""
+        return self.glob.rover_in_global(*self._local_pose())
 
-    @property
-    def pose_cov(self) -> np.ndarray:
-        return self.glob.rover_in_global(*self._local_pose())[1]
+    pose = property(lambda self: self.pose_estimate()[0])
+    pose_cov = property(lambda self: self.pose_estimate()[1])
 
     @property
     def n_submaps(self) -> int:

@@ -1,0 +1,160 @@
+"""Body-fixed (robocentric) SLAM with local submaps (paper Sec. 5).
+
+The local state is expressed in the current rover frame R (Eq. (63)): ``^R X_B``, the pose
+of the submap's base frame seen from the rover, and the landmarks in rover coordinates.
+State layout (a :class:`~.ekf_core.StateBuffer`)::
+
+    [^R X_B (0:6) | mast [pan, tilt] (6:8) | x_{k-1}^k (8:14) | ^R m_1, ^R m_2, ...]
+
+* predict (Eq. (65)): the motion increment ``x_{k-1}^k`` (pose of the new rover frame in
+  the old one, Eq. (12) integrated from the zero pose) is put into its slot with covariance
+  ``Q`` and no correlation with the rest;
+* update (Eqs. (66)-(69)): a landmark is seen from the new frame as ``⊖x_{k-1}^k ⊕ ^R m``,
+  i.e. ``h(x_{k-1}^k, ^R m, mast)`` with the shared camera model, so the shared EKF
+  machinery (:func:`.ekf_core.observe`) runs with the increment as its sensor pose; new
+  landmarks enter as ``g(z, x_{k-1}^k, mast)`` in the old frame;
+* compounding (Eqs. (70)-(74)), done before the next step and before any read-out: every
+  local element moves into the new rover frame, ``^R X_B <- ⊖x ⊕ ^R X_B`` and
+  ``^R m <- ⊖x ⊕ ^R m``, with the pose-composition Jacobians of :mod:`..geometry`; the
+  increment then leaves the state (its slot is zeroed). Cost O(n^2) in the local size.
+
+Submaps (Eqs. (75)-(77)): when the local map holds ``submap_size`` landmarks it is
+re-expressed in its base frame (rover pose ``⊖ ^R X_B``, landmarks ``(⊖ ^R X_B) ⊕ ^R m``)
+and joined to the global map exactly as the submap filter does (:mod:`.joining`); the
+constraint ``^R X_i^G - ^R X_i^s = 0`` of Eq. (77) is the constraint filter there.
+Departure: the paper keeps the global map robocentric too; we keep it in G, which is the
+same information and makes the global pose ``X_B ⊕ (⊖ ^R X_B)`` directly available.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import compose, compose_points, inverse, inverse_compose_points, wrap_angle
+from . import ekf_core as core
+from .motion import StepInput, motion_step
+from .submap import JoiningFilter
+
+BASE = slice(0, 6)
+MAST = core.MAST
+INC = slice(8, 14)
+FIRST_LANDMARK = 14
+SENSOR = np.r_[8:14, 6:8]  # what h sees a landmark from: the increment, then the mast
+
+
+class BodyFixedSlam(JoiningFilter):
+    """Robocentric local submaps joined into a global map."""
+
+    name = "bodyfixed"
+
+    def _reset_local(self) -> None:
+        self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
+        self.slots: dict[int, int] = {}
+        self._pending = False  # an increment sits in the INC slot
+        self._counts = {"features_added": 0, "readings_used": 0, "rejected": 0}
+
+    def _local_counts(self) -> dict:
+        return dict(self._counts)
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.slots)
+
+    # -- filter steps ------------------------------------------------------------------
+    def predict(self, dt, v, omega) -> None:
+        """Eq. (65): append the motion increment over sub-steps ``dt`` with its covariance."""
+        self._compound()
+        step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
+        inc, _, Q = motion_step(np.zeros(6), step, self._template.motion_noise)
+        P = self.buf.P
+        self.buf.x[INC] = inc
+        P[INC, :] = 0.0
+        P[:, INC] = 0.0
+        P[INC, INC] = Q
+        self._pending = True
+        core.check_health(self.buf, "predict", full=False)
+
+    def update_frame(self, mast, ids, z):
+        """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""
+        t = self._template
+        core.begin_frame(self.buf, mast, t.mast_var)
+        stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate, sensor=SENSOR)
+        P = self.buf.P
+        P[:] = 0.5 * (P + P.T)
+        self._counts["features_added"] += stats.added
+        self._counts["readings_used"] += stats.added + stats.updated
+        self._counts["rejected"] += stats.rejected
+        core.check_health(self.buf, "camera update")
+        self._compound()
+        self._join_if_full()
+        return stats
+
+    def _compound(self) -> None:
+        """Eqs. (70)-(74): move every local element into the new rover frame."""
+        if not self._pending:
+            return
+        buf = self.buf
+        x, P = buf.x, buf.P
+        inc = x[INC].copy()
+        # the mast angles are a per-frame temporary: marginalise them (drop their rows)
+        P[MAST, :] = 0.0
+        P[:, MAST] = 0.0
+        inv, J_inv = inverse(inc, jacobians=True)
+        base, J_a, J_b = compose(inv, x[BASE], jacobians=True)
+        k = len(self.slots)
+        # ⊖x ⊕ m for every landmark; Ct = d/dm is the same for all of them
+        new_lm, J_lm, Ct = inverse_compose_points(inc, x[FIRST_LANDMARK:].reshape(k, 3))
+        E = np.r_[0:6, FIRST_LANDMARK : buf.n]  # elements that move; INC drops out
+        U = np.empty((len(E), 6))  # d element' / d increment
+        U[:6] = J_a @ J_inv
+        U[6:] = J_lm.reshape(3 * k, 6)
+
+        def T_rows(M):  # blockdiag(J_b, Ct, ..., Ct) @ M without forming the matrix
+            out = np.empty_like(M)
+            out[:6] = J_b @ M[:6]
+            if k:
+                out[6:] = (Ct @ M[6:].reshape(k, 3, M.shape[1])).reshape(3 * k, M.shape[1])
+            return out
+
+        Pee = P[np.ix_(E, E)]
+        TPT = T_rows(T_rows(Pee).T)  # T P_ee T^T (P_ee symmetric)
+        TPU = T_rows(P[np.ix_(E, np.r_[8:14])]) @ U.T
+        Pnew = TPT + TPU + TPU.T + U @ P[INC, INC] @ U.T
+        P[np.ix_(E, E)] = 0.5 * (Pnew + Pnew.T)
+        P[INC, :] = 0.0
+        P[:, INC] = 0.0
+        x[BASE] = base
+        x[FIRST_LANDMARK:] = new_lm.ravel()
+        x[INC] = 0.0
+        x[5] = wrap_angle(x[5])
+        self._pending = False
+
+    # -- the local map in its base frame ---------------------------------------------------
+    def _local_pose(self):
+        """Rover pose in the submap's base frame, ``⊖ ^R X_B``, and its covariance."""
+        self._compound()
+        pose, J = inverse(self.buf.x[BASE], jacobians=True)
+        return pose, J @ self.buf.P[BASE, BASE] @ J.T
+
+    def _local_map(self):
+        """Rover pose, ids, landmarks and joint covariance in the base frame (for joining)."""
+        self._compound()
+        x, P = self.buf.x, self.buf.P
+        ids = sorted(self.slots)
+        k = len(ids)
+        idx = np.concatenate([np.arange(6)] + [np.arange(self.slots[i], self.slots[i] + 3) for i in ids])
+        rover, J_inv = inverse(x[BASE], jacobians=True)
+        m_base, J_r, J_m = compose_points(rover, x[idx[6:]].reshape(k, 3))
+        A = np.zeros((6 + 3 * k, 6 + 3 * k))  # d [rover, m^B] / d [^R X_B, ^R m]
+        A[:6, :6] = J_inv
+        A[6:, :6] = (J_r @ J_inv).reshape(3 * k, 6)
+        for i in range(k):
+            A[6 + 3 * i : 9 + 3 * i, 6 + 3 * i : 9 + 3 * i] = J_m
+        P_base = A @ P[np.ix_(idx, idx)] @ A.T
+        return rover, ids, m_base, 0.5 * (P_base + P_base.T)
+
+    def landmarks_in_rover_frame(self):
+        """``(ids, ^R m (k, 3))``: the local landmarks in the current rover frame."""
+        self._compound()
+        ids = sorted(self.slots)
+        return ids, np.array([self.buf.x[self.slots[i] : self.slots[i] + 3] for i in ids]).reshape(-1, 3)

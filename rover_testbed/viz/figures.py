@@ -1,0 +1,294 @@
+"""Static figures in the manner of the paper's (PNG, matplotlib's Agg canvas).
+
+:func:`write_figures` writes, into ``out_dir``:
+
+=================================  =========================================================
+file                               content (paper figure)
+=================================  =========================================================
+fig05_trajectory_3d.png            true and estimated paths on the terrain (Fig. 5)
+fig06_map_<filter>.png             top view: paths, true landmarks, estimates with 3-sigma
+                                   ellipses of their x-y covariance (Figs. 6, 10)
+fig07_position_error_<filter>.png  x, y, z errors with +-3-sigma bounds (Figs. 7, 11)
+fig08_attitude_error_<filter>.png  roll, pitch, yaw errors with +-3-sigma (Figs. 8, 12)
+fig09_landmark_cov_trace.png       trace of each landmark's covariance (Fig. 9): Estimates
+                                   hold final covariances only, so this is the final trace
+                                   against the time the landmark was first seen
+fig13_pose_sigma.png               per-step pose standard deviations (Fig. 13)
+fig14_features_in_state.png        cumulative features added and landmarks in the state
+                                   (Fig. 14), every filter
+nees.png                           pose NEES with its 95 % chi-square bounds
+=================================  =========================================================
+
+matplotlib is an optional extra (``pip install -e '.[figures]'``); it is imported only here,
+and only the object API is used (no pyplot, no global backend switch).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import atomic_path
+from ..errors import InputError
+from ..metrics import pose_errors
+from .recording import landmark_first_seen
+
+_TRUTH = "#1a9e3a"
+_PLANNED = "#9a9a9a"
+_LANDMARK = "#d4a400"
+_COLORS = ("#e0502a", "#3c82eb", "#c846c8", "#f09620", "#28beb4")
+_DPI = 130
+
+
+def _mpl():
+    try:
+        import matplotlib  # noqa: F401
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise InputError("figures need matplotlib: pip install -e '.[figures]'") from None
+    return Figure
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=_DPI)
+    return path
+
+
+def _check(estimates_list) -> list:
+    ests = list(estimates_list)
+    names = [e.filter_name for e in ests]
+    if len(set(names)) != len(names):
+        raise InputError(f"figures: filter names {names} repeat; give each filter once")
+    for n in names:
+        if not n or "/" in n or n.startswith("."):
+            raise InputError(f"figures: filter name '{n}' can't be part of a file name")
+    return ests
+
+
+def write_figures(run, estimates_list, out_dir) -> list[Path]:
+    """Write the figures listed in the module doc for ``run`` and every Estimates in
+    ``estimates_list`` into ``out_dir`` (created if needed), each file atomically; returns
+    their paths."""
+    Figure = _mpl()
+    ests = _check(estimates_list)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    errs = [pose_errors(run, e) if len(e.t) else None for e in ests]
+    paths = [_fig_trajectory_3d(Figure, run, ests, out / "fig05_trajectory_3d.png")]
+    for i, (e, pe) in enumerate(zip(ests, errs)):
+        c = _COLORS[i % len(_COLORS)]
+        paths.append(_fig_map(Figure, run, e, c, out / f"fig06_map_{e.filter_name}.png"))
+        if pe is not None:
+            paths.append(_fig_errors(Figure, e, pe, c, out / f"fig07_position_error_{e.filter_name}.png", attitude=False))
+            paths.append(_fig_errors(Figure, e, pe, c, out / f"fig08_attitude_error_{e.filter_name}.png", attitude=True))
+    paths.append(_fig_landmark_trace(Figure, run, ests, out / "fig09_landmark_cov_trace.png"))
+    paths.append(_fig_pose_sigma(Figure, ests, out / "fig13_pose_sigma.png"))
+    paths.append(_fig_features(Figure, ests, out / "fig14_features_in_state.png"))
+    paths.append(_fig_nees(Figure, ests, errs, out / "nees.png"))
+    return paths
+
+
+def _subtitle(run) -> str:
+    return f"{run.duration:.0f} s run, seed {run.seed}, world seed {run.world_seed}"
+
+
+def _legend(ax, **kw):
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, framealpha=0.85, **kw)
+
+
+# -- Fig. 5 -------------------------------------------------------------------------------------
+
+def _fig_trajectory_3d(Figure, run, ests, path: Path) -> Path:
+    from matplotlib import cm
+
+    fig = Figure(figsize=(9.0, 7.0))
+    ax = fig.add_subplot(projection="3d", computed_zorder=False)  # paths drawn over the surface
+    H = np.asarray(run.terrain_heights, dtype=float)
+    x0, y0 = run.terrain_origin
+    res = run.terrain_resolution
+    pts = [run.truth_pos[:, :2]] + [e.pose[:, :2] for e in ests if len(e.t)]
+    lo = np.min([p.min(axis=0) for p in pts], axis=0) - 8.0
+    hi = np.max([p.max(axis=0) for p in pts], axis=0) + 8.0
+    j0, j1 = (np.clip(np.array([lo[0], hi[0]]) - x0, 0, None) / res).astype(int)
+    i0, i1 = (np.clip(np.array([lo[1], hi[1]]) - y0, 0, None) / res).astype(int)
+    sub = H[i0:i1 + 1, j0:j1 + 1]
+    step = max(1, int(np.ceil(max(sub.shape) / 60)))
+    sub = sub[::step, ::step]
+    X, Y = np.meshgrid(x0 + (j0 + np.arange(sub.shape[1]) * step) * res, y0 + (i0 + np.arange(sub.shape[0]) * step) * res)
+    ax.plot_surface(X, Y, sub, cmap=cm.gist_earth, vmin=sub.min() - 0.6 * (np.ptp(sub) + 1e-9), vmax=sub.max() + 0.3 * np.ptp(sub),
+                    linewidth=0, antialiased=True, alpha=0.9, rcount=sub.shape[0], ccount=sub.shape[1], zorder=1)
+    lift = 0.05
+    ax.plot(run.truth_pos[:, 0], run.truth_pos[:, 1], run.truth_pos[:, 2] + lift, color=_TRUTH, lw=2.2, label="truth",
+            zorder=10)
+    for i, e in enumerate(ests):
+        if len(e.t):
+            ax.plot(e.pose[:, 0], e.pose[:, 1], e.pose[:, 2] + lift, color=_COLORS[i % len(_COLORS)], lw=1.3,
+                    label=e.filter_name, zorder=11 + i)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    zr = float(sub.max() - sub.min())
+    span = float(max(hi - lo))
+    ax.set_box_aspect((float(hi[0] - lo[0]), float(hi[1] - lo[1]), max(0.25 * span, 5 * zr)))
+    ax.set_title(f"Rover trajectory on the terrain (height exaggerated)\n{_subtitle(run)}", fontsize=11)
+    _legend(ax, loc="upper left")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+# -- Figs. 6, 10 ------------------------------------------------------------------------------
+
+def _fig_map(Figure, run, est, color, path: Path) -> Path:
+    from matplotlib.patches import Ellipse
+
+    fig = Figure(figsize=(8.0, 7.5))
+    ax = fig.add_subplot()
+    if len(run.path) >= 2:
+        ax.plot(run.path[:, 0], run.path[:, 1], color=_PLANNED, lw=1.0, ls="--", label="planned path")
+    ax.plot(run.truth_pos[:, 0], run.truth_pos[:, 1], color=_TRUTH, lw=1.8, label="true path")
+    if len(est.t):
+        ax.plot(est.pose[:, 0], est.pose[:, 1], color=color, lw=1.3, label=f"{est.filter_name} estimate")
+    ax.scatter(run.landmarks[:, 0], run.landmarks[:, 1], s=14, marker="^", color=_LANDMARK, edgecolors="k",
+               linewidths=0.3, label="true landmarks", zorder=3)
+    ids = np.asarray(est.landmark_ids, dtype=int)
+    if len(ids):
+        P = np.asarray(est.landmark_cov)[:, :2, :2]
+        vals, vecs = np.linalg.eigh(P)
+        for m, v, w in zip(est.landmark_pos, np.clip(vals, 0, None), vecs):
+            ang = np.degrees(np.arctan2(w[1, 1], w[0, 1]))
+            ax.add_patch(Ellipse(m[:2], 6 * np.sqrt(v[1]), 6 * np.sqrt(v[0]), angle=ang, fill=False, color=color,
+                                 lw=0.7, alpha=0.8))
+        ax.scatter(est.landmark_pos[:, 0], est.landmark_pos[:, 1], s=8, marker="+", color=color, lw=0.8,
+                   label=f"estimated landmarks, 3σ ellipses ({len(ids)})", zorder=4)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(True, lw=0.3, alpha=0.6)
+    status = " (diverged)" if est.diverged else ""
+    ax.set_title(f"{est.filter_name}{status}: true and estimated paths and landmarks\n{_subtitle(run)}", fontsize=11)
+    _legend(ax, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncols=3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+# -- Figs. 7, 8, 11, 12 ----------------------------------------------------------------------
+
+def _fig_errors(Figure, est, pe, color, path: Path, *, attitude: bool) -> Path:
+    fig = Figure(figsize=(9.0, 7.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    cols = range(3, 6) if attitude else range(3)
+    labels = ("roll", "pitch", "yaw") if attitude else ("x", "y", "z")
+    unit = "deg" if attitude else "m"
+    scale = np.degrees(1.0) if attitude else 1.0
+    for ax, j, lab in zip(axes, cols, labels):
+        e, s = pe.error[:, j] * scale, pe.sigma3[:, j] * scale
+        ax.fill_between(pe.t, -s, s, color=color, alpha=0.12, lw=0)
+        ax.plot(pe.t, s, color=color, lw=0.9, ls="--", label="±3σ")
+        ax.plot(pe.t, -s, color=color, lw=0.9, ls="--")
+        ax.plot(pe.t, e, color="k", lw=1.1, label="error (estimate − truth)")
+        ax.axhline(0.0, color="0.5", lw=0.5)
+        ax.set_ylabel(f"{lab} error ({unit})")
+        ax.grid(True, lw=0.3, alpha=0.6)
+    axes[0].legend(fontsize=8, loc="upper left", ncols=2)
+    axes[-1].set_xlabel("time (s)")
+    what = "Attitude" if attitude else "Position"
+    status = " (diverged)" if est.diverged else ""
+    fig.suptitle(f"{what} error of {est.filter_name}{status} with 3σ bounds", fontsize=12)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+# -- Fig. 9 ----------------------------------------------------------------------------------
+
+def _fig_landmark_trace(Figure, run, ests, path: Path) -> Path:
+    fig = Figure(figsize=(9.0, 5.5))
+    ax = fig.add_subplot()
+    first = landmark_first_seen(run)
+    for i, e in enumerate(ests):
+        ids = np.asarray(e.landmark_ids, dtype=int)
+        if not len(ids):
+            continue
+        tr = np.trace(np.asarray(e.landmark_cov), axis1=1, axis2=2)
+        ax.scatter(first[ids], tr, s=12, color=_COLORS[i % len(_COLORS)], alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)")
+    ax.set_yscale("log")
+    ax.set_xlabel("time the landmark was first seen (s)")
+    ax.set_ylabel("trace of final landmark covariance (m²)")
+    ax.grid(True, which="both", lw=0.3, alpha=0.6)
+    ax.set_title("Landmark uncertainty: final covariance trace vs first-seen time\n"
+                 "(Estimates hold final covariances only, not their history)", fontsize=11)
+    _legend(ax, loc="best")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+# -- Fig. 13 ----------------------------------------------------------------------------------
+
+def _fig_pose_sigma(Figure, ests, path: Path) -> Path:
+    fig = Figure(figsize=(9.0, 6.5))
+    ax_p, ax_a = fig.subplots(2, 1, sharex=True)
+    styles = ("-", "--", ":")
+    for i, e in enumerate(ests):
+        if not len(e.t):
+            continue
+        c = _COLORS[i % len(_COLORS)]
+        sd = np.sqrt(np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None))
+        for j, (lab, ls) in enumerate(zip(("x", "y", "z"), styles)):
+            ax_p.plot(e.t, sd[:, j], color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ{lab}")
+        for j, (lab, ls) in enumerate(zip(("roll", "pitch", "yaw"), styles)):
+            ax_a.plot(e.t, np.degrees(sd[:, 3 + j]), color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ {lab}")
+    ax_p.set_ylabel("position σ (m)")
+    ax_a.set_ylabel("attitude σ (deg)")
+    ax_a.set_xlabel("time (s)")
+    for ax in (ax_p, ax_a):
+        ax.grid(True, lw=0.3, alpha=0.6)
+        _legend(ax, loc="upper left", ncols=3)
+    fig.suptitle("Pose standard deviations per step", fontsize=12)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+# -- Fig. 14 ----------------------------------------------------------------------------------
+
+def _fig_features(Figure, ests, path: Path) -> Path:
+    fig = Figure(figsize=(9.0, 5.5))
+    ax = fig.add_subplot()
+    for i, e in enumerate(ests):
+        if not len(e.t):
+            continue
+        c = _COLORS[i % len(_COLORS)]
+        ax.step(e.t, e.features_added, where="post", color=c, lw=1.6, label=f"{e.filter_name}: features added (cumulative)")
+        ax.step(e.t, e.landmarks_in_state, where="post", color=c, lw=1.0, ls="--", label=f"{e.filter_name}: landmarks in state")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("count")
+    ax.grid(True, lw=0.3, alpha=0.6)
+    ax.set_title("Features in the state: cumulative insertions and current state size", fontsize=11)
+    _legend(ax, loc="upper left")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _fig_nees(Figure, ests, errs, path: Path) -> Path:
+    fig = Figure(figsize=(9.0, 5.0))
+    ax = fig.add_subplot()
+    bounds = None
+    for i, (e, pe) in enumerate(zip(ests, errs)):
+        if pe is None:
+            continue
+        ok = np.isfinite(pe.nees)
+        ax.plot(pe.t[ok], pe.nees[ok], color=_COLORS[i % len(_COLORS)], lw=1.0, label=e.filter_name)
+        bounds = pe.nees_bounds
+    if bounds is not None:
+        for b in bounds:
+            ax.axhline(b, color="k", lw=0.9, ls="--")
+        ax.axhspan(*bounds, color="0.5", alpha=0.12, label=f"95% bounds, χ²(6): [{bounds[0]:.2f}, {bounds[1]:.2f}]")
+    ax.set_yscale("log")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("pose NEES (6 dof)")
+    ax.grid(True, which="both", lw=0.3, alpha=0.6)
+    ax.set_title("Pose NEES per step (consistent filter: inside the band)", fontsize=11)
+    _legend(ax, loc="upper left")
+    fig.tight_layout()
+    return _save(fig, path)

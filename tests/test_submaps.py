@@ -1,0 +1,172 @@
+"""Local submaps and body-fixed SLAM: joining, robocentric compounding, bounded state."""
+
+import numpy as np
+import pytest
+
+from rover_testbed.geometry import compose, compose_points, inverse, inverse_compose_points, compose_point, inverse_compose_point
+from rover_testbed.metrics import pose_errors
+from rover_testbed.slam import run_filter
+from rover_testbed.slam.bodyfixed import BodyFixedSlam
+from rover_testbed.slam.joining import GlobalMap
+from rover_testbed.slam.submap import SubmapSlam
+
+from synthetic import make_run
+
+
+def _spd(rng, n, scale):
+    A = rng.standard_normal((n, n))
+    return scale * (A @ A.T / n + 0.2 * np.eye(n))
+
+
+def _pose_cov(Ppos):
+    """6x6 pose covariance with the given position block and exactly known attitude."""
+    P = np.zeros((6, 6))
+    P[:3, :3] = Ppos
+    return P
+
+
+def test_joining_two_submaps_equals_one_linear_gaussian_estimate():
+    """Translation-only submaps (attitude known exactly): joining is linear, and the joined
+    map must equal the batch least-squares estimate over both submaps."""
+    rng = np.random.default_rng(3)
+    b0, S0 = np.array([1.0, 2.0, 0.5]), _spd(rng, 3, 0.01)
+    m_true = rng.uniform(-5, 5, (4, 3))
+    d1, d2 = np.array([3.0, 1.0, 0.1]), np.array([2.0, -1.0, 0.0])
+    # submap 1 (base p0): rover end d1, landmarks 0, 1, 2; submap 2 (base p0 + d1): d2, landmarks 1, 2, 3
+    P1, P2 = _spd(rng, 12, 0.05), _spd(rng, 12, 0.05)
+    y1 = np.concatenate([d1, (m_true[:3] - b0).ravel()]) + rng.multivariate_normal(np.zeros(12), P1)
+    y2 = np.concatenate([d2, (m_true[1:] - b0 - d1).ravel()]) + rng.multivariate_normal(np.zeros(12), P2)
+
+    def local(y, P):
+        cov = np.zeros((6 + 9, 6 + 9))
+        cov[:3, :3], cov[:3, 6:], cov[6:, :3], cov[6:, 6:] = P[:3, :3], P[:3, 3:], P[3:, :3], P[3:, 3:]
+        return np.r_[y[:3], 0, 0, 0], y[3:].reshape(3, 3), cov
+
+    g = GlobalMap(np.r_[b0, 0, 0, 0], _pose_cov(S0))
+    pose, lm, cov = local(y1, P1)
+    g.join(pose, [0, 1, 2], lm, cov)
+    pose, lm, cov = local(y2, P2)
+    g.join(pose, [1, 2, 3], lm, cov)
+
+    # batch: theta = [p0, d1, d2, m0..m3] (21); prior on p0, the two submaps as measurements
+    I = np.eye(3)
+
+    def block(rows):
+        A = np.zeros((len(rows) * 3, 21))
+        for r, terms in enumerate(rows):
+            for col, sign in terms:
+                A[3 * r : 3 * r + 3, 3 * col : 3 * col + 3] += sign * I
+        return A
+
+    A0 = block([[(0, 1)]])
+    A1 = block([[(1, 1)], [(3, 1), (0, -1)], [(4, 1), (0, -1)], [(5, 1), (0, -1)]])
+    A2 = block([[(2, 1)], [(4, 1), (0, -1), (1, -1)], [(5, 1), (0, -1), (1, -1)], [(6, 1), (0, -1), (1, -1)]])
+    A = np.vstack([A0, A1, A2])
+    W = np.linalg.inv(np.block([[S0, np.zeros((3, 24))], [np.zeros((12, 3)), P1, np.zeros((12, 12))],
+                                [np.zeros((12, 15)), P2]]))
+    y = np.concatenate([b0, y1, y2])
+    info = A.T @ W @ A
+    theta = np.linalg.solve(info, A.T @ W @ y)
+    cov_theta = np.linalg.inv(info)
+    T = block([[(0, 1), (1, 1), (2, 1)], [(3, 1)], [(4, 1)], [(5, 1)], [(6, 1)]])  # base, m0..m3
+    want, want_cov = T @ theta, T @ cov_theta @ T.T
+
+    ids, pos, lcov = g.landmark_estimates()
+    assert list(ids) == [0, 1, 2, 3] and g.n_landmarks == 4  # duplicates removed
+    got = np.concatenate([g.base[:3], pos.ravel()])
+    rows = np.r_[0:3, 6:18]
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    np.testing.assert_allclose(g.P[np.ix_(rows, rows)], want_cov, atol=1e-9)
+    assert g.fused == 2
+
+
+@pytest.fixture(scope="module")
+def quiet():
+    return make_run(duration=60.0, add_noise=False)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return make_run(duration=60.0, seed=2)
+
+
+@pytest.mark.parametrize("name", ["submap", "bodyfixed"])
+def test_noise_free_submap_filters_reproduce_the_truth(quiet, name):
+    est = run_filter(quiet, name, {"submap_size": 8})
+    assert not est.diverged
+    err = pose_errors(quiet, est)
+    assert np.abs(err.error).max() < 1e-6
+    assert est.landmarks_in_state.max() < 8 + 10  # bounded by the submap size (plus one frame)
+    ids, pos, _ = est.landmark_ids, est.landmark_pos, est.landmark_cov
+    np.testing.assert_allclose(pos, quiet.landmarks[ids], atol=1e-6)
+    assert len(np.unique(ids)) == len(ids) == len(np.unique(quiet.cam_landmark))
+
+
+def test_bodyfixed_global_pose_is_the_composition_of_its_parts(noisy):
+    flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    checked = 0
+    for ev in filter_events(noisy, 0.2):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+            pose, cov = flt.pose_estimate()
+            want = compose(flt.glob.base, inverse(flt.buf.x[:6]))
+            np.testing.assert_allclose(pose, want, atol=1e-12)
+            # landmarks in the rover frame, carried to G, sit where the joined map puts them
+            ids, m_R = flt.landmarks_in_rover_frame()
+            if ids:
+                m_G = np.array([compose_point(pose, m) for m in m_R])
+                assert np.abs(m_G - noisy.landmarks[ids]).max() < 0.5
+                checked += 1
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+    assert checked > 10 and flt.glob.joins >= 2
+
+
+def test_submap_filters_agree_with_each_other_and_with_ekf(noisy):
+    ekf = run_filter(noisy, "ekf")
+    sub = run_filter(noisy, "submap", {"submap_size": 10})
+    bf = run_filter(noisy, "bodyfixed", {"submap_size": 10})
+    for est in (sub, bf):
+        assert not est.diverged
+        assert est.t.shape == ekf.t.shape
+        err = pose_errors(noisy, est)
+        assert np.abs(err.error[:, :3]).max() < 0.2
+    # the same information, linearised at different points: nearly the same answer
+    assert np.abs(sub.pose - bf.pose).max() < 0.02
+    # fewer landmarks in the filtered state than EKF-SLAM, and more submaps than one
+    assert sub.landmarks_in_state.max() < ekf.landmarks_in_state.max()
+    assert sub.features_added[-1] > ekf.features_added[-1]  # re-initialised per submap
+
+
+def test_submap_without_joins_matches_ekf(noisy):
+    ekf = run_filter(noisy, "ekf")
+    sub = run_filter(noisy, "submap", {"submap_size": 10_000})
+    assert np.abs(sub.pose - ekf.pose).max() < 0.01
+    np.testing.assert_allclose(sub.landmark_pos, ekf.landmark_pos, atol=0.02)
+
+
+def test_batched_point_transforms_equal_the_single_ones():
+    rng = np.random.default_rng(0)
+    a = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
+    P = rng.normal(size=(5, 3))
+    q, Ja, Jp = compose_points(a, P)
+    for i in range(5):
+        qi, Jai, Jpi = compose_point(a, P[i], jacobians=True)
+        np.testing.assert_allclose(q[i], qi, atol=1e-12)
+        np.testing.assert_allclose(Ja[i], Jai, atol=1e-12)
+        np.testing.assert_allclose(Jp, Jpi, atol=1e-12)
+    p, Ja, Jq = inverse_compose_points(a, P)
+    for i in range(5):
+        pi, Jai, Jqi = inverse_compose_point(a, P[i], jacobians=True)
+        np.testing.assert_allclose(p[i], pi, atol=1e-12)
+        np.testing.assert_allclose(Ja[i], Jai, atol=1e-12)
+        np.testing.assert_allclose(Jq, Jqi, atol=1e-12)
+
+
+def test_submap_size_setting_is_validated(noisy):
+    from rover_testbed.errors import InputError
+
+    with pytest.raises(InputError, match="submap_size"):
+        SubmapSlam.from_run(noisy, {"submap_size": 0})
