@@ -231,6 +231,21 @@ def cmd_run(args):
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
 
 
+def cmd_table2(args):
+    from .table2 import table2
+
+    if args.seeds < 1:
+        raise InputError(f"--seeds: must be >= 1, got {args.seeds}")
+    if args.jobs < 1:
+        raise InputError(f"--jobs: must be >= 1, got {args.jobs}")
+    s = _load_scenario_args(args)
+    table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet)
+    out = Path(args.out)
+    print((out / "table2.md").read_text())
+    print(f"wrote {out / 'table2.md'} and {out / 'table2.json'}")
+    return table
+
+
 def _add_scenario_args(p, *, duration=True):
     p.add_argument("--scenario", default="paper", help="preset name or scenario .toml (default: paper)")
     p.add_argument("--terrain", help="terrain preset, overriding the scenario's")
@@ -262,10 +277,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="simulate, run the filters on that Run, print a summary table")
     _add_scenario_args(p)
-    p.add_argument("--filters", default="ekf", help="comma-separated filter names (default: ekf)")
+    p.add_argument("--filters", default="ekf,submap,bodyfixed", help="comma-separated filter names (default: all three)")
     p.add_argument("--report", help="JSON report to write")
     p.add_argument("--save-run", help="also write the Run (.npz)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("table2", help="the paper's Table 2 over seeds, all three filters, side by side")
+    _add_scenario_args(p)
+    p.add_argument("--seeds", type=int, default=5, help="number of noise seeds, 0..N-1 (default: 5)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1, for fair timings)")
+    p.add_argument("--out", default="table2", help="output folder for table2.md and table2.json (default: table2)")
+    p.set_defaults(func=cmd_table2)
 
     p = sub.add_parser("scenarios", help="list the scenario and terrain presets")
     p.set_defaults(func=cmd_scenarios)

@@ -81,7 +81,8 @@ def summarize(run, est) -> dict:
     (RMS of the 3-D error norm), position_error_final_m, attitude_error_max_deg
     [roll, pitch, yaw], nees_pose_mean, nees_pose_in_bounds_fraction, nees_pose_bounds,
     landmark_error_rmse_m, landmark_error_max_m, landmarks_estimated,
-    features_in_state_cumulative, features_in_state_final, readings_used, rejected_readings,
+    features_in_state_cumulative, features_in_state_final, features_in_state_max
+    (the largest filtered state, in landmarks), readings_used, rejected_readings,
     diverged, message, steps, duration_s, wall_time_s, step_time_ms_median, filter.
     """
     pe = pose_errors(run, est)
@@ -109,6 +110,7 @@ def summarize(run, est) -> dict:
         "landmarks_estimated": int(len(lm)),
         "features_in_state_cumulative": est.features_in_state_cumulative,
         "features_in_state_final": int(est.landmarks_in_state[-1]) if K else 0,
+        "features_in_state_max": int(est.landmarks_in_state.max()) if K else 0,
         "readings_used": int(est.readings_used[-1]) if K else 0,
         "rejected_readings": int(est.rejected_readings),
         "diverged": bool(est.diverged),

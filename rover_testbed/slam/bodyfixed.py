@@ -13,7 +13,7 @@ State layout (a :class:`~.ekf_core.StateBuffer`)::
   i.e. ``h(x_{k-1}^k, ^R m, mast)`` with the shared camera model, so the shared EKF
   machinery (:func:`.ekf_core.observe`) runs with the increment as its sensor pose; new
   landmarks enter as ``g(z, x_{k-1}^k, mast)`` in the old frame;
-* compounding (Eqs. (70)-(74)), done before the next step and before any read-out: every
+* compounding (Eqs. (70)-(74)), done when the map is next used (see :meth:`predict`): every
   local element moves into the new rover frame, ``^R X_B <- ⊖x ⊕ ^R X_B`` and
   ``^R m <- ⊖x ⊕ ^R m``, with the pose-composition Jacobians of :mod:`..geometry`; the
   increment then leaves the state (its slot is zeroed). Cost O(n^2) in the local size.
@@ -62,15 +62,29 @@ class BodyFixedSlam(JoiningFilter):
 
     # -- filter steps ------------------------------------------------------------------
     def predict(self, dt, v, omega) -> None:
-        """Eq. (65): append the motion increment over sub-steps ``dt`` with its covariance."""
-        self._compound()
+        """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
+
+        The slot holds the motion since the map was last moved into the rover frame: a new
+        increment is composed onto it (``x <- x ⊕ dx``, covariances by the composition
+        Jacobians: O(n), like EKF-SLAM's prediction). The map itself is moved (Eqs.
+        (70)-(74), O(n^2)) only when it is next used, at a camera frame or a join.
+        Departure: the paper moves it every step; with no reading in between, both give
+        the same estimate to first order, and this costs O(n) instead of O(n^2) a step.
+        """
         step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
-        inc, _, Q = motion_step(np.zeros(6), step, self._template.motion_noise)
+        dx, _, Q = motion_step(np.zeros(6), step, self._template.motion_noise)
         P = self.buf.P
+        if self._pending:
+            inc, J1, J2 = compose(self.buf.x[INC], dx, jacobians=True)
+            P[INC, :] = J1 @ P[INC, :]
+            P[:, INC] = P[:, INC] @ J1.T
+            P[INC, INC] += J2 @ Q @ J2.T
+        else:
+            inc = dx
+            P[INC, :] = 0.0
+            P[:, INC] = 0.0
+            P[INC, INC] = Q
         self.buf.x[INC] = inc
-        P[INC, :] = 0.0
-        P[:, INC] = 0.0
-        P[INC, INC] = Q
         self._pending = True
         core.check_health(self.buf, "predict", full=False)
 
@@ -79,6 +93,7 @@ class BodyFixedSlam(JoiningFilter):
         t = self._template
         core.begin_frame(self.buf, mast, t.mast_var)
         stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate, sensor=SENSOR)
+        self._pending = True  # new landmarks sit in the frame before the increment
         P = self.buf.P
         P[:] = 0.5 * (P + P.T)
         self._counts["features_added"] += stats.added
@@ -131,10 +146,14 @@ class BodyFixedSlam(JoiningFilter):
 
     # -- the local map in its base frame ---------------------------------------------------
     def _local_pose(self):
-        """Rover pose in the submap's base frame, ``⊖ ^R X_B``, and its covariance."""
-        self._compound()
-        pose, J = inverse(self.buf.x[BASE], jacobians=True)
-        return pose, J @ self.buf.P[BASE, BASE] @ J.T
+        """Rover pose in the submap's base frame, ``(⊖ ^R X_B) ⊕ x_inc``, and its
+        covariance: O(1), the map is not moved."""
+        x, P = self.buf.x, self.buf.P
+        inv, J_inv = inverse(x[BASE], jacobians=True)
+        pose, J_a, J_b = compose(inv, x[INC], jacobians=True)
+        J = np.hstack([J_a @ J_inv, J_b])  # d pose / d [^R X_B, x_inc]
+        idx = np.r_[0:6, 8:14]
+        return pose, J @ P[np.ix_(idx, idx)] @ J.T
 
     def _local_map(self):
         """Rover pose, ids, landmarks and joint covariance in the base frame (for joining)."""

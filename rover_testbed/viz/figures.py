@@ -236,7 +236,7 @@ def _fig_pose_sigma(Figure, ests, path: Path) -> Path:
         c = _COLORS[i % len(_COLORS)]
         sd = np.sqrt(np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None))
         for j, (lab, ls) in enumerate(zip(("x", "y", "z"), styles)):
-            ax_p.plot(e.t, sd[:, j], color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ{lab}")
+            ax_p.plot(e.t, sd[:, j], color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ {lab}")
         for j, (lab, ls) in enumerate(zip(("roll", "pitch", "yaw"), styles)):
             ax_a.plot(e.t, np.degrees(sd[:, 3 + j]), color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ {lab}")
     ax_p.set_ylabel("position σ (m)")
@@ -259,8 +259,9 @@ def _fig_features(Figure, ests, path: Path) -> Path:
         if not len(e.t):
             continue
         c = _COLORS[i % len(_COLORS)]
-        ax.step(e.t, e.features_added, where="post", color=c, lw=1.6, label=f"{e.filter_name}: features added (cumulative)")
-        ax.step(e.t, e.landmarks_in_state, where="post", color=c, lw=1.0, ls="--", label=f"{e.filter_name}: landmarks in state")
+        ax.step(e.t, e.features_added, where="post", color=c, lw=3.0, alpha=0.45,
+                label=f"{e.filter_name}: features added (cumulative)")
+        ax.step(e.t, e.landmarks_in_state, where="post", color=c, lw=1.1, ls="--", label=f"{e.filter_name}: landmarks in state")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("count")
     ax.grid(True, lw=0.3, alpha=0.6)

@@ -680,7 +680,7 @@ class LiveLogger:
                  range_limits=(0.5, 30.0), truth_rate_hz: float = 5.0, trail_every_s: float = 2.0):
         self.rec, self.geometry = rec, geometry
         self.truth_rate_hz, self.trail_every_s = truth_rate_hz, trail_every_s
-        self._last_truth = -np.inf
+        self._truth_bucket = -1  # last 1/truth_rate_hz bucket logged
         self._trails: dict[str, list] = {"truth": []}
         self._trail_logged: dict[str, float] = {}
         self._colors: dict[str, tuple] = {}
@@ -719,12 +719,18 @@ class LiveLogger:
             self.rec.log(entity, rr.LineStrips3D([np.array(pts)], radii=[0.05], colors=[color]))
             self._trail_logged[key] = t
 
+    def _bucket(self, t: float) -> int:
+        return int(math.floor(t * self.truth_rate_hz + 1e-6))
+
+    def _new_truth_bucket(self, t: float) -> bool:
+        return self._bucket(t) > self._truth_bucket
+
     def on_tick(self, t: float, truth_pose, truth_mast=None, truth_quat=None) -> None:
         """True pose ``[x, y, z, roll, pitch, yaw]`` (or position + ``truth_quat`` [w, x, y, z])
-        and mast ``[pan, tilt]`` at time ``t`` (s); logged at most ``truth_rate_hz``."""
-        if t - self._last_truth < 1.0 / self.truth_rate_hz - 1e-9:
+        and mast ``[pan, tilt]`` at time ``t`` (s); logged once in each ``1/truth_rate_hz`` s."""
+        if not self._new_truth_bucket(t):
             return
-        self._last_truth = t
+        self._truth_bucket = self._bucket(t)
         rec = self.rec
         rec.set_time(TIMELINE, duration=float(t))
         pose = np.asarray(truth_pose, dtype=float)
@@ -802,7 +808,7 @@ class LiveLogger:
                 state["mast"] = [int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)])
                                  for j in ("mast_pan", "mast_tilt")]
             t = k * tick_s
-            if t - self._last_truth < 1.0 / self.truth_rate_hz - 1e-9:
+            if not self._new_truth_bucket(t):
                 return
             b = state["chassis"]
             q = np.array(d.xquat[b])

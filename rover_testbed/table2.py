@@ -1,0 +1,194 @@
+"""The paper's Table 2, reproduced side by side over seeds of the paper scenario.
+
+For each seed (sensor noise; the world is the scenario's): simulate, run the three
+filters on the same Run, score them. Across seeds: the median and the worst of each field,
+the body-fixed / EKF time ratio within each run, and the Monte Carlo consistency (mean
+pose NEES per time step over the seeds against its chi-square 95% bounds).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .atomic import atomic_path
+
+FILTER_NAMES = ("ekf", "submap", "bodyfixed")
+PAPER = {
+    "ekf": {"features_in_state": 700, "complexity": "∝ (700)^3", "position_error_max_m": 1.0,
+            "attitude_error_max_deg": 0.5, "time_s": 69.0},
+    "bodyfixed": {"features_in_state": 440, "complexity": "∝ (440)^3", "position_error_max_m": 0.5,
+                  "attitude_error_max_deg": 0.5, "time_s": 41.0},
+    "time_ratio_bodyfixed_over_ekf": 41.0 / 69.0,
+    "landmarks": 200,
+}
+# fields summarised as median / worst; "worst" is the max except where lower is worse
+_FIELDS = ("position_error_max_m", "position_error_max_norm_m", "position_rmse_m", "attitude_error_max_deg",
+           "nees_pose_mean", "nees_pose_in_bounds_fraction", "features_in_state_cumulative",
+           "features_in_state_final", "features_in_state_max", "rejected_readings", "wall_time_s",
+           "step_time_ms_median")
+_LOWER_IS_WORSE = {"nees_pose_in_bounds_fraction"}
+
+
+def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None) -> dict:
+    """One seed: summaries per filter, the per-step NEES series, and timings."""
+    import dataclasses
+
+    from .metrics import pose_errors, summarize
+    from .sim.simulate import simulate
+    from .slam import run_filter
+
+    s = dataclasses.replace(scenario, seed=seed)
+    run = simulate(s)
+    out = {"seed": seed, "filters": {}, "nees": {}}
+    for name in filters:
+        est = run_filter(run, name, (settings or {}).get(name))
+        out["filters"][name] = summarize(run, est)
+        out["nees"][name] = pose_errors(run, est).nees.tolist()
+    return out
+
+
+def _stat(values, worst_is_max=True):
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return {"median": None, "worst": None}
+    arr = np.asarray(vals, dtype=float)
+    if arr.ndim == 2:  # per-axis lists: median and worst of each axis
+        worst = arr.max(axis=0) if worst_is_max else arr.min(axis=0)
+        return {"median": np.median(arr, axis=0).tolist(), "worst": worst.tolist()}
+    return {"median": float(np.median(arr)), "worst": float(arr.max() if worst_is_max else arr.min())}
+
+
+def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
+    """Median and worst over seeds per filter and field, time ratios and MC consistency."""
+    from scipy.stats import chi2
+
+    n = len(results)
+    table = {"paper": PAPER, "seeds": [r["seed"] for r in results], "version": __version__, "filters": {}}
+    for name in filters:
+        rows = [r["filters"][name] for r in results]
+        entry = {f: _stat([row.get(f) for row in rows], f not in _LOWER_IS_WORSE) for f in _FIELDS}
+        entry["diverged_runs"] = int(sum(bool(row.get("diverged")) for row in rows))
+        # Monte Carlo consistency: per step, the mean NEES over seeds vs chi2(6 n) / n
+        series = [np.asarray(r["nees"][name]) for r in results]
+        k = min(len(s) for s in series) if series else 0
+        if k:
+            avg = np.mean([s[:k] for s in series], axis=0)
+            lo, hi = chi2.ppf([0.025, 0.975], 6 * n) / n
+            entry["mc_nees"] = {"mean": float(avg.mean()), "bounds": [float(lo), float(hi)],
+                                "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))),
+                                "runs": n, "steps": int(k)}
+        table["filters"][name] = entry
+    if "ekf" in filters and "bodyfixed" in filters:
+        ratios = [r["filters"]["bodyfixed"]["wall_time_s"] / r["filters"]["ekf"]["wall_time_s"] for r in results]
+        table["time_ratio_bodyfixed_over_ekf"] = {"median": float(np.median(ratios)), "worst": float(max(ratios))}
+    return table
+
+
+def _f(v, digits=3):
+    if v is None:
+        return "-"
+    if isinstance(v, list):
+        return "max " + _f(max(v), digits)
+    return f"{v:.{digits}g}"
+
+
+def to_markdown(table: dict) -> str:
+    """Table 2 as Markdown: the paper's two columns and our three (median / worst)."""
+    F = table["filters"]
+    names = [n for n in FILTER_NAMES if n in F]
+    head = ["", "paper: standard EKF-SLAM", "paper: body-fixed + submaps"] + [f"ours: {n}" for n in names]
+
+    def ours(field, digits=3, key=None):
+        cells = []
+        for n in names:
+            st = F[n][field]
+            med, worst = st["median"], st["worst"]
+            if isinstance(med, list):
+                med, worst = max(med), max(worst)
+            cells.append(f"{_f(med, digits)} / {_f(worst, digits)}")
+        return cells
+
+    n_max = {n: F[n]["features_in_state_max"]["worst"] for n in names}
+    rows = [
+        ["features added to the state, cumulative (Fig. 14)", "700", "440"] + ours("features_in_state_cumulative", 4),
+        ["features in the filtered state, max", "-", "-"] + ours("features_in_state_max", 4),
+        ["computational complexity (as the paper states it)", "∝ (700)^3", "∝ (440)^3"]
+        + [f"O(n^2) per update, n <= {int(n_max[n])} landmarks" for n in names],
+        ["max triaxial position error (m)", "≤ 1", "≤ 0.5"] + ours("position_error_max_m"),
+        ["max triaxial angle error (deg)", "≤ 0.5", "≤ 0.5"] + ours("attitude_error_max_deg"),
+        ["time cost (s)", "69 (MATLAB)", "41 (MATLAB)"] + ours("wall_time_s"),
+        ["position RMSE (m)", "-", "-"] + ours("position_rmse_m"),
+        ["mean pose NEES per run (6 expected)", "-", "-"] + ours("nees_pose_mean"),
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    out = ["# Table 2, side by side", "",
+           f"Paper scenario, {len(table['seeds'])} seeds of sensor noise ({table['seeds'][0]}..{table['seeds'][-1]}); "
+           "our cells are median / worst over the seeds. Generated by `rover-testbed table2` "
+           f"(rover-testbed {table['version']}).", ""] + lines
+    if "time_ratio_bodyfixed_over_ekf" in table:
+        r = table["time_ratio_bodyfixed_over_ekf"]
+        out += ["", f"Time ratio body-fixed / EKF in the same run: median {r['median']:.2f}, worst {r['worst']:.2f} "
+                f"(paper: 41/69 = {PAPER['time_ratio_bodyfixed_over_ekf']:.2f})."]
+    out += ["", "## Consistency (Monte Carlo over the seeds)", "",
+            "Per time step, the pose NEES (6 dof) averaged over the N runs, against the chi-square 95% bounds "
+            "of that average, chi2(6N)/N.", "",
+            "| filter | mean NEES | 95% bounds | steps within bounds | diverged runs |", "|---|---|---|---|---|"]
+    for n in names:
+        mc = F[n].get("mc_nees")
+        if mc:
+            out.append(f"| {n} | {mc['mean']:.2f} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
+                       f"{100 * mc['in_bounds_fraction']:.0f}% | {F[n]['diverged_runs']} |")
+    out += ["", "Definitions: *features added* counts every insertion of a landmark into a filter's state "
+            "(a submap filter re-initialises a landmark in each submap it is seen in); *features in the "
+            "filtered state* is the number of landmarks the per-step update works on (the whole map for "
+            "EKF-SLAM, the local submap otherwise).", ""]
+    return "\n".join(out)
+
+
+def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, settings=None) -> dict:
+    """Run ``seeds`` seeds (0..seeds-1), write ``table2.json`` and ``table2.md`` to
+    ``out_dir`` atomically, and return the table."""
+    out_dir = Path(out_dir)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=seeds, unit="seed", desc="table2", leave=False)
+    results = []
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(run_seed, scenario, seed, FILTER_NAMES, settings) for seed in range(seeds)]
+            for fut in futures:
+                results.append(fut.result())
+                if bar is not None:
+                    bar.update(1)
+    else:
+        for seed in range(seeds):
+            results.append(run_seed(scenario, seed, FILTER_NAMES, settings))
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    table = aggregate(results)
+    table["scenario"] = scenario.name
+    table["duration_s"] = scenario.duration_s
+    table["per_seed"] = [{"seed": r["seed"], "filters": r["filters"]} for r in results]
+    with atomic_path(out_dir / "table2.json") as tmp:
+        tmp.write_text(json.dumps(table, indent=2, allow_nan=False))
+    with atomic_path(out_dir / "table2.md") as tmp:
+        tmp.write_text(to_markdown(table))
+    return table
+
+
+def default_jobs() -> int:
+    return max(1, min(4, (os.cpu_count() or 1)))
+
+
+__all__ = ["table2", "aggregate", "to_markdown", "run_seed", "PAPER", "FILTER_NAMES", "default_jobs"]

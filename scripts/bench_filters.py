@@ -1,0 +1,125 @@
+"""Benchmarks of the filters: wall time on the paper scenario, the EKF update cost as the
+state grows, per-step cost against map size, and the submap size threshold.
+
+    .venv/bin/python scripts/bench_filters.py [all|paper|update|growth|submap] [--seeds N]
+
+Reports per-step costs and ratios; never asserts on time. Run it on a quiet machine: the
+2-core machines here share cores, and a second busy process inflates every number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+from rover_testbed.config import load_scenario
+from rover_testbed.metrics import summarize
+from rover_testbed.sim.simulate import simulate
+from rover_testbed.slam import run_filter
+from rover_testbed.slam import ekf_core as core
+from rover_testbed.slam.ekf import EkfSlam
+
+
+def bench_paper(seeds: int):
+    """Whole-run filter wall time on the paper scenario, and body-fixed / EKF."""
+    print("== paper scenario: filter wall time (400 s, 200 landmarks) ==")
+    base = load_scenario("paper")
+    rows = []
+    for seed in range(seeds):
+        run = simulate(dataclasses.replace(base, seed=seed))
+        times = {n: run_filter(run, n).wall_time for n in ("ekf", "submap", "bodyfixed")}
+        rows.append(times)
+        print(f"seed {seed}: " + ", ".join(f"{n} {t:.2f} s" for n, t in times.items())
+              + f"; bodyfixed/ekf {times['bodyfixed'] / times['ekf']:.2f}, submap/ekf {times['submap'] / times['ekf']:.2f}")
+    for n in ("ekf", "submap", "bodyfixed"):
+        print(f"{n:9s} median {np.median([r[n] for r in rows]):.2f} s (paper's MATLAB: EKF 69 s, body-fixed 41 s)")
+    print(f"bodyfixed/ekf median {np.median([r['bodyfixed'] / r['ekf'] for r in rows]):.2f} (paper 0.59)")
+
+
+def bench_update(sizes=(100, 200, 400, 800), repeats=30):
+    """Median cost of one frame update (10 re-observed landmarks) at n landmarks in state."""
+    print("== EKF update cost vs state size (one frame, 10 re-observed landmarks) ==")
+    from rover_testbed.camera_model import MastGeometry
+    from rover_testbed.slam.motion import MotionNoise
+
+    geom = MastGeometry((0.35, 0.0, 0.125), 1.0)
+    noise = MotionNoise(0.05, 0.1, 0.0, 0.2, 3e-4, 0.002, 1e-4)
+    R = np.diag([1.0, 0.07, 0.07]) ** 2
+    rng = np.random.default_rng(0)
+    prev = None
+    for n in sizes:
+        flt = EkfSlam(np.zeros(6), np.eye(6) * 1e-4, geom, noise, R, 0.07**2, gate=None)
+        pts = np.column_stack([rng.uniform(2, 25, n), rng.uniform(-10, 10, n), rng.uniform(-1, 1, n)])
+        from rover_testbed.camera_model import h
+
+        mast = np.array([0.0, 0.2])
+        z = h(np.zeros(6), pts, mast, geom)
+        for lo in range(0, n, 50):  # augment in frames of 50
+            flt.update_frame(mast, np.arange(lo, min(lo + 50, n)), z[lo : lo + 50])
+        ids = np.arange(10)
+        costs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            core.begin_frame(flt.buf, mast, flt.mast_var)
+            core.observe(flt.buf, flt.slots, ids, z[:10], flt.R, flt.geom, None)
+            costs.append(time.perf_counter() - t0)
+        med = np.median(costs)
+        growth = f", x{med / prev[1]:.1f} for x{n / prev[0]:.0f} landmarks" if prev else ""
+        print(f"n = {n:4d} landmarks (state {8 + 3 * n}): {1e3 * med:.2f} ms per frame update{growth}")
+        prev = (n, med)
+
+
+def bench_growth(counts=(200, 800, 2000)):
+    """Per-step cost of each filter as the map grows (paper scenario, more landmarks)."""
+    print("== per-step cost vs map size (paper scenario) ==")
+    for count in counts:
+        s = load_scenario("paper")
+        s.landmarks.count = count
+        run = simulate(s)
+        parts = []
+        for n in ("ekf", "submap", "bodyfixed"):
+            est = run_filter(run, n)
+            late = est.t > 300.0
+            parts.append(f"{n} {1e3 * est.step_wall_time[late].mean():.2f} ms/step "
+                         f"(state {est.landmarks_in_state[late].max()} lm, total {est.wall_time:.1f} s)")
+        print(f"{count:5d} landmarks: " + "; ".join(parts))
+
+
+def bench_submap(sizes=(10, 20, 30, 40, 60, 80, 120), seeds=3):
+    """Total cost and accuracy against the submap size threshold (Paz and Neira, 2006)."""
+    print("== submap size threshold: cost and accuracy (paper scenario) ==")
+    base = load_scenario("paper")
+    runs = [simulate(dataclasses.replace(base, seed=seed)) for seed in range(seeds)]
+    for name in ("submap", "bodyfixed"):
+        for k in sizes:
+            wall, err, nees = [], [], []
+            for run in runs:
+                est = run_filter(run, name, {"submap_size": k})
+                s = summarize(run, est)
+                wall.append(est.wall_time)
+                err.append(max(s["position_error_max_m"]))
+                nees.append(s["nees_pose_mean"])
+            print(f"{name:9s} size {k:3d}: wall {np.median(wall):.2f} s, max axis error {np.median(err):.3f} m, "
+                  f"NEES {np.median(nees):.1f} (median of {seeds} seeds)")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "update", "growth", "submap"])
+    ap.add_argument("--seeds", type=int, default=3)
+    args = ap.parse_args()
+    if args.what in ("all", "paper"):
+        bench_paper(args.seeds)
+    if args.what in ("all", "update"):
+        bench_update()
+    if args.what in ("all", "growth"):
+        bench_growth()
+    if args.what in ("all", "submap"):
+        bench_submap(seeds=args.seeds)
+
+
+if __name__ == "__main__":
+    main()

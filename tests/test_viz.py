@@ -1,0 +1,289 @@
+"""Rerun recordings (read back with rerun's own reader), viewer failures, and figures."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from conftest import scenario
+from rover_testbed.camera_model import mast_rotation
+from rover_testbed.errors import InputError
+from rover_testbed.geometry import quat_to_matrix
+from rover_testbed.sim.model import rover_geometry
+from rover_testbed.sim.simulate import simulate
+from rover_testbed.slam import run_filter
+from rover_testbed.viz import recording as vr
+from rover_testbed.viz import record, write_figures
+
+
+@pytest.fixture(scope="module")
+def short():
+    s = scenario(duration_s=20.0)
+    run = simulate(s)
+    return run, run_filter(run, "ekf")
+
+
+@pytest.fixture(scope="module")
+def recorded(short, tmp_path_factory):
+    run, est = short
+    path = record(run, [est], tmp_path_factory.mktemp("rrd") / "run.rrd")
+    return path, read_rrd(path)
+
+
+def read_rrd(path):
+    """entity path -> {"static": [record batches], "temporal": [record batches]}."""
+    out: dict = {}
+    for chunk in RrdReader(path).stream():
+        kind = "static" if chunk.is_static else "temporal"
+        out.setdefault(chunk.entity_path, {"static": [], "temporal": []})[kind].append(chunk.to_record_batch())
+    return out
+
+
+def column(data, entity, component, kind="temporal"):
+    """All rows of ``component`` of ``entity`` (Python lists), sorted by sim_time when temporal."""
+    rows, times = [], []
+    for b in data[entity][kind]:
+        if component not in b.schema.names:
+            continue
+        rows += b.column(component).to_pylist()
+        if kind == "temporal":
+            times += b.column(vr.TIMELINE).cast("int64").to_pylist()
+    if kind == "temporal":
+        rows = [r for _, r in sorted(zip(times, rows), key=lambda x: x[0])]
+        times.sort()
+    return rows, np.array(times) * 1e-9
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# -- the recording ---------------------------------------------------------------------------
+
+def test_recording_holds_scene_and_has_no_warnings(short, recorded):
+    run, est = short
+    path, data = recorded
+    assert path.stat().st_size > 100_000
+    assert not [e for e in data if "warn" in e.lower()], "rerun logged warnings into the recording"
+    assert RrdReader(path).blueprints(), "no blueprint in the recording"
+
+    (tri,), _ = column(data, "/world/terrain", "Mesh3D:triangle_indices", "static")
+    (verts,), _ = column(data, "/world/terrain", "Mesh3D:vertex_positions", "static")
+    R, C = (np.array(run.terrain_heights.shape) + 3) // 4
+    assert len(verts) == R * C and len(tri) == 2 * (R - 1) * (C - 1)
+
+    (lm,), _ = column(data, "/world/landmarks/truth", "Points3D:positions", "static")
+    np.testing.assert_allclose(lm, run.landmarks, atol=1e-4)
+    (truth,), _ = column(data, "/world/truth/trajectory", "LineStrips3D:strips", "static")
+    assert len(truth[0]) == len(run.truth_t)
+    (traj,), _ = column(data, "/world/ekf/trajectory", "LineStrips3D:strips", "static")
+    assert len(traj[0]) == len(est.t)
+    (planned,), _ = column(data, "/world/planned_path", "LineStrips3D:strips", "static")
+    assert len(planned[0]) == len(run.path)
+
+
+def test_recording_time_series_rows(short, recorded):
+    run, est = short
+    _, data = recorded
+    K, F = len(est.t), len(run.cam_t)
+    # true pose decimated to 5 Hz (101 rows for 20 s), estimates at every filter step
+    rows, t = column(data, "/world/truth/rover", "Transform3D:translation")
+    assert len(rows) == int(run.duration * 5) + 1 and t[0] == 0.0 and t[-1] == pytest.approx(run.duration)
+    rows, _ = column(data, "/world/truth/rover/mast", "Transform3D:quaternion")
+    assert len(rows) == int(run.duration * 5) + 1
+    rows, t = column(data, "/world/ekf/rover", "Transform3D:translation")
+    assert len(rows) == K
+    np.testing.assert_allclose(t, est.t, atol=1e-9)
+    for group, axes in (("position_error_m", "xyz"), ("attitude_error_deg", ("roll", "pitch", "yaw"))):
+        for a in axes:
+            rows, t = column(data, f"/plots/{group}/{a}/ekf", "Scalars:scalars")
+            assert len(rows) == K and all(len(r) == 3 for r in rows)
+            err, hi, lo = np.array(rows).T
+            assert np.all(hi >= 0) and np.allclose(lo, -hi)
+    rows, _ = column(data, "/plots/pose_nees/ekf", "Scalars:scalars")
+    assert len(rows) == K
+    rows, _ = column(data, "/plots/state_size/ekf", "Scalars:scalars")
+    assert np.array(rows)[-1].tolist() == [est.landmarks_in_state[-1], est.features_added[-1]]
+    rows, _ = column(data, "/plots/step_time_ms/ekf", "Scalars:scalars")
+    assert len(rows) == K
+
+    # readings: one row per camera frame, one ray per reading
+    rays, t = column(data, "/world/readings/rays", "LineStrips3D:strips")
+    assert len(rays) == F and sum(len(r) for r in rays) == len(run.cam_z)
+    np.testing.assert_allclose(t, run.cam_t, atol=1e-9)
+
+    # the landmark map and its 3-sigma ellipsoids at camera frames, all of them at the end
+    ell, _ = column(data, "/world/ekf/landmarks/sigma3", "Ellipsoids3D:half_sizes")
+    pts, _ = column(data, "/world/ekf/landmarks", "Points3D:positions")
+    assert len(ell) == F and len(ell[-1]) == len(est.landmark_ids) == len(pts[-1])
+    assert [len(e) for e in ell] == sorted(len(e) for e in ell)  # the map only grows
+    (mode,), _ = column(data, "/world/ekf/landmarks/sigma3", "Ellipsoids3D:fill_mode", "static")
+    assert mode == [rr.components.FillMode.MajorWireframe.value]
+    pose_ell, _ = column(data, "/world/ekf/pose_sigma3", "Ellipsoids3D:centers")
+    assert len(pose_ell) == F
+
+
+def test_rays_end_at_the_landmarks_without_noise(tmp_path):
+    run = simulate(scenario(duration_s=6.0).without_noise())
+    path = record(run, [], tmp_path / "quiet.rrd")
+    data = read_rrd(path)
+    rays, _ = column(data, "/world/readings/rays", "LineStrips3D:strips")
+    ends = np.array([seg[1] for frame in rays for seg in frame])
+    order = np.argsort(run.cam_frame, kind="stable")
+    assert len(ends) == len(order) > 0
+    np.testing.assert_allclose(ends, run.landmarks[run.cam_landmark[order]], atol=2e-3)  # float32 storage
+
+
+def test_mast_quaternions_and_ellipsoids():
+    mast = np.array([[0.3, -0.2], [-2.5, 0.7], [0.0, 0.0]])
+    for m, q in zip(mast, vr._mast_quats(mast)):
+        np.testing.assert_allclose(quat_to_matrix(np.r_[q[3], q[:3]]), mast_rotation(m), atol=1e-12)
+    rng = np.random.default_rng(1)
+    A = rng.standard_normal((5, 3, 3))
+    cov = A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(3)
+    half, quat = vr.covariance_ellipsoids(cov)
+    for c, h, q in zip(cov, half, quat):
+        Rm = quat_to_matrix(np.r_[q[3], q[:3]])
+        np.testing.assert_allclose(Rm @ np.diag((h / 3) ** 2) @ Rm.T, c, atol=1e-10)
+
+
+def test_live_logger_while_simulating(tmp_path):
+    s = scenario(duration_s=4.0)
+    rec = vr.new_recording()
+    out = tmp_path / "live.rrd"
+    rec.save(str(out))
+    holder = {}
+
+    def on_tick(k, d):
+        if "live" not in holder:
+            holder["live"] = vr.LiveLogger.for_scenario(rec, s, rover_geometry(d.model))
+            holder["hook"] = holder["live"].sim_hook(1.0 / s.imu.rate_hz)
+        holder["hook"](k, d)
+
+    run = simulate(s, on_tick=on_tick)
+    live = holder["live"]
+    for k, t in enumerate(run.cam_t):
+        ids, z = run.frame_readings(k)
+        i = int(np.searchsorted(run.truth_t, t))
+        live.on_frame(t, run.truth_pose[i], run.truth_mast[i], ids, z)
+    est = run_filter(run, "ekf")
+    for k, t in enumerate(est.t):
+        i = int(np.searchsorted(run.truth_t, t - 1e-9))
+        live.on_estimate("ekf", t, est.pose[k], est.pose_cov[k], truth_pose=run.truth_pose[i],
+                         landmarks_in_state=est.landmarks_in_state[k], features_added=est.features_added[k])
+    live.on_landmarks("ekf", est.t[-1], est.landmark_ids, est.landmark_pos, est.landmark_cov)
+    rec.flush()
+    rec.disconnect()
+    data = read_rrd(out)
+    rows, t = column(data, "/world/truth/rover", "Transform3D:translation")
+    assert len(rows) == 4.0 * 5 + 1  # the first tick, then every 0.2 s
+    np.testing.assert_allclose(rows[-1][0], run.truth_pos[-1], atol=1e-4)
+    assert len(column(data, "/plots/position_error_m/x/ekf", "Scalars:scalars")[0]) == len(est.t)
+    assert len(column(data, "/world/readings/rays", "LineStrips3D:strips")[0]) == len(run.cam_t)
+    assert len(column(data, "/world/ekf/landmarks/sigma3", "Ellipsoids3D:half_sizes")[0][-1]) == len(est.landmark_ids)
+
+
+# -- viewers: fail fast, never hang ------------------------------------------------------------
+
+def test_connect_to_unreachable_viewer_fails_fast(short):
+    run, est = short
+    t0 = time.monotonic()
+    with pytest.raises(InputError, match="no Rerun viewer answers"):
+        record(run, [est], connect_url=f"rerun+http://127.0.0.1:{free_port()}/proxy")
+    with pytest.raises(InputError, match="not a viewer URL"):
+        record(run, [est], connect_url="ftp://somewhere")
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_spawn_without_display_or_binary_fails_fast(short, monkeypatch):
+    run, _ = short
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    t0 = time.monotonic()
+    with pytest.raises(InputError, match="--spawn"):
+        record(run, [], spawn=True, port=free_port())
+    monkeypatch.setattr(vr, "viewer_executable", lambda: None)
+    with pytest.raises(InputError, match="not on PATH"):
+        record(run, [], spawn=True, port=free_port())
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_connect_to_a_running_server(short, tmp_path):
+    exe = vr.viewer_executable()
+    if exe is None:
+        pytest.skip("no rerun binary")
+    run, est = short
+    port = free_port()
+    proc = subprocess.Popen([exe, "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 10
+        while vr._probe("127.0.0.1", port, 0.2) is not None:
+            if time.monotonic() > deadline or proc.poll() is not None:
+                pytest.skip("rerun --serve-grpc did not start")
+            time.sleep(0.1)
+        out = record(run, [est], tmp_path / "both.rrd", connect_url=f"127.0.0.1:{port}")
+        assert out.is_file() and out.stat().st_size > 100_000
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_camera_images_or_a_clear_error(short, monkeypatch):
+    run, _ = short
+    rec = vr.new_recording()
+    rec.memory_recording()
+    try:
+        n = vr.log_camera_images(rec, run, image_size=(60, 90))
+    except InputError as exc:
+        assert "EGL" in str(exc) and "\n" not in str(exc)
+    else:
+        assert n == len(run.cam_t)
+    import mujoco
+
+    def broken(*a, **k):
+        raise mujoco.FatalError("an OpenGL platform library has not been loaded")
+
+    monkeypatch.setattr(mujoco, "Renderer", broken)
+    with pytest.raises(InputError, match="EGL"):
+        vr.log_camera_images(rec, run)
+
+
+# -- figures -------------------------------------------------------------------------------------
+
+def test_write_figures(short, tmp_path):
+    pytest.importorskip("matplotlib")
+    from PIL import Image
+
+    run, est = short
+    paths = write_figures(run, [est], tmp_path / "figs")
+    names = {p.name for p in paths}
+    assert {"fig05_trajectory_3d.png", "fig06_map_ekf.png", "fig07_position_error_ekf.png",
+            "fig08_attitude_error_ekf.png", "fig09_landmark_cov_trace.png", "fig13_pose_sigma.png",
+            "fig14_features_in_state.png", "nees.png"} <= names
+    for p in paths:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n", p
+        assert len(data) > 20_000, p
+        with Image.open(p) as im:
+            px = np.asarray(im.convert("RGB"))
+        assert px.shape[0] > 400 and px.shape[1] > 600
+        rgb = (px[..., 0].astype(np.uint32) << 16) | (px[..., 1].astype(np.uint32) << 8) | px[..., 2]
+        assert len(np.unique(rgb)) > 50, f"{p.name} is nearly a single colour"
+    assert not list((tmp_path / "figs").glob(".*")), "temporary files left behind"
+
+
+def test_figures_need_matplotlib(short, tmp_path, monkeypatch):
+    run, est = short
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(InputError, match=r"pip install -e '\.\[figures\]'"):
+        write_figures(run, [est], tmp_path)
