@@ -100,8 +100,16 @@ def g(z, pose, mast, geom: MastGeometry) -> np.ndarray:
 # Analytic Jacobians of h and g (one landmark at a time), for the filters.
 # ---------------------------------------------------------------------------------------
 
-_E2 = np.array([0.0, 1.0, 0.0])
-_E3 = np.array([0.0, 0.0, 1.0])
+
+
+def _z_cross(v) -> np.ndarray:
+    """``e_z x v``."""
+    return np.array([-v[1], v[0], 0.0])
+
+
+def _y_cross(v) -> np.ndarray:
+    """``e_y x v``."""
+    return np.array([v[2], 0.0, -v[0]])
 
 
 def point_to_reading_jacobian(q) -> np.ndarray:
@@ -137,14 +145,14 @@ def mast_rotation_jacobian(mast, v) -> np.ndarray:
     """``d (mast_rotation(mast) @ v) / d [pan, tilt]`` (3, 2)."""
     Rz, Ry = rot_z(mast[0]), rot_y(mast[1])
     Mv = Rz @ (Ry @ v)
-    return np.column_stack([np.cross(_E3, Mv), Rz @ np.cross(_E2, Ry @ v)])
+    return np.column_stack([_z_cross(Mv), Rz @ _y_cross(Ry @ v)])
 
 
 def mast_rotation_transpose_jacobian(mast, v) -> np.ndarray:
     """``d (mast_rotation(mast)^T @ v) / d [pan, tilt]`` (3, 2)."""
     RzT, RyT = rot_z(mast[0]).T, rot_y(mast[1]).T
     u = RzT @ v
-    return np.column_stack([-RyT @ (RzT @ np.cross(_E3, v)), -RyT @ np.cross(_E2, u)])
+    return np.column_stack([-RyT @ (RzT @ _z_cross(v)), -RyT @ _y_cross(u)])
 
 
 def h_jacobians(pose, landmark, mast, geom: MastGeometry):

@@ -7,6 +7,8 @@ All functions are plain numpy on single vectors (shape (3,)) unless they say oth
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -35,8 +37,9 @@ def rot_z(a: float) -> np.ndarray:
 
 def euler_to_matrix(euler) -> np.ndarray:
     """``C_R^G`` from ``[roll, pitch, yaw]``: Eq. (2) with the rows of NOTES.md."""
-    sx, sy, sz = np.sin(euler)
-    cx, cy, cz = np.cos(euler)
+    x, y, z = float(euler[0]), float(euler[1]), float(euler[2])
+    sx, sy, sz = math.sin(x), math.sin(y), math.sin(z)
+    cx, cy, cz = math.cos(x), math.cos(y), math.cos(z)
     return np.array(
         [
             [cy * cz, -cx * sz + sx * sy * cz, sx * sz + cx * sy * cz],
@@ -52,6 +55,9 @@ def matrix_to_euler(C) -> np.ndarray:
     Works on one matrix (3, 3) or a stack (..., 3, 3).
     """
     C = np.asarray(C)
+    if C.ndim == 2:
+        return np.array([math.atan2(C[2, 1], C[2, 2]), -math.asin(min(1.0, max(-1.0, C[2, 0]))),
+                         math.atan2(C[1, 0], C[0, 0])])
     roll = np.arctan2(C[..., 2, 1], C[..., 2, 2])
     pitch = -np.arcsin(np.clip(C[..., 2, 0], -1.0, 1.0))
     yaw = np.arctan2(C[..., 1, 0], C[..., 0, 0])
@@ -60,8 +66,8 @@ def matrix_to_euler(C) -> np.ndarray:
 
 def euler_rate_matrix(euler) -> np.ndarray:
     """``S_w^G`` of Eq. (3): Euler-angle rates = S @ body angular rates."""
-    sx, cx = np.sin(euler[0]), np.cos(euler[0])
-    ty, cy = np.tan(euler[1]), np.cos(euler[1])
+    sx, cx = math.sin(euler[0]), math.cos(euler[0])
+    ty, cy = math.tan(euler[1]), math.cos(euler[1])
     return np.array(
         [
             [1.0, sx * ty, cx * ty],
@@ -117,13 +123,14 @@ def euler_to_quat(euler) -> np.ndarray:
 
 def skew(v) -> np.ndarray:
     """``[v]x``: the matrix with ``skew(v) @ u == cross(v, u)``."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def euler_rate_matrix_inverse(euler) -> np.ndarray:
     """``E = (S_w^G)^-1`` of Eq. (3): body angular rates = E @ Euler-angle rates."""
-    sx, cx = np.sin(euler[0]), np.cos(euler[0])
-    sy, cy = np.sin(euler[1]), np.cos(euler[1])
+    sx, cx = math.sin(euler[0]), math.cos(euler[0])
+    sy, cy = math.sin(euler[1]), math.cos(euler[1])
     return np.array([[1.0, 0.0, -sy], [0.0, cx, sx * cy], [0.0, -sx, cx * cy]])
 
 

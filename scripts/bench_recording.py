@@ -72,11 +72,12 @@ def main() -> None:
 
         def on_tick(k, d):
             if "hook" not in holder:
-                logger = vr.LiveLogger.for_scenario(rec, s, rover_geometry(d.model))
-                holder["hook"] = logger.sim_hook(1.0 / s.imu.rate_hz)
+                holder["logger"] = vr.LiveLogger.for_scenario(rec, s, rover_geometry(d.model))
+                holder["hook"] = holder["logger"].sim_hook(1.0 / s.imu.rate_hz)
             holder["hook"](k, d)
 
         simulate(s, on_tick=on_tick)
+        holder["logger"].flush()
         rec.flush()
         rec.disconnect()
 

@@ -33,7 +33,12 @@ def short():
 @pytest.fixture(scope="module")
 def recorded(short, tmp_path_factory):
     run, est = short
-    path = record(run, [est], tmp_path_factory.mktemp("rrd") / "run.rrd")
+    strict = rr.strict_mode()
+    rr.set_strict_mode(True)  # bad data raises instead of logging a warning
+    try:
+        path = record(run, [est], tmp_path_factory.mktemp("rrd") / "run.rrd")
+    finally:
+        rr.set_strict_mode(strict)
     return path, read_rrd(path)
 
 
@@ -181,12 +186,16 @@ def test_live_logger_while_simulating(tmp_path):
         live.on_estimate("ekf", t, est.pose[k], est.pose_cov[k], truth_pose=run.truth_pose[i],
                          landmarks_in_state=est.landmarks_in_state[k], features_added=est.features_added[k])
     live.on_landmarks("ekf", est.t[-1], est.landmark_ids, est.landmark_pos, est.landmark_cov)
+    live.flush()
     rec.flush()
     rec.disconnect()
     data = read_rrd(out)
     rows, t = column(data, "/world/truth/rover", "Transform3D:translation")
     assert len(rows) == 4.0 * 5 + 1  # the first tick, then every 0.2 s
     np.testing.assert_allclose(rows[-1][0], run.truth_pos[-1], atol=1e-4)
+    assert len(column(data, "/world/truth/rover/mast", "Transform3D:quaternion")[0]) == len(rows)
+    trail, _ = column(data, "/world/truth/trajectory", "LineStrips3D:strips")
+    assert len(trail[-1][0]) == len(rows)
     assert len(column(data, "/plots/position_error_m/x/ekf", "Scalars:scalars")[0]) == len(est.t)
     assert len(column(data, "/world/readings/rays", "LineStrips3D:strips")[0]) == len(run.cam_t)
     assert len(column(data, "/world/ekf/landmarks/sigma3", "Ellipsoids3D:half_sizes")[0][-1]) == len(est.landmark_ids)

@@ -235,7 +235,7 @@ def _heightmap(run):
 
 # -- the whole Run ------------------------------------------------------------------------
 
-def make_blueprint(filter_names=(), camera_images: bool = False) -> rrb.Blueprint:
+def make_blueprint(camera_images: bool = False) -> rrb.Blueprint:
     """3-D view on the left; on the right the position / attitude errors with their
     3-sigma bounds (one plot per axis, every filter), and NEES, state size and step time."""
     pos = rrb.Vertical(*[rrb.TimeSeriesView(origin=f"plots/position_error_m/{a}", name=f"{a} error (m), ±3σ")
@@ -277,6 +277,7 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, terrain_step: int = 4
         if not n or "/" in n:
             raise InputError(f"estimates: filter name '{n}' can't name an entity; use letters, digits, '_' or '-'")
     counts: dict = {}
+    renderer = MastCameraRenderer(run, *image_size) if camera_images else None  # fails (InputError) before logging
     fov, range_limits = camera_settings(run)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
@@ -314,8 +315,8 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, terrain_step: int = 4
         _log_estimate(rec, run, est, filter_color(i), first_seen)
     counts["filters"] = len(estimates)
 
-    if camera_images:
-        counts["images"] = log_camera_images(rec, run, image_size)
+    if renderer is not None:
+        counts["images"] = log_camera_images(rec, run, renderer=renderer)
     return counts
 
 
@@ -512,11 +513,12 @@ def _egl_renderer(model, height: int, width: int):
     return renderer
 
 
-def log_camera_images(rec, run, image_size=(320, 480), quality: int = 85) -> int:
-    """Render and log the mast camera at every camera frame as JPEG; returns the count."""
+def log_camera_images(rec, run, image_size=(320, 480), quality: int = 85, renderer=None) -> int:
+    """Render and log the mast camera at every camera frame as JPEG (with ``renderer``, a
+    :class:`MastCameraRenderer`, or a new one of ``image_size`` (H, W)); returns the count."""
     from PIL import Image
 
-    r = MastCameraRenderer(run, *image_size)
+    r = renderer if renderer is not None else MastCameraRenderer(run, *image_size)
     try:
         H, W = r.height, r.width
         rec.log(IMAGE_ENTITY, rr.Pinhole(fov_y=r.fovy, aspect_ratio=W / H, resolution=[W, H],
@@ -625,7 +627,7 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         raise InputError("recording: --spawn and --connect both name a viewer; choose one")
     url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
     estimates = list(estimates)
-    blueprint = make_blueprint([e.filter_name for e in estimates], camera_images)
+    blueprint = make_blueprint(camera_images)
     rec = new_recording()
     from ..atomic import atomic_path
 
@@ -672,18 +674,23 @@ class LiveLogger:
     (terrain, path, landmarks), and as the simulation goes: :meth:`on_tick` (true pose and
     mast; decimated to ``truth_rate_hz``), :meth:`on_frame` (camera readings),
     :meth:`on_estimate` (a filter step; errors if the true pose is given) and
-    :meth:`on_landmarks` (a filter's current map). :meth:`sim_hook` adapts it to
-    ``simulate(..., on_tick=...)``. Trajectories are re-logged every ``trail_every_s`` s.
+    :meth:`on_landmarks` (a filter's current map); :meth:`flush` at the end. :meth:`sim_hook`
+    adapts it to ``simulate(..., on_tick=...)``. True poses go out in batches every
+    ``batch_s`` s of sim time; trajectories are re-logged every ``trail_every_s`` s.
     """
 
     def __init__(self, rec: rr.RecordingStream, geometry, *, fov=(math.radians(90), math.radians(60)),
-                 range_limits=(0.5, 30.0), truth_rate_hz: float = 5.0, trail_every_s: float = 2.0):
+                 range_limits=(0.5, 30.0), truth_rate_hz: float = 5.0, batch_s: float = 1.0,
+                 trail_every_s: float = 2.0):
         self.rec, self.geometry = rec, geometry
-        self.truth_rate_hz, self.trail_every_s = truth_rate_hz, trail_every_s
+        self.truth_rate_hz, self.batch_s, self.trail_every_s = truth_rate_hz, batch_s, trail_every_s
         self._truth_bucket = -1  # last 1/truth_rate_hz bucket logged
+        self._buf: dict[str, list] = {"t": [], "pos": [], "quat": [], "mast": []}
+        self._flushed_t = -np.inf
         self._trails: dict[str, list] = {"truth": []}
         self._trail_logged: dict[str, float] = {}
         self._colors: dict[str, tuple] = {}
+        self._last_t: dict[str, float] = {}
         _log_rover_body(rec, "world/truth/rover", geometry, TRUTH_COLOR, mast=True)
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         _log_fov(rec, fov, range_limits)
@@ -712,13 +719,6 @@ class LiveLogger:
             _log_rover_body(self.rec, f"world/{name}/rover", self.geometry, (*_lighter(self._colors[name]), 170), mast=False)
         return self._colors[name]
 
-    def _trail(self, key: str, entity: str, t: float, p, color) -> None:
-        pts = self._trails.setdefault(key, [])
-        pts.append(np.asarray(p[:3], dtype=float))
-        if t - self._trail_logged.get(key, -np.inf) >= self.trail_every_s and len(pts) >= 2:
-            self.rec.log(entity, rr.LineStrips3D([np.array(pts)], radii=[0.05], colors=[color]))
-            self._trail_logged[key] = t
-
     def _bucket(self, t: float) -> int:
         return int(math.floor(t * self.truth_rate_hz + 1e-6))
 
@@ -726,20 +726,57 @@ class LiveLogger:
         return self._bucket(t) > self._truth_bucket
 
     def on_tick(self, t: float, truth_pose, truth_mast=None, truth_quat=None) -> None:
-        """True pose ``[x, y, z, roll, pitch, yaw]`` (or position + ``truth_quat`` [w, x, y, z])
-        and mast ``[pan, tilt]`` at time ``t`` (s); logged once in each ``1/truth_rate_hz`` s."""
+        """True pose ``[x, y, z, roll, pitch, yaw]`` (or ``[x, y, z]`` and ``truth_quat`` [w, x, y, z])
+        and mast ``[pan, tilt]`` at time ``t`` (s); kept once in each ``1/truth_rate_hz`` s and
+        sent in batches every ``batch_s`` s of sim time (``send_columns``: cheap)."""
         if not self._new_truth_bucket(t):
             return
         self._truth_bucket = self._bucket(t)
-        rec = self.rec
-        rec.set_time(TIMELINE, duration=float(t))
         pose = np.asarray(truth_pose, dtype=float)
-        q = _xyzw(truth_quat) if truth_quat is not None else _xyzw(euler_to_quat(pose[3:6]))
-        rec.log("world/truth/rover", rr.Transform3D(translation=pose[:3], quaternion=q))
-        if truth_mast is not None:
-            rec.log("world/truth/rover/mast", rr.Transform3D(translation=list(self.geometry.mast_offset),
-                                                             quaternion=_mast_quats(truth_mast)[0]))
-        self._trail("truth", "world/truth/trajectory", t, pose, TRUTH_COLOR)
+        b = self._buf
+        b["t"].append(float(t))
+        b["pos"].append(pose[:3].copy())
+        b["quat"].append(_xyzw(truth_quat) if truth_quat is not None else _xyzw(euler_to_quat(pose[3:6])))
+        b["mast"].append(np.asarray(truth_mast, dtype=float) if truth_mast is not None else np.full(2, np.nan))
+        self._trails["truth"].append(pose[:3].copy())
+        if t - self._flushed_t >= self.batch_s - 1e-9:
+            self._flush(final=False)
+
+    def flush(self) -> None:
+        """Send the buffered true poses and the trajectories as they stand (call it when
+        the simulation ends)."""
+        self._flush(final=True)
+        for name, color in self._colors.items():
+            if self._trails.get(name):
+                self._log_trail(name, f"world/{name}/trajectory", self._last_t[name], color)
+
+    def _flush(self, final: bool) -> None:
+        b = self._buf
+        if not b["t"]:
+            if final and self._flushed_t > -np.inf:
+                self._log_trail("truth", "world/truth/trajectory", self._flushed_t, TRUTH_COLOR)
+            return
+        t = np.array(b["t"])
+        self.rec.send_columns("world/truth/rover", _times(t),
+                              rr.Transform3D.columns(translation=np.array(b["pos"]), quaternion=np.array(b["quat"])))
+        mast = np.array(b["mast"])
+        ok = np.all(np.isfinite(mast), axis=1)
+        if ok.any():
+            self.rec.send_columns("world/truth/rover/mast", _times(t[ok]),
+                                  rr.Transform3D.columns(translation=np.tile(np.asarray(self.geometry.mast_offset, float), (int(ok.sum()), 1)),
+                                                         quaternion=_mast_quats(mast[ok])))
+        self._flushed_t = float(t[-1])
+        for v in b.values():
+            v.clear()
+        if final or self._flushed_t - self._trail_logged.get("truth", -np.inf) >= self.trail_every_s - 1e-9:
+            self._log_trail("truth", "world/truth/trajectory", self._flushed_t, TRUTH_COLOR)
+
+    def _log_trail(self, key: str, entity: str, t: float, color) -> None:
+        pts = self._trails.get(key, [])
+        if len(pts) >= 2:
+            self.rec.set_time(TIMELINE, duration=float(t))
+            self.rec.log(entity, rr.LineStrips3D([np.array(pts)], radii=[0.05], colors=[color]))
+            self._trail_logged[key] = t
 
     def on_frame(self, t: float, truth_pose, truth_mast, ids, z) -> None:
         """A camera frame: readings ``z`` (M, 3) of landmarks ``ids`` drawn as rays from the
@@ -763,7 +800,11 @@ class LiveLogger:
         rec.set_time(TIMELINE, duration=float(t))
         pose = np.asarray(pose, dtype=float)
         rec.log(f"world/{name}/rover", rr.Transform3D(translation=pose[:3], quaternion=_xyzw(euler_to_quat(pose[3:6]))))
-        self._trail(name, f"world/{name}/trajectory", t, pose, color)
+        self._last_t[name] = float(t)
+        self._trails.setdefault(name, []).append(pose[:3].copy())
+        if t - self._trail_logged.get(name, -np.inf) >= self.trail_every_s - 1e-9:
+            self._log_trail(name, f"world/{name}/trajectory", t, color)
+            rec.set_time(TIMELINE, duration=float(t))
         if truth_pose is not None:
             from ..geometry import wrap_angle
 
@@ -794,10 +835,9 @@ class LiveLogger:
 
     def sim_hook(self, tick_s: float):
         """A callable for ``simulate(..., on_tick=hook)``: reads the chassis pose and mast
-        angles from MuJoCo's ``data`` after tick ``k`` and calls :meth:`on_tick`."""
+        angles from MuJoCo's ``data`` after tick ``k`` (at ``k * tick_s`` s) and calls
+        :meth:`on_tick`; call :meth:`flush` after ``simulate`` returns."""
         import mujoco
-
-        from ..geometry import matrix_to_euler, quat_to_matrix
 
         state: dict = {}
 
@@ -811,8 +851,6 @@ class LiveLogger:
             if not self._new_truth_bucket(t):
                 return
             b = state["chassis"]
-            q = np.array(d.xquat[b])
-            pose = np.concatenate([d.xpos[b], matrix_to_euler(quat_to_matrix(q))])
-            self.on_tick(t, pose, d.qpos[state["mast"]], truth_quat=q)
+            self.on_tick(t, np.array(d.xpos[b]), d.qpos[state["mast"]], truth_quat=np.array(d.xquat[b]))
 
         return hook

@@ -1,0 +1,88 @@
+"""`slam`, `run` and `table2` on the command line, and their bad-input cases."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rover_testbed.cli import main
+from rover_testbed.slam import load_estimates
+
+from test_cli import _fails
+
+REPORT_FIELDS = ("position_error_max_m", "position_error_max_norm_m", "position_rmse_m", "attitude_error_max_deg",
+                 "nees_pose_mean", "nees_pose_in_bounds_fraction", "features_in_state_cumulative",
+                 "features_in_state_final", "rejected_readings", "diverged", "wall_time_s", "step_time_ms_median")
+
+
+@pytest.fixture(scope="module")
+def run_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("slam") / "run.npz"
+    assert main(["simulate", "--duration", "30", "--quiet", "--out", str(out)]) == 0
+    return out
+
+
+def test_slam_writes_estimates_and_report(run_file, tmp_path, capsys):
+    est_path, rep = tmp_path / "ekf.npz", tmp_path / "r.json"
+    assert main(["slam", str(run_file), "--filter", "ekf", "--out", str(est_path), "--report", str(rep)]) == 0
+    out = capsys.readouterr().out
+    assert "max pos error norm" in out and "ekf" in out
+    est = load_estimates(est_path)
+    assert est.filter_name == "ekf" and len(est.t) == 150
+    report = json.loads(rep.read_text())
+    assert report["scenario"] == "paper" and report["seed"] == 0 and "version" in report
+    fields = report["filters"]["ekf"]
+    for key in REPORT_FIELDS:
+        assert key in fields, key
+    assert len(fields["position_error_max_m"]) == 3 and fields["diverged"] is False
+    # estimates export to TUM
+    tum = tmp_path / "ekf.tum"
+    assert main(["export", str(est_path), "--format", "tum", "--out", str(tum)]) == 0
+    rows = np.loadtxt(tum)
+    np.testing.assert_allclose(rows[:, 1:4], est.pose[:, :3], atol=1e-8)
+
+
+def test_run_compares_the_three_filters(tmp_path, capsys):
+    rep = tmp_path / "r.json"
+    assert main(["run", "--duration", "20", "--quiet", "--filters", "ekf,submap,bodyfixed", "--report", str(rep)]) == 0
+    out = capsys.readouterr().out
+    for name in ("ekf", "submap", "bodyfixed"):
+        assert name in out
+    report = json.loads(rep.read_text())
+    assert set(report["filters"]) == {"ekf", "submap", "bodyfixed"}
+
+
+def test_table2_writes_markdown_and_json(tmp_path, capsys):
+    out = tmp_path / "t2"
+    assert main(["table2", "--seeds", "2", "--duration", "20", "--quiet", "--out", str(out)]) == 0
+    table = json.loads((out / "table2.json").read_text())
+    assert set(table["filters"]) == {"ekf", "submap", "bodyfixed"}
+    assert table["paper"]["ekf"]["time_s"] == 69.0
+    st = table["filters"]["bodyfixed"]["position_error_max_m"]
+    assert len(st["median"]) == 3 and all(w >= m for w, m in zip(st["worst"], st["median"]))
+    assert 0 < table["time_ratio_bodyfixed_over_ekf"]["median"]
+    assert len(table["filters"]["ekf"]["mc_nees"]["bounds"]) == 2
+    md = (out / "table2.md").read_text()
+    assert "| max triaxial position error (m) | ≤ 1 | ≤ 0.5 |" in md
+
+
+def test_unknown_filter(run_file, capsys, tmp_path):
+    _fails(capsys, ["slam", str(run_file), "--filter", "kalman", "--out", str(tmp_path / "e.npz")], tmp_path / "e.npz", "kalman")
+    _fails(capsys, ["run", "--filters", "ekf,nope", "--report", str(tmp_path / "r.json")], tmp_path / "r.json", "nope")
+
+
+def test_run_of_the_wrong_version(run_file, capsys, tmp_path):
+    with np.load(run_file) as npz:
+        items = {k: npz[k] for k in npz.files}
+    meta = json.loads(str(items["meta"]))
+    meta["format_version"] = 0
+    bad = tmp_path / "old.npz"
+    np.savez(bad, **dict(items, meta=np.array(json.dumps(meta))))
+    _fails(capsys, ["slam", str(bad), "--out", str(tmp_path / "e.npz")], tmp_path / "e.npz", "version 0")
+
+
+def test_corrupt_estimates_file(capsys, tmp_path):
+    bad = tmp_path / "est.npz"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    _fails(capsys, ["export", str(bad), "--format", "tum", "--out", str(tmp_path / "e.tum")], tmp_path / "e.tum")
+    _fails(capsys, ["table2", "--seeds", "0", "--out", str(tmp_path / "t")], None, "--seeds")

@@ -1,0 +1,50 @@
+"""The paper's claims (Table 2) on the paper scenario, in physics.
+
+Marked ``long``: CI runs two seeds; ``ROVER_TESTBED_LONG=1`` runs five (the issue's
+"seed 0 and at least 4 more"). ``rover-testbed table2 --seeds 20`` gives the full table.
+"""
+
+import dataclasses
+
+import pytest
+
+from rover_testbed.config import load_scenario
+from rover_testbed.metrics import summarize
+from rover_testbed.sim.simulate import simulate
+from rover_testbed.slam import run_filter
+
+from conftest import LONG
+
+SEEDS = range(5) if LONG else range(2)
+
+
+@pytest.fixture(scope="module", params=SEEDS)
+def scores(request, paper_run):
+    run = paper_run if request.param == 0 else simulate(dataclasses.replace(load_scenario("paper"), seed=request.param))
+    out = {}
+    for name in ("ekf", "submap", "bodyfixed"):
+        est = run_filter(run, name)
+        out[name] = summarize(run, est)
+    return out
+
+
+@pytest.mark.long
+def test_standard_ekf_slam_within_1m_and_half_a_degree(scores):
+    s = scores["ekf"]
+    assert not s["diverged"]
+    assert max(s["position_error_max_m"]) < 1.0
+    assert max(s["attitude_error_max_deg"]) < 0.5
+
+
+@pytest.mark.long
+def test_bodyfixed_with_submaps_within_half_a_metre_and_half_a_degree(scores):
+    s = scores["bodyfixed"]
+    assert not s["diverged"]
+    assert max(s["position_error_max_m"]) < 0.5
+    assert max(s["attitude_error_max_deg"]) < 0.5
+
+
+@pytest.mark.long
+def test_submap_filters_filter_fewer_features_than_ekf(scores):
+    for name in ("submap", "bodyfixed"):
+        assert scores[name]["features_in_state_max"] < scores["ekf"]["features_in_state_max"] / 3
