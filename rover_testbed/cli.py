@@ -218,10 +218,59 @@ def cmd_slam(args):
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
 
 
+def _check_rrd_path(path):
+    if path and Path(path).suffix != ".rrd":
+        raise InputError(f"--rrd: '{path}' must end in .rrd")
+
+
+class _LiveView:
+    """Streams a simulation to a Rerun viewer while it runs (``--spawn`` / ``--connect``),
+    then the filters' results once they are in."""
+
+    def __init__(self, args, scenario):
+        from .viz import recording as viz
+
+        if args.spawn and args.connect:
+            raise InputError("--spawn and --connect both name a viewer; choose one")
+        self.viz = viz
+        self.url = viz.spawn_viewer() if args.spawn else viz.viewer_url(args.connect)  # fail fast
+        self.scenario = scenario
+
+    def simulate(self, quiet: bool):
+        import rerun as rr
+
+        from .sim.model import build_model, rover_geometry
+        from .sim.simulate import build_world, simulate
+
+        viz, s = self.viz, self.scenario
+        world = build_world(s)
+        geometry = rover_geometry(build_model(world.terrain, s.gravity_m_s2))
+        self.rec = viz.new_recording()
+        self.rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=viz.make_blueprint())
+        live = viz.LiveLogger.for_scenario(self.rec, s, geometry)
+        live.log_scene(world.terrain, world.landmarks, world.path.points)
+        t0 = time.perf_counter()
+        run = simulate(s, progress=not quiet, on_tick=live.sim_hook(1.0 / s.imu.rate_hz))
+        wall = time.perf_counter() - t0
+        live.flush()
+        return run, wall
+
+    def finish(self, run, estimates):
+        self.viz.log_run(self.rec, run, estimates)
+        try:
+            self.rec.flush(timeout_sec=self.viz.VIEWER_FLUSH_TIMEOUT_S)
+        except RuntimeError as exc:
+            raise InputError(f"viewer at {self.url}: streaming failed ({exc}); save a recording with --rrd FILE instead") from None
+        finally:
+            self.rec.disconnect()
+
+
 def cmd_run(args):
     names = _parse_filters(args.filters)
     s = _load_scenario_args(args)
-    run, wall = _simulate(args, s)
+    _check_rrd_path(args.rrd)
+    live = _LiveView(args, s) if (args.spawn or args.connect) else None
+    run, wall = live.simulate(args.quiet) if live else _simulate(args, s)
     _print_sim_summary(run, wall)
     if args.save_run:
         run.save(args.save_run)
@@ -229,6 +278,41 @@ def cmd_run(args):
     print_table({n: r[1] for n, r in results.items()})
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
+    estimates = [r[0] for r in results.values()]
+    if live:
+        live.finish(run, estimates)
+    if args.rrd:
+        from .viz import record
+
+        record(run, estimates, rrd_path=args.rrd)
+        print(f"wrote {args.rrd}")
+
+
+def cmd_view(args):
+    from .run import load_run
+    from .slam import load_estimates
+    from .viz import record
+
+    _check_rrd_path(args.rrd)
+    if not (args.rrd or args.spawn or args.connect):
+        raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
+    run = load_run(args.run)
+    estimates = [load_estimates(p) for p in args.estimates]
+    record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
+           camera_images=args.camera_images)
+    if args.rrd:
+        print(f"wrote {args.rrd}")
+
+
+def cmd_figures(args):
+    from .run import load_run
+    from .slam import load_estimates
+    from .viz import write_figures
+
+    run = load_run(args.run)
+    estimates = [load_estimates(p) for p in args.estimates]
+    for path in write_figures(run, estimates, args.out):
+        print(f"wrote {path}")
 
 
 def cmd_table2(args):
@@ -258,6 +342,12 @@ def _add_scenario_args(p, *, duration=True):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_viewer_args(p):
+    p.add_argument("--rrd", help="write a Rerun recording (.rrd)")
+    p.add_argument("--spawn", action="store_true", help="open a Rerun viewer and stream to it")
+    p.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer (rerun+http://HOST:PORT/proxy)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rover-testbed", description="MuJoCo physics testbed for planetary-rover SLAM filters.")
     parser.add_argument("--version", action="version", version=f"rover-testbed {__version__}")
@@ -280,7 +370,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filters", default="ekf,submap,bodyfixed", help="comma-separated filter names (default: all three)")
     p.add_argument("--report", help="JSON report to write")
     p.add_argument("--save-run", help="also write the Run (.npz)")
+    _add_viewer_args(p)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("view", help="record a Run and its Estimates for the Rerun viewer")
+    p.add_argument("run", help="a Run file (.npz)")
+    p.add_argument("estimates", nargs="*", help="Estimates files (.npz) to show with it")
+    _add_viewer_args(p)
+    p.add_argument("--camera-images", action="store_true", help="render the mast camera's view at each frame (slow; needs EGL)")
+    p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("figures", help="PNG figures like the paper's Figs. 5-14")
+    p.add_argument("run", help="a Run file (.npz)")
+    p.add_argument("estimates", nargs="*", help="Estimates files (.npz)")
+    p.add_argument("--out", default="figures", help="output folder (default: figures)")
+    p.set_defaults(func=cmd_figures)
 
     p = sub.add_parser("table2", help="the paper's Table 2 over seeds, all three filters, side by side")
     _add_scenario_args(p)

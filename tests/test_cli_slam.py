@@ -86,3 +86,28 @@ def test_corrupt_estimates_file(capsys, tmp_path):
     bad.write_bytes(b"PK\x03\x04 not really a zip")
     _fails(capsys, ["export", str(bad), "--format", "tum", "--out", str(tmp_path / "e.tum")], tmp_path / "e.tum")
     _fails(capsys, ["table2", "--seeds", "0", "--out", str(tmp_path / "t")], None, "--seeds")
+
+
+def test_run_records_and_view_and_figures(tmp_path, capsys):
+    rrd, run_path = tmp_path / "r.rrd", tmp_path / "run.npz"
+    assert main(["run", "--duration", "10", "--quiet", "--filters", "ekf", "--rrd", str(rrd), "--save-run", str(run_path)]) == 0
+    assert rrd.stat().st_size > 100_000
+    est = tmp_path / "ekf.npz"
+    assert main(["slam", str(run_path), "--filter", "ekf", "--out", str(est)]) == 0
+    rrd2 = tmp_path / "v.rrd"
+    assert main(["view", str(run_path), str(est), "--rrd", str(rrd2)]) == 0
+    from rerun.chunk import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(str(rrd2)).stream()}
+    assert "/world/ekf/trajectory" in paths and "/world/terrain" in paths
+    out = tmp_path / "figs"
+    assert main(["figures", str(run_path), str(est), "--out", str(out)]) == 0
+    assert len(list(out.glob("*.png"))) >= 7
+
+
+def test_viewer_flags_fail_fast_without_a_viewer(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    _fails(capsys, ["run", "--duration", "2", "--spawn", "--rrd", str(tmp_path / "r.rrd")], tmp_path / "r.rrd", "--spawn")
+    _fails(capsys, ["run", "--duration", "2", "--connect", "rerun+http://127.0.0.1:9/proxy"], None, "--connect")
+    _fails(capsys, ["run", "--duration", "2", "--rrd", str(tmp_path / "r.txt")], None, "--rrd")
