@@ -86,22 +86,21 @@ class GlobalMap:
         x[:6] = base_new
         x[6:n] = self.x[6:]
         x[n:] = m_new.ravel()
-        P = np.empty((N, N))
-        dep = np.r_[0:6, n:N]  # rows of the new state that depend on X_B and the submap
-        old = np.arange(6, n)
-        # global part: A_G P_G A_G^T
-        P[np.ix_(old, old)] = PG[6:, 6:]
-        cross = J_top @ PG[:6, 6:]  # (6 + 3k, n - 6)
-        P[np.ix_(dep, old)] = cross
-        P[np.ix_(old, dep)] = cross.T
-        PBB = J_top @ PG[:6, :6] @ J_top.T
-        # local part: A_L P_L A_L^T with A_L = blockdiag(J_l, C_B, ..., C_B)
+        # global part A_G P_G A_G^T, then the local part A_L P_L A_L^T with
+        # A_L = blockdiag(J_l, C_B, ..., C_B); rows that depend on X_B and the submap are
+        # [0:6] (new base) and [n:N] (new landmarks); the old landmarks [6:n] keep theirs
         A_L = np.zeros((6 + 3 * k, 6 + 3 * k))
         A_L[:6, :6] = J_l
         for i in range(k):
             A_L[6 + 3 * i : 9 + 3 * i, 6 + 3 * i : 9 + 3 * i] = C_B
-        PLL = A_L @ P_local @ A_L.T
-        P[np.ix_(dep, dep)] = PBB + PLL
+        dep = J_top @ PG[:6, :6] @ J_top.T + A_L @ P_local @ A_L.T
+        cross = J_top @ PG[:6, 6:]  # (6 + 3k, n - 6)
+        P = np.empty((N, N))
+        P[6:n, 6:n] = PG[6:, 6:]
+        P[:6, 6:n], P[n:, 6:n] = cross[:6], cross[6:]
+        P[6:n, :6], P[6:n, n:] = cross[:6].T, cross[6:].T
+        P[:6, :6], P[:6, n:] = dep[:6, :6], dep[:6, 6:]
+        P[n:, :6], P[n:, n:] = dep[6:, :6], dep[6:, 6:]
         x[5] = wrap_angle(x[5])
 
         # -- 2. fuse landmarks seen in both maps (Eqs. (56)-(62)) --------------------------
@@ -127,7 +126,7 @@ class GlobalMap:
         drop = {n + 3 * i + c for i, lid in enumerate(lm_ids) if lid in slot_old for c in range(3)}
         keep = np.array([r for r in range(N) if r not in drop])
         self.x = x[keep]
-        P = P[np.ix_(keep, keep)]
+        P = P[keep][:, keep] if drop else P
         self.P = 0.5 * (P + P.T)
         self.ids = self.ids + [lid for lid in lm_ids if lid not in slot_old]
         self.joins += 1

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import (euler_rate_matrix, euler_rate_matrix_inverse, euler_to_matrix, matrix_to_euler,
-                        rotate_jacobian, so3_exp, so3_right_jacobian, wrap_angle)
+from ..geometry import (euler_rate_matrix, euler_rate_matrix_inverse, euler_to_matrix, matrix_to_euler, skew,
+                        so3_exp, so3_right_jacobian, wrap_angle)
 
 N_INPUT = 4  # [v, wx, wy, wz] per sub-step
 
@@ -75,50 +75,63 @@ class StepInput:
 
 
 def substep(pose, dt: float, v: float, omega):
-    """One step of Eq. (12). Returns ``(pose', F (6, 6), G (6, 4))``: the Jacobians
-    w.r.t. the pose (Eq. (23)) and the input ``[v, wx, wy, wz]`` (Eq. (22), corrected).
-
-    Position as Eq. (12): ``p += dt C(e) [v, 0, 0]``. Attitude: ``C(e') = C(e) Exp(dt w)``,
-    which is Eq. (12)'s ``e += dt S(e) w`` to first order in dt but, unlike it, does not
-    depend on the frame the pose is written in: the submap and body-fixed filters
-    integrate in local frames, and must agree with EKF-SLAM in G (departure, README).
-    Angles of ``pose'`` stay continuous with ``pose`` (no wrapping).
-    """
-    e = pose[3:6]
-    C = euler_to_matrix(e)
-    phi = dt * np.asarray(omega, dtype=float)
-    R = so3_exp(phi)
-    e2 = matrix_to_euler(C @ R)
-    e2 = e + wrap_angle(e2 - e)  # the same branch as e
-    vb = np.array([v, 0.0, 0.0])
-    out = np.concatenate([pose[:3] + dt * (C @ vb), e2])
-    S2 = euler_rate_matrix(e2)
-    F = np.eye(6)
-    F[:3, 3:] = dt * rotate_jacobian(e, vb)
-    # a body-frame perturbation E(e) de of C passes through R as R^T E(e) de
-    F[3:, 3:] = S2 @ R.T @ euler_rate_matrix_inverse(e)
-    G = np.zeros((6, N_INPUT))
-    G[:3, 0] = dt * C[:, 0]
-    G[3:, 1:] = dt * S2 @ so3_right_jacobian(phi)
-    return out, F, G
+    """One step of Eq. (12): :func:`predict_pose` over a single sub-step.
+    Returns ``(pose', F (6, 6), G (6, 4))``."""
+    return predict_pose(pose, np.array([dt]), np.array([v]), np.atleast_2d(omega))
 
 
 def predict_pose(pose, dt, v, omega):
-    """Chain :func:`substep` over the sub-steps of one filter period.
+    """Eq. (12) over the sub-steps of one filter period, with its Jacobians.
+
+    Sub-step i: ``p += dt_i C_(i-1) [v_i, 0, 0]`` (Eq. (12), position rows) and
+    ``C_i = C_(i-1) Exp(dt_i w_i)``, which is Eq. (12)'s ``e += dt S_w^G(e) w`` to first
+    order in dt but, unlike it, does not depend on the frame the pose is written in (the
+    submap and body-fixed filters integrate in local frames and must agree with EKF-SLAM
+    in G; a departure, README). With ``A_i = R_1 ... R_i`` (rotation since the start) the
+    period is ``p' = p + C_0 d``, ``d = sum dt_i v_i A_(i-1) e_x``, ``C' = C_0 A_n``, and the
+    Jacobians are closed-form, using the body-perturbation identity of :mod:`..geometry`
+    (``C(e + de) ~= C(e)(I + [E(e) de]x)``):
+
+    * ``dp'/de = -C_0 [d]x E(e_0)``, ``de'/de = S(e') A_n^T E(e_0)`` (Eq. (23));
+    * ``dp'/dv_i = dt_i C_0 A_(i-1) e_x``;
+    * ``dp'/dw_i = -dt_i C_0 [D_i]x A_i J_r(phi_i)``, ``de'/dw_i = dt_i S(e') A_n^T A_i J_r(phi_i)``,
+      with ``D_i = sum_(j > i) dt_j v_j A_(j-1) e_x`` (Eq. (22), corrected).
 
     Returns ``(pose', F (6, 6), G (6, 4 n))``; columns ``4i:4i+4`` of G belong to
-    sub-step ``i``'s input. Yaw of ``pose'`` is not wrapped (the filter wraps it).
+    sub-step ``i``'s input ``[v, wx, wy, wz]``. Angles of ``pose'`` stay continuous with
+    ``pose`` (no wrapping; the filter wraps yaw).
     """
-    x = np.asarray(pose, dtype=float).copy()
+    pose = np.asarray(pose, dtype=float)
+    dt, v = np.asarray(dt, dtype=float), np.asarray(v, dtype=float)
+    omega = np.asarray(omega, dtype=float).reshape(-1, 3)
     n = len(dt)
+    e0 = pose[3:6]
+    C0, E0 = euler_to_matrix(e0), euler_rate_matrix_inverse(e0)
+    A = [np.eye(3)]
+    Jr = []
+    for i in range(n):
+        phi = dt[i] * omega[i]
+        A.append(A[-1] @ so3_exp(phi))
+        Jr.append(so3_right_jacobian(phi))
+    steps = np.array([dt[i] * v[i] * A[i][:, 0] for i in range(n)])  # body-frame displacement of each sub-step
+    D = np.cumsum(steps[::-1], axis=0)[::-1]  # D[i] = sum_(j >= i) steps[j]
+    d = D[0]
+    e1 = matrix_to_euler(C0 @ A[n])
+    e1 = e0 + wrap_angle(e1 - e0)  # the same branch as e0
+    out = np.concatenate([pose[:3] + C0 @ d, e1])
+    S1AnT = euler_rate_matrix(e1) @ A[n].T
     F = np.eye(6)
+    F[:3, 3:] = -C0 @ skew(d) @ E0
+    F[3:, 3:] = S1AnT @ E0
     G = np.zeros((6, N_INPUT * n))
     for i in range(n):
-        x, Fi, Gi = substep(x, dt[i], v[i], omega[i])
-        G[:, : N_INPUT * i] = Fi @ G[:, : N_INPUT * i]  # earlier inputs pass through F_i
-        G[:, N_INPUT * i : N_INPUT * (i + 1)] = Gi
-        F = Fi @ F
-    return x, F, G
+        c = N_INPUT * i
+        G[:3, c] = dt[i] * (C0 @ A[i][:, 0])
+        AJ = A[i + 1] @ Jr[i]
+        if i + 1 < n:
+            G[:3, c + 1 : c + 4] = -dt[i] * (C0 @ skew(D[i + 1]) @ AJ)
+        G[3:, c + 1 : c + 4] = dt[i] * (S1AnT @ AJ)
+    return out, F, G
 
 
 def speed_sd(v, dt, noise: MotionNoise):
