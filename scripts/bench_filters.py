@@ -72,27 +72,34 @@ def bench_update(sizes=(100, 200, 400, 800), repeats=30):
         prev = (n, med)
 
 
-def bench_growth(counts=(200, 800, 2000)):
-    """Per-step cost of each filter as the map grows (paper scenario, more landmarks)."""
-    print("== per-step cost vs map size (paper scenario) ==")
-    for count in counts:
+def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0)):
+    """Per-step cost of each filter as the map grows (paper scenario, more landmarks).
+
+    The 2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state
+    of up to 6000 entries, and 400 s of it takes tens of minutes here."""
+    print("== per-step cost vs map size (paper scenario; cost over the last quarter of the run) ==")
+    for count, duration in zip(counts, durations):
         s = load_scenario("paper")
         s.landmarks.count = count
+        s.duration_s = duration
         run = simulate(s)
         parts = []
         for n in ("ekf", "submap", "bodyfixed"):
             est = run_filter(run, n)
-            late = est.t > 300.0
+            late = est.t > 0.75 * duration
             parts.append(f"{n} {1e3 * est.step_wall_time[late].mean():.2f} ms/step "
                          f"(state {est.landmarks_in_state[late].max()} lm, total {est.wall_time:.1f} s)")
-        print(f"{count:5d} landmarks: " + "; ".join(parts))
+        print(f"{count:5d} landmarks, {duration:.0f} s: " + "; ".join(parts))
 
 
-def bench_submap(sizes=(10, 20, 30, 40, 60, 80, 120), seeds=3):
+def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
     """Total cost and accuracy against the submap size threshold (Paz and Neira, 2006)."""
     print("== submap size threshold: cost and accuracy (paper scenario) ==")
+    from rover_testbed.slam.submap import default_submap_size
+
     base = load_scenario("paper")
     runs = [simulate(dataclasses.replace(base, seed=seed)) for seed in range(seeds)]
+    print(f"default (3 frames' worth of readings): {default_submap_size(runs[0])}")
     for name in ("submap", "bodyfixed"):
         for k in sizes:
             wall, err, nees = [], [], []

@@ -36,7 +36,7 @@ class EkfSettings:
     elevation_sd: float | None = None  # rad
 
     def validate(self) -> None:
-        for f in fields(self):
+        for f in fields(EkfSettings):  # subclasses check the fields they add
             val = getattr(self, f.name)
             if val is None and f.name in _OPTIONAL:
                 continue

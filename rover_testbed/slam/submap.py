@@ -24,19 +24,35 @@ from .ekf import EkfSlam
 from .joining import GlobalMap
 from .settings import EkfSettings, make_settings
 
-DEFAULT_SUBMAP_SIZE = 30
+# Default threshold: this many camera frames' worth of readings (the median frame's count).
+# Measured on the paper scenario (scripts/bench_filters.py submap): with ~17 readings a frame
+# the cheapest size was 50 (~3 frames); with 800 landmarks (~70 a frame) it was ~200. A join
+# costs O(N^2) in the global map, like one EKF-SLAM frame update, so a submap must span a few
+# frames to pay for it (the optimal local map size of Paz and Neira, 2006).
+FRAMES_PER_SUBMAP = 3.0
+MIN_SUBMAP_SIZE = 10
 
 
 @dataclass(frozen=True)
 class SubmapSettings(EkfSettings):
-    """EKF settings plus the submap size threshold (landmarks in a local map)."""
+    """EKF settings plus the submap size threshold: landmarks in a local map before it
+    joins the global map. ``None`` (default): ``FRAMES_PER_SUBMAP`` times the median number
+    of readings in the Run's camera frames, at least ``MIN_SUBMAP_SIZE``."""
 
-    submap_size: int = DEFAULT_SUBMAP_SIZE
+    submap_size: int | None = None
 
     def validate(self) -> None:
         super().validate()
-        if isinstance(self.submap_size, bool) or not isinstance(self.submap_size, int) or self.submap_size < 1:
-            raise InputError(f"filter setting 'submap_size' = {self.submap_size!r}: must be an integer >= 1")
+        k = self.submap_size
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
+            raise InputError(f"filter setting 'submap_size' = {k!r}: must be an integer >= 1, or none for the default")
+
+
+def default_submap_size(run) -> int:
+    """``FRAMES_PER_SUBMAP`` frames' worth of readings (median over the Run's frames)."""
+    counts = np.bincount(run.cam_frame, minlength=len(run.cam_t))
+    seen = counts[counts > 0]
+    return max(MIN_SUBMAP_SIZE, int(round(FRAMES_PER_SUBMAP * np.median(seen)))) if len(seen) else MIN_SUBMAP_SIZE
 
 
 def local_block(P, slots: dict, pose_idx, *, order=None):
@@ -67,7 +83,8 @@ class JoiningFilter:
     def from_run(cls, run, settings=None):
         s = make_settings(cls.Settings, settings)
         template = EkfSlam.from_run(run, s)
-        return cls(template, template.pose, template.pose_cov, s.submap_size)
+        size = s.submap_size if s.submap_size is not None else default_submap_size(run)
+        return cls(template, template.pose, template.pose_cov, size)
 
     def _join_if_full(self) -> None:
         """Join the local map into the global one once it holds ``submap_size`` landmarks;
