@@ -88,22 +88,20 @@ def cmd_scenarios(args):
 
 
 def cmd_export(args):
-    from .export import write_tum
-    from .geometry import euler_to_quat
-
     if args.format != "tum":
         raise InputError(f"--format: unknown format '{args.format}'; use tum")
     path = Path(args.file)
     if args.truth:
         from .run import load_run
 
+        from .export import write_tum
+
         run = load_run(path)
         write_tum(args.out, run.truth_t, run.truth_pos, run.truth_quat)
     else:
         from .slam.estimates import load_estimates
 
-        est = load_estimates(path)
-        write_tum(args.out, est.t, est.pose[:, :3], euler_to_quat(est.pose[:, 3:]))
+        load_estimates(path).to_tum(args.out)
     print(f"wrote {args.out}")
 
 

@@ -168,10 +168,10 @@ def compose(a, b, jacobians: bool = False):
     if not jacobians:
         return c
     # attitude: a perturbs C_c by the body angle C_b^T E_a de_a, b by E_b de_b
-    Sc = euler_rate_matrix(c[3:])
+    Sc, Ea = euler_rate_matrix(c[3:]), euler_rate_matrix_inverse(a[3:])
     J_a = np.eye(6)
-    J_a[:3, 3:] = rotate_jacobian(a[3:], b[:3])
-    J_a[3:, 3:] = Sc @ Cb.T @ euler_rate_matrix_inverse(a[3:])
+    J_a[:3, 3:] = -Ca @ skew(b[:3]) @ Ea  # rotate_jacobian(a, p_b)
+    J_a[3:, 3:] = Sc @ Cb.T @ Ea
     J_b = np.zeros((6, 6))
     J_b[:3, :3] = Ca
     J_b[3:, 3:] = Sc @ euler_rate_matrix_inverse(b[3:])
@@ -190,9 +190,10 @@ def inverse(a, jacobians: bool = False):
         return inv
     J = np.zeros((6, 6))
     J[:3, :3] = -Ca.T
-    J[:3, 3:] = -rotate_transpose_jacobian(a[3:], a[:3])
+    Ea = euler_rate_matrix_inverse(a[3:])
+    J[:3, 3:] = -skew(inv[:3] * -1.0) @ Ea  # -rotate_transpose_jacobian(a, p_a): C_a^T p_a = -inv_p
     # C_a^T perturbed by body angle w becomes C_a^T (I - [C_a w]x)
-    J[3:, 3:] = -euler_rate_matrix(inv[3:]) @ Ca @ euler_rate_matrix_inverse(a[3:])
+    J[3:, 3:] = -euler_rate_matrix(inv[3:]) @ Ca @ Ea
     return inv, J
 
 

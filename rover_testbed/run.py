@@ -41,16 +41,14 @@ standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0
 
 from __future__ import annotations
 
-import json
-import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
 from .camera_model import MastGeometry
 from .errors import InputError
+from .npzfile import read_npz, validate_arrays, write_npz
 
 FORMAT_VERSION = 1
 WHEELS = ("front_left", "rear_left", "front_right", "rear_right")
@@ -80,6 +78,7 @@ _SCHEMA: dict[str, tuple[str, tuple, str]] = {
     "path": ("f", (2,), "P"),
     "terrain_heights": ("f", None, "-"),
 }
+_REMAKE = "make a new one with `rover-testbed simulate`"
 _META_KEYS = ("format_version", "package_version", "seed", "world_seed", "scenario_toml",
               "geometry", "noise", "terrain_origin", "terrain_resolution")
 
@@ -184,60 +183,19 @@ class Run:
 
     def save(self, path) -> Path:
         """Write the Run to ``path`` (.npz) atomically; returns the path."""
-        path = Path(path)
-        validate_arrays(self.arrays(), str(path))
-        with atomic_path(path, suffix=".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, meta=np.array(json.dumps(self.meta())), **self.arrays())
-        return path
-
-
-def validate_arrays(arrays: dict, where: str) -> None:
-    """Check dtypes, trailing shapes and shared lengths; raise InputError naming the field."""
-    lengths: dict[str, tuple[int, str]] = {}
-    for name, (kind, trailing, group) in _SCHEMA.items():
-        if name not in arrays:
-            raise InputError(f"{where}: missing field '{name}'; the file is not a complete Run, re-run `rover-testbed simulate`")
-        a = np.asarray(arrays[name])
-        if a.dtype.kind not in ("f", "i", "u") or (kind == "f" and a.dtype.kind != "f"):
-            raise InputError(f"{where}: field '{name}' has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
-        if trailing is None:
-            if a.ndim != 2 or min(a.shape) < 2:
-                raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected a 2-D grid")
-            continue
-        if a.ndim != 1 + len(trailing) or a.shape[1:] != trailing:
-            raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected (n, {', '.join(map(str, trailing))})".replace(", )", ")"))
-        if kind == "f" and not np.all(np.isfinite(a)):
-            raise InputError(f"{where}: field '{name}' holds non-finite values")
-        n = a.shape[0]
-        if group in lengths and lengths[group][0] != n:
-            other = lengths[group][1]
-            raise InputError(f"{where}: field '{name}' has {n} rows but '{other}' has {lengths[group][0]}; they must match")
-        lengths.setdefault(group, (n, name))
+        validate_arrays(_SCHEMA, self.arrays(), str(path), _REMAKE)
+        return write_npz(path, self.meta(), self.arrays())
 
 
 def load_run(path) -> Run:
     """Load and validate a Run; any problem raises InputError with one clear line."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such Run file; make one with `rover-testbed simulate --out {path}`")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {k: npz[k] for k in npz.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise InputError(f"{path}: not a readable Run file ({type(exc).__name__}: {exc}); it may be truncated, re-run `rover-testbed simulate`") from None
-    if "meta" not in data:
-        raise InputError(f"{path}: no 'meta' entry; this is not a Run file")
-    try:
-        meta = json.loads(str(data.pop("meta")))
-    except json.JSONDecodeError:
-        raise InputError(f"{path}: the 'meta' entry is not valid JSON; the file is corrupt") from None
+    meta, data = read_npz(path, "Run", _REMAKE)
     missing = [k for k in _META_KEYS if k not in meta]
     if missing:
         raise InputError(f"{path}: meta lacks {', '.join(missing)}; this is not a Run file")
     if meta["format_version"] != FORMAT_VERSION:
         raise InputError(f"{path}: Run format version {meta['format_version']}, this rover-testbed reads version {FORMAT_VERSION}; re-simulate it with this version")
-    validate_arrays(data, str(path))
+    validate_arrays(_SCHEMA, data, str(path), _REMAKE)
     try:
         geometry = RoverGeometry(**{**meta["geometry"], "mast_offset": tuple(meta["geometry"]["mast_offset"])})
         noise = SensorNoise(**meta["noise"])

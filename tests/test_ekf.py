@@ -211,3 +211,15 @@ def test_update_raises_on_non_positive_definite_innovation():
     buf = core.StateBuffer(np.zeros(3), np.eye(3) * 1e-6)
     with pytest.raises(core.FilterDiverged, match="not positive definite"):
         core.update(buf, np.arange(3), np.eye(3), np.ones(3), -np.eye(3))
+
+
+def test_nis_by_cofactors_matches_a_solver():
+    from rover_testbed.slam.ekf_core import FilterDiverged, _nis3
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        A = rng.normal(size=(3, 3))
+        S, r = A @ A.T + 0.01 * np.eye(3), rng.normal(size=3)
+        assert _nis3(S, r) == pytest.approx(r @ np.linalg.solve(S, r), rel=1e-9)
+    with pytest.raises(FilterDiverged):
+        _nis3(-np.eye(3), np.ones(3))

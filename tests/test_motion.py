@@ -105,3 +105,14 @@ def test_event_stream_frame_at_start_comes_first():
     events = list(filter_events(run, 0.2))
     assert isinstance(events[0], FrameEvent) and events[0].t == 0.0
     assert isinstance(events[-1], FrameEvent) and isinstance(events[-2], PredictEvent) and events[-2].record
+
+
+def test_batched_increments_equal_motion_step_from_zero():
+    run = make_run(duration=10.0)
+    steps = motion.step_inputs(run, 0.2)
+    steps.append(motion.StepInput(0.0, 0.07, np.array([0.05, 0.02]), np.array([0.4, 0.5]), np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 1e-9]])))
+    inc, Q = motion.motion_increments(steps, NOISE)
+    for j, st in enumerate(steps):
+        x, _, Qj = motion.motion_step(np.zeros(6), st, NOISE)
+        np.testing.assert_allclose(inc[j], x, atol=1e-14)
+        np.testing.assert_allclose(Q[j], Qj, atol=1e-16, rtol=1e-10)

@@ -170,3 +170,15 @@ def test_submap_size_setting_is_validated(noisy):
 
     with pytest.raises(InputError, match="submap_size"):
         SubmapSlam.from_run(noisy, {"submap_size": 0})
+
+
+def test_bodyfixed_gives_the_same_result_online_and_offline(noisy):
+    """Offline, the state-free motion increments are computed ahead in one batch; online
+    (events from a live source) one at a time: bit-for-bit the same estimates."""
+    from rover_testbed.slam.events import filter_events
+
+    offline = run_filter(noisy, "bodyfixed", {"submap_size": 10})
+    online = run_filter(noisy, "bodyfixed", {"submap_size": 10}, events=filter_events(noisy, 0.2))
+    assert np.array_equal(offline.pose, online.pose)
+    assert np.array_equal(offline.pose_cov, online.pose_cov)
+    assert np.array_equal(offline.landmark_pos, online.landmark_pos)

@@ -28,11 +28,13 @@ same information and makes the global pose ``X_B ⊕ (⊖ ^R X_B)`` directly ava
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from ..geometry import compose, compose_points, inverse, inverse_compose_points, wrap_angle
 from . import ekf_core as core
-from .motion import StepInput, motion_step
+from .motion import StepInput, motion_increments
 from .submap import JoiningFilter
 
 BASE = slice(0, 6)
@@ -47,10 +49,15 @@ class BodyFixedSlam(JoiningFilter):
 
     name = "bodyfixed"
 
+    def __init__(self, *args, **kwargs):
+        self._ahead: deque = deque()  # motion increments computed ahead by prepare()
+        super().__init__(*args, **kwargs)
+
     def _reset_local(self) -> None:
         self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
         self.slots: dict[int, int] = {}
         self._pending = False  # an increment sits in the INC slot
+        self._frame_pose = None  # cached X_B^G ⊕ (⊖ ^R X_B) and its covariance
         self._counts = {"features_added": 0, "readings_used": 0, "rejected": 0}
 
     def _local_counts(self) -> dict:
@@ -61,6 +68,14 @@ class BodyFixedSlam(JoiningFilter):
         return len(self.slots)
 
     # -- filter steps ------------------------------------------------------------------
+    def prepare(self, steps) -> None:
+        """Compute the motion increments of ``steps`` (the Run's :class:`StepInput` list)
+        in one vectorised pass; :meth:`predict` then takes them in order. The increments
+        do not depend on the state (they start from the zero pose), so this is the same
+        computation as :meth:`predict` makes alone, done ahead."""
+        inc, Q = motion_increments(steps, self._template.motion_noise)
+        self._ahead = deque((st.dt, inc[j], Q[j]) for j, st in enumerate(steps))
+
     def predict(self, dt, v, omega) -> None:
         """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
 
@@ -71,18 +86,20 @@ class BodyFixedSlam(JoiningFilter):
         Departure: the paper moves it every step; with no reading in between, both give
         the same estimate to first order, and this costs O(n) instead of O(n^2) a step.
         """
-        step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
-        dx, _, Q = motion_step(np.zeros(6), step, self._template.motion_noise)
+        if self._ahead and self._ahead[0][0] is dt:  # computed by prepare() for these inputs
+            _, dx, Q = self._ahead.popleft()
+        else:
+            step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
+            dx, Q = (a[0] for a in motion_increments([step], self._template.motion_noise))
         P = self.buf.P
+        # Between frames the increment is uncorrelated with the map (a frame's update
+        # correlates them, and the compounding that follows it empties the slot), so only
+        # its own 6 x 6 block changes here.
         if self._pending:
             inc, J1, J2 = compose(self.buf.x[INC], dx, jacobians=True)
-            P[INC, :] = J1 @ P[INC, :]
-            P[:, INC] = P[:, INC] @ J1.T
-            P[INC, INC] += J2 @ Q @ J2.T
+            P[INC, INC] = J1 @ P[INC, INC] @ J1.T + J2 @ Q @ J2.T
         else:
             inc = dx
-            P[INC, :] = 0.0
-            P[:, INC] = 0.0
             P[INC, INC] = Q
         self.buf.x[INC] = inc
         self._pending = True
@@ -143,17 +160,26 @@ class BodyFixedSlam(JoiningFilter):
         x[INC] = 0.0
         x[5] = wrap_angle(x[5])
         self._pending = False
+        self._frame_pose = None  # X_B moved
 
     # -- the local map in its base frame ---------------------------------------------------
-    def _local_pose(self):
-        """Rover pose in the submap's base frame, ``(⊖ ^R X_B) ⊕ x_inc``, and its
-        covariance: O(1), the map is not moved."""
+    def pose_estimate(self):
+        """Rover pose in G, ``X_B^G ⊕ (⊖ ^R X_B) ⊕ x_inc``, and its covariance.
+
+        ``T = X_B^G ⊕ (⊖ ^R X_B)``, the rover frame of the last compounding in G, changes
+        only at camera frames; it is kept until then, so a step costs one composition.
+        The three parts are uncorrelated here (Eq. (39), and the increment as in
+        :meth:`predict`)."""
         x, P = self.buf.x, self.buf.P
-        inv, J_inv = inverse(x[BASE], jacobians=True)
-        pose, J_a, J_b = compose(inv, x[INC], jacobians=True)
-        J = np.hstack([J_a @ J_inv, J_b])  # d pose / d [^R X_B, x_inc]
-        idx = np.r_[0:6, 8:14]
-        return pose, J @ P[np.ix_(idx, idx)] @ J.T
+        if self._frame_pose is None:
+            inv, J_inv = inverse(x[BASE], jacobians=True)
+            T, J_g, J_l = compose(self.glob.base, inv, jacobians=True)
+            J_l = J_l @ J_inv
+            self._frame_pose = (T, J_g @ self.glob.base_cov @ J_g.T + J_l @ P[BASE, BASE] @ J_l.T)
+        T, cov_T = self._frame_pose
+        pose, J_T, J_i = compose(T, x[INC], jacobians=True)
+        cov = J_T @ cov_T @ J_T.T + J_i @ P[INC, INC] @ J_i.T
+        return pose, 0.5 * (cov + cov.T)
 
     def _local_map(self):
         """Rover pose, ids, landmarks and joint covariance in the base frame (for joining)."""

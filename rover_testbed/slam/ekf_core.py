@@ -159,6 +159,21 @@ class FrameStats:
     rejected: int = 0
 
 
+def _nis3(S, r) -> float:
+    """``r^T S^-1 r`` for a 3 x 3 innovation covariance, by cofactors (a general solver
+    costs more in call overhead than in arithmetic at this size)."""
+    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
+    det = a * A + b * B + c * C
+    if not det > 0.0:
+        raise FilterDiverged("innovation covariance S is not positive definite")
+    x, y, z = r.tolist()
+    adj_r = (A * x + (c * h - b * i) * y + (b * f - c * e) * z,
+             B * x + (a * i - c * g) * y + (c * d - a * f) * z,
+             C * x + (b * g - a * h) * y + (a * e - b * d) * z)
+    return (x * adj_r[0] + y * adj_r[1] + z * adj_r[2]) / det
+
+
 def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R) -> None:
     """Eqs. (32)-(37) for m readings at once: reading i sees the ``sensor`` entries and
     the landmark at ``slots_j[i]``; ``H_sensor`` (m, 3, len(sensor)), ``H_lm`` (m, 3, 3),
@@ -218,10 +233,7 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
         if gate is not None:
             Pss, Psl, Pll = P[np.ix_(sensor, sensor)], P[np.ix_(sensor, np.arange(j, j + 3))], P[j : j + 3, j : j + 3]
             S = H_s @ Pss @ H_s.T + H_s @ Psl @ H_lm.T + H_lm @ Psl.T @ H_s.T + H_lm @ Pll @ H_lm.T + R
-            try:
-                nis = float(r @ np.linalg.solve(S, r))
-            except np.linalg.LinAlgError:
-                raise FilterDiverged("innovation covariance S is singular") from None
+            nis = _nis3(S, r)
             if not math.isfinite(nis):
                 raise FilterDiverged("non-finite innovation")
             if nis > gate:

@@ -33,17 +33,16 @@ A diverged result holds the steps before the failure.
 
 from __future__ import annotations
 
-import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
-from ..atomic import atomic_path
 from ..errors import InputError
+from ..export import write_tum
 from ..geometry import euler_to_quat
+from ..npzfile import read_npz, validate_arrays, write_npz
 
 FORMAT_VERSION = 1
 _KIND = "rover_testbed.estimates"
@@ -60,6 +59,7 @@ _SCHEMA = {
     "landmark_pos": ("f", (3,), "N"),
     "landmark_cov": ("f", (3, 3), "N"),
 }
+_REMAKE = "make a new one with `rover-testbed slam RUN --out FILE`"
 _META = ("format_version", "kind", "filter_name", "settings", "diverged", "message", "rejected_readings")
 
 
@@ -106,65 +106,25 @@ class Estimates:
 
     def save(self, path) -> Path:
         """Write to ``path`` (.npz) atomically; returns the path."""
-        path = Path(path)
-        _validate(self.arrays(), str(path))
-        with atomic_path(path, suffix=".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, meta=np.array(json.dumps(self.meta())), **self.arrays())
-        return path
+        validate_arrays(_SCHEMA, self.arrays(), str(path), _REMAKE)
+        return write_npz(path, self.meta(), self.arrays())
 
     def to_tum(self, path) -> Path:
         """Trajectory in TUM format ``t x y z qx qy qz qw`` (one line per step), atomic."""
-        path = Path(path)
-        q = euler_to_quat(self.pose[:, 3:6]) if len(self.t) else np.zeros((0, 4))  # [w, x, y, z]
-        table = np.column_stack([self.t, self.pose[:, :3], q[:, 1:4], q[:, 0]])
-        with atomic_path(path) as tmp:
-            np.savetxt(tmp, table, fmt="%.9f", header="t x y z qx qy qz qw")
-        return path
-
-
-def _validate(arrays: dict, where: str) -> None:
-    lengths: dict[str, tuple[int, str]] = {}
-    for name, (kind, trailing, group) in _SCHEMA.items():
-        if name not in arrays:
-            raise InputError(f"{where}: missing field '{name}'; not a complete Estimates file, re-run `rover-testbed slam`")
-        a = np.asarray(arrays[name])
-        if a.dtype.kind not in ("f", "i", "u") or (kind == "f" and a.dtype.kind != "f"):
-            raise InputError(f"{where}: field '{name}' has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
-        if a.ndim != 1 + len(trailing) or a.shape[1:] != trailing:
-            raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected (n{''.join(', ' + str(d) for d in trailing)})")
-        if kind == "f" and not np.all(np.isfinite(a)):
-            raise InputError(f"{where}: field '{name}' holds non-finite values")
-        if group in lengths and lengths[group][0] != a.shape[0]:
-            other, n = lengths[group][1], lengths[group][0]
-            raise InputError(f"{where}: field '{name}' has {a.shape[0]} rows but '{other}' has {n}; they must match")
-        lengths.setdefault(group, (a.shape[0], name))
+        return write_tum(path, self.t, self.pose[:, :3], euler_to_quat(self.pose[:, 3:6]).reshape(-1, 4))
 
 
 def load_estimates(path) -> Estimates:
     """Load and validate an Estimates file; any problem raises InputError (one line)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such Estimates file; make one with `rover-testbed slam`")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {k: npz[k] for k in npz.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
-        raise InputError(f"{path}: not a readable Estimates file ({type(exc).__name__}); it may be truncated, re-run `rover-testbed slam`") from None
-    try:
-        meta = json.loads(str(data.pop("meta")))
-    except KeyError:
-        raise InputError(f"{path}: no 'meta' entry; this is not an Estimates file") from None
-    except json.JSONDecodeError:
-        raise InputError(f"{path}: the 'meta' entry is not valid JSON; the file is corrupt") from None
-    if not isinstance(meta, dict) or meta.get("kind") != _KIND:
+    meta, data = read_npz(path, "Estimates", _REMAKE)
+    if meta.get("kind") != _KIND:
         raise InputError(f"{path}: not an Estimates file (is it a Run? pass it to `rover-testbed slam` instead)")
     missing = [k for k in _META if k not in meta]
     if missing:
         raise InputError(f"{path}: meta lacks {', '.join(missing)}; the file is corrupt")
     if meta["format_version"] != FORMAT_VERSION:
         raise InputError(f"{path}: Estimates format version {meta['format_version']}, this rover-testbed reads {FORMAT_VERSION}; re-run the filter")
-    _validate(data, str(path))
+    validate_arrays(_SCHEMA, data, str(path), _REMAKE)
     return Estimates(
         filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
         message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),

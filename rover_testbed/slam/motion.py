@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import (euler_rate_matrix, euler_rate_matrix_inverse, euler_to_matrix, matrix_to_euler, skew,
-                        so3_exp, so3_right_jacobian, wrap_angle)
+                        skews, so3_exp, so3_right_jacobian, wrap_angle)
 
 N_INPUT = 4  # [v, wx, wy, wz] per sub-step
 
@@ -161,6 +161,76 @@ def motion_step(pose, step: StepInput, noise: MotionNoise):
     x, F, G = predict_pose(pose, step.dt, step.v, step.omega)
     Q = G @ input_covariance(step.v, step.dt, noise) @ G.T + process_noise(float(np.sum(step.dt)), noise)
     return x, F, Q
+
+
+def _batch_exp_and_jr(phi):
+    """``Exp(phi)`` and ``J_r(phi)`` for rotation vectors ``phi`` (k, 3), as
+    :func:`~..geometry.so3_exp` and :func:`~..geometry.so3_right_jacobian`."""
+    th2 = np.einsum("ki,ki->k", phi, phi)
+    small = th2 < 1e-12
+    th = np.sqrt(th2)
+    safe, safe2 = np.where(small, 1.0, th), np.where(small, 1.0, th2)
+    sin, cos = np.sin(th), np.cos(th)
+    a = np.where(small, 1.0 - th2 / 6.0, sin / safe)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - cos) / safe2)
+    c = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - sin) / (safe2 * safe))
+    K = skews(phi)
+    KK = K @ K
+    eye = np.eye(3)
+    return eye + a[:, None, None] * K + b[:, None, None] * KK, eye - b[:, None, None] * K + c[:, None, None] * KK
+
+
+def motion_increments(steps, noise: MotionNoise):
+    """Eq. (12) from the zero pose for many steps at once: the motion increment of each
+    step (the pose of the rover's frame at its end in the frame at its start) and its
+    covariance ``G Q_u G^T + Q``. What :func:`motion_step` gives from ``np.zeros(6)``,
+    vectorised over the steps: the body-fixed filter's prediction does not depend on its
+    state, so it can be computed as soon as the readings are in.
+
+    Returns ``(inc (K, 6), Q (K, 6, 6))`` in the order of ``steps``.
+    """
+    K = len(steps)
+    inc, Q = np.empty((K, 6)), np.empty((K, 6, 6))
+    by_n: dict[int, list[int]] = {}
+    for j, st in enumerate(steps):
+        by_n.setdefault(len(st.dt), []).append(j)
+    for n, idx in by_n.items():
+        k = len(idx)
+        dt = np.array([steps[j].dt for j in idx], dtype=float).reshape(k, n)
+        v = np.array([steps[j].v for j in idx], dtype=float).reshape(k, n)
+        w = np.array([steps[j].omega for j in idx], dtype=float).reshape(k, n, 3)
+        R, Jr = _batch_exp_and_jr((dt[..., None] * w).reshape(-1, 3))
+        R, Jr = R.reshape(k, n, 3, 3), Jr.reshape(k, n, 3, 3)
+        A = [np.broadcast_to(np.eye(3), (k, 3, 3))]
+        for i in range(n):
+            A.append(A[-1] @ R[:, i])
+        disp = np.stack([(dt[:, i] * v[:, i])[:, None] * A[i][:, :, 0] for i in range(n)], axis=1)
+        D = np.cumsum(disp[:, ::-1], axis=1)[:, ::-1]  # D[:, i] = sum_(j >= i) disp[:, j]
+        e1 = matrix_to_euler(A[n])
+        sx, cx = np.sin(e1[:, 0]), np.cos(e1[:, 0])
+        ty, cy = np.tan(e1[:, 1]), np.cos(e1[:, 1])
+        S1 = np.zeros((k, 3, 3))  # Eq. (3) at e1, for each step
+        S1[:, 0, 0], S1[:, 0, 1], S1[:, 0, 2] = 1.0, sx * ty, cx * ty
+        S1[:, 1, 1], S1[:, 1, 2] = cx, -sx
+        S1[:, 2, 1], S1[:, 2, 2] = sx / cy, cx / cy
+        S1AnT = S1 @ np.swapaxes(A[n], 1, 2)
+        G = np.zeros((k, 6, N_INPUT * n))
+        for i in range(n):
+            c = N_INPUT * i
+            G[:, :3, c] = dt[:, i, None] * A[i][:, :, 0]
+            AJ = A[i + 1] @ Jr[:, i]
+            if i + 1 < n:
+                G[:, :3, c + 1 : c + 4] = -dt[:, i, None, None] * (skews(D[:, i + 1]) @ AJ)
+            G[:, 3:, c + 1 : c + 4] = dt[:, i, None, None] * (S1AnT @ AJ)
+        var = np.empty((k, n, N_INPUT))
+        var[..., 0] = speed_sd(v, dt, noise) ** 2
+        var[..., 1:] = noise.gyro_sd**2
+        Qk = (G * var.reshape(k, 1, -1)) @ np.swapaxes(G, 1, 2)
+        period = dt.sum(axis=1)
+        Qk += process_noise(1.0, noise)[None] * period[:, None, None]
+        inc[idx, :3], inc[idx, 3:] = D[:, 0], e1
+        Q[idx] = Qk
+    return inc, Q
 
 
 # -- readings -> inputs ---------------------------------------------------------------

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import InputError
 from .ekf_core import FilterDiverged
 from .estimates import Estimates
-from .events import FrameEvent, filter_events
+from .events import FrameEvent, PredictEvent, filter_events
 from .settings import make_settings
 
 
@@ -49,7 +49,11 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         tick = now
 
     try:
-        for ev in events if events is not None else filter_events(run, s.period):
+        if events is None:
+            events = list(filter_events(run, s.period))
+            if hasattr(flt, "prepare"):  # a filter whose prediction needs no state computes it ahead
+                flt.prepare([ev.step for ev in events if isinstance(ev, PredictEvent)])
+        for ev in events:
             t_now = ev.t
             if isinstance(ev, FrameEvent):
                 flt.update_frame(ev.mast, ev.ids, ev.z)

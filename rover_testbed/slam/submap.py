@@ -66,7 +66,8 @@ def local_block(P, slots: dict, pose_idx, *, order=None):
 class JoiningFilter:
     """What both submap filters share: the global map, the size threshold, the counters
     summed over finished submaps, and the read-outs in G. A subclass keeps its local map
-    and provides ``_local_pose()`` (rover pose and covariance in the submap's base frame),
+    and provides ``_local_pose()`` (rover pose and covariance in the submap's base frame;
+    or overrides :meth:`pose_estimate`),
     ``_local_map()`` (rover pose, ids, landmarks and joint covariance in the base frame),
     ``_reset_local()`` and the counters ``_local_counts()``."""
 

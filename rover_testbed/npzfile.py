@@ -1,0 +1,70 @@
+"""Versioned ``.npz`` files with a JSON ``meta`` entry: the shared reader, writer and
+schema check behind Runs and Estimates. Every problem is an InputError of one line."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path
+from .errors import InputError
+
+# schema: field -> (dtype kind "f" | "i", trailing shape or None for a 2-D grid, length group)
+
+
+def validate_arrays(schema: dict, arrays: dict, where: str, remake: str) -> None:
+    """Check presence, dtype, trailing shape, finiteness and shared lengths of ``arrays``."""
+    lengths: dict[str, tuple[int, str]] = {}
+    for name, (kind, trailing, group) in schema.items():
+        if name not in arrays:
+            raise InputError(f"{where}: missing field '{name}'; the file is incomplete, {remake}")
+        a = np.asarray(arrays[name])
+        if a.dtype.kind not in ("f", "i", "u") or (kind == "f" and a.dtype.kind != "f"):
+            raise InputError(f"{where}: field '{name}' has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
+        if trailing is None:
+            if a.ndim != 2 or min(a.shape) < 2:
+                raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected a 2-D grid")
+            continue
+        if a.ndim != 1 + len(trailing) or a.shape[1:] != trailing:
+            raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected (n{''.join(', ' + str(d) for d in trailing)})")
+        if kind == "f" and not np.all(np.isfinite(a)):
+            raise InputError(f"{where}: field '{name}' holds non-finite values")
+        n = a.shape[0]
+        if group in lengths and lengths[group][0] != n:
+            other, m = lengths[group][1], lengths[group][0]
+            raise InputError(f"{where}: field '{name}' has {n} rows but '{other}' has {m}; they must match")
+        lengths.setdefault(group, (n, name))
+
+
+def write_npz(path, meta: dict, arrays: dict) -> Path:
+    """Write ``arrays`` and ``meta`` (as JSON) to ``path`` atomically."""
+    path = Path(path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta=np.array(json.dumps(meta, allow_nan=False)), **arrays)
+    return path
+
+
+def read_npz(path, what: str, remake: str) -> tuple[dict, dict]:
+    """``(meta, arrays)`` of a file written by :func:`write_npz`; ``what`` names the kind
+    of file and ``remake`` how to make a good one, for the error messages."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such {what} file; {remake}")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+        raise InputError(f"{path}: not a readable {what} file ({type(exc).__name__}: {exc}); it may be truncated, {remake}") from None
+    if "meta" not in data:
+        raise InputError(f"{path}: no 'meta' entry; this is not a {what} file")
+    try:
+        meta = json.loads(str(data.pop("meta")))
+    except json.JSONDecodeError:
+        raise InputError(f"{path}: the 'meta' entry is not valid JSON; the file is corrupt") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: the 'meta' entry is not a table; the file is corrupt")
+    return meta, data
