@@ -87,8 +87,9 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0)):
         for n in ("ekf", "submap", "bodyfixed"):
             est = run_filter(run, n)
             late = est.t > 0.75 * duration
-            parts.append(f"{n} {1e3 * est.step_wall_time[late].mean():.2f} ms/step "
-                         f"(state {est.landmarks_in_state[late].max()} lm, total {est.wall_time:.1f} s)")
+            parts.append(f"{n} {1e3 * np.median(est.step_wall_time[late]):.2f} ms/step median, "
+                         f"{1e3 * est.step_wall_time[late].mean():.2f} mean with joins "
+                         f"(state <= {est.landmarks_in_state[late].max()} lm, total {est.wall_time:.1f} s)")
         print(f"{count:5d} landmarks, {duration:.0f} s: " + "; ".join(parts))
 
 
