@@ -48,9 +48,10 @@ def write_npz(path, meta: dict, arrays: dict) -> Path:
     return path
 
 
-def read_npz(path, what: str, remake: str) -> tuple[dict, dict]:
+def read_npz(path, what: str, remake: str, required=(), version: int | None = None) -> tuple[dict, dict]:
     """``(meta, arrays)`` of a file written by :func:`write_npz`; ``what`` names the kind
-    of file and ``remake`` how to make a good one, for the error messages."""
+    of file and ``remake`` how to make a good one, for the error messages. ``required``:
+    meta keys that must be there; ``version``: the ``format_version`` this code reads."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such {what} file; {remake}")
@@ -67,4 +68,15 @@ def read_npz(path, what: str, remake: str) -> tuple[dict, dict]:
         raise InputError(f"{path}: the 'meta' entry is not valid JSON; the file is corrupt") from None
     if not isinstance(meta, dict):
         raise InputError(f"{path}: the 'meta' entry is not a table; the file is corrupt")
+    check_meta(meta, path, what, remake, required, version)
     return meta, data
+
+
+def check_meta(meta: dict, path, what: str, remake: str, required=(), version: int | None = None) -> None:
+    """Raise InputError if ``meta`` lacks a ``required`` key or has another format version."""
+    missing = [k for k in required if k not in meta]
+    if missing:
+        raise InputError(f"{path}: meta lacks {', '.join(missing)}; this is not a complete {what} file")
+    if version is not None and meta.get("format_version") != version:
+        raise InputError(f"{path}: {what} format version {meta.get('format_version')}, this rover-testbed reads "
+                         f"version {version}; {remake}")

@@ -189,12 +189,7 @@ class Run:
 
 def load_run(path) -> Run:
     """Load and validate a Run; any problem raises InputError with one clear line."""
-    meta, data = read_npz(path, "Run", _REMAKE)
-    missing = [k for k in _META_KEYS if k not in meta]
-    if missing:
-        raise InputError(f"{path}: meta lacks {', '.join(missing)}; this is not a Run file")
-    if meta["format_version"] != FORMAT_VERSION:
-        raise InputError(f"{path}: Run format version {meta['format_version']}, this rover-testbed reads version {FORMAT_VERSION}; re-simulate it with this version")
+    meta, data = read_npz(path, "Run", _REMAKE, _META_KEYS, FORMAT_VERSION)
     validate_arrays(_SCHEMA, data, str(path), _REMAKE)
     try:
         geometry = RoverGeometry(**{**meta["geometry"], "mast_offset": tuple(meta["geometry"]["mast_offset"])})

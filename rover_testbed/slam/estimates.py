@@ -42,7 +42,7 @@ from .. import __version__
 from ..errors import InputError
 from ..export import write_tum
 from ..geometry import euler_to_quat
-from ..npzfile import read_npz, validate_arrays, write_npz
+from ..npzfile import check_meta, read_npz, validate_arrays, write_npz
 
 FORMAT_VERSION = 1
 _KIND = "rover_testbed.estimates"
@@ -119,11 +119,7 @@ def load_estimates(path) -> Estimates:
     meta, data = read_npz(path, "Estimates", _REMAKE)
     if meta.get("kind") != _KIND:
         raise InputError(f"{path}: not an Estimates file (is it a Run? pass it to `rover-testbed slam` instead)")
-    missing = [k for k in _META if k not in meta]
-    if missing:
-        raise InputError(f"{path}: meta lacks {', '.join(missing)}; the file is corrupt")
-    if meta["format_version"] != FORMAT_VERSION:
-        raise InputError(f"{path}: Estimates format version {meta['format_version']}, this rover-testbed reads {FORMAT_VERSION}; re-run the filter")
+    check_meta(meta, path, "Estimates", _REMAKE, _META, FORMAT_VERSION)
     validate_arrays(_SCHEMA, data, str(path), _REMAKE)
     return Estimates(
         filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
