@@ -680,8 +680,8 @@ class LiveLogger:
     """
 
     def __init__(self, rec: rr.RecordingStream, geometry, *, fov=(math.radians(90), math.radians(60)),
-                 range_limits=(0.5, 30.0), truth_rate_hz: float = 5.0, batch_s: float = 1.0,
-                 trail_every_s: float = 2.0):
+                 range_limits=(0.5, 30.0), truth_rate_hz: float = 5.0, batch_s: float = 5.0,
+                 trail_every_s: float = 10.0):
         self.rec, self.geometry = rec, geometry
         self.truth_rate_hz, self.batch_s, self.trail_every_s = truth_rate_hz, batch_s, trail_every_s
         self._truth_bucket = -1  # last 1/truth_rate_hz bucket logged
