@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import euler_rate_matrix_inverse, euler_to_matrix, rot_y, rot_z, skew
+from .geometry import euler_rate_matrix_inverse, euler_to_matrix, rot_y, rot_z, skew, skews
 
 
 @dataclass(frozen=True)
@@ -192,3 +192,37 @@ def g_jacobians(z, pose, mast, geom: MastGeometry):
     G_pose = np.hstack([np.eye(3), -C @ skew(m_R) @ euler_rate_matrix_inverse(pose[3:6])])
     G_mast = C @ mast_rotation_jacobian(mast, m_C)
     return pose[:3] + C @ m_R, G_z, G_pose, G_mast
+
+
+def h_jacobians_batch(pose, landmarks, mast, geom: MastGeometry):
+    """:func:`h_jacobians` for k landmarks (k, 3) seen from one pose and mast: returns
+    ``(z (k, 3), H_pose (k, 3, 6), H_landmark (k, 3, 3), H_mast (k, 3, 2))``."""
+    pose = np.asarray(pose, dtype=float)
+    L = np.asarray(landmarks, dtype=float).reshape(-1, 3)
+    C, E = euler_to_matrix(pose[3:6]), euler_rate_matrix_inverse(pose[3:6])
+    m_R = (L - pose[:3]) @ C  # rows C^T (m - p)
+    Rz, Ry = rot_z(mast[0]), rot_y(mast[1])
+    M = Rz @ Ry
+    u = m_R - np.asarray(geom.offset)
+    q = u @ M  # rows M^T u
+    q[:, 2] -= geom.stick_length
+    qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
+    rho2 = qx * qx + qy * qy
+    rho = np.sqrt(rho2)
+    r2 = rho2 + qz * qz
+    r = np.sqrt(r2)
+    Dz = np.zeros((len(L), 3, 3))  # point_to_reading_jacobian of each q
+    Dz[:, 0, 0], Dz[:, 0, 1], Dz[:, 0, 2] = qx / r, qy / r, qz / r
+    Dz[:, 1, 0], Dz[:, 1, 1] = -qy / rho2, qx / rho2
+    Dz[:, 2, 0], Dz[:, 2, 1], Dz[:, 2, 2] = -qx * qz / (r2 * rho), -qy * qz / (r2 * rho), rho / r2
+    DzM = Dz @ M.T
+    H_landmark = DzM @ C.T
+    H_pose = np.concatenate([-H_landmark, DzM @ skews(m_R) @ E], axis=2)
+    # mast_rotation_transpose_jacobian for each u: [-Ry^T Rz^T (e_z x u), -Ry^T (e_y x Rz^T u)]
+    zc = np.column_stack([-u[:, 1], u[:, 0], np.zeros(len(L))])
+    w = u @ Rz  # rows Rz^T u
+    yc = np.column_stack([w[:, 2], np.zeros(len(L)), -w[:, 0]])
+    J_mast = np.stack([-(zc @ Rz) @ Ry, -yc @ Ry], axis=2)  # rows -Ry^T Rz^T zc, -Ry^T yc
+    H_mast = Dz @ J_mast
+    z = np.column_stack([r, np.arctan2(qy, qx), np.arctan2(qz, rho)])
+    return z, H_pose, H_landmark, H_mast

@@ -66,3 +66,18 @@ def test_known_geometry():
     view = M @ [1.0, 0.0, 0.0]
     assert view[2] < 0
     assert np.allclose(cm.h(pose, centre + 5.0 * view, np.array([pan, tilt]), GEOM), [5.0, 0.0, 0.0])
+
+
+def test_batched_h_jacobians_equal_the_single_ones():
+    from rover_testbed.camera_model import MastGeometry, h_jacobians, h_jacobians_batch
+
+    geom = MastGeometry((0.35, 0.0, 0.125), 1.0)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        pose = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
+        mast = rng.uniform(-1.0, 1.0, 2)
+        L = pose[:3] + rng.uniform(-10, 10, (8, 3))
+        batch = h_jacobians_batch(pose, L, mast, geom)
+        for i in range(len(L)):
+            for got, want in zip(batch, h_jacobians(pose, L[i], mast, geom)):
+                np.testing.assert_allclose(got[i], want, atol=1e-12)

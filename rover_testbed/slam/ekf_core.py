@@ -220,32 +220,29 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     pose_idx, mast_idx = sensor[:6], sensor[6:]
     stats = FrameStats()
     x, P = buf.x, buf.P
-    js, Hs, Hl, res = [], [], [], []
-    for i in range(len(ids)):
-        lid = int(ids[i])
-        if lid not in slots:
-            continue
-        j = slots[lid]
-        zh, H_pose, H_lm, H_mast = camera_model.h_jacobians(x[pose_idx], x[j : j + 3], x[mast_idx], geom)
-        r = np.asarray(z[i], dtype=float) - zh
-        r[1:] = wrap_angle(r[1:])  # azimuth, elevation residuals
-        H_s = np.hstack([H_pose, H_mast])
+    old = [i for i in range(len(ids)) if int(ids[i]) in slots]
+    if old:
+        js = np.array([slots[int(ids[i])] for i in old])
+        lm_idx = js[:, None] + np.arange(3)  # (k, 3) state indices of each landmark
+        zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x[pose_idx], x[lm_idx], x[mast_idx], geom)
+        r = np.asarray(z, dtype=float)[old] - zh
+        r[:, 1:] = wrap_angle(r[:, 1:])  # azimuth, elevation residuals
+        H_s = np.concatenate([H_pose, H_mast], axis=2)  # (k, 3, 8)
         if gate is not None:
-            Pss, Psl, Pll = P[np.ix_(sensor, sensor)], P[np.ix_(sensor, np.arange(j, j + 3))], P[j : j + 3, j : j + 3]
-            S = H_s @ Pss @ H_s.T + H_s @ Psl @ H_lm.T + H_lm @ Psl.T @ H_s.T + H_lm @ Pll @ H_lm.T + R
-            nis = _nis3(S, r)
-            if not math.isfinite(nis):
+            Psl = P[sensor][:, lm_idx].transpose(1, 0, 2)  # (k, 8, 3)
+            Pll = P[lm_idx[:, :, None], lm_idx[:, None, :]]  # (k, 3, 3)
+            HsPsl = H_s @ Psl @ np.swapaxes(H_lm, 1, 2)
+            S = H_s @ P[np.ix_(sensor, sensor)] @ np.swapaxes(H_s, 1, 2) + HsPsl + np.swapaxes(HsPsl, 1, 2) \
+                + H_lm @ Pll @ np.swapaxes(H_lm, 1, 2) + R
+            nis = np.array([_nis3(S[i], r[i]) for i in range(len(old))])
+            if not np.all(np.isfinite(nis)):
                 raise FilterDiverged("non-finite innovation")
-            if nis > gate:
-                stats.rejected += 1
-                continue
-        js.append(j)
-        Hs.append(H_s)
-        Hl.append(H_lm)
-        res.append(r)
-    if js:
-        update_stacked(buf, sensor, js, np.array(Hs), np.array(Hl), np.array(res), R)
-        stats.updated = len(js)
+            ok = nis <= gate
+            stats.rejected = int(np.sum(~ok))
+            js, H_s, H_lm, r = js[ok], H_s[ok], H_lm[ok], r[ok]
+        if len(js):
+            update_stacked(buf, sensor, js, H_s, H_lm, r, R)
+            stats.updated = len(js)
     for i in range(len(ids)):
         lid = int(ids[i])
         if lid in slots:
