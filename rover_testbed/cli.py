@@ -133,14 +133,35 @@ def _parse_filters(text: str) -> list[str]:
     return names
 
 
-def _run_filters(run, names, quiet=False):
+def _parse_filter_settings(items, names) -> dict:
+    """``--set FILTER.KEY=VALUE`` options -> {filter: {key: value}} (SI units; ``none``
+    resets a setting to its default; values are JSON numbers, true/false or none)."""
+    import json
+
+    out: dict[str, dict] = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        flt, dot, name = key.partition(".")
+        if not sep or not dot or not name:
+            raise InputError(f"--set {item}: expected FILTER.KEY=VALUE, e.g. --set submap.submap_size=80")
+        if flt not in names:
+            raise InputError(f"--set {item}: filter '{flt}' is not among --filters ({', '.join(names)})")
+        try:
+            value = None if text.strip().lower() == "none" else json.loads(text)
+        except json.JSONDecodeError:
+            raise InputError(f"--set {item}: '{text}' is not a number, true/false or none") from None
+        out.setdefault(flt, {})[name] = value
+    return out
+
+
+def _run_filters(run, names, settings=None, quiet=False):
     """Run each filter on ``run``; returns {name: (Estimates, summary dict)}."""
     from .metrics import summarize
     from .slam import run_filter
 
     results = {}
     for name in names:
-        est = run_filter(run, name)
+        est = run_filter(run, name, (settings or {}).get(name))
         results[name] = (est, summarize(run, est))
         if est.diverged and not quiet:
             print(f"warning: {est.message}", file=sys.stderr)
@@ -206,8 +227,9 @@ def cmd_slam(args):
     names = _parse_filters(args.filter)
     if args.out and len(names) != 1:
         raise InputError("--out: give one --filter when writing an Estimates file")
+    settings = _parse_filter_settings(args.set, names)
     run = load_run(args.run)
-    results = _run_filters(run, names)
+    results = _run_filters(run, names, settings)
     print_table({n: r[1] for n, r in results.items()})
     if args.out:
         results[names[0]][0].save(args.out)
@@ -265,6 +287,7 @@ class _LiveView:
 
 def cmd_run(args):
     names = _parse_filters(args.filters)
+    settings = _parse_filter_settings(args.set, names)
     s = _load_scenario_args(args)
     _check_rrd_path(args.rrd)
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
@@ -272,7 +295,7 @@ def cmd_run(args):
     _print_sim_summary(run, wall)
     if args.save_run:
         run.save(args.save_run)
-    results = _run_filters(run, names)
+    results = _run_filters(run, names, settings)
     print_table({n: r[1] for n, r in results.items()})
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
@@ -340,6 +363,11 @@ def _add_scenario_args(p, *, duration=True):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_set_arg(p):
+    p.add_argument("--set", action="append", metavar="FILTER.KEY=VALUE",
+                   help="a filter setting in SI units, e.g. submap.submap_size=80 or ekf.speed_sd=0.1 (repeatable)")
+
+
 def _add_viewer_args(p):
     p.add_argument("--rrd", help="write a Rerun recording (.rrd)")
     p.add_argument("--spawn", action="store_true", help="open a Rerun viewer and stream to it")
@@ -361,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", default="ekf", help="filter name, or several comma-separated (default: ekf)")
     p.add_argument("--out", help="Estimates file to write (.npz)")
     p.add_argument("--report", help="JSON report to write")
+    _add_set_arg(p)
     p.set_defaults(func=cmd_slam)
 
     p = sub.add_parser("run", help="simulate, run the filters on that Run, print a summary table")
@@ -368,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filters", default="ekf,submap,bodyfixed", help="comma-separated filter names (default: all three)")
     p.add_argument("--report", help="JSON report to write")
     p.add_argument("--save-run", help="also write the Run (.npz)")
+    _add_set_arg(p)
     _add_viewer_args(p)
     p.set_defaults(func=cmd_run)
 

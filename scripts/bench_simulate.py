@@ -9,7 +9,6 @@ Reports ratios and per-call costs, never asserts on wall time.
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import mujoco

@@ -1,6 +1,5 @@
 import os
 
-import numpy as np
 import pytest
 
 from rover_testbed.config import load_scenario

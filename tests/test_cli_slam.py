@@ -111,3 +111,15 @@ def test_viewer_flags_fail_fast_without_a_viewer(tmp_path, capsys, monkeypatch):
     _fails(capsys, ["run", "--duration", "2", "--spawn", "--rrd", str(tmp_path / "r.rrd")], tmp_path / "r.rrd", "--spawn")
     _fails(capsys, ["run", "--duration", "2", "--connect", "rerun+http://127.0.0.1:9/proxy"], None, "--connect")
     _fails(capsys, ["run", "--duration", "2", "--rrd", str(tmp_path / "r.txt")], None, "--rrd")
+
+
+def test_filter_settings_on_the_command_line(run_file, tmp_path, capsys):
+    rep = tmp_path / "r.json"
+    assert main(["slam", str(run_file), "--filter", "submap", "--set", "submap.submap_size=12",
+                 "--set", "submap.gate_probability=none", "--report", str(rep)]) == 0
+    fields = json.loads(rep.read_text())["filters"]["submap"]
+    assert fields["features_in_state_max"] < 12 + 40
+    _fails(capsys, ["slam", str(run_file), "--filter", "submap", "--set", "submap.submap_size=0"], None, "submap_size")
+    _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "ekf.nope=1"], None, "nope")
+    _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "submap.submap_size=3"], None, "submap")
+    _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "ekf.speed_sd=fast"], None, "fast")

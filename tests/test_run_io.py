@@ -1,7 +1,6 @@
 """The dataset: determinism, save/load, validation."""
 
 import json
-import zipfile
 
 import numpy as np
 import pytest
