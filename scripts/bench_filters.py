@@ -77,7 +77,8 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0)):
 
     The 2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state
     of up to 6000 entries, and 400 s of it takes tens of minutes here."""
-    print("== per-step cost vs map size (paper scenario; cost over the last quarter of the run) ==")
+    print("== per-step cost vs map size (paper scenario; mean over the last quarter of the run, "
+          "camera frames and joins included) ==")
     for count, duration in zip(counts, durations):
         s = load_scenario("paper")
         s.landmarks.count = count
@@ -87,9 +88,9 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0)):
         for n in ("ekf", "submap", "bodyfixed"):
             est = run_filter(run, n)
             late = est.t > 0.75 * duration
-            parts.append(f"{n} {1e3 * np.median(est.step_wall_time[late]):.2f} ms/step median, "
-                         f"{1e3 * est.step_wall_time[late].mean():.2f} mean with joins "
-                         f"(state <= {est.landmarks_in_state[late].max()} lm, total {est.wall_time:.1f} s)")
+            parts.append(f"{n} {1e3 * est.step_wall_time[late].mean():.2f} ms/step "
+                         f"(prediction-only steps {1e3 * np.median(est.step_wall_time[late]):.2f} ms; "
+                         f"state <= {est.landmarks_in_state[late].max()} lm; total {est.wall_time:.1f} s)")
         print(f"{count:5d} landmarks, {duration:.0f} s: " + "; ".join(parts))
 
 
