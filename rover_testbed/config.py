@@ -17,9 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
+from .paths import data_dir
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-SCENARIO_DIR = REPO_ROOT / "scenarios"
 
 
 @dataclass
@@ -301,7 +300,7 @@ def parse_scenario(text: str, where: str) -> Scenario:
 
 def scenario_presets() -> dict[str, Path]:
     """Built-in scenario presets: name -> file."""
-    return {p.stem: p for p in sorted(SCENARIO_DIR.glob("*.toml"))}
+    return {p.stem: p for p in sorted(data_dir("scenarios").glob("*.toml"))}
 
 
 def load_scenario(name_or_file: str) -> Scenario:

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .paths import data_dir
 
-TERRAIN_DIR = Path(__file__).resolve().parent.parent / "terrains"
 
 
 @dataclass
@@ -220,7 +220,7 @@ GENERATORS = {"flat": gen_flat, "slope": gen_slope, "gentle": gen_gentle,
 # -- presets and files -------------------------------------------------------------------
 
 def terrain_presets() -> dict[str, Path]:
-    return {p.stem: p for p in sorted(TERRAIN_DIR.glob("*.toml"))}
+    return {p.stem: p for p in sorted(data_dir("terrains").glob("*.toml"))}
 
 
 def load_preset_spec(name: str) -> dict:

@@ -99,3 +99,21 @@ def test_failed_save_leaves_the_old_file(short_runs, tmp_path, monkeypatch):
         short_runs[1].save(path)
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz"]
+
+
+def test_filters_give_the_same_estimates_on_the_same_run(short_runs):
+    from rover_testbed.slam import run_filter
+
+    run = short_runs[0]
+    for name in ("ekf", "submap", "bodyfixed"):
+        a, b = run_filter(run, name), run_filter(run, name)
+        for field in ("pose", "pose_cov", "landmark_pos", "landmark_cov", "features_added"):
+            assert np.array_equal(getattr(a, field), getattr(b, field)), (name, field)
+
+
+def test_missing_data_folder_is_a_clear_error(monkeypatch, tmp_path):
+    from rover_testbed import paths
+
+    monkeypatch.setattr(paths, "REPO_ROOT", tmp_path)
+    with pytest.raises(InputError, match="pip install -e"):
+        paths.data_dir("models")

@@ -4,16 +4,14 @@ geometry read back from the compiled model (no constants repeated here)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from ..paths import data_dir
 from ..run import WHEELS, RoverGeometry
 from ..terrain import Heightmap
 
-MODEL_DIR = Path(__file__).resolve().parent.parent.parent / "models"
-SCENE = MODEL_DIR / "scene.xml"
 
 
 def build_model(hm: Heightmap, gravity: float = 9.81, rocks=None) -> mujoco.MjModel:
@@ -24,7 +22,7 @@ def build_model(hm: Heightmap, gravity: float = 9.81, rocks=None) -> mujoco.MjMo
     along y. Heights go in as float ``userdata`` through MjSpec (a PNG would be flipped
     and quantised to 8 bits).
     """
-    spec = mujoco.MjSpec.from_file(str(SCENE))
+    spec = mujoco.MjSpec.from_file(str(data_dir("models") / "scene.xml"))
     spec.option.gravity = [0.0, 0.0, -gravity]
     Z = hm.heights
     lo, hi = float(Z.min()), float(Z.max())
