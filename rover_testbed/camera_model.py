@@ -226,3 +226,31 @@ def h_jacobians_batch(pose, landmarks, mast, geom: MastGeometry):
     H_mast = Dz @ J_mast
     z = np.column_stack([r, np.arctan2(qy, qx), np.arctan2(qz, rho)])
     return z, H_pose, H_landmark, H_mast
+
+
+def g_jacobians_batch(z, pose, mast, geom: MastGeometry):
+    """:func:`g_jacobians` for k readings (k, 3) from one pose and mast: returns
+    ``(m_G (k, 3), G_z (k, 3, 3), G_pose (k, 3, 6), G_mast (k, 3, 2))``."""
+    pose = np.asarray(pose, dtype=float)
+    z = np.asarray(z, dtype=float).reshape(-1, 3)
+    k = len(z)
+    C, E = euler_to_matrix(pose[3:6]), euler_rate_matrix_inverse(pose[3:6])
+    l, psi, e = z[:, 0], z[:, 1], z[:, 2]
+    ce, se, cp, sp = np.cos(e), np.sin(e), np.cos(psi), np.sin(psi)
+    m_C = np.column_stack([l * ce * cp, l * ce * sp, l * se + geom.stick_length])
+    Dq = np.zeros((k, 3, 3))  # reading_to_point_jacobian of each reading
+    Dq[:, 0, 0], Dq[:, 0, 1], Dq[:, 0, 2] = ce * cp, -l * ce * sp, -l * se * cp
+    Dq[:, 1, 0], Dq[:, 1, 1], Dq[:, 1, 2] = ce * sp, l * ce * cp, -l * se * sp
+    Dq[:, 2, 0], Dq[:, 2, 2] = se, l * ce
+    Rz, Ry = rot_z(mast[0]), rot_y(mast[1])
+    M = Rz @ Ry
+    m_R = m_C @ M.T + np.asarray(geom.offset)
+    G_z = (C @ M) @ Dq
+    G_pose = np.concatenate([np.broadcast_to(np.eye(3), (k, 3, 3)), -C @ skews(m_R) @ E], axis=2)
+    # mast_rotation_jacobian for each m_C: [e_z x (M v), Rz (e_y x (Ry v))]
+    Mv = m_C @ M.T
+    zc = np.column_stack([-Mv[:, 1], Mv[:, 0], np.zeros(k)])
+    Ryv = m_C @ Ry.T
+    yc = np.column_stack([Ryv[:, 2], np.zeros(k), -Ryv[:, 0]])
+    G_mast = C @ np.stack([zc, yc @ Rz.T], axis=2)
+    return pose[:3] + m_R @ C.T, G_z, G_pose, G_mast

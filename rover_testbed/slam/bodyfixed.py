@@ -101,9 +101,10 @@ class BodyFixedSlam(JoiningFilter):
         else:
             inc = dx
             P[INC, INC] = Q
+        if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P[INC, INC]))):
+            raise core.FilterDiverged("non-finite motion increment in predict")
         self.buf.x[INC] = inc
         self._pending = True
-        core.check_health(self.buf, "predict", full=False)
 
     def update_frame(self, mast, ids, z):
         """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""

@@ -243,14 +243,21 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
         if len(js):
             update_stacked(buf, sensor, js, H_s, H_lm, r, R)
             stats.updated = len(js)
+    new, seen = [], set()
     for i in range(len(ids)):
         lid = int(ids[i])
-        if lid in slots:
-            continue
+        if lid not in slots and lid not in seen:
+            new.append(i)
+            seen.add(lid)
+    if new:
+        # augmenting leaves the pose and mast entries as they are: one Jacobian pass for all
         x = buf.x
-        m, G_z, G_pose, G_mast = camera_model.g_jacobians(z[i], x[pose_idx], x[mast_idx], geom)
-        slots[lid] = augment(buf, sensor, m, np.hstack([G_pose, G_mast]), G_z, R).start
-        stats.added += 1
+        m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(np.asarray(z, dtype=float)[new], x[pose_idx],
+                                                                 x[mast_idx], geom)
+        G_s = np.concatenate([G_pose, G_mast], axis=2)
+        for j, i in enumerate(new):
+            slots[int(ids[i])] = augment(buf, sensor, m[j], G_s[j], G_z[j], R).start
+        stats.added = len(new)
     return stats
 
 
