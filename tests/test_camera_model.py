@@ -68,8 +68,9 @@ def test_known_geometry():
     assert np.allclose(cm.h(pose, centre + 5.0 * view, np.array([pan, tilt]), GEOM), [5.0, 0.0, 0.0])
 
 
-def test_batched_h_jacobians_equal_the_single_ones():
-    from rover_testbed.camera_model import MastGeometry, h_jacobians, h_jacobians_batch
+
+def test_batched_jacobians_equal_the_single_ones():
+    from rover_testbed.camera_model import MastGeometry, g_jacobians, g_jacobians_batch, h_jacobians, h_jacobians_batch
 
     geom = MastGeometry((0.35, 0.0, 0.125), 1.0)
     rng = np.random.default_rng(7)
@@ -77,22 +78,9 @@ def test_batched_h_jacobians_equal_the_single_ones():
         pose = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
         mast = rng.uniform(-1.0, 1.0, 2)
         L = pose[:3] + rng.uniform(-10, 10, (8, 3))
-        batch = h_jacobians_batch(pose, L, mast, geom)
-        for i in range(len(L)):
-            for got, want in zip(batch, h_jacobians(pose, L[i], mast, geom)):
-                np.testing.assert_allclose(got[i], want, atol=1e-12)
-
-
-def test_batched_g_jacobians_equal_the_single_ones():
-    from rover_testbed.camera_model import MastGeometry, g_jacobians, g_jacobians_batch
-
-    geom = MastGeometry((0.35, 0.0, 0.125), 1.0)
-    rng = np.random.default_rng(8)
-    for _ in range(5):
-        pose = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
-        mast = rng.uniform(-1.0, 1.0, 2)
         Z = np.column_stack([rng.uniform(1, 25, 8), rng.uniform(-0.8, 0.8, 8), rng.uniform(-0.5, 0.5, 8)])
-        batch = g_jacobians_batch(Z, pose, mast, geom)
-        for i in range(len(Z)):
-            for got, want in zip(batch, g_jacobians(Z[i], pose, mast, geom)):
-                np.testing.assert_allclose(got[i], want, atol=1e-12)
+        for batch, single, args in ((h_jacobians_batch(pose, L, mast, geom), h_jacobians, lambda i: (pose, L[i])),
+                                    (g_jacobians_batch(Z, pose, mast, geom), g_jacobians, lambda i: (Z[i], pose))):
+            for i in range(8):
+                for got, want in zip(batch, single(*args(i), mast, geom)):
+                    np.testing.assert_allclose(got[i], want, atol=1e-12)

@@ -179,9 +179,9 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R) -> N
     the landmark at ``slots_j[i]``; ``H_sensor`` (m, 3, len(sensor)), ``H_lm`` (m, 3, 3),
     residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each.
 
-    Same maths as :func:`update` with a block-sparse ``H`` (3m columns of ``P H^T`` from
-    the touched entries only), so one rank-3m correction ``P -= V V^T`` replaces m
-    rank-3 ones: the same O(n^2 m) flops in one BLAS pass instead of m passes over P.
+    It is :func:`update` with the block-sparse ``H`` of the whole frame (``P H^T`` from
+    the touched columns only), so one rank-3m correction ``P -= V V^T`` replaces m rank-3
+    ones: the same O(n^2 m) flops in one BLAS pass instead of m passes over P.
     """
     m, ns = len(slots_j), len(sensor)
     idx = np.concatenate([sensor] + [np.arange(j, j + 3) for j in slots_j])
@@ -189,18 +189,7 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R) -> N
     for i in range(m):
         H[3 * i : 3 * i + 3, :ns] = H_sensor[i]
         H[3 * i : 3 * i + 3, ns + 3 * i : ns + 3 * i + 3] = H_lm[i]
-    P = buf.P
-    B = P[:, idx] @ H.T
-    S = H @ B[idx] + np.kron(np.eye(m), R)
-    S = 0.5 * (S + S.T)
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        raise FilterDiverged("innovation covariance S is not positive definite") from None
-    a = np.linalg.solve(L, np.asarray(r, dtype=float).ravel())
-    V = np.linalg.solve(L, B.T).T  # B L^-T
-    buf.x[:] += V @ a
-    P -= V @ V.T
+    update(buf, idx, H, np.asarray(r, dtype=float).ravel(), np.kron(np.eye(m), R))
 
 
 def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeometry,
