@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import euler_rate_matrix_inverse, euler_to_matrix, rot_y, rot_z, skew, skews
+from .geometry import euler_rate_matrix_inverse, euler_to_matrix, rot_y, rot_z, skews
 
 
 @dataclass(frozen=True)
@@ -97,106 +97,33 @@ def g(z, pose, mast, geom: MastGeometry) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
-# Analytic Jacobians of h and g (one landmark at a time), for the filters.
+# Analytic Jacobians of h and g (many landmarks from one pose at a time), for the filters.
 # ---------------------------------------------------------------------------------------
 
 
 
-def _z_cross(v) -> np.ndarray:
-    """``e_z x v``."""
-    return np.array([-v[1], v[0], 0.0])
-
-
-def _y_cross(v) -> np.ndarray:
-    """``e_y x v``."""
-    return np.array([v[2], 0.0, -v[0]])
-
-
-def point_to_reading_jacobian(q) -> np.ndarray:
-    """``d [l, psi, e] / d q`` (3, 3) of :func:`point_to_reading` for one point ``q``."""
-    qx, qy, qz = q
-    rho2 = qx * qx + qy * qy
-    rho = np.sqrt(rho2)
-    r2 = rho2 + qz * qz
-    r = np.sqrt(r2)
-    return np.array(
-        [
-            [qx / r, qy / r, qz / r],
-            [-qy / rho2, qx / rho2, 0.0],
-            [-qx * qz / (r2 * rho), -qy * qz / (r2 * rho), rho / r2],
-        ]
-    )
-
-
-def reading_to_point_jacobian(z) -> np.ndarray:
-    """``d q / d [l, psi, e]`` (3, 3) of :func:`reading_to_point` for one reading ``z``."""
-    l, psi, e = z
-    ce, se, cp, sp = np.cos(e), np.sin(e), np.cos(psi), np.sin(psi)
-    return np.array(
-        [
-            [ce * cp, -l * ce * sp, -l * se * cp],
-            [ce * sp, l * ce * cp, -l * se * sp],
-            [se, 0.0, l * ce],
-        ]
-    )
-
-
-def mast_rotation_jacobian(mast, v) -> np.ndarray:
-    """``d (mast_rotation(mast) @ v) / d [pan, tilt]`` (3, 2)."""
-    Rz, Ry = rot_z(mast[0]), rot_y(mast[1])
-    Mv = Rz @ (Ry @ v)
-    return np.column_stack([_z_cross(Mv), Rz @ _y_cross(Ry @ v)])
-
-
-def mast_rotation_transpose_jacobian(mast, v) -> np.ndarray:
-    """``d (mast_rotation(mast)^T @ v) / d [pan, tilt]`` (3, 2)."""
-    RzT, RyT = rot_z(mast[0]).T, rot_y(mast[1]).T
-    u = RzT @ v
-    return np.column_stack([-RyT @ (RzT @ _z_cross(v)), -RyT @ _y_cross(u)])
-
-
 def h_jacobians(pose, landmark, mast, geom: MastGeometry):
-    """Reading of one global landmark and its Jacobians (Eq. (34)'s blocks, plus the mast).
-
-    Returns ``(z (3,), H_pose (3, 6), H_landmark (3, 3), H_mast (3, 2))``, with ``z`` equal
-    to :func:`h`. Chain: ``m_R = C^T (m - p)``, ``q = M^T (m_R - d) - [0, 0, L_a]``.
-    """
-    pose = np.asarray(pose, dtype=float)
-    C = euler_to_matrix(pose[3:6])
-    m_R = C.T @ (np.asarray(landmark, dtype=float) - pose[:3])
-    M = mast_rotation(mast)
-    u = m_R - np.asarray(geom.offset)
-    q = M.T @ u
-    q[2] -= geom.stick_length
-    Dz = point_to_reading_jacobian(q)
-    DzM = Dz @ M.T  # d z / d m_R
-    H_landmark = DzM @ C.T
-    H_pose = np.hstack([-H_landmark, DzM @ skew(m_R) @ euler_rate_matrix_inverse(pose[3:6])])
-    H_mast = Dz @ mast_rotation_transpose_jacobian(mast, u)
-    return point_to_reading(q), H_pose, H_landmark, H_mast
+    """Reading of one global landmark and its Jacobians (Eq. (34)'s blocks, plus the mast):
+    ``(z (3,), H_pose (3, 6), H_landmark (3, 3), H_mast (3, 2))``; one landmark of
+    :func:`h_jacobians_batch`."""
+    return tuple(a[0] for a in h_jacobians_batch(pose, np.asarray(landmark, dtype=float)[None], mast, geom))
 
 
 def g_jacobians(z, pose, mast, geom: MastGeometry):
-    """Inverse observation of one reading and its Jacobians (Eq. (29), plus the mast).
-
-    Returns ``(m_G (3,), G_z (3, 3), G_pose (3, 6), G_mast (3, 2))``, with ``m_G`` equal
-    to :func:`g`.
-    """
-    pose = np.asarray(pose, dtype=float)
-    C = euler_to_matrix(pose[3:6])
-    m_C = reading_to_point(z)
-    m_C[2] += geom.stick_length
-    M = mast_rotation(mast)
-    m_R = M @ m_C + np.asarray(geom.offset)
-    G_z = C @ M @ reading_to_point_jacobian(z)
-    G_pose = np.hstack([np.eye(3), -C @ skew(m_R) @ euler_rate_matrix_inverse(pose[3:6])])
-    G_mast = C @ mast_rotation_jacobian(mast, m_C)
-    return pose[:3] + C @ m_R, G_z, G_pose, G_mast
+    """Inverse observation of one reading and its Jacobians (Eq. (29), plus the mast):
+    ``(m_G (3,), G_z (3, 3), G_pose (3, 6), G_mast (3, 2))``; one reading of
+    :func:`g_jacobians_batch`."""
+    return tuple(a[0] for a in g_jacobians_batch(np.asarray(z, dtype=float)[None], pose, mast, geom))
 
 
 def h_jacobians_batch(pose, landmarks, mast, geom: MastGeometry):
-    """:func:`h_jacobians` for k landmarks (k, 3) seen from one pose and mast: returns
-    ``(z (k, 3), H_pose (k, 3, 6), H_landmark (k, 3, 3), H_mast (k, 3, 2))``."""
+    """Readings of k global landmarks (k, 3) from one pose and mast, equal to :func:`h`,
+    and their Jacobians ``(z (k, 3), H_pose (k, 3, 6), H_landmark (k, 3, 3), H_mast (k, 3, 2))``.
+
+    Chain: ``m_R = C^T (m - p)``, ``q = M^T (m_R - d) - [0, 0, L_a]``, ``z = r(q)``; with
+    ``Dz = dz/dq``: ``H_landmark = Dz M^T C^T``, ``H_pose = [-H_landmark, Dz M^T [m_R]x E]``,
+    ``H_mast = Dz d(M^T u)/d[pan, tilt]``.
+    """
     pose = np.asarray(pose, dtype=float)
     L = np.asarray(landmarks, dtype=float).reshape(-1, 3)
     C, E = euler_to_matrix(pose[3:6]), euler_rate_matrix_inverse(pose[3:6])
@@ -224,13 +151,12 @@ def h_jacobians_batch(pose, landmarks, mast, geom: MastGeometry):
     yc = np.column_stack([w[:, 2], np.zeros(len(L)), -w[:, 0]])
     J_mast = np.stack([-(zc @ Rz) @ Ry, -yc @ Ry], axis=2)  # rows -Ry^T Rz^T zc, -Ry^T yc
     H_mast = Dz @ J_mast
-    z = np.column_stack([r, np.arctan2(qy, qx), np.arctan2(qz, rho)])
-    return z, H_pose, H_landmark, H_mast
+    return point_to_reading(q), H_pose, H_landmark, H_mast  # the same function h uses
 
 
 def g_jacobians_batch(z, pose, mast, geom: MastGeometry):
-    """:func:`g_jacobians` for k readings (k, 3) from one pose and mast: returns
-    ``(m_G (k, 3), G_z (k, 3, 3), G_pose (k, 3, 6), G_mast (k, 3, 2))``."""
+    """Global positions of k readings (k, 3) from one pose and mast, equal to :func:`g`,
+    and their Jacobians ``(m_G (k, 3), G_z (k, 3, 3), G_pose (k, 3, 6), G_mast (k, 3, 2))``."""
     pose = np.asarray(pose, dtype=float)
     z = np.asarray(z, dtype=float).reshape(-1, 3)
     k = len(z)

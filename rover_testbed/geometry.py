@@ -36,7 +36,18 @@ def rot_z(a: float) -> np.ndarray:
 
 
 def euler_to_matrix(euler) -> np.ndarray:
-    """``C_R^G`` from ``[roll, pitch, yaw]``: Eq. (2) with the rows of NOTES.md."""
+    """``C_R^G`` from ``[roll, pitch, yaw]``: Eq. (2) with the rows of NOTES.md.
+
+    One attitude (3,) -> (3, 3), or a stack (..., 3) -> (..., 3, 3).
+    """
+    if np.ndim(euler) > 1:
+        e = np.asarray(euler, dtype=float)
+        sx, sy, sz = np.sin(e[..., 0]), np.sin(e[..., 1]), np.sin(e[..., 2])
+        cx, cy, cz = np.cos(e[..., 0]), np.cos(e[..., 1]), np.cos(e[..., 2])
+        rows = [[cy * cz, -cx * sz + sx * sy * cz, sx * sz + cx * sy * cz],
+                [cy * sz, cx * cz + sx * sy * sz, -sx * cz + cx * sy * sz],
+                [-sy, sx * cy, cx * cy]]
+        return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
     x, y, z = float(euler[0]), float(euler[1]), float(euler[2])
     sx, sy, sz = math.sin(x), math.sin(y), math.sin(z)
     cx, cy, cz = math.cos(x), math.cos(y), math.cos(z)
@@ -65,7 +76,15 @@ def matrix_to_euler(C) -> np.ndarray:
 
 
 def euler_rate_matrix(euler) -> np.ndarray:
-    """``S_w^G`` of Eq. (3): Euler-angle rates = S @ body angular rates."""
+    """``S_w^G`` of Eq. (3): Euler-angle rates = S @ body angular rates. (3,) or (..., 3)."""
+    if np.ndim(euler) > 1:
+        e = np.asarray(euler, dtype=float)
+        sx, cx, ty, cy = np.sin(e[..., 0]), np.cos(e[..., 0]), np.tan(e[..., 1]), np.cos(e[..., 1])
+        out = np.zeros(e.shape[:-1] + (3, 3))
+        out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = 1.0, sx * ty, cx * ty
+        out[..., 1, 1], out[..., 1, 2] = cx, -sx
+        out[..., 2, 1], out[..., 2, 2] = sx / cy, cx / cy
+        return out
     sx, cx = math.sin(euler[0]), math.cos(euler[0])
     ty, cy = math.tan(euler[1]), math.cos(euler[1])
     return np.array(
@@ -128,31 +147,19 @@ def skew(v) -> np.ndarray:
 
 
 def euler_rate_matrix_inverse(euler) -> np.ndarray:
-    """``E = (S_w^G)^-1`` of Eq. (3): body angular rates = E @ Euler-angle rates."""
+    """``E = (S_w^G)^-1`` of Eq. (3): body angular rates = E @ Euler-angle rates.
+    (3,) or (..., 3)."""
+    if np.ndim(euler) > 1:
+        e = np.asarray(euler, dtype=float)
+        sx, cx, sy, cy = np.sin(e[..., 0]), np.cos(e[..., 0]), np.sin(e[..., 1]), np.cos(e[..., 1])
+        out = np.zeros(e.shape[:-1] + (3, 3))
+        out[..., 0, 0], out[..., 0, 2] = 1.0, -sy
+        out[..., 1, 1], out[..., 1, 2] = cx, sx * cy
+        out[..., 2, 1], out[..., 2, 2] = -sx, cx * cy
+        return out
     sx, cx = math.sin(euler[0]), math.cos(euler[0])
     sy, cy = math.sin(euler[1]), math.cos(euler[1])
     return np.array([[1.0, 0.0, -sy], [0.0, cx, sx * cy], [0.0, -sx, cx * cy]])
-
-
-def rotate_jacobian(euler, v) -> np.ndarray:
-    """``d(C(euler) @ v) / d euler`` (3, 3): ``-C [v]x E``."""
-    return -euler_to_matrix(euler) @ skew(v) @ euler_rate_matrix_inverse(euler)
-
-
-def rotate_transpose_jacobian(euler, v) -> np.ndarray:
-    """``d(C(euler)^T @ v) / d euler`` (3, 3): ``[C^T v]x E``."""
-    return skew(euler_to_matrix(euler).T @ v) @ euler_rate_matrix_inverse(euler)
-
-
-def euler_rate_jacobian(euler, omega) -> np.ndarray:
-    """``d(S_w^G(euler) @ omega) / d euler`` (3, 3), Eq. (3) differentiated; S does not
-    depend on yaw, so the last column is zero."""
-    sx, cx = np.sin(euler[0]), np.cos(euler[0])
-    ty, cy = np.tan(euler[1]), np.cos(euler[1])
-    wy, wz = omega[1], omega[2]
-    a = sx * wy + cx * wz  # S @ omega = [wx + ty a, cx wy - sx wz, a / cy]
-    b = cx * wy - sx * wz  # = d a / d roll
-    return np.array([[ty * b, a / cy**2, 0.0], [-a, 0.0, 0.0], [b / cy, a * ty / cy, 0.0]])
 
 
 def compose(a, b, jacobians: bool = False):
@@ -170,7 +177,7 @@ def compose(a, b, jacobians: bool = False):
     # attitude: a perturbs C_c by the body angle C_b^T E_a de_a, b by E_b de_b
     Sc, Ea = euler_rate_matrix(c[3:]), euler_rate_matrix_inverse(a[3:])
     J_a = np.eye(6)
-    J_a[:3, 3:] = -Ca @ skew(b[:3]) @ Ea  # rotate_jacobian(a, p_b)
+    J_a[:3, 3:] = -Ca @ skew(b[:3]) @ Ea  # d(C_a p_b)/de_a
     J_a[3:, 3:] = Sc @ Cb.T @ Ea
     J_b = np.zeros((6, 6))
     J_b[:3, :3] = Ca
@@ -191,7 +198,7 @@ def inverse(a, jacobians: bool = False):
     J = np.zeros((6, 6))
     J[:3, :3] = -Ca.T
     Ea = euler_rate_matrix_inverse(a[3:])
-    J[:3, 3:] = -skew(inv[:3] * -1.0) @ Ea  # -rotate_transpose_jacobian(a, p_a): C_a^T p_a = -inv_p
+    J[:3, 3:] = skew(inv[:3]) @ Ea  # d(-C_a^T p_a)/de_a = -[C_a^T p_a]x E_a, and C_a^T p_a = -inv_p
     # C_a^T perturbed by body angle w becomes C_a^T (I - [C_a w]x)
     J[3:, 3:] = -euler_rate_matrix(inv[3:]) @ Ca @ Ea
     return inv, J
@@ -200,30 +207,21 @@ def inverse(a, jacobians: bool = False):
 def compose_point(a, p, jacobians: bool = False):
     """``a ⊕ p``: point ``p`` (in frame ``a``) in ``a``'s parent frame, ``p_a + C_a p``.
 
-    With ``jacobians=True`` returns ``(q, J_a (3, 6), J_p (3, 3))``.
+    With ``jacobians=True`` returns ``(q, J_a (3, 6), J_p (3, 3))``. One point of
+    :func:`compose_points`.
     """
-    a, p = np.asarray(a, dtype=float), np.asarray(p, dtype=float)
-    Ca = euler_to_matrix(a[3:])
-    q = a[:3] + Ca @ p
-    if not jacobians:
-        return q
-    J_a = np.hstack([np.eye(3), rotate_jacobian(a[3:], p)])
-    return q, J_a, Ca
+    q, J_a, J_p = compose_points(a, np.asarray(p, dtype=float)[None])
+    return (q[0], J_a[0], J_p) if jacobians else q[0]
 
 
 def inverse_compose_point(a, q, jacobians: bool = False):
     """``⊖a ⊕ q``: parent-frame point ``q`` in frame ``a``, ``C_a^T (q - p_a)``.
 
-    With ``jacobians=True`` returns ``(p, J_a (3, 6), J_q (3, 3))``.
+    With ``jacobians=True`` returns ``(p, J_a (3, 6), J_q (3, 3))``. One point of
+    :func:`inverse_compose_points`.
     """
-    a, q = np.asarray(a, dtype=float), np.asarray(q, dtype=float)
-    Ca = euler_to_matrix(a[3:])
-    d = q - a[:3]
-    p = Ca.T @ d
-    if not jacobians:
-        return p
-    J_a = np.hstack([-Ca.T, rotate_transpose_jacobian(a[3:], d)])
-    return p, J_a, Ca.T
+    p, J_a, J_q = inverse_compose_points(a, np.asarray(q, dtype=float)[None])
+    return (p[0], J_a[0], J_q) if jacobians else p[0]
 
 
 def skews(V) -> np.ndarray:
@@ -243,7 +241,7 @@ def compose_points(a, P):
     Ca, E = euler_to_matrix(a[3:]), euler_rate_matrix_inverse(a[3:])
     J_a = np.empty((len(P), 3, 6))
     J_a[:, :, :3] = np.eye(3)
-    J_a[:, :, 3:] = -Ca @ skews(P) @ E  # rotate_jacobian for each point
+    J_a[:, :, 3:] = -Ca @ skews(P) @ E  # d(C_a p)/de_a = -C_a [p]x E_a
     return a[:3] + P @ Ca.T, J_a, Ca
 
 
@@ -255,31 +253,23 @@ def inverse_compose_points(a, Q):
     P = (Q - a[:3]) @ Ca  # rows C_a^T (q - p_a)
     J_a = np.empty((len(Q), 3, 6))
     J_a[:, :, :3] = -Ca.T
-    J_a[:, :, 3:] = skews(P) @ E  # rotate_transpose_jacobian for each point
+    J_a[:, :, 3:] = skews(P) @ E  # d(C_a^T d)/de_a = [C_a^T d]x E_a
     return P, J_a, Ca.T
 
 
-def so3_exp(phi) -> np.ndarray:
-    """Rotation matrix of the rotation vector ``phi`` (rad): Rodrigues' formula."""
+def so3_exp_and_right_jacobian(phi):
+    """``Exp(phi)`` (Rodrigues) and ``J_r(phi)`` (``Exp(phi + d) ~= Exp(phi) Exp(J_r d)``) of
+    rotation vectors ``phi`` (..., 3), rad -> two (..., 3, 3)."""
     phi = np.asarray(phi, dtype=float)
-    th2 = float(phi @ phi)
-    K = skew(phi)
-    if th2 < 1e-12:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        th = np.sqrt(th2)
-        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def so3_right_jacobian(phi) -> np.ndarray:
-    """``J_r(phi)``: ``Exp(phi + d) ~= Exp(phi) Exp(J_r(phi) d)`` for small ``d``."""
-    phi = np.asarray(phi, dtype=float)
-    th2 = float(phi @ phi)
-    K = skew(phi)
-    if th2 < 1e-12:
-        a, b = 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
-    else:
-        th = np.sqrt(th2)
-        a, b = (1.0 - np.cos(th)) / th2, (th - np.sin(th)) / (th2 * th)
-    return np.eye(3) - a * K + b * (K @ K)
+    th2 = np.sum(phi * phi, axis=-1)
+    small = th2 < 1e-12
+    th = np.sqrt(th2)
+    safe, safe2 = np.where(small, 1.0, th), np.where(small, 1.0, th2)
+    sin, cos = np.sin(th), np.cos(th)
+    a = np.where(small, 1.0 - th2 / 6.0, sin / safe)[..., None, None]
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - cos) / safe2)[..., None, None]
+    c = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - sin) / (safe2 * safe))[..., None, None]
+    K = skews(phi)
+    KK = K @ K
+    eye = np.eye(3)
+    return eye + a * K + b * KK, eye - b * K + c * KK

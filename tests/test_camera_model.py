@@ -69,18 +69,25 @@ def test_known_geometry():
 
 
 
-def test_batched_jacobians_equal_the_single_ones():
-    from rover_testbed.camera_model import MastGeometry, g_jacobians, g_jacobians_batch, h_jacobians, h_jacobians_batch
+def test_batched_jacobians_for_many_landmarks():
+    """Values equal h and g; every landmark's Jacobians match finite differences."""
+    from rover_testbed.camera_model import MastGeometry, g, g_jacobians_batch, h, h_jacobians_batch
 
     geom = MastGeometry((0.35, 0.0, 0.125), 1.0)
     rng = np.random.default_rng(7)
-    for _ in range(5):
-        pose = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
-        mast = rng.uniform(-1.0, 1.0, 2)
-        L = pose[:3] + rng.uniform(-10, 10, (8, 3))
-        Z = np.column_stack([rng.uniform(1, 25, 8), rng.uniform(-0.8, 0.8, 8), rng.uniform(-0.5, 0.5, 8)])
-        for batch, single, args in ((h_jacobians_batch(pose, L, mast, geom), h_jacobians, lambda i: (pose, L[i])),
-                                    (g_jacobians_batch(Z, pose, mast, geom), g_jacobians, lambda i: (Z[i], pose))):
-            for i in range(8):
-                for got, want in zip(batch, single(*args(i), mast, geom)):
-                    np.testing.assert_allclose(got[i], want, atol=1e-12)
+    pose = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
+    mast = rng.uniform(-1.0, 1.0, 2)
+    L = pose[:3] + rng.uniform(-10, 10, (8, 3))
+    z, H_pose, H_lm, H_mast = h_jacobians_batch(pose, L, mast, geom)
+    assert np.array_equal(z, h(pose, L, mast, geom))
+    for i in range(len(L)):
+        np.testing.assert_allclose(H_pose[i], numeric_jacobian(lambda x: h(x, L[i], mast, geom), pose), atol=1e-6)
+        np.testing.assert_allclose(H_lm[i], numeric_jacobian(lambda x: h(pose, x, mast, geom), L[i]), atol=1e-6)
+        np.testing.assert_allclose(H_mast[i], numeric_jacobian(lambda x: h(pose, L[i], x, geom), mast), atol=1e-6)
+    Z = np.column_stack([rng.uniform(1, 25, 8), rng.uniform(-0.8, 0.8, 8), rng.uniform(-0.5, 0.5, 8)])
+    m, G_z, G_pose, G_mast = g_jacobians_batch(Z, pose, mast, geom)
+    np.testing.assert_allclose(m, g(Z, pose, mast, geom), atol=1e-12)
+    for i in range(len(Z)):
+        np.testing.assert_allclose(G_z[i], numeric_jacobian(lambda x: g(x, pose, mast, geom), Z[i]), atol=1e-5)
+        np.testing.assert_allclose(G_pose[i], numeric_jacobian(lambda x: g(Z[i], x, mast, geom), pose), atol=1e-5)
+        np.testing.assert_allclose(G_mast[i], numeric_jacobian(lambda x: g(Z[i], pose, x, geom), mast), atol=1e-5)

@@ -44,14 +44,20 @@ def test_point_jacobians(seed):
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-def test_rotation_and_rate_jacobians(seed):
+def test_rate_matrices_and_their_stacked_forms(seed):
     rng = np.random.default_rng(seed)
-    e, v = random_pose(rng)[3:], rng.normal(size=3)
-    assert np.allclose(G.rotate_jacobian(e, v), numeric_jacobian(lambda x: G.euler_to_matrix(x) @ v, e), atol=1e-7)
-    assert np.allclose(G.rotate_transpose_jacobian(e, v),
-                       numeric_jacobian(lambda x: G.euler_to_matrix(x).T @ v, e), atol=1e-7)
-    assert np.allclose(G.euler_rate_jacobian(e, v), numeric_jacobian(lambda x: G.euler_rate_matrix(x) @ v, e), atol=1e-6)
-    assert np.allclose(G.euler_rate_matrix_inverse(e) @ G.euler_rate_matrix(e), np.eye(3))
+    E3 = np.array([random_pose(rng)[3:] for _ in range(4)])
+    assert np.allclose(G.euler_rate_matrix_inverse(E3[0]) @ G.euler_rate_matrix(E3[0]), np.eye(3))
+    for f in (G.euler_to_matrix, G.euler_rate_matrix, G.euler_rate_matrix_inverse):
+        stacked = f(E3)
+        for i in range(4):
+            np.testing.assert_allclose(stacked[i], f(E3[i]), atol=1e-15)
+    R, Jr = G.so3_exp_and_right_jacobian(np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.5]]))
+    np.testing.assert_allclose(R[0], np.eye(3))
+    phi, d = np.array([0.3, -0.2, 0.5]), 1e-6 * np.array([1.0, 2.0, -1.0])
+    R2, _ = G.so3_exp_and_right_jacobian(phi + d)
+    R3, _ = G.so3_exp_and_right_jacobian(Jr[1] @ d)
+    np.testing.assert_allclose(R2, R[1] @ R3, atol=1e-11)  # Exp(phi + d) = Exp(phi) Exp(J_r d)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import (euler_rate_matrix, euler_rate_matrix_inverse, euler_to_matrix, matrix_to_euler, skew,
-                        skews, so3_exp, so3_right_jacobian, wrap_angle)
+from ..geometry import (euler_rate_matrix, euler_rate_matrix_inverse, euler_to_matrix, matrix_to_euler, skews,
+                        so3_exp_and_right_jacobian, wrap_angle)
 
 N_INPUT = 4  # [v, wx, wy, wz] per sub-step
 
@@ -81,13 +81,22 @@ def substep(pose, dt: float, v: float, omega):
 
 
 def predict_pose(pose, dt, v, omega):
-    """Eq. (12) over the sub-steps of one filter period, with its Jacobians.
+    """Eq. (12) over the sub-steps of one filter period: one pose of :func:`predict_poses`.
+    Returns ``(pose' (6,), F (6, 6), G (6, 4 n))``."""
+    out, F, G = predict_poses(np.asarray(pose, dtype=float)[None], np.asarray(dt, dtype=float)[None],
+                              np.asarray(v, dtype=float)[None], np.asarray(omega, dtype=float).reshape(1, -1, 3))
+    return out[0], F[0], G[0]
 
-    Sub-step i: ``p += dt_i C_(i-1) [v_i, 0, 0]`` (Eq. (12), position rows) and
-    ``C_i = C_(i-1) Exp(dt_i w_i)``, which is Eq. (12)'s ``e += dt S_w^G(e) w`` to first
-    order in dt but, unlike it, does not depend on the frame the pose is written in (the
-    submap and body-fixed filters integrate in local frames and must agree with EKF-SLAM
-    in G; a departure, README). With ``A_i = R_1 ... R_i`` (rotation since the start) the
+
+def predict_poses(poses, dt, v, omega):
+    """Eq. (12) over n sub-steps for k poses at once, with its Jacobians.
+
+    ``poses`` (k, 6), sub-step lengths ``dt`` (k, n) s, speeds ``v`` (k, n) m/s, body rates
+    ``omega`` (k, n, 3) rad/s. Sub-step i: ``p += dt_i C_(i-1) [v_i, 0, 0]`` (Eq. (12),
+    position rows) and ``C_i = C_(i-1) Exp(dt_i w_i)``, which is Eq. (12)'s
+    ``e += dt S_w^G(e) w`` to first order in dt but, unlike it, does not depend on the frame
+    the pose is written in (the submap and body-fixed filters integrate in local frames and
+    must agree with EKF-SLAM in G; a departure, README). With ``A_i = R_1 ... R_i`` the
     period is ``p' = p + C_0 d``, ``d = sum dt_i v_i A_(i-1) e_x``, ``C' = C_0 A_n``, and the
     Jacobians are closed-form, using the body-perturbation identity of :mod:`..geometry`
     (``C(e + de) ~= C(e)(I + [E(e) de]x)``):
@@ -97,40 +106,34 @@ def predict_pose(pose, dt, v, omega):
     * ``dp'/dw_i = -dt_i C_0 [D_i]x A_i J_r(phi_i)``, ``de'/dw_i = dt_i S(e') A_n^T A_i J_r(phi_i)``,
       with ``D_i = sum_(j > i) dt_j v_j A_(j-1) e_x`` (Eq. (22), corrected).
 
-    Returns ``(pose', F (6, 6), G (6, 4 n))``; columns ``4i:4i+4`` of G belong to
-    sub-step ``i``'s input ``[v, wx, wy, wz]``. Angles of ``pose'`` stay continuous with
-    ``pose`` (no wrapping; the filter wraps yaw).
+    Returns ``(poses' (k, 6), F (k, 6, 6), G (k, 6, 4 n))``; columns ``4i:4i+4`` of G belong
+    to sub-step ``i``'s input ``[v, wx, wy, wz]``. Angles stay continuous with the input
+    poses (no wrapping; the filter wraps yaw).
     """
-    pose = np.asarray(pose, dtype=float)
-    dt, v = np.asarray(dt, dtype=float), np.asarray(v, dtype=float)
-    omega = np.asarray(omega, dtype=float).reshape(-1, 3)
-    n = len(dt)
-    e0 = pose[3:6]
+    k, n = dt.shape
+    e0 = poses[:, 3:6]
     C0, E0 = euler_to_matrix(e0), euler_rate_matrix_inverse(e0)
-    A = [np.eye(3)]
-    Jr = []
+    R, Jr = so3_exp_and_right_jacobian(dt[..., None] * omega)  # (k, n, 3, 3) each
+    A = [np.broadcast_to(np.eye(3), (k, 3, 3))]
     for i in range(n):
-        phi = dt[i] * omega[i]
-        A.append(A[-1] @ so3_exp(phi))
-        Jr.append(so3_right_jacobian(phi))
-    steps = np.array([dt[i] * v[i] * A[i][:, 0] for i in range(n)])  # body-frame displacement of each sub-step
-    D = np.cumsum(steps[::-1], axis=0)[::-1]  # D[i] = sum_(j >= i) steps[j]
-    d = D[0]
-    e1 = matrix_to_euler(C0 @ A[n])
-    e1 = e0 + wrap_angle(e1 - e0)  # the same branch as e0
-    out = np.concatenate([pose[:3] + C0 @ d, e1])
-    S1AnT = euler_rate_matrix(e1) @ A[n].T
-    F = np.eye(6)
-    F[:3, 3:] = -C0 @ skew(d) @ E0
-    F[3:, 3:] = S1AnT @ E0
-    G = np.zeros((6, N_INPUT * n))
+        A.append(A[-1] @ R[:, i])
+    disp = np.stack([(dt[:, i] * v[:, i])[:, None] * A[i][:, :, 0] for i in range(n)], axis=1)
+    D = np.cumsum(disp[:, ::-1], axis=1)[:, ::-1]  # D[:, i] = sum_(j >= i) disp[:, j]
+    C1 = C0 @ A[n]
+    e1 = e0 + wrap_angle(matrix_to_euler(C1) - e0)  # the same branch as e0
+    out = np.concatenate([poses[:, :3] + np.einsum("kij,kj->ki", C0, D[:, 0]), e1], axis=1)
+    S1AnT = euler_rate_matrix(e1) @ np.swapaxes(A[n], 1, 2)
+    F = np.broadcast_to(np.eye(6), (k, 6, 6)).copy()
+    F[:, :3, 3:] = -C0 @ skews(D[:, 0]) @ E0
+    F[:, 3:, 3:] = S1AnT @ E0
+    G = np.zeros((k, 6, N_INPUT * n))
     for i in range(n):
         c = N_INPUT * i
-        G[:3, c] = dt[i] * (C0 @ A[i][:, 0])
-        AJ = A[i + 1] @ Jr[i]
+        G[:, :3, c] = dt[:, i, None] * np.einsum("kij,kj->ki", C0, A[i][:, :, 0])
+        AJ = A[i + 1] @ Jr[:, i]
         if i + 1 < n:
-            G[:3, c + 1 : c + 4] = -dt[i] * (C0 @ skew(D[i + 1]) @ AJ)
-        G[3:, c + 1 : c + 4] = dt[i] * (S1AnT @ AJ)
+            G[:, :3, c + 1 : c + 4] = -dt[:, i, None, None] * (C0 @ skews(D[:, i + 1]) @ AJ)
+        G[:, 3:, c + 1 : c + 4] = dt[:, i, None, None] * (S1AnT @ AJ)
     return out, F, G
 
 
@@ -142,13 +145,19 @@ def speed_sd(v, dt, noise: MotionNoise):
     return np.sqrt(noise.speed_sd**2 + (noise.slip_fraction * v) ** 2 + enc**2)
 
 
+def input_variances(v, dt, noise: MotionNoise) -> np.ndarray:
+    """Variances (..., 4 n) of the inputs ``[v, wx, wy, wz]`` of each sub-step (Eq. (24)):
+    independent between sub-steps, so Q_u is their diagonal."""
+    v, dt = np.asarray(v, dtype=float), np.asarray(dt, dtype=float)
+    var = np.empty(dt.shape + (N_INPUT,))
+    var[..., 0] = speed_sd(v, dt, noise) ** 2
+    var[..., 1:] = noise.gyro_sd**2
+    return var.reshape(dt.shape[:-1] + (-1,))
+
+
 def input_covariance(v, dt, noise: MotionNoise) -> np.ndarray:
-    """Q_u (4n, 4n) of Eq. (24): diag(speed var, gyro var x3) per sub-step, independent
-    between sub-steps."""
-    var = np.empty((len(dt), N_INPUT))
-    var[:, 0] = speed_sd(v, dt, noise) ** 2
-    var[:, 1:] = noise.gyro_sd**2
-    return np.diag(var.ravel())
+    """Q_u (4n, 4n) of Eq. (24)."""
+    return np.diag(input_variances(v, dt, noise))
 
 
 def process_noise(period: float, noise: MotionNoise) -> np.ndarray:
@@ -161,23 +170,6 @@ def motion_step(pose, step: StepInput, noise: MotionNoise):
     x, F, G = predict_pose(pose, step.dt, step.v, step.omega)
     Q = G @ input_covariance(step.v, step.dt, noise) @ G.T + process_noise(float(np.sum(step.dt)), noise)
     return x, F, Q
-
-
-def _batch_exp_and_jr(phi):
-    """``Exp(phi)`` and ``J_r(phi)`` for rotation vectors ``phi`` (k, 3), as
-    :func:`~..geometry.so3_exp` and :func:`~..geometry.so3_right_jacobian`."""
-    th2 = np.einsum("ki,ki->k", phi, phi)
-    small = th2 < 1e-12
-    th = np.sqrt(th2)
-    safe, safe2 = np.where(small, 1.0, th), np.where(small, 1.0, th2)
-    sin, cos = np.sin(th), np.cos(th)
-    a = np.where(small, 1.0 - th2 / 6.0, sin / safe)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - cos) / safe2)
-    c = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - sin) / (safe2 * safe))
-    K = skews(phi)
-    KK = K @ K
-    eye = np.eye(3)
-    return eye + a[:, None, None] * K + b[:, None, None] * KK, eye - b[:, None, None] * K + c[:, None, None] * KK
 
 
 def motion_increments(steps, noise: MotionNoise):
@@ -199,37 +191,9 @@ def motion_increments(steps, noise: MotionNoise):
         dt = np.array([steps[j].dt for j in idx], dtype=float).reshape(k, n)
         v = np.array([steps[j].v for j in idx], dtype=float).reshape(k, n)
         w = np.array([steps[j].omega for j in idx], dtype=float).reshape(k, n, 3)
-        R, Jr = _batch_exp_and_jr((dt[..., None] * w).reshape(-1, 3))
-        R, Jr = R.reshape(k, n, 3, 3), Jr.reshape(k, n, 3, 3)
-        A = [np.broadcast_to(np.eye(3), (k, 3, 3))]
-        for i in range(n):
-            A.append(A[-1] @ R[:, i])
-        disp = np.stack([(dt[:, i] * v[:, i])[:, None] * A[i][:, :, 0] for i in range(n)], axis=1)
-        D = np.cumsum(disp[:, ::-1], axis=1)[:, ::-1]  # D[:, i] = sum_(j >= i) disp[:, j]
-        e1 = matrix_to_euler(A[n])
-        sx, cx = np.sin(e1[:, 0]), np.cos(e1[:, 0])
-        ty, cy = np.tan(e1[:, 1]), np.cos(e1[:, 1])
-        S1 = np.zeros((k, 3, 3))  # Eq. (3) at e1, for each step
-        S1[:, 0, 0], S1[:, 0, 1], S1[:, 0, 2] = 1.0, sx * ty, cx * ty
-        S1[:, 1, 1], S1[:, 1, 2] = cx, -sx
-        S1[:, 2, 1], S1[:, 2, 2] = sx / cy, cx / cy
-        S1AnT = S1 @ np.swapaxes(A[n], 1, 2)
-        G = np.zeros((k, 6, N_INPUT * n))
-        for i in range(n):
-            c = N_INPUT * i
-            G[:, :3, c] = dt[:, i, None] * A[i][:, :, 0]
-            AJ = A[i + 1] @ Jr[:, i]
-            if i + 1 < n:
-                G[:, :3, c + 1 : c + 4] = -dt[:, i, None, None] * (skews(D[:, i + 1]) @ AJ)
-            G[:, 3:, c + 1 : c + 4] = dt[:, i, None, None] * (S1AnT @ AJ)
-        var = np.empty((k, n, N_INPUT))
-        var[..., 0] = speed_sd(v, dt, noise) ** 2
-        var[..., 1:] = noise.gyro_sd**2
-        Qk = (G * var.reshape(k, 1, -1)) @ np.swapaxes(G, 1, 2)
-        period = dt.sum(axis=1)
-        Qk += process_noise(1.0, noise)[None] * period[:, None, None]
-        inc[idx, :3], inc[idx, 3:] = D[:, 0], e1
-        Q[idx] = Qk
+        inc[idx], _, G = predict_poses(np.zeros((k, 6)), dt, v, w)
+        Q[idx] = (G * input_variances(v, dt, noise)[:, None, :]) @ np.swapaxes(G, 1, 2) \
+            + process_noise(1.0, noise)[None] * dt.sum(axis=1)[:, None, None]
     return inc, Q
 
 
