@@ -259,21 +259,11 @@ class _LiveView:
     def simulate(self, quiet: bool):
         import rerun as rr
 
-        from .sim.model import build_model, rover_geometry
-        from .sim.simulate import build_world, simulate
-
-        viz, s = self.viz, self.scenario
-        world = build_world(s)
-        geometry = rover_geometry(build_model(world.terrain, s.gravity_m_s2))
-        self.rec = viz.new_recording()
-        self.rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=viz.make_blueprint())
-        live = viz.LiveLogger.for_scenario(self.rec, s, geometry)
-        live.log_scene(world.terrain, world.landmarks, world.path.points)
+        self.rec = self.viz.new_recording()
+        self.rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=self.viz.make_blueprint())
         t0 = time.perf_counter()
-        run = simulate(s, progress=not quiet, on_tick=live.sim_hook(1.0 / s.imu.rate_hz))
-        wall = time.perf_counter() - t0
-        live.flush()
-        return run, wall
+        run, _ = self.viz.simulate_live(self.rec, self.scenario, progress=not quiet)
+        return run, time.perf_counter() - t0
 
     def finish(self, run, estimates):
         self.viz.log_run(self.rec, run, estimates)
@@ -309,16 +299,20 @@ def cmd_run(args):
         print(f"wrote {args.rrd}")
 
 
-def cmd_view(args):
+def _load_run_and_estimates(args):
     from .run import load_run
     from .slam import load_estimates
+
+    return load_run(args.run), [load_estimates(p) for p in args.estimates]
+
+
+def cmd_view(args):
     from .viz import record
 
     _check_rrd_path(args.rrd)
     if not (args.rrd or args.spawn or args.connect):
         raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
-    run = load_run(args.run)
-    estimates = [load_estimates(p) for p in args.estimates]
+    run, estimates = _load_run_and_estimates(args)
     record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
            camera_images=args.camera_images)
     if args.rrd:
@@ -326,12 +320,9 @@ def cmd_view(args):
 
 
 def cmd_figures(args):
-    from .run import load_run
-    from .slam import load_estimates
     from .viz import write_figures
 
-    run = load_run(args.run)
-    estimates = [load_estimates(p) for p in args.estimates]
+    run, estimates = _load_run_and_estimates(args)
     for path in write_figures(run, estimates, args.out):
         print(f"wrote {path}")
 
@@ -361,6 +352,11 @@ def _add_scenario_args(p, *, duration=True):
     p.add_argument("--landmarks", type=int, help="number of landmarks (default: the scenario's)")
     p.add_argument("--no-noise", action="store_true", help="switch every sensor noise and bias off")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_run_and_estimates_args(p):
+    p.add_argument("run", help="a Run file (.npz)")
+    p.add_argument("estimates", nargs="*", help="Estimates files (.npz) to show with it")
 
 
 def _add_set_arg(p):
@@ -402,15 +398,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("view", help="record a Run and its Estimates for the Rerun viewer")
-    p.add_argument("run", help="a Run file (.npz)")
-    p.add_argument("estimates", nargs="*", help="Estimates files (.npz) to show with it")
+    _add_run_and_estimates_args(p)
     _add_viewer_args(p)
     p.add_argument("--camera-images", action="store_true", help="render the mast camera's view at each frame (slow; needs EGL)")
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("figures", help="PNG figures like the paper's Figs. 5-14")
-    p.add_argument("run", help="a Run file (.npz)")
-    p.add_argument("estimates", nargs="*", help="Estimates files (.npz)")
+    _add_run_and_estimates_args(p)
     p.add_argument("--out", default="figures", help="output folder (default: figures)")
     p.set_defaults(func=cmd_figures)
 

@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 from rover_testbed.config import load_scenario
-from rover_testbed.sim.model import rover_geometry
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
 from rover_testbed.viz import recording as vr
@@ -68,16 +67,7 @@ def main() -> None:
     def live():
         rec = vr.new_recording()
         rec.save(str(live_rrd))
-        holder = {}
-
-        def on_tick(k, d):
-            if "hook" not in holder:
-                holder["logger"] = vr.LiveLogger.for_scenario(rec, s, rover_geometry(d.model))
-                holder["hook"] = holder["logger"].sim_hook(1.0 / s.imu.rate_hz)
-            holder["hook"](k, d)
-
-        simulate(s, on_tick=on_tick)
-        holder["logger"].flush()
+        vr.simulate_live(rec, s)
         rec.flush()
         rec.disconnect()
 

@@ -81,26 +81,19 @@ def test_unknown_preset(capsys, tmp_path):
     _fails(capsys, ["terrain", "nope", "--out", str(tmp_path / "t.obj")], tmp_path / "t.obj", "nope")
 
 
-def test_negative_noise_and_zero_rate_in_a_scenario_file(capsys, tmp_path):
+@pytest.mark.parametrize("body, field", [
+    ("[camera]\nrange_noise_m = -1.0\n", "camera.range_noise_m"),  # a negative noise
+    ("[imu]\nrate_hz = 0\n", "imu.rate_hz"),  # a rate of zero
+    ("[camera]\nrate_hz = 0.0\n", "camera.rate_hz"),
+    ("[camera]\nrange_nosie_m = 1.0\n", "range_nosie_m"),  # a typo
+    ("[camera\n", "TOML"),  # not TOML
+    ("[path]\nradius_m = 70.0\n", "leaves the map"),  # a path that leaves the map
+    ('[path]\nkind = "waypoints"\nwaypoints_m = [[120.0, 20.0], [400.0, 20.0]]\n', "leaves the map"),
+])
+def test_bad_scenario_file(capsys, tmp_path, body, field):
     out = tmp_path / "r.npz"
-    p = _scenario_file(tmp_path, "[camera]\nrange_noise_m = -1.0\n")
-    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "camera.range_noise_m")
-    p = _scenario_file(tmp_path, "[imu]\nrate_hz = 0\n")
-    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "imu.rate_hz")
-    p = _scenario_file(tmp_path, "[camera]\nrate_hz = 0.0\n")
-    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "camera.rate_hz")
-    p = _scenario_file(tmp_path, "[camera]\nrange_nosie_m = 1.0\n")
-    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "range_nosie_m")
-    p = _scenario_file(tmp_path, "[camera\n")
-    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "TOML")
-
-
-def test_path_that_leaves_the_map(capsys, tmp_path):
-    out = tmp_path / "r.npz"
-    p = _scenario_file(tmp_path, "[path]\nradius_m = 70.0\n")
-    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "leaves the map")
-    p = _scenario_file(tmp_path, "[path]\nkind = \"waypoints\"\nwaypoints_m = [[120.0, 20.0], [400.0, 20.0]]\n")
-    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "leaves the map")
+    p = _scenario_file(tmp_path, body)
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, field)
 
 
 def test_unreadable_or_malformed_heightmap(capsys, tmp_path):

@@ -29,19 +29,15 @@ def scores(request, paper_run):
 
 
 @pytest.mark.long
-def test_standard_ekf_slam_within_1m_and_half_a_degree(scores):
-    s = scores["ekf"]
+@pytest.mark.parametrize("name, max_position_m, max_angle_deg", [
+    ("ekf", 1.0, 0.5),  # Table 2, standard EKF-SLAM
+    ("bodyfixed", 0.5, 0.5),  # Table 2, body-fixed SLAM with submaps
+])
+def test_table2_accuracy_claims(scores, name, max_position_m, max_angle_deg):
+    s = scores[name]
     assert not s["diverged"]
-    assert max(s["position_error_max_m"]) < 1.0
-    assert max(s["attitude_error_max_deg"]) < 0.5
-
-
-@pytest.mark.long
-def test_bodyfixed_with_submaps_within_half_a_metre_and_half_a_degree(scores):
-    s = scores["bodyfixed"]
-    assert not s["diverged"]
-    assert max(s["position_error_max_m"]) < 0.5
-    assert max(s["attitude_error_max_deg"]) < 0.5
+    assert max(s["position_error_max_m"]) < max_position_m
+    assert max(s["attitude_error_max_deg"]) < max_angle_deg
 
 
 @pytest.mark.long

@@ -16,7 +16,6 @@ from conftest import scenario
 from rover_testbed.camera_model import mast_rotation
 from rover_testbed.errors import InputError
 from rover_testbed.geometry import quat_to_matrix
-from rover_testbed.sim.model import rover_geometry
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
 from rover_testbed.viz import recording as vr
@@ -166,16 +165,7 @@ def test_live_logger_while_simulating(tmp_path):
     rec = vr.new_recording()
     out = tmp_path / "live.rrd"
     rec.save(str(out))
-    holder = {}
-
-    def on_tick(k, d):
-        if "live" not in holder:
-            holder["live"] = vr.LiveLogger.for_scenario(rec, s, rover_geometry(d.model))
-            holder["hook"] = holder["live"].sim_hook(1.0 / s.imu.rate_hz)
-        holder["hook"](k, d)
-
-    run = simulate(s, on_tick=on_tick)
-    live = holder["live"]
+    run, live = vr.simulate_live(rec, s)
     for k, t in enumerate(run.cam_t):
         ids, z = run.frame_readings(k)
         i = int(np.searchsorted(run.truth_t, t))

@@ -66,16 +66,17 @@ def place_rover(m, d, ids: ModelIds, hm: Heightmap, xy, yaw: float) -> None:
     mujoco.mj_forward(m, d)
 
 
-def simulate(s: Scenario, progress: bool = False, on_tick=None) -> Run:
+def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | None = None) -> Run:
     """Run scenario ``s`` in physics and return the Run.
 
     Every IMU tick (50 ms at 20 Hz, 10 physics steps of 5 ms) the guidance sets the wheel
     and mast commands from the true pose; the IMU reports the mean of its sensors over the
     tick (single-step accelerometer readings carry contact spikes); the encoders report the
     wheel angles. Every camera tick the camera reports its visible landmarks and the mast
-    sensor its angles. ``on_tick(k, data)`` is called after each tick if given.
+    sensor its angles. ``on_tick(k, data)`` is called after each tick if given. ``world``:
+    the scenario's :func:`build_world`, if the caller has built it already.
     """
-    world = build_world(s)
+    world = world if world is not None else build_world(s)
     m = build_model(world.terrain, s.gravity_m_s2, world.rocks)
     d = mujoco.MjData(m)
     ids = ModelIds.of(m)

@@ -854,3 +854,26 @@ class LiveLogger:
             self.on_tick(t, np.array(d.xpos[b]), d.qpos[state["mast"]], truth_quat=np.array(d.xquat[b]))
 
         return hook
+
+
+def simulate_live(rec: rr.RecordingStream, scenario, progress: bool = False):
+    """Simulate ``scenario`` while logging it to ``rec`` (a viewer or a file): the scene
+    first, then the rover as it drives. Returns ``(run, logger)``; log the filters'
+    results with :func:`log_run` afterwards."""
+    from ..sim.model import rover_geometry
+    from ..sim.simulate import build_world, simulate
+
+    world = build_world(scenario)
+    state: dict = {}
+
+    def on_tick(k: int, d) -> None:
+        if "hook" not in state:  # the rover's geometry comes from the model being simulated
+            live = LiveLogger.for_scenario(rec, scenario, rover_geometry(d.model))
+            live.log_scene(world.terrain, world.landmarks, world.path.points)
+            state["live"], state["hook"] = live, live.sim_hook(1.0 / scenario.imu.rate_hz)
+        state["hook"](k, d)
+
+    run = simulate(scenario, progress=progress, on_tick=on_tick, world=world)
+    if "live" in state:
+        state["live"].flush()
+    return run, state.get("live")
