@@ -75,6 +75,7 @@ def test_covariance_stays_symmetric_psd(noisy):
             assert np.linalg.eigvalsh(flt.P).min() > -1e-12
         else:
             flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            assert np.array_equal(flt.P, flt.P.T)  # exactly, with no symmetrising pass
     assert flt.n_landmarks == len(np.unique(noisy.cam_landmark))
 
 

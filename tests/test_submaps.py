@@ -184,3 +184,16 @@ def test_bodyfixed_gives_the_same_result_online_and_offline(noisy):
     assert np.array_equal(offline.pose, online.pose)
     assert np.array_equal(offline.pose_cov, online.pose_cov)
     assert np.array_equal(offline.landmark_pos, online.landmark_pos)
+
+
+def test_bodyfixed_covariance_stays_exactly_symmetric(noisy):
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
+    for ev in filter_events(noisy, 0.2):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+        assert np.array_equal(flt.buf.P, flt.buf.P.T)
+        assert np.array_equal(flt.glob.P, flt.glob.P.T)

@@ -97,10 +97,10 @@ class BodyFixedSlam(JoiningFilter):
         # its own 6 x 6 block changes here.
         if self._pending:
             inc, J1, J2 = compose(self.buf.x[INC], dx, jacobians=True)
-            P[INC, INC] = J1 @ P[INC, INC] @ J1.T + J2 @ Q @ J2.T
+            P_inc = J1 @ P[INC, INC] @ J1.T + J2 @ Q @ J2.T
         else:
-            inc = dx
-            P[INC, INC] = Q
+            inc, P_inc = dx, Q
+        P[INC, INC] = 0.5 * (P_inc + P_inc.T)
         if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P[INC, INC]))):
             raise core.FilterDiverged("non-finite motion increment in predict")
         self.buf.x[INC] = inc
@@ -112,8 +112,6 @@ class BodyFixedSlam(JoiningFilter):
         core.begin_frame(self.buf, mast, t.mast_var)
         stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate, sensor=SENSOR)
         self._pending = True  # new landmarks sit in the frame before the increment
-        P = self.buf.P
-        P[:] = 0.5 * (P + P.T)
         self._counts["features_added"] += stats.added
         self._counts["readings_used"] += stats.added + stats.updated
         self._counts["rejected"] += stats.rejected

@@ -119,8 +119,6 @@ class EkfSlam:
         z (m, 3). Returns the frame's counts."""
         core.begin_frame(self.buf, mast, self.mast_var)
         stats = core.observe(self.buf, self.slots, ids, z, self.R, self.geom, self.gate)
-        P = self.buf.P
-        P[:] = 0.5 * (P + P.T)
         self.buf.x[5] = wrap_angle(self.buf.x[5])
         self.features_added += stats.added
         self.readings_used += stats.added + stats.updated

@@ -73,10 +73,11 @@ def predict_block(buf: StateBuffer, r: slice, x_r, F, Q) -> None:
     The landmark block P_mm is untouched (Eq. (13): landmarks are static)."""
     P = buf.P
     buf.x[r] = x_r
-    P[r, :] = F @ P[r, :]
-    P[:, r] = P[:, r] @ F.T
-    P[r, r] += Q
-    P[r, r] = 0.5 * (P[r, r] + P[r, r].T)
+    rows = F @ P[r, :]  # [F P_rr, F P_rm]
+    P_rr = rows[:, r] @ F.T + Q
+    P[r, :] = rows
+    P[:, r] = rows.T  # P_mr = P_rm^T exactly, so P stays exactly symmetric
+    P[r, r] = 0.5 * (P_rr + P_rr.T)
 
 
 def augment(buf: StateBuffer, idx, m, G_s, G_z, R) -> slice:
@@ -108,7 +109,8 @@ def update(buf: StateBuffer, idx, H, r, R, gate: float | None = None) -> UpdateR
     ``H`` is (m, len(idx)), ``r`` the (wrapped) residual, ``R`` its noise. With
     ``B = P H^T`` (n x m, from the columns ``idx`` only) and ``S = H B_idx + R = L L^T``:
     ``x += W r`` and ``P -= W S W^T = V V^T`` with ``W = B S^-1``, ``V = B L^-T``.
-    Writing Eq. (36) as ``P - V V^T`` keeps P exactly symmetric at O(n^2); the Joseph
+    Writing Eq. (36) as ``P - V V^T`` keeps P exactly symmetric at O(n^2) (``V V^T`` is a
+    symmetric rank-k product), so no symmetrising pass is needed after it; the Joseph
     form needs ``(I - W H) P (I - W H)^T``, a dense O(n^3) product (its O(n^2) expansion
     loses the sum-of-PSD-terms property that is its only benefit). Readings whose NIS
     exceeds ``gate`` are rejected and leave the state untouched.

@@ -121,7 +121,7 @@ def predict_poses(poses, dt, v, omega):
     D = np.cumsum(disp[:, ::-1], axis=1)[:, ::-1]  # D[:, i] = sum_(j >= i) disp[:, j]
     C1 = C0 @ A[n]
     e1 = e0 + wrap_angle(matrix_to_euler(C1) - e0)  # the same branch as e0
-    out = np.concatenate([poses[:, :3] + np.einsum("kij,kj->ki", C0, D[:, 0]), e1], axis=1)
+    out = np.concatenate([poses[:, :3] + (C0 @ D[:, 0, :, None])[..., 0], e1], axis=1)
     S1AnT = euler_rate_matrix(e1) @ np.swapaxes(A[n], 1, 2)
     F = np.broadcast_to(np.eye(6), (k, 6, 6)).copy()
     F[:, :3, 3:] = -C0 @ skews(D[:, 0]) @ E0
@@ -129,7 +129,7 @@ def predict_poses(poses, dt, v, omega):
     G = np.zeros((k, 6, N_INPUT * n))
     for i in range(n):
         c = N_INPUT * i
-        G[:, :3, c] = dt[:, i, None] * np.einsum("kij,kj->ki", C0, A[i][:, :, 0])
+        G[:, :3, c] = dt[:, i, None] * (C0 @ A[i][:, :, :1])[..., 0]
         AJ = A[i + 1] @ Jr[:, i]
         if i + 1 < n:
             G[:, :3, c + 1 : c + 4] = -dt[:, i, None, None] * (C0 @ skews(D[:, i + 1]) @ AJ)
