@@ -44,10 +44,11 @@ def euler_to_matrix(euler) -> np.ndarray:
         e = np.asarray(euler, dtype=float)
         sx, sy, sz = np.sin(e[..., 0]), np.sin(e[..., 1]), np.sin(e[..., 2])
         cx, cy, cz = np.cos(e[..., 0]), np.cos(e[..., 1]), np.cos(e[..., 2])
-        rows = [[cy * cz, -cx * sz + sx * sy * cz, sx * sz + cx * sy * cz],
-                [cy * sz, cx * cz + sx * sy * sz, -sx * cz + cx * sy * sz],
-                [-sy, sx * cy, cx * cy]]
-        return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+        out = np.empty(e.shape[:-1] + (3, 3))
+        out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = cy * cz, -cx * sz + sx * sy * cz, sx * sz + cx * sy * cz
+        out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = cy * sz, cx * cz + sx * sy * sz, -sx * cz + cx * sy * sz
+        out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = -sy, sx * cy, cx * cy
+        return out
     x, y, z = float(euler[0]), float(euler[1]), float(euler[2])
     sx, sy, sz = math.sin(x), math.sin(y), math.sin(z)
     cx, cy, cz = math.cos(x), math.cos(y), math.cos(z)
@@ -69,10 +70,11 @@ def matrix_to_euler(C) -> np.ndarray:
     if C.ndim == 2:
         return np.array([math.atan2(C[2, 1], C[2, 2]), -math.asin(min(1.0, max(-1.0, C[2, 0]))),
                          math.atan2(C[1, 0], C[0, 0])])
-    roll = np.arctan2(C[..., 2, 1], C[..., 2, 2])
-    pitch = -np.arcsin(np.clip(C[..., 2, 0], -1.0, 1.0))
-    yaw = np.arctan2(C[..., 1, 0], C[..., 0, 0])
-    return np.stack([roll, pitch, yaw], axis=-1)
+    out = np.empty(C.shape[:-2] + (3,))
+    out[..., 0] = np.arctan2(C[..., 2, 1], C[..., 2, 2])
+    out[..., 1] = -np.arcsin(np.clip(C[..., 2, 0], -1.0, 1.0))
+    out[..., 2] = np.arctan2(C[..., 1, 0], C[..., 0, 0])
+    return out
 
 
 def euler_rate_matrix(euler) -> np.ndarray:
@@ -167,40 +169,48 @@ def compose(a, b, jacobians: bool = False):
 
     ``p_c = p_a + C_a p_b``, ``C_c = C_a C_b``. With ``jacobians=True`` returns
     ``(c, J_a, J_b)``, the (6, 6) derivatives of ``c`` w.r.t. ``a`` and ``b``.
+    Poses (6,), or stacks (..., 6) that broadcast against each other: then every output
+    has the broadcast shape in front. The same code serves both; single poses take the
+    scalar-math branches of the rotation helpers, so a stack of one may differ from a
+    single pose in the last bit.
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    Ca, Cb = euler_to_matrix(a[3:]), euler_to_matrix(b[3:])
+    if a.shape != b.shape:
+        a, b = np.broadcast_arrays(a, b)
+    Ca, Cb = euler_to_matrix(a[..., 3:]), euler_to_matrix(b[..., 3:])
     Cc = Ca @ Cb
-    c = np.concatenate([a[:3] + Ca @ b[:3], matrix_to_euler(Cc)])
+    c = np.concatenate([a[..., :3] + (Ca @ b[..., :3, None])[..., 0], matrix_to_euler(Cc)], axis=-1)
     if not jacobians:
         return c
     # attitude: a perturbs C_c by the body angle C_b^T E_a de_a, b by E_b de_b
-    Sc, Ea = euler_rate_matrix(c[3:]), euler_rate_matrix_inverse(a[3:])
-    J_a = np.eye(6)
-    J_a[:3, 3:] = -Ca @ skew(b[:3]) @ Ea  # d(C_a p_b)/de_a
-    J_a[3:, 3:] = Sc @ Cb.T @ Ea
-    J_b = np.zeros((6, 6))
-    J_b[:3, :3] = Ca
-    J_b[3:, 3:] = Sc @ euler_rate_matrix_inverse(b[3:])
+    Sc, Ea = euler_rate_matrix(c[..., 3:]), euler_rate_matrix_inverse(a[..., 3:])
+    J_a = np.zeros(a.shape + (6,))
+    J_a[..., :3, :3] = np.eye(3)
+    J_a[..., :3, 3:] = -Ca @ skews(b[..., :3]) @ Ea  # d(C_a p_b)/de_a
+    J_a[..., 3:, 3:] = Sc @ np.swapaxes(Cb, -1, -2) @ Ea
+    J_b = np.zeros(a.shape + (6,))
+    J_b[..., :3, :3] = Ca
+    J_b[..., 3:, 3:] = Sc @ euler_rate_matrix_inverse(b[..., 3:])
     return c, J_a, J_b
 
 
 def inverse(a, jacobians: bool = False):
     """``⊖a``: the parent frame seen from frame ``a``: ``p = -C_a^T p_a``, ``C = C_a^T``.
 
-    With ``jacobians=True`` returns ``(inv, J)``, J (6, 6) = d inv / d a.
+    With ``jacobians=True`` returns ``(inv, J)``, J (6, 6) = d inv / d a. One pose (6,) or a
+    stack (..., 6), as in :func:`compose`.
     """
     a = np.asarray(a, dtype=float)
-    Ca = euler_to_matrix(a[3:])
-    inv = np.concatenate([-Ca.T @ a[:3], matrix_to_euler(Ca.T)])
+    CaT = np.swapaxes(euler_to_matrix(a[..., 3:]), -1, -2)
+    inv = np.concatenate([-(CaT @ a[..., :3, None])[..., 0], matrix_to_euler(CaT)], axis=-1)
     if not jacobians:
         return inv
-    J = np.zeros((6, 6))
-    J[:3, :3] = -Ca.T
-    Ea = euler_rate_matrix_inverse(a[3:])
-    J[:3, 3:] = skew(inv[:3]) @ Ea  # d(-C_a^T p_a)/de_a = -[C_a^T p_a]x E_a, and C_a^T p_a = -inv_p
+    J = np.zeros(a.shape + (6,))
+    J[..., :3, :3] = -CaT
+    Ea = euler_rate_matrix_inverse(a[..., 3:])
+    J[..., :3, 3:] = skews(inv[..., :3]) @ Ea  # d(-C_a^T p_a)/de_a = -[C_a^T p_a]x E_a, and C_a^T p_a = -inv_p
     # C_a^T perturbed by body angle w becomes C_a^T (I - [C_a w]x)
-    J[3:, 3:] = -euler_rate_matrix(inv[3:]) @ Ca @ Ea
+    J[..., 3:, 3:] = -euler_rate_matrix(inv[..., 3:]) @ np.swapaxes(CaT, -1, -2) @ Ea
     return inv, J
 
 

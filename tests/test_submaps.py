@@ -6,7 +6,7 @@ import pytest
 from rover_testbed.geometry import compose, compose_point, compose_points, inverse, inverse_compose_points
 from rover_testbed.metrics import pose_errors
 from rover_testbed.slam import run_filter
-from rover_testbed.slam.bodyfixed import BodyFixedSlam
+from rover_testbed.slam.bodyfixed import BASE, BodyFixedSlam
 from rover_testbed.slam.joining import GlobalMap
 from rover_testbed.slam.submap import SubmapSlam
 
@@ -111,7 +111,7 @@ def test_bodyfixed_global_pose_is_the_composition_of_its_parts(noisy):
         if isinstance(ev, FrameEvent):
             flt.update_frame(ev.mast, ev.ids, ev.z)
             pose, cov = flt.pose_estimate()
-            want = compose(flt.glob.base, inverse(flt.buf.x[:6]))
+            want = compose(flt.glob.base, inverse(flt.buf.x[BASE]))
             np.testing.assert_allclose(pose, want, atol=1e-12)
             # landmarks in the rover frame, carried to G, sit where the joined map puts them
             ids, m_R = flt.landmarks_in_rover_frame()

@@ -4,14 +4,17 @@ The local state is expressed in the current rover frame R (Eq. (63)): ``^R X_B``
 of the submap's base frame seen from the rover, and the landmarks in rover coordinates.
 State layout (a :class:`~.ekf_core.StateBuffer`)::
 
-    [^R X_B (0:6) | mast [pan, tilt] (6:8) | x_{k-1}^k (8:14) | ^R m_1, ^R m_2, ...]
+    [x_{k-1}^k (0:6) | mast [pan, tilt] (6:8) | ^R X_B (8:14) | ^R m_1, ^R m_2, ...]
+
+The increment sits where EKF-SLAM keeps the rover pose, so the shared update sees
+landmarks from it unchanged, and what compounding moves (``8:``) is one contiguous block.
 
 * predict (Eq. (65)): the motion increment ``x_{k-1}^k`` (pose of the new rover frame in
   the old one, Eq. (12) integrated from the zero pose) is put into its slot with covariance
   ``Q`` and no correlation with the rest;
 * update (Eqs. (66)-(69)): a landmark is seen from the new frame as ``⊖x_{k-1}^k ⊕ ^R m``,
   i.e. ``h(x_{k-1}^k, ^R m, mast)`` with the shared camera model, so the shared EKF
-  machinery (:func:`.ekf_core.observe`) runs with the increment as its sensor pose; new
+  machinery (:func:`.ekf_core.observe`) runs with the increment as its rover pose; new
   landmarks enter as ``g(z, x_{k-1}^k, mast)`` in the old frame;
 * compounding (Eqs. (70)-(74)), done when the map is next used (see :meth:`predict`): every
   local element moves into the new rover frame, ``^R X_B <- ⊖x ⊕ ^R X_B`` and
@@ -28,20 +31,39 @@ same information and makes the global pose ``X_B ⊕ (⊖ ^R X_B)`` directly ava
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from ..geometry import compose, compose_points, inverse, inverse_compose_points, wrap_angle
 from . import ekf_core as core
+from .events import FrameEvent, PredictEvent
 from .motion import StepInput, motion_increments
 from .submap import JoiningFilter
 
-BASE = slice(0, 6)
+INC = core.ROVER  # the increment sits where EKF-SLAM keeps the rover pose: h sees from it
 MAST = core.MAST
-INC = slice(8, 14)
+BASE = slice(8, 14)
 FIRST_LANDMARK = 14
-SENSOR = np.r_[8:14, 6:8]  # what h sees a landmark from: the increment, then the mast
+MOVING = slice(8, None)  # what compounding moves: the base pose and the landmarks
+
+
+def _accumulate(inc, P_inc, dx, Q):
+    """``inc ⊕ dx`` and its covariance ``J1 P_inc J1^T + J2 Q J2^T`` for stacks (k, 6),
+    (k, 6, 6): the motion since the map was last moved, one increment more."""
+    out, J1, J2 = compose(inc, dx, jacobians=True)
+    return out, _symmetric(J1 @ P_inc @ np.swapaxes(J1, 1, 2) + J2 @ Q @ np.swapaxes(J2, 1, 2))
+
+
+def _symmetric(M):
+    """``(M + M^T) / 2`` of a stack (k, n, n): exactly symmetric."""
+    return 0.5 * (M + np.swapaxes(M, 1, 2))
+
+
+def _read_out(T, cov_T, inc, P_inc):
+    """``T ⊕ inc`` and its covariance for increments (k, 6), (k, 6, 6) after one pose T
+    (6,) in G with covariance (6, 6); the two are uncorrelated."""
+    pose, J_T, J_i = compose(T, inc, jacobians=True)
+    cov = J_T @ cov_T @ np.swapaxes(J_T, 1, 2) + J_i @ P_inc @ np.swapaxes(J_i, 1, 2)
+    return pose, _symmetric(cov)
 
 
 class BodyFixedSlam(JoiningFilter):
@@ -50,14 +72,16 @@ class BodyFixedSlam(JoiningFilter):
     name = "bodyfixed"
 
     def __init__(self, *args, **kwargs):
-        self._ahead: deque = deque()  # motion increments computed ahead by prepare()
+        self._ahead = None  # the Run's accumulated increments, computed by prepare()
         super().__init__(*args, **kwargs)
 
     def _reset_local(self) -> None:
         self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
         self.slots: dict[int, int] = {}
         self._pending = False  # an increment sits in the INC slot
+        self._slot_step = None  # which prepared step's accumulated increment the slot holds
         self._frame_pose = None  # cached X_B^G ⊕ (⊖ ^R X_B) and its covariance
+        self._read_outs = None  # (first step, poses, covariances) of the current segment
         self._counts = {"features_added": 0, "readings_used": 0, "rejected": 0}
 
     def _local_counts(self) -> dict:
@@ -68,49 +92,85 @@ class BodyFixedSlam(JoiningFilter):
         return len(self.slots)
 
     # -- filter steps ------------------------------------------------------------------
-    def prepare(self, steps) -> None:
-        """Compute the motion increments of ``steps`` (the Run's :class:`StepInput` list)
-        in one vectorised pass; :meth:`predict` then takes them in order. The increments
-        do not depend on the state (they start from the zero pose), so this is the same
-        computation as :meth:`predict` makes alone, done ahead."""
-        inc, Q = motion_increments(steps, self._template.motion_noise)
-        self._ahead = deque((st.dt, inc[j], Q[j]) for j, st in enumerate(steps))
+    def prepare(self, events) -> None:
+        """Compute ahead what does not depend on the state, for the Run's ``events``.
+
+        The motion increments (Eq. (65)) start from the zero pose, and the slot restarts
+        empty after every camera frame (the map is moved into the rover frame there), so
+        the slot's content at every step, the increments accumulated since the last frame,
+        is known before the filter runs. It is computed here in one vectorised pass per
+        position within a segment between frames; :meth:`predict` and
+        :meth:`pose_estimate` then use it while the events arrive in the same order. This
+        is the same arithmetic as the step-by-step path, done ahead, so online and offline
+        results are equal bit for bit (tested)."""
+        steps, pos, p = [], [], 0
+        for ev in events:
+            if isinstance(ev, PredictEvent):
+                steps.append(ev.step)
+                pos.append(p)
+                p += 1
+            elif isinstance(ev, FrameEvent):
+                p = 0
+        if not steps:
+            return
+        pos = np.array(pos)
+        inc, P_inc = motion_increments(steps, self._template.motion_noise)
+        P_inc = _symmetric(P_inc)
+        for k in range(1, int(pos.max()) + 1):  # inc_j = inc_{j-1} ⊕ dx_j within a segment
+            j = np.flatnonzero(pos == k)
+            inc[j], P_inc[j] = _accumulate(inc[j - 1], P_inc[j - 1], inc[j], P_inc[j])
+        ends = np.flatnonzero(np.r_[pos[1:] == 0, True])  # last step of each segment
+        seg_end = ends[np.searchsorted(ends, np.arange(len(pos)))]
+        self._ahead = {"dt": [st.dt for st in steps], "pos": pos, "inc": inc, "P": P_inc,
+                       "seg_end": seg_end, "next": 0}
+
+    def _take_prepared(self, dt):
+        """Index of the prepared step for inputs ``dt`` (the next one), or None."""
+        a = self._ahead
+        if a is None or a["next"] >= len(a["dt"]) or a["dt"][a["next"]] is not dt:
+            return None
+        a["next"] += 1
+        return a["next"] - 1
 
     def predict(self, dt, v, omega) -> None:
         """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
 
         The slot holds the motion since the map was last moved into the rover frame: a new
         increment is composed onto it (``x <- x ⊕ dx``, covariances by the composition
-        Jacobians: O(n), like EKF-SLAM's prediction). The map itself is moved (Eqs.
+        Jacobians). Between frames the increment is uncorrelated with the map (a frame's
+        update correlates them, and the compounding that follows it empties the slot), so
+        only its own 6 x 6 block changes: O(1) a step. The map itself is moved (Eqs.
         (70)-(74), O(n^2)) only when it is next used, at a camera frame or a join.
         Departure: the paper moves it every step; with no reading in between, both give
-        the same estimate to first order, and this costs O(n) instead of O(n^2) a step.
+        the same estimate to first order, and this costs O(1) instead of O(n^2) a step.
         """
-        if self._ahead and self._ahead[0][0] is dt:  # computed by prepare() for these inputs
-            _, dx, Q = self._ahead.popleft()
-        else:
-            step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
-            dx, Q = (a[0] for a in motion_increments([step], self._template.motion_noise))
-        P = self.buf.P
-        # Between frames the increment is uncorrelated with the map (a frame's update
-        # correlates them, and the compounding that follows it empties the slot), so only
-        # its own 6 x 6 block changes here.
-        if self._pending:
-            inc, J1, J2 = compose(self.buf.x[INC], dx, jacobians=True)
-            P_inc = J1 @ P[INC, INC] @ J1.T + J2 @ Q @ J2.T
-        else:
-            inc, P_inc = dx, Q
-        P[INC, INC] = 0.5 * (P_inc + P_inc.T)
-        if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P[INC, INC]))):
+        j = self._take_prepared(dt)
+        a = self._ahead
+        if j is not None and (a["pos"][j] == 0 and not self._pending
+                              or a["pos"][j] > 0 and self._slot_step == j - 1):
+            inc, P_inc = a["inc"][j], a["P"][j]  # what the lines below would compute
+        else:  # no prepared step, or the slot left the prepared path: compose here
+            if j is not None and a["pos"][j] == 0:
+                dx, Q = a["inc"][j : j + 1], a["P"][j : j + 1]  # the step's own increment
+            else:
+                step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
+                dx, Q = motion_increments([step], self._template.motion_noise)
+                Q = _symmetric(Q)
+            if self._pending:
+                dx, Q = _accumulate(self.buf.x[None, INC], self.buf.P[None, INC, INC], dx, Q)
+            inc, P_inc, j = dx[0], Q[0], None
+        if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P_inc))):
             raise core.FilterDiverged("non-finite motion increment in predict")
         self.buf.x[INC] = inc
+        self.buf.P[INC, INC] = P_inc
         self._pending = True
+        self._slot_step = j
 
     def update_frame(self, mast, ids, z):
         """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""
         t = self._template
         core.begin_frame(self.buf, mast, t.mast_var)
-        stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate, sensor=SENSOR)
+        stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate)
         self._pending = True  # new landmarks sit in the frame before the increment
         self._counts["features_added"] += stats.added
         self._counts["readings_used"] += stats.added + stats.updated
@@ -127,74 +187,81 @@ class BodyFixedSlam(JoiningFilter):
         buf = self.buf
         x, P = buf.x, buf.P
         inc = x[INC].copy()
-        # the mast angles are a per-frame temporary: marginalise them (drop their rows)
-        P[MAST, :] = 0.0
-        P[:, MAST] = 0.0
         inv, J_inv = inverse(inc, jacobians=True)
         base, J_a, J_b = compose(inv, x[BASE], jacobians=True)
         k = len(self.slots)
         # ⊖x ⊕ m for every landmark; Ct = d/dm is the same for all of them
         new_lm, J_lm, Ct = inverse_compose_points(inc, x[FIRST_LANDMARK:].reshape(k, 3))
-        E = np.r_[0:6, FIRST_LANDMARK : buf.n]  # elements that move; INC drops out
-        U = np.empty((len(E), 6))  # d element' / d increment
+        U = np.empty((buf.n - 8, 6))  # d moved element / d increment
         U[:6] = J_a @ J_inv
         U[6:] = J_lm.reshape(3 * k, 6)
 
-        def T_rows(M):  # blockdiag(J_b, Ct, ..., Ct) @ M without forming the matrix
-            out = np.empty_like(M)
-            out[:6] = J_b @ M[:6]
-            if k:
-                out[6:] = (Ct @ M[6:].reshape(k, 3, M.shape[1])).reshape(3 * k, M.shape[1])
-            return out
-
-        Pee = P[np.ix_(E, E)]
-        TPT = T_rows(T_rows(Pee).T)  # T P_ee T^T (P_ee symmetric)
-        TPU = T_rows(P[np.ix_(E, np.r_[8:14])]) @ U.T
-        Pnew = TPT + TPU + TPU.T + U @ P[INC, INC] @ U.T
-        P[np.ix_(E, E)] = 0.5 * (Pnew + Pnew.T)
-        P[INC, :] = 0.0
-        P[:, INC] = 0.0
+        # T = blockdiag(J_b, Ct, ..., Ct) = d moved element / d element
+        TPU = core.block_diag_rows(J_b, Ct, P[MOVING, INC]) @ U.T
+        Pnew = core.block_diag_rows(J_b, Ct, core.block_diag_rows(J_b, Ct, P[MOVING, MOVING]).T)  # T P T^T
+        Pnew += TPU
+        Pnew += TPU.T
+        Pnew += U @ P[INC, INC] @ U.T
+        P[MOVING, MOVING] = 0.5 * (Pnew + Pnew.T)
+        # the increment leaves the state, and the mast angles (a per-frame temporary) are
+        # marginalised: their rows go
+        P[:8, :] = 0.0
+        P[:, :8] = 0.0
         x[BASE] = base
         x[FIRST_LANDMARK:] = new_lm.ravel()
         x[INC] = 0.0
-        x[5] = wrap_angle(x[5])
+        x[BASE.start + 5] = wrap_angle(x[BASE.start + 5])
         self._pending = False
+        self._slot_step = None
         self._frame_pose = None  # X_B moved
+        self._read_outs = None
 
     # -- the local map in its base frame ---------------------------------------------------
     def pose_estimate(self):
         """Rover pose in G, ``X_B^G ⊕ (⊖ ^R X_B) ⊕ x_inc``, and its covariance.
 
         ``T = X_B^G ⊕ (⊖ ^R X_B)``, the rover frame of the last compounding in G, changes
-        only at camera frames; it is kept until then, so a step costs one composition.
-        The three parts are uncorrelated here (Eq. (39), and the increment as in
-        :meth:`predict`)."""
-        x, P = self.buf.x, self.buf.P
+        only at camera frames; it is kept until then. The three parts are uncorrelated
+        here (Eq. (39), and the increment as in :meth:`predict`). On the prepared path the
+        read-outs of the rest of the segment are computed together on its first step."""
+        T, cov_T = self._frame_pose_in_global()
+        if not self._pending:
+            return T, cov_T
+        j = self._slot_step
+        if j is None:
+            pose, cov = _read_out(T, cov_T, self.buf.x[None, INC], self.buf.P[None, INC, INC])
+            return pose[0], cov[0]
+        r = self._read_outs
+        if r is None or not r[0] <= j < r[0] + len(r[1]):
+            a, end = self._ahead, self._ahead["seg_end"][j] + 1
+            r = self._read_outs = (j, *_read_out(T, cov_T, a["inc"][j:end], a["P"][j:end]))
+        return r[1][j - r[0]], r[2][j - r[0]]
+
+    def _frame_pose_in_global(self):
+        """``T = X_B^G ⊕ (⊖ ^R X_B)`` and its covariance, cached until the map moves."""
         if self._frame_pose is None:
+            x, P = self.buf.x, self.buf.P
             inv, J_inv = inverse(x[BASE], jacobians=True)
             T, J_g, J_l = compose(self.glob.base, inv, jacobians=True)
             J_l = J_l @ J_inv
-            self._frame_pose = (T, J_g @ self.glob.base_cov @ J_g.T + J_l @ P[BASE, BASE] @ J_l.T)
-        T, cov_T = self._frame_pose
-        pose, J_T, J_i = compose(T, x[INC], jacobians=True)
-        cov = J_T @ cov_T @ J_T.T + J_i @ P[INC, INC] @ J_i.T
-        return pose, 0.5 * (cov + cov.T)
+            cov = J_g @ self.glob.base_cov @ J_g.T + J_l @ P[BASE, BASE] @ J_l.T
+            self._frame_pose = (T, 0.5 * (cov + cov.T))
+        return self._frame_pose
 
     def _local_map(self):
-        """Rover pose, ids, landmarks and joint covariance in the base frame (for joining)."""
+        """Rover pose, ids, landmarks and joint covariance in the base frame (for joining),
+        landmarks in state order."""
         self._compound()
         x, P = self.buf.x, self.buf.P
-        ids = sorted(self.slots)
+        ids = sorted(self.slots, key=self.slots.get)
         k = len(ids)
-        idx = np.concatenate([np.arange(6)] + [np.arange(self.slots[i], self.slots[i] + 3) for i in ids])
         rover, J_inv = inverse(x[BASE], jacobians=True)
-        m_base, J_r, J_m = compose_points(rover, x[idx[6:]].reshape(k, 3))
+        m_base, J_r, J_m = compose_points(rover, x[FIRST_LANDMARK:].reshape(k, 3))
         A = np.zeros((6 + 3 * k, 6 + 3 * k))  # d [rover, m^B] / d [^R X_B, ^R m]
         A[:6, :6] = J_inv
         A[6:, :6] = (J_r @ J_inv).reshape(3 * k, 6)
-        for i in range(k):
-            A[6 + 3 * i : 9 + 3 * i, 6 + 3 * i : 9 + 3 * i] = J_m
-        P_base = A @ P[np.ix_(idx, idx)] @ A.T
+        A[6:, 6:] = np.kron(np.eye(k), J_m)
+        P_base = A @ P[MOVING, MOVING] @ A.T
         return rover, ids, m_base, 0.5 * (P_base + P_base.T)
 
     def landmarks_in_rover_frame(self):

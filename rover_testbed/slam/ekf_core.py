@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from .. import camera_model
 from ..geometry import wrap_angle
@@ -66,6 +67,18 @@ class StateBuffer:
         self._P[s, :need] = 0.0
         self._P[:need, s] = 0.0
         return s
+
+
+def block_diag_rows(J, C, M):
+    """``blockdiag(J, C, ..., C) @ M`` without forming the block-diagonal matrix: ``J``
+    (6, 6) acts on the first 6 rows of ``M`` (6 + 3k, m), ``C`` (3, 3) on each following
+    3-row block. The Jacobian of moving a pose and k points by one transformation."""
+    out = np.empty_like(M)
+    out[:6] = J @ M[:6]
+    k = (len(M) - 6) // 3
+    if k:
+        out[6:] = (C @ M[6:].reshape(k, 3, M.shape[1])).reshape(3 * k, M.shape[1])
+    return out
 
 
 def predict_block(buf: StateBuffer, r: slice, x_r, F, Q) -> None:
@@ -123,13 +136,13 @@ def update(buf: StateBuffer, idx, H, r, R, gate: float | None = None) -> UpdateR
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         raise FilterDiverged("innovation covariance S is not positive definite") from None
-    a = np.linalg.solve(L, r)  # L^-1 r
+    a = solve_triangular(L, r, lower=True, check_finite=False)  # L^-1 r
     nis = float(a @ a)
     if not math.isfinite(nis):
         raise FilterDiverged("non-finite innovation")
     if gate is not None and nis > gate:
         return UpdateResult(False, nis)
-    V = np.linalg.solve(L, B.T).T  # B L^-T
+    V = solve_triangular(L, B.T, lower=True, check_finite=False).T  # B L^-T
     buf.x[:] += V @ a  # W r = B S^-1 r = V L^-1 r
     P -= V @ V.T
     return UpdateResult(True, nis)

@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from scipy.linalg import solve_triangular
+
 from ..geometry import compose, compose_points, euler_to_matrix, wrap_angle
-from .ekf_core import FilterDiverged
+from .ekf_core import FilterDiverged, block_diag_rows
 
 
 class GlobalMap:
@@ -89,11 +91,8 @@ class GlobalMap:
         # global part A_G P_G A_G^T, then the local part A_L P_L A_L^T with
         # A_L = blockdiag(J_l, C_B, ..., C_B); rows that depend on X_B and the submap are
         # [0:6] (new base) and [n:N] (new landmarks); the old landmarks [6:n] keep theirs
-        A_L = np.zeros((6 + 3 * k, 6 + 3 * k))
-        A_L[:6, :6] = J_l
-        for i in range(k):
-            A_L[6 + 3 * i : 9 + 3 * i, 6 + 3 * i : 9 + 3 * i] = C_B
-        dep = J_top @ PG[:6, :6] @ J_top.T + A_L @ P_local @ A_L.T
+        dep = J_top @ PG[:6, :6] @ J_top.T + block_diag_rows(J_l, C_B, block_diag_rows(J_l, C_B, P_local).T)
+        dep = 0.5 * (dep + dep.T)
         cross = J_top @ PG[:6, 6:]  # (6 + 3k, n - 6)
         P = np.empty((N, N))
         P[6:n, 6:n] = PG[6:, 6:]
@@ -103,31 +102,28 @@ class GlobalMap:
         P[n:, :6], P[n:, n:] = dep[6:, :6], dep[6:, 6:]
         x[5] = wrap_angle(x[5])
 
-        # -- 2. fuse landmarks seen in both maps (Eqs. (56)-(62)) --------------------------
+        # -- 2. fuse landmarks seen in both maps (Eqs. (56)-(62)), 3. drop the duplicates --
         slot_old = {lid: 6 + 3 * j for j, lid in enumerate(self.ids)}
         shared = [(slot_old[lid], n + 3 * i) for i, lid in enumerate(lm_ids) if lid in slot_old]
-        if shared:
-            a = np.concatenate([np.arange(s, s + 3) for s, _ in shared])
-            b = np.concatenate([np.arange(s, s + 3) for _, s in shared])
+        if not shared:
+            self.x, self.P = x, P
+        else:
+            a = (np.array([s for s, _ in shared])[:, None] + np.arange(3)).ravel()
+            b = (np.array([s for _, s in shared])[:, None] + np.arange(3)).ravel()
+            keep = np.setdiff1d(np.arange(N), b)  # drops the new copies: equal to the old ones once fused
             B = P[:, a] - P[:, b]  # P C^T with C = [.. I .. -I ..] (Eq. (62))
             S = B[a] - B[b]  # C P C^T (Eq. (60))
-            S = 0.5 * (S + S.T)
             try:
-                L = np.linalg.cholesky(S)
+                L = np.linalg.cholesky(0.5 * (S + S.T))
             except np.linalg.LinAlgError:
                 raise FilterDiverged("join: constraint covariance S_c is not positive definite") from None
             resid = -(x[a] - x[b])  # b - C x with b = 0
-            V = np.linalg.solve(L, B.T).T  # W_c L, so W_c S_c W_c^T = V V^T
-            x += V @ np.linalg.solve(L, resid)  # Eq. (57)
-            P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md
+            # W_c S_c W_c^T = V V^T with V = W_c L; only the kept rows are needed
+            V = solve_triangular(L, B[keep].T, lower=True, check_finite=False).T
+            self.x = x[keep] + V @ solve_triangular(L, resid, lower=True, check_finite=False)  # Eq. (57)
+            self.P = P[np.ix_(keep, keep)]
+            self.P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
             self.fused += len(shared)
-
-        # -- 3. drop duplicates (new copies of shared landmarks) --------------------------
-        drop = {n + 3 * i + c for i, lid in enumerate(lm_ids) if lid in slot_old for c in range(3)}
-        keep = np.array([r for r in range(N) if r not in drop])
-        self.x = x[keep]
-        P = P[keep][:, keep] if drop else P
-        self.P = 0.5 * (P + P.T)
         self.ids = self.ids + [lid for lid in lm_ids if lid not in slot_old]
         self.joins += 1
         if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):

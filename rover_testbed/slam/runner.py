@@ -52,7 +52,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         if events is None:
             events = list(filter_events(run, s.period))
             if hasattr(flt, "prepare"):  # a filter whose prediction needs no state computes it ahead
-                flt.prepare([ev.step for ev in events if isinstance(ev, PredictEvent)])
+                flt.prepare(events)
         for ev in events:
             t_now = ev.t
             if isinstance(ev, FrameEvent):
