@@ -94,19 +94,31 @@ def predict_block(buf: StateBuffer, r: slice, x_r, F, Q) -> None:
 
 
 def augment(buf: StateBuffer, idx, m, G_s, G_z, R) -> slice:
-    """Eqs. (29)-(31): append landmark ``m`` (3,) = g(z, x_s) of the state entries ``idx``.
+    """Eqs. (29)-(31): append landmarks ``m`` (q, 3) (or one, (3,)) = g(z_i, x_s) of the
+    state entries ``idx``, with ``G_s`` (q, 3, len(idx)) and ``G_z`` (q, 3, 3) (or one each).
 
-    ``P_mm = G_s P_ss G_s^T + G_z R G_z^T`` and ``P_mx = G_s P_sx``. Returns its slice.
+    With ``G`` the stacked ``G_s``: ``P_mx = G P_sx``, ``P_mm = G P_ss G^T +
+    blockdiag(G_z R G_z^T)``, the landmarks correlated with each other through the
+    sensor entries: the same as q augmentations one after the other, in one pass.
+    Returns the slice of the new entries.
     """
+    m = np.asarray(m, dtype=float).reshape(-1, 3)
+    q = len(m)
+    G = np.asarray(G_s, dtype=float).reshape(3 * q, len(idx))
+    G_z = np.asarray(G_z, dtype=float).reshape(q, 3, 3)
     n = buf.n
-    cross = G_s @ buf.P[idx, :]  # (3, n): P_mx
-    s = buf.grow(len(m))
+    cross = G @ buf.P[idx, :]  # (3q, n): P_mx
+    s = buf.grow(3 * q)
     P = buf.P
-    buf.x[s] = m
+    buf.x[s] = m.ravel()
     P[s, :n] = cross
     P[:n, s] = cross.T
-    Pmm = cross[:, idx] @ G_s.T + G_z @ R @ G_z.T
-    P[s, s] = 0.5 * (Pmm + Pmm.T)
+    Pmm = cross[:, idx] @ G.T
+    Pmm = 0.5 * (Pmm + Pmm.T)
+    noise = G_z @ R @ np.swapaxes(G_z, 1, 2)
+    diag = Pmm.reshape(q, 3, q, 3)[np.arange(q), :, np.arange(q), :]  # (q, 3, 3) copies
+    Pmm.reshape(q, 3, q, 3)[np.arange(q), :, np.arange(q), :] = diag + 0.5 * (noise + np.swapaxes(noise, 1, 2))
+    P[s, s] = Pmm
     return s
 
 
@@ -199,12 +211,13 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R) -> N
     ones: the same O(n^2 m) flops in one BLAS pass instead of m passes over P.
     """
     m, ns = len(slots_j), len(sensor)
-    idx = np.concatenate([sensor] + [np.arange(j, j + 3) for j in slots_j])
+    idx = np.concatenate([sensor, (np.asarray(slots_j)[:, None] + np.arange(3)).ravel()])
     H = np.zeros((3 * m, ns + 3 * m))
-    for i in range(m):
-        H[3 * i : 3 * i + 3, :ns] = H_sensor[i]
-        H[3 * i : 3 * i + 3, ns + 3 * i : ns + 3 * i + 3] = H_lm[i]
-    update(buf, idx, H, np.asarray(r, dtype=float).ravel(), np.kron(np.eye(m), R))
+    H[:, :ns] = np.asarray(H_sensor).reshape(3 * m, ns)
+    H[:, ns:].reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :] = H_lm
+    R_all = np.zeros((3 * m, 3 * m))
+    R_all.reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :] = R
+    update(buf, idx, H, np.asarray(r, dtype=float).ravel(), R_all)
 
 
 def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeometry,
@@ -258,9 +271,9 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
         x = buf.x
         m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(np.asarray(z, dtype=float)[new], x[pose_idx],
                                                                  x[mast_idx], geom)
-        G_s = np.concatenate([G_pose, G_mast], axis=2)
+        start = augment(buf, sensor, m, np.concatenate([G_pose, G_mast], axis=2), G_z, R).start
         for j, i in enumerate(new):
-            slots[int(ids[i])] = augment(buf, sensor, m[j], G_s[j], G_z[j], R).start
+            slots[int(ids[i])] = start + 3 * j
         stats.added = len(new)
     return stats
 

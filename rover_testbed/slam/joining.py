@@ -26,18 +26,22 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 from ..geometry import compose, compose_points, euler_to_matrix, wrap_angle
-from .ekf_core import FilterDiverged, block_diag_rows
+from .ekf_core import FilterDiverged, StateBuffer, block_diag_rows
 
 
 class GlobalMap:
-    """Global state ``[X_B (6), m_1, m_2, ...]`` (G frame) and its covariance."""
+    """Global state ``[X_B (6), m_1, m_2, ...]`` (G frame) and its covariance, in a
+    :class:`~.ekf_core.StateBuffer`: a join grows and updates it in place, so the old
+    landmarks' block, the bulk of the map, is never copied."""
 
     def __init__(self, base_pose, base_cov):
-        self.x = np.asarray(base_pose, dtype=float).copy()
-        self.P = np.asarray(base_cov, dtype=float).copy()
+        self.buf = StateBuffer(np.asarray(base_pose, dtype=float), np.asarray(base_cov, dtype=float))
         self.ids: list[int] = []  # landmark id of each 3-block after the base
         self.joins = 0
         self.fused = 0  # landmarks fused by the constraint filter, over all joins
+
+    x = property(lambda self: self.buf.x, doc="State mean (6 + 3N,), a view.")
+    P = property(lambda self: self.buf.P, doc="Covariance (6 + 3N, 6 + 3N), a view.")
 
     @property
     def base(self) -> np.ndarray:
@@ -69,62 +73,67 @@ class GlobalMap:
     def join(self, pose_local, lm_ids, lm_local, P_local) -> None:
         """Join a local submap: rover pose ``pose_local`` (6) and landmarks ``lm_local``
         (k, 3) with ids ``lm_ids`` (k,) in the submap's base frame, joint covariance
-        ``P_local`` (6 + 3k)^2 ordered [pose, m_1, ..., m_k]."""
+        ``P_local`` (6 + 3k)^2 ordered [pose, m_1, ..., m_k].
+
+        The transformed submap has rows ``[X_B' (6), m_1^G..m_k^G]`` (the "moving" rows,
+        which depend on X_B and the submap). Of its landmarks, those already in the map
+        (shared) are fused and then dropped, so only the rest is appended: the kept layout
+        is ``[X_B', old landmarks, new unshared landmarks]``, and the constraint filter
+        needs the dropped rows only through their covariances with the kept ones."""
         lm_ids = [int(i) for i in lm_ids]
         k = len(lm_ids)
         lm_local = np.asarray(lm_local, dtype=float).reshape(k, 3)
-        n = len(self.x)  # 6 + 3 * n_global
-        xB, PG = self.x[:6], self.P
+        n = self.buf.n  # 6 + 3 * n_global
+        xB, PG = self.x[:6].copy(), self.P
         C_B = euler_to_matrix(xB[3:])
 
         # -- 1. transform the submap into G (Eqs. (50)-(55)) -------------------------------
         base_new, J_B, J_l = compose(xB, pose_local, jacobians=True)
         m_new, J_Bm, _ = compose_points(xB, lm_local)
-        J_Bm = J_Bm.reshape(3 * k, 6)  # d m_new / d X_B, stacked
-        # stacked Jacobian of the global rows that depend on X_B: [base_new; m_new]
-        J_top = np.vstack([J_B, J_Bm])  # (6 + 3k, 6)
-        N = n + 3 * k  # new layout: [base_new (6), old landmarks, new landmarks]
-        x = np.empty(N)
-        x[:6] = base_new
-        x[6:n] = self.x[6:]
-        x[n:] = m_new.ravel()
-        # global part A_G P_G A_G^T, then the local part A_L P_L A_L^T with
-        # A_L = blockdiag(J_l, C_B, ..., C_B); rows that depend on X_B and the submap are
-        # [0:6] (new base) and [n:N] (new landmarks); the old landmarks [6:n] keep theirs
+        # Jacobian of the moving rows w.r.t. X_B: [J_B; d m^G / d X_B]; w.r.t. the submap
+        # A_L = blockdiag(J_l, C_B, ..., C_B). The old landmarks keep their rows.
+        J_top = np.vstack([J_B, J_Bm.reshape(3 * k, 6)])  # (6 + 3k, 6)
         dep = J_top @ PG[:6, :6] @ J_top.T + block_diag_rows(J_l, C_B, block_diag_rows(J_l, C_B, P_local).T)
-        dep = 0.5 * (dep + dep.T)
-        cross = J_top @ PG[:6, 6:]  # (6 + 3k, n - 6)
-        P = np.empty((N, N))
-        P[6:n, 6:n] = PG[6:, 6:]
-        P[:6, 6:n], P[n:, 6:n] = cross[:6], cross[6:]
-        P[6:n, :6], P[6:n, n:] = cross[:6].T, cross[6:].T
-        P[:6, :6], P[:6, n:] = dep[:6, :6], dep[:6, 6:]
-        P[n:, :6], P[n:, n:] = dep[6:, :6], dep[6:, 6:]
-        x[5] = wrap_angle(x[5])
+        dep = 0.5 * (dep + dep.T)  # covariance of the moving rows
+        cross = J_top @ PG[:6, 6:]  # (6 + 3k, n - 6): moving rows x old landmarks
 
-        # -- 2. fuse landmarks seen in both maps (Eqs. (56)-(62)), 3. drop the duplicates --
         slot_old = {lid: 6 + 3 * j for j, lid in enumerate(self.ids)}
-        shared = [(slot_old[lid], n + 3 * i) for i, lid in enumerate(lm_ids) if lid in slot_old]
-        if not shared:
-            self.x, self.P = x, P
-        else:
-            a = (np.array([s for s, _ in shared])[:, None] + np.arange(3)).ravel()
-            b = (np.array([s for _, s in shared])[:, None] + np.arange(3)).ravel()
-            keep = np.setdiff1d(np.arange(N), b)  # drops the new copies: equal to the old ones once fused
-            B = P[:, a] - P[:, b]  # P C^T with C = [.. I .. -I ..] (Eq. (62))
-            S = B[a] - B[b]  # C P C^T (Eq. (60))
+        is_shared = np.array([lid in slot_old for lid in lm_ids], dtype=bool)
+        new_lm = np.flatnonzero(~is_shared)
+        kept = np.r_[0:6, (6 + 3 * new_lm[:, None] + np.arange(3)).ravel()]  # moving rows kept
+        dropped = (6 + 3 * np.flatnonzero(is_shared)[:, None] + np.arange(3)).ravel()
+
+        # write the kept layout in place: the moving rows go to [0:6] and the end
+        s = self.buf.grow(3 * len(new_lm))
+        rows = np.r_[0:6, s.start : s.stop]  # where the kept moving rows sit
+        x, P = self.buf.x, self.buf.P
+        x[rows] = np.r_[base_new, m_new[new_lm].ravel()]
+        x[5] = wrap_angle(x[5])
+        P[np.ix_(rows, rows)] = dep[np.ix_(kept, kept)]
+        P[rows, 6:n] = cross[kept]
+        P[6:n, rows] = cross[kept].T
+
+        # -- 2. fuse the shared landmarks (Eqs. (56)-(62)); 3. their new copies drop out --
+        if len(dropped):
+            a = np.concatenate([np.arange(slot_old[lm_ids[i]], slot_old[lm_ids[i]] + 3)
+                                for i in np.flatnonzero(is_shared)])
+            # P C^T with C = [.. I .. -I ..] (Eq. (62)) on the kept rows: old copy minus new
+            P_kb = np.empty((len(x), len(dropped)))  # kept rows x dropped (new shared) rows
+            P_kb[rows] = dep[np.ix_(kept, dropped)]
+            P_kb[6:n] = cross[dropped].T
+            B = P[:, a] - P_kb
+            # C P C^T (Eq. (60)): B at the old copies minus B at the new copies
+            S = B[a] - (cross[dropped][:, a - 6] - dep[np.ix_(dropped, dropped)])
             try:
                 L = np.linalg.cholesky(0.5 * (S + S.T))
             except np.linalg.LinAlgError:
                 raise FilterDiverged("join: constraint covariance S_c is not positive definite") from None
-            resid = -(x[a] - x[b])  # b - C x with b = 0
-            # W_c S_c W_c^T = V V^T with V = W_c L; only the kept rows are needed
-            V = solve_triangular(L, B[keep].T, lower=True, check_finite=False).T
-            self.x = x[keep] + V @ solve_triangular(L, resid, lower=True, check_finite=False)  # Eq. (57)
-            self.P = P[np.ix_(keep, keep)]
-            self.P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
-            self.fused += len(shared)
-        self.ids = self.ids + [lid for lid in lm_ids if lid not in slot_old]
+            resid = -(x[a] - m_new[is_shared].ravel())  # b - C x with b = 0
+            V = solve_triangular(L, B.T, lower=True, check_finite=False).T  # W_c L: W_c S_c W_c^T = V V^T
+            x += V @ solve_triangular(L, resid, lower=True, check_finite=False)  # Eq. (57)
+            P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
+            self.fused += int(np.sum(is_shared))
+        self.ids = self.ids + [lm_ids[i] for i in new_lm]
         self.joins += 1
-        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(np.diagonal(P)))):
             raise FilterDiverged("join produced non-finite values")
