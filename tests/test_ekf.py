@@ -218,9 +218,10 @@ def test_nis_by_cofactors_matches_a_solver():
     from rover_testbed.slam.ekf_core import FilterDiverged, _nis3
 
     rng = np.random.default_rng(4)
-    for _ in range(20):
-        A = rng.normal(size=(3, 3))
-        S, r = A @ A.T + 0.01 * np.eye(3), rng.normal(size=3)
-        assert _nis3(S, r) == pytest.approx(r @ np.linalg.solve(S, r), rel=1e-9)
+    A = rng.normal(size=(20, 3, 3))
+    S, r = A @ np.swapaxes(A, 1, 2) + 0.01 * np.eye(3), rng.normal(size=(20, 3))
+    want = [r[i] @ np.linalg.solve(S[i], r[i]) for i in range(20)]
+    np.testing.assert_allclose(_nis3(S, r), want, rtol=1e-9)
+    S[7] = -np.eye(3)  # one bad covariance among good ones
     with pytest.raises(FilterDiverged):
-        _nis3(-np.eye(3), np.ones(3))
+        _nis3(S, r)

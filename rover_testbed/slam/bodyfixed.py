@@ -121,8 +121,9 @@ class BodyFixedSlam(JoiningFilter):
             inc[j], P_inc[j] = _accumulate(inc[j - 1], P_inc[j - 1], inc[j], P_inc[j])
         ends = np.flatnonzero(np.r_[pos[1:] == 0, True])  # last step of each segment
         seg_end = ends[np.searchsorted(ends, np.arange(len(pos)))]
-        self._ahead = {"dt": [st.dt for st in steps], "pos": pos, "inc": inc, "P": P_inc,
-                       "seg_end": seg_end, "next": 0}
+        finite = np.all(np.isfinite(inc), axis=1) & np.all(np.isfinite(P_inc), axis=(1, 2))
+        self._ahead = {"dt": [st.dt for st in steps], "pos": pos.tolist(), "inc": inc, "P": P_inc,
+                       "finite": finite.tolist(), "seg_end": seg_end.tolist(), "next": 0}
 
     def _take_prepared(self, dt):
         """Index of the prepared step for inputs ``dt`` (the next one), or None."""
@@ -148,6 +149,8 @@ class BodyFixedSlam(JoiningFilter):
         a = self._ahead
         if j is not None and (a["pos"][j] == 0 and not self._pending
                               or a["pos"][j] > 0 and self._slot_step == j - 1):
+            if not a["finite"][j]:
+                raise core.FilterDiverged("non-finite motion increment in predict")
             inc, P_inc = a["inc"][j], a["P"][j]  # what the lines below would compute
         else:  # no prepared step, or the slot left the prepared path: compose here
             if j is not None and a["pos"][j] == 0:
@@ -159,8 +162,8 @@ class BodyFixedSlam(JoiningFilter):
             if self._pending:
                 dx, Q = _accumulate(self.buf.x[None, INC], self.buf.P[None, INC, INC], dx, Q)
             inc, P_inc, j = dx[0], Q[0], None
-        if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P_inc))):
-            raise core.FilterDiverged("non-finite motion increment in predict")
+            if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P_inc))):
+                raise core.FilterDiverged("non-finite motion increment in predict")
         self.buf.x[INC] = inc
         self.buf.P[INC, INC] = P_inc
         self._pending = True

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg import blas, lapack
 
 from .. import camera_model
 from ..geometry import wrap_angle
@@ -81,6 +81,26 @@ def block_diag_rows(J, C, M):
     return out
 
 
+def cholesky_lower(S, what: str = "innovation covariance S") -> np.ndarray:
+    """Lower Cholesky factor L of the symmetric ``S`` (``S = L L^T``), by LAPACK directly
+    (numpy's wrapper costs more than the factorisation at these sizes). Raises
+    FilterDiverged if ``S`` is not positive definite."""
+    L, info = lapack.dpotrf(S, lower=1, clean=1)
+    if info != 0:
+        raise FilterDiverged(f"{what} is not positive definite")
+    return L
+
+
+def solve_lower(L, b) -> np.ndarray:
+    """``L^-1 b`` for a lower-triangular ``L`` (m, m) and a vector ``b`` (m,)."""
+    return blas.dtrsv(L, b, lower=1)
+
+
+def right_solve_lower_t(B, L) -> np.ndarray:
+    """``B L^-T`` for ``B`` (n, m) and a lower-triangular ``L`` (m, m)."""
+    return blas.dtrsm(1.0, L, B, side=1, lower=1, trans_a=1)
+
+
 def predict_block(buf: StateBuffer, r: slice, x_r, F, Q) -> None:
     """Eq. (20): move block ``r`` to ``x_r``; ``P_rr <- F P_rr F^T + Q``, ``P_rm <- F P_rm``.
     The landmark block P_mm is untouched (Eq. (13): landmarks are static)."""
@@ -143,18 +163,14 @@ def update(buf: StateBuffer, idx, H, r, R, gate: float | None = None) -> UpdateR
     P = buf.P
     B = P[:, idx] @ H.T
     S = H @ B[idx] + R
-    S = 0.5 * (S + S.T)
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        raise FilterDiverged("innovation covariance S is not positive definite") from None
-    a = solve_triangular(L, r, lower=True, check_finite=False)  # L^-1 r
+    L = cholesky_lower(0.5 * (S + S.T))
+    a = solve_lower(L, r)  # L^-1 r
     nis = float(a @ a)
     if not math.isfinite(nis):
         raise FilterDiverged("non-finite innovation")
     if gate is not None and nis > gate:
         return UpdateResult(False, nis)
-    V = solve_triangular(L, B.T, lower=True, check_finite=False).T  # B L^-T
+    V = right_solve_lower_t(B, L)  # B L^-T
     buf.x[:] += V @ a  # W r = B S^-1 r = V L^-1 r
     P -= V @ V.T
     return UpdateResult(True, nis)
@@ -186,19 +202,23 @@ class FrameStats:
     rejected: int = 0
 
 
-def _nis3(S, r) -> float:
-    """``r^T S^-1 r`` for a 3 x 3 innovation covariance, by cofactors (a general solver
-    costs more in call overhead than in arithmetic at this size)."""
-    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+def _nis3(S, r) -> np.ndarray:
+    """``r_i^T S_i^-1 r_i`` for k 3 x 3 innovation covariances ``S`` (k, 3, 3) and residuals
+    ``r`` (k, 3), by cofactors in one vectorised pass (a general solver costs more in call
+    overhead than in arithmetic at this size). Raises FilterDiverged unless every S_i is
+    positive definite by its determinant."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    d, e, f = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
+    g, h, i = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
     det = a * A + b * B + c * C
-    if not det > 0.0:
+    if not np.all(det > 0.0):
         raise FilterDiverged("innovation covariance S is not positive definite")
-    x, y, z = r.tolist()
-    adj_r = (A * x + (c * h - b * i) * y + (b * f - c * e) * z,
-             B * x + (a * i - c * g) * y + (c * d - a * f) * z,
-             C * x + (b * g - a * h) * y + (a * e - b * d) * z)
-    return (x * adj_r[0] + y * adj_r[1] + z * adj_r[2]) / det
+    x, y, z = r[:, 0], r[:, 1], r[:, 2]
+    adj_x = A * x + (c * h - b * i) * y + (b * f - c * e) * z
+    adj_y = B * x + (a * i - c * g) * y + (c * d - a * f) * z
+    adj_z = C * x + (b * g - a * h) * y + (a * e - b * d) * z
+    return (x * adj_x + y * adj_y + z * adj_z) / det
 
 
 def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R) -> None:
@@ -251,7 +271,7 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
             HsPsl = H_s @ Psl @ np.swapaxes(H_lm, 1, 2)
             S = H_s @ P[np.ix_(sensor, sensor)] @ np.swapaxes(H_s, 1, 2) + HsPsl + np.swapaxes(HsPsl, 1, 2) \
                 + H_lm @ Pll @ np.swapaxes(H_lm, 1, 2) + R
-            nis = np.array([_nis3(S[i], r[i]) for i in range(len(old))])
+            nis = _nis3(S, r)
             if not np.all(np.isfinite(nis)):
                 raise FilterDiverged("non-finite innovation")
             ok = nis <= gate

@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from scipy.linalg import solve_triangular
-
 from ..geometry import compose, compose_points, euler_to_matrix, wrap_angle
-from .ekf_core import FilterDiverged, StateBuffer, block_diag_rows
+from .ekf_core import FilterDiverged, StateBuffer, block_diag_rows, cholesky_lower, right_solve_lower_t, solve_lower
 
 
 class GlobalMap:
@@ -124,13 +122,10 @@ class GlobalMap:
             B = P[:, a] - P_kb
             # C P C^T (Eq. (60)): B at the old copies minus B at the new copies
             S = B[a] - (cross[dropped][:, a - 6] - dep[np.ix_(dropped, dropped)])
-            try:
-                L = np.linalg.cholesky(0.5 * (S + S.T))
-            except np.linalg.LinAlgError:
-                raise FilterDiverged("join: constraint covariance S_c is not positive definite") from None
+            L = cholesky_lower(0.5 * (S + S.T), "join: constraint covariance S_c")
             resid = -(x[a] - m_new[is_shared].ravel())  # b - C x with b = 0
-            V = solve_triangular(L, B.T, lower=True, check_finite=False).T  # W_c L: W_c S_c W_c^T = V V^T
-            x += V @ solve_triangular(L, resid, lower=True, check_finite=False)  # Eq. (57)
+            V = right_solve_lower_t(B, L)  # W_c L, so W_c S_c W_c^T = V V^T
+            x += V @ solve_lower(L, resid)  # Eq. (57)
             P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
             self.fused += int(np.sum(is_shared))
         self.ids = self.ids + [lm_ids[i] for i in new_lm]
