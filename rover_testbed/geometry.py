@@ -214,6 +214,15 @@ def inverse(a, jacobians: bool = False):
     return inv, J
 
 
+def compose_gaussian(a, cov_a, b, cov_b):
+    """``a ⊕ b`` of two uncorrelated uncertain poses: stacks (k, 6) with covariances
+    (k, 6, 6) -> ``(c (k, 6), cov_c (k, 6, 6))``, ``cov_c = J_a cov_a J_a^T + J_b cov_b J_b^T``
+    (first order), exactly symmetric."""
+    c, J_a, J_b = compose(a, b, jacobians=True)
+    cov = J_a @ cov_a @ np.swapaxes(J_a, -1, -2) + J_b @ cov_b @ np.swapaxes(J_b, -1, -2)
+    return c, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
 def compose_point(a, p, jacobians: bool = False):
     """``a ⊕ p``: point ``p`` (in frame ``a``) in ``a``'s parent frame, ``p_a + C_a p``.
 

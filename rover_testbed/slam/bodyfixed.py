@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import compose, compose_points, inverse, inverse_compose_points, wrap_angle
+from ..geometry import compose, compose_gaussian, compose_points, inverse, inverse_compose_points, wrap_angle
 from . import ekf_core as core
 from .events import FrameEvent, PredictEvent
 from .motion import StepInput, motion_increments
@@ -44,26 +44,12 @@ MAST = core.MAST
 BASE = slice(8, 14)
 FIRST_LANDMARK = 14
 MOVING = slice(8, None)  # what compounding moves: the base pose and the landmarks
-
-
-def _accumulate(inc, P_inc, dx, Q):
-    """``inc ⊕ dx`` and its covariance ``J1 P_inc J1^T + J2 Q J2^T`` for stacks (k, 6),
-    (k, 6, 6): the motion since the map was last moved, one increment more."""
-    out, J1, J2 = compose(inc, dx, jacobians=True)
-    return out, _symmetric(J1 @ P_inc @ np.swapaxes(J1, 1, 2) + J2 @ Q @ np.swapaxes(J2, 1, 2))
+_ZERO_POSE, _ZERO_COV = np.zeros(6), np.zeros((6, 6))
 
 
 def _symmetric(M):
     """``(M + M^T) / 2`` of a stack (k, n, n): exactly symmetric."""
     return 0.5 * (M + np.swapaxes(M, 1, 2))
-
-
-def _read_out(T, cov_T, inc, P_inc):
-    """``T ⊕ inc`` and its covariance for increments (k, 6), (k, 6, 6) after one pose T
-    (6,) in G with covariance (6, 6); the two are uncorrelated."""
-    pose, J_T, J_i = compose(T, inc, jacobians=True)
-    cov = J_T @ cov_T @ np.swapaxes(J_T, 1, 2) + J_i @ P_inc @ np.swapaxes(J_i, 1, 2)
-    return pose, _symmetric(cov)
 
 
 class BodyFixedSlam(JoiningFilter):
@@ -80,8 +66,6 @@ class BodyFixedSlam(JoiningFilter):
         self.slots: dict[int, int] = {}
         self._pending = False  # an increment sits in the INC slot
         self._slot_step = None  # which prepared step's accumulated increment the slot holds
-        self._frame_pose = None  # cached X_B^G ⊕ (⊖ ^R X_B) and its covariance
-        self._read_outs = None  # (first step, poses, covariances) of the current segment
         self._counts = {"features_added": 0, "readings_used": 0, "rejected": 0}
 
     def _local_counts(self) -> dict:
@@ -99,8 +83,8 @@ class BodyFixedSlam(JoiningFilter):
         empty after every camera frame (the map is moved into the rover frame there), so
         the slot's content at every step, the increments accumulated since the last frame,
         is known before the filter runs. It is computed here in one vectorised pass per
-        position within a segment between frames; :meth:`predict` and
-        :meth:`pose_estimate` then use it while the events arrive in the same order. This
+        position within a segment between frames; :meth:`predict` and the read-outs then
+        use it while the events arrive in the same order. This
         is the same arithmetic as the step-by-step path, done ahead, so online and offline
         results are equal bit for bit (tested)."""
         steps, pos, p = [], [], 0
@@ -118,12 +102,10 @@ class BodyFixedSlam(JoiningFilter):
         P_inc = _symmetric(P_inc)
         for k in range(1, int(pos.max()) + 1):  # inc_j = inc_{j-1} ⊕ dx_j within a segment
             j = np.flatnonzero(pos == k)
-            inc[j], P_inc[j] = _accumulate(inc[j - 1], P_inc[j - 1], inc[j], P_inc[j])
-        ends = np.flatnonzero(np.r_[pos[1:] == 0, True])  # last step of each segment
-        seg_end = ends[np.searchsorted(ends, np.arange(len(pos)))]
+            inc[j], P_inc[j] = compose_gaussian(inc[j - 1], P_inc[j - 1], inc[j], P_inc[j])
         finite = np.all(np.isfinite(inc), axis=1) & np.all(np.isfinite(P_inc), axis=(1, 2))
         self._ahead = {"dt": [st.dt for st in steps], "pos": pos.tolist(), "inc": inc, "P": P_inc,
-                       "finite": finite.tolist(), "seg_end": seg_end.tolist(), "next": 0}
+                       "finite": finite.tolist(), "next": 0}
 
     def _take_prepared(self, dt):
         """Index of the prepared step for inputs ``dt`` (the next one), or None."""
@@ -160,7 +142,7 @@ class BodyFixedSlam(JoiningFilter):
                 dx, Q = motion_increments([step], self._template.motion_noise)
                 Q = _symmetric(Q)
             if self._pending:
-                dx, Q = _accumulate(self.buf.x[None, INC], self.buf.P[None, INC, INC], dx, Q)
+                dx, Q = compose_gaussian(self.buf.x[None, INC], self.buf.P[None, INC, INC], dx, Q)
             inc, P_inc, j = dx[0], Q[0], None
             if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P_inc))):
                 raise core.FilterDiverged("non-finite motion increment in predict")
@@ -216,40 +198,30 @@ class BodyFixedSlam(JoiningFilter):
         x[BASE.start + 5] = wrap_angle(x[BASE.start + 5])
         self._pending = False
         self._slot_step = None
-        self._frame_pose = None  # X_B moved
-        self._read_outs = None
+        self._anchor_moved()  # ^R X_B moved
 
     # -- the local map in its base frame ---------------------------------------------------
-    def pose_estimate(self):
-        """Rover pose in G, ``X_B^G ⊕ (⊖ ^R X_B) ⊕ x_inc``, and its covariance.
+    def _anchor_parts(self):
+        """The anchor is ``T = X_B^G ⊕ (⊖ ^R X_B)``, the rover frame of the last compounding
+        in G; it moves at every frame. The parts are X_B^G and ^R X_B with covariances."""
+        P = self.buf.P
+        return self.glob.base.copy(), self.glob.base_cov.copy(), self.buf.x[BASE].copy(), P[BASE, BASE].copy()
 
-        ``T = X_B^G ⊕ (⊖ ^R X_B)``, the rover frame of the last compounding in G, changes
-        only at camera frames; it is kept until then. The three parts are uncorrelated
-        here (Eq. (39), and the increment as in :meth:`predict`). On the prepared path the
-        read-outs of the rest of the segment are computed together on its first step."""
-        T, cov_T = self._frame_pose_in_global()
+    @staticmethod
+    def _resolve_anchors(parts):
+        X_B, cov_B, R_XB, P_BB = (np.array([p[i] for p in parts]) for i in range(4))
+        inv, J_inv = inverse(R_XB, jacobians=True)
+        return compose_gaussian(X_B, cov_B, inv, J_inv @ P_BB @ np.swapaxes(J_inv, 1, 2))
+
+    def _pose_in_anchor(self):
+        """The increment in the slot (zero after compounding), uncorrelated with the anchor
+        between frames (Eq. (39), and the increment as in :meth:`predict`)."""
         if not self._pending:
-            return T, cov_T
+            return _ZERO_POSE, _ZERO_COV
         j = self._slot_step
-        if j is None:
-            pose, cov = _read_out(T, cov_T, self.buf.x[None, INC], self.buf.P[None, INC, INC])
-            return pose[0], cov[0]
-        r = self._read_outs
-        if r is None or not r[0] <= j < r[0] + len(r[1]):
-            a, end = self._ahead, self._ahead["seg_end"][j] + 1
-            r = self._read_outs = (j, *_read_out(T, cov_T, a["inc"][j:end], a["P"][j:end]))
-        return r[1][j - r[0]], r[2][j - r[0]]
-
-    def _frame_pose_in_global(self):
-        """``T = X_B^G ⊕ (⊖ ^R X_B)`` and its covariance, cached until the map moves."""
-        if self._frame_pose is None:
-            x, P = self.buf.x, self.buf.P
-            inv, J_inv = inverse(x[BASE], jacobians=True)
-            T, J_g, J_l = compose(self.glob.base, inv, jacobians=True)
-            J_l = J_l @ J_inv
-            cov = J_g @ self.glob.base_cov @ J_g.T + J_l @ P[BASE, BASE] @ J_l.T
-            self._frame_pose = (T, 0.5 * (cov + cov.T))
-        return self._frame_pose
+        if j is not None:  # prepared arrays are never written to: no copy needed
+            return self._ahead["inc"][j], self._ahead["P"][j]
+        return self.buf.x[INC].copy(), self.buf.P[INC, INC].copy()
 
     def _local_map(self):
         """Rover pose, ids, landmarks and joint covariance in the base frame (for joining),

@@ -53,12 +53,6 @@ class GlobalMap:
     def n_landmarks(self) -> int:
         return len(self.ids)
 
-    def rover_in_global(self, pose_local, cov_local):
-        """``X_B ⊕ x_R^S`` and its covariance (no cross-covariance, Eq. (39))."""
-        pose, J_b, J_l = compose(self.base, pose_local, jacobians=True)
-        cov = J_b @ self.base_cov @ J_b.T + J_l @ cov_local @ J_l.T
-        return pose, 0.5 * (cov + cov.T)
-
     def landmark_estimates(self):
         """``(ids (N,), means (N, 3), covariances (N, 3, 3))`` sorted by id."""
         if not self.ids:

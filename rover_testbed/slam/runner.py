@@ -3,7 +3,8 @@
 A filter class in ``FILTERS`` provides: ``name``, ``Settings`` (a settings dataclass with
 a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega)``,
 ``update_frame(mast, ids, z)``, and the read-outs ``pose_estimate()`` (pose and
-covariance in G), ``n_landmarks``,
+covariance in G; or ``pose_later()`` tokens that ``resolve_poses(tokens)`` turns into
+poses in one batch at the end, the cost spread over the steps' wall times), ``n_landmarks``,
 ``features_added``, ``readings_used``, ``rejected``, ``landmark_estimates()``. It raises
 ``ekf_core.FilterDiverged`` when its numbers go bad.
 """
@@ -38,12 +39,18 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
     pending = None  # time of a finished step, recorded once its frames are in
     tick = time.perf_counter()
 
+    deferred = hasattr(flt, "pose_later")  # read-outs batched: tokens now, poses at the end
+
     def record(t: float) -> None:
         nonlocal tick
-        pose, pose_cov = flt.pose_estimate()
+        if deferred:
+            rows["pose"].append(flt.pose_later())
+        else:
+            pose, pose_cov = flt.pose_estimate()
+            rows["pose"].append(pose)
+            rows["pose_cov"].append(pose_cov)
         now = time.perf_counter()
-        for key, val in (("t", t), ("pose", pose), ("pose_cov", pose_cov),
-                         ("n_lm", flt.n_landmarks), ("added", flt.features_added),
+        for key, val in (("t", t), ("n_lm", flt.n_landmarks), ("added", flt.features_added),
                          ("used", flt.readings_used), ("wall", now - tick)):
             rows[key].append(val)
         tick = now
@@ -68,6 +75,10 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
             record(pending)
     except FilterDiverged as exc:
         diverged, message = True, f"{name} diverged at t = {t_now:.3f} s: {exc}"
+    if deferred and rows["pose"]:  # the batched read-outs' time is spread over the steps
+        rows["pose"], rows["pose_cov"] = flt.resolve_poses(rows["pose"])
+        spent = time.perf_counter() - tick
+        rows["wall"] = [w + spent / len(rows["wall"]) for w in rows["wall"]]
     ids, pos, cov = flt.landmark_estimates()
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))):
         ids, pos, cov = ids[:0], np.zeros((0, 3)), np.zeros((0, 3, 3))

@@ -7,7 +7,7 @@ zero uncertainty (Eq. (39)), and prediction and updates touch only the local blo
 (:mod:`.joining`, Eqs. (50)-(62)) and a new submap starts at the rover's current pose.
 
 Read-outs for scoring: the global rover pose ``X_B ⊕ x_R^S`` and its covariance at every
-step; ``n_landmarks`` is the size of the filtered (local) state, the paper's "feature
+step (the anchor of :class:`JoiningFilter` is ``X_B``); ``n_landmarks`` is the size of the filtered (local) state, the paper's "feature
 points contained in the state variables in a single filtering process"; the final
 landmark estimates are the global map joined with the last, unfinished submap.
 """
@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..geometry import compose_gaussian
 from .ekf import EkfSlam
 from .joining import GlobalMap
 from .settings import EkfSettings, make_settings
@@ -65,11 +66,21 @@ def local_block(P, slots: dict, pose_idx, *, order=None):
 
 class JoiningFilter:
     """What both submap filters share: the global map, the size threshold, the counters
-    summed over finished submaps, and the read-outs in G. A subclass keeps its local map
-    and provides ``_local_pose()`` (rover pose and covariance in the submap's base frame;
-    or overrides :meth:`pose_estimate`),
-    ``_local_map()`` (rover pose, ids, landmarks and joint covariance in the base frame),
-    ``_reset_local()`` and the counters ``_local_counts()``."""
+    summed over finished submaps, and the read-outs in G.
+
+    Read-outs: the rover pose in G is ``A ⊕ b``, an *anchor* A (a pose in G, fixed until
+    the local frame moves: at a join, and for the body-fixed filter at every frame)
+    composed with the rover's pose b in the anchor's frame, uncorrelated with it.
+    :meth:`pose_later` returns a token (the anchor's index, b and its covariance) and
+    :meth:`resolve_poses` turns many tokens into poses in one batched pass; the runner
+    records tokens step by step and resolves them at the end. :meth:`pose_estimate` is the
+    same for one token.
+
+    A subclass keeps its local map and provides ``_reset_local()``, the counters
+    ``_local_counts()``, ``_local_map()`` (rover pose, ids, landmarks and joint covariance
+    in the base frame), ``_anchor_parts()`` (what fixes the current anchor, copied),
+    ``_resolve_anchors(parts)`` (anchor poses and covariances in G, batched) and
+    ``_pose_in_anchor()``; it calls ``_anchor_moved()`` when the anchor changes."""
 
     Settings = SubmapSettings
 
@@ -78,7 +89,9 @@ class JoiningFilter:
         self.submap_size = int(submap_size)
         self.glob = GlobalMap(base_pose, base_cov)
         self._done = {"features_added": 0, "readings_used": 0, "rejected": 0}
+        self._anchors: list = []  # _anchor_parts() of every anchor a token refers to
         self._reset_local()
+        self._anchor_moved()
 
     @classmethod
     def from_run(cls, run, settings=None):
@@ -96,10 +109,33 @@ class JoiningFilter:
         for key, value in self._local_counts().items():
             self._done[key] += value
         self._reset_local()
+        self._anchor_moved()
+
+    # -- read-outs in G ------------------------------------------------------------------
+    def _anchor_moved(self) -> None:
+        self._anchor_current = False
+
+    def pose_later(self):
+        """A token for the rover pose in G now, for :meth:`resolve_poses`."""
+        if not self._anchor_current:
+            self._anchors.append(self._anchor_parts())
+            self._anchor_current = True
+        b, cov_b = self._pose_in_anchor()
+        return len(self._anchors) - 1, b, cov_b
+
+    def resolve_poses(self, tokens):
+        """Poses (K, 6) and covariances (K, 6, 6) in G of K tokens from :meth:`pose_later`."""
+        k = np.array([t[0] for t in tokens], dtype=np.int64)
+        used, where = np.unique(k, return_inverse=True)
+        A, cov_A = self._resolve_anchors([self._anchors[i] for i in used])
+        b = np.array([t[1] for t in tokens]).reshape(-1, 6)
+        cov_b = np.array([t[2] for t in tokens]).reshape(-1, 6, 6)
+        return compose_gaussian(A[where], cov_A[where], b, cov_b)
 
     def pose_estimate(self):
-        """Rover pose in G, ``X_B ⊕ x_R^S``, and its covariance."""
-        return self.glob.rover_in_global(*self._local_pose())
+        """Rover pose in G (6,) and its covariance (6, 6): one token, resolved."""
+        pose, cov = self.resolve_poses([self.pose_later()])
+        return pose[0], cov[0]
 
     pose = property(lambda self: self.pose_estimate()[0])
     pose_cov = property(lambda self: self.pose_estimate()[1])
@@ -132,8 +168,15 @@ class SubmapSlam(JoiningFilter):
         t = self._template
         self.local = EkfSlam(np.zeros(6), np.zeros((6, 6)), t.geom, t.motion_noise, t.R, t.mast_var, t.gate)
 
-    def _local_pose(self):
-        return self.local.pose, self.local.pose_cov
+    def _anchor_parts(self):
+        return self.glob.base.copy(), self.glob.base_cov.copy()
+
+    @staticmethod
+    def _resolve_anchors(parts):
+        return np.array([p[0] for p in parts]), np.array([p[1] for p in parts])
+
+    def _pose_in_anchor(self):
+        return self.local.pose, self.local.pose_cov  # copies
 
     def _local_map(self):
         ids, idx, P = local_block(self.local.P, self.local.slots, np.arange(6))
