@@ -121,16 +121,16 @@ def h_jacobians_batch(pose, landmarks, mast, geom: MastGeometry):
     and their Jacobians ``(z (k, 3), H_pose (k, 3, 6), H_landmark (k, 3, 3), H_mast (k, 3, 2))``.
 
     Chain: ``m_R = C^T (m - p)``, ``q = M^T (m_R - d) - [0, 0, L_a]``, ``z = r(q)``; with
-    ``Dz = dz/dq``: ``H_landmark = Dz M^T C^T``, ``H_pose = [-H_landmark, Dz M^T [m_R]x E]``,
-    ``H_mast = Dz d(M^T u)/d[pan, tilt]``.
+    ``Dz = dz/dq``: ``H_landmark = Dz M^T C^T``, ``H_pose = [-H_landmark, Dz M^T [m_R]x E]``
+    (computed as ``Dz [M^T m_R]x M^T E``), ``H_mast = Dz d(M^T u)/d[pan, tilt]``.
     """
     pose = np.asarray(pose, dtype=float)
     L = np.asarray(landmarks, dtype=float).reshape(-1, 3)
+    k = len(L)
     C, E = euler_to_matrix(pose[3:6]), euler_rate_matrix_inverse(pose[3:6])
-    m_R = (L - pose[:3]) @ C  # rows C^T (m - p)
     Rz, Ry = rot_z(mast[0]), rot_y(mast[1])
     M = Rz @ Ry
-    u = m_R - np.asarray(geom.offset)
+    u = (L - pose[:3]) @ C - np.asarray(geom.offset)  # m_R - d
     q = u @ M  # rows M^T u
     q[:, 2] -= geom.stick_length
     qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
@@ -138,18 +138,22 @@ def h_jacobians_batch(pose, landmarks, mast, geom: MastGeometry):
     rho = np.sqrt(rho2)
     r2 = rho2 + qz * qz
     r = np.sqrt(r2)
-    Dz = np.zeros((len(L), 3, 3))  # point_to_reading_jacobian of each q
-    Dz[:, 0, 0], Dz[:, 0, 1], Dz[:, 0, 2] = qx / r, qy / r, qz / r
-    Dz[:, 1, 0], Dz[:, 1, 1] = -qy / rho2, qx / rho2
-    Dz[:, 2, 0], Dz[:, 2, 1], Dz[:, 2, 2] = -qx * qz / (r2 * rho), -qy * qz / (r2 * rho), rho / r2
-    DzM = Dz @ M.T
-    H_landmark = DzM @ C.T
-    H_pose = np.concatenate([-H_landmark, DzM @ skews(m_R) @ E], axis=2)
-    # mast_rotation_transpose_jacobian for each u: [-Ry^T Rz^T (e_z x u), -Ry^T (e_y x Rz^T u)]
-    zc = np.column_stack([-u[:, 1], u[:, 0], np.zeros(len(L))])
+    Dz = np.empty((k, 3, 3))  # point_to_reading_jacobian of each q
+    Dz[:, 0, :] = q / r[:, None]
+    Dz[:, 1, 0], Dz[:, 1, 1], Dz[:, 1, 2] = -qy / rho2, qx / rho2, 0.0
+    s = -qz / (r2 * rho)
+    Dz[:, 2, 0], Dz[:, 2, 1], Dz[:, 2, 2] = qx * s, qy * s, rho / r2
+    H_landmark = Dz @ (C @ M).T
+    H_pose = np.empty((k, 3, 6))
+    H_pose[:, :, :3] = -H_landmark
+    qm = q + np.asarray(geom.offset) @ M  # M^T m_R
+    qm[:, 2] += geom.stick_length
+    H_pose[:, :, 3:] = Dz @ skews(qm) @ (M.T @ E)  # M^T [m_R]x = [M^T m_R]x M^T
+    # d(M^T u)/d pan = -Ry^T Rz^T (e_z x u), d/d tilt = -Ry^T (e_y x Rz^T u)
     w = u @ Rz  # rows Rz^T u
-    yc = np.column_stack([w[:, 2], np.zeros(len(L)), -w[:, 0]])
-    J_mast = np.stack([-(zc @ Rz) @ Ry, -yc @ Ry], axis=2)  # rows -Ry^T Rz^T zc, -Ry^T yc
+    J_mast = np.empty((k, 3, 2))
+    J_mast[:, :, 0] = (u[:, 1:2] * M[0] - u[:, 0:1] * M[1])  # rows -(e_z x u)^T M
+    J_mast[:, :, 1] = (w[:, 0:1] * Ry[2] - w[:, 2:3] * Ry[0])  # rows -(e_y x w)^T Ry
     H_mast = Dz @ J_mast
     return point_to_reading(q), H_pose, H_landmark, H_mast  # the same function h uses
 
@@ -163,20 +167,25 @@ def g_jacobians_batch(z, pose, mast, geom: MastGeometry):
     C, E = euler_to_matrix(pose[3:6]), euler_rate_matrix_inverse(pose[3:6])
     l, psi, e = z[:, 0], z[:, 1], z[:, 2]
     ce, se, cp, sp = np.cos(e), np.sin(e), np.cos(psi), np.sin(psi)
-    m_C = np.column_stack([l * ce * cp, l * ce * sp, l * se + geom.stick_length])
-    Dq = np.zeros((k, 3, 3))  # reading_to_point_jacobian of each reading
-    Dq[:, 0, 0], Dq[:, 0, 1], Dq[:, 0, 2] = ce * cp, -l * ce * sp, -l * se * cp
-    Dq[:, 1, 0], Dq[:, 1, 1], Dq[:, 1, 2] = ce * sp, l * ce * cp, -l * se * sp
-    Dq[:, 2, 0], Dq[:, 2, 2] = se, l * ce
+    Dq = np.empty((k, 3, 3))  # reading_to_point_jacobian of each reading
+    Dq[:, 0, 0], Dq[:, 1, 0], Dq[:, 2, 0] = ce * cp, ce * sp, se  # d/d range: the unit ray
+    m_C = l[:, None] * Dq[:, :, 0]
+    Dq[:, 0, 1], Dq[:, 1, 1], Dq[:, 2, 1] = -m_C[:, 1], m_C[:, 0], 0.0
+    Dq[:, 0, 2], Dq[:, 1, 2], Dq[:, 2, 2] = -m_C[:, 2] * cp, -m_C[:, 2] * sp, l * ce
+    m_C[:, 2] += geom.stick_length
     Rz, Ry = rot_z(mast[0]), rot_y(mast[1])
     M = Rz @ Ry
-    m_R = m_C @ M.T + np.asarray(geom.offset)
-    G_z = (C @ M) @ Dq
-    G_pose = np.concatenate([np.broadcast_to(np.eye(3), (k, 3, 3)), -C @ skews(m_R) @ E], axis=2)
-    # mast_rotation_jacobian for each m_C: [e_z x (M v), Rz (e_y x (Ry v))]
-    Mv = m_C @ M.T
-    zc = np.column_stack([-Mv[:, 1], Mv[:, 0], np.zeros(k)])
+    Mv = m_C @ M.T  # rows M v
+    m_R = Mv + np.asarray(geom.offset)
+    CM = C @ M
+    G_z = CM @ Dq
+    G_pose = np.empty((k, 3, 6))
+    G_pose[:, :, :3] = np.eye(3)
+    G_pose[:, :, 3:] = -C @ skews(m_R) @ E
+    # d(C M v)/d pan = C (e_z x (M v)), d/d tilt = C Rz (e_y x (Ry v))
     Ryv = m_C @ Ry.T
-    yc = np.column_stack([Ryv[:, 2], np.zeros(k), -Ryv[:, 0]])
-    G_mast = C @ np.stack([zc, yc @ Rz.T], axis=2)
+    G_mast = np.empty((k, 3, 2))
+    G_mast[:, :, 0] = Mv[:, 0:1] * C[:, 1] - Mv[:, 1:2] * C[:, 0]  # C [-Mv_y, Mv_x, 0]
+    CRz = C @ Rz
+    G_mast[:, :, 1] = Ryv[:, 2:3] * CRz[:, 0] - Ryv[:, 0:1] * CRz[:, 2]  # C Rz [Ryv_z, 0, -Ryv_x]
     return pose[:3] + m_R @ C.T, G_z, G_pose, G_mast
