@@ -160,8 +160,7 @@ def update(buf: StateBuffer, idx, H, r, R, gate: float | None = None) -> UpdateR
     loses the sum-of-PSD-terms property that is its only benefit). Readings whose NIS
     exceeds ``gate`` are rejected and leave the state untouched.
     """
-    P = buf.P
-    B = P[:, idx] @ H.T
+    B = buf.P[:, idx] @ H.T
     S = H @ B[idx] + R
     L = cholesky_lower(0.5 * (S + S.T))
     a = solve_lower(L, r)  # L^-1 r
@@ -170,10 +169,16 @@ def update(buf: StateBuffer, idx, H, r, R, gate: float | None = None) -> UpdateR
         raise FilterDiverged("non-finite innovation")
     if gate is not None and nis > gate:
         return UpdateResult(False, nis)
+    _correct(buf, B, L, a)
+    return UpdateResult(True, nis)
+
+
+def _correct(buf: StateBuffer, B, L, a) -> None:
+    """The correction of :func:`update` from ``B = P H^T``, ``S = L L^T`` and ``a = L^-1 r``:
+    ``x += V a``, ``P -= V V^T`` with ``V = B L^-T``."""
     V = right_solve_lower_t(B, L)  # B L^-T
     buf.x[:] += V @ a  # W r = B S^-1 r = V L^-1 r
-    P -= V @ V.T
-    return UpdateResult(True, nis)
+    buf.P[...] -= V @ V.T
 
 
 def begin_frame(buf: StateBuffer, mast, mast_var: float) -> None:
@@ -221,23 +226,42 @@ def _nis3(S, r) -> np.ndarray:
     return (x * adj_x + y * adj_y + z * adj_z) / det
 
 
-def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R) -> None:
+def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate: float | None = None):
     """Eqs. (32)-(37) for m readings at once: reading i sees the ``sensor`` entries and
     the landmark at ``slots_j[i]``; ``H_sensor`` (m, 3, len(sensor)), ``H_lm`` (m, 3, 3),
     residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each.
 
     It is :func:`update` with the block-sparse ``H`` of the whole frame (``P H^T`` from
     the touched columns only), so one rank-3m correction ``P -= V V^T`` replaces m rank-3
-    ones: the same O(n^2 m) flops in one BLAS pass instead of m passes over P.
+    ones: the same O(n^2 m) flops in one BLAS pass instead of m passes over P. With a
+    ``gate``, each reading is gated on its own NIS against the prior (its 3 x 3 block of
+    the stacked S) and the rejected ones are left out of the update. Returns the
+    accepted mask (m,) and the NIS of every reading (m,) (None without a gate).
     """
     m, ns = len(slots_j), len(sensor)
     idx = np.concatenate([sensor, (np.asarray(slots_j)[:, None] + np.arange(3)).ravel()])
     H = np.zeros((3 * m, ns + 3 * m))
     H[:, :ns] = np.asarray(H_sensor).reshape(3 * m, ns)
-    H[:, ns:].reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :] = H_lm
-    R_all = np.zeros((3 * m, 3 * m))
-    R_all.reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :] = R
-    update(buf, idx, H, np.asarray(r, dtype=float).ravel(), R_all)
+    blocks = (np.arange(m), slice(None), np.arange(m), slice(None))  # the m diagonal 3 x 3 blocks
+    H[:, ns:].reshape(m, 3, m, 3)[blocks] = H_lm
+    r = np.asarray(r, dtype=float).reshape(m, 3)
+    B = buf.P[:, idx] @ H.T
+    S = H @ B[idx]
+    S.reshape(m, 3, m, 3)[blocks] += R
+    S = 0.5 * (S + S.T)
+    ok, nis = np.ones(m, dtype=bool), None
+    if gate is not None:
+        nis = _nis3(S.reshape(m, 3, m, 3)[blocks], r)
+        if not np.all(np.isfinite(nis)):
+            raise FilterDiverged("non-finite innovation")
+        ok = nis <= gate
+        if not ok.all():
+            keep = np.repeat(ok, 3)
+            B, S, r = B[:, keep], S[np.ix_(keep, keep)], r[ok]
+    if ok.any():
+        L = cholesky_lower(S)
+        _correct(buf, B, L, solve_lower(L, r.ravel()))
+    return ok, nis
 
 
 def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeometry,
@@ -245,7 +269,7 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     """Process one frame's readings (after :func:`begin_frame`) with known association.
 
     Re-observed ids are gated one by one (NIS against the prior, chi-square ``gate``) and
-    the accepted ones update the state together (:func:`update_stacked`: the frame's mast
+    the accepted ones update the state together (:func:`update_stacked`; the frame's mast
     angles sit in the state, so the readings' remaining noise is independent and the
     stacked update is the exact EKF update of the whole frame). New ids are then augmented
     from the updated pose (Eqs. (29)-(31)); a repeated new id in one frame is augmented
@@ -265,21 +289,9 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
         r = np.asarray(z, dtype=float)[old] - zh
         r[:, 1:] = wrap_angle(r[:, 1:])  # azimuth, elevation residuals
         H_s = np.concatenate([H_pose, H_mast], axis=2)  # (k, 3, 8)
-        if gate is not None:
-            Psl = P[sensor][:, lm_idx].transpose(1, 0, 2)  # (k, 8, 3)
-            Pll = P[lm_idx[:, :, None], lm_idx[:, None, :]]  # (k, 3, 3)
-            HsPsl = H_s @ Psl @ np.swapaxes(H_lm, 1, 2)
-            S = H_s @ P[np.ix_(sensor, sensor)] @ np.swapaxes(H_s, 1, 2) + HsPsl + np.swapaxes(HsPsl, 1, 2) \
-                + H_lm @ Pll @ np.swapaxes(H_lm, 1, 2) + R
-            nis = _nis3(S, r)
-            if not np.all(np.isfinite(nis)):
-                raise FilterDiverged("non-finite innovation")
-            ok = nis <= gate
-            stats.rejected = int(np.sum(~ok))
-            js, H_s, H_lm, r = js[ok], H_s[ok], H_lm[ok], r[ok]
-        if len(js):
-            update_stacked(buf, sensor, js, H_s, H_lm, r, R)
-            stats.updated = len(js)
+        ok, _ = update_stacked(buf, sensor, js, H_s, H_lm, r, R, gate)
+        stats.updated = int(np.sum(ok))
+        stats.rejected = len(ok) - stats.updated
     new, seen = [], set()
     for i in range(len(ids)):
         lid = int(ids[i])
