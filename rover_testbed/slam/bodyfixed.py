@@ -181,13 +181,17 @@ class BodyFixedSlam(JoiningFilter):
         U[:6] = J_a @ J_inv
         U[6:] = J_lm.reshape(3 * k, 6)
 
-        # T = blockdiag(J_b, Ct, ..., Ct) = d moved element / d element
-        TPU = core.block_diag_rows(J_b, Ct, P[MOVING, INC]) @ U.T
-        Pnew = core.block_diag_rows(J_b, Ct, core.block_diag_rows(J_b, Ct, P[MOVING, MOVING]).T)  # T P T^T
-        Pnew += TPU
-        Pnew += TPU.T
-        Pnew += U @ P[INC, INC] @ U.T
-        P[MOVING, MOVING] = 0.5 * (Pnew + Pnew.T)
+        # with T = blockdiag(J_b, Ct, ..., Ct) = d moved element / d element:
+        # P_ee <- T P_ee T^T + T P_ei U^T + U P_ie T^T + U P_ii U^T; the last three terms
+        # are G [[0, I], [I, P_ii]] G^T with G = [T P_ei, U], one rank-12 product
+        G = np.hstack([core.block_diag_rows(J_b, Ct, P[MOVING, INC]), U])
+        mid = np.zeros((12, 12))
+        mid[:6, 6:] = mid[6:, :6] = np.eye(6)
+        mid[6:, 6:] = P[INC, INC]
+        Pnew = core.block_diag_rows(J_b, Ct, core.block_diag_rows(J_b, Ct, P[MOVING, MOVING]).T)  # T P_ee T^T
+        Pnew += G @ (mid @ G.T)
+        np.add(Pnew, Pnew.T, out=P[MOVING, MOVING])
+        P[MOVING, MOVING] *= 0.5
         # the increment leaves the state, and the mast angles (a per-frame temporary) are
         # marginalised: their rows go
         P[:8, :] = 0.0
