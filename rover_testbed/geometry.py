@@ -214,6 +214,34 @@ def inverse(a, jacobians: bool = False):
     return inv, J
 
 
+def inverse_compose(a, b, jacobians: bool = False):
+    """``c = ⊖a ⊕ b``: pose ``b`` (given in ``a``'s parent frame) seen from frame ``a``.
+
+    ``p_c = C_a^T (p_b - p_a)``, ``C_c = C_a^T C_b``: :func:`compose` of :func:`inverse`
+    in one pass. With ``jacobians=True`` returns ``(c, J_a, J_b)`` (6, 6); shapes as in
+    :func:`compose`.
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape:
+        a, b = np.broadcast_arrays(a, b)
+    CaT, Cb = np.swapaxes(euler_to_matrix(a[..., 3:]), -1, -2), euler_to_matrix(b[..., 3:])
+    Cc = CaT @ Cb
+    p = (CaT @ (b[..., :3] - a[..., :3])[..., None])[..., 0]
+    c = np.concatenate([p, matrix_to_euler(Cc)], axis=-1)
+    if not jacobians:
+        return c
+    # a perturbs C_c by the body angle -C_c^T E_a de_a (C_a^T becomes (I - [E_a de_a]x) C_a^T)
+    Sc, Ea = euler_rate_matrix(c[..., 3:]), euler_rate_matrix_inverse(a[..., 3:])
+    J_a = np.zeros(a.shape + (6,))
+    J_a[..., :3, :3] = -CaT
+    J_a[..., :3, 3:] = skews(p) @ Ea  # d(C_a^T d)/de_a = [C_a^T d]x E_a
+    J_a[..., 3:, 3:] = -Sc @ np.swapaxes(Cc, -1, -2) @ Ea
+    J_b = np.zeros(a.shape + (6,))
+    J_b[..., :3, :3] = CaT
+    J_b[..., 3:, 3:] = Sc @ euler_rate_matrix_inverse(b[..., 3:])
+    return c, J_a, J_b
+
+
 def compose_gaussian(a, cov_a, b, cov_b):
     """``a ⊕ b`` of two uncorrelated uncertain poses: stacks (k, 6) with covariances
     (k, 6, 6) -> ``(c (k, 6), cov_c (k, 6, 6))``, ``cov_c = J_a cov_a J_a^T + J_b cov_b J_b^T``

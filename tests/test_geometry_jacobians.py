@@ -31,6 +31,33 @@ def test_inverse_jacobian(seed):
 
 
 @pytest.mark.parametrize("seed", SEEDS)
+def test_inverse_compose_is_compose_of_inverse_with_its_jacobians(seed):
+    rng = np.random.default_rng(seed)
+    a, b = random_pose(rng), random_pose(rng)
+    c, J_a, J_b = G.inverse_compose(a, b, jacobians=True)
+    same_pose(c, G.compose(G.inverse(a), b), tol=1e-12)
+    assert np.allclose(J_a, numeric_jacobian(lambda x: G.inverse_compose(x, b), a, angle_rows=ANG), atol=1e-7)
+    assert np.allclose(J_b, numeric_jacobian(lambda x: G.inverse_compose(a, x), b, angle_rows=ANG), atol=1e-7)
+
+
+def test_stacked_pose_functions_equal_their_single_forms():
+    rng = np.random.default_rng(9)
+    A = np.array([random_pose(rng) for _ in range(5)])
+    B = np.array([random_pose(rng) for _ in range(5)])
+    for fn in (G.compose, G.inverse_compose):
+        stacked = fn(A, B, jacobians=True)
+        for i in range(5):
+            for got, want in zip(stacked, fn(A[i], B[i], jacobians=True)):
+                np.testing.assert_allclose(got[i], want, atol=1e-12)
+    inv, J = G.inverse(A, jacobians=True)
+    for i in range(5):
+        np.testing.assert_allclose(inv[i], G.inverse(A[i]), atol=1e-12)
+        np.testing.assert_allclose(J[i], G.inverse(A[i], jacobians=True)[1], atol=1e-12)
+    c, cov = G.compose_gaussian(A, np.eye(6) * 0.01, B[0], np.eye(6) * 0.02)  # broadcasts
+    assert c.shape == (5, 6) and np.array_equal(cov, np.swapaxes(cov, 1, 2))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
 def test_point_jacobians(seed):
     rng = np.random.default_rng(seed)
     a, p = random_pose(rng), rng.normal(0.0, 3.0, 3)

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import compose, compose_gaussian, compose_points, inverse, inverse_compose_points, wrap_angle
+from ..geometry import compose_gaussian, compose_points, inverse, inverse_compose, inverse_compose_points, wrap_angle
 from . import ekf_core as core
 from .events import FrameEvent, PredictEvent
 from .motion import StepInput, motion_increments
@@ -172,13 +172,12 @@ class BodyFixedSlam(JoiningFilter):
         buf = self.buf
         x, P = buf.x, buf.P
         inc = x[INC].copy()
-        inv, J_inv = inverse(inc, jacobians=True)
-        base, J_a, J_b = compose(inv, x[BASE], jacobians=True)
+        base, J_x, J_b = inverse_compose(inc, x[BASE], jacobians=True)
         k = len(self.slots)
         # ⊖x ⊕ m for every landmark; Ct = d/dm is the same for all of them
         new_lm, J_lm, Ct = inverse_compose_points(inc, x[FIRST_LANDMARK:].reshape(k, 3))
         U = np.empty((buf.n - 8, 6))  # d moved element / d increment
-        U[:6] = J_a @ J_inv
+        U[:6] = J_x
         U[6:] = J_lm.reshape(3 * k, 6)
 
         # with T = blockdiag(J_b, Ct, ..., Ct) = d moved element / d element:
