@@ -197,3 +197,34 @@ def test_bodyfixed_covariance_stays_exactly_symmetric(noisy):
             flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
         assert np.array_equal(flt.buf.P, flt.buf.P.T)
         assert np.array_equal(flt.glob.P, flt.glob.P.T)
+
+
+def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
+    """Moving the map into the rover frame between frames (a mid-segment read of the
+    landmarks) takes the filter off the increments prepared ahead; it composes them step
+    by step instead and ends where the uninterrupted filter does, to round-off."""
+    from rover_testbed.slam.events import FrameEvent, PredictEvent, filter_events
+
+    def run(interrupt: bool):
+        flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
+        events = list(filter_events(noisy, 0.2))
+        flt.prepare(events)
+        poses = []
+        for i, ev in enumerate(events):
+            if isinstance(ev, FrameEvent):
+                flt.update_frame(ev.mast, ev.ids, ev.z)
+            else:
+                flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+                if interrupt and i % 7 == 3:
+                    flt.landmarks_in_rover_frame()  # compounds mid-segment
+                if isinstance(ev, PredictEvent) and ev.record:
+                    poses.append(flt.pose_estimate())
+        return flt, poses
+
+    plain, p_plain = run(False)
+    cut, p_cut = run(True)
+    assert plain._ahead["next"] == cut._ahead["next"] == len(plain._ahead["dt"])
+    for (a, Pa), (b, Pb) in zip(p_plain, p_cut):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+        np.testing.assert_allclose(Pa, Pb, atol=1e-12)
+    np.testing.assert_allclose(plain.landmark_estimates()[1], cut.landmark_estimates()[1], atol=1e-9)
