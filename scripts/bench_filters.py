@@ -1,7 +1,7 @@
 """Benchmarks of the filters: wall time on the paper scenario, the EKF update cost as the
 state grows, per-step cost against map size, and the submap size threshold.
 
-    .venv/bin/python scripts/bench_filters.py [all|paper|update|growth|submap] [--seeds N]
+    .venv/bin/python scripts/bench_filters.py [all|paper|update|growth|submap] [--seeds N] [--repeat R]
 
 Reports per-step costs and ratios; never asserts on time. Run it on a quiet machine: the
 2-core machines here share cores, and a second busy process inflates every number.
@@ -23,20 +23,29 @@ from rover_testbed.slam import ekf_core as core
 from rover_testbed.slam.ekf import EkfSlam
 
 
-def bench_paper(seeds: int):
-    """Whole-run filter wall time on the paper scenario, and body-fixed / EKF."""
-    print("== paper scenario: filter wall time (400 s, 200 landmarks) ==")
+def bench_paper(seeds: int, repeat: int = 3):
+    """Whole-run filter wall time on the paper scenario, and body-fixed / EKF.
+
+    Each seed's filters run ``repeat`` times, interleaved, and each keeps its fastest run
+    (the least disturbed by other work on the machine); the ratio is taken per seed."""
+    print(f"== paper scenario: filter wall time (400 s, 200 landmarks; best of {repeat}, interleaved) ==")
     base = load_scenario("paper")
+    names = ("ekf", "submap", "bodyfixed")
     rows = []
     for seed in range(seeds):
         run = simulate(dataclasses.replace(base, seed=seed))
-        times = {n: run_filter(run, n).wall_time for n in ("ekf", "submap", "bodyfixed")}
-        rows.append(times)
-        print(f"seed {seed}: " + ", ".join(f"{n} {t:.2f} s" for n, t in times.items())
-              + f"; bodyfixed/ekf {times['bodyfixed'] / times['ekf']:.2f}, submap/ekf {times['submap'] / times['ekf']:.2f}")
-    for n in ("ekf", "submap", "bodyfixed"):
-        print(f"{n:9s} median {np.median([r[n] for r in rows]):.2f} s (paper's MATLAB: EKF 69 s, body-fixed 41 s)")
-    print(f"bodyfixed/ekf median {np.median([r['bodyfixed'] / r['ekf'] for r in rows]):.2f} (paper 0.59)")
+        best = {n: np.inf for n in names}
+        for _ in range(repeat):
+            for n in names:
+                best[n] = min(best[n], run_filter(run, n).wall_time)
+        rows.append(best)
+        steps = len(run_filter(run, "ekf").t)
+        print(f"seed {seed}: " + ", ".join(f"{n} {t:.3f} s ({1e3 * t / steps:.3f} ms/step)" for n, t in best.items())
+              + f"; bodyfixed/ekf {best['bodyfixed'] / best['ekf']:.2f}, submap/ekf {best['submap'] / best['ekf']:.2f}")
+    for n in names:
+        print(f"{n:9s} median {np.median([r[n] for r in rows]):.3f} s (paper's MATLAB: EKF 69 s, body-fixed 41 s)")
+    ratios = [r["bodyfixed"] / r["ekf"] for r in rows]
+    print(f"bodyfixed/ekf median {np.median(ratios):.2f}, range {min(ratios):.2f}-{max(ratios):.2f} (paper 0.59)")
 
 
 def bench_update(sizes=(100, 200, 400, 800), repeats=30):
@@ -119,9 +128,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "update", "growth", "submap"])
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=3, help="runs per filter and seed in 'paper' (best kept)")
     args = ap.parse_args()
     if args.what in ("all", "paper"):
-        bench_paper(args.seeds)
+        bench_paper(args.seeds, args.repeat)
     if args.what in ("all", "update"):
         bench_update()
     if args.what in ("all", "growth"):
