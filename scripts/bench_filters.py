@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import time
 
+import rover_testbed  # noqa: F401, I001  first: single-threaded BLAS, as the CLI runs
 import numpy as np
 
 from rover_testbed.config import load_scenario
@@ -81,26 +82,55 @@ def bench_update(sizes=(100, 200, 400, 800), repeats=30):
         prev = (n, med)
 
 
-def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0)):
+def _timed_joins():
+    """Patch GlobalMap.join to time itself; returns the list the times go to (s)."""
+    from rover_testbed.slam.joining import GlobalMap
+
+    times = []
+    join = GlobalMap.join
+    if hasattr(join, "timed"):
+        return join.timed
+
+    def timed(self, *args):
+        t0 = time.perf_counter()
+        join(self, *args)
+        times.append(time.perf_counter() - t0)
+
+    timed.timed = times
+    GlobalMap.join = timed
+    return times
+
+
+def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed_size=54):
     """Per-step cost of each filter as the map grows (paper scenario, more landmarks).
 
-    The 2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state
-    of up to 6000 entries, and 400 s of it takes tens of minutes here."""
-    print("== per-step cost vs map size (paper scenario; mean over the last quarter of the run, "
-          "camera frames and joins included) ==")
+    Each submap filter runs with the default size rule (three camera frames' worth of
+    readings, so it grows with the density) and with the paper scenario's default size
+    ``fixed_size`` at every density. ``local`` is the mean per-step cost without the joins
+    (the filtering that the submap size bounds); joins are reported apart. The
+    2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state of up
+    to 3000 entries there."""
+    print("== per-step cost vs map size (paper scenario; means over the last quarter of the run) ==")
+    print("| landmarks | run | filter | submap size | state max | ms/step | local ms/step | joins | ms/join | total s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    joins = _timed_joins()
     for count, duration in zip(counts, durations):
         s = load_scenario("paper")
         s.landmarks.count = count
         s.duration_s = duration
         run = simulate(s)
-        parts = []
-        for n in ("ekf", "submap", "bodyfixed"):
-            est = run_filter(run, n)
+        cases = [("ekf", None), ("submap", None), ("bodyfixed", None), ("submap", fixed_size), ("bodyfixed", fixed_size)]
+        for name, size in cases:
+            joins.clear()
+            est = run_filter(run, name, {} if size is None else {"submap_size": size})
             late = est.t > 0.75 * duration
-            parts.append(f"{n} {1e3 * est.step_wall_time[late].mean():.2f} ms/step "
-                         f"(prediction-only steps {1e3 * np.median(est.step_wall_time[late]):.2f} ms; "
-                         f"state <= {est.landmarks_in_state[late].max()} lm; total {est.wall_time:.1f} s)")
-        print(f"{count:5d} landmarks, {duration:.0f} s: " + "; ".join(parts))
+            n_late = int(np.sum(late))
+            join_s = sum(joins)  # over the whole run; joins of the last quarter are ~1/4 of them
+            local = est.step_wall_time[late].mean() - (0.25 * join_s / n_late if joins else 0.0)
+            size_txt = "-" if name == "ekf" else (f"{size}" if size else "default")
+            print(f"| {count} | {duration:.0f} s | {name} | {size_txt} | {est.landmarks_in_state.max()} | "
+                  f"{1e3 * est.step_wall_time[late].mean():.2f} | {1e3 * local:.2f} | {len(joins)} | "
+                  f"{1e3 * join_s / max(len(joins), 1):.1f} | {est.wall_time:.1f} |")
 
 
 def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):

@@ -6,12 +6,14 @@ Marked ``long``: CI runs two seeds; ``ROVER_TESTBED_LONG=1`` runs five (the issu
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from rover_testbed.config import load_scenario
 from rover_testbed.metrics import summarize
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
+from rover_testbed.slam.submap import default_submap_size
 
 from conftest import LONG
 
@@ -25,6 +27,8 @@ def scores(request, paper_run):
     for name in ("ekf", "submap", "bodyfixed"):
         est = run_filter(run, name)
         out[name] = summarize(run, est)
+    # a local map joins once it holds the submap size: one frame's readings can overshoot it
+    out["local_bound"] = default_submap_size(run) + int(np.bincount(run.cam_frame).max())
     return out
 
 
@@ -43,4 +47,6 @@ def test_table2_accuracy_claims(scores, name, max_position_m, max_angle_deg):
 @pytest.mark.long
 def test_submap_filters_filter_fewer_features_than_ekf(scores):
     for name in ("submap", "bodyfixed"):
-        assert scores[name]["features_in_state_max"] < scores["ekf"]["features_in_state_max"] / 3
+        n = scores[name]["features_in_state_max"]
+        assert n <= scores["local_bound"]
+        assert n < scores["ekf"]["features_in_state_max"] / 2

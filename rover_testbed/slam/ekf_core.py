@@ -200,11 +200,13 @@ def begin_frame(buf: StateBuffer, mast, mast_var: float) -> None:
 
 @dataclass
 class FrameStats:
-    """Counts of one frame's readings: augmented, updated, rejected by the gate."""
+    """Counts of one frame's readings: augmented, updated, rejected by the gate; and the
+    landmarks in the state after the frame (before a submap filter joins its map)."""
 
     added: int = 0
     updated: int = 0
     rejected: int = 0
+    landmarks: int = 0
 
 
 def _nis3(S, r) -> np.ndarray:
@@ -307,6 +309,7 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
         for j, i in enumerate(new):
             slots[int(ids[i])] = start + 3 * j
         stats.added = len(new)
+    stats.landmarks = len(slots)
     return stats
 
 

@@ -8,7 +8,9 @@ field                    shape       meaning
 t                        (K,)        step time (s, Run clock)
 pose                     (K, 6)      [x, y, z, roll, pitch, yaw] of the rover in G (m, rad)
 pose_cov                 (K, 6, 6)   its covariance
-landmarks_in_state       (K,)        landmarks in the filter's state vector at step k
+landmarks_in_state       (K,)        landmarks in the filtered state in step k: the most
+                                     any of its frames' updates worked on (a submap
+                                     that joins in the step counts at its full size)
 features_added           (K,)        cumulative features counter (below) after step k
 readings_used            (K,)        cumulative readings that entered the state
 step_wall_time           (K,)        wall time spent on step k, its frames included (s)

@@ -2,11 +2,12 @@
 
 A filter class in ``FILTERS`` provides: ``name``, ``Settings`` (a settings dataclass with
 a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega)``,
-``update_frame(mast, ids, z)``, and the read-outs ``pose_estimate()`` (pose and
-covariance in G; or ``pose_later()`` tokens that ``resolve_poses(tokens)`` turns into
-poses in one batch at the end, the cost spread over the steps' wall times), ``n_landmarks``,
-``features_added``, ``readings_used``, ``rejected``, ``landmark_estimates()``. It raises
-``ekf_core.FilterDiverged`` when its numbers go bad.
+``update_frame(mast, ids, z)`` (returning the frame's ``ekf_core.FrameStats``), and the
+read-outs ``pose_estimate()`` (pose and covariance in G; or ``pose_later()`` tokens that
+``resolve_poses(tokens)`` turns into poses in one batch at the end, the cost spread over
+the steps' wall times), ``n_landmarks``, ``features_added``, ``readings_used``,
+``rejected``, ``landmark_estimates()``. It raises ``ekf_core.FilterDiverged`` when its
+numbers go bad.
 """
 
 from __future__ import annotations
@@ -40,9 +41,10 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
     tick = time.perf_counter()
 
     deferred = hasattr(flt, "pose_later")  # read-outs batched: tokens now, poses at the end
+    peak = 0  # landmarks in the filtered state at the step's frames (before any join)
 
     def record(t: float) -> None:
-        nonlocal tick
+        nonlocal tick, peak
         if deferred:
             rows["pose"].append(flt.pose_later())
         else:
@@ -50,10 +52,11 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
             rows["pose"].append(pose)
             rows["pose_cov"].append(pose_cov)
         now = time.perf_counter()
-        for key, val in (("t", t), ("n_lm", flt.n_landmarks), ("added", flt.features_added),
+        for key, val in (("t", t), ("n_lm", max(peak, flt.n_landmarks)), ("added", flt.features_added),
                          ("used", flt.readings_used), ("wall", now - tick)):
             rows[key].append(val)
         tick = now
+        peak = 0
 
     try:
         if events is None:
@@ -63,7 +66,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         for ev in events:
             t_now = ev.t
             if isinstance(ev, FrameEvent):
-                flt.update_frame(ev.mast, ev.ids, ev.z)
+                peak = max(peak, flt.update_frame(ev.mast, ev.ids, ev.z).landmarks)
                 continue
             if pending is not None:
                 record(pending)
