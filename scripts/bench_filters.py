@@ -83,37 +83,70 @@ def bench_update(sizes=(100, 200, 400, 800), repeats=30):
 
 
 def _timed_joins():
-    """Patch GlobalMap.join to time itself; returns the list the times go to (s)."""
+    """Patch GlobalMap.join to log ``(start, duration, global landmarks after)`` of every
+    join (perf_counter, s); returns the list the log goes to."""
     from rover_testbed.slam.joining import GlobalMap
 
-    times = []
     join = GlobalMap.join
-    if hasattr(join, "timed"):
-        return join.timed
+    if hasattr(join, "log"):
+        return join.log
+    log = []
 
     def timed(self, *args):
         t0 = time.perf_counter()
         join(self, *args)
-        times.append(time.perf_counter() - t0)
+        log.append((t0, time.perf_counter() - t0, self.n_landmarks))
 
-    timed.timed = times
+    timed.log = log
     GlobalMap.join = timed
-    return times
+    return log
+
+
+def _run_logging_joins(run, name, settings, log):
+    """``run_filter`` with the time each camera frame spent in joins logged: returns the
+    Estimates and the per-step wall time without the joins (s)."""
+    from rover_testbed import slam
+    from rover_testbed.slam.events import frame_events
+
+    cls = slam.FILTERS[name]
+    per_frame = []
+
+    class Logged(cls):
+        def update_frame(self, *args):
+            n0 = len(log)
+            out = super().update_frame(*args)
+            per_frame.append(sum(d for _, d, _ in log[n0:]))
+            return out
+
+    slam.FILTERS[name] = Logged
+    try:
+        est = run_filter(run, name, settings)
+    finally:
+        slam.FILTERS[name] = cls
+    local = est.step_wall_time.copy()
+    for frame, spent in zip(frame_events(run), per_frame):  # the frames in the order they ran
+        if spent:
+            local[min(int(np.searchsorted(est.t, frame.t - 1e-9)), len(local) - 1)] -= spent
+    return est, local
 
 
 def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed_size=54):
     """Per-step cost of each filter as the map grows (paper scenario, more landmarks).
 
-    Each submap filter runs with the default size rule (three camera frames' worth of
-    readings, so it grows with the density) and with the paper scenario's default size
-    ``fixed_size`` at every density. ``local`` is the mean per-step cost without the joins
-    (the filtering that the submap size bounds); joins are reported apart. The
-    2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state of up
-    to 3000 entries there."""
-    print("== per-step cost vs map size (paper scenario; means over the last quarter of the run) ==")
-    print("| landmarks | run | filter | submap size | state max | ms/step | local ms/step | joins | ms/join | total s |")
+    The map grows twice: over a run (landmarks accumulate), and with the density. Columns:
+    mean per-step cost in the first and the last quarter of the run, all in and without
+    the joins ("local": the filtering the submap size bounds), and the joins apart, with
+    the global map's size at the last one. Each submap filter runs with the default size
+    rule (three camera frames' worth of readings, so it grows with the density) and with
+    the paper scenario's default size ``fixed_size`` at every density; a frame's readings
+    can overshoot the threshold, so the local map is bounded by the size plus one frame.
+    The 2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state of
+    up to 3000 entries there."""
+    print("== per-step cost as the map grows (paper scenario; ms per 0.2 s step, first / last quarter of the run) ==")
+    print("| landmarks | run | filter | submap size | filtered state max (lm) | all in | local (no joins) | "
+          "joins | ms per join, mean (last, global lm after it) | total s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    joins = _timed_joins()
+    log = _timed_joins()
     for count, duration in zip(counts, durations):
         s = load_scenario("paper")
         s.landmarks.count = count
@@ -121,16 +154,18 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
         run = simulate(s)
         cases = [("ekf", None), ("submap", None), ("bodyfixed", None), ("submap", fixed_size), ("bodyfixed", fixed_size)]
         for name, size in cases:
-            joins.clear()
-            est = run_filter(run, name, {} if size is None else {"submap_size": size})
-            late = est.t > 0.75 * duration
-            n_late = int(np.sum(late))
-            join_s = sum(joins)  # over the whole run; joins of the last quarter are ~1/4 of them
-            local = est.step_wall_time[late].mean() - (0.25 * join_s / n_late if joins else 0.0)
+            log.clear()
+            est, local = _run_logging_joins(run, name, {} if size is None else {"submap_size": size}, log)
+            first, last = est.t <= 0.25 * duration, est.t > 0.75 * duration
+            ms = lambda x, sel: f"{1e3 * x[sel].mean():.2f}"  # noqa: E731
+            if log:
+                joins = f"{len(log)} | {1e3 * np.mean([d for _, d, _ in log]):.1f} ({1e3 * log[-1][1]:.1f}, {log[-1][2]})"
+            else:
+                joins = "- | -"
             size_txt = "-" if name == "ekf" else (f"{size}" if size else "default")
             print(f"| {count} | {duration:.0f} s | {name} | {size_txt} | {est.landmarks_in_state.max()} | "
-                  f"{1e3 * est.step_wall_time[late].mean():.2f} | {1e3 * local:.2f} | {len(joins)} | "
-                  f"{1e3 * join_s / max(len(joins), 1):.1f} | {est.wall_time:.1f} |")
+                  f"{ms(est.step_wall_time, first)} / {ms(est.step_wall_time, last)} | "
+                  f"{ms(local, first)} / {ms(local, last)} | {joins} | {est.wall_time:.1f} |")
 
 
 def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
