@@ -1,7 +1,7 @@
 """Benchmarks of the filters: wall time on the paper scenario, the EKF update cost as the
 state grows, per-step cost against map size, and the submap size threshold.
 
-    .venv/bin/python scripts/bench_filters.py [all|paper|update|growth|submap] [--seeds N] [--repeat R]
+    .venv/bin/python scripts/bench_filters.py [all|paper|breakdown|update|growth|submap] [--seeds N] [--repeat R]
 
 Reports per-step costs and ratios; never asserts on time. Run it on a quiet machine: the
 2-core machines here share cores, and a second busy process inflates every number.
@@ -189,14 +189,60 @@ def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
                   f"NEES {np.median(nees):.1f} (median of {seeds} seeds)")
 
 
+def bench_breakdown(seed: int = 0):
+    """Where each filter's time goes on the paper scenario: total and mean time per call
+    of its steps (prediction, camera frame, compounding, join, the shared frame update),
+    timed by wrapping those methods for one run of each filter."""
+    print("== paper scenario: where the time goes (one run per filter, times per call) ==")
+    from rover_testbed.slam import bodyfixed, ekf, ekf_core, joining, submap
+
+    targets = {
+        "ekf": [(ekf.EkfSlam, "predict"), (ekf.EkfSlam, "update_frame"), (ekf_core, "observe")],
+        "submap": [(submap.SubmapSlam, "predict"), (submap.SubmapSlam, "update_frame"), (ekf_core, "observe"),
+                   (joining.GlobalMap, "join")],
+        "bodyfixed": [(bodyfixed.BodyFixedSlam, "prepare"), (bodyfixed.BodyFixedSlam, "predict"),
+                      (bodyfixed.BodyFixedSlam, "update_frame"), (ekf_core, "observe"),
+                      (bodyfixed.BodyFixedSlam, "_compound"), (joining.GlobalMap, "join")],
+    }
+    run = simulate(dataclasses.replace(load_scenario("paper"), seed=seed))
+    for name, funcs in targets.items():
+        spent, calls, saved = {}, {}, []
+        for owner, attr in funcs:
+            original = getattr(owner, attr)
+            saved.append((owner, attr, original))
+
+            def timed(*args, _f=original, _k=attr, **kwargs):
+                t0 = time.perf_counter()
+                try:
+                    return _f(*args, **kwargs)
+                finally:
+                    spent[_k] = spent.get(_k, 0.0) + time.perf_counter() - t0
+                    calls[_k] = calls.get(_k, 0) + 1
+
+            setattr(owner, attr, timed)
+        try:
+            run_filter(run, name)  # warm-up
+            spent.clear()
+            calls.clear()
+            total = run_filter(run, name).wall_time
+        finally:
+            for owner, attr, original in saved:
+                setattr(owner, attr, original)
+        parts = ", ".join(f"{k} {1e3 * spent[k]:.0f} ms ({calls[k]} x {1e6 * spent[k] / calls[k]:.1f} us)"
+                          for k in spent)
+        print(f"{name:9s} {total:.3f} s: {parts}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "update", "growth", "submap"])
+    ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "breakdown", "update", "growth", "submap"])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3, help="runs per filter and seed in 'paper' (best kept)")
     args = ap.parse_args()
     if args.what in ("all", "paper"):
         bench_paper(args.seeds, args.repeat)
+    if args.what in ("all", "breakdown"):
+        bench_breakdown()
     if args.what in ("all", "update"):
         bench_update()
     if args.what in ("all", "growth"):

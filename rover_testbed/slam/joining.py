@@ -17,6 +17,11 @@ rover's pose in it and its landmarks, with their joint covariance) and
    (Eq. (58) prints a plus: the minus of NOTES.md is right);
 3. removes the duplicates (the new copies, now equal to the old ones) and drops the old
    base pose, which nothing refers to any more (marginalisation: delete its rows).
+
+In place: the map lives in a growable buffer; the new base overwrites the old one's rows,
+only the unshared new landmarks are appended, and the duplicates enter the constraint
+filter only through their covariances with the kept rows, so a join writes O(N k) new
+entries and its cost is the O(N^2 s) correction for s shared landmarks.
 """
 
 from __future__ import annotations
