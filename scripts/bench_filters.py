@@ -13,7 +13,7 @@ import argparse
 import dataclasses
 import time
 
-import rover_testbed  # noqa: F401, I001  first: single-threaded BLAS, as the CLI runs
+import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
 
 from rover_testbed.config import load_scenario
@@ -157,7 +157,10 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
             log.clear()
             est, local = _run_logging_joins(run, name, {} if size is None else {"submap_size": size}, log)
             first, last = est.t <= 0.25 * duration, est.t > 0.75 * duration
-            ms = lambda x, sel: f"{1e3 * x[sel].mean():.2f}"  # noqa: E731
+
+            def ms(x, sel):
+                return f"{1e3 * x[sel].mean():.2f}"
+
             if log:
                 joins = f"{len(log)} | {1e3 * np.mean([d for _, d, _ in log]):.1f} ({1e3 * log[-1][1]:.1f}, {log[-1][2]})"
             else:
@@ -211,13 +214,13 @@ def bench_breakdown(seed: int = 0):
             original = getattr(owner, attr)
             saved.append((owner, attr, original))
 
-            def timed(*args, _f=original, _k=attr, **kwargs):
+            def timed(*args, _f=original, _k=attr, _spent=spent, _calls=calls, **kwargs):
                 t0 = time.perf_counter()
                 try:
                     return _f(*args, **kwargs)
                 finally:
-                    spent[_k] = spent.get(_k, 0.0) + time.perf_counter() - t0
-                    calls[_k] = calls.get(_k, 0) + 1
+                    _spent[_k] = _spent.get(_k, 0.0) + time.perf_counter() - t0
+                    _calls[_k] = _calls.get(_k, 0) + 1
 
             setattr(owner, attr, timed)
         try:

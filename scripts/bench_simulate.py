@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 
-import rover_testbed  # noqa: F401, I001  first: single-threaded BLAS, as the CLI runs
+import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import mujoco
 import numpy as np
 

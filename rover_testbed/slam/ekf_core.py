@@ -282,7 +282,7 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     sensor = np.asarray(sensor)
     pose_idx, mast_idx = sensor[:6], sensor[6:]
     stats = FrameStats()
-    x, P = buf.x, buf.P
+    x = buf.x
     old = [i for i in range(len(ids)) if int(ids[i]) in slots]
     if old:
         js = np.array([slots[int(ids[i])] for i in old])

@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import InputError
 from .ekf_core import FilterDiverged
 from .estimates import Estimates
-from .events import FrameEvent, PredictEvent, filter_events
+from .events import FrameEvent, filter_events
 from .settings import make_settings
 
 
