@@ -133,8 +133,14 @@ def test_submap_filters_agree_with_each_other_and_with_ekf(noisy):
         assert est.t.shape == ekf.t.shape
         err = pose_errors(noisy, est)
         assert np.abs(err.error[:, :3]).max() < 0.2
-    # the same information, linearised at different points: nearly the same answer
+    # the same information, linearised at different points: nearly the same answer, with
+    # nearly the same covariances (measured 3e-4 relative; a wrong Jacobian in the
+    # body-fixed filter's conversion to its base frame gives 0.3 to 1.4)
     assert np.abs(sub.pose - bf.pose).max() < 0.02
+    rel = lambda a, b: np.linalg.norm(a - b, axis=(1, 2)) / np.linalg.norm(a, axis=(1, 2))  # noqa: E731
+    assert rel(sub.pose_cov[1:], bf.pose_cov[1:]).max() < 0.01
+    assert np.array_equal(sub.landmark_ids, bf.landmark_ids)
+    assert rel(sub.landmark_cov, bf.landmark_cov).max() < 0.01
     # fewer landmarks in the filtered state than EKF-SLAM, and more submaps than one
     assert sub.landmarks_in_state.max() < ekf.landmarks_in_state.max()
     assert sub.features_added[-1] > ekf.features_added[-1]  # re-initialised per submap

@@ -235,11 +235,9 @@ class BodyFixedSlam(JoiningFilter):
         k = len(ids)
         rover, J_inv = inverse(x[BASE], jacobians=True)
         m_base, J_r, J_m = compose_points(rover, x[FIRST_LANDMARK:].reshape(k, 3))
-        A = np.zeros((6 + 3 * k, 6 + 3 * k))  # d [rover, m^B] / d [^R X_B, ^R m]
-        A[:6, :6] = J_inv
-        A[6:, :6] = (J_r @ J_inv).reshape(3 * k, 6)
-        A[6:, 6:] = np.kron(np.eye(k), J_m)
-        P_base = A @ P[MOVING, MOVING] @ A.T
+        # A = d [rover, m^B] / d [^R X_B, ^R m] = [[J_inv, 0], [J_r J_inv, blockdiag(J_m)]]
+        below = (J_r @ J_inv).reshape(3 * k, 6)
+        P_base = core.block_diag_rows(J_inv, J_m, core.block_diag_rows(J_inv, J_m, P[MOVING, MOVING], below).T, below)
         return rover, ids, m_base, 0.5 * (P_base + P_base.T)
 
     def landmarks_in_rover_frame(self):

@@ -69,15 +69,18 @@ class StateBuffer:
         return s
 
 
-def block_diag_rows(J, C, M):
-    """``blockdiag(J, C, ..., C) @ M`` without forming the block-diagonal matrix: ``J``
-    (6, 6) acts on the first 6 rows of ``M`` (6 + 3k, m), ``C`` (3, 3) on each following
-    3-row block. The Jacobian of moving a pose and k points by one transformation."""
+def block_diag_rows(J, C, M, below=None):
+    """``A @ M`` for ``A = blockdiag(J, C, ..., C)`` without forming A: ``J`` (6, 6) acts on
+    the first 6 rows of ``M`` (6 + 3k, m), ``C`` (3, 3) on each following 3-row block. The
+    Jacobian of moving a pose and k points by one transformation. With ``below`` (3k, 6),
+    A also has that block under J (points that depend on the pose as well)."""
     out = np.empty_like(M)
     out[:6] = J @ M[:6]
     k = (len(M) - 6) // 3
     if k:
         out[6:] = (C @ M[6:].reshape(k, 3, M.shape[1])).reshape(3 * k, M.shape[1])
+        if below is not None:
+            out[6:] += below @ M[:6]
     return out
 
 
