@@ -203,7 +203,7 @@ class BodyFixedSlam(JoiningFilter):
         self._slot_step = None
         self._anchor_moved()  # ^R X_B moved
 
-    # -- the local map in its base frame ---------------------------------------------------
+    # -- read-outs (anchor and pose in it) and the local map in its base frame -----------
     def _anchor_parts(self):
         """The anchor is ``T = X_B^G ⊕ (⊖ ^R X_B)``, the rover frame of the last compounding
         in G; it moves at every frame. The parts are X_B^G and ^R X_B with covariances."""
