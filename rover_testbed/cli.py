@@ -334,8 +334,10 @@ def cmd_table2(args):
         raise InputError(f"--seeds: must be >= 1, got {args.seeds}")
     if args.jobs < 1:
         raise InputError(f"--jobs: must be >= 1, got {args.jobs}")
+    if args.timing_runs < 1:
+        raise InputError(f"--timing-runs: must be >= 1, got {args.timing_runs}")
     s = _load_scenario_args(args)
-    table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet)
+    table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet, timing_runs=args.timing_runs)
     out = Path(args.out)
     print((out / "table2.md").read_text())
     print(f"wrote {out / 'table2.md'} and {out / 'table2.json'}")
@@ -412,6 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--seeds", type=int, default=5, help="number of noise seeds, 0..N-1 (default: 5)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1, for fair timings)")
+    p.add_argument("--timing-runs", type=int, default=1,
+                   help="time each filter as the best of this many interleaved runs (default: 1)")
     p.add_argument("--out", default="table2", help="output folder for table2.md and table2.json (default: table2)")
     p.set_defaults(func=cmd_table2)
 

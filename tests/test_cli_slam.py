@@ -64,6 +64,21 @@ def test_table2_writes_markdown_and_json(tmp_path, capsys):
     assert len(table["filters"]["ekf"]["mc_nees"]["bounds"]) == 2
     md = (out / "table2.md").read_text()
     assert "| max triaxial position error (m) | ≤ 1 | ≤ 0.5 |" in md
+    assert "one run per filter and seed" in md
+
+
+def test_table2_timing_runs_give_the_same_estimates(tmp_path):
+    from rover_testbed.config import load_scenario
+    from rover_testbed.table2 import run_seed
+
+    s = load_scenario("paper")
+    s.duration_s = 20.0
+    once, thrice = run_seed(s, 0), run_seed(s, 0, timing_runs=3)
+    for name in ("ekf", "submap", "bodyfixed"):
+        a, b = once["filters"][name], thrice["filters"][name]
+        assert a["position_error_max_m"] == b["position_error_max_m"]  # deterministic: same estimates
+        assert a["nees_pose_mean"] == b["nees_pose_mean"]
+        assert once["nees"][name] == thrice["nees"][name]
 
 
 def test_unknown_filter(run_file, capsys, tmp_path):
@@ -86,6 +101,7 @@ def test_corrupt_estimates_file(capsys, tmp_path):
     bad.write_bytes(b"PK\x03\x04 not really a zip")
     _fails(capsys, ["export", str(bad), "--format", "tum", "--out", str(tmp_path / "e.tum")], tmp_path / "e.tum")
     _fails(capsys, ["table2", "--seeds", "0", "--out", str(tmp_path / "t")], None, "--seeds")
+    _fails(capsys, ["table2", "--timing-runs", "0", "--out", str(tmp_path / "t")], None, "--timing-runs")
 
 
 def test_run_records_and_view_and_figures(tmp_path, capsys):
