@@ -7,9 +7,10 @@ zero uncertainty (Eq. (39)), and prediction and updates touch only the local blo
 (:mod:`.joining`, Eqs. (50)-(62)) and a new submap starts at the rover's current pose.
 
 Read-outs for scoring: the global rover pose ``X_B ⊕ x_R^S`` and its covariance at every
-step (the anchor of :class:`JoiningFilter` is ``X_B``); ``n_landmarks`` is the size of the filtered (local) state, the paper's "feature
-points contained in the state variables in a single filtering process"; the final
-landmark estimates are the global map joined with the last, unfinished submap.
+step (the anchor of :class:`JoiningFilter` is ``X_B``); ``n_landmarks`` is the size of
+the filtered (local) state, the paper's "feature points contained in the state variables
+in a single filtering process"; the final landmark estimates are the global map joined
+with the last, unfinished submap.
 """
 
 from __future__ import annotations
