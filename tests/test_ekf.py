@@ -109,19 +109,24 @@ def dense_update(x, P, H, r, R):
 
 
 def test_block_update_equals_dense_reference(noisy):
+    """A frame's stacked block-sparse update (real residuals, several landmarks) equals the
+    textbook update with the full Jacobian."""
     flt, frame = filter_at(noisy, 30.0)
     core.begin_frame(flt.buf, frame.mast, flt.mast_var)
-    lid = next(int(i) for i in frame.ids if int(i) in flt.slots)
-    zi = frame.z[list(frame.ids).index(lid)]
-    j, x0, P0 = flt.slots[lid], flt.x.copy(), flt.P.copy()
-    zh, H_pose, H_lm, H_mast = camera_model.h_jacobians(x0[:6], x0[j : j + 3], x0[6:8], flt.geom)
-    r = zi - zh
-    r[1:] = wrap_angle(r[1:])
-    H = np.zeros((3, len(x0)))
-    H[:, :6], H[:, 6:8], H[:, j : j + 3] = H_pose, H_mast, H_lm
-    x_ref, P_ref = dense_update(x0, P0, H, r, flt.R)
-    idx = np.concatenate([core.SENSOR, np.arange(j, j + 3)])
-    assert core.update(flt.buf, idx, np.hstack([H_pose, H_mast, H_lm]), r, flt.R).accepted
+    old = [i for i, lid in enumerate(frame.ids) if int(lid) in flt.slots]
+    assert len(old) >= 2
+    x0, P0 = flt.x.copy(), flt.P.copy()
+    js = np.array([flt.slots[int(frame.ids[i])] for i in old])
+    zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x0[:6], x0[js[:, None] + np.arange(3)], x0[6:8],
+                                                              flt.geom)
+    r = frame.z[old] - zh
+    r[:, 1:] = wrap_angle(r[:, 1:])
+    H = np.zeros((3 * len(old), len(x0)))
+    for k, j in enumerate(js):
+        H[3 * k : 3 * k + 3, :6], H[3 * k : 3 * k + 3, 6:8], H[3 * k : 3 * k + 3, j : j + 3] = H_pose[k], H_mast[k], H_lm[k]
+    x_ref, P_ref = dense_update(x0, P0, H, r.ravel(), np.kron(np.eye(len(old)), flt.R))
+    ok, _ = core.update_stacked(flt.buf, core.SENSOR, js, np.concatenate([H_pose, H_mast], axis=2), H_lm, r, flt.R)
+    assert ok.all()
     assert np.allclose(flt.x, x_ref, rtol=0, atol=1e-12)
     assert np.allclose(flt.P, P_ref, rtol=0, atol=1e-12)
 
@@ -209,9 +214,11 @@ def test_chi2_quantile_matches_scipy():
 
 
 def test_update_raises_on_non_positive_definite_innovation():
-    buf = core.StateBuffer(np.zeros(3), np.eye(3) * 1e-6)
-    with pytest.raises(core.FilterDiverged, match="not positive definite"):
-        core.update(buf, np.arange(3), np.eye(3), np.ones(3), -np.eye(3))
+    for gate in (None, 16.0):  # by the Cholesky factor of S, or by the gate's determinants
+        buf = core.StateBuffer(np.zeros(11), np.eye(11) * 1e-6)
+        with pytest.raises(core.FilterDiverged, match="not positive definite"):
+            core.update_stacked(buf, core.SENSOR, [8], np.zeros((1, 3, 8)), np.eye(3)[None], np.ones((1, 3)),
+                                -np.eye(3), gate)
 
 
 def test_nis_by_cofactors_matches_a_solver():

@@ -145,40 +145,13 @@ def augment(buf: StateBuffer, idx, m, G_s, G_z, R) -> slice:
     return s
 
 
-@dataclass(frozen=True)
-class UpdateResult:
-    accepted: bool
-    nis: float  # normalised innovation squared r^T S^-1 r
-
-
-def update(buf: StateBuffer, idx, H, r, R, gate: float | None = None) -> UpdateResult:
-    """Eqs. (32)-(37) for a measurement whose Jacobian is nonzero only on ``idx``.
-
-    ``H`` is (m, len(idx)), ``r`` the (wrapped) residual, ``R`` its noise. With
-    ``B = P H^T`` (n x m, from the columns ``idx`` only) and ``S = H B_idx + R = L L^T``:
-    ``x += W r`` and ``P -= W S W^T = V V^T`` with ``W = B S^-1``, ``V = B L^-T``.
-    Writing Eq. (36) as ``P - V V^T`` keeps P exactly symmetric at O(n^2) (``V V^T`` is a
-    symmetric rank-k product), so no symmetrising pass is needed after it; the Joseph
-    form needs ``(I - W H) P (I - W H)^T``, a dense O(n^3) product (its O(n^2) expansion
-    loses the sum-of-PSD-terms property that is its only benefit). Readings whose NIS
-    exceeds ``gate`` are rejected and leave the state untouched.
-    """
-    B = buf.P[:, idx] @ H.T
-    S = H @ B[idx] + R
-    L = cholesky_lower(0.5 * (S + S.T))
-    a = solve_lower(L, r)  # L^-1 r
-    nis = float(a @ a)
-    if not math.isfinite(nis):
-        raise FilterDiverged("non-finite innovation")
-    if gate is not None and nis > gate:
-        return UpdateResult(False, nis)
-    _correct(buf, B, L, a)
-    return UpdateResult(True, nis)
-
-
 def _correct(buf: StateBuffer, B, L, a) -> None:
-    """The correction of :func:`update` from ``B = P H^T``, ``S = L L^T`` and ``a = L^-1 r``:
-    ``x += V a``, ``P -= V V^T`` with ``V = B L^-T``."""
+    """Eqs. (35)-(36) from ``B = P H^T`` (n x m), ``S = H P H^T + R = L L^T`` and
+    ``a = L^-1 r``: ``x += W r`` and ``P -= W S W^T = V V^T`` with ``W = B S^-1``,
+    ``V = B L^-T``. Writing Eq. (36) as ``P - V V^T`` keeps P exactly symmetric at O(n^2)
+    (``V V^T`` is a symmetric rank-m product), so no symmetrising pass is needed after it;
+    the Joseph form needs ``(I - W H) P (I - W H)^T``, a dense O(n^3) product (its O(n^2)
+    expansion loses the sum-of-PSD-terms property that is its only benefit)."""
     V = right_solve_lower_t(B, L)  # B L^-T
     buf.x[:] += V @ a  # W r = B S^-1 r = V L^-1 r
     buf.P[...] -= V @ V.T
@@ -236,9 +209,10 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate
     the landmark at ``slots_j[i]``; ``H_sensor`` (m, 3, len(sensor)), ``H_lm`` (m, 3, 3),
     residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each.
 
-    It is :func:`update` with the block-sparse ``H`` of the whole frame (``P H^T`` from
-    the touched columns only), so one rank-3m correction ``P -= V V^T`` replaces m rank-3
-    ones: the same O(n^2 m) flops in one BLAS pass instead of m passes over P. With a
+    The EKF update with the block-sparse ``H`` of the whole frame (``P H^T`` from the
+    touched columns only, then :func:`_correct`), so one rank-3m correction
+    ``P -= V V^T`` replaces m rank-3 ones: the same O(n^2 m) flops in one BLAS pass instead
+    of m passes over P. With a
     ``gate``, each reading is gated on its own NIS against the prior (its 3 x 3 block of
     the stacked S) and the rejected ones are left out of the update. Returns the
     accepted mask (m,) and the NIS of every reading (m,) (None without a gate).
