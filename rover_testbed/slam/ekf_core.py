@@ -212,10 +212,10 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate
     The EKF update with the block-sparse ``H`` of the whole frame (``P H^T`` from the
     touched columns only, then :func:`_correct`), so one rank-3m correction
     ``P -= V V^T`` replaces m rank-3 ones: the same O(n^2 m) flops in one BLAS pass instead
-    of m passes over P. With a
-    ``gate``, each reading is gated on its own NIS against the prior (its 3 x 3 block of
-    the stacked S) and the rejected ones are left out of the update. Returns the
-    accepted mask (m,) and the NIS of every reading (m,) (None without a gate).
+    of m passes over P. With a ``gate``, each reading is gated on its own NIS against the
+    prior (its 3 x 3 block of the stacked S) and the rejected ones are left out of the
+    update. Returns the accepted mask (m,) and the NIS of every reading (m,) (None
+    without a gate).
     """
     m, ns = len(slots_j), len(sensor)
     idx = np.concatenate([sensor, (np.asarray(slots_j)[:, None] + np.arange(3)).ravel()])
