@@ -130,7 +130,7 @@ def _run_logging_joins(run, name, settings, log):
     return est, local
 
 
-def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed_size=54):
+def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed_size=54, plot=None):
     """Per-step cost of each filter as the map grows (paper scenario, more landmarks).
 
     The map grows twice: over a run (landmarks accumulate), and with the density. Columns:
@@ -141,12 +141,14 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
     the paper scenario's default size ``fixed_size`` at every density; a frame's readings
     can overshoot the threshold, so the local map is bounded by the size plus one frame.
     The 2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state of
-    up to 3000 entries there."""
+    up to 3000 entries there. ``plot``: also write a figure of the per-step costs over each
+    run to that PNG path."""
     print("== per-step cost as the map grows (paper scenario; ms per 0.2 s step, first / last quarter of the run) ==")
     print("| landmarks | run | filter | submap size | filtered state max (lm) | all in | local (no joins) | "
           "joins | ms per join, mean (last, global lm after it) | total s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     log = _timed_joins()
+    curves = []  # (count, label, t, all-in step cost, local step cost) for the figure
     for count, duration in zip(counts, durations):
         s = load_scenario("paper")
         s.landmarks.count = count
@@ -169,6 +171,50 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
             print(f"| {count} | {duration:.0f} s | {name} | {size_txt} | {est.landmarks_in_state.max()} | "
                   f"{ms(est.step_wall_time, first)} / {ms(est.step_wall_time, last)} | "
                   f"{ms(local, first)} / {ms(local, last)} | {joins} | {est.wall_time:.1f} |")
+            curves.append((count, f"{name}" + ("" if size_txt in ("-", "default") else f", size {size}"),
+                           est.t, est.step_wall_time, local))
+    if plot:
+        _plot_growth(curves, plot)
+
+
+def _plot_growth(curves, path, window=50):
+    """Per-step cost over the run (moving mean over ``window`` steps), one panel per map
+    size: EKF-SLAM and the body-fixed filter all in, and the body-fixed filter's local cost
+    (joins taken out) with the default size and with the fixed one (dashed, dotted)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = sorted({c[0] for c in curves})
+    fig, axes = plt.subplots(1, len(counts), figsize=(4.6 * len(counts), 3.8), squeeze=False)
+
+    def smooth(y):
+        w = min(window, len(y))
+        return np.convolve(1e3 * y, np.ones(w) / w, mode="valid"), w
+
+    for ax, count in zip(axes[0], counts):
+        for c, label, t, allin, local in curves:
+            if c != count or label.startswith("submap"):
+                continue
+            styles = [(allin, "-", label)]
+            if label.startswith("bodyfixed"):
+                fixed = "size" in label
+                styles = [] if fixed else styles
+                styles.append((local, ":" if fixed else "--", f"{label}, no joins"))
+            for y, ls, name in styles:
+                ys, w = smooth(y)
+                ax.plot(t[w - 1:], ys, ls=ls, color="tab:red" if label == "ekf" else "tab:green", label=name)
+        ax.set_yscale("log")
+        ax.set_title(f"{count} landmarks")
+        ax.set_xlabel("run time (s)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel(f"ms per 0.2 s step (mean of {window})")
+    axes[0][-1].legend(fontsize=8, loc="lower right")
+    fig.suptitle("Per-step cost as the map grows (paper scenario; scripts/bench_filters.py growth)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
 
 
 def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
@@ -241,6 +287,7 @@ def main():
     ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "breakdown", "update", "growth", "submap"])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3, help="runs per filter and seed in 'paper' (best kept)")
+    ap.add_argument("--plot", metavar="PNG", help="'growth': also write a figure of the per-step costs")
     args = ap.parse_args()
     if args.what in ("all", "paper"):
         bench_paper(args.seeds, args.repeat)
@@ -249,7 +296,7 @@ def main():
     if args.what in ("all", "update"):
         bench_update()
     if args.what in ("all", "growth"):
-        bench_growth()
+        bench_growth(plot=args.plot)
     if args.what in ("all", "submap"):
         bench_submap(seeds=args.seeds)
 
