@@ -116,3 +116,27 @@ def test_batched_increments_equal_motion_step_from_zero():
         x, _, Qj = motion.motion_step(np.zeros(6), st, NOISE)
         np.testing.assert_allclose(inc[j], x, atol=1e-14)
         np.testing.assert_allclose(Q[j], Qj, atol=1e-16, rtol=1e-10)
+
+
+def test_composing_the_increment_is_eq12_from_the_pose():
+    """EKF-SLAM predicts by composing the state-free increment onto its pose: the same pose,
+    F and input covariance as integrating Eq. (12) from that pose (the integration on the
+    rotation does not depend on the frame); only the process noise is added in the
+    increment's frame instead of G."""
+    from dataclasses import replace
+
+    from rover_testbed.geometry import compose
+
+    quiet = replace(NOISE, process_pos_sd=0.0, process_ang_sd=0.0)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        pose = random_pose(rng)
+        n = 4
+        step = motion.StepInput(0.0, 0.2, np.full(n, 0.05), rng.uniform(0.2, 0.6, n), rng.normal(0.0, 0.3, (n, 3)))
+        x_ref, F_ref, Q_ref = motion.motion_step(pose, step, quiet)
+        inc, Q_inc = motion.increment_of(step.dt, step.v, step.omega, quiet)
+        x, F, J = compose(pose, inc[0], jacobians=True)
+        np.testing.assert_allclose(x[:3], x_ref[:3], atol=1e-12)
+        np.testing.assert_allclose(np.cos(x[3:] - x_ref[3:]), 1.0, atol=1e-12)
+        np.testing.assert_allclose(F, F_ref, atol=1e-10)
+        np.testing.assert_allclose(J @ Q_inc[0] @ J.T, Q_ref, atol=1e-14, rtol=1e-8)

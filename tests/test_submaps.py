@@ -180,13 +180,15 @@ def test_submap_size_setting_is_validated(noisy):
         SubmapSlam.from_run(noisy, {"submap_size": 0})
 
 
-def test_bodyfixed_gives_the_same_result_online_and_offline(noisy):
+@pytest.mark.parametrize("name", ["ekf", "submap", "bodyfixed"])
+def test_filters_give_the_same_result_online_and_offline(noisy, name):
     """Offline, the state-free motion increments are computed ahead in one batch; online
     (events from a live source) one at a time: bit-for-bit the same estimates."""
     from rover_testbed.slam.events import filter_events
 
-    offline = run_filter(noisy, "bodyfixed", {"submap_size": 10})
-    online = run_filter(noisy, "bodyfixed", {"submap_size": 10}, events=filter_events(noisy, 0.2))
+    settings = {} if name == "ekf" else {"submap_size": 10}
+    offline = run_filter(noisy, name, settings)
+    online = run_filter(noisy, name, settings, events=filter_events(noisy, 0.2))
     assert np.array_equal(offline.pose, online.pose)
     assert np.array_equal(offline.pose_cov, online.pose_cov)
     assert np.array_equal(offline.landmark_pos, online.landmark_pos)
@@ -230,7 +232,7 @@ def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
 
     plain, p_plain = run(False)
     cut, p_cut = run(True)
-    assert plain._ahead["next"] == cut._ahead["next"] == len(plain._ahead["dt"])
+    assert plain._ahead.next == cut._ahead.next == len(plain._ahead.dt)
     for (a, Pa), (b, Pb) in zip(p_plain, p_cut):
         assert np.abs(a - b).max() < 1e-4
         assert np.linalg.norm(Pa - Pb) < 1e-3 * np.linalg.norm(Pa)

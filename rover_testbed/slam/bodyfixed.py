@@ -36,7 +36,7 @@ import numpy as np
 from ..geometry import compose_gaussian, compose_points, inverse, inverse_compose, inverse_compose_points, wrap_angle
 from . import ekf_core as core
 from .events import FrameEvent, PredictEvent
-from .motion import StepInput, motion_increments
+from .motion import IncrementsAhead, increment_of
 from .submap import JoiningFilter
 
 INC = core.ROVER  # the increment sits where EKF-SLAM keeps the rover pose: h sees from it
@@ -47,19 +47,11 @@ MOVING = slice(8, None)  # what compounding moves: the base pose and the landmar
 _ZERO_POSE, _ZERO_COV = np.zeros(6), np.zeros((6, 6))
 
 
-def _symmetric(M):
-    """``(M + M^T) / 2`` of a stack (k, n, n): exactly symmetric."""
-    return 0.5 * (M + np.swapaxes(M, 1, 2))
-
-
 class BodyFixedSlam(JoiningFilter):
     """Robocentric local submaps joined into a global map."""
 
     name = "bodyfixed"
-
-    def __init__(self, *args, **kwargs):
-        self._ahead = None  # the Run's accumulated increments, computed by prepare()
-        super().__init__(*args, **kwargs)
+    _acc = None  # per prepared step: the increments accumulated since the last frame (prepare())
 
     def _reset_local(self) -> None:
         self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
@@ -97,23 +89,14 @@ class BodyFixedSlam(JoiningFilter):
                 p = 0
         if not steps:
             return
+        self._ahead = ahead = IncrementsAhead(steps, self._template.motion_noise)
         pos = np.array(pos)
-        inc, P_inc = motion_increments(steps, self._template.motion_noise)
-        P_inc = _symmetric(P_inc)
+        inc, P_inc = ahead.inc.copy(), ahead.Q.copy()
         for k in range(1, int(pos.max()) + 1):  # inc_j = inc_{j-1} ⊕ dx_j within a segment
             j = np.flatnonzero(pos == k)
             inc[j], P_inc[j] = compose_gaussian(inc[j - 1], P_inc[j - 1], inc[j], P_inc[j])
         finite = np.all(np.isfinite(inc), axis=1) & np.all(np.isfinite(P_inc), axis=(1, 2))
-        self._ahead = {"dt": [st.dt for st in steps], "pos": pos.tolist(), "inc": inc, "P": P_inc,
-                       "finite": finite.tolist(), "next": 0}
-
-    def _take_prepared(self, dt):
-        """Index of the prepared step for inputs ``dt`` (the next one), or None."""
-        a = self._ahead
-        if a is None or a["next"] >= len(a["dt"]) or a["dt"][a["next"]] is not dt:
-            return None
-        a["next"] += 1
-        return a["next"] - 1
+        self._acc = {"pos": pos.tolist(), "inc": inc, "P": P_inc, "finite": finite.tolist()}
 
     def predict(self, dt, v, omega) -> None:
         """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
@@ -127,20 +110,18 @@ class BodyFixedSlam(JoiningFilter):
         Departure: the paper moves it every step; with no reading in between, both give
         the same estimate to first order, and this costs O(1) instead of O(n^2) a step.
         """
-        j = self._take_prepared(dt)
-        a = self._ahead
-        if j is not None and (a["pos"][j] == 0 and not self._pending
-                              or a["pos"][j] > 0 and self._slot_step == j - 1):
-            if not a["finite"][j]:
+        ahead, acc = self._ahead, self._acc
+        j = ahead.take(dt) if ahead is not None else None
+        if j is not None and (acc["pos"][j] == 0 and not self._pending
+                              or acc["pos"][j] > 0 and self._slot_step == j - 1):
+            if not acc["finite"][j]:
                 raise core.FilterDiverged("non-finite motion increment in predict")
-            inc, P_inc = a["inc"][j], a["P"][j]  # what the lines below would compute
+            inc, P_inc = acc["inc"][j], acc["P"][j]  # what the lines below would compute
         else:  # no prepared step, or the slot left the prepared path: compose here
-            if j is not None and a["pos"][j] == 0:
-                dx, Q = a["inc"][j : j + 1], a["P"][j : j + 1]  # the step's own increment
+            if j is not None:
+                dx, Q = ahead.inc[j : j + 1], ahead.Q[j : j + 1]  # the step's own increment
             else:
-                step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
-                dx, Q = motion_increments([step], self._template.motion_noise)
-                Q = _symmetric(Q)
+                dx, Q = increment_of(dt, v, omega, self._template.motion_noise)
             if self._pending:
                 dx, Q = compose_gaussian(self.buf.x[None, INC], self.buf.P[None, INC, INC], dx, Q)
             inc, P_inc, j = dx[0], Q[0], None
@@ -223,7 +204,7 @@ class BodyFixedSlam(JoiningFilter):
             return _ZERO_POSE, _ZERO_COV
         j = self._slot_step
         if j is not None:  # prepared arrays are never written to: no copy needed
-            return self._ahead["inc"][j], self._ahead["P"][j]
+            return self._acc["inc"][j], self._acc["P"][j]
         return self.buf.x[INC].copy(), self.buf.P[INC, INC].copy()
 
     def _local_map(self):

@@ -3,8 +3,9 @@
 State (``StateBuffer`` layout of :mod:`ekf_core`): ``[x_R (6), mast (2), m_1, m_2, ...]``.
 The mast pair is a per-frame temporary (see ``ekf_core.begin_frame``), not a landmark.
 
-* predict (Eqs. (17)-(24)): :func:`motion.motion_step` on the rover block; only P_RR
-  and P_Rm change (:func:`ekf_core.predict_block`), O(n).
+* predict (Eqs. (17)-(24)): the step's state-free motion increment (Eq. (12) from the
+  zero pose, computed ahead for a whole Run) composed onto the rover block; only P_RR and
+  P_Rm change (:func:`ekf_core.predict_block`), O(n).
 * frame: re-observed landmarks are updated (Eqs. (32)-(37)), new ones augmented
   (Eqs. (29)-(31)); each reading costs O(n^2).
 
@@ -18,9 +19,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..camera_model import MastGeometry
-from ..geometry import wrap_angle
+from ..geometry import compose, wrap_angle
 from . import ekf_core as core
-from .motion import MotionNoise, StepInput, motion_step
+from .events import PredictEvent
+from .motion import IncrementsAhead, MotionNoise, increment_of
 from .settings import EkfSettings, make_settings
 
 
@@ -49,6 +51,7 @@ class EkfSlam:
         self.features_added = 0  # landmarks ever appended to the state (Estimates doc)
         self.readings_used = 0  # readings that entered the state (augment or accepted update)
         self.rejected = 0  # readings rejected by the gate
+        self._ahead = None  # the Run's motion increments, computed by prepare()
 
     # -- construction from a Run -----------------------------------------------------
     @classmethod
@@ -105,13 +108,36 @@ class EkfSlam:
         return ids, self.buf.x[rows], self.buf.P[rows[:, :, None], rows[:, None, :]]
 
     # -- filter steps --------------------------------------------------------------------
-    def predict(self, dt, v, omega) -> None:
+    def prepare(self, events) -> None:
+        """Compute the motion increments of the Run's steps ahead, in one pass: they do not
+        depend on the state (:class:`.motion.IncrementsAhead`)."""
+        self._ahead = IncrementsAhead([ev.step for ev in events if isinstance(ev, PredictEvent)],
+                                      self.motion_noise)
+
+    def predict(self, dt, v, omega, increment=None) -> None:
         """Eqs. (17)-(24) over sub-steps ``dt`` (n,) s with speeds ``v`` (n,) m/s and
-        gyro rates ``omega`` (n, 3) rad/s."""
-        step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
-        x_r, F, Q = motion_step(self.buf.x[core.ROVER], step, self.motion_noise)
+        gyro rates ``omega`` (n, 3) rad/s.
+
+        The step's motion increment ``dx`` (Eq. (12) integrated from the zero pose, with
+        its covariance ``Q_dx``) is composed onto the pose: ``x_R <- x_R ⊕ dx``,
+        ``F = d(x_R ⊕ dx)/d x_R`` (Eq. (23)) and ``Q_RR = J Q_dx J^T`` with
+        ``J = d(x_R ⊕ dx)/d dx`` (Eq. (21)). This is Eq. (12) from ``x_R`` itself (the
+        integration on the rotation does not depend on the frame; tested), except that the
+        random-walk process noise is added in the increment's frame. ``increment``:
+        ``(dx (6,), Q_dx (6, 6))`` from the caller; by default the one :meth:`prepare`
+        computed for these inputs, else it is computed here.
+        """
+        if increment is None:
+            j = self._ahead.take(dt) if self._ahead is not None else None
+            if j is not None:
+                increment = self._ahead.inc[j], self._ahead.Q[j]
+            else:
+                inc, Q = increment_of(dt, v, omega, self.motion_noise)
+                increment = inc[0], Q[0]
+        dx, Q_dx = increment
+        x_r, F, J = compose(self.buf.x[core.ROVER], dx, jacobians=True)
         x_r[5] = wrap_angle(x_r[5])
-        core.predict_block(self.buf, core.ROVER, x_r, F, Q)
+        core.predict_block(self.buf, core.ROVER, x_r, F, J @ Q_dx @ J.T)
         core.check_health(self.buf, "predict", full=False)
 
     def update_frame(self, mast, ids, z) -> core.FrameStats:

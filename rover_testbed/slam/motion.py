@@ -197,6 +197,34 @@ def motion_increments(steps, noise: MotionNoise):
     return inc, Q
 
 
+class IncrementsAhead:
+    """The motion increments of a Run's steps (:func:`motion_increments`, symmetric Q),
+    computed ahead in one pass because they do not depend on any filter's state, and
+    handed out in order: :meth:`take` finds the next step by the identity of its inputs,
+    so a filter fed other inputs (an online source) falls back to computing its own."""
+
+    def __init__(self, steps, noise: MotionNoise):
+        self.dt = [st.dt for st in steps]
+        self.inc, Q = motion_increments(steps, noise)
+        self.Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+        self.next = 0
+
+    def take(self, dt):
+        """Index of the next prepared step if its sub-steps are ``dt`` (the same array), else None."""
+        if self.next < len(self.dt) and self.dt[self.next] is dt:
+            self.next += 1
+            return self.next - 1
+        return None
+
+
+def increment_of(dt, v, omega, noise: MotionNoise):
+    """One step's increment and its symmetric covariance, ``(inc (1, 6), Q (1, 6, 6))``: the
+    same arithmetic as :class:`IncrementsAhead`, for inputs that were not prepared."""
+    step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
+    inc, Q = motion_increments([step], noise)
+    return inc, 0.5 * (Q + np.swapaxes(Q, 1, 2))
+
+
 # -- readings -> inputs ---------------------------------------------------------------
 
 

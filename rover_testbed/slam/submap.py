@@ -23,7 +23,9 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import compose_gaussian
 from .ekf import EkfSlam
+from .events import PredictEvent
 from .joining import GlobalMap
+from .motion import IncrementsAhead
 from .settings import EkfSettings, make_settings
 
 # Default threshold: this many camera frames' worth of readings (the median frame's count).
@@ -91,6 +93,7 @@ class JoiningFilter:
         self.glob = GlobalMap(base_pose, base_cov)
         self._done = {"features_added": 0, "readings_used": 0, "rejected": 0}
         self._anchors: list = []  # _anchor_parts() of every anchor a token refers to
+        self._ahead = None  # the Run's motion increments, computed by prepare()
         self._reset_local()
         self._anchor_moved()
 
@@ -190,8 +193,14 @@ class SubmapSlam(JoiningFilter):
     def n_landmarks(self) -> int:
         return self.local.n_landmarks
 
+    def prepare(self, events) -> None:
+        """The Run's motion increments, computed ahead for every local submap's EKF."""
+        self._ahead = IncrementsAhead([ev.step for ev in events if isinstance(ev, PredictEvent)],
+                                      self._template.motion_noise)
+
     def predict(self, dt, v, omega) -> None:
-        self.local.predict(dt, v, omega)
+        j = self._ahead.take(dt) if self._ahead is not None else None
+        self.local.predict(dt, v, omega, None if j is None else (self._ahead.inc[j], self._ahead.Q[j]))
 
     def update_frame(self, mast, ids, z):
         stats = self.local.update_frame(mast, ids, z)
