@@ -1,7 +1,7 @@
 """Benchmarks of the filters: wall time on the paper scenario, the EKF update cost as the
 state grows, per-step cost against map size, and the submap size threshold.
 
-    .venv/bin/python scripts/bench_filters.py [all|paper|breakdown|prediction|update|growth|submap] [--seeds N]
+    .venv/bin/python scripts/bench_filters.py [all|paper|breakdown|update|growth|submap] [--seeds N]
         [--repeat R] [--plot PNG]
 
 Reports per-step costs and ratios; never asserts on time. Run it on a quiet machine: the
@@ -283,66 +283,9 @@ def bench_breakdown(seed: int = 0):
         print(f"{name:9s} {total:.3f} s: {parts}")
 
 
-def bench_prediction(seeds: int, repeat: int = 3):
-    """How much of the body-fixed / EKF ratio is EKF-SLAM's prediction.
-
-    ``ekf_composed`` is a benchmark-only variant of EKF-SLAM, not a shipped filter: it takes
-    the state-free motion increments computed ahead (as the body-fixed filter does) and
-    composes them onto its pose, ``x <- x ⊕ dx`` with ``F = J_x`` and
-    ``Q = J_dx Q_inc J_dx^T``. That is Eq. (12) on the pose to first order (the
-    integration is frame-independent); only the per-step prediction differs. Best of
-    ``repeat`` interleaved runs per filter."""
-    from collections import deque
-
-    from rover_testbed import slam
-    from rover_testbed.geometry import compose, wrap_angle
-    from rover_testbed.slam.events import PredictEvent
-    from rover_testbed.slam.motion import motion_increments
-
-    class EkfComposed(EkfSlam):
-        name = "ekf_composed"
-
-        def prepare(self, events):
-            steps = [ev.step for ev in events if isinstance(ev, PredictEvent)]
-            inc, Q = motion_increments(steps, self.motion_noise)
-            self._ahead = deque(zip([st.dt for st in steps], inc, Q))
-
-        def predict(self, dt, v, omega):
-            ahead = getattr(self, "_ahead", None)
-            if not ahead or ahead[0][0] is not dt:
-                return super().predict(dt, v, omega)
-            _, dx, Q = ahead.popleft()
-            x_r, F, J = compose(self.buf.x[core.ROVER], dx, jacobians=True)
-            x_r[5] = wrap_angle(x_r[5])
-            core.predict_block(self.buf, core.ROVER, x_r, F, J @ Q @ J.T)
-            core.check_health(self.buf, "predict", full=False)
-
-    print(f"== paper scenario: EKF-SLAM with a precomputed prediction (benchmark only; best of {repeat}) ==")
-    slam.FILTERS["ekf_composed"] = EkfComposed
-    names = ("ekf", "ekf_composed", "bodyfixed")
-    try:
-        base = load_scenario("paper")
-        ratios = []
-        for seed in range(seeds):
-            run = simulate(dataclasses.replace(base, seed=seed))
-            best, err = {n: np.inf for n in names}, {}
-            for _ in range(repeat):
-                for n in names:
-                    est = run_filter(run, n)
-                    best[n] = min(best[n], est.wall_time)
-                    err[n] = max(summarize(run, est)["position_error_max_m"])
-            ratios.append((best["bodyfixed"] / best["ekf"], best["bodyfixed"] / best["ekf_composed"]))
-            print(f"seed {seed}: " + ", ".join(f"{n} {best[n]:.3f} s (max axis error {err[n]:.3f} m)" for n in names)
-                  + f"; bodyfixed/ekf {ratios[-1][0]:.2f}, bodyfixed/ekf_composed {ratios[-1][1]:.2f}")
-        r = np.array(ratios)
-        print(f"median: bodyfixed/ekf {np.median(r[:, 0]):.2f}, bodyfixed/ekf_composed {np.median(r[:, 1]):.2f}")
-    finally:
-        del slam.FILTERS["ekf_composed"]
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "breakdown", "prediction", "update", "growth", "submap"])
+    ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "breakdown", "update", "growth", "submap"])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3, help="runs per filter and seed in 'paper' (best kept)")
     ap.add_argument("--plot", metavar="PNG", help="'growth': also write a figure of the per-step costs")
@@ -351,8 +294,6 @@ def main():
         bench_paper(args.seeds, args.repeat)
     if args.what in ("all", "breakdown"):
         bench_breakdown()
-    if args.what in ("all", "prediction"):
-        bench_prediction(args.seeds, args.repeat)
     if args.what in ("all", "update"):
         bench_update()
     if args.what in ("all", "growth"):
