@@ -20,6 +20,9 @@ Departures from the paper:
   angles: the same to first order, and frame-independent (see :func:`substep`).
 * Q_IMU (Eq. (24)) holds an accelerometer SD; our velocity comes from the encoders, so its
   slot holds the speed SD of :func:`speed_sd` instead.
+* The filters predict by composing each step's increment (Eq. (12) from the zero pose,
+  :func:`motion_increments`, computed ahead for a Run by :class:`IncrementsAhead`) onto
+  their pose; the random-walk process noise then enters in the increment's frame.
 """
 
 from __future__ import annotations
@@ -166,7 +169,10 @@ def process_noise(period: float, noise: MotionNoise) -> np.ndarray:
 
 
 def motion_step(pose, step: StepInput, noise: MotionNoise):
-    """Predicted pose, F (Eq. (23)) and Q_RR = G Q_u G^T + Q (Eq. (21))."""
+    """Predicted pose, F (Eq. (23)) and Q_RR = G Q_u G^T + Q (Eq. (21)): Eq. (12) from
+    ``pose`` itself, the reference form. The filters compose the state-free increment of
+    :func:`motion_increments` onto their pose instead, which gives the same pose, F and
+    ``G Q_u G^T`` (tests/test_motion.py)."""
     x, F, G = predict_pose(pose, step.dt, step.v, step.omega)
     Q = G @ input_covariance(step.v, step.dt, noise) @ G.T + process_noise(float(np.sum(step.dt)), noise)
     return x, F, Q
