@@ -127,13 +127,11 @@ class EkfSlam:
         ``(dx (6,), Q_dx (6, 6))`` from the caller; by default the one :meth:`prepare`
         computed for these inputs, else it is computed here.
         """
+        if increment is None and self._ahead is not None:
+            increment = self._ahead.increment(dt)
         if increment is None:
-            j = self._ahead.take(dt) if self._ahead is not None else None
-            if j is not None:
-                increment = self._ahead.inc[j], self._ahead.Q[j]
-            else:
-                inc, Q = increment_of(dt, v, omega, self.motion_noise)
-                increment = inc[0], Q[0]
+            inc, Q = increment_of(dt, v, omega, self.motion_noise)
+            increment = inc[0], Q[0]
         dx, Q_dx = increment
         x_r, F, J = compose(self.buf.x[core.ROVER], dx, jacobians=True)
         x_r[5] = wrap_angle(x_r[5])

@@ -222,6 +222,11 @@ class IncrementsAhead:
             return self.next - 1
         return None
 
+    def increment(self, dt):
+        """``(inc (6,), Q (6, 6))`` of the next prepared step if it is ``dt``'s, else None."""
+        j = self.take(dt)
+        return None if j is None else (self.inc[j], self.Q[j])
+
 
 def increment_of(dt, v, omega, noise: MotionNoise):
     """One step's increment and its symmetric covariance, ``(inc (1, 6), Q (1, 6, 6))``: the

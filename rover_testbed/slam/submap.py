@@ -199,8 +199,7 @@ class SubmapSlam(JoiningFilter):
                                       self._template.motion_noise)
 
     def predict(self, dt, v, omega) -> None:
-        j = self._ahead.take(dt) if self._ahead is not None else None
-        self.local.predict(dt, v, omega, None if j is None else (self._ahead.inc[j], self._ahead.Q[j]))
+        self.local.predict(dt, v, omega, self._ahead.increment(dt) if self._ahead is not None else None)
 
     def update_frame(self, mast, ids, z):
         stats = self.local.update_frame(mast, ids, z)
