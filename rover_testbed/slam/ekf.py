@@ -21,7 +21,6 @@ import numpy as np
 from ..camera_model import MastGeometry
 from ..geometry import compose, wrap_angle
 from . import ekf_core as core
-from .events import PredictEvent
 from .motion import IncrementsAhead, MotionNoise, increment_of
 from .settings import EkfSettings, make_settings
 
@@ -111,8 +110,7 @@ class EkfSlam:
     def prepare(self, events) -> None:
         """Compute the motion increments of the Run's steps ahead, in one pass: they do not
         depend on the state (:class:`.motion.IncrementsAhead`)."""
-        self._ahead = IncrementsAhead([ev.step for ev in events if isinstance(ev, PredictEvent)],
-                                      self.motion_noise)
+        self._ahead = IncrementsAhead.from_events(events, self.motion_noise)
 
     def predict(self, dt, v, omega, increment=None) -> None:
         """Eqs. (17)-(24) over sub-steps ``dt`` (n,) s with speeds ``v`` (n,) m/s and

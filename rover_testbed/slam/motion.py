@@ -215,6 +215,11 @@ class IncrementsAhead:
         self.Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
         self.next = 0
 
+    @classmethod
+    def from_events(cls, events, noise: MotionNoise) -> "IncrementsAhead":
+        """For the prediction events of a filter event stream (:mod:`.events`), in order."""
+        return cls([ev.step for ev in events if hasattr(ev, "step")], noise)
+
     def take(self, dt):
         """Index of the next prepared step if its sub-steps are ``dt`` (the same array), else None."""
         if self.next < len(self.dt) and self.dt[self.next] is dt:

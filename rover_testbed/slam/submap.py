@@ -23,7 +23,6 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import compose_gaussian
 from .ekf import EkfSlam
-from .events import PredictEvent
 from .joining import GlobalMap
 from .motion import IncrementsAhead
 from .settings import EkfSettings, make_settings
@@ -195,8 +194,7 @@ class SubmapSlam(JoiningFilter):
 
     def prepare(self, events) -> None:
         """The Run's motion increments, computed ahead for every local submap's EKF."""
-        self._ahead = IncrementsAhead([ev.step for ev in events if isinstance(ev, PredictEvent)],
-                                      self._template.motion_noise)
+        self._ahead = IncrementsAhead.from_events(events, self._template.motion_noise)
 
     def predict(self, dt, v, omega) -> None:
         self.local.predict(dt, v, omega, self._ahead.increment(dt) if self._ahead is not None else None)
