@@ -11,6 +11,7 @@ Reports per-step costs and ratios; never asserts on time. Run it on a quiet mach
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import time
 
@@ -83,24 +84,24 @@ def bench_update(sizes=(100, 200, 400, 800), repeats=30):
         prev = (n, med)
 
 
+@contextlib.contextmanager
 def _timed_joins():
-    """Patch GlobalMap.join to log ``(start, duration, global landmarks after)`` of every
-    join (perf_counter, s); returns the list the log goes to."""
+    """While active, GlobalMap.join logs ``(start, duration, global landmarks after)`` of
+    every join (perf_counter, s) to the list it yields."""
     from rover_testbed.slam.joining import GlobalMap
 
-    join = GlobalMap.join
-    if hasattr(join, "log"):
-        return join.log
-    log = []
+    join, log = GlobalMap.join, []
 
     def timed(self, *args):
         t0 = time.perf_counter()
         join(self, *args)
         log.append((t0, time.perf_counter() - t0, self.n_landmarks))
 
-    timed.log = log
     GlobalMap.join = timed
-    return log
+    try:
+        yield log
+    finally:
+        GlobalMap.join = join
 
 
 def _run_logging_joins(run, name, settings, log):
@@ -148,32 +149,32 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
     print("| landmarks | run | filter | submap size | filtered state max (lm) | all in | local (no joins) | "
           "joins | ms per join, mean (last, global lm after it) | total s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    log = _timed_joins()
-    curves = []  # (count, label, t, all-in step cost, local step cost) for the figure
-    for count, duration in zip(counts, durations):
-        s = load_scenario("paper")
-        s.landmarks.count = count
-        s.duration_s = duration
-        run = simulate(s)
-        cases = [("ekf", None), ("submap", None), ("bodyfixed", None), ("submap", fixed_size), ("bodyfixed", fixed_size)]
-        for name, size in cases:
-            log.clear()
-            est, local = _run_logging_joins(run, name, {} if size is None else {"submap_size": size}, log)
-            first, last = est.t <= 0.25 * duration, est.t > 0.75 * duration
+    with _timed_joins() as log:
+        curves = []  # (count, label, t, all-in step cost, local step cost) for the figure
+        for count, duration in zip(counts, durations):
+            s = load_scenario("paper")
+            s.landmarks.count = count
+            s.duration_s = duration
+            run = simulate(s)
+            cases = [("ekf", None), ("submap", None), ("bodyfixed", None), ("submap", fixed_size), ("bodyfixed", fixed_size)]
+            for name, size in cases:
+                log.clear()
+                est, local = _run_logging_joins(run, name, {} if size is None else {"submap_size": size}, log)
+                first, last = est.t <= 0.25 * duration, est.t > 0.75 * duration
 
-            def ms(x, sel):
-                return f"{1e3 * x[sel].mean():.2f}"
+                def ms(x, sel):
+                    return f"{1e3 * x[sel].mean():.2f}"
 
-            if log:
-                joins = f"{len(log)} | {1e3 * np.mean([d for _, d, _ in log]):.1f} ({1e3 * log[-1][1]:.1f}, {log[-1][2]})"
-            else:
-                joins = "- | -"
-            size_txt = "-" if name == "ekf" else (f"{size}" if size else "default")
-            print(f"| {count} | {duration:.0f} s | {name} | {size_txt} | {est.landmarks_in_state.max()} | "
-                  f"{ms(est.step_wall_time, first)} / {ms(est.step_wall_time, last)} | "
-                  f"{ms(local, first)} / {ms(local, last)} | {joins} | {est.wall_time:.1f} |")
-            curves.append((count, f"{name}" + ("" if size_txt in ("-", "default") else f", size {size}"),
-                           est.t, est.step_wall_time, local))
+                if log:
+                    joins = f"{len(log)} | {1e3 * np.mean([d for _, d, _ in log]):.1f} ({1e3 * log[-1][1]:.1f}, {log[-1][2]})"
+                else:
+                    joins = "- | -"
+                size_txt = "-" if name == "ekf" else (f"{size}" if size else "default")
+                print(f"| {count} | {duration:.0f} s | {name} | {size_txt} | {est.landmarks_in_state.max()} | "
+                      f"{ms(est.step_wall_time, first)} / {ms(est.step_wall_time, last)} | "
+                      f"{ms(local, first)} / {ms(local, last)} | {joins} | {est.wall_time:.1f} |")
+                curves.append((count, f"{name}" + ("" if size_txt in ("-", "default") else f", size {size}"),
+                               est.t, est.step_wall_time, local))
     if plot:
         _plot_growth(curves, plot)
 
