@@ -240,6 +240,38 @@ def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
                   f"NEES {np.median(nees):.1f} (median of {seeds} seeds)")
 
 
+@contextlib.contextmanager
+def instrumented(funcs, exclusive: bool = False, before=None):
+    """While active, every call of the functions ``funcs`` ((owner, attribute name) pairs)
+    is timed; yields ``(spent, calls)``: seconds and calls per attribute name.
+    ``exclusive``: a call's time leaves out that of the instrumented calls inside it.
+    ``before(name, args)`` runs before each call (outside the timing)."""
+    spent, calls, saved, inner = {}, {}, [], [0.0]  # inner: instrumented time inside the open call
+    for owner, attr in funcs:
+        original = getattr(owner, attr)
+        saved.append((owner, attr, original))
+
+        def timed(*args, _f=original, _k=attr, **kwargs):
+            if before is not None:
+                before(_k, args)
+            outer, inner[0] = inner[0], 0.0
+            t0 = time.perf_counter()
+            try:
+                return _f(*args, **kwargs)
+            finally:
+                dt = time.perf_counter() - t0
+                spent[_k] = spent.get(_k, 0.0) + dt - (inner[0] if exclusive else 0.0)
+                calls[_k] = calls.get(_k, 0) + 1
+                inner[0] = outer + dt
+
+        setattr(owner, attr, timed)
+    try:
+        yield spent, calls
+    finally:
+        for owner, attr, original in reversed(saved):
+            setattr(owner, attr, original)
+
+
 def bench_breakdown(seed: int = 0):
     """Where each filter's time goes on the paper scenario: total and mean time per call
     of its steps (prediction, camera frame, compounding, join, the shared frame update),
@@ -257,28 +289,11 @@ def bench_breakdown(seed: int = 0):
     }
     run = simulate(dataclasses.replace(load_scenario("paper"), seed=seed))
     for name, funcs in targets.items():
-        spent, calls, saved = {}, {}, []
-        for owner, attr in funcs:
-            original = getattr(owner, attr)
-            saved.append((owner, attr, original))
-
-            def timed(*args, _f=original, _k=attr, _spent=spent, _calls=calls, **kwargs):
-                t0 = time.perf_counter()
-                try:
-                    return _f(*args, **kwargs)
-                finally:
-                    _spent[_k] = _spent.get(_k, 0.0) + time.perf_counter() - t0
-                    _calls[_k] = _calls.get(_k, 0) + 1
-
-            setattr(owner, attr, timed)
-        try:
+        with instrumented(funcs) as (spent, calls):
             run_filter(run, name)  # warm-up
             spent.clear()
             calls.clear()
             total = run_filter(run, name).wall_time
-        finally:
-            for owner, attr, original in saved:
-                setattr(owner, attr, original)
         parts = ", ".join(f"{k} {1e3 * spent[k]:.0f} ms ({calls[k]} x {1e6 * spent[k] / calls[k]:.1f} us)"
                           for k in spent)
         print(f"{name:9s} {total:.3f} s: {parts}")

@@ -1,0 +1,160 @@
+"""The dense arithmetic each filter does on the paper scenario, counted kernel by kernel,
+and the flop rate each reaches: how far the body-fixed / EKF time ratio could go in any
+implementation of these algorithms.
+
+    .venv/bin/python scripts/bench_arithmetic.py [--seed S] [--sizes 30,54,80,120,180] [--landmarks N]
+
+Every product whose cost grows with the state is counted from the shapes it runs with,
+as the code runs it (a multiply-add is 2 flops; ``V @ V.T`` is the symmetric rank-k
+product numpy hands to BLAS syrk, ``n (n + 1) k``); what is O(1) or O(k) in the readings
+(camera Jacobians, pose compositions) is left out, so each filter's count is a lower
+bound on its work. At the same flop rate, wall times would be in the ratio of the
+counts: for body-fixed / EKF to go below its flop ratio, the body-fixed filter would have
+to run its arithmetic faster per flop than EKF-SLAM does. The per-kernel rates (exclusive
+time) are a check on the counts: none may exceed the machine's peak, printed first.
+Reports ratios and rates; never asserts on time. Run it on a quiet machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
+import numpy as np
+from bench_filters import instrumented
+
+from rover_testbed.config import load_scenario
+from rover_testbed.sim.simulate import simulate
+from rover_testbed.slam import bodyfixed, ekf_core, joining, run_filter, submap
+
+KERNELS = [(ekf_core, "predict_block"), (ekf_core, "update_stacked"), (ekf_core, "_correct"),
+           (ekf_core, "augment"), (bodyfixed.BodyFixedSlam, "_compound"), (joining.GlobalMap, "join")]
+# the final read-out joins the last submap into a copy of the map, after the timed run
+READ_OUT = (submap.JoiningFilter, "landmark_estimates")
+NAMES = ("ekf", "submap", "bodyfixed")
+
+
+def _block_diag_rows(k: int, cols: int) -> int:
+    """:func:`ekf_core.block_diag_rows` on (6 + 3k) x cols: a 6 x 6 and k 3 x 3 blocks."""
+    return 2 * 36 * cols + k * 2 * 9 * cols
+
+
+def _syrk(n: int, k: int) -> int:
+    return n * (n + 1) * k
+
+
+def kernel_flops(name: str, args) -> int:
+    """Flops of one call of kernel ``name`` with positional ``args`` (before it runs)."""
+    if name == "predict_block":  # rows = F P[r, :], P_rr = rows[:, r] F^T
+        buf, r = args[0], args[1]
+        d = r.stop - r.start
+        return 2 * d * d * buf.n + 2 * d**3
+    if name == "update_stacked":  # B = P[:, idx] H^T, S = H B[idx], chol(S)
+        buf, sensor, slots = args[0], args[1], args[2]
+        m = 3 * len(slots)
+        c = len(sensor) + m
+        return 2 * buf.n * c * m + 2 * m * c * m + m**3 // 3
+    if name == "_correct":  # V = B L^-T (trsm), x += V a, P -= V V^T (syrk, then the subtraction)
+        n, k = args[1].shape
+        return n * k * k + 2 * n * k + _syrk(n, k) + n * n
+    if name == "augment":  # cross = G P[idx, :], P_mm = cross[:, idx] G^T
+        buf, idx, m = args[0], args[1], args[2]
+        q = len(np.asarray(m).reshape(-1, 3))
+        return 2 * 3 * q * len(idx) * buf.n + 2 * 3 * q * len(idx) * 3 * q
+    if name == "_compound":  # T P T^T (two block-diagonal passes), T P_ei, the rank-12 term G mid G^T, symmetrising
+        flt = args[0]
+        if not flt._pending:
+            return 0
+        n, k = flt.buf.n - 8, len(flt.slots)
+        return _block_diag_rows(k, 6) + 2 * _block_diag_rows(k, n) + 2 * 12 * 12 * n + 2 * n * 12 * n + 3 * n * n
+    if name == "join":  # transform the submap (Eqs. 50-55), then the constraint filter (Eqs. 56-62)
+        glob, lm_ids = args[0], [int(i) for i in args[2]]
+        N, k = glob.buf.n, len(lm_ids)
+        known = set(glob.ids)
+        s = sum(1 for i in lm_ids if i in known)
+        mv = 6 + 3 * k
+        flops = 2 * mv * 36 + 2 * mv * 6 * mv + 2 * _block_diag_rows(k, mv) + 2 * mv * 6 * (N - 6)
+        if s:
+            n, c = N + 3 * (k - s), 3 * s  # the state after the new landmarks are appended; constraints
+            flops += n * c + c**3 // 3 + n * c * c + 2 * n * c + _syrk(n, c) + n * n
+        return flops
+    raise KeyError(name)
+
+
+def count(run, name: str, settings=None):
+    """``(flops, seconds, calls)`` per kernel of one run of filter ``name`` (exclusive
+    times), up to the final read-out, which runs after the timed part of a run."""
+    flops: dict[str, int] = {}
+    calls: dict[str, int] = {}
+    at_read_out: dict[str, float] = {}
+
+    def add(kernel, args):
+        if kernel == READ_OUT[1]:
+            at_read_out.update(spent)
+        elif not at_read_out:
+            flops[kernel] = flops.get(kernel, 0) + kernel_flops(kernel, args)
+            calls[kernel] = calls.get(kernel, 0) + 1
+
+    with instrumented(KERNELS + [READ_OUT], exclusive=True, before=add) as (spent, _calls):
+        run_filter(run, name, settings)
+    return flops, dict(at_read_out or spent), calls
+
+
+def best_wall(run, name: str, settings=None, repeat: int = 3) -> float:
+    return min(run_filter(run, name, settings).wall_time for _ in range(repeat))
+
+
+def peak_rate() -> float:
+    """GFlop/s of a 1000 x 1000 dgemm, best of 5: what one core can do at best."""
+    a = np.random.default_rng(0).random((1000, 1000))
+    best = np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        a @ a
+        best = min(best, time.perf_counter() - t0)
+    return 2e-9 * 1000**3 / best
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sizes", default="30,54,80,120,180", help="submap sizes for the body-fixed sweep")
+    ap.add_argument("--landmarks", type=int, help="landmarks in the paper scenario (default: its 200)")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    print(f"peak: {peak_rate():.0f} GFlop/s (1000 x 1000 dgemm, one core)")
+    scenario = dataclasses.replace(load_scenario("paper"), seed=args.seed)
+    if args.landmarks is not None:
+        scenario.landmarks.count = args.landmarks
+    run = simulate(scenario)
+    run_filter(run, "ekf")  # warm-up
+
+    print(f"\n== dense arithmetic per kernel (paper scenario, {scenario.landmarks.count} landmarks, seed {args.seed}; "
+          "Mflop, and GFlop/s in its own time) ==")
+    kernels = [k for _, k in KERNELS]
+    print("| filter | " + " | ".join(kernels) + " | total Mflop | vs ekf | wall s (best of 3) | vs ekf | GFlop/s |")
+    print("|---" * (len(kernels) + 6) + "|")
+    totals, walls = {}, {}
+    for name in NAMES:
+        flops, spent, _ = count(run, name)
+        totals[name], walls[name] = sum(flops.values()), best_wall(run, name)
+        cells = [f"{flops[k] / 1e6:.0f} ({1e-9 * flops[k] / spent[k]:.1f})" if flops.get(k) else "-" for k in kernels]
+        print(f"| {name} | " + " | ".join(cells) + f" | {totals[name] / 1e6:.0f} | {totals[name] / totals['ekf']:.2f} | "
+              f"{walls[name]:.3f} | {walls[name] / walls['ekf']:.2f} | {1e-9 * totals[name] / walls[name]:.1f} |")
+
+    print("\n== body-fixed against the submap size: arithmetic and wall time relative to EKF-SLAM ==")
+    print("| submap size | joins | local Mflop | join Mflop | flop ratio | wall ratio |")
+    print("|---|---|---|---|---|---|")
+    for size in sizes:
+        settings = {"submap_size": size}
+        flops, _, calls = count(run, "bodyfixed", settings)
+        total = sum(flops.values())
+        print(f"| {size} | {calls.get('join', 0)} | {(total - flops.get('join', 0)) / 1e6:.0f} | "
+              f"{flops.get('join', 0) / 1e6:.0f} | {total / totals['ekf']:.2f} | "
+              f"{best_wall(run, 'bodyfixed', settings) / walls['ekf']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
