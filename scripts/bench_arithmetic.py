@@ -8,7 +8,8 @@ Every product whose cost grows with the state is counted from the shapes it runs
 as the code runs it (a multiply-add is 2 flops; ``V @ V.T`` is the symmetric rank-k
 product numpy hands to BLAS syrk, ``n (n + 1) k``); what is O(1) or O(k) in the readings
 (camera Jacobians, pose compositions) is left out, so each filter's count is a lower
-bound on its work. At the same flop rate, wall times would be in the ratio of the
+bound on its work. The gain multiplies the block-sparse H as a dense matrix, as the code
+does; counting only H's nonzeros would lower EKF-SLAM's count the most. At the same flop rate, wall times would be in the ratio of the
 counts: for body-fixed / EKF to go below its flop ratio, the body-fixed filter would have
 to run its arithmetic faster per flop than EKF-SLAM does. The per-kernel rates (exclusive
 time) are a check on the counts: none may exceed the machine's peak, printed first.
