@@ -28,3 +28,29 @@ def atomic_path(path, suffix: str = ""):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def check_writable(path, option: str, folder: bool = False) -> Path:
+    """Raise InputError unless ``path`` can be written: a file (``folder=False``) or a
+    folder to write files into. Checked before any work, so a long run never ends on a path
+    it cannot write. Probes the nearest existing folder by creating a temporary file there
+    (permission bits alone do not tell, e.g. for root or on a read-only mount)."""
+    from .errors import InputError
+
+    path = Path(path)
+    if folder and path.exists() and not path.is_dir():
+        raise InputError(f"{option}: '{path}' is a file, not a folder; give a folder path")
+    if not folder and path.is_dir():
+        raise InputError(f"{option}: '{path}' is a folder; give a file path")
+    where = path if folder else path.parent
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    if not where.is_dir():
+        raise InputError(f"{option}: cannot write '{path}': '{where}' is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".rover-testbed-probe.", dir=where)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"{option}: cannot write '{path}' ({exc.strerror or exc}); choose a writable folder") from None
+    return path

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .atomic import check_writable
 from .errors import InputError
 
 
@@ -44,6 +45,16 @@ def _load_scenario_args(args):
         raise InputError(f"command line: {exc}") from None
 
 
+def _check_out(path, option: str, suffix: str | None = None, folder: bool = False) -> None:
+    """Fail now, before any work, on an output ``path`` that is wrong or cannot be written
+    (None: the option was not given)."""
+    if path is None:
+        return
+    if suffix and Path(path).suffix != suffix:
+        raise InputError(f"{option}: '{path}' must end in {suffix}")
+    check_writable(path, option, folder)
+
+
 def _simulate(args, s):
     from .sim.simulate import simulate
 
@@ -65,8 +76,7 @@ def _print_sim_summary(run, wall):
 def cmd_simulate(args):
     s = _load_scenario_args(args)
     out = Path(args.out)
-    if out.suffix != ".npz":
-        raise InputError(f"--out: '{out}' must end in .npz")
+    _check_out(out, "--out", ".npz")
     run, wall = _simulate(args, s)
     run.save(out)
     _print_sim_summary(run, wall)
@@ -90,6 +100,7 @@ def cmd_scenarios(args):
 def cmd_export(args):
     if args.format != "tum":
         raise InputError(f"--format: unknown format '{args.format}'; use tum")
+    _check_out(args.out, "--out")
     path = Path(args.file)
     if args.truth:
         from .run import load_run
@@ -113,6 +124,7 @@ def cmd_terrain(args):
     out = Path(args.out)
     if out.suffix.lower() not in (".obj", ".ply", ".glb", ".npy"):
         raise InputError(f"--out: unknown format '{out.suffix}'; use .obj, .ply, .glb or .npy")
+    _check_out(out, "--out")
     s = load_scenario(args.scenario)
     s.terrain.preset, s.terrain.heightmap = args.preset, ""
     s.world_seed = args.world_seed
@@ -123,13 +135,13 @@ def cmd_terrain(args):
           f"x from {hm.origin[0]:.1f} m, y from {hm.origin[1]:.1f} m")
 
 
-def _parse_filters(text: str) -> list[str]:
+def _parse_filters(text: str, option: str = "--filters") -> list[str]:
     from .slam import FILTERS
 
     names = [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n not in FILTERS]
     if not names or unknown:
-        raise InputError(f"--filters: unknown filter '{(unknown or [text])[0]}'; choose from {', '.join(FILTERS)} (comma-separated)")
+        raise InputError(f"{option}: unknown filter '{(unknown or [text])[0]}'; choose from {', '.join(FILTERS)} (comma-separated)")
     return names
 
 
@@ -151,6 +163,14 @@ def _parse_filter_settings(items, names) -> dict:
         except json.JSONDecodeError:
             raise InputError(f"--set {item}: '{text}' is not a number, true/false or none") from None
         out.setdefault(flt, {})[name] = value
+    from .slam import FILTERS
+    from .slam.settings import make_settings
+
+    for flt, values in out.items():  # now, before anything is simulated or written
+        try:
+            make_settings(FILTERS[flt].Settings, values)
+        except InputError as exc:
+            raise InputError(f"--set {flt}: {exc}") from None
     return out
 
 
@@ -224,10 +244,12 @@ def _write_report(path, run, summaries):
 def cmd_slam(args):
     from .run import load_run
 
-    names = _parse_filters(args.filter)
+    names = _parse_filters(args.filter, "--filter")
     if args.out and len(names) != 1:
         raise InputError("--out: give one --filter when writing an Estimates file")
     settings = _parse_filter_settings(args.set, names)
+    _check_out(args.out, "--out", ".npz")
+    _check_out(args.report, "--report")
     run = load_run(args.run)
     results = _run_filters(run, names, settings)
     print_table({n: r[1] for n, r in results.items()})
@@ -236,11 +258,6 @@ def cmd_slam(args):
         print(f"wrote {args.out}")
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
-
-
-def _check_rrd_path(path):
-    if path and Path(path).suffix != ".rrd":
-        raise InputError(f"--rrd: '{path}' must end in .rrd")
 
 
 class _LiveView:
@@ -279,7 +296,9 @@ def cmd_run(args):
     names = _parse_filters(args.filters)
     settings = _parse_filter_settings(args.set, names)
     s = _load_scenario_args(args)
-    _check_rrd_path(args.rrd)
+    _check_out(args.save_run, "--save-run", ".npz")
+    _check_out(args.report, "--report")
+    _check_out(args.rrd, "--rrd", ".rrd")
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     run, wall = live.simulate(args.quiet) if live else _simulate(args, s)
     _print_sim_summary(run, wall)
@@ -302,14 +321,18 @@ def cmd_run(args):
 def _load_run_and_estimates(args):
     from .run import load_run
     from .slam import load_estimates
+    from .slam.estimates import check_matches_run
 
-    return load_run(args.run), [load_estimates(p) for p in args.estimates]
+    run, estimates = load_run(args.run), [load_estimates(p) for p in args.estimates]
+    for path, est in zip(args.estimates, estimates):
+        check_matches_run(est, run, path)
+    return run, estimates
 
 
 def cmd_view(args):
     from .viz import record
 
-    _check_rrd_path(args.rrd)
+    _check_out(args.rrd, "--rrd", ".rrd")
     if not (args.rrd or args.spawn or args.connect):
         raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
     run, estimates = _load_run_and_estimates(args)
@@ -322,6 +345,7 @@ def cmd_view(args):
 def cmd_figures(args):
     from .viz import write_figures
 
+    _check_out(args.out, "--out", folder=True)
     run, estimates = _load_run_and_estimates(args)
     for path in write_figures(run, estimates, args.out):
         print(f"wrote {path}")
@@ -337,7 +361,9 @@ def cmd_table2(args):
     if args.timing_runs < 1:
         raise InputError(f"--timing-runs: must be >= 1, got {args.timing_runs}")
     s = _load_scenario_args(args)
-    table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet, timing_runs=args.timing_runs)
+    _check_out(args.out, "--out", folder=True)
+    table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet, timing_runs=args.timing_runs,
+                   first_seed=args.seed if args.seed is not None else 0)
     out = Path(args.out)
     print((out / "table2.md").read_text())
     print(f"wrote {out / 'table2.md'} and {out / 'table2.json'}")
@@ -412,7 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("table2", help="the paper's Table 2 over seeds, all three filters, side by side")
     _add_scenario_args(p)
-    p.add_argument("--seeds", type=int, default=5, help="number of noise seeds, 0..N-1 (default: 5)")
+    p.add_argument("--seeds", type=int, default=5, help="number of noise seeds: S..S+N-1, S from --seed (default: 5, from 0)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1, for fair timings)")
     p.add_argument("--timing-runs", type=int, default=1,
                    help="time each filter as the best of this many interleaved runs (default: 1)")
@@ -444,6 +470,13 @@ def main(argv=None) -> int:
         args.func(args)
     except InputError as exc:
         print(f"rover-testbed: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file the checks up front could not foresee (a full disk, a vanished folder)
+        where = f"'{exc.filename}': " if exc.filename else ""
+        print(f"rover-testbed: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("rover-testbed: error: out of memory; reduce --duration, --landmarks or the terrain's size", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("rover-testbed: interrupted", file=sys.stderr)

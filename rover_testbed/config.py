@@ -212,6 +212,12 @@ def _check_numbers(where: str, values, *, n: int | None = None):
             raise InputError(f"{where}: expected numbers, got {v!r}")
 
 
+MIN_DURATION_S = 1.0  # a few filter periods and a camera frame's worth of readings
+MAX_DURATION_S = 86400.0  # a day of driving: about 8 min to simulate, a few GB at most
+MAX_LANDMARKS = 100_000
+MAX_GRAVITY_M_S2 = 100.0
+
+
 def validate(s: Scenario) -> Scenario:
     """Check ranges; raise InputError naming the field and the fix."""
 
@@ -223,8 +229,14 @@ def validate(s: Scenario) -> Scenario:
         if not v >= 0:
             raise InputError(f"{where}: must be >= 0, got {v}; noise levels are standard deviations")
 
-    positive("duration_s", s.duration_s)
+    for name in ("seed", "world_seed"):
+        if not 0 <= getattr(s, name) < 2**63:
+            raise InputError(f"{name}: must be a non-negative integer, got {getattr(s, name)}")
+    if not MIN_DURATION_S <= s.duration_s <= MAX_DURATION_S:
+        raise InputError(f"duration_s: must be within {MIN_DURATION_S:g} to {MAX_DURATION_S:g} s, got {s.duration_s}")
     positive("gravity_m_s2", s.gravity_m_s2)
+    if s.gravity_m_s2 > MAX_GRAVITY_M_S2:
+        raise InputError(f"gravity_m_s2: {s.gravity_m_s2} is beyond any planet's; use <= {MAX_GRAVITY_M_S2:g}")
     for name in ("imu", "encoders", "camera"):
         positive(f"{name}.rate_hz", getattr(s, name).rate_hz)
     if s.imu.rate_hz > 200:
@@ -256,6 +268,8 @@ def validate(s: Scenario) -> Scenario:
     if p.kind not in ("circle", "figure8", "waypoints"):
         raise InputError(f"path.kind: unknown path '{p.kind}'; use circle, figure8 or waypoints")
     _check_numbers("path.start_m", p.start_m, n=2)
+    if not abs(p.heading_deg) <= 360:
+        raise InputError(f"path.heading_deg: must be within [-360, 360], got {p.heading_deg}")
     positive("path.radius_m", p.radius_m)
     positive("path.lap_time_s", p.lap_time_s)
     positive("path.speed_m_s", p.speed_m_s)
@@ -266,8 +280,8 @@ def validate(s: Scenario) -> Scenario:
             if not isinstance(w, list):
                 raise InputError(f"path.waypoints_m[{i}]: expected [x, y], got {w!r}")
             _check_numbers(f"path.waypoints_m[{i}]", w, n=2)
-    if s.landmarks.count < 0:
-        raise InputError(f"landmarks.count: must be >= 0, got {s.landmarks.count}")
+    if not 0 <= s.landmarks.count <= MAX_LANDMARKS:
+        raise InputError(f"landmarks.count: must be within 0 to {MAX_LANDMARKS}, got {s.landmarks.count}")
     nonneg("landmarks.margin_m", s.landmarks.margin_m)
     nonneg("landmarks.height_m", s.landmarks.height_m)
     positive("mast.pan_period_s", s.mast.pan_period_s)
@@ -277,8 +291,9 @@ def validate(s: Scenario) -> Scenario:
         raise InputError(f"mast.tilt_deg: {s.mast.tilt_deg} must be within [-45, 45] (joint range)")
     t = s.terrain
     positive("terrain.resolution_m", t.resolution_m)
-    if t.center_m:
-        _check_numbers("terrain.center_m", t.center_m, n=2)
+    for name in ("center_m", "size_m", "height_range_m"):
+        if getattr(t, name):
+            _check_numbers(f"terrain.{name}", getattr(t, name), n=2)
     return s
 
 

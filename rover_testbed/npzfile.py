@@ -27,6 +27,8 @@ def validate_arrays(schema: dict, arrays: dict, where: str, remake: str) -> None
         if trailing is None:
             if a.ndim != 2 or min(a.shape) < 2:
                 raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected a 2-D grid")
+            if kind == "f" and not np.all(np.isfinite(a)):
+                raise InputError(f"{where}: field '{name}' holds non-finite values")
             continue
         if a.ndim != 1 + len(trailing) or a.shape[1:] != trailing:
             raise InputError(f"{where}: field '{name}' has shape {a.shape}, expected (n{''.join(', ' + str(d) for d in trailing)})")
@@ -55,6 +57,13 @@ def read_npz(path, what: str, remake: str, required=(), version: int | None = No
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such {what} file; {remake}")
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(4)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the {what} file ({exc.strerror or exc})") from None
+    if magic[:2] != b"PK":  # every .npz is a zip archive
+        raise InputError(f"{path}: not a {what} file (not an .npz archive); {remake}")
     try:
         with np.load(path, allow_pickle=False) as npz:
             data = {k: npz[k] for k in npz.files}

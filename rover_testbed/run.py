@@ -187,24 +187,42 @@ class Run:
         return write_npz(path, self.meta(), self.arrays())
 
 
+def _check_consistency(data: dict, where: str) -> None:
+    """What the schema cannot say: times run forward, and readings refer to camera frames
+    and landmarks that exist."""
+    for name in ("truth_t", "imu_t", "enc_t", "cam_t"):
+        if np.any(np.diff(data[name]) <= 0):
+            raise InputError(f"{where}: '{name}' does not increase; the file is corrupt, {_REMAKE}")
+    for name, limit, of in (("cam_frame", len(data["cam_t"]), "camera frames"),
+                            ("cam_landmark", len(data["landmarks"]), "landmarks")):
+        ids = data[name]
+        if len(ids) and (ids.min() < 0 or ids.max() >= limit):
+            raise InputError(f"{where}: '{name}' refers to {of} outside 0..{limit - 1}; the file is corrupt, {_REMAKE}")
+
+
 def load_run(path) -> Run:
     """Load and validate a Run; any problem raises InputError with one clear line."""
     meta, data = read_npz(path, "Run", _REMAKE, _META_KEYS, FORMAT_VERSION)
     validate_arrays(_SCHEMA, data, str(path), _REMAKE)
+    _check_consistency(data, str(path))
     try:
         geometry = RoverGeometry(**{**meta["geometry"], "mast_offset": tuple(meta["geometry"]["mast_offset"])})
         noise = SensorNoise(**meta["noise"])
-    except TypeError as exc:
-        raise InputError(f"{path}: meta 'geometry' or 'noise' is malformed ({exc})") from None
+        seeds = int(meta["seed"]), int(meta["world_seed"])
+        origin, resolution = tuple(float(v) for v in meta["terrain_origin"]), float(meta["terrain_resolution"])
+        if not isinstance(meta["scenario_toml"], str) or len(origin) != 2 or not resolution > 0:
+            raise ValueError("scenario_toml, terrain_origin or terrain_resolution")
+    except (TypeError, KeyError, ValueError) as exc:
+        raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
     return Run(
         **{k: data[k] for k in _SCHEMA},
         geometry=geometry,
         noise=noise,
-        seed=int(meta["seed"]),
-        world_seed=int(meta["world_seed"]),
+        seed=seeds[0],
+        world_seed=seeds[1],
         scenario_toml=meta["scenario_toml"],
-        terrain_origin=tuple(meta["terrain_origin"]),
-        terrain_resolution=float(meta["terrain_resolution"]),
+        terrain_origin=origin,
+        terrain_resolution=resolution,
         package_version=meta["package_version"],
         format_version=meta["format_version"],
         extra=meta.get("extra", {}),

@@ -164,9 +164,10 @@ def to_markdown(table: dict) -> str:
 
 
 def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, settings=None,
-           timing_runs: int = 1) -> dict:
-    """Run ``seeds`` seeds (0..seeds-1), write ``table2.json`` and ``table2.md`` to
-    ``out_dir`` atomically, and return the table. ``timing_runs``: see :func:`run_seed`."""
+           timing_runs: int = 1, first_seed: int = 0) -> dict:
+    """Run ``seeds`` seeds (``first_seed`` onwards), write ``table2.json`` and ``table2.md``
+    to ``out_dir`` atomically, and return the table. ``timing_runs``: see :func:`run_seed`."""
+    seed_list = range(first_seed, first_seed + seeds)
     out_dir = Path(out_dir)
     bar = None
     if progress:
@@ -177,13 +178,13 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futures = [pool.submit(run_seed, scenario, seed, FILTER_NAMES, settings, timing_runs)
-                       for seed in range(seeds)]
+                       for seed in seed_list]
             for fut in futures:
                 results.append(fut.result())
                 if bar is not None:
                     bar.update(1)
     else:
-        for seed in range(seeds):
+        for seed in seed_list:
             results.append(run_seed(scenario, seed, FILTER_NAMES, settings, timing_runs))
             if bar is not None:
                 bar.update(1)

@@ -223,30 +223,87 @@ def terrain_presets() -> dict[str, Path]:
     return {p.stem: p for p in sorted(data_dir("terrains").glob("*.toml"))}
 
 
+# What each preset key and generator parameter may be: (kind, lo, hi). "num": a number in
+# [lo, hi]; "pair": [a, b] with lo <= a <= b <= hi (a range of sizes); "size": [sx, sy],
+# each in [lo, hi]. Beyond these the generators overflow, divide by zero or make terrain
+# no rover could drive (slopes are capped at 60 deg).
+PARAM_RANGES = {
+    "size_m": ("size", 1.0, 1e4), "resolution_m": ("num", 0.01, 100.0),
+    "slope_deg": ("num", -60.0, 60.0), "direction_deg": ("num", -360.0, 360.0),
+    "amplitude_m": ("num", 0.0, 100.0), "min_wavelength_m": ("num", 1e-3, 1e4), "beta": ("num", 0.0, 10.0),
+    "max_slope_deg": ("num", 0.0, 60.0), "base_slope_deg": ("num", 0.0, 60.0),
+    "rocks_per_100m2": ("num", 0.0, 100.0), "rock_radius_m": ("pair", 1e-3, 10.0),
+    "rock_height_ratio": ("num", 0.0, 10.0), "craters_per_1000m2": ("num", 0.0, 100.0),
+    "radius_m": ("pair", 1e-2, 1e3), "radius_exponent": ("num", 1e-3, 10.0),
+    "depth_ratio": ("num", 0.0, 10.0), "rim_ratio": ("num", 0.0, 10.0),
+}
+MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the largest heightfield we build
+
+
+def _parameters(generator: str) -> tuple[str, ...]:
+    gen = GENERATORS[generator]
+    return gen.__code__.co_varnames[3: gen.__code__.co_argcount]
+
+
+def _check_param(where: str, value, kind: str, lo: float, hi: float) -> None:
+    def number(v):
+        return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+    if kind == "num":
+        if not (number(value) and lo <= value <= hi):
+            raise InputError(f"{where}: expected a number within {lo:g} to {hi:g}, got {value!r}")
+        return
+    if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(number(v) for v in value)
+            and all(lo <= v <= hi for v in value) and (kind == "size" or value[0] <= value[1])):
+        shape = "[sx, sy]" if kind == "size" else "[smallest, largest]"
+        raise InputError(f"{where}: expected {shape} with values within {lo:g} to {hi:g}, got {value!r}")
+
+
 def load_preset_spec(name: str) -> dict:
+    """The preset's TOML table, checked: a known generator, its parameters only, each in
+    range (:data:`PARAM_RANGES`)."""
     presets = terrain_presets()
     if name not in presets:
         raise InputError(f"terrain preset '{name}' is unknown; use one of {', '.join(presets)} or set terrain.heightmap")
-    spec = tomllib.loads(presets[name].read_text())
+    path = presets[name]
+    try:
+        spec = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    generator = spec.get("generator")
+    if generator not in GENERATORS:
+        raise InputError(f"{path}: generator {generator!r} is unknown; use one of {', '.join(GENERATORS)}")
+    for key in ("size_m", "resolution_m"):
+        if key not in spec:
+            raise InputError(f"{path}: missing '{key}'")
+    known = set(_parameters(generator)) | {"generator", "description", "size_m", "resolution_m"}
+    for key, value in spec.items():
+        if key not in known:
+            raise InputError(f"{path}: '{key}' is not a setting of the '{generator}' generator; "
+                             f"known ones are {', '.join(sorted(known))}")
+        if key in PARAM_RANGES:
+            _check_param(f"{path}: {key}", value, *PARAM_RANGES[key])
     return spec
 
 
 def generate(preset: str, world_seed: int, center, params: dict | None = None) -> Heightmap:
-    """Heightmap of preset ``preset`` centred on x-y ``center``, seeded by ``world_seed``."""
+    """Heightmap of preset ``preset`` centred on x-y ``center``, seeded by ``world_seed``.
+    ``params`` override the preset's values (the scenario's ``terrain.params``)."""
     spec = load_preset_spec(preset)
-    gen = GENERATORS[spec["generator"]]
     kwargs = {k: v for k, v in spec.items() if k not in ("generator", "size_m", "resolution_m", "description")}
     for key, value in (params or {}).items():
-        if key in ("size_m", "resolution_m"):
-            spec[key] = value
-            continue
-        if key not in gen.__code__.co_varnames[3: gen.__code__.co_argcount]:
+        if key not in ("size_m", "resolution_m") and key not in _parameters(spec["generator"]):
             raise InputError(f"terrain.params.{key}: not a parameter of the '{spec['generator']}' generator")
-        kwargs[key] = value
+        if key in PARAM_RANGES:
+            _check_param(f"terrain.params.{key}", value, *PARAM_RANGES[key])
+        (spec if key in ("size_m", "resolution_m") else kwargs)[key] = value
+    gen = GENERATORS[spec["generator"]]
     size = tuple(float(v) for v in spec["size_m"])
     res = float(spec["resolution_m"])
-    if not (res > 0 and size[0] >= 2 * res and size[1] >= 2 * res):
-        raise InputError(f"terrain '{preset}': size_m {size} and resolution_m {res} must be positive, with at least 2 cells")
+    cells = (size[0] / res + 1) * (size[1] / res + 1)
+    if not (size[0] >= 2 * res and size[1] >= 2 * res and cells <= MAX_CELLS):
+        raise InputError(f"terrain '{preset}': size_m {list(size)} at resolution_m {res} gives {cells:.0f} cells; "
+                         f"it needs at least 2 x 2 and at most {MAX_CELLS}")
     rng = np.random.default_rng([world_seed, 0x7E44A1])
     Z = gen(rng, size, res, **kwargs)
     origin = (float(center[0]) - size[0] / 2.0, float(center[1]) - size[1] / 2.0)

@@ -66,6 +66,22 @@ def place_rover(m, d, ids: ModelIds, hm: Heightmap, xy, yaw: float) -> None:
     mujoco.mj_forward(m, d)
 
 
+UNSTABLE_HINT = "check gravity_m_s2 and the terrain's slopes"
+MAX_GROUND_GAP_M = 5.0  # the chassis is never this far from the ground while driving
+
+
+def _check_on_ground(terrain, pos, t: float) -> None:
+    """Raise InputError if the rover has left the map or the ground (the physics blew up:
+    a step too large for the gravity, or a slope it slid off)."""
+    if not terrain.contains(pos[None, :2])[0]:
+        raise InputError(f"the rover left the terrain at t = {t:.1f} s (x, y = {pos[0]:.1f}, {pos[1]:.1f} m); "
+                         "enlarge the terrain or shorten the path")
+    gap = float(pos[2] - terrain.height_at(pos[0], pos[1]))
+    if abs(gap) > MAX_GROUND_GAP_M:
+        raise InputError(f"physics went unstable at t = {t:.1f} s: the rover is {gap:.3g} m from the ground; "
+                         f"{UNSTABLE_HINT}")
+
+
 def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | None = None) -> Run:
     """Run scenario ``s`` in physics and return the Run.
 
@@ -156,12 +172,13 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
             gyr += d.sensordata[gyro_sl]
         mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
         if not np.all(np.isfinite(d.qpos)):
-            raise RuntimeError(f"physics went unstable at t = {k * tick:.2f} s")
+            raise InputError(f"physics went unstable at t = {k * tick:.2f} s; {UNSTABLE_HINT}")
         record(k, om / steps)
         imu_gyro[k - 1] = gyr / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
         imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
         enc[k - 1] = truth["wheel"][k] + streams.encoders.standard_normal(4) * noise.encoder
         if k % cam_every == 0:
+            _check_on_ground(world.terrain, d.xpos[ids.chassis], k * tick)
             camera_frame(k)
         if on_tick is not None:
             on_tick(k, d)

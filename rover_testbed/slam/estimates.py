@@ -29,7 +29,8 @@ re-initialises a landmark in each submap counts it once per submap. ``landmarks_
 is the instantaneous state size, the other curve one may want for Fig. 14.
 
 Meta: ``filter_name``, ``settings`` (the filter's settings as a dict), ``diverged`` with
-``message``, ``rejected_readings`` (gate rejections), ``run_seed``, ``package_version``.
+``message``, ``rejected_readings`` (gate rejections), ``run_seed`` and ``run_world_seed``
+(of the Run it was made from), ``package_version``.
 A diverged result holds the steps before the failure.
 """
 
@@ -85,6 +86,7 @@ class Estimates:
     message: str = ""
     rejected_readings: int = 0
     run_seed: int | None = None
+    run_world_seed: int | None = None
     package_version: str = __version__
 
     @property
@@ -104,6 +106,7 @@ class Estimates:
         return {"format_version": FORMAT_VERSION, "kind": _KIND, "filter_name": self.filter_name,
                 "settings": self.settings, "diverged": bool(self.diverged), "message": self.message,
                 "rejected_readings": int(self.rejected_readings), "run_seed": self.run_seed,
+                "run_world_seed": self.run_world_seed,
                 "package_version": self.package_version}
 
     def save(self, path) -> Path:
@@ -126,6 +129,25 @@ def load_estimates(path) -> Estimates:
     return Estimates(
         filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
         message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
-        run_seed=meta.get("run_seed"), package_version=str(meta.get("package_version", "")),
+        run_seed=meta.get("run_seed"), run_world_seed=meta.get("run_world_seed"),
+        package_version=str(meta.get("package_version", "")),
         **{k: data[k] for k in _SCHEMA},
     )
+
+
+def check_matches_run(est: Estimates, run, where) -> None:
+    """Raise InputError unless ``est`` could have come from ``run``: the same noise seed
+    (when recorded), times within the Run, landmark ids the Run has. Figures and
+    recordings index the Run with the Estimates, so a mismatch must stop them first."""
+    remedy = "pass the Run the filter ran on"
+    for what, theirs, ours in (("seed", est.run_seed, run.seed), ("world seed", est.run_world_seed, run.world_seed)):
+        if theirs is not None and int(theirs) != int(ours):
+            raise InputError(f"{where}: made from a Run with {what} {theirs}, not this Run's {what} {ours}; {remedy}")
+    t0, t1 = float(run.truth_t[0]), float(run.truth_t[-1])
+    if len(est.t) and (est.t[0] < t0 - 1e-6 or est.t[-1] > t1 + 1e-6):
+        raise InputError(f"{where}: its times {est.t[0]:.1f}-{est.t[-1]:.1f} s lie outside the Run's "
+                         f"{t0:.1f}-{t1:.1f} s; {remedy}")
+    ids = est.landmark_ids
+    if len(ids) and (ids.min() < 0 or ids.max() >= len(run.landmarks)):
+        raise InputError(f"{where}: estimates landmark {int(ids.max())}, but the Run has {len(run.landmarks)} "
+                         f"landmarks; {remedy}")

@@ -97,5 +97,5 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         step_wall_time=np.array(rows["wall"], dtype=float),
         landmark_ids=ids, landmark_pos=pos, landmark_cov=cov,
         settings=s.to_dict(), diverged=diverged, message=message,
-        rejected_readings=int(flt.rejected), run_seed=int(run.seed),
+        rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
     )

@@ -42,8 +42,13 @@ class EkfSettings:
                 continue
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
                 raise InputError(f"filter setting '{f.name}' = {val!r}: expected a finite number")
-            if val < 0 or (val == 0 and f.name == "period"):
-                raise InputError(f"filter setting '{f.name}' = {val!r}: must be {'> 0' if f.name == 'period' else '>= 0'}")
+            if f.name == "period":
+                if not PERIOD_RANGE_S[0] <= val <= PERIOD_RANGE_S[1]:
+                    raise InputError(f"filter setting 'period' = {val!r}: must be within {PERIOD_RANGE_S[0]:g} to "
+                                     f"{PERIOD_RANGE_S[1]:g} s")
+            elif not 0 <= val <= MAX_SETTING:
+                raise InputError(f"filter setting '{f.name}' = {val!r}: must be within 0 to {MAX_SETTING:g} "
+                                 "(SI units: m, rad, s)")
         if self.gate_probability is not None and not 0.0 < self.gate_probability < 1.0:
             raise InputError(f"filter setting 'gate_probability' = {self.gate_probability!r}: must be in (0, 1), or none to disable the gate")
 
@@ -51,6 +56,8 @@ class EkfSettings:
         return asdict(self)
 
 
+PERIOD_RANGE_S = (1e-3, 1e4)  # a filter period outside this is a typo, not a design
+MAX_SETTING = 1e6  # no SD or fraction in SI units is this large; squares must stay finite
 _OPTIONAL = {"gate_probability", "gyro_sd", "encoder_sd", "mast_sd", "range_sd", "azimuth_sd", "elevation_sd"}
 
 

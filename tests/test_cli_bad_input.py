@@ -1,0 +1,203 @@
+"""More bad input on the command line: output paths, numbers out of range, terrain
+parameters, files of the wrong kind or from another Run. Each gives one line, exit 2, and
+leaves any existing output as it was."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rover_testbed import terrain
+from rover_testbed.cli import main
+from rover_testbed.errors import InputError
+from rover_testbed.npzfile import write_npz
+from rover_testbed.run import load_run
+
+from test_cli import _fails, _scenario_file
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A 6 s Run (seed 0), its EKF Estimates, and a Run of another seed."""
+    d = tmp_path_factory.mktemp("bad")
+    run, est, other = d / "run.npz", d / "ekf.npz", d / "other.npz"
+    assert main(["simulate", "--duration", "6", "--quiet", "--out", str(run)]) == 0
+    assert main(["slam", str(run), "--filter", "ekf", "--out", str(est)]) == 0
+    assert main(["simulate", "--duration", "6", "--seed", "1", "--quiet", "--out", str(other)]) == 0
+    world = d / "world.npz"
+    assert main(["simulate", "--duration", "6", "--world-seed", "1", "--quiet", "--out", str(world)]) == 0
+    return {"run": run, "est": est, "other": other, "world": world}
+
+
+def test_a_bad_filter_setting_fails_before_the_run_is_simulated_or_saved(capsys, tmp_path):
+    saved = tmp_path / "keep.npz"
+    for setting, match in [("ekf.speed_sd=-1", "speed_sd"), ("ekf.speed_sd=1e200", "speed_sd"),
+                           ("ekf.period=1e-300", "period"), ("submap.submap_size=0", "submap_size"),
+                           ("ekf.bogus=1", "bogus")]:
+        _fails(capsys, ["run", "--duration", "2", "--quiet", "--save-run", str(saved), "--set", setting], saved, match)
+
+
+def test_output_paths_that_cannot_be_written(capsys, files, tmp_path):
+    a_file = tmp_path / "file.npz"
+    a_file.write_bytes(b"GOOD")
+    a_dir = tmp_path / "dir.npz"
+    a_dir.mkdir()
+    run = str(files["run"])
+    _fails(capsys, ["simulate", "--duration", "2", "--out", str(a_file / "x.npz")], a_file, "is a file")
+    _fails(capsys, ["simulate", "--duration", "2", "--out", "/proc/x.npz"], None, "cannot write")
+    _fails(capsys, ["slam", run, "--out", str(a_dir)], a_file, "is a folder")
+    _fails(capsys, ["slam", run, "--out", str(tmp_path / "e.txt")], a_file, ".npz")
+    _fails(capsys, ["run", "--duration", "2", "--save-run", str(tmp_path / "r.txt")], None, ".npz")
+    _fails(capsys, ["figures", run, "--out", str(a_file)], a_file, "is a file")
+    _fails(capsys, ["table2", "--seeds", "1", "--duration", "2", "--out", str(a_file)], a_file, "is a file")
+    _fails(capsys, ["export", run, "--truth", "--out", str(a_dir)], a_file, "is a folder")
+    _fails(capsys, ["terrain", "flat", "--out", "/proc/t.npy"], None, "cannot write")
+    _fails(capsys, ["view", run, "--rrd", str(a_file / "v.rrd")], a_file, "is a file")
+
+
+def test_an_error_while_writing_is_one_line(capsys, tmp_path, monkeypatch):
+    from rover_testbed import run as run_module
+
+    def disk_full(self, path):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(run_module.Run, "save", disk_full)
+    err = _fails(capsys, ["simulate", "--duration", "2", "--quiet", "--out", str(tmp_path / "r.npz")], None, "space")
+    assert "r.npz" in err
+
+
+def test_out_of_memory_is_one_line(capsys, tmp_path, monkeypatch):
+    import rover_testbed.sim.simulate as sim
+
+    def too_big(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(sim, "simulate", too_big)
+    _fails(capsys, ["simulate", "--duration", "2", "--quiet", "--out", str(tmp_path / "r.npz")], None, "out of memory")
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--seed", "-1"], "seed"),
+    (["--world-seed", "-1"], "world_seed"),
+    (["--duration", "0.01"], "duration_s"),
+    (["--duration", "inf"], "duration_s"),
+    (["--duration", "1e9"], "duration_s"),
+    (["--landmarks", "99999999999999"], "landmarks.count"),
+])
+def test_numbers_out_of_range(capsys, tmp_path, argv, match):
+    out = tmp_path / "r.npz"
+    _fails(capsys, ["simulate", "--quiet", "--out", str(out)] + argv, out, match)
+
+
+@pytest.mark.parametrize("body, match", [
+    ('[terrain.params]\namplitude_m = "big"\n', "amplitude_m"),
+    ("[terrain.params]\nmin_wavelength_m = 0\n", "min_wavelength_m"),
+    ("[terrain.params]\nbeta = nan\n", "beta"),
+    ('[terrain.params]\nsize_m = "x"\n', "size_m"),
+    ("[terrain.params]\nsize_m = [120.0]\n", "size_m"),
+    ("[terrain.params]\nresolution_m = 0.011\n", "cells"),
+    ('[terrain]\npreset = "rough"\n[terrain.params]\nrock_radius_m = 0.3\n', "rock_radius_m"),
+    ('[terrain]\npreset = "craters"\n[terrain.params]\nradius_m = [0.0, 7.0]\n', "radius_m"),
+    ('[terrain]\npreset = "slope"\n[terrain.params]\nslope_deg = 90.0\n', "slope_deg"),
+    ('[terrain]\nheightmap = "h.png"\nsize_m = ["a", "b"]\nheight_range_m = [0.0, 1.0]\n', "terrain.size_m"),
+    ("[path]\nheading_deg = 1e308\n", "heading_deg"),
+    ("gravity_m_s2 = 1e30\n", "gravity_m_s2"),
+    ("seed = -1\n", "seed"),
+])
+def test_bad_terrain_and_path_values(capsys, tmp_path, body, match):
+    out = tmp_path / "r.npz"
+    _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
+           out, match)
+
+
+def test_every_generator_parameter_has_a_range():
+    for name in terrain.GENERATORS:
+        for param in terrain._parameters(name):
+            assert param in terrain.PARAM_RANGES, (name, param)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("generator = \n", "TOML"),
+    ('size_m = [50.0, 50.0]\nresolution_m = 0.5\n', "generator"),
+    ('generator = "perlin"\nsize_m = [50.0, 50.0]\nresolution_m = 0.5\n', "perlin"),
+    ('generator = "flat"\nresolution_m = 0.5\n', "size_m"),
+    ('generator = "flat"\nsize_m = [50.0, 50.0]\nresolution_m = 0.5\nbumps = 3\n', "bumps"),
+])
+def test_a_broken_terrain_preset_file(capsys, tmp_path, monkeypatch, text, match):
+    preset = tmp_path / "broken.toml"
+    preset.write_text(text)
+    monkeypatch.setattr(terrain, "terrain_presets", lambda: {"broken": preset})
+    with pytest.raises(InputError, match=match):
+        terrain.load_preset_spec("broken")
+    _fails(capsys, ["scenarios"], None, match)
+
+
+def test_files_of_the_wrong_kind(capsys, files, tmp_path):
+    npy = tmp_path / "h.npy"
+    np.save(npy, np.zeros((3, 3)))
+    txt = tmp_path / "notes.txt"
+    txt.write_text("hello")
+    for path in (npy, txt):
+        _fails(capsys, ["slam", str(path)], None, "not an .npz archive")
+        _fails(capsys, ["figures", str(files["run"]), str(path), "--out", str(tmp_path / "f")], None, "not an .npz")
+
+
+def test_estimates_of_another_run_are_refused_before_any_figure(capsys, files, tmp_path):
+    out = tmp_path / "figs"
+    _fails(capsys, ["figures", str(files["other"]), str(files["est"]), "--out", str(out)], None, "seed 0")
+    assert not out.exists() or not list(out.iterdir())
+    _fails(capsys, ["view", str(files["other"]), str(files["est"]), "--rrd", str(tmp_path / "v.rrd")], None, "seed 0")
+    assert not (tmp_path / "v.rrd").exists()
+    _fails(capsys, ["figures", str(files["world"]), str(files["est"]), "--out", str(out)], None, "world seed 0")
+
+
+def _rewrite_run(src, dst, **changes):
+    """Write a copy of Run ``src`` with fields replaced, bypassing the Run's own checks."""
+    run = load_run(src)
+    meta = run.meta()
+    meta.update(changes.pop("meta", {}))
+    arrays = dict(run.arrays(), **changes)
+    write_npz(dst, meta, arrays)
+    return dst
+
+
+def test_crafted_runs_are_refused(capsys, files, tmp_path):
+    run = load_run(files["run"])
+    cases = [
+        ({"cam_landmark": run.cam_landmark + len(run.landmarks)}, "cam_landmark"),
+        ({"cam_landmark": run.cam_landmark - 10_000}, "cam_landmark"),
+        ({"imu_t": run.imu_t[::-1].copy()}, "imu_t"),
+        ({"terrain_heights": np.full_like(run.terrain_heights, np.inf)}, "terrain_heights"),
+        ({"meta": {"seed": "x"}}, "malformed"),
+        ({"meta": {"geometry": dict(run.meta()["geometry"], mast_offset=None)}}, "malformed"),
+    ]
+    for i, (changes, match) in enumerate(cases):
+        bad = _rewrite_run(files["run"], tmp_path / f"bad{i}.npz", **changes)
+        _fails(capsys, ["slam", str(bad)], None, match)
+
+
+def test_table2_starts_at_the_given_seed(tmp_path, capsys):
+    out = tmp_path / "t2"
+    assert main(["table2", "--seeds", "1", "--seed", "3", "--duration", "4", "--quiet", "--out", str(out)]) == 0
+    assert json.loads((out / "table2.json").read_text())["seeds"] == [3]
+
+
+def test_the_rover_leaving_the_ground_stops_the_simulation():
+    from rover_testbed.sim.simulate import _check_on_ground
+
+    hm = terrain.Heightmap(np.zeros((11, 11)), (0.0, 0.0), 1.0)
+    _check_on_ground(hm, np.array([5.0, 5.0, 0.4]), 1.0)  # on the ground: fine
+    with pytest.raises(InputError, match="from the ground"):
+        _check_on_ground(hm, np.array([5.0, 5.0, -2.5e25]), 1.0)
+    with pytest.raises(InputError, match="left the terrain"):
+        _check_on_ground(hm, np.array([50.0, 5.0, 0.4]), 1.0)
+
+
+def test_slam_names_its_own_option(capsys, files):
+    _fails(capsys, ["slam", str(files["run"]), "--filter", ""], None, "--filter:")
+
+
+def test_a_valid_minimum_duration_runs(tmp_path):
+    out = tmp_path / "r.npz"
+    assert main(["run", "--duration", "1", "--quiet", "--save-run", str(out)]) == 0
+    assert load_run(out).duration == pytest.approx(1.0)
