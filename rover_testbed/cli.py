@@ -55,6 +55,19 @@ def _check_out(path, option: str, suffix: str | None = None, folder: bool = Fals
     check_writable(path, option, folder)
 
 
+def _check_distinct(inputs, outputs) -> None:
+    """Fail if an output path names an input or another output (it would destroy it).
+    ``inputs``, ``outputs``: (path or None, option) pairs."""
+    seen = {Path(path).resolve(): what for path, what in inputs if path is not None}
+    for path, option in outputs:
+        if path is None:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise InputError(f"{option}: '{path}' is also {seen[key]}; give another file name")
+        seen[key] = option
+
+
 def _simulate(args, s):
     from .sim.simulate import simulate
 
@@ -101,6 +114,7 @@ def cmd_export(args):
     if args.format != "tum":
         raise InputError(f"--format: unknown format '{args.format}'; use tum")
     _check_out(args.out, "--out")
+    _check_distinct([(args.file, "the input file")], [(args.out, "--out")])
     path = Path(args.file)
     if args.truth:
         from .run import load_run
@@ -117,7 +131,7 @@ def cmd_export(args):
 
 
 def cmd_terrain(args):
-    from .config import load_scenario
+    from .config import load_scenario, validate
     from .sim.simulate import build_world
     from .terrain import export_terrain
 
@@ -128,6 +142,10 @@ def cmd_terrain(args):
     s = load_scenario(args.scenario)
     s.terrain.preset, s.terrain.heightmap = args.preset, ""
     s.world_seed = args.world_seed
+    try:
+        validate(s)
+    except InputError as exc:
+        raise InputError(f"command line: {exc}") from None
     world = build_world(s)
     export_terrain(world.terrain, out)
     hm = world.terrain
@@ -250,6 +268,7 @@ def cmd_slam(args):
     settings = _parse_filter_settings(args.set, names)
     _check_out(args.out, "--out", ".npz")
     _check_out(args.report, "--report")
+    _check_distinct([(args.run, "the Run")], [(args.out, "--out"), (args.report, "--report")])
     run = load_run(args.run)
     results = _run_filters(run, names, settings)
     print_table({n: r[1] for n, r in results.items()})
@@ -299,6 +318,7 @@ def cmd_run(args):
     _check_out(args.save_run, "--save-run", ".npz")
     _check_out(args.report, "--report")
     _check_out(args.rrd, "--rrd", ".rrd")
+    _check_distinct([], [(args.save_run, "--save-run"), (args.report, "--report"), (args.rrd, "--rrd")])
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     run, wall = live.simulate(args.quiet) if live else _simulate(args, s)
     _print_sim_summary(run, wall)
@@ -333,6 +353,7 @@ def cmd_view(args):
     from .viz import record
 
     _check_out(args.rrd, "--rrd", ".rrd")
+    _check_distinct([(p, "an input") for p in [args.run, *args.estimates]], [(args.rrd, "--rrd")])
     if not (args.rrd or args.spawn or args.connect):
         raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
     run, estimates = _load_run_and_estimates(args)
@@ -361,9 +382,12 @@ def cmd_table2(args):
     if args.timing_runs < 1:
         raise InputError(f"--timing-runs: must be >= 1, got {args.timing_runs}")
     s = _load_scenario_args(args)
+    first = args.seed if args.seed is not None else 0
+    if first + args.seeds > 2**63:
+        raise InputError(f"--seed: seeds {first}..{first + args.seeds - 1} go beyond 2^63 - 1; start lower")
     _check_out(args.out, "--out", folder=True)
     table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet, timing_runs=args.timing_runs,
-                   first_seed=args.seed if args.seed is not None else 0)
+                   first_seed=first)
     out = Path(args.out)
     print((out / "table2.md").read_text())
     print(f"wrote {out / 'table2.md'} and {out / 'table2.json'}")
@@ -471,6 +495,11 @@ def main(argv=None) -> int:
     except InputError as exc:
         print(f"rover-testbed: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of our output went away (`| head`): not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except OSError as exc:  # a file the checks up front could not foresee (a full disk, a vanished folder)
         where = f"'{exc.filename}': " if exc.filename else ""
         print(f"rover-testbed: error: {where}{exc.strerror or exc}", file=sys.stderr)

@@ -11,6 +11,7 @@ A scenario file has top-level keys ``name``, ``description``, ``seed`` (sensor n
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -150,8 +151,8 @@ def _toml_value(v) -> str:
         return str(v)
     if isinstance(v, float):
         return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, str):  # a TOML basic string: JSON's escapes are TOML's, DEL aside
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
@@ -204,18 +205,22 @@ def _coerce(value, default, where: str):
     return value
 
 
-def _check_numbers(where: str, values, *, n: int | None = None):
+def _check_numbers(where: str, values, *, n: int | None = None, limit: float = 1e6):
+    """``values``: ``n`` finite numbers of magnitude <= ``limit`` (1e6: a thousand km)."""
     if n is not None and len(values) != n:
         raise InputError(f"{where}: expected {n} numbers, got {len(values)}")
     for v in values:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise InputError(f"{where}: expected numbers, got {v!r}")
+        if abs(v) > limit:
+            raise InputError(f"{where}: {v} is out of range; use values within +-{limit:g}")
 
 
 MIN_DURATION_S = 1.0  # a few filter periods and a camera frame's worth of readings
 MAX_DURATION_S = 86400.0  # a day of driving: about 8 min to simulate, a few GB at most
 MAX_LANDMARKS = 100_000
 MAX_GRAVITY_M_S2 = 100.0
+MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^2)
 
 
 def validate(s: Scenario) -> Scenario:
@@ -228,6 +233,12 @@ def validate(s: Scenario) -> Scenario:
     def nonneg(where, v):
         if not v >= 0:
             raise InputError(f"{where}: must be >= 0, got {v}; noise levels are standard deviations")
+        if v > MAX_NOISE:
+            raise InputError(f"{where}: {v} is beyond any sensor's; use <= {MAX_NOISE:g}")
+
+    def within(where, v, lo, hi, unit=""):
+        if not lo <= v <= hi:
+            raise InputError(f"{where}: must be within {lo:g} to {hi:g}{unit}, got {v}")
 
     for name in ("seed", "world_seed"):
         if not 0 <= getattr(s, name) < 2**63:
@@ -239,6 +250,11 @@ def validate(s: Scenario) -> Scenario:
         raise InputError(f"gravity_m_s2: {s.gravity_m_s2} is beyond any planet's; use <= {MAX_GRAVITY_M_S2:g}")
     for name in ("imu", "encoders", "camera"):
         positive(f"{name}.rate_hz", getattr(s, name).rate_hz)
+    within("imu.rate_hz", s.imu.rate_hz, 1.0, 200.0, " Hz")
+    within("camera.rate_hz", s.camera.rate_hz, 0.01, 200.0, " Hz")
+    if s.duration_s * s.imu.rate_hz < 2:
+        raise InputError(f"duration_s: {s.duration_s} s holds fewer than 2 IMU readings at {s.imu.rate_hz} Hz; "
+                         "make it longer")
     if s.imu.rate_hz > 200:
         raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz is above the 200 Hz physics rate; use <= 200")
     if abs(200.0 / s.imu.rate_hz - round(200.0 / s.imu.rate_hz)) > 1e-9:
@@ -250,8 +266,8 @@ def validate(s: Scenario) -> Scenario:
         raise InputError(f"camera.rate_hz: {s.camera.rate_hz} Hz must divide imu.rate_hz ({s.imu.rate_hz} Hz)")
     nonneg("imu.gyro_noise_deg_s", s.imu.gyro_noise_deg_s)
     nonneg("imu.accel_noise_m_s2", s.imu.accel_noise_m_s2)
-    _check_numbers("imu.gyro_bias_deg_s", s.imu.gyro_bias_deg_s, n=3)
-    _check_numbers("imu.accel_bias_m_s2", s.imu.accel_bias_m_s2, n=3)
+    for name in ("gyro_bias_deg_s", "accel_bias_m_s2"):
+        _check_numbers(f"imu.{name}", getattr(s.imu, name), n=3, limit=MAX_NOISE)
     nonneg("encoders.noise_deg", s.encoders.noise_deg)
     nonneg("mast_sensor.noise_deg", s.mast_sensor.noise_deg)
     c = s.camera
@@ -270,7 +286,7 @@ def validate(s: Scenario) -> Scenario:
     _check_numbers("path.start_m", p.start_m, n=2)
     if not abs(p.heading_deg) <= 360:
         raise InputError(f"path.heading_deg: must be within [-360, 360], got {p.heading_deg}")
-    positive("path.radius_m", p.radius_m)
+    within("path.radius_m", p.radius_m, 1.0, 1e4, " m")
     positive("path.lap_time_s", p.lap_time_s)
     positive("path.speed_m_s", p.speed_m_s)
     if p.kind == "waypoints":
@@ -290,10 +306,12 @@ def validate(s: Scenario) -> Scenario:
     if not -45 <= s.mast.tilt_deg <= 45:
         raise InputError(f"mast.tilt_deg: {s.mast.tilt_deg} must be within [-45, 45] (joint range)")
     t = s.terrain
-    positive("terrain.resolution_m", t.resolution_m)
+    within("terrain.resolution_m", t.resolution_m, 0.01, 100.0, " m")
     for name in ("center_m", "size_m", "height_range_m"):
         if getattr(t, name):
             _check_numbers(f"terrain.{name}", getattr(t, name), n=2)
+    if t.size_m and not min(t.size_m) > 0:
+        raise InputError(f"terrain.size_m: {t.size_m} must be positive [sx, sy] in m")
     return s
 
 

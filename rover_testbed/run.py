@@ -158,6 +158,14 @@ class Run:
     def duration(self) -> float:
         return float(self.truth_t[-1])
 
+    @property
+    def fingerprint(self) -> str:
+        """A short hash of the scenario the Run was made from (its seeds included):
+        Estimates record it, so they can be matched to their Run."""
+        import hashlib
+
+        return hashlib.sha256(self.scenario_toml.encode()).hexdigest()[:16]
+
     def frame_readings(self, k: int):
         """``(landmark_ids, z)`` of camera frame ``k``."""
         sel = self.cam_frame == k

@@ -238,6 +238,7 @@ PARAM_RANGES = {
     "depth_ratio": ("num", 0.0, 10.0), "rim_ratio": ("num", 0.0, 10.0),
 }
 MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the largest heightfield we build
+MAX_HEIGHT_M = 1e4  # no terrain is higher or deeper than this (m); beyond it, a unit mistake
 
 
 def _parameters(generator: str) -> tuple[str, ...]:
@@ -353,6 +354,9 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
         raise InputError(f"{where}: unknown heightmap format '{path.suffix}'; use .npy (metres) or a 16-bit .png")
     if not np.all(np.isfinite(Z)):
         raise InputError(f"{where}: holds non-finite heights")
+    if np.max(np.abs(Z)) > MAX_HEIGHT_M:
+        raise InputError(f"{where}: holds heights beyond +-{MAX_HEIGHT_M:g} m (largest {np.max(np.abs(Z)):.3g}); "
+                         "are they in metres?")
     size = ((Z.shape[1] - 1) * res, (Z.shape[0] - 1) * res)
     origin = (float(center[0]) - size[0] / 2.0, float(center[1]) - size[1] / 2.0)
     return Heightmap(np.ascontiguousarray(Z), origin, res)

@@ -201,3 +201,106 @@ def test_a_valid_minimum_duration_runs(tmp_path):
     out = tmp_path / "r.npz"
     assert main(["run", "--duration", "1", "--quiet", "--save-run", str(out)]) == 0
     assert load_run(out).duration == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("body, match", [
+    ("[imu]\ngyro_noise_deg_s = 1e300\n", "gyro_noise_deg_s"),
+    ("[mast_sensor]\nnoise_deg = 1e300\n", "mast_sensor.noise_deg"),
+    ("[camera]\nrange_noise_m = 1e155\n", "range_noise_m"),
+    ("[imu]\ngyro_bias_deg_s = [1e300, 0.0, 0.0]\n", "gyro_bias_deg_s"),
+    ("[imu]\nrate_hz = 0.5\n[encoders]\nrate_hz = 0.5\n[camera]\nrate_hz = 0.5\n", "imu.rate_hz: must be within"),
+    ("[imu]\nrate_hz = 1e-300\n", "imu.rate_hz: must be within"),
+    ("[path]\nradius_m = 1e-300\n", "radius_m"),
+    ("[path]\nstart_m = [1e13, 1e13]\n", "start_m"),
+    ('[terrain]\nheightmap = "flat.npy"\nresolution_m = 1e300\n', "resolution_m"),
+    ('[terrain]\nheightmap = "h.png"\nsize_m = [0.0, 0.0]\nheight_range_m = [0.0, 1.0]\n', "positive"),
+])
+def test_sensor_and_geometry_values_out_of_range(capsys, tmp_path, body, match):
+    out = tmp_path / "r.npz"
+    _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
+           out, match)
+
+
+def test_heights_that_cannot_be_metres(capsys, tmp_path):
+    h = np.zeros((481, 481))
+    h[0, 0] = 1e300
+    np.save(tmp_path / "hm.npy", h)
+    out = tmp_path / "r.npz"
+    scenario = _scenario_file(tmp_path, '[terrain]\nheightmap = "hm.npy"\n')
+    _fails(capsys, ["simulate", "--quiet", "--scenario", str(scenario), "--out", str(out)], out, "hm.npy")
+
+
+def test_the_ground_check_does_not_wait_for_the_camera(capsys, tmp_path):
+    body = '[terrain]\npreset = "slope"\n[terrain.params]\nslope_deg = 60.0\n[camera]\nrate_hz = 0.05\n'
+    out = tmp_path / "r.npz"
+    p = tmp_path / "steep.toml"
+    p.write_text('name = "steep"\nduration_s = 19.0\n' + body)
+    _fails(capsys, ["simulate", "--quiet", "--scenario", str(p), "--out", str(out)], out, "the rover")
+
+
+def test_no_noise_runs_every_filter(tmp_path):
+    rep = tmp_path / "r.json"
+    assert main(["run", "--no-noise", "--duration", "20", "--quiet", "--report", str(rep)]) == 0
+    filters = json.loads(rep.read_text())["filters"]
+    for name, fields in filters.items():
+        assert not fields["diverged"], name
+        assert max(fields["position_error_max_m"]) < 0.05, name
+
+
+def test_an_output_may_not_overwrite_an_input(capsys, files, tmp_path):
+    run = tmp_path / "run.npz"
+    run.write_bytes(files["run"].read_bytes())
+    before = run.read_bytes()
+    _fails(capsys, ["slam", str(run), "--out", str(run)], None, "is also the Run")
+    _fails(capsys, ["slam", str(run), "--report", str(run)], None, "is also the Run")
+    _fails(capsys, ["export", str(run), "--truth", "--out", str(run)], None, "is also the input")
+    assert run.read_bytes() == before
+    _fails(capsys, ["run", "--duration", "2", "--save-run", str(tmp_path / "x.npz"), "--report",
+                    str(tmp_path / "x.npz")], None, "is also --save-run")
+
+
+def test_estimates_of_another_scenario_with_the_same_seeds(capsys, files, tmp_path):
+    flat = tmp_path / "flat.npz"
+    assert main(["simulate", "--scenario", "flat", "--duration", "6", "--quiet", "--out", str(flat)]) == 0
+    _fails(capsys, ["figures", str(flat), str(files["est"]), "--out", str(tmp_path / "f")], None, "another Run")
+
+
+def test_a_scenario_name_with_a_newline_survives_the_report(tmp_path):
+    p = tmp_path / "n.toml"
+    p.write_text('name = "two\\nlines"\ndescription = "bell \\u0007"\nduration_s = 4.0\n')
+    rep = tmp_path / "n.json"
+    assert main(["run", "--scenario", str(p), "--quiet", "--filters", "ekf", "--report", str(rep)]) == 0
+    assert json.loads(rep.read_text())["scenario"] == "two\nlines"
+
+
+def test_terrain_and_table2_check_their_seeds(capsys, tmp_path):
+    _fails(capsys, ["terrain", "flat", "--out", str(tmp_path / "t.npy"), "--world-seed", "-1"], None, "world_seed")
+    _fails(capsys, ["table2", "--seeds", "2", "--seed", str(2**63 - 1), "--out", str(tmp_path / "t")], None, "2^63")
+
+
+def test_a_filter_period_longer_than_the_run(capsys, files):
+    _fails(capsys, ["slam", str(files["run"]), "--set", "ekf.period=5000"], None, "period")
+
+
+def test_a_covariance_too_big_for_the_machine_is_refused_up_front(files, monkeypatch):
+    import os
+
+    from rover_testbed.slam import run_filter
+
+    real = os.sysconf
+    monkeypatch.setattr(os, "sysconf", lambda name: 10 if name == "SC_PHYS_PAGES" else real(name))
+    with pytest.raises(InputError, match="GiB"):
+        run_filter(load_run(files["run"]), "bodyfixed")
+
+
+def test_a_failing_final_read_out_marks_the_filter_diverged(files, monkeypatch):
+    from rover_testbed.slam import run_filter
+    from rover_testbed.slam.ekf_core import FilterDiverged
+    from rover_testbed.slam.submap import JoiningFilter
+
+    def fail(self):
+        raise FilterDiverged("join produced non-finite values")
+
+    monkeypatch.setattr(JoiningFilter, "landmark_estimates", fail)
+    est = run_filter(load_run(files["run"]), "submap")
+    assert est.diverged and "final landmark read-out" in est.message and len(est.landmark_ids) == 0

@@ -154,6 +154,7 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
 
         bar = tqdm(total=n_ticks, unit="tick", desc=f"simulate {s.name}", leave=False, mininterval=0.5)
     wall0 = time.perf_counter()
+    ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second
     accel_sl = slice(ids.accel_adr, ids.accel_adr + 3)
     gyro_sl = slice(ids.gyro_adr, ids.gyro_adr + 3)
     for k in range(1, T):
@@ -177,8 +178,9 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
         imu_gyro[k - 1] = gyr / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
         imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
         enc[k - 1] = truth["wheel"][k] + streams.encoders.standard_normal(4) * noise.encoder
-        if k % cam_every == 0:
+        if k % ground_every == 0 or k == T - 1:
             _check_on_ground(world.terrain, d.xpos[ids.chassis], k * tick)
+        if k % cam_every == 0:
             camera_frame(k)
         if on_tick is not None:
             on_tick(k, d)

@@ -25,8 +25,17 @@ from .motion import IncrementsAhead, MotionNoise, increment_of
 from .settings import EkfSettings, make_settings
 
 
-def _pick(value, default):
-    return default if value is None else value
+# Floors on the reading SDs a filter takes from a Run whose noise is off (--no-noise): with
+# a zero SD the innovation covariance of a new landmark's first re-observation is singular.
+# Departure (no paper equation covers noise-free readings): the filter assumes at least
+# this much noise, far below the paper's (1 m, 4 deg).
+RANGE_SD_FLOOR = 1e-3  # m
+ANGLE_SD_FLOOR = 1e-4  # rad, on azimuth, elevation and the mast angles
+
+
+def _pick(value, default, floor: float = 0.0):
+    """A setting, or the Run's own SD when it is None (then at least ``floor``)."""
+    return max(default, floor) if value is None else value
 
 
 class EkfSlam:
@@ -65,12 +74,12 @@ class EkfSlam:
             gyro_sd=_pick(s.gyro_sd, nz.gyro),
             process_pos_sd=s.process_pos_sd, process_ang_sd=s.process_ang_sd,
         )
-        R = np.diag([_pick(s.range_sd, nz.range), _pick(s.azimuth_sd, nz.azimuth),
-                     _pick(s.elevation_sd, nz.elevation)]) ** 2
+        R = np.diag([_pick(s.range_sd, nz.range, RANGE_SD_FLOOR), _pick(s.azimuth_sd, nz.azimuth, ANGLE_SD_FLOOR),
+                     _pick(s.elevation_sd, nz.elevation, ANGLE_SD_FLOOR)]) ** 2
         gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
         pose0 = run.truth_pose[0]
         cov0 = np.diag([s.init_pos_sd**2] * 3 + [s.init_ang_sd**2] * 3)
-        return cls(pose0, cov0, run.geometry.mast, noise, R, _pick(s.mast_sd, nz.mast) ** 2, gate)
+        return cls(pose0, cov0, run.geometry.mast, noise, R, _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
 
     # -- state views -------------------------------------------------------------------
     @property

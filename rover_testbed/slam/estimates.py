@@ -29,8 +29,8 @@ re-initialises a landmark in each submap counts it once per submap. ``landmarks_
 is the instantaneous state size, the other curve one may want for Fig. 14.
 
 Meta: ``filter_name``, ``settings`` (the filter's settings as a dict), ``diverged`` with
-``message``, ``rejected_readings`` (gate rejections), ``run_seed`` and ``run_world_seed``
-(of the Run it was made from), ``package_version``.
+``message``, ``rejected_readings`` (gate rejections), ``run_seed``, ``run_world_seed`` and
+``run_fingerprint`` (of the Run it was made from), ``package_version``.
 A diverged result holds the steps before the failure.
 """
 
@@ -87,6 +87,7 @@ class Estimates:
     rejected_readings: int = 0
     run_seed: int | None = None
     run_world_seed: int | None = None
+    run_fingerprint: str | None = None
     package_version: str = __version__
 
     @property
@@ -106,7 +107,7 @@ class Estimates:
         return {"format_version": FORMAT_VERSION, "kind": _KIND, "filter_name": self.filter_name,
                 "settings": self.settings, "diverged": bool(self.diverged), "message": self.message,
                 "rejected_readings": int(self.rejected_readings), "run_seed": self.run_seed,
-                "run_world_seed": self.run_world_seed,
+                "run_world_seed": self.run_world_seed, "run_fingerprint": self.run_fingerprint,
                 "package_version": self.package_version}
 
     def save(self, path) -> Path:
@@ -130,6 +131,7 @@ def load_estimates(path) -> Estimates:
         filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
         message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
         run_seed=meta.get("run_seed"), run_world_seed=meta.get("run_world_seed"),
+        run_fingerprint=meta.get("run_fingerprint"),
         package_version=str(meta.get("package_version", "")),
         **{k: data[k] for k in _SCHEMA},
     )
@@ -143,6 +145,9 @@ def check_matches_run(est: Estimates, run, where) -> None:
     for what, theirs, ours in (("seed", est.run_seed, run.seed), ("world seed", est.run_world_seed, run.world_seed)):
         if theirs is not None and int(theirs) != int(ours):
             raise InputError(f"{where}: made from a Run with {what} {theirs}, not this Run's {what} {ours}; {remedy}")
+    if est.run_fingerprint is not None and est.run_fingerprint != run.fingerprint:
+        raise InputError(f"{where}: made from another Run (its scenario differs: terrain, path, landmarks, noise or "
+                         f"duration); {remedy}")
     t0, t1 = float(run.truth_t[0]), float(run.truth_t[-1])
     if len(est.t) and (est.t[0] < t0 - 1e-6 or est.t[-1] > t1 + 1e-6):
         raise InputError(f"{where}: its times {est.t[0]:.1f}-{est.t[-1]:.1f} s lie outside the Run's "

@@ -23,6 +23,26 @@ from .events import FrameEvent, filter_events
 from .settings import make_settings
 
 
+MEMORY_FRACTION = 0.8  # of the machine's memory, at most, for the filter's covariance
+
+
+def _check_memory(run, name: str) -> None:
+    """Raise InputError if the covariance over every landmark the Run sees cannot fit in
+    memory: EKF-SLAM's state and the submap filters' global map hold all of them
+    (8-byte entries, room to grow 2x, and a product of the same size in an update)."""
+    import os
+
+    n_seen = len(np.unique(run.cam_landmark))
+    need = 8.0 * (8 + 3 * n_seen) ** 2 * 3
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # not on this platform: no check
+        return
+    if need > MEMORY_FRACTION * total:
+        raise InputError(f"filter '{name}': {n_seen} landmarks seen need about {need / 2**30:.0f} GiB for the "
+                         f"covariance, this machine has {total / 2**30:.0f} GiB; use fewer landmarks")
+
+
 def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
     """Run filter ``name`` over ``run`` (or over ``events``, an iterable of filter events,
     e.g. from a live source). Divergence stops the run and returns the steps so far with
@@ -33,6 +53,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         raise InputError(f"unknown filter '{name}'; choose one of {', '.join(sorted(FILTERS))}")
     cls = FILTERS[name]
     s = make_settings(cls.Settings, settings)
+    _check_memory(run, name)
     flt = cls.from_run(run, s)
     rows: dict[str, list] = {k: [] for k in ("t", "pose", "pose_cov", "n_lm", "added", "used", "wall")}
     diverged, message = False, ""
@@ -61,6 +82,9 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
     try:
         if events is None:
             events = list(filter_events(run, s.period))
+            if not any(not isinstance(ev, FrameEvent) for ev in events):
+                raise InputError(f"filter setting 'period' = {s.period} s: no filter step fits in the Run's "
+                                 f"{run.duration:g} s; use a shorter period")
             if hasattr(flt, "prepare"):  # a filter whose prediction needs no state computes it ahead
                 flt.prepare(events)
         for ev in events:
@@ -82,7 +106,12 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         rows["pose"], rows["pose_cov"] = flt.resolve_poses(rows["pose"])
         spent = time.perf_counter() - tick
         rows["wall"] = [w + spent / len(rows["wall"]) for w in rows["wall"]]
-    ids, pos, cov = flt.landmark_estimates()
+    try:
+        ids, pos, cov = flt.landmark_estimates()
+    except FilterDiverged as exc:  # the final read-out (a submap filter's last join) can fail too
+        ids, pos, cov = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
+        if not diverged:
+            diverged, message = True, f"{name} diverged in the final landmark read-out: {exc}"
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))):
         ids, pos, cov = ids[:0], np.zeros((0, 3)), np.zeros((0, 3, 3))
     K = len(rows["t"])
@@ -98,4 +127,5 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         landmark_ids=ids, landmark_pos=pos, landmark_cov=cov,
         settings=s.to_dict(), diverged=diverged, message=message,
         rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
+        run_fingerprint=run.fingerprint,
     )
