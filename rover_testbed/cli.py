@@ -23,12 +23,21 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message} (see --help)")
 
 
+def _use_terrain_preset(s, preset: str) -> None:
+    """Put terrain preset ``preset`` in scenario ``s`` in place of its terrain: its own
+    heightmap and the parameters of its preset's generator go, the grid's size stays."""
+    s.terrain.preset, s.terrain.heightmap = preset, ""
+    from .terrain import GRID_KEYS
+
+    s.terrain.params = {k: v for k, v in s.terrain.params.items() if k in GRID_KEYS}
+
+
 def _load_scenario_args(args):
     from .config import load_scenario, validate
 
     s = load_scenario(args.scenario)
     if getattr(args, "terrain", None):
-        s.terrain.preset, s.terrain.heightmap = args.terrain, ""
+        _use_terrain_preset(s, args.terrain)
     if getattr(args, "seed", None) is not None:
         s.seed = args.seed
     if getattr(args, "world_seed", None) is not None:
@@ -140,7 +149,7 @@ def cmd_terrain(args):
         raise InputError(f"--out: unknown format '{out.suffix}'; use .obj, .ply, .glb or .npy")
     _check_out(out, "--out")
     s = load_scenario(args.scenario)
-    s.terrain.preset, s.terrain.heightmap = args.preset, ""
+    _use_terrain_preset(s, args.preset)
     s.world_seed = args.world_seed
     try:
         validate(s)
@@ -312,9 +321,17 @@ class _LiveView:
 
 
 def cmd_run(args):
+    from .slam import FILTERS
+    from .slam.runner import period_too_long
+    from .slam.settings import make_settings
+
     names = _parse_filters(args.filters)
     settings = _parse_filter_settings(args.set, names)
     s = _load_scenario_args(args)
+    for name in names:  # the Run's length is known: a period that leaves no step fails now
+        period = make_settings(FILTERS[name].Settings, settings.get(name)).period
+        if period > s.duration_s:
+            raise period_too_long(period, s.duration_s)
     _check_out(args.save_run, "--save-run", ".npz")
     _check_out(args.report, "--report")
     _check_out(args.rrd, "--rrd", ".rrd")

@@ -10,6 +10,7 @@ A scenario file has top-level keys ``name``, ``description``, ``seed`` (sensor n
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -115,7 +116,7 @@ class Scenario:
 
     def without_noise(self) -> "Scenario":
         """A copy with every sensor noise and bias set to zero."""
-        s = dataclasses.replace(self)
+        s = copy.deepcopy(self)
         s.imu = dataclasses.replace(self.imu, gyro_noise_deg_s=0.0, accel_noise_m_s2=0.0,
                                     gyro_bias_deg_s=[0.0] * 3, accel_bias_m_s2=[0.0] * 3)
         s.encoders = dataclasses.replace(self.encoders, noise_deg=0.0)
@@ -221,6 +222,7 @@ MAX_DURATION_S = 86400.0  # a day of driving: about 8 min to simulate, a few GB 
 MAX_LANDMARKS = 100_000
 MAX_GRAVITY_M_S2 = 100.0
 MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^2)
+MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 0.01, 2.0  # the planned speed; the paper drives 0.31
 
 
 def validate(s: Scenario) -> Scenario:
@@ -277,7 +279,7 @@ def validate(s: Scenario) -> Scenario:
     _check_numbers("camera.fov_deg", c.fov_deg, n=2)
     if not (0 < c.fov_deg[0] < 360 and 0 < c.fov_deg[1] < 180):
         raise InputError(f"camera.fov_deg: {c.fov_deg} must be within (0, 360) x (0, 180) degrees")
-    nonneg("camera.range_min_m", c.range_min_m)
+    within("camera.range_min_m", c.range_min_m, 0.0, 1e4, " m")
     if not c.range_max_m > c.range_min_m:
         raise InputError(f"camera.range_max_m: must exceed range_min_m ({c.range_min_m}), got {c.range_max_m}")
     p = s.path
@@ -287,8 +289,14 @@ def validate(s: Scenario) -> Scenario:
     if not abs(p.heading_deg) <= 360:
         raise InputError(f"path.heading_deg: must be within [-360, 360], got {p.heading_deg}")
     within("path.radius_m", p.radius_m, 1.0, 1e4, " m")
-    positive("path.lap_time_s", p.lap_time_s)
-    positive("path.speed_m_s", p.speed_m_s)
+    within("path.lap_time_s", p.lap_time_s, 1.0, 1e6, " s")
+    within("path.speed_m_s", p.speed_m_s, MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S, " m/s")
+    laps = {"circle": 2.0, "figure8": 4.0}  # path length over pi R
+    if p.kind in laps:
+        speed = laps[p.kind] * math.pi * p.radius_m / p.lap_time_s
+        if not MIN_PATH_SPEED_M_S <= speed <= MAX_PATH_SPEED_M_S:
+            raise InputError(f"path.lap_time_s: {p.lap_time_s} s for radius {p.radius_m} m means {speed:.3g} m/s; "
+                             f"the rover drives {MIN_PATH_SPEED_M_S:g} to {MAX_PATH_SPEED_M_S:g} m/s")
     if p.kind == "waypoints":
         if len(p.waypoints_m) < 2:
             raise InputError("path.waypoints_m: a waypoint path needs at least 2 points [[x, y], ...]")
@@ -298,9 +306,9 @@ def validate(s: Scenario) -> Scenario:
             _check_numbers(f"path.waypoints_m[{i}]", w, n=2)
     if not 0 <= s.landmarks.count <= MAX_LANDMARKS:
         raise InputError(f"landmarks.count: must be within 0 to {MAX_LANDMARKS}, got {s.landmarks.count}")
-    nonneg("landmarks.margin_m", s.landmarks.margin_m)
-    nonneg("landmarks.height_m", s.landmarks.height_m)
-    positive("mast.pan_period_s", s.mast.pan_period_s)
+    within("landmarks.margin_m", s.landmarks.margin_m, 0.0, 1e4, " m")
+    within("landmarks.height_m", s.landmarks.height_m, 0.0, 100.0, " m")
+    within("mast.pan_period_s", s.mast.pan_period_s, 1.0, 1e6, " s")
     if not 0 <= s.mast.pan_amplitude_deg <= 170:
         raise InputError(f"mast.pan_amplitude_deg: {s.mast.pan_amplitude_deg} must be within [0, 170] (joint range)")
     if not -45 <= s.mast.tilt_deg <= 45:

@@ -41,6 +41,7 @@ standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -195,6 +196,10 @@ class Run:
         return write_npz(path, self.meta(), self.arrays())
 
 
+def _finite_number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+
 def _check_consistency(data: dict, where: str) -> None:
     """What the schema cannot say: times run forward, and readings refer to camera frames
     and landmarks that exist."""
@@ -216,12 +221,19 @@ def load_run(path) -> Run:
     try:
         geometry = RoverGeometry(**{**meta["geometry"], "mast_offset": tuple(meta["geometry"]["mast_offset"])})
         noise = SensorNoise(**meta["noise"])
+        numbers = [getattr(geometry, f.name) for f in fields(RoverGeometry) if f.name != "mast_offset"]
+        numbers += list(geometry.mast_offset) + [getattr(noise, f.name) for f in fields(SensorNoise)]
+        if len(geometry.mast_offset) != 3 or not all(_finite_number(v) for v in numbers):
+            raise ValueError("geometry and noise must hold finite numbers (mast_offset: 3 of them)")
         seeds = int(meta["seed"]), int(meta["world_seed"])
         origin, resolution = tuple(float(v) for v in meta["terrain_origin"]), float(meta["terrain_resolution"])
         if not isinstance(meta["scenario_toml"], str) or len(origin) != 2 or not resolution > 0:
             raise ValueError("scenario_toml, terrain_origin or terrain_resolution")
     except (TypeError, KeyError, ValueError) as exc:
         raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
+    from .config import parse_scenario
+
+    parse_scenario(meta["scenario_toml"], f"{path}: its scenario")  # reports need it: fail now, not at the end
     return Run(
         **{k: data[k] for k in _SCHEMA},
         geometry=geometry,

@@ -237,6 +237,7 @@ PARAM_RANGES = {
     "radius_m": ("pair", 1e-2, 1e3), "radius_exponent": ("num", 1e-3, 10.0),
     "depth_ratio": ("num", 0.0, 10.0), "rim_ratio": ("num", 0.0, 10.0),
 }
+GRID_KEYS = ("size_m", "resolution_m")  # what every preset has, beside its generator's parameters
 MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the largest heightfield we build
 MAX_HEIGHT_M = 1e4  # no terrain is higher or deeper than this (m); beyond it, a unit mistake
 
@@ -274,10 +275,10 @@ def load_preset_spec(name: str) -> dict:
     generator = spec.get("generator")
     if generator not in GENERATORS:
         raise InputError(f"{path}: generator {generator!r} is unknown; use one of {', '.join(GENERATORS)}")
-    for key in ("size_m", "resolution_m"):
+    for key in GRID_KEYS:
         if key not in spec:
             raise InputError(f"{path}: missing '{key}'")
-    known = set(_parameters(generator)) | {"generator", "description", "size_m", "resolution_m"}
+    known = set(_parameters(generator)) | {"generator", "description", *GRID_KEYS}
     for key, value in spec.items():
         if key not in known:
             raise InputError(f"{path}: '{key}' is not a setting of the '{generator}' generator; "
@@ -291,13 +292,13 @@ def generate(preset: str, world_seed: int, center, params: dict | None = None) -
     """Heightmap of preset ``preset`` centred on x-y ``center``, seeded by ``world_seed``.
     ``params`` override the preset's values (the scenario's ``terrain.params``)."""
     spec = load_preset_spec(preset)
-    kwargs = {k: v for k, v in spec.items() if k not in ("generator", "size_m", "resolution_m", "description")}
+    kwargs = {k: v for k, v in spec.items() if k not in ("generator", "description", *GRID_KEYS)}
     for key, value in (params or {}).items():
-        if key not in ("size_m", "resolution_m") and key not in _parameters(spec["generator"]):
+        if key not in GRID_KEYS and key not in _parameters(spec["generator"]):
             raise InputError(f"terrain.params.{key}: not a parameter of the '{spec['generator']}' generator")
         if key in PARAM_RANGES:
             _check_param(f"terrain.params.{key}", value, *PARAM_RANGES[key])
-        (spec if key in ("size_m", "resolution_m") else kwargs)[key] = value
+        (spec if key in GRID_KEYS else kwargs)[key] = value
     gen = GENERATORS[spec["generator"]]
     size = tuple(float(v) for v in spec["size_m"])
     res = float(spec["resolution_m"])

@@ -304,3 +304,112 @@ def test_a_failing_final_read_out_marks_the_filter_diverged(files, monkeypatch):
     monkeypatch.setattr(JoiningFilter, "landmark_estimates", fail)
     est = run_filter(load_run(files["run"]), "submap")
     assert est.diverged and "final landmark read-out" in est.message and len(est.landmark_ids) == 0
+
+
+def test_run_checks_the_period_against_the_duration_before_simulating(capsys, tmp_path):
+    keep = tmp_path / "keep.npz"
+    _fails(capsys, ["run", "--duration", "5", "--quiet", "--filters", "ekf", "--set", "ekf.period=100",
+                    "--save-run", str(keep)], keep, "period")
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda s: setattr(s.imu, "rate_hz", 0), "imu.rate_hz"),
+    (lambda s: setattr(s, "duration_s", -5.0), "duration_s"),
+    (lambda s: setattr(s, "seed", -1), "seed"),
+    (lambda s: setattr(s.path, "kind", "oval"), "path.kind"),
+    (lambda s: setattr(s.mast, "tilt_deg", 80.0), "tilt_deg"),
+    (lambda s: setattr(s.camera, "range_noise_m", -1.0), "range_noise_m"),
+])
+def test_simulate_validates_its_scenario(change, match):
+    from rover_testbed.config import load_scenario
+    from rover_testbed.sim.simulate import simulate
+
+    s = load_scenario("paper")
+    s.duration_s = 3.0
+    change(s)
+    with pytest.raises(InputError, match=match):
+        simulate(s)
+
+
+def test_without_noise_is_a_copy():
+    from rover_testbed.config import load_scenario
+
+    s = load_scenario("paper")
+    quiet = s.without_noise()
+    quiet.terrain.preset, quiet.landmarks.count = "flat", 3
+    assert (s.terrain.preset, s.landmarks.count) == ("paper", 200)
+
+
+def _rewrite_estimates(src, dst, meta=None, **arrays):
+    from rover_testbed.slam import load_estimates
+
+    est = load_estimates(src)
+    write_npz(dst, dict(est.meta(), **(meta or {})), dict(est.arrays(), **arrays))
+    return dst
+
+
+def test_crafted_estimates_are_refused(capsys, files, tmp_path):
+    from rover_testbed.slam import load_estimates
+
+    t = load_estimates(files["est"]).t
+    cases = [({"meta": {"settings": "x"}}, "malformed"), ({"meta": {"rejected_readings": None}}, "malformed"),
+             ({"meta": {"run_seed": "x"}}, "malformed"), ({"t": t[::-1].copy()}, "do not increase")]
+    for i, (changes, match) in enumerate(cases):
+        bad = _rewrite_estimates(files["est"], tmp_path / f"bad{i}.npz", **changes)
+        _fails(capsys, ["export", str(bad), "--out", str(tmp_path / "x.tum")], None, match)
+        _fails(capsys, ["figures", str(files["run"]), str(bad), "--out", str(tmp_path / "f")], None, match)
+
+
+def test_runs_with_malformed_geometry_or_noise_are_refused(capsys, files, tmp_path):
+    meta = load_run(files["run"]).meta()
+    cases = [{"noise": dict(meta["noise"], range="x")}, {"geometry": dict(meta["geometry"], wheel_radius="x")},
+             {"geometry": dict(meta["geometry"], mast_offset=[0.1, 0.2])}]
+    for i, change in enumerate(cases):
+        bad = _rewrite_run(files["run"], tmp_path / f"bad{i}.npz", meta=change)
+        _fails(capsys, ["slam", str(bad)], None, "malformed")
+        _fails(capsys, ["view", str(bad), "--rrd", str(tmp_path / "v.rrd")], None, "malformed")
+
+
+def test_a_run_whose_scenario_does_not_parse_fails_before_any_output(capsys, files, tmp_path):
+    bad = _rewrite_run(files["run"], tmp_path / "bad.npz", meta={"scenario_toml": "not = [toml"})
+    keep = tmp_path / "keep.npz"
+    _fails(capsys, ["slam", str(bad), "--out", str(keep), "--report", str(tmp_path / "r.json")], keep, "bad.npz")
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_the_mismatch_message_names_the_bad_landmark(capsys, files, tmp_path):
+    from rover_testbed.slam import load_estimates
+
+    est = load_estimates(files["est"])
+    ids = est.landmark_ids.copy()
+    ids[0] = -1
+    bad = _rewrite_estimates(files["est"], tmp_path / "e2.npz", landmark_ids=ids)
+    _fails(capsys, ["figures", str(files["run"]), str(bad), "--out", str(tmp_path / "f")], None, "landmark -1")
+
+
+def test_a_terrain_override_drops_the_other_presets_parameters(tmp_path):
+    p = tmp_path / "s5.toml"
+    p.write_text('name = "s5"\nduration_s = 2.0\n[terrain]\npreset = "slope"\n[terrain.params]\nslope_deg = 5.0\n'
+                 "size_m = [100.0, 100.0]\n")
+    rep = tmp_path / "r.json"
+    assert main(["run", "--scenario", str(p), "--terrain", "flat", "--quiet", "--filters", "ekf",
+                 "--report", str(rep)]) == 0
+    out = tmp_path / "t.npy"
+    assert main(["terrain", "rough", "--scenario", str(p), "--out", str(out)]) == 0
+    assert np.load(out).shape == (401, 401)  # the scenario's grid size stays: 100 m at 0.25 m
+
+
+@pytest.mark.parametrize("body, match", [
+    ("[landmarks]\nmargin_m = -1.0\n", "landmarks.margin_m: must be within"),
+    ("[camera]\nrange_min_m = -1.0\n", "camera.range_min_m: must be within"),
+    ("[landmarks]\nheight_m = 5000.0\n", "landmarks.height_m: must be within"),
+    ("[path]\nlap_time_s = 1e-300\n", "path.lap_time_s"),
+    ("[path]\nlap_time_s = 1e300\n", "path.lap_time_s"),
+    ("[mast]\npan_period_s = 1e-300\n", "mast.pan_period_s"),
+    ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nspeed_m_s = 1e300\n', "speed_m_s"),
+])
+def test_distances_and_times_out_of_range(capsys, tmp_path, body, match):
+    out = tmp_path / "r.npz"
+    err = _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
+                 out, match)
+    assert "noise" not in err and "sensor" not in err

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 
 from .. import __version__
-from ..config import Scenario
+from ..config import Scenario, validate
 from ..errors import InputError
 from ..geometry import euler_to_quat, matrix_to_euler
 from ..run import Run
@@ -34,7 +34,9 @@ class World:
 
 
 def build_world(s: Scenario) -> World:
-    """Terrain, planned path (checked against the map) and landmarks of scenario ``s``."""
+    """Terrain, planned path (checked against the map) and landmarks of scenario ``s``
+    (validated first: InputError naming the field)."""
+    validate(s)
     path = build_path(s.path)
     center = s.terrain.center_m or list(0.5 * (path.points.min(axis=0) + path.points.max(axis=0)))
     t = s.terrain
@@ -90,8 +92,10 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     tick (single-step accelerometer readings carry contact spikes); the encoders report the
     wheel angles. Every camera tick the camera reports its visible landmarks and the mast
     sensor its angles. ``on_tick(k, data)`` is called after each tick if given. ``world``:
-    the scenario's :func:`build_world`, if the caller has built it already.
+    the scenario's :func:`build_world`, if the caller has built it already. Raises
+    InputError for a scenario that does not validate.
     """
+    validate(s)
     world = world if world is not None else build_world(s)
     m = build_model(world.terrain, s.gravity_m_s2, world.rocks)
     d = mujoco.MjData(m)

@@ -127,14 +127,30 @@ def load_estimates(path) -> Estimates:
         raise InputError(f"{path}: not an Estimates file (is it a Run? pass it to `rover-testbed slam` instead)")
     check_meta(meta, path, "Estimates", _REMAKE, _META, FORMAT_VERSION)
     validate_arrays(_SCHEMA, data, str(path), _REMAKE)
-    return Estimates(
-        filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
-        message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
-        run_seed=meta.get("run_seed"), run_world_seed=meta.get("run_world_seed"),
-        run_fingerprint=meta.get("run_fingerprint"),
-        package_version=str(meta.get("package_version", "")),
-        **{k: data[k] for k in _SCHEMA},
-    )
+    if np.any(np.diff(data["t"]) <= 0):
+        raise InputError(f"{path}: its times 't' do not increase; the file is corrupt, {_REMAKE}")
+
+    def seed(key):
+        v = meta.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+            raise ValueError(f"{key} = {v!r}")
+        return v
+
+    try:
+        if not isinstance(meta["settings"], dict) or not isinstance(meta["rejected_readings"], int):
+            raise ValueError("settings or rejected_readings")
+        fingerprint = meta.get("run_fingerprint")
+        if fingerprint is not None and not isinstance(fingerprint, str):
+            raise ValueError(f"run_fingerprint = {fingerprint!r}")
+        return Estimates(
+            filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
+            message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
+            run_seed=seed("run_seed"), run_world_seed=seed("run_world_seed"), run_fingerprint=fingerprint,
+            package_version=str(meta.get("package_version", "")),
+            **{k: data[k] for k in _SCHEMA},
+        )
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{path}: the meta entry is malformed ({exc}); {_REMAKE}") from None
 
 
 def check_matches_run(est: Estimates, run, where) -> None:
@@ -153,6 +169,7 @@ def check_matches_run(est: Estimates, run, where) -> None:
         raise InputError(f"{where}: its times {est.t[0]:.1f}-{est.t[-1]:.1f} s lie outside the Run's "
                          f"{t0:.1f}-{t1:.1f} s; {remedy}")
     ids = est.landmark_ids
-    if len(ids) and (ids.min() < 0 or ids.max() >= len(run.landmarks)):
-        raise InputError(f"{where}: estimates landmark {int(ids.max())}, but the Run has {len(run.landmarks)} "
-                         f"landmarks; {remedy}")
+    bad = ids[(ids < 0) | (ids >= len(run.landmarks))]
+    if len(bad):
+        raise InputError(f"{where}: estimates landmark {int(bad[0])}, but the Run has landmarks 0.."
+                         f"{len(run.landmarks) - 1}; {remedy}")

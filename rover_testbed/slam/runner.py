@@ -23,6 +23,12 @@ from .events import FrameEvent, filter_events
 from .settings import make_settings
 
 
+def period_too_long(period: float, duration: float) -> InputError:
+    """The error for a filter period that leaves no filter step in a Run of ``duration`` s."""
+    return InputError(f"filter setting 'period' = {period} s: no filter step fits in the Run's {duration:g} s; "
+                      "use a shorter period")
+
+
 MEMORY_FRACTION = 0.8  # of the machine's memory, at most, for the filter's covariance
 
 
@@ -83,8 +89,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
         if events is None:
             events = list(filter_events(run, s.period))
             if not any(not isinstance(ev, FrameEvent) for ev in events):
-                raise InputError(f"filter setting 'period' = {s.period} s: no filter step fits in the Run's "
-                                 f"{run.duration:g} s; use a shorter period")
+                raise period_too_long(s.period, run.duration)
             if hasattr(flt, "prepare"):  # a filter whose prediction needs no state computes it ahead
                 flt.prepare(events)
         for ev in events:
