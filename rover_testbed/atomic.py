@@ -7,6 +7,8 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from .errors import InputError
+
 
 @contextmanager
 def atomic_path(path, suffix: str = ""):
@@ -16,7 +18,12 @@ def atomic_path(path, suffix: str = ""):
     ``suffix`` keeps writers that look at the extension (numpy, trimesh) happy.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise InputError(f"cannot write '{path}': it is a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise InputError(f"cannot write '{path}': a part of '{path.parent}' is a file, not a folder") from None
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
     os.close(fd)
     try:
@@ -35,8 +42,6 @@ def check_writable(path, option: str, folder: bool = False) -> Path:
     folder to write files into. Checked before any work, so a long run never ends on a path
     it cannot write. Probes the nearest existing folder by creating a temporary file there
     (permission bits alone do not tell, e.g. for root or on a read-only mount)."""
-    from .errors import InputError
-
     path = Path(path)
     if folder and path.exists() and not path.is_dir():
         raise InputError(f"{option}: '{path}' is a file, not a folder; give a folder path")

@@ -135,7 +135,7 @@ def cmd_export(args):
     else:
         from .slam.estimates import load_estimates
 
-        load_estimates(path).to_tum(args.out)
+        load_estimates(path, run_hint="add --truth to export its true trajectory").to_tum(args.out)
     print(f"wrote {args.out}")
 
 
@@ -173,8 +173,9 @@ def _parse_filters(text: str, option: str = "--filters") -> list[str]:
 
 
 def _parse_filter_settings(items, names) -> dict:
-    """``--set FILTER.KEY=VALUE`` options -> {filter: {key: value}} (SI units; ``none``
-    resets a setting to its default; values are JSON numbers, true/false or none)."""
+    """``--set FILTER.KEY=VALUE`` options -> {filter: {key: value}}: values are numbers in
+    SI units, or ``none`` for the settings that take it (a reading SD: the Run's own; the
+    gate: off; the submap size: its default rule). Checked here, before any work."""
     import json
 
     out: dict[str, dict] = {}
@@ -188,7 +189,7 @@ def _parse_filter_settings(items, names) -> dict:
         try:
             value = None if text.strip().lower() == "none" else json.loads(text)
         except json.JSONDecodeError:
-            raise InputError(f"--set {item}: '{text}' is not a number, true/false or none") from None
+            raise InputError(f"--set {item}: '{text}' is not a number or none") from None
         out.setdefault(flt, {})[name] = value
     from .slam import FILTERS
     from .slam.settings import make_settings
@@ -322,7 +323,7 @@ class _LiveView:
 
 def cmd_run(args):
     from .slam import FILTERS
-    from .slam.runner import period_too_long
+    from .slam.runner import check_memory, period_too_long
     from .slam.settings import make_settings
 
     names = _parse_filters(args.filters)
@@ -339,6 +340,8 @@ def cmd_run(args):
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     run, wall = live.simulate(args.quiet) if live else _simulate(args, s)
     _print_sim_summary(run, wall)
+    for name in names:  # what could still stop the filters, before the Run replaces a file
+        check_memory(run, name)
     if args.save_run:
         run.save(args.save_run)
     results = _run_filters(run, names, settings)
@@ -399,10 +402,12 @@ def cmd_table2(args):
     if args.timing_runs < 1:
         raise InputError(f"--timing-runs: must be >= 1, got {args.timing_runs}")
     s = _load_scenario_args(args)
-    first = args.seed if args.seed is not None else 0
+    first = s.seed  # --seed, else the scenario's (0 for the presets)
     if first + args.seeds > 2**63:
         raise InputError(f"--seed: seeds {first}..{first + args.seeds - 1} go beyond 2^63 - 1; start lower")
     _check_out(args.out, "--out", folder=True)
+    for name in ("table2.json", "table2.md"):
+        _check_out(Path(args.out) / name, "--out")
     table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet, timing_runs=args.timing_runs,
                    first_seed=first)
     out = Path(args.out)
@@ -479,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("table2", help="the paper's Table 2 over seeds, all three filters, side by side")
     _add_scenario_args(p)
-    p.add_argument("--seeds", type=int, default=5, help="number of noise seeds: S..S+N-1, S from --seed (default: 5, from 0)")
+    p.add_argument("--seeds", type=int, default=5, help="number of noise seeds: S..S+N-1, S from --seed or the scenario (default: 5)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1, for fair timings)")
     p.add_argument("--timing-runs", type=int, default=1,
                    help="time each filter as the best of this many interleaved runs (default: 1)")

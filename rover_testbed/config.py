@@ -14,6 +14,7 @@ import copy
 import dataclasses
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -346,6 +347,9 @@ def scenario_presets() -> dict[str, Path]:
 
 def load_scenario(name_or_file: str) -> Scenario:
     """A preset name (``rover-testbed scenarios``) or a path to a ``.toml`` file."""
+    if not isinstance(name_or_file, (str, os.PathLike)):
+        raise InputError(f"scenario: expected a preset name or a .toml path, got {type(name_or_file).__name__}")
+    name_or_file = str(name_or_file)
     presets = scenario_presets()
     if name_or_file in presets:
         path = presets[name_or_file]

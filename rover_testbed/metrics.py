@@ -84,7 +84,11 @@ def summarize(run, est) -> dict:
     features_in_state_cumulative, features_in_state_final, features_in_state_max
     (the largest filtered state, in landmarks), readings_used, rejected_readings,
     diverged, message, steps, duration_s, wall_time_s, step_time_ms_median, filter.
+    Raises InputError if ``est`` was not made from ``run``.
     """
+    from .slam.estimates import check_matches_run
+
+    check_matches_run(est, run, f"scoring: Estimates of '{est.filter_name}'")
     pe = pose_errors(run, est)
     K = len(pe.t)
     pos, att = pe.error[:, :3], pe.error[:, 3:]

@@ -63,7 +63,9 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
 
 
 def _stat(values, worst_is_max=True):
-    vals = [v for v in values if v is not None]
+    """Median and worst of the seeds' values that are defined (a filter with no steps has
+    None, or a list of None per axis); None when none is."""
+    vals = [v for v in values if v is not None and not (isinstance(v, list) and None in v)]
     if not vals:
         return {"median": None, "worst": None}
     arr = np.asarray(vals, dtype=float)
@@ -86,16 +88,19 @@ def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
         # Monte Carlo consistency: per step, the mean NEES over seeds vs chi2(6 n) / n
         series = [np.asarray(r["nees"][name]) for r in results]
         k = min(len(s) for s in series) if series else 0
-        if k:
-            avg = np.mean([s[:k] for s in series], axis=0)
+        avg = np.mean([s[:k] for s in series], axis=0) if k else np.zeros(0)
+        avg = avg[np.isfinite(avg)]  # steps where a run's covariance is singular have no NEES
+        if len(avg):
             lo, hi = chi2.ppf([0.025, 0.975], 6 * n) / n
             entry["mc_nees"] = {"mean": float(avg.mean()), "bounds": [float(lo), float(hi)],
                                 "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))),
-                                "runs": n, "steps": int(k)}
+                                "runs": n, "steps": len(avg)}
         table["filters"][name] = entry
     if "ekf" in filters and "bodyfixed" in filters:
-        ratios = [r["filters"]["bodyfixed"]["wall_time_s"] / r["filters"]["ekf"]["wall_time_s"] for r in results]
-        table["time_ratio_bodyfixed_over_ekf"] = {"median": float(np.median(ratios)), "worst": float(max(ratios))}
+        times = [(r["filters"]["bodyfixed"]["wall_time_s"], r["filters"]["ekf"]["wall_time_s"]) for r in results]
+        ratios = [b / e for b, e in times if b is not None and e]  # a filter with no steps has no time
+        if ratios:
+            table["time_ratio_bodyfixed_over_ekf"] = {"median": float(np.median(ratios)), "worst": float(max(ratios))}
     return table
 
 
@@ -138,7 +143,9 @@ def to_markdown(table: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     out = ["# Table 2, side by side", "",
-           f"Paper scenario, {len(table['seeds'])} seeds of sensor noise ({table['seeds'][0]}..{table['seeds'][-1]}); "
+           f"Scenario `{table.get('scenario', 'paper')}`, {table.get('duration_s', 400.0):g} s, "
+           f"{len(table['seeds'])} seeds of sensor noise ({table['seeds'][0]}..{table['seeds'][-1]}"
+           + ("; every noise is off, so every seed gives the same Run" if table.get("no_noise") else "") + "); "
            "our cells are median / worst over the seeds. Times: "
            + (f"the best of {runs} interleaved runs per filter and seed. " if (runs := table.get("timing_runs", 1)) > 1
               else "one run per filter and seed. ")
@@ -173,32 +180,36 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=seeds, unit="seed", desc="table2", leave=False)
+        bar = tqdm(total=seeds, unit="seed", desc="table2", leave=False, disable=None)  # none off a terminal
     results = []
-    if jobs > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = [pool.submit(run_seed, scenario, seed, FILTER_NAMES, settings, timing_runs)
-                       for seed in seed_list]
-            for fut in futures:
-                results.append(fut.result())
+    try:
+        if jobs > 1:
+            with ProcessPoolExecutor(max_workers=jobs) as pool:
+                futures = [pool.submit(run_seed, scenario, seed, FILTER_NAMES, settings, timing_runs)
+                           for seed in seed_list]
+                for fut in futures:
+                    results.append(fut.result())
+                    if bar is not None:
+                        bar.update(1)
+        else:
+            for seed in seed_list:
+                results.append(run_seed(scenario, seed, FILTER_NAMES, settings, timing_runs))
                 if bar is not None:
                     bar.update(1)
-    else:
-        for seed in seed_list:
-            results.append(run_seed(scenario, seed, FILTER_NAMES, settings, timing_runs))
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+    finally:  # closed before any error is printed, so the error gets its own line
+        if bar is not None:
+            bar.close()
     table = aggregate(results)
     table["scenario"] = scenario.name
     table["duration_s"] = scenario.duration_s
     table["timing_runs"] = timing_runs
+    table["no_noise"] = scenario == scenario.without_noise()
     table["per_seed"] = [{"seed": r["seed"], "filters": r["filters"]} for r in results]
+    text, markdown = json.dumps(table, indent=2, allow_nan=False), to_markdown(table)  # both made before either is written
     with atomic_path(out_dir / "table2.json") as tmp:
-        tmp.write_text(json.dumps(table, indent=2, allow_nan=False))
+        tmp.write_text(text)
     with atomic_path(out_dir / "table2.md") as tmp:
-        tmp.write_text(to_markdown(table))
+        tmp.write_text(markdown)
     return table
 
 

@@ -413,3 +413,92 @@ def test_distances_and_times_out_of_range(capsys, tmp_path, body, match):
     err = _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
                  out, match)
     assert "noise" not in err and "sensor" not in err
+
+
+def test_a_failing_simulation_prints_one_line_even_with_the_progress_bar(capsys, tmp_path):
+    p = tmp_path / "steep.toml"
+    p.write_text('name = "steep"\nduration_s = 19.0\n[terrain]\npreset = "slope"\n[terrain.params]\n'
+                 "slope_deg = 60.0\n[camera]\nrate_hz = 0.05\n")
+    out = tmp_path / "r.npz"
+    _fails(capsys, ["simulate", "--scenario", str(p), "--out", str(out)], out, "the rover")  # no --quiet
+
+
+def test_run_checks_memory_before_saving_the_run(capsys, tmp_path, monkeypatch):
+    import os
+
+    real = os.sysconf
+    monkeypatch.setattr(os, "sysconf", lambda name: 10 if name == "SC_PHYS_PAGES" else real(name))
+    keep = tmp_path / "keep.npz"
+    _fails(capsys, ["run", "--duration", "4", "--quiet", "--filters", "ekf", "--save-run", str(keep)], keep, "GiB")
+
+
+def test_an_output_file_that_is_a_folder_fails_before_any_work(capsys, files, tmp_path):
+    out = tmp_path / "t2"
+    (out / "table2.md").mkdir(parents=True)
+    _fails(capsys, ["table2", "--seeds", "1", "--duration", "4", "--quiet", "--out", str(out)], None, "is a folder")
+    assert not (out / "table2.json").exists()
+    figs = tmp_path / "figs"
+    (figs / "nees.png").mkdir(parents=True)
+    _fails(capsys, ["figures", str(files["run"]), str(files["est"]), "--out", str(figs)], None, "is a folder")
+    assert [p.name for p in figs.iterdir()] == ["nees.png"]
+
+
+@pytest.mark.parametrize("name", ["ekf", "bodyfixed"])
+def test_table2_with_a_filter_that_diverges_at_once(tmp_path, monkeypatch, name):
+    from rover_testbed.slam import FILTERS
+    from rover_testbed.slam.ekf_core import FilterDiverged
+
+    def boom(self, *args, **kwargs):
+        raise FilterDiverged("x")
+
+    monkeypatch.setattr(FILTERS[name], "predict", boom)
+    out = tmp_path / "t2"
+    assert main(["table2", "--seeds", "1", "--duration", "5", "--quiet", "--out", str(out)]) == 0
+    table = json.loads((out / "table2.json").read_text())
+    assert table["filters"][name]["diverged_runs"] == 1
+    assert table["filters"][name]["position_error_max_m"]["median"] is None
+    assert "nan" not in (out / "table2.md").read_text()
+
+
+def test_table2_says_which_scenario_and_starts_at_its_seed(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('name = "mine"\nseed = 7\nduration_s = 4.0\n[terrain]\npreset = "flat"\n')
+    out = tmp_path / "t2"
+    assert main(["table2", "--scenario", str(p), "--seeds", "1", "--quiet", "--out", str(out)]) == 0
+    assert json.loads((out / "table2.json").read_text())["seeds"] == [7]
+    assert "Scenario `mine`, 4 s, 1 seeds" in (out / "table2.md").read_text()
+
+
+def test_the_api_refuses_estimates_of_another_run(files, tmp_path):
+    from rover_testbed.metrics import summarize
+    from rover_testbed.slam import load_estimates
+    from rover_testbed.viz import record, write_figures
+
+    other, est = load_run(files["other"]), load_estimates(files["est"])
+    with pytest.raises(InputError, match="seed 0"):
+        summarize(other, est)
+    with pytest.raises(InputError, match="seed 0"):
+        write_figures(other, [est], tmp_path / "f")
+    with pytest.raises(InputError, match="seed 0"):
+        record(other, [est], rrd_path=tmp_path / "r.rrd")
+    assert not (tmp_path / "f").exists() and not (tmp_path / "r.rrd").exists()
+
+
+def test_the_api_takes_numpy_numbers_and_names_wrong_types(files, tmp_path):
+    from rover_testbed.config import load_scenario
+    from rover_testbed.slam import run_filter
+
+    run = load_run(files["run"])
+    assert not run_filter(run, "submap", {"submap_size": np.int64(30), "period": np.float32(0.2)}).diverged
+    with pytest.raises(InputError, match="preset name"):
+        load_scenario(123)
+    with pytest.raises(InputError, match="unknown filter"):
+        run_filter(run, ["ekf"])
+    a_file = tmp_path / "file.npz"
+    a_file.write_bytes(b"GOOD")
+    with pytest.raises(InputError, match="is a file"):
+        run.save(a_file / "x.npz")
+
+
+def test_export_of_a_run_without_truth_says_how(capsys, files, tmp_path):
+    _fails(capsys, ["export", str(files["run"]), "--out", str(tmp_path / "x.tum")], None, "--truth")

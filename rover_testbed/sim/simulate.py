@@ -156,43 +156,46 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_ticks, unit="tick", desc=f"simulate {s.name}", leave=False, mininterval=0.5)
+        bar = tqdm(total=n_ticks, unit="tick", desc=f"simulate {s.name}", leave=False, mininterval=0.5,
+                   disable=None)  # no bar where stderr is not a terminal (CI, a log file)
     wall0 = time.perf_counter()
     ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second
     accel_sl = slice(ids.accel_adr, ids.accel_adr + 3)
     gyro_sl = slice(ids.gyro_adr, ids.gyro_adr + 3)
-    for k in range(1, T):
-        t_start = (k - 1) * tick
-        yaw = math.atan2(d.xmat[ids.chassis][3], d.xmat[ids.chassis][0])
-        v, w = follower.command(t_start, d.xpos[ids.chassis][:2], yaw)
-        d.ctrl[ids.wheel_act] = follower.wheel_rates(v, w)
-        d.ctrl[ids.mast_act] = mast_schedule(s.mast, t_start + tick)
-        acc = np.zeros(3)
-        gyr = np.zeros(3)
-        om = np.zeros(3)
-        for _ in range(steps):
-            om += d.qvel[3:6]  # the state mj_step evaluates its sensors at
-            mujoco.mj_step(m, d)
-            acc += d.sensordata[accel_sl]
-            gyr += d.sensordata[gyro_sl]
-        mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
-        if not np.all(np.isfinite(d.qpos)):
-            raise InputError(f"physics went unstable at t = {k * tick:.2f} s; {UNSTABLE_HINT}")
-        record(k, om / steps)
-        imu_gyro[k - 1] = gyr / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
-        imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
-        enc[k - 1] = truth["wheel"][k] + streams.encoders.standard_normal(4) * noise.encoder
-        if k % ground_every == 0 or k == T - 1:
-            _check_on_ground(world.terrain, d.xpos[ids.chassis], k * tick)
-        if k % cam_every == 0:
-            camera_frame(k)
-        if on_tick is not None:
-            on_tick(k, d)
-        if bar is not None and k % 20 == 0:
-            bar.update(20)
+    try:
+        for k in range(1, T):
+            t_start = (k - 1) * tick
+            yaw = math.atan2(d.xmat[ids.chassis][3], d.xmat[ids.chassis][0])
+            v, w = follower.command(t_start, d.xpos[ids.chassis][:2], yaw)
+            d.ctrl[ids.wheel_act] = follower.wheel_rates(v, w)
+            d.ctrl[ids.mast_act] = mast_schedule(s.mast, t_start + tick)
+            acc = np.zeros(3)
+            gyr = np.zeros(3)
+            om = np.zeros(3)
+            for _ in range(steps):
+                om += d.qvel[3:6]  # the state mj_step evaluates its sensors at
+                mujoco.mj_step(m, d)
+                acc += d.sensordata[accel_sl]
+                gyr += d.sensordata[gyro_sl]
+            mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
+            if not np.all(np.isfinite(d.qpos)):
+                raise InputError(f"physics went unstable at t = {k * tick:.2f} s; {UNSTABLE_HINT}")
+            record(k, om / steps)
+            imu_gyro[k - 1] = gyr / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
+            imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
+            enc[k - 1] = truth["wheel"][k] + streams.encoders.standard_normal(4) * noise.encoder
+            if k % ground_every == 0 or k == T - 1:
+                _check_on_ground(world.terrain, d.xpos[ids.chassis], k * tick)
+            if k % cam_every == 0:
+                camera_frame(k)
+            if on_tick is not None:
+                on_tick(k, d)
+            if bar is not None and k % 20 == 0:
+                bar.update(20)
+    finally:  # closed before any error is printed, so the error gets its own line
+        if bar is not None:
+            bar.close()
     wall = time.perf_counter() - wall0
-    if bar is not None:
-        bar.close()
 
     t = np.arange(T) * tick
     return Run(

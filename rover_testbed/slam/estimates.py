@@ -120,11 +120,12 @@ class Estimates:
         return write_tum(path, self.t, self.pose[:, :3], euler_to_quat(self.pose[:, 3:6]).reshape(-1, 4))
 
 
-def load_estimates(path) -> Estimates:
-    """Load and validate an Estimates file; any problem raises InputError (one line)."""
+def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instead") -> Estimates:
+    """Load and validate an Estimates file; any problem raises InputError (one line).
+    ``run_hint``: what to do with a Run given instead, for the message."""
     meta, data = read_npz(path, "Estimates", _REMAKE)
     if meta.get("kind") != _KIND:
-        raise InputError(f"{path}: not an Estimates file (is it a Run? pass it to `rover-testbed slam` instead)")
+        raise InputError(f"{path}: not an Estimates file (is it a Run? {run_hint})")
     check_meta(meta, path, "Estimates", _REMAKE, _META, FORMAT_VERSION)
     validate_arrays(_SCHEMA, data, str(path), _REMAKE)
     if np.any(np.diff(data["t"]) <= 0):

@@ -32,7 +32,7 @@ def period_too_long(period: float, duration: float) -> InputError:
 MEMORY_FRACTION = 0.8  # of the machine's memory, at most, for the filter's covariance
 
 
-def _check_memory(run, name: str) -> None:
+def check_memory(run, name: str) -> None:
     """Raise InputError if the covariance over every landmark the Run sees cannot fit in
     memory: EKF-SLAM's state and the submap filters' global map hold all of them
     (8-byte entries, room to grow 2x, and a product of the same size in an update)."""
@@ -55,11 +55,11 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
     ``diverged=True`` and the reason in ``message``."""
     from . import FILTERS
 
-    if name not in FILTERS:
+    if not isinstance(name, str) or name not in FILTERS:
         raise InputError(f"unknown filter '{name}'; choose one of {', '.join(sorted(FILTERS))}")
     cls = FILTERS[name]
     s = make_settings(cls.Settings, settings)
-    _check_memory(run, name)
+    check_memory(run, name)
     flt = cls.from_run(run, s)
     rows: dict[str, list] = {k: [] for k in ("t", "pose", "pose_cov", "n_lm", "added", "used", "wall")}
     diverged, message = False, ""

@@ -50,10 +50,13 @@ def _mpl():
     return Figure
 
 
-def _save(fig, path: Path) -> Path:
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=_DPI)
-    return path
+def _save(fig, path: Path):
+    """``(path, PNG bytes)``: :func:`write_figures` writes them once all are drawn."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=_DPI)
+    return path, buf.getvalue()
 
 
 def _check(estimates_list) -> list:
@@ -71,10 +74,13 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
     """Write the figures listed in the module doc for ``run`` and every Estimates in
     ``estimates_list`` into ``out_dir`` (created if needed), each file atomically; returns
     their paths."""
+    from ..slam.estimates import check_matches_run
+
     Figure = _mpl()
     ests = _check(estimates_list)
+    for e in ests:
+        check_matches_run(e, run, f"figures: Estimates of '{e.filter_name}'")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     errs = [pose_errors(run, e) if len(e.t) else None for e in ests]
     paths = [_fig_trajectory_3d(Figure, run, ests, out / "fig05_trajectory_3d.png")]
     for i, (e, pe) in enumerate(zip(ests, errs)):
@@ -87,7 +93,14 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
     paths.append(_fig_pose_sigma(Figure, ests, out / "fig13_pose_sigma.png"))
     paths.append(_fig_features(Figure, ests, out / "fig14_features_in_state.png"))
     paths.append(_fig_nees(Figure, ests, errs, out / "nees.png"))
-    return paths
+    # all drawn: now write them, so a failure leaves no partial set behind
+    for path, _ in paths:
+        if path.is_dir():
+            raise InputError(f"figures: '{path}' is a folder; remove it or choose another --out")
+    for path, png in paths:
+        with atomic_path(path, suffix=".png") as tmp:
+            tmp.write_bytes(png)
+    return [path for path, _ in paths]
 
 
 def _subtitle(run) -> str:

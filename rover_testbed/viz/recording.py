@@ -625,8 +625,12 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
     if spawn and connect_url is not None:
         raise InputError("recording: --spawn and --connect both name a viewer; choose one")
-    url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
+    from ..slam.estimates import check_matches_run
+
     estimates = list(estimates)
+    for e in estimates:
+        check_matches_run(e, run, f"recording: Estimates of '{e.filter_name}'")
+    url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
     blueprint = make_blueprint(camera_images)
     rec = new_recording()
     from ..atomic import atomic_path
