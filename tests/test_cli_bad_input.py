@@ -76,6 +76,13 @@ def test_out_of_memory_is_one_line(capsys, tmp_path, monkeypatch):
     _fails(capsys, ["simulate", "--duration", "2", "--quiet", "--out", str(tmp_path / "r.npz")], None, "out of memory")
 
 
+def _simulate_fails(capsys, tmp_path, body, match):
+    """``simulate`` of a scenario file with ``body`` fails with ``match`` and writes nothing."""
+    out = tmp_path / "r.npz"
+    return _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
+                  out, match)
+
+
 @pytest.mark.parametrize("argv, match", [
     (["--seed", "-1"], "seed"),
     (["--world-seed", "-1"], "world_seed"),
@@ -105,9 +112,7 @@ def test_numbers_out_of_range(capsys, tmp_path, argv, match):
     ("seed = -1\n", "seed"),
 ])
 def test_bad_terrain_and_path_values(capsys, tmp_path, body, match):
-    out = tmp_path / "r.npz"
-    _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
-           out, match)
+    _simulate_fails(capsys, tmp_path, body, match)
 
 
 def test_every_generator_parameter_has_a_range():
@@ -216,9 +221,7 @@ def test_a_valid_minimum_duration_runs(tmp_path):
     ('[terrain]\nheightmap = "h.png"\nsize_m = [0.0, 0.0]\nheight_range_m = [0.0, 1.0]\n', "positive"),
 ])
 def test_sensor_and_geometry_values_out_of_range(capsys, tmp_path, body, match):
-    out = tmp_path / "r.npz"
-    _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
-           out, match)
+    _simulate_fails(capsys, tmp_path, body, match)
 
 
 def test_heights_that_cannot_be_metres(capsys, tmp_path):
@@ -409,10 +412,8 @@ def test_a_terrain_override_drops_the_other_presets_parameters(tmp_path):
     ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nspeed_m_s = 1e300\n', "speed_m_s"),
 ])
 def test_distances_and_times_out_of_range(capsys, tmp_path, body, match):
-    out = tmp_path / "r.npz"
-    err = _fails(capsys, ["simulate", "--quiet", "--scenario", str(_scenario_file(tmp_path, body)), "--out", str(out)],
-                 out, match)
-    assert "noise" not in err and "sensor" not in err
+    err = _simulate_fails(capsys, tmp_path, body, match)
+    assert "noise" not in err and "sensor" not in err  # the hint fits the value
 
 
 def test_a_failing_simulation_prints_one_line_even_with_the_progress_bar(capsys, tmp_path):
