@@ -110,8 +110,18 @@ def test_numbers_out_of_range(capsys, tmp_path, argv, match):
     ("[path]\nheading_deg = 1e308\n", "heading_deg"),
     ("gravity_m_s2 = 1e30\n", "gravity_m_s2"),
     ("seed = -1\n", "seed"),
+    ("[imu]\ngyro_noise_deg_s = 1e300\n", "gyro_noise_deg_s"),
+    ("[mast_sensor]\nnoise_deg = 1e300\n", "mast_sensor.noise_deg"),
+    ("[camera]\nrange_noise_m = 1e155\n", "range_noise_m"),
+    ("[imu]\ngyro_bias_deg_s = [1e300, 0.0, 0.0]\n", "gyro_bias_deg_s"),
+    ("[imu]\nrate_hz = 0.5\n[encoders]\nrate_hz = 0.5\n[camera]\nrate_hz = 0.5\n", "imu.rate_hz: must be within"),
+    ("[imu]\nrate_hz = 1e-300\n", "imu.rate_hz: must be within"),
+    ("[path]\nradius_m = 1e-300\n", "radius_m"),
+    ("[path]\nstart_m = [1e13, 1e13]\n", "start_m"),
+    ('[terrain]\nheightmap = "flat.npy"\nresolution_m = 1e300\n', "resolution_m"),
+    ('[terrain]\nheightmap = "h.png"\nsize_m = [0.0, 0.0]\nheight_range_m = [0.0, 1.0]\n', "positive"),
 ])
-def test_bad_terrain_and_path_values(capsys, tmp_path, body, match):
+def test_scenario_values_out_of_range(capsys, tmp_path, body, match):
     _simulate_fails(capsys, tmp_path, body, match)
 
 
@@ -207,21 +217,6 @@ def test_a_valid_minimum_duration_runs(tmp_path):
     assert main(["run", "--duration", "1", "--quiet", "--save-run", str(out)]) == 0
     assert load_run(out).duration == pytest.approx(1.0)
 
-
-@pytest.mark.parametrize("body, match", [
-    ("[imu]\ngyro_noise_deg_s = 1e300\n", "gyro_noise_deg_s"),
-    ("[mast_sensor]\nnoise_deg = 1e300\n", "mast_sensor.noise_deg"),
-    ("[camera]\nrange_noise_m = 1e155\n", "range_noise_m"),
-    ("[imu]\ngyro_bias_deg_s = [1e300, 0.0, 0.0]\n", "gyro_bias_deg_s"),
-    ("[imu]\nrate_hz = 0.5\n[encoders]\nrate_hz = 0.5\n[camera]\nrate_hz = 0.5\n", "imu.rate_hz: must be within"),
-    ("[imu]\nrate_hz = 1e-300\n", "imu.rate_hz: must be within"),
-    ("[path]\nradius_m = 1e-300\n", "radius_m"),
-    ("[path]\nstart_m = [1e13, 1e13]\n", "start_m"),
-    ('[terrain]\nheightmap = "flat.npy"\nresolution_m = 1e300\n', "resolution_m"),
-    ('[terrain]\nheightmap = "h.png"\nsize_m = [0.0, 0.0]\nheight_range_m = [0.0, 1.0]\n', "positive"),
-])
-def test_sensor_and_geometry_values_out_of_range(capsys, tmp_path, body, match):
-    _simulate_fails(capsys, tmp_path, body, match)
 
 
 def test_heights_that_cannot_be_metres(capsys, tmp_path):
