@@ -25,11 +25,11 @@ class _Parser(argparse.ArgumentParser):
 
 def _use_terrain_preset(s, preset: str) -> None:
     """Put terrain preset ``preset`` in scenario ``s`` in place of its terrain: its own
-    heightmap and the parameters of its preset's generator go, the grid's size stays."""
-    s.terrain.preset, s.terrain.heightmap = preset, ""
-    from .terrain import GRID_KEYS
+    heightmap goes, and of its ``terrain.params`` those the new preset takes stay."""
+    from .terrain import params_for
 
-    s.terrain.params = {k: v for k, v in s.terrain.params.items() if k in GRID_KEYS}
+    s.terrain.preset, s.terrain.heightmap = preset, ""
+    s.terrain.params = params_for(preset, s.terrain.params)
 
 
 def _load_scenario_args(args):
@@ -77,6 +77,13 @@ def _check_distinct(inputs, outputs) -> None:
         seen[key] = option
 
 
+def _scenario_inputs(args, s) -> list:
+    """The files scenario ``s`` was read from, for :func:`_check_distinct`: the file
+    ``--scenario`` names (not a preset name) and its heightmap."""
+    files = [(args.scenario, "the scenario file")] if Path(args.scenario).suffix == ".toml" else []
+    return files + ([(s.terrain.heightmap, "the scenario's heightmap")] if s.terrain.heightmap else [])
+
+
 def _simulate(args, s):
     from .sim.simulate import simulate
 
@@ -99,6 +106,7 @@ def cmd_simulate(args):
     s = _load_scenario_args(args)
     out = Path(args.out)
     _check_out(out, "--out", ".npz")
+    _check_distinct(_scenario_inputs(args, s), [(out, "--out")])
     run, wall = _simulate(args, s)
     run.save(out)
     _print_sim_summary(run, wall)
@@ -165,14 +173,14 @@ def cmd_terrain(args):
 def _parse_filters(text: str, option: str = "--filters") -> list[str]:
     from .slam import FILTERS
 
-    names = [n.strip() for n in text.split(",") if n.strip()]
+    names = list(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))  # each once, in order
     unknown = [n for n in names if n not in FILTERS]
     if not names or unknown:
         raise InputError(f"{option}: unknown filter '{(unknown or [text])[0]}'; choose from {', '.join(FILTERS)} (comma-separated)")
     return names
 
 
-def _parse_filter_settings(items, names) -> dict:
+def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
     """``--set FILTER.KEY=VALUE`` options -> {filter: {key: value}}: values are numbers in
     SI units, or ``none`` for the settings that take it (a reading SD: the Run's own; the
     gate: off; the submap size: its default rule). Checked here, before any work."""
@@ -185,11 +193,14 @@ def _parse_filter_settings(items, names) -> dict:
         if not sep or not dot or not name:
             raise InputError(f"--set {item}: expected FILTER.KEY=VALUE, e.g. --set submap.submap_size=80")
         if flt not in names:
-            raise InputError(f"--set {item}: filter '{flt}' is not among --filters ({', '.join(names)})")
+            raise InputError(f"--set {item}: filter '{flt}' is not among {option} ({', '.join(names)})")
         try:
             value = None if text.strip().lower() == "none" else json.loads(text)
         except json.JSONDecodeError:
-            raise InputError(f"--set {item}: '{text}' is not a number or none") from None
+            try:  # numbers JSON does not spell: .2, 1., +0.1
+                value = float(text)
+            except ValueError:
+                raise InputError(f"--set {item}: '{text}' is not a number or none") from None
         out.setdefault(flt, {})[name] = value
     from .slam import FILTERS
     from .slam.settings import make_settings
@@ -261,7 +272,7 @@ def _write_report(path, run, summaries):
     from .atomic import atomic_path
     from .config import parse_scenario
 
-    scenario = parse_scenario(run.scenario_toml, "run")
+    scenario = parse_scenario(run.scenario_toml, "run", check=False)
     report = {"scenario": scenario.name, "seed": run.seed, "world_seed": run.world_seed,
               "version": __version__, "filters": summaries}
     with atomic_path(Path(path)) as tmp:
@@ -275,7 +286,7 @@ def cmd_slam(args):
     names = _parse_filters(args.filter, "--filter")
     if args.out and len(names) != 1:
         raise InputError("--out: give one --filter when writing an Estimates file")
-    settings = _parse_filter_settings(args.set, names)
+    settings = _parse_filter_settings(args.set, names, "--filter")
     _check_out(args.out, "--out", ".npz")
     _check_out(args.report, "--report")
     _check_distinct([(args.run, "the Run")], [(args.out, "--out"), (args.report, "--report")])
@@ -329,19 +340,22 @@ def cmd_run(args):
     names = _parse_filters(args.filters)
     settings = _parse_filter_settings(args.set, names)
     s = _load_scenario_args(args)
-    for name in names:  # the Run's length is known: a period that leaves no step fails now
-        period = make_settings(FILTERS[name].Settings, settings.get(name)).period
+    periods = {name: make_settings(FILTERS[name].Settings, settings.get(name)).period for name in names}
+    for period in periods.values():  # the scenario's length is known: a period that leaves no step fails now
         if period > s.duration_s:
             raise period_too_long(period, s.duration_s)
     _check_out(args.save_run, "--save-run", ".npz")
     _check_out(args.report, "--report")
     _check_out(args.rrd, "--rrd", ".rrd")
-    _check_distinct([], [(args.save_run, "--save-run"), (args.report, "--report"), (args.rrd, "--rrd")])
+    _check_distinct(_scenario_inputs(args, s), [(args.save_run, "--save-run"), (args.report, "--report"),
+                                                (args.rrd, "--rrd")])
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     run, wall = live.simulate(args.quiet) if live else _simulate(args, s)
     _print_sim_summary(run, wall)
     for name in names:  # what could still stop the filters, before the Run replaces a file
         check_memory(run, name)
+        if periods[name] > run.duration:  # the Run's own length: ticks round the scenario's
+            raise period_too_long(periods[name], run.duration)
     if args.save_run:
         run.save(args.save_run)
     results = _run_filters(run, names, settings)
@@ -393,6 +407,7 @@ def cmd_figures(args):
 
 
 def cmd_table2(args):
+    from .config import MAX_SEED
     from .table2 import table2
 
     if args.seeds < 1:
@@ -403,7 +418,7 @@ def cmd_table2(args):
         raise InputError(f"--timing-runs: must be >= 1, got {args.timing_runs}")
     s = _load_scenario_args(args)
     first = s.seed  # --seed, else the scenario's (0 for the presets)
-    if first + args.seeds > 2**63:
+    if first + args.seeds - 1 > MAX_SEED:
         raise InputError(f"--seed: seeds {first}..{first + args.seeds - 1} go beyond 2^63 - 1; start lower")
     _check_out(args.out, "--out", folder=True)
     for name in ("table2.json", "table2.md"):

@@ -19,8 +19,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, is_finite_number
 from .paths import data_dir
+from .terrain import PARAM_RANGES
 
 
 
@@ -212,7 +213,7 @@ def _check_numbers(where: str, values, *, n: int | None = None, limit: float = 1
     if n is not None and len(values) != n:
         raise InputError(f"{where}: expected {n} numbers, got {len(values)}")
     for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not is_finite_number(v):
             raise InputError(f"{where}: expected numbers, got {v!r}")
         if abs(v) > limit:
             raise InputError(f"{where}: {v} is out of range; use values within +-{limit:g}")
@@ -221,6 +222,7 @@ def _check_numbers(where: str, values, *, n: int | None = None, limit: float = 1
 MIN_DURATION_S = 1.0  # a few filter periods and a camera frame's worth of readings
 MAX_DURATION_S = 86400.0  # a day of driving: about 8 min to simulate, a few GB at most
 MAX_LANDMARKS = 100_000
+MAX_SEED = 2**63 - 1  # numpy's generators take any non-negative int; a Run stores it as int64
 MAX_GRAVITY_M_S2 = 100.0
 MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^2)
 MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 0.01, 2.0  # the planned speed; the paper drives 0.31
@@ -244,22 +246,21 @@ def validate(s: Scenario) -> Scenario:
             raise InputError(f"{where}: must be within {lo:g} to {hi:g}{unit}, got {v}")
 
     for name in ("seed", "world_seed"):
-        if not 0 <= getattr(s, name) < 2**63:
-            raise InputError(f"{name}: must be a non-negative integer, got {getattr(s, name)}")
+        if not 0 <= getattr(s, name) <= MAX_SEED:
+            raise InputError(f"{name}: must be within 0 to 2^63 - 1, got {getattr(s, name)}")
     if not MIN_DURATION_S <= s.duration_s <= MAX_DURATION_S:
         raise InputError(f"duration_s: must be within {MIN_DURATION_S:g} to {MAX_DURATION_S:g} s, got {s.duration_s}")
     positive("gravity_m_s2", s.gravity_m_s2)
     if s.gravity_m_s2 > MAX_GRAVITY_M_S2:
         raise InputError(f"gravity_m_s2: {s.gravity_m_s2} is beyond any planet's; use <= {MAX_GRAVITY_M_S2:g}")
-    for name in ("imu", "encoders", "camera"):
-        positive(f"{name}.rate_hz", getattr(s, name).rate_hz)
+    if s.imu.rate_hz > 200:
+        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz is above the 200 Hz physics rate; use <= 200")
     within("imu.rate_hz", s.imu.rate_hz, 1.0, 200.0, " Hz")
     within("camera.rate_hz", s.camera.rate_hz, 0.01, 200.0, " Hz")
+    positive("encoders.rate_hz", s.encoders.rate_hz)
     if s.duration_s * s.imu.rate_hz < 2:
         raise InputError(f"duration_s: {s.duration_s} s holds fewer than 2 IMU readings at {s.imu.rate_hz} Hz; "
                          "make it longer")
-    if s.imu.rate_hz > 200:
-        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz is above the 200 Hz physics rate; use <= 200")
     if abs(200.0 / s.imu.rate_hz - round(200.0 / s.imu.rate_hz)) > 1e-9:
         raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz must divide the 200 Hz physics rate (e.g. 10, 20, 50)")
     if s.encoders.rate_hz != s.imu.rate_hz:
@@ -315,7 +316,8 @@ def validate(s: Scenario) -> Scenario:
     if not -45 <= s.mast.tilt_deg <= 45:
         raise InputError(f"mast.tilt_deg: {s.mast.tilt_deg} must be within [-45, 45] (joint range)")
     t = s.terrain
-    within("terrain.resolution_m", t.resolution_m, 0.01, 100.0, " m")
+    _, lo, hi = PARAM_RANGES["resolution_m"]  # a heightmap's grid: the same bounds as a preset's
+    within("terrain.resolution_m", t.resolution_m, lo, hi, " m")
     for name in ("center_m", "size_m", "height_range_m"):
         if getattr(t, name):
             _check_numbers(f"terrain.{name}", getattr(t, name), n=2)
@@ -324,8 +326,10 @@ def validate(s: Scenario) -> Scenario:
     return s
 
 
-def parse_scenario(text: str, where: str) -> Scenario:
-    """Scenario from TOML text; ``where`` names the source in error messages."""
+def parse_scenario(text: str, where: str, check: bool = True) -> Scenario:
+    """Scenario from TOML text; ``where`` names the source in error messages. ``check``:
+    also :func:`validate` the ranges (off to read back a saved Run's scenario, which was
+    valid when it was made: the ranges may have changed since)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -334,6 +338,8 @@ def parse_scenario(text: str, where: str) -> Scenario:
         scenario = _build(Scenario, data, "")
     except InputError as exc:
         raise InputError(f"{where}: {str(exc).lstrip('.')}") from None
+    if not check:
+        return scenario
     try:
         return validate(scenario)
     except InputError as exc:

@@ -41,14 +41,13 @@ standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
 from .camera_model import MastGeometry
-from .errors import InputError
+from .errors import InputError, is_finite_number
 from .npzfile import read_npz, validate_arrays, write_npz
 
 FORMAT_VERSION = 1
@@ -196,10 +195,6 @@ class Run:
         return write_npz(path, self.meta(), self.arrays())
 
 
-def _finite_number(v) -> bool:
-    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-
-
 def _check_consistency(data: dict, where: str) -> None:
     """What the schema cannot say: times run forward, and readings refer to camera frames
     and landmarks that exist."""
@@ -223,7 +218,7 @@ def load_run(path) -> Run:
         noise = SensorNoise(**meta["noise"])
         numbers = [getattr(geometry, f.name) for f in fields(RoverGeometry) if f.name != "mast_offset"]
         numbers += list(geometry.mast_offset) + [getattr(noise, f.name) for f in fields(SensorNoise)]
-        if len(geometry.mast_offset) != 3 or not all(_finite_number(v) for v in numbers):
+        if len(geometry.mast_offset) != 3 or not all(is_finite_number(v) for v in numbers):
             raise ValueError("geometry and noise must hold finite numbers (mast_offset: 3 of them)")
         seeds = int(meta["seed"]), int(meta["world_seed"])
         origin, resolution = tuple(float(v) for v in meta["terrain_origin"]), float(meta["terrain_resolution"])
@@ -233,7 +228,7 @@ def load_run(path) -> Run:
         raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
     from .config import parse_scenario
 
-    parse_scenario(meta["scenario_toml"], f"{path}: its scenario")  # reports need it: fail now, not at the end
+    parse_scenario(meta["scenario_toml"], f"{path}: its scenario", check=False)  # reports read it: fail now
     return Run(
         **{k: data[k] for k in _SCHEMA},
         geometry=geometry,

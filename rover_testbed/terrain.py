@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, is_finite_number
 from .paths import data_dir
 
 
@@ -248,14 +248,11 @@ def _parameters(generator: str) -> tuple[str, ...]:
 
 
 def _check_param(where: str, value, kind: str, lo: float, hi: float) -> None:
-    def number(v):
-        return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-
     if kind == "num":
-        if not (number(value) and lo <= value <= hi):
+        if not (is_finite_number(value) and lo <= value <= hi):
             raise InputError(f"{where}: expected a number within {lo:g} to {hi:g}, got {value!r}")
         return
-    if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(number(v) for v in value)
+    if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(is_finite_number(v) for v in value)
             and all(lo <= v <= hi for v in value) and (kind == "size" or value[0] <= value[1])):
         shape = "[sx, sy]" if kind == "size" else "[smallest, largest]"
         raise InputError(f"{where}: expected {shape} with values within {lo:g} to {hi:g}, got {value!r}")
@@ -286,6 +283,13 @@ def load_preset_spec(name: str) -> dict:
         if key in PARAM_RANGES:
             _check_param(f"{path}: {key}", value, *PARAM_RANGES[key])
     return spec
+
+
+def params_for(preset: str, params: dict) -> dict:
+    """The entries of ``params`` (a scenario's ``terrain.params``) that preset ``preset``
+    takes: the grid's size and resolution, and its generator's own parameters."""
+    taken = set(GRID_KEYS) | set(_parameters(load_preset_spec(preset)["generator"]))
+    return {k: v for k, v in params.items() if k in taken}
 
 
 def generate(preset: str, world_seed: int, center, params: dict | None = None) -> Heightmap:

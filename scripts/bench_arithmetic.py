@@ -18,15 +18,15 @@ Reports ratios and rates; never asserts on time. Run it on a quiet machine.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
+from bench_common import Parser, positive_ints, run_main
 from bench_filters import instrumented
 
-from rover_testbed.config import load_scenario
+from rover_testbed.config import load_scenario, validate
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import bodyfixed, ekf_core, joining, run_filter, submap
 
@@ -118,17 +118,19 @@ def peak_rate() -> float:
     return 2e-9 * 1000**3 / best
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv=None):
+    ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--sizes", default="30,54,80,120,180", help="submap sizes for the body-fixed sweep")
+    ap.add_argument("--sizes", type=positive_ints, default="30,54,80,120,180",
+                    help="submap sizes for the body-fixed sweep, comma-separated")
     ap.add_argument("--landmarks", type=int, help="landmarks in the paper scenario (default: its 200)")
-    args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",")]
-    print(f"peak: {peak_rate():.0f} GFlop/s (1000 x 1000 dgemm, one core)")
+    args = ap.parse_args(argv)
+    sizes = args.sizes
     scenario = dataclasses.replace(load_scenario("paper"), seed=args.seed)
     if args.landmarks is not None:
         scenario.landmarks.count = args.landmarks
+    validate(scenario)  # before any work
+    print(f"peak: {peak_rate():.0f} GFlop/s (1000 x 1000 dgemm, one core)")
     run = simulate(scenario)
     run_filter(run, "ekf")  # warm-up
 
@@ -158,4 +160,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -10,7 +10,6 @@ Reports per-step costs and ratios; never asserts on time. Run it on a quiet mach
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import time
@@ -18,6 +17,9 @@ import time
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
 
+from bench_common import Parser, positive_int, run_main
+
+from rover_testbed.atomic import check_writable
 from rover_testbed.config import load_scenario
 from rover_testbed.metrics import summarize
 from rover_testbed.sim.simulate import simulate
@@ -299,13 +301,17 @@ def bench_breakdown(seed: int = 0):
         print(f"{name:9s} {total:.3f} s: {parts}")
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv=None):
+    ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "breakdown", "update", "growth", "submap"])
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--repeat", type=int, default=3, help="runs per filter and seed in 'paper' (best kept)")
+    ap.add_argument("--seeds", type=positive_int, default=3)
+    ap.add_argument("--repeat", type=positive_int, default=3, help="runs per filter and seed in 'paper' (best kept)")
     ap.add_argument("--plot", metavar="PNG", help="'growth': also write a figure of the per-step costs")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if args.plot:
+        if args.what not in ("all", "growth"):
+            ap.error("--plot draws the 'growth' figure; use it with growth (or all)")
+        check_writable(args.plot, "--plot")
     if args.what in ("all", "paper"):
         bench_paper(args.seeds, args.repeat)
     if args.what in ("all", "breakdown"):
@@ -319,4 +325,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

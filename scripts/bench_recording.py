@@ -14,10 +14,11 @@ and prints the ratios and the size of the ``.rrd``. Reports, never asserts.
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
+
+from bench_common import Parser, positive_int, run_main
 
 from rover_testbed.config import load_scenario
 from rover_testbed.sim.simulate import simulate
@@ -34,16 +35,20 @@ def best(fn, repeat):
     return min(times), out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv=None) -> None:
+    from rover_testbed.config import validate
+    from rover_testbed.slam import FILTERS
+
+    ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=400.0, help="simulated seconds (default 400, the paper's run)")
-    ap.add_argument("--filters", nargs="+", default=["ekf"], help="filters to run (default: ekf)")
-    ap.add_argument("--repeat", type=int, default=1, help="best of N timings")
+    ap.add_argument("--filters", nargs="+", default=["ekf"], choices=sorted(FILTERS), help="filters to run (default: ekf)")
+    ap.add_argument("--repeat", type=positive_int, default=1, help="best of N timings")
     ap.add_argument("--camera-images", action="store_true", help="also render the mast camera (needs EGL)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     s = load_scenario("paper")
     s.duration_s = args.duration
+    validate(s)  # before any work
     tmp = Path(tempfile.mkdtemp(prefix="bench_recording."))
 
     def baseline():
@@ -87,4 +92,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -8,12 +8,13 @@ Reports ratios and per-call costs, never asserts on wall time.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import mujoco
 import numpy as np
+
+from bench_common import Parser, positive_int, run_main
 
 from rover_testbed.config import load_scenario
 from rover_testbed.sim.model import ModelIds, build_model
@@ -66,11 +67,11 @@ def occlusion_costs(s, frames=50):
     return t_np / frames, t_ray / total, agree / total, total / frames
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
+def main(argv=None):
+    ap = Parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=positive_int, default=3)
     ap.add_argument("--scenario", default="paper")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     s = load_scenario(args.scenario)
     rtf = []
     for _ in range(args.repeat):
@@ -90,4 +91,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -498,3 +498,64 @@ def test_the_api_takes_numpy_numbers_and_names_wrong_types(files, tmp_path):
 
 def test_export_of_a_run_without_truth_says_how(capsys, files, tmp_path):
     _fails(capsys, ["export", str(files["run"]), "--out", str(tmp_path / "x.tum")], None, "--truth")
+
+
+def test_outputs_may_not_overwrite_the_scenario_or_its_heightmap(capsys, tmp_path):
+    np.save(tmp_path / "hm.npy", np.zeros((241, 241)))
+    p = tmp_path / "mine.toml"
+    p.write_text('name = "mine"\nduration_s = 2.0\n[terrain]\nheightmap = "hm.npy"\nresolution_m = 0.5\n')
+    text = p.read_text()
+    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(p)], None, "the scenario file")
+    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(tmp_path / "hm.npy")], None, "heightmap")
+    assert p.read_text() == text and np.load(tmp_path / "hm.npy").shape == (241, 241)
+
+
+def test_the_period_is_checked_against_the_run_before_it_is_saved(capsys, tmp_path):
+    keep = tmp_path / "keep.npz"
+    _fails(capsys, ["run", "--duration", "1.02", "--set", "ekf.period=1.01", "--filters", "ekf", "--quiet",
+                    "--save-run", str(keep)], keep, "period")
+
+
+def test_set_takes_numbers_as_people_write_them(files, tmp_path):
+    rep = tmp_path / "r.json"
+    assert main(["slam", str(files["run"]), "--filter", "ekf", "--set", "ekf.period=.2", "--set", "ekf.speed_sd=+0.05",
+                 "--report", str(rep)]) == 0
+    assert not json.loads(rep.read_text())["filters"]["ekf"]["diverged"]
+
+
+def test_a_filter_named_twice_is_run_once(files, tmp_path):
+    out = tmp_path / "e.npz"
+    assert main(["slam", str(files["run"]), "--filter", "ekf,ekf", "--out", str(out)]) == 0
+
+
+def test_a_terrain_override_keeps_the_parameters_its_preset_takes(tmp_path):
+    p = tmp_path / "rough30.toml"
+    p.write_text('name = "r30"\n[terrain]\npreset = "rough"\n[terrain.params]\nmax_slope_deg = 30.0\n')
+    with_params, plain = tmp_path / "a.npy", tmp_path / "b.npy"
+    assert main(["terrain", "rough", "--scenario", str(p), "--out", str(with_params)]) == 0
+    assert main(["terrain", "rough", "--out", str(plain)]) == 0
+    assert np.ptp(np.load(with_params)) > 1.2 * np.ptp(np.load(plain))  # 30 deg of relief, not 20
+
+
+def test_a_saved_run_loads_whatever_the_current_ranges(files, tmp_path):
+    from rover_testbed.config import load_scenario
+
+    s = load_scenario("paper")
+    s.duration_s = 0.5  # below today's 1 s minimum: a Run saved by an earlier version
+    old = _rewrite_run(files["run"], tmp_path / "old.npz", meta={"scenario_toml": s.to_toml()})
+    assert load_run(old).seed == 0
+
+
+def test_benchmark_scripts_refuse_bad_arguments_in_one_line():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    scripts = Path(__file__).resolve().parent.parent / "scripts"
+    for args in (["bench_filters.py", "paper", "--seeds", "0"], ["bench_filters.py", "paper", "--plot", "x.png"],
+                 ["bench_arithmetic.py", "--sizes", "x"], ["bench_arithmetic.py", "--landmarks", "-1"],
+                 ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"]):
+        done = subprocess.run([sys.executable, str(scripts / args[0]), *args[1:]], capture_output=True, text=True,
+                              timeout=120)
+        assert done.returncode == 2, (args, done.stderr)
+        assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr, (args, done.stderr)

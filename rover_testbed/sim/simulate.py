@@ -95,8 +95,10 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     the scenario's :func:`build_world`, if the caller has built it already. Raises
     InputError for a scenario that does not validate.
     """
-    validate(s)
-    world = world if world is not None else build_world(s)
+    if world is None:
+        world = build_world(s)  # validates s
+    else:
+        validate(s)
     m = build_model(world.terrain, s.gravity_m_s2, world.rocks)
     d = mujoco.MjData(m)
     ids = ModelIds.of(m)

@@ -25,10 +25,11 @@ from .motion import IncrementsAhead, MotionNoise, increment_of
 from .settings import EkfSettings, make_settings
 
 
-# Floors on the reading SDs a filter takes from a Run whose noise is off (--no-noise): with
-# a zero SD the innovation covariance of a new landmark's first re-observation is singular.
-# Departure (no paper equation covers noise-free readings): the filter assumes at least
-# this much noise, far below the paper's (1 m, 4 deg).
+# Floors on the reading SDs a filter takes from a Run (not on SDs set in its settings): a
+# channel with zero noise (--no-noise, or a scenario that sets one to 0) would make the
+# innovation covariance of a new landmark's first re-observation singular. Departure (no
+# paper equation covers noise-free readings): the filter assumes at least this much noise,
+# far below the paper's (1 m, 4 deg); a channel's SD below its floor is raised to it.
 RANGE_SD_FLOOR = 1e-3  # m
 ANGLE_SD_FLOOR = 1e-4  # rad, on azimuth, elevation and the mast angles
 

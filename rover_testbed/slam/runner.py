@@ -34,12 +34,13 @@ MEMORY_FRACTION = 0.8  # of the machine's memory, at most, for the filter's cova
 
 def check_memory(run, name: str) -> None:
     """Raise InputError if the covariance over every landmark the Run sees cannot fit in
-    memory: EKF-SLAM's state and the submap filters' global map hold all of them
-    (8-byte entries, room to grow 2x, and a product of the same size in an update)."""
+    memory: EKF-SLAM's state and the submap filters' global map hold all of them. Counted:
+    8-byte n x n entries, 6 times over (a buffer with room to grow 2x in each dimension,
+    the old one while it grows, and an update's product of the same size)."""
     import os
 
     n_seen = len(np.unique(run.cam_landmark))
-    need = 8.0 * (8 + 3 * n_seen) ** 2 * 3
+    need = 8.0 * (8 + 3 * n_seen) ** 2 * 6
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # not on this platform: no check

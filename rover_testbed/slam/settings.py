@@ -6,12 +6,11 @@ edge. Inside, every angle is in rad and every SD in SI units.
 
 from __future__ import annotations
 
-import math
 import numbers
 from dataclasses import asdict, dataclass, fields
 from typing import Mapping
 
-from ..errors import InputError
+from ..errors import InputError, is_finite_number
 
 
 @dataclass(frozen=True)
@@ -41,7 +40,7 @@ class EkfSettings:
             val = getattr(self, f.name)
             if val is None and f.name in _OPTIONAL:
                 continue
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+            if not is_finite_number(val):
                 raise InputError(f"filter setting '{f.name}' = {val!r}: expected a finite number")
             if f.name == "period":
                 if not PERIOD_RANGE_S[0] <= val <= PERIOD_RANGE_S[1]:

@@ -114,7 +114,7 @@ def _legend(ax, **kw):
 
 # -- Fig. 5 -------------------------------------------------------------------------------------
 
-def _fig_trajectory_3d(Figure, run, ests, path: Path) -> Path:
+def _fig_trajectory_3d(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
     from matplotlib import cm
 
     fig = Figure(figsize=(9.0, 7.0))
@@ -154,7 +154,7 @@ def _fig_trajectory_3d(Figure, run, ests, path: Path) -> Path:
 
 # -- Figs. 6, 10 ------------------------------------------------------------------------------
 
-def _fig_map(Figure, run, est, color, path: Path) -> Path:
+def _fig_map(Figure, run, est, color, path: Path) -> tuple[Path, bytes]:
     from matplotlib.patches import Ellipse
 
     fig = Figure(figsize=(8.0, 7.5))
@@ -189,7 +189,7 @@ def _fig_map(Figure, run, est, color, path: Path) -> Path:
 
 # -- Figs. 7, 8, 11, 12 ----------------------------------------------------------------------
 
-def _fig_errors(Figure, est, pe, color, path: Path, *, attitude: bool) -> Path:
+def _fig_errors(Figure, est, pe, color, path: Path, *, attitude: bool) -> tuple[Path, bytes]:
     fig = Figure(figsize=(9.0, 7.5))
     axes = fig.subplots(3, 1, sharex=True)
     cols = range(3, 6) if attitude else range(3)
@@ -216,7 +216,7 @@ def _fig_errors(Figure, est, pe, color, path: Path, *, attitude: bool) -> Path:
 
 # -- Fig. 9 ----------------------------------------------------------------------------------
 
-def _fig_landmark_trace(Figure, run, ests, path: Path) -> Path:
+def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
     fig = Figure(figsize=(9.0, 5.5))
     ax = fig.add_subplot()
     first = landmark_first_seen(run)
@@ -239,7 +239,7 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> Path:
 
 # -- Fig. 13 ----------------------------------------------------------------------------------
 
-def _fig_pose_sigma(Figure, ests, path: Path) -> Path:
+def _fig_pose_sigma(Figure, ests, path: Path) -> tuple[Path, bytes]:
     fig = Figure(figsize=(9.0, 6.5))
     ax_p, ax_a = fig.subplots(2, 1, sharex=True)
     styles = ("-", "--", ":")
@@ -265,7 +265,7 @@ def _fig_pose_sigma(Figure, ests, path: Path) -> Path:
 
 # -- Fig. 14 ----------------------------------------------------------------------------------
 
-def _fig_features(Figure, ests, path: Path) -> Path:
+def _fig_features(Figure, ests, path: Path) -> tuple[Path, bytes]:
     fig = Figure(figsize=(9.0, 5.5))
     ax = fig.add_subplot()
     for i, e in enumerate(ests):
@@ -284,7 +284,7 @@ def _fig_features(Figure, ests, path: Path) -> Path:
     return _save(fig, path)
 
 
-def _fig_nees(Figure, ests, errs, path: Path) -> Path:
+def _fig_nees(Figure, ests, errs, path: Path) -> tuple[Path, bytes]:
     fig = Figure(figsize=(9.0, 5.0))
     ax = fig.add_subplot()
     bounds = None

@@ -147,7 +147,7 @@ def camera_settings(run):
     from ..config import CameraConfig, parse_scenario
 
     try:
-        cam = parse_scenario(run.scenario_toml, "run scenario").camera
+        cam = parse_scenario(run.scenario_toml, "run scenario", check=False).camera
     except InputError:
         cam = CameraConfig()
     return (math.radians(cam.fov_deg[0]), math.radians(cam.fov_deg[1])), (cam.range_min_m, cam.range_max_m)
