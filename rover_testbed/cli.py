@@ -36,7 +36,7 @@ def _load_scenario_args(args):
     from .config import load_scenario, validate
 
     s = load_scenario(args.scenario)
-    if getattr(args, "terrain", None):
+    if getattr(args, "terrain", None) is not None:
         _use_terrain_preset(s, args.terrain)
     if getattr(args, "seed", None) is not None:
         s.seed = args.seed

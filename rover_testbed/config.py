@@ -14,7 +14,9 @@ import copy
 import dataclasses
 import json
 import math
+import numbers
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,7 +140,8 @@ class Scenario:
                     w = getattr(v, g.name)
                     if isinstance(w, dict):
                         if w:
-                            sub.append(f"\n[{f.name}.{g.name}]\n" + "".join(f"{k} = {_toml_value(x)}\n" for k, x in w.items()))
+                            sub.append(f"\n[{f.name}.{g.name}]\n"
+                                       + "".join(f"{_toml_key(k)} = {_toml_value(x)}\n" for k, x in w.items()))
                     else:
                         body.append(f"{g.name} = {_toml_value(w)}\n")
                 tables.append(f"\n[{f.name}]\n" + "".join(body) + "".join(sub))
@@ -147,13 +150,18 @@ class Scenario:
         return "".join(top) + "".join(tables)
 
 
+def _toml_key(k: str) -> str:
+    """A TOML key: bare when it can be, else quoted."""
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_value(k)
+
+
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
+    if isinstance(v, numbers.Integral):  # numpy's too
+        return str(int(v))
+    if isinstance(v, numbers.Real):
+        return repr(float(v))
     if isinstance(v, str):  # a TOML basic string: JSON's escapes are TOML's, DEL aside
         return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(v, (list, tuple)):
@@ -321,8 +329,15 @@ def validate(s: Scenario) -> Scenario:
     for name in ("center_m", "size_m", "height_range_m"):
         if getattr(t, name):
             _check_numbers(f"terrain.{name}", getattr(t, name), n=2)
+    if t.heightmap and t.params:
+        raise InputError(f"terrain.params: {', '.join(t.params)} set a preset's generator, but terrain.heightmap "
+                         "replaces the preset; remove one of them")
     if t.size_m and not min(t.size_m) > 0:
         raise InputError(f"terrain.size_m: {t.size_m} must be positive [sx, sy] in m")
+    try:  # a Run stores the scenario as TOML: it must write and read back (no dates, no odd types)
+        tomllib.loads(s.to_toml())
+    except (TypeError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(f"scenario: cannot be stored with a Run ({exc}); use numbers, strings and lists") from None
     return s
 
 

@@ -198,6 +198,10 @@ class Run:
 def _check_consistency(data: dict, where: str) -> None:
     """What the schema cannot say: times run forward, and readings refer to camera frames
     and landmarks that exist."""
+    for name in ("truth_t", "imu_t", "enc_t"):
+        if len(data[name]) < 2:
+            raise InputError(f"{where}: '{name}' holds {len(data[name])} samples, at least 2 are needed; "
+                             f"the file is corrupt, {_REMAKE}")
     for name in ("truth_t", "imu_t", "enc_t", "cam_t"):
         if np.any(np.diff(data[name]) <= 0):
             raise InputError(f"{where}: '{name}' does not increase; the file is corrupt, {_REMAKE}")
@@ -222,8 +226,9 @@ def load_run(path) -> Run:
             raise ValueError("geometry and noise must hold finite numbers (mast_offset: 3 of them)")
         seeds = int(meta["seed"]), int(meta["world_seed"])
         origin, resolution = tuple(float(v) for v in meta["terrain_origin"]), float(meta["terrain_resolution"])
-        if not isinstance(meta["scenario_toml"], str) or len(origin) != 2 or not resolution > 0:
-            raise ValueError("scenario_toml, terrain_origin or terrain_resolution")
+        if not (isinstance(meta["scenario_toml"], str) and len(origin) == 2 and max(map(abs, origin)) <= 1e6
+                and 1e-3 <= resolution <= 1e3):
+            raise ValueError("scenario_toml, terrain_origin (within 1e6 m) or terrain_resolution (1e-3 to 1e3 m)")
     except (TypeError, KeyError, ValueError) as exc:
         raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
     from .config import parse_scenario

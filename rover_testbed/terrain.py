@@ -286,10 +286,12 @@ def load_preset_spec(name: str) -> dict:
 
 
 def params_for(preset: str, params: dict) -> dict:
-    """The entries of ``params`` (a scenario's ``terrain.params``) that preset ``preset``
-    takes: the grid's size and resolution, and its generator's own parameters."""
+    """``params`` (a scenario's ``terrain.params``) without the parameters of other
+    generators that preset ``preset`` does not take; the grid's size and resolution, its
+    own parameters and unknown keys (typos, which :func:`generate` reports) stay."""
     taken = set(GRID_KEYS) | set(_parameters(load_preset_spec(preset)["generator"]))
-    return {k: v for k, v in params.items() if k in taken}
+    others = {p for name in GENERATORS for p in _parameters(name)} - taken
+    return {k: v for k, v in params.items() if k not in others}
 
 
 def generate(preset: str, world_seed: int, center, params: dict | None = None) -> Heightmap:

@@ -311,6 +311,8 @@ def main(argv=None):
     if args.plot:
         if args.what not in ("all", "growth"):
             ap.error("--plot draws the 'growth' figure; use it with growth (or all)")
+        if not args.plot.lower().endswith(".png"):
+            ap.error(f"--plot: '{args.plot}' must end in .png")
         check_writable(args.plot, "--plot")
     if args.what in ("all", "paper"):
         bench_paper(args.seeds, args.repeat)

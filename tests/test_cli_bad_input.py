@@ -554,8 +554,58 @@ def test_benchmark_scripts_refuse_bad_arguments_in_one_line():
     scripts = Path(__file__).resolve().parent.parent / "scripts"
     for args in (["bench_filters.py", "paper", "--seeds", "0"], ["bench_filters.py", "paper", "--plot", "x.png"],
                  ["bench_arithmetic.py", "--sizes", "x"], ["bench_arithmetic.py", "--landmarks", "-1"],
-                 ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"]):
+                 ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"],
+                 ["bench_filters.py", "growth", "--plot", "growth.txt"]):
         done = subprocess.run([sys.executable, str(scripts / args[0]), *args[1:]], capture_output=True, text=True,
                               timeout=120)
         assert done.returncode == 2, (args, done.stderr)
         assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr, (args, done.stderr)
+
+
+def test_a_terrain_override_still_reports_a_misspelt_parameter(capsys, tmp_path):
+    p = tmp_path / "typo.toml"
+    p.write_text('name = "typo"\nduration_s = 3.0\n[terrain]\npreset = "rough"\n[terrain.params]\nmax_slop_deg = 30.0\n')
+    out = tmp_path / "t.npz"
+    _fails(capsys, ["simulate", "--scenario", str(p), "--terrain", "rough", "--quiet", "--out", str(out)], out,
+           "max_slop_deg")
+    _fails(capsys, ["terrain", "rough", "--scenario", str(p), "--out", str(tmp_path / "t.npy")], None, "max_slop_deg")
+    _fails(capsys, ["simulate", "--scenario", str(p), "--terrain", "", "--quiet", "--out", str(out)], out, "unknown")
+
+
+def test_preset_parameters_with_a_heightmap_are_refused(capsys, tmp_path):
+    np.save(tmp_path / "h.npy", np.zeros((241, 241)))
+    body = '[terrain]\nheightmap = "h.npy"\nresolution_m = 0.5\n[terrain.params]\nbogus = 1\n'
+    _simulate_fails(capsys, tmp_path, body, "terrain.params")
+
+
+def test_a_scenario_is_stored_as_toml_that_reads_back():
+    import tomllib
+
+    from rover_testbed.config import load_scenario, validate
+
+    s = load_scenario("paper")
+    s.terrain.params = {"my key": 1.5}
+    assert tomllib.loads(s.to_toml())["terrain"]["params"] == {"my key": 1.5}
+    s.terrain.params = {}
+    s.seed, s.landmarks.count, s.imu.rate_hz = np.int64(3), np.int64(10), np.float32(20.0)
+    assert tomllib.loads(validate(s).to_toml())["seed"] == 3
+    import datetime
+
+    s.name = datetime.date(1979, 5, 27)
+    with pytest.raises(InputError, match="cannot be stored"):
+        validate(s)
+
+
+def test_crafted_runs_that_used_to_load(capsys, files, tmp_path):
+    run = load_run(files["run"])
+    one_row = {k: getattr(run, k)[:1] for k in ("truth_t", "truth_pos", "truth_quat", "truth_euler", "truth_vel",
+                                                  "truth_omega", "truth_wheel_angles", "truth_mast")}
+    cases = [
+        ({"imu_t": run.imu_t[:0], "imu_gyro": run.imu_gyro[:0], "imu_accel": run.imu_accel[:0]}, "imu_t"),
+        ({**one_row}, "truth_t"),
+        ({"meta": {"terrain_resolution": 1e-300}}, "terrain_resolution"),
+        ({"meta": {"terrain_origin": [1e308, 1e308]}}, "terrain_origin"),
+    ]
+    for i, (changes, match) in enumerate(cases):
+        bad = _rewrite_run(files["run"], tmp_path / f"old{i}.npz", **changes)
+        _fails(capsys, ["slam", str(bad)], None, match)
