@@ -78,10 +78,14 @@ def _check_distinct(inputs, outputs) -> None:
 
 
 def _scenario_inputs(args, s) -> list:
-    """The files scenario ``s`` was read from, for :func:`_check_distinct`: the file
-    ``--scenario`` names (not a preset name) and its heightmap."""
-    files = [(args.scenario, "the scenario file")] if Path(args.scenario).suffix == ".toml" else []
-    return files + ([(s.terrain.heightmap, "the scenario's heightmap")] if s.terrain.heightmap else [])
+    """The files scenario ``s`` was read from, for :func:`_check_distinct`: the scenario
+    file (a preset's too), and its heightmap or terrain preset file."""
+    from .config import scenario_presets
+    from .terrain import terrain_presets
+
+    scenario = scenario_presets().get(args.scenario, args.scenario)
+    terrain = s.terrain.heightmap or terrain_presets().get(s.terrain.preset)
+    return [(scenario, "the scenario file"), (terrain, "the scenario's terrain file")]
 
 
 def _simulate(args, s):

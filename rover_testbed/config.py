@@ -236,8 +236,32 @@ MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^
 MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 0.01, 2.0  # the planned speed; the paper drives 0.31
 
 
+def _plain_numbers(obj) -> None:
+    """Turn numpy numbers in the (nested) dataclass ``obj`` into Python's, in place: a Run
+    stores the scenario's values as JSON and TOML, which know only Python's."""
+    def plain(v):
+        if isinstance(v, list):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, numbers.Integral) and not isinstance(v, (bool, int)):
+            return int(v)
+        if isinstance(v, numbers.Real) and not isinstance(v, (bool, int, float)):
+            return float(v)
+        return v
+
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            _plain_numbers(v)
+        else:
+            setattr(obj, f.name, plain(v))
+
+
 def validate(s: Scenario) -> Scenario:
-    """Check ranges; raise InputError naming the field and the fix."""
+    """Check ranges; raise InputError naming the field and the fix. numpy numbers become
+    Python's (in place)."""
+    _plain_numbers(s)
 
     def positive(where, v):
         if not v > 0:
@@ -334,9 +358,9 @@ def validate(s: Scenario) -> Scenario:
                          "replaces the preset; remove one of them")
     if t.size_m and not min(t.size_m) > 0:
         raise InputError(f"terrain.size_m: {t.size_m} must be positive [sx, sy] in m")
-    try:  # a Run stores the scenario as TOML: it must write and read back (no dates, no odd types)
-        tomllib.loads(s.to_toml())
-    except (TypeError, tomllib.TOMLDecodeError) as exc:
+    try:  # a Run stores the scenario as UTF-8 TOML: it must write and read back (no dates, no odd types)
+        tomllib.loads(s.to_toml().encode("utf-8").decode("utf-8"))
+    except (TypeError, UnicodeError, tomllib.TOMLDecodeError) as exc:
         raise InputError(f"scenario: cannot be stored with a Run ({exc}); use numbers, strings and lists") from None
     return s
 

@@ -13,13 +13,14 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
+from pathlib import Path
 
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
 
 from bench_common import Parser, positive_int, run_main
 
-from rover_testbed.atomic import check_writable
+from rover_testbed.atomic import atomic_path, check_writable
 from rover_testbed.config import load_scenario
 from rover_testbed.metrics import summarize
 from rover_testbed.sim.simulate import simulate
@@ -217,7 +218,8 @@ def _plot_growth(curves, path, window=50):
     axes[0][-1].legend(fontsize=8, loc="lower right")
     fig.suptitle("Per-step cost as the map grows (paper scenario; scripts/bench_filters.py growth)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_path(Path(path), suffix=".png") as tmp:  # creates the folder; no half-written figure
+        fig.savefig(tmp, format="png", dpi=110)
     print(f"wrote {path}")
 
 
@@ -308,7 +310,7 @@ def main(argv=None):
     ap.add_argument("--repeat", type=positive_int, default=3, help="runs per filter and seed in 'paper' (best kept)")
     ap.add_argument("--plot", metavar="PNG", help="'growth': also write a figure of the per-step costs")
     args = ap.parse_args(argv)
-    if args.plot:
+    if args.plot is not None:
         if args.what not in ("all", "growth"):
             ap.error("--plot draws the 'growth' figure; use it with growth (or all)")
         if not args.plot.lower().endswith(".png"):

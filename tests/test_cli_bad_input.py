@@ -506,7 +506,7 @@ def test_outputs_may_not_overwrite_the_scenario_or_its_heightmap(capsys, tmp_pat
     p.write_text('name = "mine"\nduration_s = 2.0\n[terrain]\nheightmap = "hm.npy"\nresolution_m = 0.5\n')
     text = p.read_text()
     _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(p)], None, "the scenario file")
-    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(tmp_path / "hm.npy")], None, "heightmap")
+    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(tmp_path / "hm.npy")], None, "terrain file")
     assert p.read_text() == text and np.load(tmp_path / "hm.npy").shape == (241, 241)
 
 
@@ -609,3 +609,50 @@ def test_crafted_runs_that_used_to_load(capsys, files, tmp_path):
     for i, (changes, match) in enumerate(cases):
         bad = _rewrite_run(files["run"], tmp_path / f"old{i}.npz", **changes)
         _fails(capsys, ["slam", str(bad)], None, match)
+
+
+def test_outputs_may_not_overwrite_a_preset(capsys, tmp_path, monkeypatch):
+    import shutil
+
+    from rover_testbed import config
+    from rover_testbed.config import scenario_presets
+
+    # copies of the presets, so that a regression cannot overwrite the real ones
+    paper, terrain_file = tmp_path / "paper.toml", tmp_path / "terrain-paper.toml"
+    shutil.copy(scenario_presets()["paper"], paper)
+    shutil.copy(terrain.terrain_presets()["paper"], terrain_file)
+    monkeypatch.setattr(config, "scenario_presets", lambda: {"paper": paper})
+    monkeypatch.setattr(terrain, "terrain_presets", lambda: {"paper": terrain_file})
+    before = paper.read_bytes(), terrain_file.read_bytes()
+    _fails(capsys, ["run", "--duration", "2", "--quiet", "--filters", "ekf", "--report", str(paper)], None,
+           "the scenario file")
+    _fails(capsys, ["run", "--duration", "2", "--quiet", "--filters", "ekf", "--report", str(terrain_file)], None,
+           "terrain file")
+    assert (paper.read_bytes(), terrain_file.read_bytes()) == before
+
+
+def test_runs_far_away_or_coarse_still_load(tmp_path):
+    far = tmp_path / "far.toml"
+    far.write_text('name = "far"\nduration_s = 2.0\n[path]\nstart_m = [-999990.0, 20.0]\n')
+    out = tmp_path / "far.npz"
+    assert main(["simulate", "--scenario", str(far), "--quiet", "--out", str(out)]) == 0
+    assert load_run(out).terrain_origin[0] < -1e6
+
+
+def test_numpy_numbers_in_a_scenario_are_stored_as_python_numbers(tmp_path):
+    from rover_testbed.config import load_scenario
+    from rover_testbed.sim.simulate import simulate
+
+    s = load_scenario("paper")
+    s.duration_s, s.seed, s.camera.range_noise_m = 2.0, np.int64(3), np.float32(1.0)
+    out = simulate(s).save(tmp_path / "a.npz")
+    assert load_run(out).seed == 3
+
+
+def test_a_scenario_that_cannot_be_utf8_is_refused():
+    from rover_testbed.config import load_scenario, validate
+
+    s = load_scenario("paper")
+    s.name = "bad\udcff"
+    with pytest.raises(InputError, match="cannot be stored"):
+        validate(s)
