@@ -152,7 +152,7 @@ def cmd_export(args):
 
 
 def cmd_terrain(args):
-    from .config import load_scenario, validate
+    from .config import load_scenario
     from .sim.simulate import build_world
     from .terrain import export_terrain
 
@@ -163,11 +163,7 @@ def cmd_terrain(args):
     s = load_scenario(args.scenario)
     _use_terrain_preset(s, args.preset)
     s.world_seed = args.world_seed
-    try:
-        validate(s)
-    except InputError as exc:
-        raise InputError(f"command line: {exc}") from None
-    world = build_world(s)
+    world = build_world(s)  # validates s (the --world-seed too)
     export_terrain(world.terrain, out)
     hm = world.terrain
     print(f"wrote {out}: {hm.shape[1]} x {hm.shape[0]} grid at {hm.resolution} m, "
@@ -379,12 +375,8 @@ def cmd_run(args):
 def _load_run_and_estimates(args):
     from .run import load_run
     from .slam import load_estimates
-    from .slam.estimates import check_matches_run
 
-    run, estimates = load_run(args.run), [load_estimates(p) for p in args.estimates]
-    for path, est in zip(args.estimates, estimates):
-        check_matches_run(est, run, path)
-    return run, estimates
+    return load_run(args.run), [load_estimates(p) for p in args.estimates]  # matched to the Run where used
 
 
 def cmd_view(args):
