@@ -291,6 +291,10 @@ def cmd_slam(args):
     _check_out(args.report, "--report")
     _check_distinct([(args.run, "the Run")], [(args.out, "--out"), (args.report, "--report")])
     run = load_run(args.run)
+    if args.report:  # the report names the Run's scenario: a text that does not parse fails now, not at the end
+        from .config import parse_scenario
+
+        parse_scenario(run.scenario_toml, f"{args.run}: its scenario", check=False)
     results = _run_filters(run, names, settings)
     print_table({n: r[1] for n, r in results.items()})
     if args.out:

@@ -216,8 +216,9 @@ def _coerce(value, default, where: str):
     return value
 
 
-def _check_numbers(where: str, values, *, n: int | None = None, limit: float = 1e6):
-    """``values``: ``n`` finite numbers of magnitude <= ``limit`` (1e6: a thousand km)."""
+def _check_numbers(where: str, values, *, n: int | None = None, limit: float = 1e7):
+    """``values``: ``n`` finite numbers of magnitude <= ``limit`` (1e7 m: map-grid coordinates
+    such as UTM fit)."""
     if n is not None and len(values) != n:
         raise InputError(f"{where}: expected {n} numbers, got {len(values)}")
     for v in values:
@@ -233,7 +234,7 @@ MAX_LANDMARKS = 100_000
 MAX_SEED = 2**63 - 1  # numpy's generators take any non-negative int; a Run stores it as int64
 MAX_GRAVITY_M_S2 = 100.0
 MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^2)
-MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 0.01, 2.0  # the planned speed; the paper drives 0.31
+MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 1e-3, 2.0  # the planned speed; the paper drives 0.31
 
 
 def _plain_numbers(obj) -> None:
@@ -335,7 +336,7 @@ def validate(s: Scenario) -> Scenario:
         if len(p.waypoints_m) < 2:
             raise InputError("path.waypoints_m: a waypoint path needs at least 2 points [[x, y], ...]")
         for i, w in enumerate(p.waypoints_m):
-            if not isinstance(w, list):
+            if not isinstance(w, (list, tuple)):
                 raise InputError(f"path.waypoints_m[{i}]: expected [x, y], got {w!r}")
             _check_numbers(f"path.waypoints_m[{i}]", w, n=2)
     if not 0 <= s.landmarks.count <= MAX_LANDMARKS:

@@ -227,13 +227,10 @@ def load_run(path) -> Run:
         seeds = int(meta["seed"]), int(meta["world_seed"])
         origin, resolution = tuple(float(v) for v in meta["terrain_origin"]), float(meta["terrain_resolution"])
         if not (isinstance(meta["scenario_toml"], str) and len(origin) == 2 and max(map(abs, origin)) <= 1e8
-                and 1e-6 <= resolution <= 1e6):  # far wider than any scenario validate() accepts
-            raise ValueError("scenario_toml, terrain_origin (within 1e8 m) or terrain_resolution (1e-6 to 1e6 m)")
+                and 1e-6 <= resolution <= 1e8):  # far wider than any scenario validate() accepts
+            raise ValueError("scenario_toml, terrain_origin (within 1e8 m) or terrain_resolution (1e-6 to 1e8 m)")
     except (TypeError, KeyError, ValueError) as exc:
         raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
-    from .config import parse_scenario
-
-    parse_scenario(meta["scenario_toml"], f"{path}: its scenario", check=False)  # reports read it: fail now
     return Run(
         **{k: data[k] for k in _SCHEMA},
         geometry=geometry,

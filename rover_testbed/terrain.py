@@ -238,7 +238,7 @@ PARAM_RANGES = {
     "depth_ratio": ("num", 0.0, 10.0), "rim_ratio": ("num", 0.0, 10.0),
 }
 GRID_KEYS = ("size_m", "resolution_m")  # what every preset has, beside its generator's parameters
-MAX_CELLS = 4_000_000  # a 2000 x 2000 grid: the largest heightfield we build
+MAX_CELLS = 4_000_000  # 2000 x 2000 cells (2001 x 2001 heights): the largest heightfield we build
 MAX_HEIGHT_M = 1e4  # no terrain is higher or deeper than this (m); beyond it, a unit mistake
 
 
@@ -308,7 +308,7 @@ def generate(preset: str, world_seed: int, center, params: dict | None = None) -
     gen = GENERATORS[spec["generator"]]
     size = tuple(float(v) for v in spec["size_m"])
     res = float(spec["resolution_m"])
-    cells = (size[0] / res + 1) * (size[1] / res + 1)
+    cells = (size[0] / res) * (size[1] / res)
     if not (size[0] >= 2 * res and size[1] >= 2 * res and cells <= MAX_CELLS):
         raise InputError(f"terrain '{preset}': size_m {list(size)} at resolution_m {res} gives {cells:.0f} cells; "
                          f"it needs at least 2 x 2 and at most {MAX_CELLS}")

@@ -656,3 +656,28 @@ def test_a_scenario_that_cannot_be_utf8_is_refused():
     s.name = "bad\udcff"
     with pytest.raises(InputError, match="cannot be stored"):
         validate(s)
+
+
+def test_valid_inputs_near_the_limits_still_work(files, tmp_path):
+    from rover_testbed.config import load_scenario, validate
+
+    s = load_scenario("paper")
+    s.path.kind, s.path.waypoints_m = "waypoints", [(100, 20), (120, 20), (120, 35)]  # tuples, from the API
+    validate(s)
+    s = load_scenario("paper")
+    s.path.start_m = [500100.0, 4100020.0]  # map-grid (UTM) coordinates
+    s.path.radius_m, s.path.lap_time_s = 5.0, 3600.0  # a slow circle, 9 mm/s
+    validate(s)
+    big = tmp_path / "big.toml"  # the largest grid: 2000 x 2000 cells
+    big.write_text('name = "big"\n[terrain]\npreset = "flat"\n[terrain.params]\nsize_m = [500.0, 500.0]\n'
+                   "resolution_m = 0.25\n")
+    out = tmp_path / "big.npy"
+    assert main(["terrain", "flat", "--scenario", str(big), "--out", str(out)]) == 0
+    assert np.load(out).shape == (2001, 2001)
+
+
+def test_an_old_run_with_a_multiline_description_loads(capsys, files, tmp_path):
+    toml = load_run(files["run"]).scenario_toml.replace('description = "', 'description = "two\nlines ', 1)
+    old = _rewrite_run(files["run"], tmp_path / "old.npz", meta={"scenario_toml": toml})  # as 39334e1 wrote it
+    assert main(["slam", str(old), "--filter", "ekf", "--out", str(tmp_path / "e.npz")]) == 0
+    _fails(capsys, ["slam", str(old), "--report", str(tmp_path / "r.json")], None, "its scenario")
