@@ -21,7 +21,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError, is_finite_number
+from .errors import InputError, is_finite_number, plain_number
 from .paths import data_dir
 from .terrain import PARAM_RANGES
 
@@ -245,11 +245,7 @@ def _plain_numbers(obj) -> None:
             return [plain(x) for x in v]
         if isinstance(v, dict):
             return {k: plain(x) for k, x in v.items()}
-        if isinstance(v, numbers.Integral) and not isinstance(v, (bool, int)):
-            return int(v)
-        if isinstance(v, numbers.Real) and not isinstance(v, (bool, int, float)):
-            return float(v)
-        return v
+        return plain_number(v)
 
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)

@@ -1,5 +1,5 @@
 """The one exception type for bad user input (the CLI prints its message on one line and
-exits with status 2), and the check every numeric input shares."""
+exits with status 2), and what every numeric input shares: the check and the conversion."""
 
 import math
 import numbers
@@ -12,3 +12,12 @@ class InputError(Exception):
 def is_finite_number(value) -> bool:
     """A finite real number (Python's or numpy's), not a bool."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def plain_number(value):
+    """A numpy number as Python's (what JSON and TOML can store); anything else as it is."""
+    if isinstance(value, numbers.Integral) and not isinstance(value, (bool, int)):
+        return int(value)
+    if isinstance(value, numbers.Real) and not isinstance(value, (bool, int, float)):
+        return float(value)
+    return value

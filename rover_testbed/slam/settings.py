@@ -6,11 +6,10 @@ edge. Inside, every angle is in rad and every SD in SI units.
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import asdict, dataclass, fields
 from typing import Mapping
 
-from ..errors import InputError, is_finite_number
+from ..errors import InputError, is_finite_number, plain_number
 
 
 @dataclass(frozen=True)
@@ -61,15 +60,6 @@ MAX_SETTING = 1e6  # no SD or fraction in SI units is this large; squares must s
 _OPTIONAL = {"gate_probability", "gyro_sd", "encoder_sd", "mast_sd", "range_sd", "azimuth_sd", "elevation_sd"}
 
 
-def _plain(value):
-    """numpy scalars as Python numbers (they pass the checks and serialise to JSON)."""
-    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
-        return int(value)
-    if isinstance(value, numbers.Real) and not isinstance(value, (bool, int, float)):
-        return float(value)
-    return value
-
-
 def make_settings(cls, settings=None):
     """``settings`` as an instance of dataclass ``cls``: None (defaults), an instance, or a
     mapping of field names (unknown names raise InputError). Validated."""
@@ -82,7 +72,7 @@ def make_settings(cls, settings=None):
         unknown = sorted(set(settings) - known)
         if unknown:
             raise InputError(f"unknown filter setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        out = cls(**{k: _plain(v) for k, v in settings.items()})
+        out = cls(**{k: plain_number(v) for k, v in settings.items()})
     else:
         raise InputError(f"filter settings must be a mapping or {cls.__name__}, got {type(settings).__name__}")
     out.validate()
