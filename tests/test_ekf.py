@@ -79,6 +79,37 @@ def test_covariance_stays_symmetric_psd(noisy):
     assert flt.n_landmarks == len(np.unique(noisy.cam_landmark))
 
 
+@pytest.mark.parametrize("prepared", [True, False])
+def test_prediction_deferred_to_the_next_frame_equals_step_by_step(noisy, prepared):
+    """The steps' increments are composed among themselves and applied to the state when
+    it is next used; reading ``P`` after every step applies them one by one, as Eqs.
+    (17)-(24) do. Both give the same estimates, pose read-outs included, to round-off."""
+    def drive(every_step: bool):
+        flt = EkfSlam.from_run(noisy)
+        events = list(filter_events(noisy, 0.2))
+        if prepared:
+            flt.prepare(events)
+        poses = []
+        for ev in events:
+            if isinstance(ev, FrameEvent):
+                flt.update_frame(ev.mast, ev.ids, ev.z)
+            else:
+                flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+                if every_step:
+                    flt.P  # noqa: B018  (applies the pending motion now)
+                poses.append(flt.pose_estimate())
+        return flt, poses
+
+    lazy, p_lazy = drive(False)
+    eager, p_eager = drive(True)
+    assert eager._rover_changes > 5 * lazy._rover_changes  # one application a step, not a frame
+    for (a, Pa), (b, Pb) in zip(p_lazy, p_eager):
+        assert np.abs(a - b).max() < 1e-9
+        assert np.linalg.norm(Pa - Pb) <= 1e-9 * np.linalg.norm(Pb)
+    assert np.abs(lazy.x - eager.x).max() < 1e-9
+    assert np.abs(lazy.P - eager.P).max() <= 1e-9 * np.abs(eager.P).max()
+
+
 def test_gate_rejects_injected_outlier(noisy, noisy_est):
     bad = copy.deepcopy(noisy)
     # a re-observation late in the run: its landmark is already in the state

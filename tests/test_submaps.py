@@ -232,7 +232,7 @@ def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
 
     plain, p_plain = run(False)
     cut, p_cut = run(True)
-    assert plain._ahead.next == cut._ahead.next == len(plain._ahead.dt)
+    assert plain._prepared.ahead.next == cut._prepared.ahead.next == len(plain._prepared.ahead.dt)
     for (a, Pa), (b, Pb) in zip(p_plain, p_cut):
         assert np.abs(a - b).max() < 1e-4
         assert np.linalg.norm(Pa - Pb) < 1e-3 * np.linalg.norm(Pa)

@@ -35,8 +35,7 @@ import numpy as np
 
 from ..geometry import compose_gaussian, compose_points, inverse, inverse_compose, inverse_compose_points, wrap_angle
 from . import ekf_core as core
-from .events import FrameEvent, PredictEvent
-from .motion import IncrementsAhead, increment_of
+from .pending_motion import PendingMotion, PreparedMotion
 from .submap import JoiningFilter
 
 INC = core.ROVER  # the increment sits where EKF-SLAM keeps the rover pose: h sees from it
@@ -51,13 +50,12 @@ class BodyFixedSlam(JoiningFilter):
     """Robocentric local submaps joined into a global map."""
 
     name = "bodyfixed"
-    _acc = None  # per prepared step: the increments accumulated since the last frame (prepare())
 
     def _reset_local(self) -> None:
         self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
         self.slots: dict[int, int] = {}
-        self._pending = False  # an increment sits in the INC slot
-        self._slot_step = None  # which prepared step's accumulated increment the slot holds
+        self._pending = False  # the local map needs moving into the rover frame (_compound)
+        self.motion = PendingMotion(self._template.motion_noise, self._prepared)  # what the INC slot holds
         self._counts = {"features_added": 0, "readings_used": 0, "rejected": 0}
 
     def _local_counts(self) -> dict:
@@ -69,68 +67,30 @@ class BodyFixedSlam(JoiningFilter):
 
     # -- filter steps ------------------------------------------------------------------
     def prepare(self, events) -> None:
-        """Compute ahead what does not depend on the state, for the Run's ``events``.
-
-        The motion increments (Eq. (65)) start from the zero pose, and the slot restarts
-        empty after every camera frame (the map is moved into the rover frame there), so
-        the slot's content at every step, the increments accumulated since the last frame,
-        is known before the filter runs. It is computed here in one vectorised pass per
-        position within a segment between frames; :meth:`predict` and the read-outs then
-        use it while the events arrive in the same order. This
-        is the same arithmetic as the step-by-step path, done ahead, so online and offline
-        results are equal bit for bit (tested)."""
-        steps, pos, p = [], [], 0
-        for ev in events:
-            if isinstance(ev, PredictEvent):
-                steps.append(ev.step)
-                pos.append(p)
-                p += 1
-            elif isinstance(ev, FrameEvent):
-                p = 0
-        if not steps:
-            return
-        self._ahead = ahead = IncrementsAhead(steps, self._template.motion_noise)
-        pos = np.array(pos)
-        inc, P_inc = ahead.inc.copy(), ahead.Q.copy()
-        for k in range(1, int(pos.max()) + 1):  # inc_j = inc_{j-1} ⊕ dx_j within a segment
-            j = np.flatnonzero(pos == k)
-            inc[j], P_inc[j] = compose_gaussian(inc[j - 1], P_inc[j - 1], inc[j], P_inc[j])
-        finite = np.all(np.isfinite(inc), axis=1) & np.all(np.isfinite(P_inc), axis=(1, 2))
-        self._acc = {"pos": pos.tolist(), "inc": inc, "P": P_inc, "finite": finite.tolist()}
+        """Compute ahead what does not depend on the state, for the Run's ``events``: the
+        slot restarts empty after every camera frame (the map is moved into the rover
+        frame there), so its content at every step, the increments accumulated since the
+        last frame, is known before the filter runs (:class:`.pending_motion.PreparedMotion`)."""
+        self._prepared = self.motion.prepared = PreparedMotion(events, self._template.motion_noise)
 
     def predict(self, dt, v, omega) -> None:
         """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
 
         The slot holds the motion since the map was last moved into the rover frame: a new
         increment is composed onto it (``x <- x ⊕ dx``, covariances by the composition
-        Jacobians). Between frames the increment is uncorrelated with the map (a frame's
-        update correlates them, and the compounding that follows it empties the slot), so
-        only its own 6 x 6 block changes: O(1) a step. The map itself is moved (Eqs.
-        (70)-(74), O(n^2)) only when it is next used, at a camera frame or a join.
+        Jacobians, :class:`.pending_motion.PendingMotion`). Between frames the increment is
+        uncorrelated with the map (a frame's update correlates them, and the compounding
+        that follows it empties the slot), so only its own 6 x 6 block changes: O(1) a
+        step. The map itself is moved (Eqs. (70)-(74), O(n^2)) only when it is next used,
+        at a camera frame or a join.
         Departure: the paper moves it every step; with no reading in between, both give
         the same estimate to first order, and this costs O(1) instead of O(n^2) a step.
         """
-        ahead, acc = self._ahead, self._acc
-        j = ahead.take(dt) if ahead is not None else None
-        if j is not None and (acc["pos"][j] == 0 and not self._pending
-                              or acc["pos"][j] > 0 and self._slot_step == j - 1):
-            if not acc["finite"][j]:
-                raise core.FilterDiverged("non-finite motion increment in predict")
-            inc, P_inc = acc["inc"][j], acc["P"][j]  # what the lines below would compute
-        else:  # no prepared step, or the slot left the prepared path: compose here
-            if j is not None:
-                dx, Q = ahead.inc[j : j + 1], ahead.Q[j : j + 1]  # the step's own increment
-            else:
-                dx, Q = increment_of(dt, v, omega, self._template.motion_noise)
-            if self._pending:
-                dx, Q = compose_gaussian(self.buf.x[None, INC], self.buf.P[None, INC, INC], dx, Q)
-            inc, P_inc, j = dx[0], Q[0], None
-            if not (np.all(np.isfinite(inc)) and np.all(np.isfinite(P_inc))):
-                raise core.FilterDiverged("non-finite motion increment in predict")
+        self.motion.add(dt, v, omega)
+        inc, P_inc = self.motion.value()
         self.buf.x[INC] = inc
         self.buf.P[INC, INC] = P_inc
         self._pending = True
-        self._slot_step = j
 
     def update_frame(self, mast, ids, z):
         """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""
@@ -181,7 +141,7 @@ class BodyFixedSlam(JoiningFilter):
         x[INC] = 0.0
         x[BASE.start + 5] = wrap_angle(x[BASE.start + 5])
         self._pending = False
-        self._slot_step = None
+        self.motion.clear()
         self._anchor_moved()  # ^R X_B moved
 
     # -- read-outs (anchor and pose in it) and the local map in its base frame -----------
@@ -200,12 +160,7 @@ class BodyFixedSlam(JoiningFilter):
     def _pose_in_anchor(self):
         """The increment in the slot (zero after compounding), uncorrelated with the anchor
         between frames (Eq. (39), and the increment as in :meth:`predict`)."""
-        if not self._pending:
-            return _ZERO_POSE, _ZERO_COV
-        j = self._slot_step
-        if j is not None:  # prepared arrays are never written to: no copy needed
-            return self._acc["inc"][j], self._acc["P"][j]
-        return self.buf.x[INC].copy(), self.buf.P[INC, INC].copy()
+        return self.motion.value() if self._pending else (_ZERO_POSE, _ZERO_COV)
 
     def _local_map(self):
         """Rover pose, ids, landmarks and joint covariance in the base frame (for joining),

@@ -5,7 +5,13 @@ The mast pair is a per-frame temporary (see ``ekf_core.begin_frame``), not a lan
 
 * predict (Eqs. (17)-(24)): the step's state-free motion increment (Eq. (12) from the
   zero pose, computed ahead for a whole Run) composed onto the rover block; only P_RR and
-  P_Rm change (:func:`ekf_core.predict_block`), O(n).
+  P_Rm change (:func:`ekf_core.predict_block`), O(n). Deferred: the steps' increments since
+  the last frame are composed among themselves (:mod:`.pending_motion`, O(1) a step) and
+  applied to the state once, when it is next used (a frame, or a read of ``x`` / ``P``).
+  This is the same estimate: x ⊕ dx_1 ⊕ dx_2 = x ⊕ (dx_1 ⊕ dx_2), and by the chain rule
+  F = F_2 F_1 and the noise Jacobians agree too, so P_RR and P_Rm = F_2 F_1 P_Rm are the
+  step-by-step ones up to round-off (tests/test_ekf.py). Between frames the pose read-out
+  is the last frame's pose composed with the pending motion (:mod:`.readout`).
 * frame: re-observed landmarks are updated (Eqs. (32)-(37)), new ones augmented
   (Eqs. (29)-(31)); each reading costs O(n^2).
 
@@ -21,7 +27,9 @@ import numpy as np
 from ..camera_model import MastGeometry
 from ..geometry import compose, wrap_angle
 from . import ekf_core as core
-from .motion import IncrementsAhead, MotionNoise, increment_of
+from .motion import MotionNoise
+from .pending_motion import PendingMotion, PreparedMotion
+from .readout import AnchoredPoses
 from .settings import EkfSettings, make_settings
 
 
@@ -39,14 +47,14 @@ def _pick(value, default, floor: float = 0.0):
     return max(default, floor) if value is None else value
 
 
-class EkfSlam:
+class EkfSlam(AnchoredPoses):
     """EKF-SLAM filter; state in plain arrays ``x`` (n,) and ``P`` (n, n)."""
 
     name = "ekf"
     Settings = EkfSettings
 
     def __init__(self, pose0, pose_cov0, geom: MastGeometry, motion_noise: MotionNoise,
-                 R, mast_var: float, gate: float | None = None):
+                 R, mast_var: float, gate: float | None = None, prepared: PreparedMotion | None = None):
         x0 = np.concatenate([np.asarray(pose0, dtype=float), np.zeros(2)])
         P0 = np.zeros((8, 8))
         P0[core.ROVER, core.ROVER] = pose_cov0
@@ -60,7 +68,8 @@ class EkfSlam:
         self.features_added = 0  # landmarks ever appended to the state (Estimates doc)
         self.readings_used = 0  # readings that entered the state (augment or accepted update)
         self.rejected = 0  # readings rejected by the gate
-        self._ahead = None  # the Run's motion increments, computed by prepare()
+        self.motion = PendingMotion(motion_noise, prepared)  # since the state was last used
+        self._rover_changes = 0  # times the rover block changed (motion applied, frames)
 
     # -- construction from a Run -----------------------------------------------------
     @classmethod
@@ -82,26 +91,31 @@ class EkfSlam:
         cov0 = np.diag([s.init_pos_sd**2] * 3 + [s.init_ang_sd**2] * 3)
         return cls(pose0, cov0, run.geometry.mast, noise, R, _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
 
-    # -- state views -------------------------------------------------------------------
+    # -- state views (the pending motion applied first) ---------------------------------
     @property
     def x(self) -> np.ndarray:
+        self._apply_motion()
         return self.buf.x
 
     @property
     def P(self) -> np.ndarray:
+        self._apply_motion()
         return self.buf.P
 
-    @property
-    def pose(self) -> np.ndarray:
-        return self.buf.x[core.ROVER].copy()
+    # pose read-outs (AnchoredPoses): the rover block as the motion was last applied,
+    # composed with the motion pending since
+    def _anchor_key(self):
+        return self._rover_changes
 
-    @property
-    def pose_cov(self) -> np.ndarray:
-        return self.buf.P[core.ROVER, core.ROVER].copy()
+    def _anchor_parts(self):
+        return self.buf.x[core.ROVER].copy(), self.buf.P[core.ROVER, core.ROVER].copy()
 
-    def pose_estimate(self):
-        """Rover pose in G (6,) and its covariance (6, 6)."""
-        return self.pose, self.pose_cov
+    @staticmethod
+    def _resolve_anchors(parts):
+        return np.array([p[0] for p in parts]), np.array([p[1] for p in parts])
+
+    def _pose_in_anchor(self):
+        return self.motion.value()
 
     @property
     def n_landmarks(self) -> int:
@@ -119,36 +133,38 @@ class EkfSlam:
     # -- filter steps --------------------------------------------------------------------
     def prepare(self, events) -> None:
         """Compute the motion increments of the Run's steps ahead, in one pass: they do not
-        depend on the state (:class:`.motion.IncrementsAhead`)."""
-        self._ahead = IncrementsAhead.from_events(events, self.motion_noise)
+        depend on the state (:class:`.pending_motion.PreparedMotion`)."""
+        self.motion.prepared = PreparedMotion(events, self.motion_noise)
 
-    def predict(self, dt, v, omega, increment=None) -> None:
+    def predict(self, dt, v, omega) -> None:
         """Eqs. (17)-(24) over sub-steps ``dt`` (n,) s with speeds ``v`` (n,) m/s and
-        gyro rates ``omega`` (n, 3) rad/s.
+        gyro rates ``omega`` (n, 3) rad/s: the step's motion increment (Eq. (12)
+        integrated from the zero pose, with its covariance) is composed onto the pending
+        motion; :meth:`_apply_motion` puts it into the state when the state is next used.
+        O(1) a step."""
+        self.motion.add(dt, v, omega)
 
-        The step's motion increment ``dx`` (Eq. (12) integrated from the zero pose, with
-        its covariance ``Q_dx``) is composed onto the pose: ``x_R <- x_R ⊕ dx``,
-        ``F = d(x_R ⊕ dx)/d x_R`` (Eq. (23)) and ``Q_RR = J Q_dx J^T`` with
-        ``J = d(x_R ⊕ dx)/d dx`` (Eq. (21)). This is Eq. (12) from ``x_R`` itself (the
-        integration on the rotation does not depend on the frame; tested), except that the
-        random-walk process noise is added in the increment's frame. ``increment``:
-        ``(dx (6,), Q_dx (6, 6))`` from the caller; by default the one :meth:`prepare`
-        computed for these inputs, else it is computed here.
-        """
-        if increment is None and self._ahead is not None:
-            increment = self._ahead.increment(dt)
-        if increment is None:
-            inc, Q = increment_of(dt, v, omega, self.motion_noise)
-            increment = inc[0], Q[0]
-        dx, Q_dx = increment
+    def _apply_motion(self) -> None:
+        """The pending motion ``dx`` (covariance ``Q_dx``) onto the pose:
+        ``x_R <- x_R ⊕ dx``, ``F = d(x_R ⊕ dx)/d x_R`` (Eq. (23)) and ``Q_RR = J Q_dx J^T``
+        with ``J = d(x_R ⊕ dx)/d dx`` (Eq. (21)), O(n). This is Eq. (12) from ``x_R`` itself
+        (the integration on the rotation does not depend on the frame; tested), except
+        that the random-walk process noise is added in the increments' frames."""
+        if self.motion.empty:
+            return
+        dx, Q_dx = self.motion.value()
         x_r, F, J = compose(self.buf.x[core.ROVER], dx, jacobians=True)
         x_r[5] = wrap_angle(x_r[5])
         core.predict_block(self.buf, core.ROVER, x_r, F, J @ Q_dx @ J.T)
+        self.motion.clear()
+        self._rover_changes += 1
         core.check_health(self.buf, "predict", full=False)
 
     def update_frame(self, mast, ids, z) -> core.FrameStats:
         """One camera frame: mast reading [pan, tilt] (rad), landmark ids (m,), readings
         z (m, 3). Returns the frame's counts."""
+        self._apply_motion()
+        self._rover_changes += 1
         core.begin_frame(self.buf, mast, self.mast_var)
         stats = core.observe(self.buf, self.slots, ids, z, self.R, self.geom, self.gate)
         self.buf.x[5] = wrap_angle(self.buf.x[5])

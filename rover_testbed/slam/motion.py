@@ -22,7 +22,8 @@ Departures from the paper:
   slot holds the speed SD of :func:`speed_sd` instead.
 * The filters predict by composing each step's increment (Eq. (12) from the zero pose,
   :func:`motion_increments`, computed ahead for a Run by :class:`IncrementsAhead`) onto
-  their pose; the random-walk process noise then enters in the increment's frame.
+  their pose (:mod:`.pending_motion`); the random-walk process noise then enters in the
+  increment's frame.
 """
 
 from __future__ import annotations
@@ -215,22 +216,12 @@ class IncrementsAhead:
         self.Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
         self.next = 0
 
-    @classmethod
-    def from_events(cls, events, noise: MotionNoise) -> "IncrementsAhead":
-        """For the prediction events of a filter event stream (:mod:`.events`), in order."""
-        return cls([ev.step for ev in events if hasattr(ev, "step")], noise)
-
     def take(self, dt):
         """Index of the next prepared step if its sub-steps are ``dt`` (the same array), else None."""
         if self.next < len(self.dt) and self.dt[self.next] is dt:
             self.next += 1
             return self.next - 1
         return None
-
-    def increment(self, dt):
-        """``(inc (6,), Q (6, 6))`` of the next prepared step if it is ``dt``'s, else None."""
-        j = self.take(dt)
-        return None if j is None else (self.inc[j], self.Q[j])
 
 
 def increment_of(dt, v, omega, noise: MotionNoise):

@@ -24,7 +24,8 @@ from ..errors import InputError
 from ..geometry import compose_gaussian
 from .ekf import EkfSlam
 from .joining import GlobalMap
-from .motion import IncrementsAhead
+from .pending_motion import PreparedMotion
+from .readout import AnchoredPoses
 from .settings import EkfSettings, make_settings
 
 # Default threshold: this many camera frames' worth of readings (the median frame's count).
@@ -66,23 +67,19 @@ def local_block(P, slots: dict, pose_idx, *, order=None):
     return ids, idx, P[np.ix_(idx, idx)]
 
 
-class JoiningFilter:
+class JoiningFilter(AnchoredPoses):
     """What both submap filters share: the global map, the size threshold, the counters
     summed over finished submaps, and the read-outs in G.
 
-    Read-outs: the rover pose in G is ``A ⊕ b``, an *anchor* A (a pose in G, fixed until
-    the local frame moves: at a join, and for the body-fixed filter at every frame)
-    composed with the rover's pose b in the anchor's frame, uncorrelated with it.
-    :meth:`pose_later` returns a token (the anchor's index, b and its covariance) and
-    :meth:`resolve_poses` turns many tokens into poses in one batched pass; the runner
-    records tokens step by step and resolves them at the end. :meth:`pose_estimate` is the
-    same for one token.
+    Read-outs (:class:`~.readout.AnchoredPoses`): the rover pose in G is ``A ⊕ b``, an
+    anchor A in G that the local frame fixes (it moves at a join, and at every frame)
+    composed with the motion b pending since, uncorrelated with it.
 
-    A subclass keeps its local map and provides ``_reset_local()``, the counters
+    A subclass keeps its local map and provides ``_reset_local()`` (a new, empty local
+    map; the motion prepared for the Run is ``self._prepared``), the counters
     ``_local_counts()``, ``_local_map()`` (rover pose, ids, landmarks and joint covariance
-    in the base frame), ``_anchor_parts()`` (what fixes the current anchor, copied),
-    ``_resolve_anchors(parts)`` (anchor poses and covariances in G, batched) and
-    ``_pose_in_anchor()``; it calls ``_anchor_moved()`` when the anchor changes."""
+    in the base frame) and the anchor parts of :class:`~.readout.AnchoredPoses`; it calls
+    ``_anchor_moved()`` when the anchor changes."""
 
     Settings = SubmapSettings
 
@@ -91,8 +88,8 @@ class JoiningFilter:
         self.submap_size = int(submap_size)
         self.glob = GlobalMap(base_pose, base_cov)
         self._done = {"features_added": 0, "readings_used": 0, "rejected": 0}
-        self._anchors: list = []  # _anchor_parts() of every anchor a token refers to
-        self._ahead = None  # the Run's motion increments, computed by prepare()
+        self._prepared: PreparedMotion | None = None  # the Run's motion, by prepare()
+        self._anchor_version = 0
         self._reset_local()
         self._anchor_moved()
 
@@ -101,7 +98,7 @@ class JoiningFilter:
         s = make_settings(cls.Settings, settings)
         template = EkfSlam.from_run(run, s)
         size = s.submap_size if s.submap_size is not None else default_submap_size(run)
-        return cls(template, template.pose, template.pose_cov, size)
+        return cls(template, *template._anchor_parts(), size)  # its pose and covariance at t = 0, exactly
 
     def _join_if_full(self) -> None:
         """Join the local map into the global one once it holds ``submap_size`` landmarks;
@@ -116,32 +113,10 @@ class JoiningFilter:
 
     # -- read-outs in G ------------------------------------------------------------------
     def _anchor_moved(self) -> None:
-        self._anchor_current = False
+        self._anchor_version += 1
 
-    def pose_later(self):
-        """A token for the rover pose in G now, for :meth:`resolve_poses`."""
-        if not self._anchor_current:
-            self._anchors.append(self._anchor_parts())
-            self._anchor_current = True
-        b, cov_b = self._pose_in_anchor()
-        return len(self._anchors) - 1, b, cov_b
-
-    def resolve_poses(self, tokens):
-        """Poses (K, 6) and covariances (K, 6, 6) in G of K tokens from :meth:`pose_later`."""
-        k = np.array([t[0] for t in tokens], dtype=np.int64)
-        used, where = np.unique(k, return_inverse=True)
-        A, cov_A = self._resolve_anchors([self._anchors[i] for i in used])
-        b = np.array([t[1] for t in tokens]).reshape(-1, 6)
-        cov_b = np.array([t[2] for t in tokens]).reshape(-1, 6, 6)
-        return compose_gaussian(A[where], cov_A[where], b, cov_b)
-
-    def pose_estimate(self):
-        """Rover pose in G (6,) and its covariance (6, 6): one token, resolved."""
-        pose, cov = self.resolve_poses([self.pose_later()])
-        return pose[0], cov[0]
-
-    pose = property(lambda self: self.pose_estimate()[0])
-    pose_cov = property(lambda self: self.pose_estimate()[1])
+    def _anchor_key(self):
+        return self._anchor_version
 
     @property
     def n_submaps(self) -> int:
@@ -169,17 +144,24 @@ class SubmapSlam(JoiningFilter):
 
     def _reset_local(self) -> None:
         t = self._template
-        self.local = EkfSlam(np.zeros(6), np.zeros((6, 6)), t.geom, t.motion_noise, t.R, t.mast_var, t.gate)
+        self.local = EkfSlam(np.zeros(6), np.zeros((6, 6)), t.geom, t.motion_noise, t.R, t.mast_var, t.gate,
+                             prepared=self._prepared)
+
+    # the anchor is X_B ⊕ x_R^S, the local rover block as the local EKF last changed it;
+    # b is the local EKF's pending motion
+    def _anchor_key(self):
+        return self._anchor_version, self.local._anchor_key()
 
     def _anchor_parts(self):
-        return self.glob.base.copy(), self.glob.base_cov.copy()
+        return (self.glob.base.copy(), self.glob.base_cov.copy()) + self.local._anchor_parts()
 
     @staticmethod
     def _resolve_anchors(parts):
-        return np.array([p[0] for p in parts]), np.array([p[1] for p in parts])
+        X_B, cov_B, x_R, P_RR = (np.array([p[i] for p in parts]) for i in range(4))
+        return compose_gaussian(X_B, cov_B, x_R, P_RR)
 
     def _pose_in_anchor(self):
-        return self.local.pose, self.local.pose_cov  # copies
+        return self.local._pose_in_anchor()
 
     def _local_map(self):
         ids, idx, P = local_block(self.local.P, self.local.slots, np.arange(6))
@@ -194,10 +176,11 @@ class SubmapSlam(JoiningFilter):
 
     def prepare(self, events) -> None:
         """The Run's motion increments, computed ahead for every local submap's EKF."""
-        self._ahead = IncrementsAhead.from_events(events, self._template.motion_noise)
+        self._prepared = PreparedMotion(events, self._template.motion_noise)
+        self.local.motion.prepared = self._prepared
 
     def predict(self, dt, v, omega) -> None:
-        self.local.predict(dt, v, omega, self._ahead.increment(dt) if self._ahead is not None else None)
+        self.local.predict(dt, v, omega)
 
     def update_frame(self, mast, ids, z):
         stats = self.local.update_frame(mast, ids, z)
