@@ -278,15 +278,17 @@ def instrumented(funcs, exclusive: bool = False, before=None):
 
 def bench_breakdown(seed: int = 0):
     """Where each filter's time goes on the paper scenario: total and mean time per call
-    of its steps (prediction, camera frame, compounding, join, the shared frame update),
+    of its steps (increments ahead, prediction, camera frame, the pending motion applied,
+    compounding, join, the shared frame update),
     timed by wrapping those methods for one run of each filter."""
     print("== paper scenario: where the time goes (one run per filter, times per call) ==")
     from rover_testbed.slam import bodyfixed, ekf, ekf_core, joining, submap
 
     targets = {
-        "ekf": [(ekf.EkfSlam, "predict"), (ekf.EkfSlam, "update_frame"), (ekf_core, "observe")],
-        "submap": [(submap.SubmapSlam, "predict"), (submap.SubmapSlam, "update_frame"), (ekf_core, "observe"),
-                   (joining.GlobalMap, "join")],
+        "ekf": [(ekf.EkfSlam, "prepare"), (ekf.EkfSlam, "predict"), (ekf.EkfSlam, "update_frame"),
+                (ekf.EkfSlam, "_apply_motion"), (ekf_core, "observe")],
+        "submap": [(submap.SubmapSlam, "prepare"), (submap.SubmapSlam, "predict"), (submap.SubmapSlam, "update_frame"),
+                   (ekf.EkfSlam, "_apply_motion"), (ekf_core, "observe"), (joining.GlobalMap, "join")],
         "bodyfixed": [(bodyfixed.BodyFixedSlam, "prepare"), (bodyfixed.BodyFixedSlam, "predict"),
                       (bodyfixed.BodyFixedSlam, "update_frame"), (ekf_core, "observe"),
                       (bodyfixed.BodyFixedSlam, "_compound"), (joining.GlobalMap, "join")],

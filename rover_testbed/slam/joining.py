@@ -125,7 +125,7 @@ class GlobalMap:
             resid = -(x[a] - m_new[is_shared].ravel())  # b - C x with b = 0
             V = right_solve_lower_t(B, L)  # W_c L, so W_c S_c W_c^T = V V^T
             x += V @ solve_lower(L, resid)  # Eq. (57)
-            P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
+            P -= np.matmul(V, V.T, out=self.buf.scratch())  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
             self.fused += int(np.sum(is_shared))
         self.ids = self.ids + [lm_ids[i] for i in new_lm]
         self.joins += 1

@@ -36,7 +36,7 @@ def check_memory(run, name: str) -> None:
     """Raise InputError if the covariance over every landmark the Run sees cannot fit in
     memory: EKF-SLAM's state and the submap filters' global map hold all of them. Counted:
     8-byte n x n entries, 6 times over (a buffer with room to grow 2x in each dimension,
-    the old one while it grows, and an update's product of the same size)."""
+    the old one while it grows, and the work array of an update's product, 1.44 n^2)."""
     import os
 
     n_seen = len(np.unique(run.cam_landmark))
