@@ -135,7 +135,7 @@ def _run_logging_joins(run, name, settings, log):
     return est, local
 
 
-def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed_size=54, plot=None):
+def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed_size=54, plot=None, repeat=1):
     """Per-step cost of each filter as the map grows (paper scenario, more landmarks).
 
     The map grows twice: over a run (landmarks accumulate), and with the density. Columns:
@@ -147,8 +147,9 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
     can overshoot the threshold, so the local map is bounded by the size plus one frame.
     The 2000-landmark run is cut to 100 s: EKF-SLAM's frame update is O(N^2) in a state of
     up to 3000 entries there. ``plot``: also write a figure of the per-step costs over each
-    run to that PNG path."""
-    print("== per-step cost as the map grows (paper scenario; ms per 0.2 s step, first / last quarter of the run) ==")
+    run to that PNG path. ``repeat``: runs of each case, the fastest kept."""
+    print("== per-step cost as the map grows (paper scenario; ms per 0.2 s step, first / last quarter of the run; "
+          f"fastest of {repeat}) ==")
     print("| landmarks | run | filter | submap size | filtered state max (lm) | all in | local (no joins) | "
           "joins | ms per join, mean (last, global lm after it) | total s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -161,15 +162,21 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
             run = simulate(s)
             cases = [("ekf", None), ("submap", None), ("bodyfixed", None), ("submap", fixed_size), ("bodyfixed", fixed_size)]
             for name, size in cases:
-                log.clear()
-                est, local = _run_logging_joins(run, name, {} if size is None else {"submap_size": size}, log)
+                best = None
+                for _ in range(repeat):  # keep the least disturbed run (the estimates are the same)
+                    log.clear()
+                    est, local = _run_logging_joins(run, name, {} if size is None else {"submap_size": size}, log)
+                    if best is None or est.wall_time < best[0].wall_time:
+                        best = est, local, list(log)
+                est, local, joins_log = best
                 first, last = est.t <= 0.25 * duration, est.t > 0.75 * duration
 
                 def ms(x, sel):
                     return f"{1e3 * x[sel].mean():.2f}"
 
-                if log:
-                    joins = f"{len(log)} | {1e3 * np.mean([d for _, d, _ in log]):.1f} ({1e3 * log[-1][1]:.1f}, {log[-1][2]})"
+                if joins_log:
+                    joins = (f"{len(joins_log)} | {1e3 * np.mean([d for _, d, _ in joins_log]):.1f} "
+                             f"({1e3 * joins_log[-1][1]:.1f}, {joins_log[-1][2]})")
                 else:
                     joins = "- | -"
                 size_txt = "-" if name == "ekf" else (f"{size}" if size else "default")
@@ -309,7 +316,7 @@ def main(argv=None):
     ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "breakdown", "update", "growth", "submap"])
     ap.add_argument("--seeds", type=positive_int, default=3)
-    ap.add_argument("--repeat", type=positive_int, default=3, help="runs per filter and seed in 'paper' (best kept)")
+    ap.add_argument("--repeat", type=positive_int, default=3, help="runs per filter and seed in 'paper', per case in 'growth' (the fastest kept)")
     ap.add_argument("--plot", metavar="PNG", help="'growth': also write a figure of the per-step costs")
     args = ap.parse_args(argv)
     if args.plot is not None:
@@ -325,7 +332,7 @@ def main(argv=None):
     if args.what in ("all", "update"):
         bench_update()
     if args.what in ("all", "growth"):
-        bench_growth(plot=args.plot)
+        bench_growth(plot=args.plot, repeat=args.repeat)
     if args.what in ("all", "submap"):
         bench_submap(seeds=args.seeds)
 
