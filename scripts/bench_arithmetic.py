@@ -8,9 +8,9 @@ Every product whose cost grows with the state is counted from the shapes it runs
 as the code runs it (a multiply-add is 2 flops; ``V @ V.T`` is the symmetric rank-k
 product numpy hands to BLAS syrk, ``n (n + 1) k``); what is O(1) or O(k) in the readings
 (camera Jacobians, pose compositions) is left out, so each filter's count is a lower
-bound on its work. The gain multiplies the block-sparse H as a dense matrix, as the code
-does; counting only H's nonzeros would lower EKF-SLAM's count the most. At the same flop rate, wall times would be in the ratio of the
-counts: for body-fixed / EKF to go below its flop ratio, the body-fixed filter would have
+bound on its work. The gain multiplies H by its blocks (the sensor columns and one 3 x 3
+block per reading), as the code does. At the same flop rate, wall times would be in the
+ratio of the counts: for body-fixed / EKF to go below its flop ratio, the body-fixed filter would have
 to run its arithmetic faster per flop than EKF-SLAM does. The per-kernel rates (exclusive
 time) are a check on the counts: none may exceed the machine's peak, printed first.
 Reports ratios and rates; never asserts on time. Run it on a quiet machine.
@@ -52,10 +52,10 @@ def kernel_flops(name: str, args) -> int:
         buf, r = args[0], args[1]
         d = r.stop - r.start
         return 2 * d * d * buf.n + 2 * d**3
-    if name == "update_stacked":  # B = P[:, idx] H^T, S = H B[idx], chol(S)
+    if name == "update_stacked":  # B = P H^T and S = H B by H's blocks, chol(S)
         buf, sensor, slots = args[0], args[1], args[2]
         m = 3 * len(slots)
-        c = len(sensor) + m
+        c = len(sensor) + 3  # H's nonzeros in a row
         return 2 * buf.n * c * m + 2 * m * c * m + m**3 // 3
     if name == "_correct":  # V = B L^-T (trsm), x += V a, P -= V V^T (syrk, then the subtraction)
         n, k = args[1].shape

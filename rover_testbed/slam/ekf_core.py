@@ -220,23 +220,26 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate
     the landmark at ``slots_j[i]``; ``H_sensor`` (m, 3, len(sensor)), ``H_lm`` (m, 3, 3),
     residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each.
 
-    The EKF update with the block-sparse ``H`` of the whole frame (``P H^T`` from the
-    touched columns only, then :func:`_correct`), so one rank-3m correction
-    ``P -= V V^T`` replaces m rank-3 ones: the same O(n^2 m) flops in one BLAS pass instead
-    of m passes over P. With a ``gate``, each reading is gated on its own NIS against the
-    prior (its 3 x 3 block of the stacked S) and the rejected ones are left out of the
-    update. Returns the accepted mask (m,) and the NIS of every reading (m,) (None
-    without a gate).
+    The EKF update with the block-sparse ``H`` of the whole frame, then
+    :func:`_correct`, so one rank-3m correction ``P -= V V^T`` replaces m rank-3 ones: the
+    same O(n^2 m) flops in one BLAS pass instead of m passes over P. ``B = P H^T`` and
+    ``S = H P H^T`` are computed from H's blocks (the sensor columns, dense, and one 3 x 3
+    block per reading), O(n m (len(sensor) + 3)) instead of the dense O(n m (len(sensor) +
+    3 m)). With a ``gate``, each reading is gated on its own NIS against the prior (its
+    3 x 3 block of the stacked S) and the rejected ones are left out of the update.
+    Returns the accepted mask (m,) and the NIS of every reading (m,) (None without a gate).
     """
-    m, ns = len(slots_j), len(sensor)
-    idx = np.concatenate([sensor, (np.asarray(slots_j)[:, None] + np.arange(3)).ravel()])
-    H = np.zeros((3 * m, ns + 3 * m))
-    H[:, :ns] = np.asarray(H_sensor).reshape(3 * m, ns)
-    blocks = (np.arange(m), slice(None), np.arange(m), slice(None))  # the m diagonal 3 x 3 blocks
-    H[:, ns:].reshape(m, 3, m, 3)[blocks] = H_lm
+    m = len(slots_j)
+    lm = (np.asarray(slots_j)[:, None] + np.arange(3)).ravel()  # (3m,) the landmarks' entries
+    H_s = np.asarray(H_sensor, dtype=float).reshape(3 * m, len(sensor))
+    H_lm = np.asarray(H_lm, dtype=float).reshape(m, 3, 3)
     r = np.asarray(r, dtype=float).reshape(m, 3)
-    B = buf.P[:, idx] @ H.T
-    S = H @ B[idx]
+    P = buf.P
+    B = P[:, sensor] @ H_s.T  # (n, 3m): P H^T, the sensor columns' part
+    B += np.einsum("nmj,mij->nmi", P[:, lm].reshape(-1, m, 3), H_lm).reshape(-1, 3 * m)  # and each landmark's
+    S = H_s @ B[sensor]  # H B, the same two parts
+    S += (H_lm @ B[lm].reshape(m, 3, 3 * m)).reshape(3 * m, 3 * m)
+    blocks = (np.arange(m), slice(None), np.arange(m), slice(None))  # the m diagonal 3 x 3 blocks
     S.reshape(m, 3, m, 3)[blocks] += R
     S = 0.5 * (S + S.T)
     ok, nis = np.ones(m, dtype=bool), None
