@@ -316,7 +316,8 @@ def main(argv=None):
     ap = Parser(description=__doc__.splitlines()[0])
     ap.add_argument("what", nargs="?", default="all", choices=["all", "paper", "breakdown", "update", "growth", "submap"])
     ap.add_argument("--seeds", type=positive_int, default=3)
-    ap.add_argument("--repeat", type=positive_int, default=3, help="runs per filter and seed in 'paper', per case in 'growth' (the fastest kept)")
+    ap.add_argument("--repeat", type=positive_int, default=3,
+                    help="runs per filter and seed in 'paper', per case in 'growth' (the fastest kept)")
     ap.add_argument("--plot", metavar="PNG", help="'growth': also write a figure of the per-step costs")
     args = ap.parse_args(argv)
     if args.plot is not None:

@@ -79,35 +79,48 @@ def test_covariance_stays_symmetric_psd(noisy):
     assert flt.n_landmarks == len(np.unique(noisy.cam_landmark))
 
 
-@pytest.mark.parametrize("prepared", [True, False])
-def test_prediction_deferred_to_the_next_frame_equals_step_by_step(noisy, prepared):
+@pytest.mark.parametrize("name, prepared", [("ekf", True), ("ekf", False), ("submap", True)])
+def test_prediction_deferred_to_the_next_frame_equals_step_by_step(noisy, name, prepared):
     """The steps' increments are composed among themselves and applied to the state when
     it is next used; reading ``P`` after every step applies them one by one, as Eqs.
-    (17)-(24) do. Both give the same estimates, pose read-outs included, to round-off."""
+    (17)-(24) do. Both give the same estimates, pose read-outs included, to round-off (the
+    submap filter: its local EKF)."""
     def drive(every_step: bool):
-        flt = EkfSlam.from_run(noisy)
+        flt = FILTERS[name].from_run(noisy, {} if name == "ekf" else {"submap_size": 10})
         events = list(filter_events(noisy, 0.2))
         if prepared:
             flt.prepare(events)
-        poses = []
+        tokens = []
         for ev in events:
             if isinstance(ev, FrameEvent):
                 flt.update_frame(ev.mast, ev.ids, ev.z)
             else:
                 flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
                 if every_step:
-                    flt.P  # noqa: B018  (applies the pending motion now)
-                poses.append(flt.pose_estimate())
-        return flt, poses
+                    (flt if name == "ekf" else flt.local).P  # noqa: B018  (applies the pending motion now)
+                tokens.append(flt.pose_later())
+        return flt, *flt.resolve_poses(tokens)
 
-    lazy, p_lazy = drive(False)
-    eager, p_eager = drive(True)
-    assert eager._rover_changes > 5 * lazy._rover_changes  # one application a step, not a frame
-    for (a, Pa), (b, Pb) in zip(p_lazy, p_eager):
-        assert np.abs(a - b).max() < 1e-9
-        assert np.linalg.norm(Pa - Pb) <= 1e-9 * np.linalg.norm(Pb)
-    assert np.abs(lazy.x - eager.x).max() < 1e-9
-    assert np.abs(lazy.P - eager.P).max() <= 1e-9 * np.abs(eager.P).max()
+    lazy, pose_lazy, cov_lazy = drive(False)
+    eager, pose_eager, cov_eager = drive(True)
+    assert len(eager._anchors) > 5 * len(lazy._anchors)  # one application a step, not a frame
+    assert np.abs(pose_lazy - pose_eager).max() < 1e-9
+    assert np.max(np.linalg.norm(cov_lazy - cov_eager, axis=(1, 2)) / np.linalg.norm(cov_eager, axis=(1, 2))) < 1e-9
+    (ids_a, m_a, c_a), (ids_b, m_b, c_b) = lazy.landmark_estimates(), eager.landmark_estimates()
+    assert np.array_equal(ids_a, ids_b) and np.abs(m_a - m_b).max() < 1e-9
+    assert np.abs(c_a - c_b).max() <= 1e-9 * np.abs(c_b).max()
+
+
+def test_pose_read_out_is_the_state_and_follows_writes_to_it(noisy):
+    flt, frame = filter_at(noisy, 20.0)
+    flt.update_frame(frame.mast, frame.ids, frame.z)
+    pose, cov = flt.pose_estimate()  # nothing pending after a frame: the rover block itself
+    assert np.array_equal(pose, flt.buf.x[:6]) and np.array_equal(cov, flt.buf.P[:6, :6])
+    before = flt.pose_later()
+    flt.x[0] += 1.0  # a write through the documented view
+    poses, _ = flt.resolve_poses([before, flt.pose_later()])
+    assert poses[1, 0] - poses[0, 0] == pytest.approx(1.0, abs=1e-12)
+    assert flt.pose[0] == poses[1, 0]
 
 
 def test_gate_rejects_injected_outlier(noisy, noisy_est):

@@ -35,7 +35,8 @@ import numpy as np
 
 from ..geometry import compose_gaussian, compose_points, inverse, inverse_compose, inverse_compose_points, wrap_angle
 from . import ekf_core as core
-from .pending_motion import PendingMotion, PreparedMotion
+from .pending_motion import PendingMotion
+from .readout import stack_parts
 from .submap import JoiningFilter
 
 INC = core.ROVER  # the increment sits where EKF-SLAM keeps the rover pose: h sees from it
@@ -43,7 +44,6 @@ MAST = core.MAST
 BASE = slice(8, 14)
 FIRST_LANDMARK = 14
 MOVING = slice(8, None)  # what compounding moves: the base pose and the landmarks
-_ZERO_POSE, _ZERO_COV = np.zeros(6), np.zeros((6, 6))
 
 
 class BodyFixedSlam(JoiningFilter):
@@ -66,12 +66,12 @@ class BodyFixedSlam(JoiningFilter):
         return len(self.slots)
 
     # -- filter steps ------------------------------------------------------------------
-    def prepare(self, events) -> None:
-        """Compute ahead what does not depend on the state, for the Run's ``events``: the
-        slot restarts empty after every camera frame (the map is moved into the rover
-        frame there), so its content at every step, the increments accumulated since the
-        last frame, is known before the filter runs (:class:`.pending_motion.PreparedMotion`)."""
-        self._prepared = self.motion.prepared = PreparedMotion(events, self._template.motion_noise)
+    def _motion(self):
+        """The increment slot's motion; the slot restarts empty after every camera frame
+        (the map is moved into the rover frame there), so its content at every step, the
+        increments accumulated since the last frame, is known before the filter runs and
+        :meth:`prepare` computes it ahead."""
+        return self.motion
 
     def predict(self, dt, v, omega) -> None:
         """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
@@ -95,6 +95,7 @@ class BodyFixedSlam(JoiningFilter):
     def update_frame(self, mast, ids, z):
         """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""
         t = self._template
+        self._anchor_moved()  # the update moves ^R X_B (and compounding below, again)
         core.begin_frame(self.buf, mast, t.mast_var)
         stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate)
         self._pending = True  # new landmarks sit in the frame before the increment
@@ -153,14 +154,14 @@ class BodyFixedSlam(JoiningFilter):
 
     @staticmethod
     def _resolve_anchors(parts):
-        X_B, cov_B, R_XB, P_BB = (np.array([p[i] for p in parts]) for i in range(4))
+        X_B, cov_B, R_XB, P_BB = stack_parts(parts, 4)
         inv, J_inv = inverse(R_XB, jacobians=True)
         return compose_gaussian(X_B, cov_B, inv, J_inv @ P_BB @ np.swapaxes(J_inv, 1, 2))
 
     def _pose_in_anchor(self):
-        """The increment in the slot (zero after compounding), uncorrelated with the anchor
+        """The increment in the slot (None after compounding), uncorrelated with the anchor
         between frames (Eq. (39), and the increment as in :meth:`predict`)."""
-        return self.motion.value() if self._pending else (_ZERO_POSE, _ZERO_COV)
+        return None if self.motion.empty else self.motion.value()
 
     def _local_map(self):
         """Rover pose, ids, landmarks and joint covariance in the base frame (for joining),

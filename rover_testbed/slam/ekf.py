@@ -10,8 +10,9 @@ The mast pair is a per-frame temporary (see ``ekf_core.begin_frame``), not a lan
   applied to the state once, when it is next used (a frame, or a read of ``x`` / ``P``).
   This is the same estimate: x ⊕ dx_1 ⊕ dx_2 = x ⊕ (dx_1 ⊕ dx_2), and by the chain rule
   F = F_2 F_1 and the noise Jacobians agree too, so P_RR and P_Rm = F_2 F_1 P_Rm are the
-  step-by-step ones up to round-off (tests/test_ekf.py). Between frames the pose read-out
-  is the last frame's pose composed with the pending motion (:mod:`.readout`).
+  step-by-step ones up to round-off (tests/test_ekf.py). The pose read-out is the rover
+  block as the state last changed (a frame, or a read of ``x`` / ``P``) composed with the
+  motion pending since (:mod:`.readout`).
 * frame: re-observed landmarks are updated (Eqs. (32)-(37)), new ones augmented
   (Eqs. (29)-(31)); each reading costs O(n^2).
 
@@ -29,7 +30,7 @@ from ..geometry import compose, wrap_angle
 from . import ekf_core as core
 from .motion import MotionNoise
 from .pending_motion import PendingMotion, PreparedMotion
-from .readout import AnchoredPoses
+from .readout import AnchoredPoses, stack_parts
 from .settings import EkfSettings, make_settings
 
 
@@ -69,7 +70,7 @@ class EkfSlam(AnchoredPoses):
         self.readings_used = 0  # readings that entered the state (augment or accepted update)
         self.rejected = 0  # readings rejected by the gate
         self.motion = PendingMotion(motion_noise, prepared)  # since the state was last used
-        self._rover_changes = 0  # times the rover block changed (motion applied, frames)
+        self._rover_changes = 0  # times the rover block may have changed (motion applied, frames, writes)
 
     # -- construction from a Run -----------------------------------------------------
     @classmethod
@@ -91,19 +92,21 @@ class EkfSlam(AnchoredPoses):
         cov0 = np.diag([s.init_pos_sd**2] * 3 + [s.init_ang_sd**2] * 3)
         return cls(pose0, cov0, run.geometry.mast, noise, R, _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
 
-    # -- state views (the pending motion applied first) ---------------------------------
+    # -- state views: the pending motion applied first; the caller may write to them ------
     @property
     def x(self) -> np.ndarray:
         self._apply_motion()
+        self._rover_changes += 1  # a write through the view may move the pose: a new anchor
         return self.buf.x
 
     @property
     def P(self) -> np.ndarray:
         self._apply_motion()
+        self._rover_changes += 1
         return self.buf.P
 
-    # pose read-outs (AnchoredPoses): the rover block as the motion was last applied,
-    # composed with the motion pending since
+    # pose read-outs (AnchoredPoses): the rover block as the state last changed, composed
+    # with the motion pending since
     def _anchor_key(self):
         return self._rover_changes
 
@@ -112,10 +115,10 @@ class EkfSlam(AnchoredPoses):
 
     @staticmethod
     def _resolve_anchors(parts):
-        return np.array([p[0] for p in parts]), np.array([p[1] for p in parts])
+        return stack_parts(parts, 2)
 
     def _pose_in_anchor(self):
-        return self.motion.value()
+        return None if self.motion.empty else self.motion.value()
 
     @property
     def n_landmarks(self) -> int:
@@ -128,6 +131,7 @@ class EkfSlam(AnchoredPoses):
             return ids, np.zeros((0, 3)), np.zeros((0, 3, 3))
         j = np.array([self.slots[i] for i in ids])
         rows = j[:, None] + np.arange(3)[None, :]
+        # the pending motion changes only the rover's rows: the landmark blocks are current
         return ids, self.buf.x[rows], self.buf.P[rows[:, :, None], rows[:, None, :]]
 
     # -- filter steps --------------------------------------------------------------------

@@ -69,6 +69,16 @@ class StateBuffer:
         self._P[:need, s] = 0.0
         return s
 
+    def copy(self, room: int = 0) -> "StateBuffer":
+        """An independent copy with room for ``room`` more entries, and no more: the spare
+        capacity and the work array are not copied."""
+        out = StateBuffer.__new__(StateBuffer)
+        cap = self.n + room
+        out._x, out._P, out.n, out._scratch = np.zeros(cap), np.zeros((cap, cap)), self.n, None
+        out._x[: self.n] = self.x
+        out._P[: self.n, : self.n] = self.P
+        return out
+
     def scratch(self) -> np.ndarray:
         """A contiguous (n, n) work array for products the size of P, kept between calls
         (its contents are whatever the last user left). A fresh n x n temporary at every

@@ -46,6 +46,13 @@ class GlobalMap:
     x = property(lambda self: self.buf.x, doc="State mean (6 + 3N,), a view.")
     P = property(lambda self: self.buf.P, doc="Covariance (6 + 3N, 6 + 3N), a view.")
 
+    def copy(self, room: int = 0) -> "GlobalMap":
+        """An independent copy with room for ``room`` more state entries (a join appends
+        3 per new landmark)."""
+        out = GlobalMap.__new__(GlobalMap)
+        out.buf, out.ids, out.joins, out.fused = self.buf.copy(room), list(self.ids), self.joins, self.fused
+        return out
+
     @property
     def base(self) -> np.ndarray:
         return self.x[:6]
@@ -125,7 +132,7 @@ class GlobalMap:
             resid = -(x[a] - m_new[is_shared].ravel())  # b - C x with b = 0
             V = right_solve_lower_t(B, L)  # W_c L, so W_c S_c W_c^T = V V^T
             x += V @ solve_lower(L, resid)  # Eq. (57)
-            P -= np.matmul(V, V.T, out=self.buf.scratch())  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
+            P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
             self.fused += int(np.sum(is_shared))
         self.ids = self.ids + [lm_ids[i] for i in new_lm]
         self.joins += 1

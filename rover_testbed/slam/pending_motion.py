@@ -20,6 +20,7 @@ import numpy as np
 
 from ..geometry import compose_gaussian
 from .ekf_core import FilterDiverged
+from .events import PredictEvent
 from .motion import IncrementsAhead, MotionNoise, increment_of
 
 
@@ -32,7 +33,7 @@ class PreparedMotion:
     def __init__(self, events, noise: MotionNoise):
         steps, pos, p = [], [], 0
         for ev in events:
-            if hasattr(ev, "step"):  # a prediction event
+            if isinstance(ev, PredictEvent):
                 steps.append(ev.step)
                 pos.append(p)
                 p += 1
@@ -70,7 +71,9 @@ class PendingMotion:
         on a non-finite increment."""
         prep = self.prepared
         j = prep.ahead.take(dt) if prep is not None else None
-        if j is not None and (prep.pos[j] == 0 and self.empty or prep.pos[j] > 0 and self.step == j - 1):
+        # the prepared value holds while the motion follows the prepared path: empty at the
+        # first step of a segment, then holding the previous prepared step's accumulation
+        if j is not None and ((prep.pos[j] == 0 and self.empty) or (prep.pos[j] > 0 and self.step == j - 1)):
             if not prep.finite[j]:
                 raise FilterDiverged("non-finite motion increment in predict")
             self.inc, self.cov, self.step = prep.inc[j], prep.cov[j], j  # read-only views: never written

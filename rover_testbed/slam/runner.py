@@ -35,12 +35,14 @@ MEMORY_FRACTION = 0.8  # of the machine's memory, at most, for the filter's cova
 def check_memory(run, name: str) -> None:
     """Raise InputError if the covariance over every landmark the Run sees cannot fit in
     memory: EKF-SLAM's state and the submap filters' global map hold all of them. Counted:
-    8-byte n x n entries, 6 times over (a buffer with room to grow 2x in each dimension,
-    the old one while it grows, and the work array of an update's product, 1.44 n^2)."""
+    8-byte n x n entries, 6.5 times over: EKF-SLAM's buffer with room to grow 2x in each
+    dimension (4), the old one while it grows (1) and the work array of an update's
+    product (1.44); a submap filter's global map (4), the copy its final read-out joins the
+    last submap into (1) and that join's product (1)."""
     import os
 
     n_seen = len(np.unique(run.cam_landmark))
-    need = 8.0 * (8 + 3 * n_seen) ** 2 * 6
+    need = 8.0 * (8 + 3 * n_seen) ** 2 * 6.5
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # not on this platform: no check

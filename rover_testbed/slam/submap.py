@@ -15,7 +15,6 @@ with the last, unfinished submap.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +24,7 @@ from ..geometry import compose_gaussian
 from .ekf import EkfSlam
 from .joining import GlobalMap
 from .pending_motion import PreparedMotion
-from .readout import AnchoredPoses
+from .readout import AnchoredPoses, stack_parts
 from .settings import EkfSettings, make_settings
 
 # Default threshold: this many camera frames' worth of readings (the median frame's count).
@@ -76,7 +75,8 @@ class JoiningFilter(AnchoredPoses):
     composed with the motion b pending since, uncorrelated with it.
 
     A subclass keeps its local map and provides ``_reset_local()`` (a new, empty local
-    map; the motion prepared for the Run is ``self._prepared``), the counters
+    map; the motion prepared for the Run is ``self._prepared``), ``_motion()`` (the local
+    map's :class:`~.pending_motion.PendingMotion`), the counters
     ``_local_counts()``, ``_local_map()`` (rover pose, ids, landmarks and joint covariance
     in the base frame) and the anchor parts of :class:`~.readout.AnchoredPoses`; it calls
     ``_anchor_moved()`` when the anchor changes."""
@@ -98,7 +98,12 @@ class JoiningFilter(AnchoredPoses):
         s = make_settings(cls.Settings, settings)
         template = EkfSlam.from_run(run, s)
         size = s.submap_size if s.submap_size is not None else default_submap_size(run)
-        return cls(template, *template._anchor_parts(), size)  # its pose and covariance at t = 0, exactly
+        return cls(template, *template.pose_estimate(), size)
+
+    def prepare(self, events) -> None:
+        """The Run's motion, computed ahead (:class:`.pending_motion.PreparedMotion`) for
+        the pending motion of this and every later local map (``_motion()``)."""
+        self._prepared = self._motion().prepared = PreparedMotion(events, self._template.motion_noise)
 
     def _join_if_full(self) -> None:
         """Join the local map into the global one once it holds ``submap_size`` landmarks;
@@ -131,7 +136,7 @@ class JoiningFilter(AnchoredPoses):
 
     def landmark_estimates(self):
         """Global landmarks, with the current submap joined into a copy of the map."""
-        glob = copy.deepcopy(self.glob)
+        glob = self.glob.copy(room=3 * self.n_landmarks)
         if self.n_landmarks:
             glob.join(*self._local_map())
         return glob.landmark_estimates()
@@ -157,8 +162,7 @@ class SubmapSlam(JoiningFilter):
 
     @staticmethod
     def _resolve_anchors(parts):
-        X_B, cov_B, x_R, P_RR = (np.array([p[i] for p in parts]) for i in range(4))
-        return compose_gaussian(X_B, cov_B, x_R, P_RR)
+        return compose_gaussian(*stack_parts(parts, 4))
 
     def _pose_in_anchor(self):
         return self.local._pose_in_anchor()
@@ -174,10 +178,8 @@ class SubmapSlam(JoiningFilter):
     def n_landmarks(self) -> int:
         return self.local.n_landmarks
 
-    def prepare(self, events) -> None:
-        """The Run's motion increments, computed ahead for every local submap's EKF."""
-        self._prepared = PreparedMotion(events, self._template.motion_noise)
-        self.local.motion.prepared = self._prepared
+    def _motion(self):
+        return self.local.motion
 
     def predict(self, dt, v, omega) -> None:
         self.local.predict(dt, v, omega)
