@@ -1,6 +1,6 @@
-"""The dense arithmetic each filter does on the paper scenario, counted kernel by kernel,
-and the flop rate each reaches: how far the body-fixed / EKF time ratio could go in any
-implementation of these algorithms.
+"""The arithmetic each filter does on the paper scenario, counted kernel by kernel, and
+the flop rate each reaches: what the body-fixed / EKF time ratio would be at equal flop
+rates, and how much faster per flop the body-fixed filter would have to run to go below.
 
     .venv/bin/python scripts/bench_arithmetic.py [--seed S] [--sizes 30,54,80,120,180] [--landmarks N]
 
@@ -134,7 +134,7 @@ def main(argv=None):
     run = simulate(scenario)
     run_filter(run, "ekf")  # warm-up
 
-    print(f"\n== dense arithmetic per kernel (paper scenario, {scenario.landmarks.count} landmarks, seed {args.seed}; "
+    print(f"\n== arithmetic per kernel (paper scenario, {scenario.landmarks.count} landmarks, seed {args.seed}; "
           "Mflop, and GFlop/s in its own time) ==")
     kernels = [k for _, k in KERNELS]
     print("| filter | " + " | ".join(kernels) + " | total Mflop | vs ekf | wall s (best of 3) | vs ekf | GFlop/s |")
