@@ -81,8 +81,9 @@ class StateBuffer:
 
     def scratch(self) -> np.ndarray:
         """A contiguous (n, n) work array for products the size of P, kept between calls
-        (its contents are whatever the last user left). A fresh n x n temporary at every
-        update costs the page faults of a new allocation: 30 % of the update at n = 2400."""
+        (its contents are whatever the last user left): a fresh n x n temporary at every
+        update costs the page faults of a new allocation, which grows with n. The filter
+        updates (:func:`_correct`) use it; a join, rare, allocates its own."""
         need = self.n * self.n
         if self._scratch is None or len(self._scratch) < need:
             self._scratch = None  # let the old one go first
