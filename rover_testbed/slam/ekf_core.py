@@ -33,9 +33,11 @@ class FilterDiverged(RuntimeError):
 class StateBuffer:
     """State mean ``x`` and covariance ``P`` with room to grow (amortised O(n) appends)."""
 
-    def __init__(self, x0, P0, capacity: int = 64):
+    def __init__(self, x0, P0, capacity: int | None = None):
+        """``capacity``: entries before the first reallocation; by default twice the
+        state's size (at least 64)."""
         n = len(x0)
-        cap = max(capacity, 2 * n)
+        cap = max(64, 2 * n) if capacity is None else max(capacity, n)
         self._x = np.zeros(cap)
         self._P = np.zeros((cap, cap))
         self.n = n
@@ -72,12 +74,7 @@ class StateBuffer:
     def copy(self, room: int = 0) -> "StateBuffer":
         """An independent copy with room for ``room`` more entries, and no more: the spare
         capacity and the work array are not copied."""
-        out = StateBuffer.__new__(StateBuffer)
-        cap = self.n + room
-        out._x, out._P, out.n, out._scratch = np.zeros(cap), np.zeros((cap, cap)), self.n, None
-        out._x[: self.n] = self.x
-        out._P[: self.n, : self.n] = self.P
-        return out
+        return StateBuffer(self.x, self.P, capacity=self.n + room)
 
     def scratch(self) -> np.ndarray:
         """A contiguous (n, n) work array for products the size of P, kept between calls
