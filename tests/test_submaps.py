@@ -124,6 +124,38 @@ def test_bodyfixed_global_pose_is_the_composition_of_its_parts(noisy):
     assert checked > 10 and flt.glob.joins >= 2
 
 
+def test_submap_pose_tokens_are_the_base_composed_with_the_local_pose(noisy):
+    """Tokens taken between frames, across joins and after mid-segment reads of the local
+    EKF resolve to X_B ⊕ x_R^S of that moment (the local motion applied to a copy)."""
+    import copy
+
+    from rover_testbed.geometry import compose_gaussian
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    flt = SubmapSlam.from_run(noisy, {"submap_size": 10})
+    events = list(filter_events(noisy, 0.2))
+    flt.prepare(events)
+    tokens, want = [], []
+    for i, ev in enumerate(events):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            if i % 11 == 5:
+                flt.local.x  # noqa: B018  (applies the local motion mid-segment)
+        if i % 3 == 0:
+            tokens.append(flt.pose_later())
+            local = copy.deepcopy(flt.local)
+            pose, cov = compose_gaussian(flt.glob.base[None], flt.glob.base_cov[None], local.x[None, :6],
+                                         local.P[None, :6, :6])
+            want.append((pose[0], cov[0]))
+    poses, covs = flt.resolve_poses(tokens)
+    assert flt.glob.joins >= 2 and len(tokens) > 100
+    for (p, c), got_p, got_c in zip(want, poses, covs):
+        assert np.abs(got_p - p).max() < 1e-12
+        assert np.linalg.norm(got_c - c) <= 1e-12 * np.linalg.norm(c)
+
+
 def test_submap_filters_agree_with_each_other_and_with_ekf(noisy):
     ekf = run_filter(noisy, "ekf")
     sub = run_filter(noisy, "submap", {"submap_size": 10})
