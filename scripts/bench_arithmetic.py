@@ -46,8 +46,8 @@ def _syrk(n: int, k: int) -> int:
     return n * (n + 1) * k
 
 
-def kernel_flops(name: str, args) -> int:
-    """Flops of one call of kernel ``name`` with positional ``args`` (before it runs)."""
+def kernel_flops(name: str, args, kwargs=None) -> int:
+    """Flops of one call of kernel ``name`` with ``args`` and ``kwargs`` (before it runs)."""
     if name == "predict_block":  # rows = F P[r, :], P_rr = rows[:, r] F^T
         buf, r = args[0], args[1]
         d = r.stop - r.start
@@ -66,7 +66,7 @@ def kernel_flops(name: str, args) -> int:
         return 2 * 3 * q * len(idx) * buf.n + 2 * 3 * q * len(idx) * 3 * q
     if name == "_compound":  # T P T^T (two block-diagonal passes), T P_ei, the rank-12 term G mid G^T, symmetrising
         flt = args[0]
-        if not flt._pending:
+        if not (kwargs or {}).get("after_update") and flt.motion.empty:  # nothing to move: it returns at once
             return 0
         n, k = flt.buf.n - 8, len(flt.slots)
         return _block_diag_rows(k, 6) + 2 * _block_diag_rows(k, n) + 2 * 12 * 12 * n + 2 * n * 12 * n + 3 * n * n
@@ -91,11 +91,11 @@ def count(run, name: str, settings=None):
     calls: dict[str, int] = {}
     at_read_out: dict[str, float] = {}
 
-    def add(kernel, args):
+    def add(kernel, args, kwargs):
         if kernel == READ_OUT[1]:
             at_read_out.update(spent)
         elif not at_read_out:
-            flops[kernel] = flops.get(kernel, 0) + kernel_flops(kernel, args)
+            flops[kernel] = flops.get(kernel, 0) + kernel_flops(kernel, args, kwargs)
             calls[kernel] = calls.get(kernel, 0) + 1
 
     with instrumented(KERNELS + [READ_OUT], exclusive=True, before=add) as (spent, _calls):

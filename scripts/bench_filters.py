@@ -256,7 +256,7 @@ def instrumented(funcs, exclusive: bool = False, before=None):
     """While active, every call of the functions ``funcs`` ((owner, attribute name) pairs)
     is timed; yields ``(spent, calls)``: seconds and calls per attribute name.
     ``exclusive``: a call's time leaves out that of the instrumented calls inside it.
-    ``before(name, args)`` runs before each call (outside the timing)."""
+    ``before(name, args, kwargs)`` runs before each call (outside the timing)."""
     spent, calls, saved, inner = {}, {}, [], [0.0]  # inner: instrumented time inside the open call
     for owner, attr in funcs:
         original = getattr(owner, attr)
@@ -264,7 +264,7 @@ def instrumented(funcs, exclusive: bool = False, before=None):
 
         def timed(*args, _f=original, _k=attr, **kwargs):
             if before is not None:
-                before(_k, args)
+                before(_k, args, kwargs)
             outer, inner[0] = inner[0], 0.0
             t0 = time.perf_counter()
             try:

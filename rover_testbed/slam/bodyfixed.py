@@ -54,7 +54,6 @@ class BodyFixedSlam(JoiningFilter):
     def _reset_local(self) -> None:
         self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
         self.slots: dict[int, int] = {}
-        self._pending = False  # the local map needs moving into the rover frame (_compound)
         self.motion = PendingMotion(self._template.motion_noise, self._prepared)  # what the INC slot holds
         self._counts = {"features_added": 0, "readings_used": 0, "rejected": 0}
 
@@ -90,7 +89,6 @@ class BodyFixedSlam(JoiningFilter):
         inc, P_inc = self.motion.value()
         self.buf.x[INC] = inc
         self.buf.P[INC, INC] = P_inc
-        self._pending = True
 
     def update_frame(self, mast, ids, z):
         """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""
@@ -98,18 +96,18 @@ class BodyFixedSlam(JoiningFilter):
         self._anchor_moved()  # the update moves ^R X_B (and compounding below, again)
         core.begin_frame(self.buf, mast, t.mast_var)
         stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate)
-        self._pending = True  # new landmarks sit in the frame before the increment
         self._counts["features_added"] += stats.added
         self._counts["readings_used"] += stats.added + stats.updated
         self._counts["rejected"] += stats.rejected
         core.check_health(self.buf, "camera update")
-        self._compound()
+        self._compound(after_update=True)  # the frame's new landmarks sit in the old frame
         self._join_if_full()
         return stats
 
-    def _compound(self) -> None:
-        """Eqs. (70)-(74): move every local element into the new rover frame."""
-        if not self._pending:
+    def _compound(self, after_update: bool = False) -> None:
+        """Eqs. (70)-(74): move every local element into the new rover frame. Needed after
+        a frame's update, and otherwise while motion is pending in the slot."""
+        if not after_update and self.motion.empty:
             return
         buf = self.buf
         x, P = buf.x, buf.P
@@ -141,7 +139,6 @@ class BodyFixedSlam(JoiningFilter):
         x[FIRST_LANDMARK:] = new_lm.ravel()
         x[INC] = 0.0
         x[BASE.start + 5] = wrap_angle(x[BASE.start + 5])
-        self._pending = False
         self.motion.clear()
         self._anchor_moved()  # ^R X_B moved
 

@@ -2,11 +2,12 @@
 
 A filter class in ``FILTERS`` provides: ``name``, ``Settings`` (a settings dataclass with
 a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega)``,
-``update_frame(mast, ids, z)`` (returning the frame's ``ekf_core.FrameStats``), and the
-read-outs ``pose_estimate()`` (pose and covariance in G; or ``pose_later()`` tokens that
-``resolve_poses(tokens)`` turns into poses in one batch at the end, the cost spread over
-the steps' wall times), ``n_landmarks``, ``features_added``, ``readings_used``,
-``rejected``, ``landmark_estimates()``. It raises ``ekf_core.FilterDiverged`` when its
+``update_frame(mast, ids, z)`` (returning the frame's ``ekf_core.FrameStats``),
+``prepare(events)`` (what it computes ahead for a Run's events), and the read-outs of
+:class:`.readout.AnchoredPoses` (``pose_later()`` tokens that ``resolve_poses(tokens)``
+turns into poses in one batch at the end, the cost spread over the steps' wall times),
+``n_landmarks``, ``features_added``, ``readings_used``, ``rejected``,
+``landmark_estimates()``. It raises ``ekf_core.FilterDiverged`` when its
 numbers go bad.
 """
 
@@ -70,17 +71,11 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
     pending = None  # time of a finished step, recorded once its frames are in
     tick = time.perf_counter()
 
-    deferred = hasattr(flt, "pose_later")  # read-outs batched: tokens now, poses at the end
     peak = 0  # landmarks in the filtered state at the step's frames (before any join)
 
     def record(t: float) -> None:
         nonlocal tick, peak
-        if deferred:
-            rows["pose"].append(flt.pose_later())
-        else:
-            pose, pose_cov = flt.pose_estimate()
-            rows["pose"].append(pose)
-            rows["pose_cov"].append(pose_cov)
+        rows["pose"].append(flt.pose_later())  # a token: resolved with the others at the end
         now = time.perf_counter()
         for key, val in (("t", t), ("n_lm", max(peak, flt.n_landmarks)), ("added", flt.features_added),
                          ("used", flt.readings_used), ("wall", now - tick)):
@@ -93,8 +88,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
             events = list(filter_events(run, s.period))
             if not any(not isinstance(ev, FrameEvent) for ev in events):
                 raise period_too_long(s.period, run.duration)
-            if hasattr(flt, "prepare"):  # a filter whose prediction needs no state computes it ahead
-                flt.prepare(events)
+            flt.prepare(events)  # the state-free motion, computed ahead
         for ev in events:
             t_now = ev.t
             if isinstance(ev, FrameEvent):
@@ -110,7 +104,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None) -> Estimates:
             record(pending)
     except FilterDiverged as exc:
         diverged, message = True, f"{name} diverged at t = {t_now:.3f} s: {exc}"
-    if deferred and rows["pose"]:  # the batched read-outs' time is spread over the steps
+    if rows["pose"]:  # the batched read-outs' time is spread over the steps
         rows["pose"], rows["pose_cov"] = flt.resolve_poses(rows["pose"])
         spent = time.perf_counter() - tick
         rows["wall"] = [w + spent / len(rows["wall"]) for w in rows["wall"]]
