@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from . import __version__
 from .atomic import check_writable
@@ -114,11 +113,11 @@ def _simulate(args, s):
 
 
 def _print_sim_summary(run, wall):
-    xy = run.truth_pos[:, :2]
-    dist = float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))
-    seen = len(np.unique(run.cam_landmark))
-    print(f"simulated {run.duration:.1f} s, drove {dist:.1f} m, {len(run.cam_t)} camera frames, "
-          f"{len(run.cam_z)} readings, {seen}/{len(run.landmarks)} landmarks seen, "
+    from .metrics import run_facts
+
+    f = run_facts(run)
+    print(f"simulated {run.duration:.1f} s, drove {f['distance_m']:.1f} m, {f['camera_frames']} camera frames, "
+          f"{f['readings']} readings, {f['landmarks_seen']}/{len(run.landmarks)} landmarks seen, "
           f"{run.duration / wall:.0f}x real time ({wall:.2f} s wall)")
 
 
@@ -469,8 +468,92 @@ def cmd_table2(args):
     return table
 
 
-def _add_scenario_args(p, *, duration=True):
-    p.add_argument("--scenario", default="paper", help="preset name or scenario .toml (default: paper)")
+MAX_SHARDS = 100_000
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    """``--shard K/N`` -> (K, N), 0 <= K < N."""
+    k, sep, n = text.partition("/")
+    try:
+        shard = (int(k), int(n))
+    except ValueError:
+        shard = None
+    if not sep or shard is None or not 0 <= shard[0] < shard[1] <= MAX_SHARDS:
+        raise InputError(f"--shard: '{text}' must be K/N with 0 <= K < N <= {MAX_SHARDS}, e.g. 0/4 for the first "
+                         "of 4 shards")
+    return shard
+
+
+def _reproduce_prefix(args, names, settings_items) -> str:
+    """``rover-testbed run`` with the scenario options of ``args``: a stress case's command
+    once its seeds are appended."""
+    import shlex
+
+    cmd = ["rover-testbed", "run", "--scenario", args.scenario]
+    for option in ("terrain", "duration", "landmarks"):
+        if getattr(args, option) is not None:
+            cmd += [f"--{option}", str(getattr(args, option))]
+    if args.world_seed is not None and not args.new_worlds:
+        cmd += ["--world-seed", str(args.world_seed)]
+    if args.no_noise:
+        cmd.append("--no-noise")
+    cmd += ["--filters", ",".join(names)]
+    for item in settings_items or []:
+        cmd += ["--set", item]
+    return shlex.join(cmd)
+
+
+def cmd_stress(args):
+    from .config import MAX_SEED
+    from .pool import default_jobs
+    from .stress import make_plan, stress, write_report
+
+    _check_out(args.out, "--out", folder=True)
+    if args.report_only:
+        report = write_report(args.out)
+        _print_stress(report)
+        return report
+    if not 1 <= args.seeds <= MAX_TABLE2_SEEDS:
+        raise InputError(f"--seeds: must be 1 to {MAX_TABLE2_SEEDS}, got {args.seeds}")
+    jobs = default_jobs() if args.jobs is None else args.jobs
+    if not 1 <= jobs <= MAX_JOBS:
+        raise InputError(f"--jobs: must be 1 to {MAX_JOBS}, got {jobs}")
+    shard = _parse_shard(args.shard)
+    names = _parse_filters(args.filters)
+    settings = _parse_filter_settings(args.set, names)
+    s = _load_scenario_args(args)
+    _check_periods(names, settings, s.duration_s)
+    first = s.seed
+    if first + args.seeds - 1 > MAX_SEED:
+        raise InputError(f"--seed: seeds {first}..{first + args.seeds - 1} go beyond 2^63 - 1; start lower")
+    for name in ("plan.json", "stress.json", "stress.md", "stress.png"):
+        _check_out(Path(args.out) / name, "--out")
+    plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, names, args.set))
+    with _naming_the_scenario(args):
+        report = stress(s, plan, range(first, first + args.seeds), args.out, jobs=jobs, shard=shard,
+                        progress=not args.quiet)
+    _print_stress(report)
+    return report
+
+
+def _print_stress(report) -> None:
+    from .stress import to_markdown
+
+    print(to_markdown(report))
+    done = report.get("this_run")
+    if done:
+        line = (f"ran {done['ran']} cases, {done['already_done']} were done"
+                + (f" (shard {done['shard'][0]} of {done['shard'][1]})" if done["shard"][1] > 1 else ""))
+        if done["planned_done"] < done["planned"]:
+            line += (f"; {done['planned'] - done['planned_done']} of the {done['planned']} cases of --seeds are not "
+                     "done yet: other shards run them (or rerun this command), then `rover-testbed stress "
+                     "--report-only --out DIR` rewrites the report")
+        print(line)
+    print("wrote " + " and ".join(report["files"]))
+
+
+def _add_scenario_args(p, *, duration=True, scenario="paper"):
+    p.add_argument("--scenario", default=scenario, help=f"preset name or scenario .toml (default: {scenario})")
     p.add_argument("--terrain", help="terrain preset, overriding the scenario's")
     p.add_argument("--seed", type=int, help="sensor-noise seed (default: the scenario's)")
     p.add_argument("--world-seed", type=int, help="terrain and landmark seed (default: the scenario's)")
@@ -545,6 +628,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="time each filter as the best of this many interleaved runs (default: 1)")
     p.add_argument("--out", default="table2", help="output folder for table2.md and table2.json (default: table2)")
     p.set_defaults(func=cmd_table2)
+
+    p = sub.add_parser("stress", help="the filters over many seeds, rough terrain by default: resumable, in shards "
+                                      "for a cluster")
+    _add_scenario_args(p, scenario="rough")
+    p.add_argument("--seeds", type=int, default=20, help="number of cases: seeds S..S+N-1, S from --seed or the "
+                                                         "scenario (default: 20)")
+    p.add_argument("--new-worlds", action="store_true",
+                   help="a world (terrain, rocks, landmarks) per case, seeded by its seed; else the scenario's world")
+    p.add_argument("--filters", default="ekf,submap,bodyfixed", help="comma-separated filter names (default: all three)")
+    _add_set_arg(p)
+    p.add_argument("--jobs", type=int, help="worker processes (default: the cores, at most 4)")
+    p.add_argument("--shard", default="0/1", help="K/N: run the K-th of N equal shares of the cases, e.g. one per "
+                                                  "cluster job, all writing to one --out (default: 0/1, all)")
+    p.add_argument("--out", default="stress", help="folder for the cases and the report (default: stress); "
+                                                   "a rerun resumes there")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: rewrite the report from the cases in --out (after the shards are done)")
+    p.set_defaults(func=cmd_stress)
 
     p = sub.add_parser("scenarios", help="list the scenario and terrain presets")
     p.set_defaults(func=cmd_scenarios)

@@ -68,6 +68,27 @@ def landmark_errors(run, est) -> np.ndarray:
     return np.asarray(est.landmark_pos) - np.asarray(run.landmarks)[ids]
 
 
+def run_facts(run) -> dict:
+    """JSON-able facts of a Run: distance driven (m, along the true path in 3-D), the
+    wheel odometry's distance (m, mean wheel angle x radius) and its excess over the true
+    distance (a fraction: slip makes it positive), the largest roll and pitch (deg),
+    camera frames, readings and landmarks seen."""
+    dist = float(np.sum(np.linalg.norm(np.diff(run.truth_pos, axis=0), axis=1)))
+    turned = np.mean(run.enc_angles[-1] - run.enc_angles[0]) if len(run.enc_t) else 0.0
+    odometry = float(run.geometry.wheel_radius * turned)
+    tilt = np.degrees(np.max(np.abs(run.truth_euler[:, :2]), axis=0)) if len(run.truth_t) else np.zeros(2)
+    return {
+        "distance_m": dist,
+        "odometry_distance_m": odometry,
+        "odometry_excess": _f(odometry / dist - 1.0) if dist > 0 else None,
+        "roll_max_deg": float(tilt[0]),
+        "pitch_max_deg": float(tilt[1]),
+        "camera_frames": int(len(run.cam_t)),
+        "readings": int(len(run.cam_z)),
+        "landmarks_seen": int(len(np.unique(run.cam_landmark))),
+    }
+
+
 def _f(x):
     """float, or None for nan/inf (JSON-able, never NaN)."""
     x = float(x)

@@ -8,11 +8,7 @@ pose NEES per time step over the seeds against its chi-square 95% bounds).
 
 from __future__ import annotations
 
-import contextlib
 import json
-import multiprocessing
-import os
-import signal
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +16,7 @@ from scipy.stats import chi2  # here, not when the table is made: an interrupt m
 
 from . import __version__
 from .atomic import atomic_path
+from .pool import pool_deaf_to_interrupts
 from .progress import progress_bar
 
 FILTER_NAMES = ("ekf", "submap", "bodyfixed")
@@ -41,7 +38,8 @@ _LOWER_IS_WORSE = {"nees_pose_in_bounds_fraction"}
 
 def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_runs: int = 1,
              progress: bool = False) -> dict:
-    """One seed: summaries per filter, the per-step NEES series, and timings; with
+    """One seed: the Run's facts (:func:`~.metrics.run_facts`), summaries per filter, the
+    per-step NEES series, and timings; with
     ``progress``, the simulation's and the filters' bars on a terminal (a filter's bar
     costs it about 0.4 us a frame, and a refresh every 0.5 s).
 
@@ -50,7 +48,7 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
     only the times differ, and the fastest is the least disturbed by the machine."""
     import dataclasses
 
-    from .metrics import pose_errors, summarize
+    from .metrics import pose_errors, run_facts, summarize
     from .sim.simulate import simulate
     from .slam import run_filter
 
@@ -62,7 +60,7 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
             est = run_filter(run, name, (settings or {}).get(name), progress=progress)
             if name not in best or est.wall_time < best[name].wall_time:
                 best[name] = est
-    out = {"seed": seed, "filters": {}, "nees": {}}
+    out = {"seed": seed, "run": run_facts(run), "filters": {}, "nees": {}}
     for name in filters:
         out["filters"][name] = summarize(run, best[name])
         out["nees"][name] = pose_errors(run, best[name]).nees.tolist()
@@ -82,24 +80,31 @@ def _stat(values, worst_is_max=True):
     return {"median": float(np.median(arr)), "worst": float(arr.max() if worst_is_max else arr.min())}
 
 
+def mc_nees(series) -> dict | None:
+    """Monte Carlo consistency of n runs' per-step pose NEES ``series`` (lists, None or nan
+    where undefined): per step, the mean over the runs against the chi-square 95 % bounds
+    of that mean, chi2(6 n) / n. None when no step has a NEES in every run."""
+    n = len(series)
+    k = min((len(s) for s in series), default=0)
+    avg = np.mean([np.asarray(s[:k], dtype=float) for s in series], axis=0) if k else np.zeros(0)
+    avg = avg[np.isfinite(avg)]  # steps where a run's covariance is singular have no NEES
+    if not len(avg):
+        return None
+    lo, hi = chi2.ppf([0.025, 0.975], 6 * n) / n
+    return {"mean": float(avg.mean()), "bounds": [float(lo), float(hi)],
+            "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))), "runs": n, "steps": len(avg)}
+
+
 def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
     """Median and worst over seeds per filter and field, time ratios and MC consistency."""
-    n = len(results)
     table = {"paper": PAPER, "seeds": [r["seed"] for r in results], "version": __version__, "filters": {}}
     for name in filters:
         rows = [r["filters"][name] for r in results]
         entry = {f: _stat([row.get(f) for row in rows], f not in _LOWER_IS_WORSE) for f in _FIELDS}
         entry["diverged_runs"] = int(sum(bool(row.get("diverged")) for row in rows))
-        # Monte Carlo consistency: per step, the mean NEES over seeds vs chi2(6 n) / n
-        series = [np.asarray(r["nees"][name]) for r in results]
-        k = min(len(s) for s in series) if series else 0
-        avg = np.mean([s[:k] for s in series], axis=0) if k else np.zeros(0)
-        avg = avg[np.isfinite(avg)]  # steps where a run's covariance is singular have no NEES
-        if len(avg):
-            lo, hi = chi2.ppf([0.025, 0.975], 6 * n) / n
-            entry["mc_nees"] = {"mean": float(avg.mean()), "bounds": [float(lo), float(hi)],
-                                "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))),
-                                "runs": n, "steps": len(avg)}
+        consistency = mc_nees([r["nees"][name] for r in results])
+        if consistency:
+            entry["mc_nees"] = consistency
         table["filters"][name] = entry
     if "ekf" in filters and "bodyfixed" in filters:
         times = [(r["filters"]["bodyfixed"]["wall_time_s"], r["filters"]["ekf"]["wall_time_s"]) for r in results]
@@ -186,7 +191,7 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     try:
         if jobs > 1:
             work = [(scenario, seed, FILTER_NAMES, settings, timing_runs) for seed in seed_list]
-            with _pool_deaf_to_interrupts(min(jobs, seeds)) as pool:
+            with pool_deaf_to_interrupts(min(jobs, seeds)) as pool:
                 for result in pool.imap(_run_seed_args, work):  # in seed order
                     results.append(result)
                     if bar is not None:
@@ -213,42 +218,8 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     return table
 
 
-@contextlib.contextmanager
-def _pool_deaf_to_interrupts(jobs: int):
-    """A process pool whose workers ignore Ctrl-C (SIGINT reaches the whole process group),
-    terminated on leaving the block, however it is left: the parent alone handles Ctrl-C.
-
-    Forked where the platform can: a forked worker has nothing to import, and it starts
-    with SIGINT blocked, as the parent holds it while it makes the pool, until its
-    initializer ignores it (a spawned one would first spend a second in imports that
-    Ctrl-C cuts short). The parent unblocks it once the pool exists, inside the block that
-    terminates it, so a Ctrl-C meanwhile arrives then: a pool cut short while it starts
-    its workers would leave them waiting for work for ever."""
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    mask = getattr(signal, "pthread_sigmask", lambda how, signals: None)  # none on Windows
-    pool = None
-    mask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        pool = multiprocessing.get_context(method).Pool(jobs, initializer=_ignore_interrupts)
-        mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C arrives here, the pool set
-        yield pool
-    finally:
-        mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # if making the pool failed
-        if pool is not None:
-            pool.terminate()  # every result is in, or the caller stopped: the workers go at once
-            pool.join()
-
-
-def _ignore_interrupts() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def _run_seed_args(args) -> dict:
     return run_seed(*args)
 
 
-def default_jobs() -> int:
-    return max(1, min(4, (os.cpu_count() or 1)))
-
-
-__all__ = ["table2", "aggregate", "to_markdown", "run_seed", "PAPER", "FILTER_NAMES", "default_jobs"]
+__all__ = ["table2", "aggregate", "to_markdown", "run_seed", "PAPER", "FILTER_NAMES", "mc_nees"]

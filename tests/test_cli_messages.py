@@ -126,10 +126,10 @@ def test_a_filter_run_moves_its_progress_bar_through_every_event(files, monkeypa
 
 
 def test_table2_workers_ignore_ctrl_c_and_the_parent_does_not():
-    from rover_testbed.table2 import _pool_deaf_to_interrupts
+    from rover_testbed.pool import pool_deaf_to_interrupts
 
     before = signal.getsignal(signal.SIGINT)
-    with _pool_deaf_to_interrupts(1) as pool:
+    with pool_deaf_to_interrupts(1) as pool:
         assert pool.apply(signal.getsignal, (signal.SIGINT,)) == signal.SIG_IGN
         assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the parent hears it
         workers = list(pool._pool)

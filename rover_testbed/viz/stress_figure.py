@@ -1,0 +1,56 @@
+"""The stress test's figure: how the filters' errors and consistency spread over the cases.
+
+Two panels of empirical distribution functions over the completed cases, one curve per
+filter: the max 3-D position error of a run (m), and the mean pose NEES of a run (log
+scale; 6 is consistent). matplotlib is optional: without it no figure is written.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import atomic_path
+from .figures import _COLORS, _DPI
+
+
+def write_stress_figure(report: dict, path) -> Path | None:
+    """Write ``stress.png`` at ``path`` from a stress report (:func:`..stress.make_report`);
+    returns the path, or None when matplotlib is missing or no case completed."""
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        return None
+    cases = [c for c in report["per_case"] if "failed" not in c]
+    if not cases:
+        return None
+    fig = Figure(figsize=(10.0, 4.2), layout="constrained")
+    ax_err, ax_nees = fig.subplots(1, 2)
+    for i, name in enumerate(report["filters"]):
+        color = _COLORS[i % len(_COLORS)]
+        for ax, field in ((ax_err, "position_error_max_norm_m"), (ax_nees, "nees_pose_mean")):
+            vals = np.sort([v for c in cases if (v := c["filters"][name].get(field)) is not None])
+            if len(vals):
+                ax.step(np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(vals), where="post", color=color,
+                        label=name)
+    ax_nees.axvline(6.0, color="#555555", linestyle="--", linewidth=1.0, label="6 (consistent)")
+    ax_nees.set_xscale("log")
+    ax_err.set_xlim(left=0.0)
+    ax_err.set_xlabel("max 3-D position error of a run (m)")
+    ax_nees.set_xlabel("mean pose NEES of a run")
+    for ax in (ax_err, ax_nees):
+        ax.set_ylabel("fraction of cases")
+        ax.set_ylim(0.0, 1.02)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    plan = report["plan"]
+    fig.suptitle(f"Stress test: {plan['scenario']}, {plan['duration_s']:g} s, {len(cases)} completed cases"
+                 + (", a world each" if plan["new_worlds"] else ""), fontsize=10)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=_DPI)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.getvalue())
+    return path
