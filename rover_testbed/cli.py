@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from . import __version__
 from .atomic import check_writable
 from .errors import InputError
