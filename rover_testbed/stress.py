@@ -44,7 +44,7 @@ CASES = "cases"
 WORST_CASES = 3  # listed per filter in the report
 # scores summarised over the cases as median / 90th percentile / worst (the largest)
 SPREAD_FIELDS = ("position_error_max_norm_m", "position_error_final_m", "position_rmse_m",
-                 "attitude_error_max_deg", "nees_pose_mean", "wall_time_s")
+                 "attitude_error_max_deg", "nees_pose_mean", "rejected_readings", "wall_time_s")
 RUN_FIELDS = ("distance_m", "odometry_excess", "roll_max_deg", "pitch_max_deg", "landmarks_seen")
 _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version")
 
@@ -183,6 +183,15 @@ def spread(values) -> dict:
     return {"median": float(np.median(vals)), "p90": float(np.percentile(vals, 90)), "worst": float(vals.max())}
 
 
+def extent(values) -> dict:
+    """Smallest, median and largest of the values that are defined (None for each when
+    none is): for facts of the runs, where neither end is the worse."""
+    vals = np.asarray([v for v in values if v is not None], dtype=float)
+    if not len(vals):
+        return {"min": None, "median": None, "max": None}
+    return {"min": float(vals.min()), "median": float(np.median(vals)), "max": float(vals.max())}
+
+
 def _score(row: dict, field: str):
     v = row.get(field)
     if isinstance(v, list):  # per axis: the worst axis
@@ -199,7 +208,7 @@ def make_report(plan: dict, cases: list[dict]) -> dict:
               "seeds": [c["seed"] for c in cases],
               "failed": [{"seed": c["seed"], "world_seed": c["world_seed"], "message": c["failed"]}
                          for c in cases if "failed" in c],
-              "run": {f: spread([c["run"].get(f) for c in done]) for f in RUN_FIELDS}, "filters": {}}
+              "run": {f: extent([c["run"].get(f) for c in done]) for f in RUN_FIELDS}, "filters": {}}
     for name in plan["filters"]:
         rows = [c["filters"][name] for c in done]
         entry = {f: spread([_score(r, f) for r in rows]) for f in SPREAD_FIELDS}
@@ -226,11 +235,8 @@ def reproduce_command(plan: dict, case: dict) -> str:
     return plan["reproduce"] + " " + shlex.join(extra)
 
 
-def _cell(st: dict, digits: int = 3) -> str:
-    def f(v):
-        return "-" if v is None else f"{v:.{digits}g}"
-
-    return f"{f(st['median'])} / {f(st['p90'])} / {f(st['worst'])}"
+def _cell(st: dict, digits: int = 3, keys=("median", "p90", "worst"), scale: float = 1.0) -> str:
+    return " / ".join("-" if st[k] is None else f"{scale * st[k]:.{digits}g}" for k in keys)
 
 
 def to_markdown(report: dict) -> str:
@@ -248,18 +254,19 @@ def to_markdown(report: dict) -> str:
     R = report["run"]
     if report["completed"]:
         out += ["## The runs", "",
-                "| | median / 90 % / worst |", "|---|---|",
-                f"| distance driven (m) | {_cell(R['distance_m'])} |",
-                f"| wheel odometry's excess over the true distance (slip), % | "
-                f"{_cell({k: None if v is None else 100 * v for k, v in R['odometry_excess'].items()}, 2)} |",
-                f"| max roll (deg) | {_cell(R['roll_max_deg'])} |",
-                f"| max pitch (deg) | {_cell(R['pitch_max_deg'])} |",
-                f"| landmarks seen | {_cell(R['landmarks_seen'])} |", ""]
+                "| | min / median / max |", "|---|---|"]
+        run_rows = [("distance_m", "distance driven (m)", 1.0),
+                    ("odometry_excess", "wheel odometry's excess over the true distance (slip), %", 100.0),
+                    ("roll_max_deg", "max roll (deg)", 1.0), ("pitch_max_deg", "max pitch (deg)", 1.0),
+                    ("landmarks_seen", "landmarks seen", 1.0)]
+        out += [f"| {label} | {_cell(R[f], keys=('min', 'median', 'max'), scale=scale)} |"
+                for f, label, scale in run_rows] + [""]
         labels = [("position_error_max_norm_m", "max position error, 3-D (m)"),
                   ("position_error_final_m", "final position error, 3-D (m)"),
                   ("position_rmse_m", "position RMSE (m)"),
                   ("attitude_error_max_deg", "max attitude error, worst axis (deg)"),
                   ("nees_pose_mean", "mean pose NEES of a run (6 expected)"),
+                  ("rejected_readings", "readings the gate rejected in a run"),
                   ("wall_time_s", "filter wall time per run (s)")]
         out += ["## The filters", "", "| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
                 "| diverged runs | " + " | ".join(f"{F[n]['diverged_runs']} of {report['completed']}" for n in names)
@@ -311,4 +318,4 @@ def write_report(folder) -> dict:
 
 
 __all__ = ["make_plan", "run_case", "stress", "write_report", "make_report", "to_markdown", "read_cases",
-           "read_plan", "claim_folder", "case_path", "spread", "reproduce_command"]
+           "read_plan", "claim_folder", "case_path", "spread", "extent", "reproduce_command"]
