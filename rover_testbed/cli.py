@@ -518,6 +518,8 @@ def cmd_stress(args):
     if not 1 <= jobs <= MAX_JOBS:
         raise InputError(f"--jobs: must be 1 to {MAX_JOBS}, got {jobs}")
     shard = _parse_shard(args.shard)
+    if args.new_worlds and args.world_seed is not None:
+        raise InputError("--world-seed and --new-worlds: a world per case takes the case's seed; choose one")
     names = _parse_filters(args.filters)
     settings = _parse_filter_settings(args.set, names)
     s = _load_scenario_args(args)
@@ -549,6 +551,8 @@ def _print_stress(report) -> None:
                      "--report-only --out DIR` rewrites the report")
         print(line)
     print("wrote " + " and ".join(report["files"]))
+    if report["completed"] and not any(f.endswith(".png") for f in report["files"]):
+        print("no stress.png: the figure needs matplotlib (pip install -e '.[figures]')")
 
 
 def _add_scenario_args(p, *, duration=True, scenario="paper"):

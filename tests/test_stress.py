@@ -112,6 +112,12 @@ def test_another_plan_in_the_folder_is_refused(whole, tmp_path, capsys):
     assert "new_worlds" in err
 
 
+def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
+    _fails(capsys, ["stress", "--new-worlds", "--world-seed", "3", "--out", str(tmp_path / "s"), *SHORT],
+           match="--world-seed and --new-worlds")
+    assert not (tmp_path / "s").exists()
+
+
 @pytest.mark.parametrize("shard", ["2/2", "1", "a/b", "-1/3", "0/0"])
 def test_bad_shard(tmp_path, capsys, shard):
     _fails(capsys, ["stress", "--shard", shard, "--out", str(tmp_path / "s"), *SHORT], match="--shard:")
@@ -127,3 +133,16 @@ def test_report_only_needs_a_stress_folder_and_refuses_a_broken_case(whole, tmp_
     (folder / "cases" / "seed_5.json").write_text('{"seed": 5')  # cut short by something other than us
     _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="seed_5.json' is not a stress-test case")
     assert not (folder / "stress.json").exists()
+
+
+def test_without_matplotlib_the_report_has_no_figure_and_says_so(whole, tmp_path, monkeypatch, capsys):
+    import shutil
+    import sys
+
+    folder = tmp_path / "copy"
+    shutil.copytree(whole, folder)
+    (folder / "stress.png").unlink()
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)  # import fails as if not installed
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    assert "no stress.png: the figure needs matplotlib" in capsys.readouterr().out
+    assert not (folder / "stress.png").exists() and (folder / "stress.md").exists()
