@@ -436,25 +436,35 @@ def cmd_figures(args):
         print(f"wrote {path}")
 
 
-MAX_TABLE2_SEEDS = 10_000  # a few seconds each on the paper scenario: the Monte Carlo of a long day
+MAX_SEEDS = 10_000  # a few seconds each on the paper scenario: the Monte Carlo of a long day
 MAX_JOBS = 256  # worker processes, one machine's worth
 MAX_TIMING_RUNS = 100  # the best of 3 already steadies a time on a busy machine
 
 
-def cmd_table2(args):
+def _check_seeds_and_jobs(seeds: int, jobs: int) -> None:
+    if not 1 <= seeds <= MAX_SEEDS:
+        raise InputError(f"--seeds: must be 1 to {MAX_SEEDS}, got {seeds}")
+    if not 1 <= jobs <= MAX_JOBS:
+        raise InputError(f"--jobs: must be 1 to {MAX_JOBS}, got {jobs}")
+
+
+def _seed_list(first: int, count: int) -> range:
+    """Seeds ``first`` .. ``first + count - 1``; InputError past the largest seed."""
     from .config import MAX_SEED
+
+    if first + count - 1 > MAX_SEED:
+        raise InputError(f"--seed: seeds {first}..{first + count - 1} go beyond 2^63 - 1; start lower")
+    return range(first, first + count)
+
+
+def cmd_table2(args):
     from .table2 import table2
 
-    if not 1 <= args.seeds <= MAX_TABLE2_SEEDS:
-        raise InputError(f"--seeds: must be 1 to {MAX_TABLE2_SEEDS}, got {args.seeds}")
-    if not 1 <= args.jobs <= MAX_JOBS:
-        raise InputError(f"--jobs: must be 1 to {MAX_JOBS}, got {args.jobs}")
+    _check_seeds_and_jobs(args.seeds, args.jobs)
     if not 1 <= args.timing_runs <= MAX_TIMING_RUNS:
         raise InputError(f"--timing-runs: must be 1 to {MAX_TIMING_RUNS}, got {args.timing_runs}")
     s = _load_scenario_args(args)
-    first = s.seed  # --seed, else the scenario's (0 for the presets)
-    if first + args.seeds - 1 > MAX_SEED:
-        raise InputError(f"--seed: seeds {first}..{first + args.seeds - 1} go beyond 2^63 - 1; start lower")
+    first = _seed_list(s.seed, args.seeds).start  # --seed, else the scenario's (0 for the presets)
     _check_out(args.out, "--out", folder=True)
     for name in ("table2.json", "table2.md"):
         _check_out(Path(args.out) / name, "--out")
@@ -503,7 +513,6 @@ def _reproduce_prefix(args, names, settings_items) -> str:
 
 
 def cmd_stress(args):
-    from .config import MAX_SEED
     from .pool import default_jobs
     from .stress import make_plan, stress, write_report
 
@@ -512,11 +521,8 @@ def cmd_stress(args):
         report = write_report(args.out)
         _print_stress(report)
         return report
-    if not 1 <= args.seeds <= MAX_TABLE2_SEEDS:
-        raise InputError(f"--seeds: must be 1 to {MAX_TABLE2_SEEDS}, got {args.seeds}")
     jobs = default_jobs() if args.jobs is None else args.jobs
-    if not 1 <= jobs <= MAX_JOBS:
-        raise InputError(f"--jobs: must be 1 to {MAX_JOBS}, got {jobs}")
+    _check_seeds_and_jobs(args.seeds, jobs)
     shard = _parse_shard(args.shard)
     if args.new_worlds and args.world_seed is not None:
         raise InputError("--world-seed and --new-worlds: a world per case takes the case's seed; choose one")
@@ -524,14 +530,12 @@ def cmd_stress(args):
     settings = _parse_filter_settings(args.set, names)
     s = _load_scenario_args(args)
     _check_periods(names, settings, s.duration_s)
-    first = s.seed
-    if first + args.seeds - 1 > MAX_SEED:
-        raise InputError(f"--seed: seeds {first}..{first + args.seeds - 1} go beyond 2^63 - 1; start lower")
+    seeds = _seed_list(s.seed, args.seeds)
     for name in ("plan.json", "stress.json", "stress.md", "stress.png"):
         _check_out(Path(args.out) / name, "--out")
     plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, names, args.set))
     with _naming_the_scenario(args):
-        report = stress(s, plan, range(first, first + args.seeds), args.out, jobs=jobs, shard=shard,
+        report = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard,
                         progress=not args.quiet)
     _print_stress(report)
     return report
