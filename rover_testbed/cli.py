@@ -646,7 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filters", default="ekf,submap,bodyfixed", help="comma-separated filter names (default: all three)")
     _add_set_arg(p)
     p.add_argument("--jobs", type=int, help="worker processes (default: the cores, at most 4)")
-    p.add_argument("--shard", default="0/1", help="K/N: run the K-th of N equal shares of the cases, e.g. one per "
+    p.add_argument("--shard", default="0/1", help="K/N: run share K (counted from 0) of N equal shares of the cases, e.g. one per "
                                                   "cluster job, all writing to one --out (default: 0/1, all)")
     p.add_argument("--out", default="stress", help="folder for the cases and the report (default: stress); "
                                                    "a rerun resumes there")
