@@ -480,25 +480,29 @@ def cmd_table2(args):
 MAX_SHARDS = 100_000
 
 
-def _parse_shard(text: str) -> tuple[int, int]:
-    """``--shard K/N`` -> (K, N), 0 <= K < N."""
-    k, sep, n = text.partition("/")
-    try:
-        shard = (int(k), int(n))
-    except ValueError:
-        shard = None
-    if not sep or shard is None or not 0 <= shard[0] < shard[1] <= MAX_SHARDS:
+def _parse_shard(text: str, seeds: int) -> tuple[int, int]:
+    """``--shard K/N`` -> (K, N), 0 <= K < N <= ``seeds``."""
+    import re
+
+    match = re.fullmatch(r"(\d+)/(\d+)", text, re.ASCII)
+    k, n = (int(match.group(1)), int(match.group(2))) if match else (None, None)
+    if match is None or not 0 <= k < n <= MAX_SHARDS:
         raise InputError(f"--shard: '{text}' must be K/N with 0 <= K < N <= {MAX_SHARDS}, e.g. 0/4 for the first "
                          "of 4 shards")
-    return shard
+    if n > seeds:
+        raise InputError(f"--shard {text}: {n} shards of {seeds} cases leave some shards nothing to run; "
+                         f"use N <= --seeds ({seeds})")
+    return k, n
 
 
 def _reproduce_prefix(args, names, settings_items) -> str:
     """``rover-testbed run`` with the scenario options of ``args``: a stress case's command
-    once its seeds are appended."""
+    once its seeds are appended. A scenario file is named by its absolute path, so the
+    command works from any folder."""
     import shlex
 
-    cmd = ["rover-testbed", "run", "--scenario", args.scenario]
+    scenario = str(Path(args.scenario).resolve()) if args.scenario.endswith(".toml") else args.scenario
+    cmd = ["rover-testbed", "run", "--scenario", scenario]
     for option in ("terrain", "duration", "landmarks"):
         if getattr(args, option) is not None:
             cmd += [f"--{option}", str(getattr(args, option))]
@@ -512,18 +516,27 @@ def _reproduce_prefix(args, names, settings_items) -> str:
     return shlex.join(cmd)
 
 
+# what `stress` runs with when its options are left out: --report-only takes none of them
+_STRESS_DEFAULTS = {"scenario": "rough", "terrain": None, "seed": None, "world_seed": None, "duration": None,
+                    "landmarks": None, "no_noise": False, "seeds": 20, "new_worlds": False,
+                    "filters": "ekf,submap,bodyfixed", "set": None, "jobs": None, "shard": "0/1"}
+
+
 def cmd_stress(args):
     from .pool import default_jobs
     from .stress import make_plan, stress, write_report
 
     _check_out(args.out, "--out", folder=True)
     if args.report_only:
+        given = [f"--{k.replace('_', '-')}" for k, v in _STRESS_DEFAULTS.items() if getattr(args, k) != v]
+        if given:
+            raise InputError(f"--report-only reads the folder and runs nothing: drop {', '.join(given)}")
         report = write_report(args.out)
         _print_stress(report)
         return report
     jobs = default_jobs() if args.jobs is None else args.jobs
     _check_seeds_and_jobs(args.seeds, jobs)
-    shard = _parse_shard(args.shard)
+    shard = _parse_shard(args.shard, args.seeds)
     if args.new_worlds and args.world_seed is not None:
         raise InputError("--world-seed and --new-worlds: a world per case takes the case's seed; choose one")
     names = _parse_filters(args.filters)
@@ -534,29 +547,42 @@ def cmd_stress(args):
     for name in ("plan.json", "stress.json", "stress.md", "stress.png"):
         _check_out(Path(args.out) / name, "--out")
     plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, names, args.set))
-    with _naming_the_scenario(args):
-        report = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard,
-                        progress=not args.quiet)
-    _print_stress(report)
-    return report
+    try:  # a case that fails to simulate is a result, reported: only the folder's errors come here
+        result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet)
+    except InputError as exc:
+        raise InputError(f"--out: {exc}") from None
+    _print_stress(result["report"], result, args.out)
+    return result
 
 
-def _print_stress(report) -> None:
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def _print_stress(report, run=None, folder=None) -> None:
+    """The report (if there is one), then what this run did and what is left."""
+    import shlex
+
     from .stress import to_markdown
 
-    print(to_markdown(report))
-    done = report.get("this_run")
-    if done:
-        line = (f"ran {done['ran']} cases, {done['already_done']} were done"
-                + (f" (shard {done['shard'][0]} of {done['shard'][1]})" if done["shard"][1] > 1 else ""))
-        if done["planned_done"] < done["planned"]:
-            line += (f"; {done['planned'] - done['planned_done']} of the {done['planned']} cases of --seeds are not "
-                     "done yet: other shards run them (or rerun this command), then `rover-testbed stress "
-                     "--report-only --out DIR` rewrites the report")
+    if report is not None:
+        print(to_markdown(report))
+    if run is not None:
+        k, n = run["shard"]
+        line = f"ran {_plural(run['ran'], 'case')}, {run['already_done']} already done"
+        line += f" (shard {k}/{n}, counted from 0)" if n > 1 else ""
+        missing = run["planned"] - run["planned_done"]
+        if missing:
+            line += (f"; {missing} of the {run['planned']} cases of --seeds are not done yet"
+                     + (": other shards run them" if n > 1 else "") + f". Once they are, `rover-testbed stress "
+                     f"--report-only --out {shlex.quote(str(folder))}` writes the report")
+        if run["folder_cases"] > run["planned"]:
+            line += f"; the report covers all {run['folder_cases']} cases in the folder, more than --seeds asks"
         print(line)
-    print("wrote " + " and ".join(report["files"]))
-    if report["completed"] and not any(f.endswith(".png") for f in report["files"]):
-        print("no stress.png: the figure needs matplotlib (pip install -e '.[figures]')")
+    if report is not None:
+        print("wrote " + " and ".join(report["files"]))
+        if report["completed"] and not any(f.endswith(".png") for f in report["files"]):
+            print("no stress.png: the figure needs matplotlib (pip install -e '.[figures]')")
 
 
 def _add_scenario_args(p, *, duration=True, scenario="paper"):
@@ -674,7 +700,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a batch scheduler's time limit, ``kill``), handled as Ctrl-C is."""
+
+
+def _terminated(signum, frame):
+    raise Terminated
+
+
 def main(argv=None) -> int:
+    import signal
+
+    try:
+        previous = signal.signal(signal.SIGTERM, _terminated)
+    except ValueError:  # not the main thread: signals are the host program's business
+        return _main(argv)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -696,6 +743,9 @@ def main(argv=None) -> int:
     except MemoryError:
         print("rover-testbed: error: out of memory; reduce --duration, --landmarks or the terrain's size", file=sys.stderr)
         return 2
+    except Terminated:
+        print("rover-testbed: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("rover-testbed: interrupted", file=sys.stderr)
         return 130

@@ -6,6 +6,7 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import sys
 
 
 @contextlib.contextmanager
@@ -13,13 +14,14 @@ def pool_deaf_to_interrupts(jobs: int):
     """A process pool whose workers ignore Ctrl-C (SIGINT reaches the whole process group),
     terminated on leaving the block, however it is left: the parent alone handles Ctrl-C.
 
-    Forked where the platform can: a forked worker has nothing to import, and it starts
+    Forked on Linux: a forked worker has nothing to import, and it starts
     with SIGINT blocked, as the parent holds it while it makes the pool, until its
     initializer ignores it (a spawned one would first spend a second in imports that
     Ctrl-C cuts short). The parent unblocks it once the pool exists, inside the block that
     terminates it, so a Ctrl-C meanwhile arrives then: a pool cut short while it starts
-    its workers would leave them waiting for work for ever."""
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    its workers would leave them waiting for work for ever. Elsewhere spawned (macOS: a
+    forked process may crash in its system libraries), ignoring Ctrl-C once started."""
+    method = "fork" if sys.platform.startswith("linux") else "spawn"
     mask = getattr(signal, "pthread_sigmask", lambda how, signals: None)  # none on Windows
     pool = None
     mask(signal.SIG_BLOCK, {signal.SIGINT})
@@ -36,6 +38,7 @@ def pool_deaf_to_interrupts(jobs: int):
 
 def _ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the pool ends its workers by SIGTERM: no handler of the parent's
 
 
 def default_jobs() -> int:

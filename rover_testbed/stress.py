@@ -14,26 +14,30 @@ case is simulated, filtered and scored on its own and saved as
 - extendable: a run with more seeds reuses the cases done.
 
 The folder's ``plan.json`` fixes what the cases are of (the scenario but its seeds, the
-filters and their settings, new worlds or not, the package version); a run with another
-plan is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
+filters and their settings, new worlds or not, the package version) and every case
+carries the plan's id: a run with another plan is refused, and a case of another plan
+is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
 matplotlib, ``stress.png``) is made from every case saved in the folder.
 
 A case that fails (the rover leaves the map or the physics goes unstable on a rough world;
 the filters' covariance would not fit in memory) is saved as failed, with the message, and
-reported; it does not stop the others.
+reported; it does not stop the others. Deleting its file makes the next run retry it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
-import shlex
+import os
+import re
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_path
+from .atomic import atomic_path, check_writable
 from .errors import InputError
 from .pool import pool_deaf_to_interrupts
 from .progress import progress_bar
@@ -41,20 +45,36 @@ from .table2 import FILTER_NAMES, mc_nees, run_seed
 
 PLAN_FILE = "plan.json"
 CASES = "cases"
+FIGURE = "stress.png"
 WORST_CASES = 3  # listed per filter in the report
-# scores summarised over the cases as median / 90th percentile / worst (the largest)
-SPREAD_FIELDS = ("position_error_max_norm_m", "position_error_final_m", "position_rmse_m",
-                 "attitude_error_max_deg", "nees_pose_mean", "rejected_readings", "wall_time_s")
-RUN_FIELDS = ("distance_m", "odometry_excess", "roll_max_deg", "pitch_max_deg", "landmarks_seen")
+# the filters' scores summarised over the cases as median / 90th percentile / worst (largest)
+SPREAD_ROWS = (("position_error_max_norm_m", "max position error, 3-D (m)"),
+               ("position_error_final_m", "final position error, 3-D (m)"),
+               ("position_rmse_m", "position RMSE (m)"),
+               ("attitude_error_max_deg", "max attitude error, worst axis (deg)"),
+               ("nees_pose_mean", "mean pose NEES of a run (6 expected)"),
+               ("rejected_readings", "readings the gate rejected in a run"),
+               ("wall_time_s", "filter wall time per run (s)"))
+# facts of the runs as min / median / max: (field, label, scale of the printed number)
+RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
+            ("odometry_excess", "wheel odometry's excess over the true distance (slip), %", 100.0),
+            ("roll_max_deg", "max roll (deg)", 1.0),
+            ("pitch_max_deg", "max pitch (deg)", 1.0),
+            ("landmarks_seen", "landmarks seen", 1.0))
 _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version")
+_PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
+               "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
+               "version": (str,), "reproduce": (str, type(None)), "id": (str,)}
+_CASE_NAME = re.compile(r"seed_(\d+)\.json", re.ASCII)
 
 
 def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
               reproduce: str | None = None) -> dict:
-    """What a stress test's cases are of, JSON-able. ``reproduce``: a command that redoes
-    one case once `` --seed N`` (and with new worlds `` --world-seed N``) is appended."""
+    """What a stress test's cases are of, JSON-able, with its ``id`` (a hash of what
+    identifies it). ``reproduce``: a command that redoes one case once `` --seed N`` (and
+    with new worlds `` --world-seed N``) is appended; None: the report gives none."""
     base = dataclasses.replace(scenario, seed=0, world_seed=0 if new_worlds else scenario.world_seed)
-    return {
+    plan = {
         "scenario": scenario.name,
         "duration_s": scenario.duration_s,
         "world_seed": None if new_worlds else scenario.world_seed,
@@ -63,8 +83,16 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
         "settings": {k: v for k, v in (settings or {}).items() if v},
         "new_worlds": bool(new_worlds),
         "version": __version__,
-        "reproduce": reproduce or shlex.join(["rover-testbed", "run", "--scenario", scenario.name]),
+        "reproduce": reproduce,
     }
+    plan["id"] = plan_id(plan)
+    return plan
+
+
+def plan_id(plan: dict) -> str:
+    """A hash of what identifies a plan (its scenario, filters, settings, worlds, version)."""
+    text = json.dumps({k: plan[k] for k in _IDENTITY}, sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def case_path(folder, seed: int) -> Path:
@@ -74,7 +102,7 @@ def case_path(folder, seed: int) -> Path:
 def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False) -> dict:
     """One case: the Run's facts (:func:`~.metrics.run_facts`), each filter's scores
     (:func:`~.metrics.summarize`) and its per-step pose NEES (6 significant digits, None
-    where undefined); or ``failed`` with the simulation's message."""
+    where undefined); or ``failed`` with the message of what stopped it."""
     world = seed if new_worlds else scenario.world_seed
     case = {"seed": int(seed), "world_seed": int(world)}
     try:
@@ -89,89 +117,170 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
     return case
 
 
-def _run_case_args(args) -> dict:
-    return run_case(*args)
+def _run_case_unless_done(args) -> dict | None:
+    """:func:`run_case`, or None if its file appeared meanwhile (another process ran it)."""
+    path, *case_args = args
+    return None if Path(path).is_file() else run_case(*case_args)
+
+
+def _strict_json(text: str):
+    def refuse(name):
+        raise ValueError(f"{name} is not a number")
+
+    return json.loads(text, parse_constant=refuse)
 
 
 def claim_folder(folder, plan: dict) -> None:
-    """Write ``plan.json`` into ``folder``, or check that the one there is the same plan.
-    Raises InputError naming what differs."""
+    """Make ``plan.json`` in ``folder`` (exclusively: of two processes starting together,
+    one writes it), or check that the one there is the same plan. Raises InputError
+    naming what differs."""
     path = Path(folder) / PLAN_FILE
+    check_writable(folder, "stress folder", folder=True)
     if not path.exists():
-        with atomic_path(path) as tmp:
-            tmp.write_text(json.dumps(plan, indent=2, allow_nan=False))
-    theirs = read_plan(folder)  # again after writing: another shard may have written first
-    differ = [k for k in _IDENTITY if theirs.get(k) != plan[k]]
-    if differ:
-        raise InputError(f"--out: '{folder}' holds a stress test of another plan (its {', '.join(differ)} "
-                         "differ); give another --out, or the options it was made with")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{PLAN_FILE}.", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(json.dumps(plan, indent=2, allow_nan=False))
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # as a file the user made
+            try:
+                os.link(tmp, path)  # atomic, and fails if another process got there first
+            except FileExistsError:
+                pass
+        finally:
+            os.unlink(tmp)
+    theirs = read_plan(folder)
+    if theirs["id"] != plan["id"]:
+        differ = [k for k in _IDENTITY if theirs[k] != plan[k]]
+        raise InputError(f"'{folder}' holds a stress test of another plan (its {', '.join(differ)} differ); "
+                         "use another folder, or the options it was made with")
 
 
 def read_plan(folder) -> dict:
+    """The plan in ``folder``, checked (its fields, their types, its id)."""
     path = Path(folder) / PLAN_FILE
     if not path.is_file():
         raise InputError(f"'{folder}' holds no stress test (no {PLAN_FILE}); run `rover-testbed stress --out {folder}`")
     try:
-        plan = json.loads(path.read_text())
-        missing = [k for k in _IDENTITY if k not in plan]
-    except (json.JSONDecodeError, UnicodeDecodeError, TypeError):
-        missing = ["its JSON"]
-    if missing:
-        raise InputError(f"'{path}' is not a stress test's plan ({missing[0]} missing); give another --out")
+        plan = _strict_json(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        plan, why = None, "not valid JSON"
+    else:
+        why = _plan_fault(plan)
+    if why:
+        raise InputError(f"'{path}' is not a stress test's plan ({why}); use another folder")
     return plan
 
 
-def read_cases(folder) -> list[dict]:
-    """Every case saved in ``folder``, in seed order. Raises InputError on a file there
-    that is not a case."""
+def _plan_fault(plan) -> str | None:
+    if not isinstance(plan, dict):
+        return "not a JSON object"
+    for key, types in _PLAN_TYPES.items():
+        if key not in plan:
+            return f"no '{key}'"
+        if not isinstance(plan[key], types) or (bool in types) != isinstance(plan[key], bool):
+            return f"'{key}' is a {type(plan[key]).__name__}"
+    if not plan["filters"] or not all(isinstance(f, str) for f in plan["filters"]):
+        return "'filters' is not a list of filter names"
+    if plan["id"] != plan_id(plan):
+        return "edited: its id does not match its contents"
+    return None
+
+
+def read_cases(folder, plan: dict) -> list[dict]:
+    """Every case of ``plan`` saved in ``folder``, in seed order. Raises InputError on a
+    file there that is not one (another plan's case, a file renamed, a broken one)."""
     cases = []
     for path in (Path(folder) / CASES).glob("seed_*.json"):
+        name = _CASE_NAME.fullmatch(path.name)
         try:
-            case = json.loads(path.read_text())
-            good = isinstance(case, dict) and "seed" in case and ("failed" in case or "filters" in case)
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            good = False
-        if not good:
-            raise InputError(f"'{path}' is not a stress-test case; delete it, and rerun to redo that case")
+            case = _strict_json(path.read_text())
+        except (ValueError, UnicodeDecodeError):
+            case, why = None, "not valid JSON"
+        else:
+            why = "not named seed_<seed>.json" if name is None else _case_fault(case, int(name.group(1)), plan)
+        if why:
+            raise InputError(f"'{path}' is not a case of this stress test ({why}); delete it or move it out, and "
+                             "rerun to redo that case")
         cases.append(case)
     return sorted(cases, key=lambda c: c["seed"])
 
 
-def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard=(0, 1), progress: bool = True) -> dict:
-    """Run this shard's cases of ``seeds`` that ``folder`` does not hold yet, saving each as
-    it finishes, then write the report of every case there (:func:`write_report`) and
-    return it, with ``"this_run"``: what this call ran and found done."""
-    k, n = shard
+def _case_fault(case, seed: int, plan: dict) -> str | None:
+    def an_int(v):
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    if not isinstance(case, dict):
+        return "not a JSON object"
+    if case.get("plan") != plan["id"]:
+        return f"a case of another plan ({case.get('plan')!r}, this plan is {plan['id']!r})"
+    if case.get("seed") != seed or not an_int(case.get("seed")) or not an_int(case.get("world_seed")):
+        return "its seed or world seed is not the one of its name"
+    if "failed" in case:
+        return None if isinstance(case["failed"], str) else "'failed' is not a message"
+    names = plan["filters"]
+    if not isinstance(case.get("run"), dict) or not all(isinstance(case["run"].get(f), (int, float, type(None)))
+                                                        for f, _, _ in RUN_ROWS):
+        return "no facts of its run"
+    for part in ("filters", "nees"):
+        value = case.get(part)
+        if not isinstance(value, dict) or sorted(value) != sorted(names):
+            return f"its '{part}' are not those of the filters {', '.join(names)}"
+    if not all(isinstance(case["filters"][n], dict) and isinstance(case["nees"][n], list) for n in names):
+        return "a filter's scores or NEES are malformed"
+    return None
+
+
+def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int, int] = (0, 1),
+           progress: bool = True) -> dict:
+    """Run this shard's cases that ``folder`` does not hold yet, saving each as it
+    finishes, and write the report (:func:`write_report`) once the folder holds every
+    case of ``seeds``, or after a run of every case (``shard`` ``(0, 1)``).
+
+    ``seeds``: an iterable of ints, the cases; ``shard``: ``(k, n)``, this run takes the
+    seeds at positions k, k + n, ... Returns ``{"report": the report or None, "ran",
+    "already_done", "shard", "planned", "planned_done", "folder_cases"}``."""
+    seeds, (k, n) = list(seeds), shard
     claim_folder(folder, plan)
-    mine = list(seeds)[k::n]
+    check_writable(Path(folder) / CASES, "stress folder", folder=True)
+    read_cases(folder, plan)  # a broken case stops the run now, not after the work
+    mine = seeds[k::n]
     todo = [s for s in mine if not case_path(folder, s).is_file()]
     bar = progress_bar(progress, len(mine), "stress", "case")
     if bar is not None:
         bar.update(len(mine) - len(todo))
-    work = [(scenario, s, plan["filters"], plan["settings"], plan["new_worlds"]) for s in todo]
+    work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"]) for s in todo]
+    ran = 0
     try:
         if jobs > 1 and len(work) > 1:
             with pool_deaf_to_interrupts(min(jobs, len(work))) as pool:
-                for case in pool.imap_unordered(_run_case_args, work):
-                    _save_case(folder, case, bar)
+                for case in pool.imap_unordered(_run_case_unless_done, work):
+                    ran += _save_case(folder, case, plan, bar)
         else:
             for args in work:
-                _save_case(folder, run_case(*args), bar)
+                ran += _save_case(folder, _run_case_unless_done(args), plan, bar)
     finally:  # closed before any error is printed, so the error gets its own line
         if bar is not None:
             bar.close()
-    out = write_report(folder)
-    out["this_run"] = {"ran": len(todo), "already_done": len(mine) - len(todo), "shard": [k, n],
-                       "planned": len(list(seeds)),
-                       "planned_done": sum(case_path(folder, s).is_file() for s in seeds)}
-    return out
+    planned_done = sum(case_path(folder, s).is_file() for s in seeds)
+    report = write_report(folder, plan) if n == 1 or planned_done == len(seeds) else None
+    return {"report": report, "ran": ran, "already_done": len(mine) - len(todo), "shard": [k, n],
+            "planned": len(seeds), "planned_done": planned_done,
+            "folder_cases": len(list((Path(folder) / CASES).glob("seed_*.json")))}
 
 
-def _save_case(folder, case: dict, bar) -> None:
-    with atomic_path(case_path(folder, case["seed"])) as tmp:
-        tmp.write_text(json.dumps(case, allow_nan=False))
+def _save_case(folder, case: dict | None, plan: dict, bar) -> int:
+    """Save ``case`` (None: another process did); returns the cases saved (0 or 1)."""
     if bar is not None:
         bar.update(1)
+    if case is None:
+        return 0
+    case["plan"] = plan["id"]
+    with atomic_path(case_path(folder, case["seed"])) as tmp:
+        tmp.write_text(json.dumps(case, allow_nan=False))
+    return 1
 
 
 def spread(values) -> dict:
@@ -208,11 +317,11 @@ def make_report(plan: dict, cases: list[dict]) -> dict:
               "seeds": [c["seed"] for c in cases],
               "failed": [{"seed": c["seed"], "world_seed": c["world_seed"], "message": c["failed"]}
                          for c in cases if "failed" in c],
-              "run": {f: extent([c["run"].get(f) for c in done]) for f in RUN_FIELDS}, "filters": {}}
+              "run": {f: extent([c["run"].get(f) for c in done]) for f, _, _ in RUN_ROWS}, "filters": {}}
     for name in plan["filters"]:
         rows = [c["filters"][name] for c in done]
-        entry = {f: spread([_score(r, f) for r in rows]) for f in SPREAD_FIELDS}
-        axes = [r["position_error_max_m"] for r in rows if None not in r["position_error_max_m"]]
+        entry = {f: spread([_score(r, f) for r in rows]) for f, _ in SPREAD_ROWS}
+        axes = [r["position_error_max_m"] for r in rows if None not in r.get("position_error_max_m", [None])]
         entry["position_error_max_m_median"] = np.median(axes, axis=0).tolist() if axes else [None] * 3
         entry["diverged_runs"] = int(sum(bool(r.get("diverged")) for r in rows))
         entry["mc_nees"] = mc_nees([c["nees"][name] for c in done])
@@ -220,8 +329,9 @@ def make_report(plan: dict, cases: list[dict]) -> dict:
                         key=lambda c: -c["filters"][name]["position_error_max_norm_m"])
         entry["worst_cases"] = [{"seed": c["seed"], "world_seed": c["world_seed"],
                                  "position_error_max_norm_m": c["filters"][name]["position_error_max_norm_m"],
-                                 "nees_pose_mean": c["filters"][name]["nees_pose_mean"],
-                                 "diverged": c["filters"][name]["diverged"], "message": c["filters"][name]["message"],
+                                 "nees_pose_mean": c["filters"][name].get("nees_pose_mean"),
+                                 "diverged": bool(c["filters"][name].get("diverged")),
+                                 "message": c["filters"][name].get("message", ""),
                                  "reproduce": reproduce_command(plan, c)} for c in ranked[:WORST_CASES]]
         report["filters"][name] = entry
     report["per_case"] = [{k: c[k] for k in ("seed", "world_seed", "run", "filters", "failed") if k in c}
@@ -229,81 +339,86 @@ def make_report(plan: dict, cases: list[dict]) -> dict:
     return report
 
 
-def reproduce_command(plan: dict, case: dict) -> str:
-    """The command line that redoes ``case`` as one ``rover-testbed run``."""
-    extra = ["--seed", str(case["seed"])] + (["--world-seed", str(case["world_seed"])] if plan["new_worlds"] else [])
-    return plan["reproduce"] + " " + shlex.join(extra)
+def reproduce_command(plan: dict, case: dict) -> str | None:
+    """The command line that redoes ``case`` as one ``rover-testbed run`` (None if the
+    plan has no command)."""
+    if plan["reproduce"] is None:
+        return None
+    seeds = f" --seed {case['seed']}" + (f" --world-seed {case['world_seed']}" if plan["new_worlds"] else "")
+    return plan["reproduce"] + seeds
 
 
-def _cell(st: dict, digits: int = 3, keys=("median", "p90", "worst"), scale: float = 1.0) -> str:
-    return " / ".join("-" if st[k] is None else f"{scale * st[k]:.{digits}g}" for k in keys)
+def _num(v, digits: int = 3) -> str:
+    """``v`` to ``digits`` significant digits, but no exponent for large values."""
+    if v is None:
+        return "-"
+    return f"{v:.0f}" if abs(v) >= 10**digits else f"{v:.{digits}g}"
+
+
+def _cells(stats: dict, keys, scale: float = 1.0) -> str:
+    return " / ".join("-" if stats[k] is None else _num(scale * stats[k]) for k in keys)
+
+
+def _seed_span(seeds) -> str:
+    if not seeds:
+        return "no seeds"
+    if seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"seeds {seeds[0]}..{seeds[-1]}"
+    return f"{len(seeds)} seeds from {seeds[0]} to {seeds[-1]}, with gaps"
 
 
 def to_markdown(report: dict) -> str:
     """The report as Markdown: the runs, the filters' spreads, consistency, worst cases."""
-    plan, F = report["plan"], report["filters"]
-    names = list(F)
-    seeds = report["seeds"]
+    plan, scores = report["plan"], report["filters"]
+    names = list(scores)
     worlds = ("each case in its own world (terrain, rocks and landmarks seeded by the case's seed)"
               if plan["new_worlds"] else f"all in the scenario's world (world seed {plan['world_seed']})")
-    span = f"seeds {seeds[0]}..{seeds[-1]}" if seeds else "no seeds"
     out = [f"# Stress test: `{plan['scenario']}`, {plan['duration_s']:g} s, {report['cases']} cases", "",
-           f"{report['cases']} cases ({span}), {worlds}; {report['completed']} completed, "
-           f"{len(report['failed'])} failed. Cells: median / 90th percentile / worst over the "
-           f"completed cases. Generated by `rover-testbed stress` (rover-testbed {report['version']}).", ""]
-    R = report["run"]
+           f"{report['cases']} cases ({_seed_span(report['seeds'])}), {worlds}; {report['completed']} completed, "
+           f"{len(report['failed'])} failed. Cells: median / 90th percentile / worst over the completed cases. "
+           f"Generated by `rover-testbed stress` (rover-testbed {report['version']}).", ""]
     if report["completed"]:
-        out += ["## The runs", "",
-                "| | min / median / max |", "|---|---|"]
-        run_rows = [("distance_m", "distance driven (m)", 1.0),
-                    ("odometry_excess", "wheel odometry's excess over the true distance (slip), %", 100.0),
-                    ("roll_max_deg", "max roll (deg)", 1.0), ("pitch_max_deg", "max pitch (deg)", 1.0),
-                    ("landmarks_seen", "landmarks seen", 1.0)]
-        out += [f"| {label} | {_cell(R[f], keys=('min', 'median', 'max'), scale=scale)} |"
-                for f, label, scale in run_rows] + [""]
-        labels = [("position_error_max_norm_m", "max position error, 3-D (m)"),
-                  ("position_error_final_m", "final position error, 3-D (m)"),
-                  ("position_rmse_m", "position RMSE (m)"),
-                  ("attitude_error_max_deg", "max attitude error, worst axis (deg)"),
-                  ("nees_pose_mean", "mean pose NEES of a run (6 expected)"),
-                  ("rejected_readings", "readings the gate rejected in a run"),
-                  ("wall_time_s", "filter wall time per run (s)")]
-        out += ["## The filters", "", "| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
-                "| diverged runs | " + " | ".join(f"{F[n]['diverged_runs']} of {report['completed']}" for n in names)
-                + " |"]
-        out += [f"| {label} | " + " | ".join(_cell(F[n][field]) for n in names) + " |" for field, label in labels]
+        facts = report["run"]
+        out += ["## The runs", "", "| | min / median / max |", "|---|---|"]
+        out += [f"| {label} | {_cells(facts[f], ('min', 'median', 'max'), scale)} |" for f, label, scale in RUN_ROWS]
+        out += ["", "## The filters", "", "| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
+                "| diverged runs | " + " | ".join(f"{scores[n]['diverged_runs']} of {report['completed']}"
+                                                 for n in names) + " |"]
+        out += [f"| {label} | " + " | ".join(_cells(scores[n][f], ("median", "p90", "worst")) for n in names) + " |"
+                for f, label in SPREAD_ROWS]
         out.append("| max position error per axis, x / y / z (m), median | "
-                   + " | ".join(" / ".join("-" if v is None else f"{v:.3g}" for v in F[n]["position_error_max_m_median"])
-                                for n in names) + " |")
+                   + " | ".join(" / ".join(_num(v) for v in scores[n]["position_error_max_m_median"]) for n in names)
+                   + " |")
         out += ["", "## Consistency (Monte Carlo over the cases)", "",
                 "Per time step, the pose NEES averaged over the N completed cases, against the chi-square 95 % "
                 "bounds of that average, chi2(6N)/N.", "",
                 "| filter | mean NEES | 95 % bounds | steps within bounds |", "|---|---|---|---|"]
         for n in names:
-            mc = F[n]["mc_nees"]
-            if mc:
-                out.append(f"| {n} | {mc['mean']:.3g} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
-                           f"{100 * mc['in_bounds_fraction']:.0f} % |")
+            mc = scores[n]["mc_nees"]
+            out.append(f"| {n} | {_num(mc['mean'])} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
+                       f"{100 * mc['in_bounds_fraction']:.0f} % |" if mc else f"| {n} | - | - | no step has a NEES |")
         out += ["", "## Worst cases", "", "By max position error; the command redoes the case.", "",
                 "| filter | seed | world seed | max position error (m) | mean NEES | diverged | command |",
                 "|---|---|---|---|---|---|---|"]
         for n in names:
-            for w in F[n]["worst_cases"]:
-                nees = "-" if w["nees_pose_mean"] is None else f"{w['nees_pose_mean']:.3g}"
-                out.append(f"| {n} | {w['seed']} | {w['world_seed']} | {w['position_error_max_norm_m']:.3g} | "
-                           f"{nees} | {'yes' if w['diverged'] else 'no'} | `{w['reproduce']}` |")
+            for w in scores[n]["worst_cases"]:
+                command = f"`{w['reproduce']}`" if w["reproduce"] else "-"
+                out.append(f"| {n} | {w['seed']} | {w['world_seed']} | {_num(w['position_error_max_norm_m'])} | "
+                           f"{_num(w['nees_pose_mean'])} | {'yes' if w['diverged'] else 'no'} | {command} |")
     if report["failed"]:
-        out += ["", "## Failed cases", ""]
+        out += ["", "## Failed cases", "", "Delete a case's file in `cases/` and rerun to retry it.", ""]
         out += [f"- seed {f['seed']} (world seed {f['world_seed']}): {f['message']}" for f in report["failed"]]
     return "\n".join(out) + "\n"
 
 
-def write_report(folder) -> dict:
+def write_report(folder, plan: dict | None = None) -> dict:
     """Write ``stress.json``, ``stress.md`` and (with matplotlib) ``stress.png`` into
-    ``folder`` from every case saved there, atomically; return the report, with
+    ``folder`` from every case of ``plan`` (by default the folder's) saved there,
+    atomically; an older figure goes when none is drawn. Returns the report, with
     ``"files"``: the paths written."""
     folder = Path(folder)
-    report = make_report(read_plan(folder), read_cases(folder))
+    plan = read_plan(folder) if plan is None else plan
+    report = make_report(plan, read_cases(folder, plan))
     text, markdown = json.dumps(report, indent=2, allow_nan=False), to_markdown(report)  # both before either is written
     files = [folder / "stress.json", folder / "stress.md"]
     with atomic_path(files[0]) as tmp:
@@ -312,10 +427,12 @@ def write_report(folder) -> dict:
         tmp.write_text(markdown)
     from .viz.stress_figure import write_stress_figure
 
-    figure = write_stress_figure(report, folder / "stress.png")
+    figure = write_stress_figure(report, folder / FIGURE)
+    if figure is None:
+        (folder / FIGURE).unlink(missing_ok=True)  # a figure of other cases must not stay beside this report
     report["files"] = [str(p) for p in files + ([figure] if figure else [])]
     return report
 
 
-__all__ = ["make_plan", "run_case", "stress", "write_report", "make_report", "to_markdown", "read_cases",
+__all__ = ["make_plan", "plan_id", "run_case", "stress", "write_report", "make_report", "to_markdown", "read_cases",
            "read_plan", "claim_folder", "case_path", "spread", "extent", "reproduce_command"]

@@ -118,31 +118,103 @@ def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
-@pytest.mark.parametrize("shard", ["2/2", "1", "a/b", "-1/3", "0/0"])
+@pytest.mark.parametrize("shard", ["2/2", "1", "a/b", "-1/3", "0/0", " 0/2", "+0/+2", "1_0/20", "\u0660/\u0662"])
 def test_bad_shard(tmp_path, capsys, shard):
-    _fails(capsys, ["stress", "--shard", shard, "--out", str(tmp_path / "s"), *SHORT], match="--shard:")
+    _fails(capsys, ["stress", f"--shard={shard}", "--out", str(tmp_path / "s"), *SHORT], match="must be K/N")
     assert not (tmp_path / "s").exists()
 
 
-def test_report_only_needs_a_stress_folder_and_refuses_a_broken_case(whole, tmp_path, capsys):
+def test_more_shards_than_cases_is_refused(tmp_path, capsys):
+    _fails(capsys, ["stress", "--seeds", "3", "--shard", "1/5", "--out", str(tmp_path / "s"), *SHORT],
+           match="use N <= --seeds (3)")
+
+
+def _copy(whole, folder):
+    import shutil
+
+    shutil.copytree(whole, folder)
+    return folder
+
+
+def test_report_only_needs_a_stress_folder_and_takes_no_run_options(whole, tmp_path, capsys):
     _fails(capsys, ["stress", "--report-only", "--out", str(tmp_path)], match="holds no stress test")
-    folder = tmp_path / "broken"
-    folder.mkdir()
-    (folder / "plan.json").write_bytes((whole / "plan.json").read_bytes())
-    (folder / "cases").mkdir()
-    (folder / "cases" / "seed_5.json").write_text('{"seed": 5')  # cut short by something other than us
-    _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="seed_5.json' is not a stress-test case")
-    assert not (folder / "stress.json").exists()
+    err = _fails(capsys, ["stress", "--report-only", "--seeds", "5", "--shard", "0/2", "--out", str(whole)],
+                 match="--report-only reads the folder and runs nothing")
+    assert "drop --seeds, --shard" in err
+
+
+@pytest.mark.parametrize("name, text, why", [
+    ("seed_5.json", '{"seed": 5', "not valid JSON"),  # cut short by something other than us
+    ("seed_5.json", '{"seed": NaN}', "not valid JSON"),
+    ("seed_5.json", '[5]', "not a JSON object"),
+    ("seed_0.json", None, "its seed or world seed is not the one of its name"),  # seed_1's case, renamed
+    ("seed_1.json", "other plan", "a case of another plan"),
+    ("seed_1.json", "no scores", "its 'filters' are not those of the filters ekf, submap, bodyfixed"),
+    ("seed_x.json", "{}", "not named seed_<seed>.json"),
+])
+def test_a_file_in_cases_that_is_not_a_case_of_the_plan_is_refused(whole, tmp_path, capsys, name, text, why):
+    folder = _copy(whole, tmp_path / "broken")
+    case = json.loads((whole / "cases" / "seed_1.json").read_text())
+    if text is None:
+        text = json.dumps(case)
+    elif text == "other plan":
+        text = json.dumps({**case, "plan": "0123456789abcdef"})
+    elif text == "no scores":
+        text = json.dumps({**case, "filters": {"ekf": case["filters"]["ekf"]}})
+    (folder / "cases" / name).write_text(text)
+    before = (folder / "stress.json").read_bytes()
+    err = _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match=f"{name}' is not a case of this stress")
+    assert why in err
+    assert (folder / "stress.json").read_bytes() == before
+    # a run finds it before any work, not after
+    err = _fails(capsys, ["stress", "--seeds", "4", "--new-worlds", "--out", str(folder), *SHORT], match=why)
+    assert not (folder / "cases" / "seed_3.json").exists()
+
+
+def test_an_edited_plan_is_refused(whole, tmp_path, capsys):
+    folder = _copy(whole, tmp_path / "edited")
+    plan = json.loads((folder / "plan.json").read_text())
+    (folder / "plan.json").write_text(json.dumps({**plan, "new_worlds": False}))
+    _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="edited: its id does not match")
+    (folder / "plan.json").write_text(json.dumps({**plan, "filters": 1}))
+    _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="'filters' is a int")
+    (folder / "plan.json").write_text('"scenario_toml filters settings new_worlds version"')
+    _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="not a JSON object")
 
 
 def test_without_matplotlib_the_report_has_no_figure_and_says_so(whole, tmp_path, monkeypatch, capsys):
-    import shutil
     import sys
 
-    folder = tmp_path / "copy"
-    shutil.copytree(whole, folder)
-    (folder / "stress.png").unlink()
+    folder = _copy(whole, tmp_path / "copy")  # its stress.png, of these cases, must go with the new report
+    (folder / "cases" / "seed_2.json").unlink()
     monkeypatch.setitem(sys.modules, "matplotlib.figure", None)  # import fails as if not installed
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
     assert "no stress.png: the figure needs matplotlib" in capsys.readouterr().out
     assert not (folder / "stress.png").exists() and (folder / "stress.md").exists()
+
+
+def test_sigterm_stops_the_run_with_one_line_and_no_workers_left(tmp_path):
+    """A batch scheduler's time limit: SIGTERM to the parent alone, mid-run; the cases
+    saved so far stay, and a rerun finishes the rest."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    folder = tmp_path / "term"
+    cmd = [sys.executable, "-m", "rover_testbed.cli", "stress", "--seeds", "6", "--jobs", "2", "--out", str(folder)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    for _ in range(600):  # until the first case is saved: the run is then half way
+        if list(folder.glob("cases/seed_*.json")):
+            break
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and err.decode() == "rover-testbed: terminated\n"
+    time.sleep(0.5)
+    survivors = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    assert survivors == []  # the workers went with the parent
+    assert not (folder / "stress.json").exists()
+    done = len(list((folder / "cases").glob("seed_*.json")))
+    assert 1 <= done < 6 and not [p for p in (folder / "cases").iterdir() if p.name.startswith(".")]

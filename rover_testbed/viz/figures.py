@@ -37,8 +37,8 @@ from .recording import landmark_first_seen
 _TRUTH = "#1a9e3a"
 _PLANNED = "#9a9a9a"
 _LANDMARK = "#d4a400"
-_COLORS = ("#e0502a", "#3c82eb", "#c846c8", "#f09620", "#28beb4")
-_DPI = 130
+FILTER_COLORS = ("#e0502a", "#3c82eb", "#c846c8", "#f09620", "#28beb4")
+DPI = 130
 
 
 def _mpl():
@@ -55,7 +55,7 @@ def _save(fig, path: Path):
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI)
+    fig.savefig(buf, format="png", dpi=DPI)
     return path, buf.getvalue()
 
 
@@ -84,7 +84,7 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
     errs = [pose_errors(run, e) if len(e.t) else None for e in ests]
     paths = [_fig_trajectory_3d(Figure, run, ests, out / "fig05_trajectory_3d.png")]
     for i, (e, pe) in enumerate(zip(ests, errs)):
-        c = _COLORS[i % len(_COLORS)]
+        c = FILTER_COLORS[i % len(FILTER_COLORS)]
         paths.append(_fig_map(Figure, run, e, c, out / f"fig06_map_{e.filter_name}.png"))
         if pe is not None:
             paths.append(_fig_errors(Figure, e, pe, c, out / f"fig07_position_error_{e.filter_name}.png", attitude=False))
@@ -138,7 +138,7 @@ def _fig_trajectory_3d(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
             zorder=10)
     for i, e in enumerate(ests):
         if len(e.t):
-            ax.plot(e.pose[:, 0], e.pose[:, 1], e.pose[:, 2] + lift, color=_COLORS[i % len(_COLORS)], lw=1.3,
+            ax.plot(e.pose[:, 0], e.pose[:, 1], e.pose[:, 2] + lift, color=FILTER_COLORS[i % len(FILTER_COLORS)], lw=1.3,
                     label=e.filter_name, zorder=11 + i)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -225,7 +225,7 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
         if not len(ids):
             continue
         tr = np.trace(np.asarray(e.landmark_cov), axis1=1, axis2=2)
-        ax.scatter(first[ids], tr, s=12, color=_COLORS[i % len(_COLORS)], alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)")
+        ax.scatter(first[ids], tr, s=12, color=FILTER_COLORS[i % len(FILTER_COLORS)], alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)")
     ax.set_yscale("log")
     ax.set_xlabel("time the landmark was first seen (s)")
     ax.set_ylabel("trace of final landmark covariance (m²)")
@@ -246,7 +246,7 @@ def _fig_pose_sigma(Figure, ests, path: Path) -> tuple[Path, bytes]:
     for i, e in enumerate(ests):
         if not len(e.t):
             continue
-        c = _COLORS[i % len(_COLORS)]
+        c = FILTER_COLORS[i % len(FILTER_COLORS)]
         sd = np.sqrt(np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None))
         for j, (lab, ls) in enumerate(zip(("x", "y", "z"), styles)):
             ax_p.plot(e.t, sd[:, j], color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ {lab}")
@@ -271,7 +271,7 @@ def _fig_features(Figure, ests, path: Path) -> tuple[Path, bytes]:
     for i, e in enumerate(ests):
         if not len(e.t):
             continue
-        c = _COLORS[i % len(_COLORS)]
+        c = FILTER_COLORS[i % len(FILTER_COLORS)]
         ax.step(e.t, e.features_added, where="post", color=c, lw=3.0, alpha=0.45,
                 label=f"{e.filter_name}: features added (cumulative)")
         ax.step(e.t, e.landmarks_in_state, where="post", color=c, lw=1.1, ls="--", label=f"{e.filter_name}: landmarks in state")
@@ -292,7 +292,7 @@ def _fig_nees(Figure, ests, errs, path: Path) -> tuple[Path, bytes]:
         if pe is None:
             continue
         ok = np.isfinite(pe.nees)
-        ax.plot(pe.t[ok], pe.nees[ok], color=_COLORS[i % len(_COLORS)], lw=1.0, label=e.filter_name)
+        ax.plot(pe.t[ok], pe.nees[ok], color=FILTER_COLORS[i % len(FILTER_COLORS)], lw=1.0, label=e.filter_name)
         bounds = pe.nees_bounds
     if bounds is not None:
         for b in bounds:

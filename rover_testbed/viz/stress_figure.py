@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_path
-from .figures import _COLORS, _DPI
+from .figures import DPI, FILTER_COLORS
+
+LINE_STYLES = ("-", "--", ":", "-.")  # filters whose curves coincide stay apart
 
 
 def write_stress_figure(report: dict, path) -> Path | None:
@@ -29,13 +31,13 @@ def write_stress_figure(report: dict, path) -> Path | None:
     fig = Figure(figsize=(10.0, 4.2), layout="constrained")
     ax_err, ax_nees = fig.subplots(1, 2)
     for i, name in enumerate(report["filters"]):
-        color = _COLORS[i % len(_COLORS)]
+        color, style = FILTER_COLORS[i % len(FILTER_COLORS)], LINE_STYLES[i % len(LINE_STYLES)]
         for ax, field in ((ax_err, "position_error_max_norm_m"), (ax_nees, "nees_pose_mean")):
             vals = np.sort([v for c in cases if (v := c["filters"][name].get(field)) is not None])
             if len(vals):
                 ax.step(np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(vals), where="post", color=color,
-                        label=name)
-    ax_nees.axvline(6.0, color="#555555", linestyle="--", linewidth=1.0, label="6 (consistent)")
+                        linestyle=style, label=name)
+    ax_nees.axvline(6.0, color="#555555", linewidth=0.8, label="6 (consistent)")
     ax_nees.set_xscale("log")
     ax_err.set_xlim(left=0.0)
     ax_err.set_xlabel("max 3-D position error of a run (m)")
@@ -49,7 +51,7 @@ def write_stress_figure(report: dict, path) -> Path | None:
     fig.suptitle(f"Stress test: {plan['scenario']}, {plan['duration_s']:g} s, {len(cases)} completed cases"
                  + (", a world each" if plan["new_worlds"] else ""), fontsize=10)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI)
+    fig.savefig(buf, format="png", dpi=DPI)
     path = Path(path)
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.getvalue())
