@@ -1,8 +1,8 @@
 """The stress test's figure: how the filters' errors and consistency spread over the cases.
 
 Two panels of empirical distribution functions over the completed cases, one curve per
-filter: the max 3-D position error of a run (m), and the mean pose NEES of a run (log
-scale; 6 is consistent). matplotlib is optional: without it no figure is written.
+filter, on log scales: the max 3-D position error of a run (m), and the mean pose NEES of
+a run (6 is consistent). matplotlib is optional: without it no figure is written.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ def write_stress_figure(report: dict, path) -> Path | None:
                 ax.step(np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(vals), where="post", color=color,
                         linestyle=style, label=name)
     ax_nees.axvline(6.0, color="#555555", linewidth=0.8, label="6 (consistent)")
-    ax_nees.set_xscale("log")
-    ax_err.set_xlim(left=0.0)
+    for ax in (ax_err, ax_nees):  # log: a case gone wrong sits far out, and the bulk stays readable
+        ax.set_xscale("log")
     ax_err.set_xlabel("max 3-D position error of a run (m)")
     ax_nees.set_xlabel("mean pose NEES of a run")
     for ax in (ax_err, ax_nees):
