@@ -547,10 +547,8 @@ def cmd_stress(args):
     for name in ("plan.json", "stress.json", "stress.md", "stress.png"):
         _check_out(Path(args.out) / name, "--out")
     plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, names, args.set))
-    try:  # a case that fails to simulate is a result, reported: only the folder's errors come here
-        result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet)
-    except InputError as exc:
-        raise InputError(f"--out: {exc}") from None
+    # a case that fails to simulate is a result, reported: the errors that stop this are the folder's, named by it
+    result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet)
     _print_stress(result["report"], result, args.out)
     return result
 

@@ -135,7 +135,7 @@ def claim_folder(folder, plan: dict) -> None:
     one writes it), or check that the one there is the same plan. Raises InputError
     naming what differs."""
     path = Path(folder) / PLAN_FILE
-    check_writable(folder, "stress folder", folder=True)
+    check_writable(folder, "the stress folder", folder=True)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{PLAN_FILE}.", dir=path.parent)
@@ -243,8 +243,8 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     seeds at positions k, k + n, ... Returns ``{"report": the report or None, "ran",
     "already_done", "shard", "planned", "planned_done", "folder_cases"}``."""
     seeds, (k, n) = list(seeds), shard
+    check_writable(Path(folder) / CASES, "the stress folder", folder=True)
     claim_folder(folder, plan)
-    check_writable(Path(folder) / CASES, "stress folder", folder=True)
     read_cases(folder, plan)  # a broken case stops the run now, not after the work
     mine = seeds[k::n]
     todo = [s for s in mine if not case_path(folder, s).is_file()]
