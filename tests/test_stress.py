@@ -218,3 +218,11 @@ def test_sigterm_stops_the_run_with_one_line_and_no_workers_left(tmp_path):
     assert not (folder / "stress.json").exists()
     done = len(list((folder / "cases").glob("seed_*.json")))
     assert 1 <= done < 6 and not [p for p in (folder / "cases").iterdir() if p.name.startswith(".")]
+
+
+def test_a_folder_that_cannot_take_cases_is_refused_before_any_work(tmp_path, capsys):
+    folder = tmp_path / "k"
+    folder.mkdir()
+    (folder / "cases").write_text("")
+    err = _fails(capsys, ["stress", "--seeds", "2", "--out", str(folder), *SHORT], match="is a file, not a folder")
+    assert "cases" in err and sorted(p.name for p in folder.iterdir()) == ["cases"]  # no plan.json either
