@@ -571,7 +571,7 @@ def _print_stress(report, run=None, folder=None) -> None:
         line += f" (shard {k}/{n}, counted from 0)" if n > 1 else ""
         missing = run["planned"] - run["planned_done"]
         if missing:
-            line += (f"; {missing} of the {run['planned']} cases of --seeds are not done yet"
+            line += (f"; {missing} of the {run['planned']} cases of --seeds {'is' if missing == 1 else 'are'} not done yet"
                      + (": other shards run them" if n > 1 else "") + f". Once they are, `rover-testbed stress "
                      f"--report-only --out {shlex.quote(str(folder))}` writes the report")
         if run["folder_cases"] > run["planned"]:
