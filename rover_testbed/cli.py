@@ -516,19 +516,15 @@ def _reproduce_prefix(args, names, settings_items) -> str:
     return shlex.join(cmd)
 
 
-# what `stress` runs with when its options are left out: --report-only takes none of them
-_STRESS_DEFAULTS = {"scenario": "rough", "terrain": None, "seed": None, "world_seed": None, "duration": None,
-                    "landmarks": None, "no_noise": False, "seeds": 20, "new_worlds": False,
-                    "filters": "ekf,submap,bodyfixed", "set": None, "jobs": None, "shard": "0/1"}
-
-
 def cmd_stress(args):
     from .pool import default_jobs
     from .stress import make_plan, stress, write_report
 
     _check_out(args.out, "--out", folder=True)
     if args.report_only:
-        given = [f"--{k.replace('_', '-')}" for k, v in _STRESS_DEFAULTS.items() if getattr(args, k) != v]
+        defaults = vars(build_parser().parse_args(["stress"]))  # what stress runs with when told nothing
+        given = [f"--{k.replace('_', '-')}" for k, v in defaults.items()
+                 if k not in ("out", "quiet", "report_only") and getattr(args, k) != v]
         if given:
             raise InputError(f"--report-only reads the folder and runs nothing: drop {', '.join(given)}")
         report = write_report(args.out)
