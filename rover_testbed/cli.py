@@ -522,11 +522,12 @@ def cmd_stress(args):
 
     _check_out(args.out, "--out", folder=True)
     if args.report_only:
-        defaults = vars(build_parser().parse_args(["stress"]))  # what stress runs with when told nothing
-        given = [f"--{k.replace('_', '-')}" for k, v in defaults.items()
-                 if k not in ("out", "quiet", "report_only") and getattr(args, k) != v]
+        given = [t.partition("=")[0] for t in args.argv if t.startswith("--")]
+        given = list(dict.fromkeys(t for t in given if t not in ("--out", "--quiet", "--report-only")))
         if given:
             raise InputError(f"--report-only reads the folder and runs nothing: drop {', '.join(given)}")
+        for name in ("stress.json", "stress.md", "stress.png"):
+            _check_out(Path(args.out) / name, "--out")
         report = write_report(args.out)
         _print_stress(report)
         return report
@@ -542,6 +543,9 @@ def cmd_stress(args):
     seeds = _seed_list(s.seed, args.seeds)
     for name in ("plan.json", "stress.json", "stress.md", "stress.png"):
         _check_out(Path(args.out) / name, "--out")
+    if args.no_noise and not args.new_worlds:
+        print("note: --no-noise in one world makes every case the same run; add --new-worlds for other ground",
+              file=sys.stderr)
     plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, names, args.set))
     # a case that fails to simulate is a result, reported: the errors that stop this are the folder's, named by it
     result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet)
@@ -567,10 +571,12 @@ def _print_stress(report, run=None, folder=None) -> None:
         line += f" (shard {k}/{n}, counted from 0)" if n > 1 else ""
         missing = run["planned"] - run["planned_done"]
         if missing:
-            line += (f"; {missing} of the {run['planned']} cases of --seeds {'is' if missing == 1 else 'are'} not done yet"
-                     + (": other shards run them" if n > 1 else "") + f". Once they are, `rover-testbed stress "
-                     f"--report-only --out {shlex.quote(str(folder))}` writes the report")
-        if run["folder_cases"] > run["planned"]:
+            one = missing == 1
+            line += (f"; {missing} of the {run['planned']} cases of --seeds {'is' if one else 'are'} not done yet"
+                     + ((": another shard runs it" if one else ": other shards run them") if n > 1 else "")
+                     + f". Once {'it is' if one else 'they are'}, `rover-testbed stress --report-only --out "
+                     f"{shlex.quote(str(folder))}` writes the report")
+        if report is not None and run["folder_cases"] > run["planned"]:
             line += f"; the report covers all {run['folder_cases']} cases in the folder, more than --seeds asks"
         print(line)
     if report is not None:
@@ -719,6 +725,7 @@ def _main(argv) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        args.argv = list(sys.argv[1:] if argv is None else argv)  # as typed: which options were given
         if args.command is None:
             parser.error(f"give a command: {', '.join(parser.commands)}")
         args.func(args)

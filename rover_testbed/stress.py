@@ -64,8 +64,11 @@ RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
 _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version")
 _PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
                "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
-               "version": (str,), "reproduce": (str, type(None)), "id": (str,)}
-_CASE_NAME = re.compile(r"seed_(\d+)\.json", re.ASCII)
+               "version": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,)}
+_IDENTITY_WORDS = {"scenario_toml": "scenario (its options: terrain, duration, landmarks, world seed, noise)",
+                   "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
+                   "version": "package version"}
+_CASE_NAME = re.compile(r"seed_(0|[1-9][0-9]*)\.json")  # one name per seed: no leading zeros
 
 
 def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
@@ -86,13 +89,18 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
         "reproduce": reproduce,
     }
     plan["id"] = plan_id(plan)
+    plan["digest"] = _digest({k: v for k, v in plan.items() if k != "digest"})
     return plan
 
 
 def plan_id(plan: dict) -> str:
-    """A hash of what identifies a plan (its scenario, filters, settings, worlds, version)."""
-    text = json.dumps({k: plan[k] for k in _IDENTITY}, sort_keys=True, allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    """A hash of what identifies a plan (its scenario, filters, settings, worlds, version):
+    two runs with the same id make the same cases."""
+    return _digest({k: plan[k] for k in _IDENTITY})
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, allow_nan=False).encode()).hexdigest()[:16]
 
 
 def case_path(folder, seed: int) -> Path:
@@ -149,23 +157,33 @@ def claim_folder(folder, plan: dict) -> None:
                 os.link(tmp, path)  # atomic, and fails if another process got there first
             except FileExistsError:
                 pass
+            except OSError:  # a file system without hard links: exclusive, if not atomic
+                try:
+                    with open(path, "x") as f:
+                        f.write(json.dumps(plan, indent=2, allow_nan=False))
+                except FileExistsError:
+                    pass
         finally:
             os.unlink(tmp)
     theirs = read_plan(folder)
     if theirs["id"] != plan["id"]:
-        differ = [k for k in _IDENTITY if theirs[k] != plan[k]]
-        raise InputError(f"'{folder}' holds a stress test of another plan (its {', '.join(differ)} differ); "
+        differ = [_IDENTITY_WORDS[k] for k in _IDENTITY if theirs[k] != plan[k]]
+        raise InputError(f"'{folder}' holds a stress test of another plan (its {'; '.join(differ)} differ); "
                          "use another folder, or the options it was made with")
 
 
 def read_plan(folder) -> dict:
     """The plan in ``folder``, checked (its fields, their types, its id)."""
     path = Path(folder) / PLAN_FILE
-    if not path.is_file():
+    if path.is_symlink() and not path.exists():
+        raise InputError(f"'{path}' is a broken link; delete it")
+    if path.exists() and not path.is_file():
+        raise InputError(f"'{path}' is not a stress test's plan (not a file); move it out of the way")
+    if not path.exists():
         raise InputError(f"'{folder}' holds no stress test (no {PLAN_FILE}); run `rover-testbed stress --out {folder}`")
     try:
         plan = _strict_json(path.read_text())
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, OSError):
         plan, why = None, "not valid JSON"
     else:
         why = _plan_fault(plan)
@@ -184,8 +202,8 @@ def _plan_fault(plan) -> str | None:
             return f"'{key}' is a {type(plan[key]).__name__}"
     if not plan["filters"] or not all(isinstance(f, str) for f in plan["filters"]):
         return "'filters' is not a list of filter names"
-    if plan["id"] != plan_id(plan):
-        return "edited: its id does not match its contents"
+    if plan["id"] != plan_id(plan) or plan["digest"] != _digest({k: v for k, v in plan.items() if k != "digest"}):
+        return "edited: its id does not match its contents; restore it, or delete it and rerun with the options it was made with"
     return None
 
 
@@ -199,6 +217,8 @@ def read_cases(folder, plan: dict) -> list[dict]:
             case = _strict_json(path.read_text())
         except (ValueError, UnicodeDecodeError):
             case, why = None, "not valid JSON"
+        except OSError as exc:  # a folder, a broken link, unreadable
+            case, why = None, f"cannot be read: {exc.strerror or exc}"
         else:
             why = "not named seed_<seed>.json" if name is None else _case_fault(case, int(name.group(1)), plan)
         if why:
@@ -216,8 +236,10 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
         return "not a JSON object"
     if case.get("plan") != plan["id"]:
         return f"a case of another plan ({case.get('plan')!r}, this plan is {plan['id']!r})"
-    if case.get("seed") != seed or not an_int(case.get("seed")) or not an_int(case.get("world_seed")):
-        return "its seed or world seed is not the one of its name"
+    if case.get("seed") != seed or not an_int(case.get("seed")):
+        return "its seed is not the one of its name"
+    if case.get("world_seed") != (seed if plan["new_worlds"] else plan["world_seed"]) or not an_int(case["world_seed"]):
+        return "its world seed is not the plan's"
     if "failed" in case:
         return None if isinstance(case["failed"], str) else "'failed' is not a message"
     names = plan["filters"]
@@ -228,8 +250,32 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
         value = case.get(part)
         if not isinstance(value, dict) or sorted(value) != sorted(names):
             return f"its '{part}' are not those of the filters {', '.join(names)}"
-    if not all(isinstance(case["filters"][n], dict) and isinstance(case["nees"][n], list) for n in names):
-        return "a filter's scores or NEES are malformed"
+    for n in names:
+        why = _scores_fault(case["filters"][n], case["nees"][n])
+        if why:
+            return f"{n}: {why}"
+    return None
+
+
+def _number(v) -> bool:
+    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v))
+
+
+def _scores_fault(scores, nees) -> str | None:
+    """Why a case's scores of one filter and its NEES series cannot be reported, or None."""
+    if not isinstance(scores, dict) or not isinstance(nees, list):
+        return "its scores or NEES are not an object and a list"
+    for field in ("position_error_max_m", "attitude_error_max_deg"):
+        v = scores.get(field)
+        if not (isinstance(v, list) and len(v) == 3 and all(_number(x) for x in v)):
+            return f"'{field}' is not three numbers"
+    for field, _ in SPREAD_ROWS:
+        if field != "attitude_error_max_deg" and not _number(scores.get(field)):
+            return f"'{field}' is not a number"
+    if not isinstance(scores.get("diverged"), bool) or not isinstance(scores.get("message"), str):
+        return "'diverged' or 'message' is malformed"
+    if not all(_number(v) for v in nees):
+        return "its NEES series holds something other than numbers"
     return None
 
 
@@ -243,7 +289,10 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     seeds at positions k, k + n, ... Returns ``{"report": the report or None, "ran",
     "already_done", "shard", "planned", "planned_done", "folder_cases"}``."""
     seeds, (k, n) = list(seeds), shard
-    check_writable(Path(folder) / CASES, "the stress folder", folder=True)
+    cases = Path(folder) / CASES
+    if cases.is_symlink() and not cases.exists():
+        raise InputError(f"'{cases}' is a broken link; delete it, or point it at a folder")
+    check_writable(cases, "the stress folder", folder=True)
     claim_folder(folder, plan)
     read_cases(folder, plan)  # a broken case stops the run now, not after the work
     mine = seeds[k::n]
@@ -352,7 +401,7 @@ def _num(v, digits: int = 3) -> str:
     """``v`` to ``digits`` significant digits, but no exponent for large values."""
     if v is None:
         return "-"
-    return f"{v:.0f}" if abs(v) >= 10**digits else f"{v:.{digits}g}"
+    return f"{v:.0f}" if abs(float(f"{v:.{digits}g}")) >= 10**digits else f"{v:.{digits}g}"
 
 
 def _cells(stats: dict, keys, scale: float = 1.0) -> str:
@@ -405,9 +454,12 @@ def to_markdown(report: dict) -> str:
                 command = f"`{w['reproduce']}`" if w["reproduce"] else "-"
                 out.append(f"| {n} | {w['seed']} | {w['world_seed']} | {_num(w['position_error_max_norm_m'])} | "
                            f"{_num(w['nees_pose_mean'])} | {'yes' if w['diverged'] else 'no'} | {command} |")
+    else:
+        out += ["No case has completed yet."]
     if report["failed"]:
         out += ["", "## Failed cases", "", "Delete a case's file in `cases/` and rerun to retry it.", ""]
-        out += [f"- seed {f['seed']} (world seed {f['world_seed']}): {f['message']}" for f in report["failed"]]
+        out += [f"- seed {f['seed']} (world seed {f['world_seed']}): {' '.join(f['message'].split())}"
+                for f in report["failed"]]
     return "\n".join(out) + "\n"
 
 

@@ -133,5 +133,5 @@ def test_table2_workers_ignore_ctrl_c_and_the_parent_does_not():
         assert pool.apply(signal.getsignal, (signal.SIGINT,)) == signal.SIG_IGN
         assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the parent hears it
         workers = list(pool._pool)
-    assert signal.getsignal(signal.SIGINT) is before is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before  # the parent's own, as it was (ignored in a background job)
     assert not any(w.is_alive() for w in workers)  # gone with the block

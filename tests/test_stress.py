@@ -107,9 +107,12 @@ def test_a_failed_simulation_is_reported_and_the_others_run(tmp_path, monkeypatc
 def test_another_plan_in_the_folder_is_refused(whole, tmp_path, capsys):
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--filters", "ekf", "--out", str(whole), *SHORT],
                  match="holds a stress test of another plan")
-    assert "filters" in err and "scenario_toml" not in err
+    assert "(its filters differ)" in err
     err = _fails(capsys, ["stress", "--seeds", "3", "--out", str(whole), *SHORT], match="another plan")
-    assert "new_worlds" in err
+    assert "(its --new-worlds differ)" in err
+    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), "--duration", "11", "--quiet"],
+                 match="another plan")
+    assert "(its scenario (its options: terrain, duration" in err
 
 
 def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
@@ -138,19 +141,27 @@ def _copy(whole, folder):
 
 def test_report_only_needs_a_stress_folder_and_takes_no_run_options(whole, tmp_path, capsys):
     _fails(capsys, ["stress", "--report-only", "--out", str(tmp_path)], match="holds no stress test")
-    err = _fails(capsys, ["stress", "--report-only", "--seeds", "5", "--shard", "0/2", "--out", str(whole)],
+    err = _fails(capsys, ["stress", "--report-only", "--seeds", "5", "--shard=0/2", "--out", str(whole)],
                  match="--report-only reads the folder and runs nothing")
     assert "drop --seeds, --shard" in err
+    err = _fails(capsys, ["stress", "--report-only", "--seeds", "20", "--out", str(whole)],  # the default, but given
+                 match="drop --seeds")
 
 
 @pytest.mark.parametrize("name, text, why", [
     ("seed_5.json", '{"seed": 5', "not valid JSON"),  # cut short by something other than us
     ("seed_5.json", '{"seed": NaN}', "not valid JSON"),
     ("seed_5.json", '[5]', "not a JSON object"),
-    ("seed_0.json", None, "its seed or world seed is not the one of its name"),  # seed_1's case, renamed
+    ("seed_0.json", None, "its seed is not the one of its name"),  # seed_1's case, renamed
+    ("seed_01.json", None, "not named seed_<seed>.json"),  # a second copy of seed 1
+    ("seed_1.json", "other world", "its world seed is not the plan's"),
     ("seed_1.json", "other plan", "a case of another plan"),
     ("seed_1.json", "no scores", "its 'filters' are not those of the filters ekf, submap, bodyfixed"),
+    ("seed_1.json", "text score", "ekf: 'position_error_max_norm_m' is not a number"),
+    ("seed_1.json", "two axes", "ekf: 'position_error_max_m' is not three numbers"),
+    ("seed_1.json", "text nees", "bodyfixed: its NEES series holds something other than numbers"),
     ("seed_x.json", "{}", "not named seed_<seed>.json"),
+    ("seed_5.json", "folder", "cannot be read"),
 ])
 def test_a_file_in_cases_that_is_not_a_case_of_the_plan_is_refused(whole, tmp_path, capsys, name, text, why):
     folder = _copy(whole, tmp_path / "broken")
@@ -161,7 +172,19 @@ def test_a_file_in_cases_that_is_not_a_case_of_the_plan_is_refused(whole, tmp_pa
         text = json.dumps({**case, "plan": "0123456789abcdef"})
     elif text == "no scores":
         text = json.dumps({**case, "filters": {"ekf": case["filters"]["ekf"]}})
-    (folder / "cases" / name).write_text(text)
+    elif text == "other world":
+        text = json.dumps({**case, "world_seed": 77})
+    elif text in ("text score", "two axes"):
+        field, value = ("position_error_max_norm_m", "big") if text == "text score" else ("position_error_max_m", [1, 2])
+        case["filters"]["ekf"][field] = value
+        text = json.dumps(case)
+    elif text == "text nees":
+        case["nees"]["bodyfixed"][3] = "a"
+        text = json.dumps(case)
+    if text == "folder":
+        (folder / "cases" / name).mkdir()
+    else:
+        (folder / "cases" / name).write_text(text)
     before = (folder / "stress.json").read_bytes()
     err = _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match=f"{name}' is not a case of this stress")
     assert why in err
@@ -175,6 +198,8 @@ def test_an_edited_plan_is_refused(whole, tmp_path, capsys):
     folder = _copy(whole, tmp_path / "edited")
     plan = json.loads((folder / "plan.json").read_text())
     (folder / "plan.json").write_text(json.dumps({**plan, "new_worlds": False}))
+    _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="edited: its id does not match")
+    (folder / "plan.json").write_text(json.dumps({**plan, "reproduce": "rm -rf ~"}))  # outside the id, but checked
     _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="edited: its id does not match")
     (folder / "plan.json").write_text(json.dumps({**plan, "filters": 1}))
     _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="'filters' is a int")
@@ -226,3 +251,10 @@ def test_a_folder_that_cannot_take_cases_is_refused_before_any_work(tmp_path, ca
     (folder / "cases").write_text("")
     err = _fails(capsys, ["stress", "--seeds", "2", "--out", str(folder), *SHORT], match="is a file, not a folder")
     assert "cases" in err and sorted(p.name for p in folder.iterdir()) == ["cases"]  # no plan.json either
+
+
+def test_report_numbers_have_no_exponent_where_a_reader_would_not_expect_one():
+    from rover_testbed.stress import _num
+
+    assert [_num(v) for v in (3811.4, 999.7, -999.7, 12.345, 0.05123, None)] == \
+        ["3811", "1000", "-1000", "12.3", "0.0512", "-"]
