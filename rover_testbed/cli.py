@@ -72,7 +72,7 @@ def _check_out(path, option: str, suffix: str | None = None, folder: bool = Fals
     if path is None:
         return
     if not str(path).strip():  # Path("") would be the working folder
-        raise InputError(f"{option}: the path is empty; give a file name")
+        raise InputError(f"{option}: the path is empty; give a {'folder' if folder else 'file'} name")
     if suffix and Path(path).suffix != suffix:
         raise InputError(f"{option}: '{path}' must end in {suffix}")
     check_writable(path, option, folder)
