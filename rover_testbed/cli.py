@@ -518,7 +518,7 @@ def _reproduce_prefix(args, names, settings_items) -> str:
 
 def cmd_stress(args):
     from .pool import default_jobs
-    from .stress import make_plan, stress, write_report
+    from .stress import PLAN_FILE, REPORT_FILES, make_plan, stress, write_report
 
     _check_out(args.out, "--out", folder=True)
     if args.report_only:
@@ -526,7 +526,7 @@ def cmd_stress(args):
         given = list(dict.fromkeys(t for t in given if t not in ("--out", "--quiet", "--report-only")))
         if given:
             raise InputError(f"--report-only reads the folder and runs nothing: drop {', '.join(given)}")
-        for name in ("stress.json", "stress.md", "stress.png"):
+        for name in REPORT_FILES:
             _check_out(Path(args.out) / name, "--out")
         report = write_report(args.out)
         _print_stress(report)
@@ -541,7 +541,7 @@ def cmd_stress(args):
     s = _load_scenario_args(args)
     _check_periods(names, settings, s.duration_s)
     seeds = _seed_list(s.seed, args.seeds)
-    for name in ("plan.json", "stress.json", "stress.md", "stress.png"):
+    for name in (PLAN_FILE, *REPORT_FILES):
         _check_out(Path(args.out) / name, "--out")
     if args.no_noise and not args.new_worlds:
         print("note: --no-noise in one world makes every case the same run; add --new-worlds for other ground",

@@ -45,7 +45,9 @@ from .table2 import FILTER_NAMES, mc_nees, run_seed
 
 PLAN_FILE = "plan.json"
 CASES = "cases"
+REPORT = ("stress.json", "stress.md")
 FIGURE = "stress.png"
+REPORT_FILES = REPORT + (FIGURE,)  # every file a report may write
 WORST_CASES = 3  # listed per filter in the report
 # the filters' scores summarised over the cases as median / 90th percentile / worst (largest)
 SPREAD_ROWS = (("position_error_max_norm_m", "max position error, 3-D (m)"),
@@ -146,10 +148,11 @@ def claim_folder(folder, plan: dict) -> None:
     check_writable(folder, "the stress folder", folder=True)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(plan, indent=2, allow_nan=False)
         fd, tmp = tempfile.mkstemp(prefix=f".{PLAN_FILE}.", dir=path.parent)
         try:
             with os.fdopen(fd, "w") as f:
-                f.write(json.dumps(plan, indent=2, allow_nan=False))
+                f.write(text)
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(tmp, 0o666 & ~umask)  # as a file the user made
@@ -160,7 +163,7 @@ def claim_folder(folder, plan: dict) -> None:
             except OSError:  # a file system without hard links: exclusive, if not atomic
                 try:
                     with open(path, "x") as f:
-                        f.write(json.dumps(plan, indent=2, allow_nan=False))
+                        f.write(text)
                 except FileExistsError:
                     pass
         finally:
@@ -332,22 +335,21 @@ def _save_case(folder, case: dict | None, plan: dict, bar) -> int:
     return 1
 
 
-def spread(values) -> dict:
-    """Median, 90th percentile and worst (largest) of the values that are defined; None
-    for each when none is."""
+def _percentiles(values, named: dict) -> dict:
+    """``{name: percentile q}`` of the values that are defined; None for each when none is."""
     vals = np.asarray([v for v in values if v is not None], dtype=float)
-    if not len(vals):
-        return {"median": None, "p90": None, "worst": None}
-    return {"median": float(np.median(vals)), "p90": float(np.percentile(vals, 90)), "worst": float(vals.max())}
+    return {k: float(np.percentile(vals, q)) if len(vals) else None for k, q in named.items()}
+
+
+def spread(values) -> dict:
+    """Median, 90th percentile and worst (largest) of the values that are defined."""
+    return _percentiles(values, {"median": 50, "p90": 90, "worst": 100})
 
 
 def extent(values) -> dict:
-    """Smallest, median and largest of the values that are defined (None for each when
-    none is): for facts of the runs, where neither end is the worse."""
-    vals = np.asarray([v for v in values if v is not None], dtype=float)
-    if not len(vals):
-        return {"min": None, "median": None, "max": None}
-    return {"min": float(vals.min()), "median": float(np.median(vals)), "max": float(vals.max())}
+    """Smallest, median and largest of the values that are defined: for facts of the
+    runs, where neither end is the worse."""
+    return _percentiles(values, {"min": 0, "median": 50, "max": 100})
 
 
 def _score(row: dict, field: str):
@@ -472,7 +474,7 @@ def write_report(folder, plan: dict | None = None) -> dict:
     plan = read_plan(folder) if plan is None else plan
     report = make_report(plan, read_cases(folder, plan))
     text, markdown = json.dumps(report, indent=2, allow_nan=False), to_markdown(report)  # both before either is written
-    files = [folder / "stress.json", folder / "stress.md"]
+    files = [folder / name for name in REPORT]
     with atomic_path(files[0]) as tmp:
         tmp.write_text(text)
     with atomic_path(files[1]) as tmp:
