@@ -273,6 +273,8 @@ def test_nis_by_cofactors_matches_a_solver():
     S, r = A @ np.swapaxes(A, 1, 2) + 0.01 * np.eye(3), rng.normal(size=(20, 3))
     want = [r[i] @ np.linalg.solve(S[i], r[i]) for i in range(20)]
     np.testing.assert_allclose(_nis3(S, r), want, rtol=1e-9)
-    S[7] = -np.eye(3)  # one bad covariance among good ones
-    with pytest.raises(FilterDiverged):
-        _nis3(S, r)
+    for bad in (-np.eye(3), np.diag([-1.0, -1.0, 1.0]), np.diag([1.0, -1.0, -1.0])):  # det < 0, then det > 0
+        S_bad = S.copy()
+        S_bad[7] = bad  # one indefinite covariance among good ones
+        with pytest.raises(FilterDiverged):
+            _nis3(S_bad, r)

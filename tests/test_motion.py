@@ -54,9 +54,10 @@ def test_noise_model():
     assert Qu.shape == (16, 16) and np.allclose(np.diag(Qu)[1::4], 1e-6)
     step = motion.StepInput(0.0, 0.2, dt, v, np.zeros((4, 3)))
     _, _, Q = motion.motion_step(np.zeros(6), step, NOISE)
-    assert np.allclose(Q, Q.T) and np.linalg.eigvalsh(Q).min() > 0
-    # yaw variance after 4 sub-steps: 4 (dt gyro)^2 + process noise
-    assert np.isclose(Q[5, 5], 4 * (0.05 * 1e-3) ** 2 + 1e-6 * 0.2)
+    assert np.allclose(Q, Q.T, rtol=1e-12, atol=0.0) and np.linalg.eigvalsh(Q).min() > 0
+    # yaw variance after 4 sub-steps: 4 (dt gyro)^2 + process noise (relative: the gyro's
+    # share is 1e-8, which a default absolute tolerance would not see)
+    assert np.isclose(Q[5, 5], 4 * (0.05 * 1e-3) ** 2 + 1e-6 * 0.2, rtol=1e-9, atol=0.0)
 
 
 def test_encoder_speed_is_left_right_mean():

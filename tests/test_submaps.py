@@ -80,6 +80,49 @@ def test_joining_two_submaps_equals_one_linear_gaussian_estimate():
     assert g.fused == 2
 
 
+def test_join_with_rotated_frames_equals_the_dense_constraint_filter():
+    """Base and submap both rotated (non-zero roll, pitch, yaw): the in-place join equals the
+    textbook one: the dense state [X_B, old landmarks, submap pose, submap landmarks],
+    moved into G with a finite-difference Jacobian (Eqs. (50)-(55)), the constraint filter
+    of Eqs. (56)-(62) on the shared landmarks, and the duplicates dropped."""
+    from fdiff import numeric_jacobian
+
+    from rover_testbed.geometry import wrap_angle
+
+    rng = np.random.default_rng(1)
+    XB, old_lm = np.r_[1.0, 2.0, 0.3, 0.2, -0.3, 1.1], rng.normal(0.0, 4.0, (4, 3))
+    PG = _spd(rng, 18, 0.02)
+    g = GlobalMap(XB, PG[:6, :6])
+    s = g.buf.grow(12)  # the old landmarks 0..3 with the joint covariance PG
+    g.buf.x[s], g.buf.P[...] = old_lm.ravel(), PG
+    g.ids = [0, 1, 2, 3]
+    pose_s, lm_s, PL = np.r_[2.0, -1.0, 0.1, 0.05, 0.1, 0.7], rng.normal(0.0, 3.0, (4, 3)), _spd(rng, 18, 0.01)
+    g.join(pose_s, [2, 3, 7, 8], lm_s, PL)  # landmarks 2, 3 shared; 7, 8 new
+
+    def to_global(X):
+        xb, r, m = X[:6], X[18:24], X[24:].reshape(4, 3)
+        return np.r_[compose(xb, r), X[6:18], np.array([compose_point(xb, p) for p in m]).ravel()]
+
+    X = np.r_[XB, old_lm.ravel(), pose_s, lm_s.ravel()]
+    P = np.zeros((36, 36))
+    P[:18, :18], P[18:, 18:] = PG, PL
+    J = numeric_jacobian(to_global, X, angle_rows=(3, 4, 5))
+    Y, PY = to_global(X), J @ P @ J.T
+    C = np.zeros((6, 30))  # old copy minus new copy of landmarks 2 and 3
+    for row, (old, new) in enumerate([(2, 0), (3, 1)]):
+        C[3 * row : 3 * row + 3, 6 + 3 * old : 9 + 3 * old] = np.eye(3)
+        C[3 * row : 3 * row + 3, 18 + 3 * new : 21 + 3 * new] = -np.eye(3)
+    S = C @ PY @ C.T
+    W = PY @ C.T @ np.linalg.inv(S)
+    Yc, Pc = Y - W @ C @ Y, PY - W @ S @ W.T
+    keep = np.r_[0:18, 24:30]  # the new copies of 2 and 3 drop out
+    want, want_P = Yc[keep], Pc[np.ix_(keep, keep)]
+    want[5] = wrap_angle(want[5])
+    assert g.ids == [0, 1, 2, 3, 7, 8] and g.fused == 2
+    np.testing.assert_allclose(g.x, want, atol=1e-8)
+    np.testing.assert_allclose(g.P, want_P, atol=1e-9 * np.abs(want_P).max())
+
+
 @pytest.fixture(scope="module")
 def quiet():
     return make_run(duration=60.0, add_noise=False)
@@ -103,21 +146,31 @@ def test_noise_free_submap_filters_reproduce_the_truth(quiet, name):
 
 
 def test_bodyfixed_global_pose_is_the_composition_of_its_parts(noisy):
-    flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
+    """After every frame the read-out is ``X_B ⊕ (⊖ ^R X_B)`` (base in G, the base seen from
+    the rover), its covariance the two parts' (uncorrelated, Eq. (39)) carried through that
+    map by finite differences; the rover-frame landmarks carried to G lie at the truth
+    (measured: within 0.17 m, with 1 m range noise)."""
+    from fdiff import numeric_jacobian
+
     from rover_testbed.slam.events import FrameEvent, filter_events
 
+    flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
     checked = 0
     for ev in filter_events(noisy, 0.2):
         if isinstance(ev, FrameEvent):
             flt.update_frame(ev.mast, ev.ids, ev.z)
             pose, cov = flt.pose_estimate()
-            want = compose(flt.glob.base, inverse(flt.buf.x[BASE]))
-            np.testing.assert_allclose(pose, want, atol=1e-12)
+            parts = np.r_[flt.glob.base, flt.buf.x[BASE]]
+            np.testing.assert_allclose(pose, compose(parts[:6], inverse(parts[6:])), atol=1e-12)
+            J = numeric_jacobian(lambda p: compose(p[:6], inverse(p[6:])), parts, angle_rows=(3, 4, 5))
+            J_B, J_R = J[:, :6], J[:, 6:]
+            want_cov = J_B @ flt.glob.base_cov @ J_B.T + J_R @ flt.buf.P[BASE, BASE] @ J_R.T
+            assert np.linalg.norm(cov - want_cov) <= 1e-6 * np.linalg.norm(want_cov)
             # landmarks in the rover frame, carried to G, sit where the joined map puts them
             ids, m_R = flt.landmarks_in_rover_frame()
             if ids:
                 m_G = np.array([compose_point(pose, m) for m in m_R])
-                assert np.abs(m_G - noisy.landmarks[ids]).max() < 0.5
+                assert np.abs(m_G - noisy.landmarks[ids]).max() < 0.3
                 checked += 1
         else:
             flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
@@ -179,10 +232,17 @@ def test_submap_filters_agree_with_each_other_and_with_ekf(noisy):
 
 
 def test_submap_without_joins_matches_ekf(noisy):
+    """One submap that never fills is EKF-SLAM in the start pose's frame, composed with the
+    start pose on read-out: the same estimates up to linearisation round-off (measured:
+    3e-7 m, 7e-7 m and 1.3e-5 relative on the landmark covariances)."""
     ekf = run_filter(noisy, "ekf")
     sub = run_filter(noisy, "submap", {"submap_size": 10_000})
-    assert np.abs(sub.pose - ekf.pose).max() < 0.01
-    np.testing.assert_allclose(sub.landmark_pos, ekf.landmark_pos, atol=0.02)
+    assert np.abs(sub.pose - ekf.pose).max() < 1e-5
+    np.testing.assert_allclose(sub.landmark_pos, ekf.landmark_pos, atol=1e-5)
+    rel = np.linalg.norm(sub.landmark_cov - ekf.landmark_cov, axis=(1, 2)) / np.linalg.norm(ekf.landmark_cov, axis=(1, 2))
+    assert rel.max() < 1e-4
+    rel = np.linalg.norm(sub.pose_cov[1:] - ekf.pose_cov[1:], axis=(1, 2)) / np.linalg.norm(ekf.pose_cov[1:], axis=(1, 2))
+    assert rel.max() < 1e-4
 
 
 def test_batched_point_transforms_and_their_jacobians():
@@ -269,3 +329,24 @@ def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
         assert np.abs(a - b).max() < 1e-4
         assert np.linalg.norm(Pa - Pb) < 1e-3 * np.linalg.norm(Pa)
     assert np.abs(plain.landmark_estimates()[1] - cut.landmark_estimates()[1]).max() < 1e-4
+
+
+@pytest.mark.parametrize("name", ["ekf", "submap", "bodyfixed"])
+def test_filters_are_consistent_over_seeds(name):
+    """Monte Carlo NEES over 8 seeds of the synthetic loop: its mean over the steps lies
+    within the chi-square 95 % bounds of one step's 8-run mean (3.8 to 8.6), which a
+    covariance twice too large (NEES about 2.2) or three times too small (13) misses.
+    Measured: 4.3
+    for EKF-SLAM and 4.2 for the submap filters (slightly conservative: the process noise
+    is added on top of the synthetic motion's exact model)."""
+    from rover_testbed.metrics import pose_errors
+    from rover_testbed.table2 import mc_nees
+
+    settings = {} if name == "ekf" else {"submap_size": 10}
+    series = []
+    for seed in range(10, 18):
+        run = make_run(seed=seed)
+        series.append(pose_errors(run, run_filter(run, name, settings)).nees)
+    mc = mc_nees(series)
+    lo, hi = mc["bounds"]
+    assert mc["runs"] == 8 and lo < mc["mean"] < hi

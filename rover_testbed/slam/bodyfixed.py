@@ -20,11 +20,19 @@ landmarks from it unchanged, and what compounding moves (``8:``) is one contiguo
   local element moves into the new rover frame, ``^R X_B <- ⊖x ⊕ ^R X_B`` and
   ``^R m <- ⊖x ⊕ ^R m``, with the pose-composition Jacobians of :mod:`..geometry`; the
   increment then leaves the state (its slot is zeroed). Cost O(n^2) in the local size.
+  Departures from the print: Eqs. (64), (70) and (71) write ``^R X(k-1) ⊕ x_{k-1}^k`` (and
+  (64) ``x ⊕ ^R X``); an element seen from the old frame is seen from the new one as
+  ``⊖x_{k-1}^k ⊕ ^R X(k-1)``, which is what is computed. Eqs. (72)-(73) give each
+  element's own block only; the full covariance is moved here, the cross-covariances
+  between elements (and with the increment, after an update) included, as Castellanos
+  et al.'s robocentric compounding needs.
 
 Submaps (Eqs. (75)-(77)): when the local map holds ``submap_size`` landmarks it is
 re-expressed in its base frame (rover pose ``⊖ ^R X_B``, landmarks ``(⊖ ^R X_B) ⊕ ^R m``)
 and joined to the global map exactly as the submap filter does (:mod:`.joining`); the
-constraint ``^R X_i^G - ^R X_i^s = 0`` of Eq. (77) is the constraint filter there.
+constraint ``^R X_i^G - ^R X_i^s = 0`` of Eq. (77) is the constraint filter there (Eq.
+(77) prints ``c = [0 I I]``, a sum; the constraint that a landmark's two copies agree is
+their difference, ``[0 I -I]``).
 Departure: the paper keeps the global map robocentric too; we keep it in G, which is the
 same information and makes the global pose ``X_B ⊕ (⊖ ^R X_B)`` directly available.
 """
@@ -55,10 +63,10 @@ class BodyFixedSlam(JoiningFilter):
         self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
         self.slots: dict[int, int] = {}
         self.motion = PendingMotion(self._template.motion_noise, self._prepared)  # what the INC slot holds
-        self._counts = {"features_added": 0, "readings_used": 0, "rejected": 0}
+        self.counts = core.ReadingCounts()
 
-    def _local_counts(self) -> dict:
-        return dict(self._counts)
+    def _local_counts(self) -> core.ReadingCounts:
+        return self.counts
 
     @property
     def n_landmarks(self) -> int:
@@ -94,12 +102,7 @@ class BodyFixedSlam(JoiningFilter):
         """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""
         t = self._template
         self._anchor_moved()  # the update moves ^R X_B (and compounding below, again)
-        core.begin_frame(self.buf, mast, t.mast_var)
-        stats = core.observe(self.buf, self.slots, ids, z, t.R, t.geom, t.gate)
-        self._counts["features_added"] += stats.added
-        self._counts["readings_used"] += stats.added + stats.updated
-        self._counts["rejected"] += stats.rejected
-        core.check_health(self.buf, "camera update")
+        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, t.R, t.mast_var, t.geom, t.gate)
         self._compound(after_update=True)  # the frame's new landmarks sit in the old frame
         self._join_if_full()
         return stats

@@ -66,9 +66,7 @@ class EkfSlam(AnchoredPoses):
         self.mast_var = float(mast_var)
         self.gate = gate
         self.slots: dict[int, int] = {}  # landmark id -> index of its x in the state
-        self.features_added = 0  # landmarks ever appended to the state (Estimates doc)
-        self.readings_used = 0  # readings that entered the state (augment or accepted update)
-        self.rejected = 0  # readings rejected by the gate
+        self.counts = core.ReadingCounts()  # over the frames (the Estimates' counters)
         self.motion = PendingMotion(motion_noise, prepared)  # since the state was last used
         self._rover_changes = 0  # times the rover block may have changed (motion applied, frames, writes)
 
@@ -124,6 +122,10 @@ class EkfSlam(AnchoredPoses):
     def n_landmarks(self) -> int:
         return len(self.slots)
 
+    features_added = property(lambda self: self.counts.features_added)
+    readings_used = property(lambda self: self.counts.readings_used)
+    rejected = property(lambda self: self.counts.rejected)
+
     def landmark_estimates(self):
         """``(ids (N,), means (N, 3), covariances (N, 3, 3))`` of the landmarks in state."""
         ids = np.array(sorted(self.slots), dtype=np.int64)
@@ -169,11 +171,7 @@ class EkfSlam(AnchoredPoses):
         z (m, 3). Returns the frame's counts."""
         self._apply_motion()
         self._rover_changes += 1
-        core.begin_frame(self.buf, mast, self.mast_var)
-        stats = core.observe(self.buf, self.slots, ids, z, self.R, self.geom, self.gate)
+        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, self.R, self.mast_var, self.geom,
+                                   self.gate)
         self.buf.x[5] = wrap_angle(self.buf.x[5])
-        self.features_added += stats.added
-        self.readings_used += stats.added + stats.updated
-        self.rejected += stats.rejected
-        core.check_health(self.buf, "camera update")
         return stats

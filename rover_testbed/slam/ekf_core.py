@@ -80,7 +80,7 @@ class StateBuffer:
         """A contiguous (n, n) work array for products the size of P, kept between calls
         (its contents are whatever the last user left): a fresh n x n temporary at every
         update costs the page faults of a new allocation, which grows with n. The filter
-        updates (:func:`_correct`) use it; a join, rare, allocates its own."""
+        updates (:func:`correct`) use it; a join, rare, allocates its own."""
         need = self.n * self.n
         if self._scratch is None or len(self._scratch) < need:
             self._scratch = None  # let the old one go first
@@ -164,16 +164,20 @@ def augment(buf: StateBuffer, idx, m, G_s, G_z, R) -> slice:
     return s
 
 
-def _correct(buf: StateBuffer, B, L, a) -> None:
+def correct(buf: StateBuffer, B, L, a, scratch: bool = True) -> None:
     """Eqs. (35)-(36) from ``B = P H^T`` (n x m), ``S = H P H^T + R = L L^T`` and
     ``a = L^-1 r``: ``x += W r`` and ``P -= W S W^T = V V^T`` with ``W = B S^-1``,
     ``V = B L^-T``. Writing Eq. (36) as ``P - V V^T`` keeps P exactly symmetric at O(n^2)
-    (``V V^T`` is a symmetric rank-m product), so no symmetrising pass is needed after it;
-    the Joseph form needs ``(I - W H) P (I - W H)^T``, a dense O(n^3) product (its O(n^2)
-    expansion loses the sum-of-PSD-terms property that is its only benefit)."""
+    (``V V^T`` is a symmetric rank-m product), so no symmetrising pass is needed after it.
+    NOTES.md allows this form; unlike the Joseph form ``(I - W H) P (I - W H)^T + W R W^T``
+    (also O(n^2 m) with the block-sparse H: two more rank-3m corrections) it does not
+    guarantee a positive semi-definite P in round-off, so :func:`check_health` watches the
+    variances instead (tests/test_ekf.py checks the smallest eigenvalue over a run).
+    ``scratch``: form ``V V^T`` in the buffer's kept work array (:meth:`StateBuffer.scratch`);
+    False for a rare caller (a join), whose temporary is freed again."""
     V = right_solve_lower_t(B, L)  # B L^-T
     buf.x[:] += V @ a  # W r = B S^-1 r = V L^-1 r
-    buf.P[...] -= np.matmul(V, V.T, out=buf.scratch())  # the same syrk as V @ V.T, bit for bit
+    buf.P[...] -= np.matmul(V, V.T, out=buf.scratch()) if scratch else V @ V.T  # the same syrk, bit for bit
 
 
 def begin_frame(buf: StateBuffer, mast, mast_var: float) -> None:
@@ -204,17 +208,46 @@ class FrameStats:
     landmarks: int = 0
 
 
+@dataclass
+class ReadingCounts:
+    """Running counts over a filter's frames (the Estimates' counters): landmarks appended
+    to the state (augmentations), readings that entered it (augmented or accepted) and
+    readings the gate rejected."""
+
+    features_added: int = 0
+    readings_used: int = 0
+    rejected: int = 0
+
+    def add(self, other: "ReadingCounts") -> None:
+        self.features_added += other.features_added
+        self.readings_used += other.readings_used
+        self.rejected += other.rejected
+
+
+def observe_frame(buf: StateBuffer, slots: dict, counts: ReadingCounts, mast, ids, z, R, mast_var: float,
+                  geom: camera_model.MastGeometry, gate: float | None) -> FrameStats:
+    """One camera frame on a SLAM state, the same for every filter: the mast reading into
+    its block (:func:`begin_frame`), the readings (:func:`observe`), the frame's counts
+    added to ``counts`` and a health check. Returns the frame's :class:`FrameStats`."""
+    begin_frame(buf, mast, mast_var)
+    stats = observe(buf, slots, ids, z, R, geom, gate)
+    counts.add(ReadingCounts(stats.added, stats.added + stats.updated, stats.rejected))
+    check_health(buf, "camera update")
+    return stats
+
+
 def _nis3(S, r) -> np.ndarray:
     """``r_i^T S_i^-1 r_i`` for k 3 x 3 innovation covariances ``S`` (k, 3, 3) and residuals
     ``r`` (k, 3), by cofactors in one vectorised pass (a general solver costs more in call
     overhead than in arithmetic at this size). Raises FilterDiverged unless every S_i is
-    positive definite by its determinant."""
+    positive definite by Sylvester's criterion (its three leading minors positive; the
+    determinant alone would pass a matrix with two negative eigenvalues)."""
     a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
     d, e, f = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
     g, h, i = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
     det = a * A + b * B + c * C
-    if not np.all(det > 0.0):
+    if not (np.all(a > 0.0) and np.all(a * e - b * d > 0.0) and np.all(det > 0.0)):
         raise FilterDiverged("innovation covariance S is not positive definite")
     x, y, z = r[:, 0], r[:, 1], r[:, 2]
     adj_x = A * x + (c * h - b * i) * y + (b * f - c * e) * z
@@ -229,7 +262,7 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate
     residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each.
 
     The EKF update with the block-sparse ``H`` of the whole frame, then
-    :func:`_correct`, so one rank-3m correction ``P -= V V^T`` replaces m rank-3 ones: the
+    :func:`correct`, so one rank-3m correction ``P -= V V^T`` replaces m rank-3 ones: the
     same O(n^2 m) flops in one BLAS pass instead of m passes over P. ``B = P H^T`` and
     ``S = H P H^T`` are computed from H's blocks (the sensor columns, dense, and one 3 x 3
     block per reading), O(n m (len(sensor) + 3)) instead of the dense O(n m (len(sensor) +
@@ -261,7 +294,7 @@ def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate
             B, S, r = B[:, keep], S[np.ix_(keep, keep)], r[ok]
     if ok.any():
         L = cholesky_lower(S)
-        _correct(buf, B, L, solve_lower(L, r.ravel()))
+        correct(buf, B, L, solve_lower(L, r.ravel()))
     return ok, nis
 
 

@@ -11,10 +11,14 @@ rover's pose in it and its landmarks, with their joint covariance) and
    each local landmark ``m^G = X_B ⊕ m^S``; the covariance is ``A P A^T`` with the
    pose-composition Jacobians, computed block by block (O(n k + k^2) for n global and
    k local entries);
-2. fuses the landmarks seen in both maps with the constraint filter (Eqs. (56)-(62)):
-   ``C x = 0`` with C picking ``m_old - m_new`` (Eq. (62)), ``S_c = C P C^T``,
+2. fuses the landmarks seen in both maps with the constraint filter (Eqs. (56)-(60)):
+   ``C x = 0`` with C picking ``m_old - m_new``, ``S_c = C P C^T``,
    ``W_c = P C^T S_c^-1``, ``x_c = x + W_c (0 - C x)`` and ``P_c = P - W_c S_c W_c^T``
-   (Eq. (58) prints a plus: the minus of NOTES.md is right);
+   (Eq. (58) prints a plus: the minus of NOTES.md is right). Departure from Eq. (62):
+   the paper's ``C = [-I I 0 -I]`` states the constraint on the local coordinates
+   (``m^G - X_S - m^S``, translation only); here it is stated after the exact, nonlinear
+   transform of step 1, as ``[I -I]`` on the two copies in G, so the base attitude enters
+   through the transform's Jacobians instead of being left out;
 3. removes the duplicates (the new copies, now equal to the old ones) and drops the old
    base pose, which nothing refers to any more (marginalisation: delete its rows).
 
@@ -29,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import compose, compose_points, euler_to_matrix, wrap_angle
-from .ekf_core import FilterDiverged, StateBuffer, block_diag_rows, cholesky_lower, right_solve_lower_t, solve_lower
+from .ekf_core import StateBuffer, block_diag_rows, check_health, cholesky_lower, correct, solve_lower
 
 
 class GlobalMap:
@@ -121,7 +125,7 @@ class GlobalMap:
         if len(dropped):
             a = np.concatenate([np.arange(slot_old[lm_ids[i]], slot_old[lm_ids[i]] + 3)
                                 for i in np.flatnonzero(is_shared)])
-            # P C^T with C = [.. I .. -I ..] (Eq. (62)) on the kept rows: old copy minus new
+            # P C^T with C = [.. I .. -I ..] (see step 2 above) on the kept rows: old copy minus new
             P_kb = np.empty((len(x), len(dropped)))  # kept rows x dropped (new shared) rows
             P_kb[rows] = dep[np.ix_(kept, dropped)]
             P_kb[6:n] = cross[dropped].T
@@ -130,11 +134,10 @@ class GlobalMap:
             S = B[a] - (cross[dropped][:, a - 6] - dep[np.ix_(dropped, dropped)])
             L = cholesky_lower(0.5 * (S + S.T), "join: constraint covariance S_c")
             resid = -(x[a] - m_new[is_shared].ravel())  # b - C x with b = 0
-            V = right_solve_lower_t(B, L)  # W_c L, so W_c S_c W_c^T = V V^T
-            x += V @ solve_lower(L, resid)  # Eq. (57)
-            P -= V @ V.T  # Eq. (58) with the minus sign of NOTES.md: exactly symmetric
+            # Eqs. (57)-(58), with the minus sign of NOTES.md: the EKF correction with
+            # B = P C^T and S_c = L L^T, the same as a filter update's
+            correct(self.buf, B, L, solve_lower(L, resid), scratch=False)
             self.fused += int(np.sum(is_shared))
         self.ids = self.ids + [lm_ids[i] for i in new_lm]
         self.joins += 1
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(np.diagonal(P)))):
-            raise FilterDiverged("join produced non-finite values")
+        check_health(self.buf, "join")

@@ -186,7 +186,8 @@ def motion_increments(steps, noise: MotionNoise):
     vectorised over the steps: the body-fixed filter's prediction does not depend on its
     state, so it can be computed as soon as the readings are in.
 
-    Returns ``(inc (K, 6), Q (K, 6, 6))`` in the order of ``steps``.
+    Returns ``(inc (K, 6), Q (K, 6, 6))`` in the order of ``steps``, each Q exactly
+    symmetric.
     """
     K = len(steps)
     inc, Q = np.empty((K, 6)), np.empty((K, 6, 6))
@@ -201,19 +202,18 @@ def motion_increments(steps, noise: MotionNoise):
         inc[idx], _, G = predict_poses(np.zeros((k, 6)), dt, v, w)
         Q[idx] = (G * input_variances(v, dt, noise)[:, None, :]) @ np.swapaxes(G, 1, 2) \
             + process_noise(1.0, noise)[None] * dt.sum(axis=1)[:, None, None]
-    return inc, Q
+    return inc, 0.5 * (Q + np.swapaxes(Q, 1, 2))
 
 
 class IncrementsAhead:
-    """The motion increments of a Run's steps (:func:`motion_increments`, symmetric Q),
+    """The motion increments of a Run's steps (:func:`motion_increments`),
     computed ahead in one pass because they do not depend on any filter's state, and
     handed out in order: :meth:`take` finds the next step by the identity of its inputs,
     so a filter fed other inputs (an online source) falls back to computing its own."""
 
     def __init__(self, steps, noise: MotionNoise):
         self.dt = [st.dt for st in steps]
-        self.inc, Q = motion_increments(steps, noise)
-        self.Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+        self.inc, self.Q = motion_increments(steps, noise)
         self.next = 0
 
     def take(self, dt):
@@ -228,8 +228,7 @@ def increment_of(dt, v, omega, noise: MotionNoise):
     """One step's increment and its symmetric covariance, ``(inc (1, 6), Q (1, 6, 6))``: the
     same arithmetic as :class:`IncrementsAhead`, for inputs that were not prepared."""
     step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
-    inc, Q = motion_increments([step], noise)
-    return inc, 0.5 * (Q + np.swapaxes(Q, 1, 2))
+    return motion_increments([step], noise)
 
 
 # -- readings -> inputs ---------------------------------------------------------------

@@ -2,8 +2,8 @@
 
 Each local submap is a standard EKF-SLAM (:class:`~rover_testbed.slam.ekf.EkfSlam`) whose
 frame is the rover's pose when the submap started: the rover starts at its origin with
-zero uncertainty (Eq. (39)), and prediction and updates touch only the local block
-(Eqs. (40)-(49)). When the submap holds ``submap_size`` landmarks it joins the global map
+zero uncertainty (Sec. 4.1, Eq. (38)), uncorrelated with the global map (Eq. (39)), so
+prediction and updates touch only the local block (Eqs. (40)-(49)). When the submap holds ``submap_size`` landmarks it joins the global map
 (:mod:`.joining`, Eqs. (50)-(62)) and a new submap starts at the rover's current pose.
 
 Read-outs for scoring: the global rover pose ``X_B ⊕ x_R^S`` and its covariance at every
@@ -22,6 +22,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import compose_gaussian
 from .ekf import EkfSlam
+from .ekf_core import ReadingCounts
 from .joining import GlobalMap
 from .pending_motion import PreparedMotion
 from .readout import AnchoredPoses, stack_parts
@@ -77,7 +78,7 @@ class JoiningFilter(AnchoredPoses):
     A subclass keeps its local map and provides ``_reset_local()`` (a new, empty local
     map; the motion prepared for the Run is ``self._prepared``), ``_motion()`` (the local
     map's :class:`~.pending_motion.PendingMotion`), the counters
-    ``_local_counts()``, ``_local_map()`` (rover pose, ids, landmarks and joint covariance
+    ``_local_counts()`` (a :class:`~.ekf_core.ReadingCounts`), ``_local_map()`` (rover pose, ids, landmarks and joint covariance
     in the base frame) and the anchor parts of :class:`~.readout.AnchoredPoses`; it calls
     ``_anchor_moved()`` when the anchor changes."""
 
@@ -87,7 +88,7 @@ class JoiningFilter(AnchoredPoses):
         self._template = template  # noise models and geometry for every new submap
         self.submap_size = int(submap_size)
         self.glob = GlobalMap(base_pose, base_cov)
-        self._done = {"features_added": 0, "readings_used": 0, "rejected": 0}
+        self._done = ReadingCounts()  # of the joined submaps
         self._prepared: PreparedMotion | None = None  # the Run's motion, by prepare()
         self._anchor_version = 0
         self._reset_local()
@@ -111,8 +112,7 @@ class JoiningFilter(AnchoredPoses):
         if self.n_landmarks < self.submap_size:
             return
         self.glob.join(*self._local_map())
-        for key, value in self._local_counts().items():
-            self._done[key] += value
+        self._done.add(self._local_counts())
         self._reset_local()
         self._anchor_moved()
 
@@ -128,7 +128,7 @@ class JoiningFilter(AnchoredPoses):
         return self.glob.joins + 1
 
     def _total(self, key: str) -> int:
-        return self._done[key] + self._local_counts()[key]
+        return getattr(self._done, key) + getattr(self._local_counts(), key)
 
     features_added = property(lambda self: self._total("features_added"))
     readings_used = property(lambda self: self._total("readings_used"))
@@ -171,8 +171,8 @@ class SubmapSlam(JoiningFilter):
         ids, idx, P = local_block(self.local.P, self.local.slots, np.arange(6))
         return self.local.x[:6].copy(), ids, self.local.x[idx[6:]].reshape(-1, 3), P
 
-    def _local_counts(self) -> dict:
-        return {key: getattr(self.local, key) for key in self._done}
+    def _local_counts(self) -> ReadingCounts:
+        return self.local.counts
 
     @property
     def n_landmarks(self) -> int:
