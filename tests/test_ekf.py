@@ -278,3 +278,26 @@ def test_nis_by_cofactors_matches_a_solver():
         S_bad[7] = bad  # one indefinite covariance among good ones
         with pytest.raises(FilterDiverged):
             _nis3(S_bad, r)
+
+
+def test_a_new_landmark_read_twice_in_a_frame_uses_both_readings(noisy):
+    """Augmented from the first reading, updated with the second: about the mean of the two
+    readings' landmark positions, and less uncertain than from one (the range and angle
+    noise average out; the shared mast and pose errors do not)."""
+    z0 = noisy.cam_z[noisy.cam_frame == 0][0]
+    lid = int(noisy.cam_landmark[noisy.cam_frame == 0][0])
+    mast = noisy.mast_angles[0]
+    z1, z2 = z0 + [0.02, 0.002, 0.0], z0 - [0.02, 0.002, 0.0]
+
+    def landmark(ids, z):
+        flt = EkfSlam.from_run(noisy)
+        stats = flt.update_frame(mast, np.array(ids), np.array(z))
+        _, pos, cov = flt.landmark_estimates()
+        return stats, pos[0], cov[0]
+
+    _, m1, cov1 = landmark([lid], [z1])
+    _, m2, _ = landmark([lid], [z2])
+    stats, m, cov = landmark([lid, lid], [z1, z2])
+    assert (stats.added, stats.updated, stats.rejected, stats.landmarks) == (1, 1, 0, 1)
+    assert np.linalg.norm(m - 0.5 * (m1 + m2)) < 0.05 * np.linalg.norm(m1 - m2)
+    assert np.linalg.eigvalsh(cov1 - cov).min() > -1e-12 and np.trace(cov) < 0.85 * np.trace(cov1)

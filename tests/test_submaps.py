@@ -350,3 +350,33 @@ def test_filters_are_consistent_over_seeds(name):
     mc = mc_nees(series)
     lo, hi = mc["bounds"]
     assert mc["runs"] == 8 and lo < mc["mean"] < hi
+
+
+@pytest.mark.parametrize("name", ["submap", "bodyfixed"])
+def test_landmark_read_outs_mid_segment_leave_the_filter_as_it_was(noisy, name):
+    """Reading the landmarks between frames (motion pending) must not apply that motion to
+    the live local map: the run's estimates stay the same bit for bit."""
+    from rover_testbed.slam import FILTERS
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    def run(read: bool):
+        flt = FILTERS[name].from_run(noisy, {"submap_size": 10})
+        events = list(filter_events(noisy, 0.2))
+        flt.prepare(events)
+        reads = 0
+        for i, ev in enumerate(events):
+            if isinstance(ev, FrameEvent):
+                flt.update_frame(ev.mast, ev.ids, ev.z)
+            else:
+                flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+                if read and i % 7 == 3 and flt.n_landmarks:
+                    flt.landmark_estimates()
+                    reads += 1
+        return flt.pose_estimate(), flt.landmark_estimates(), reads
+
+    (pose_a, cov_a), lm_a, _ = run(False)
+    (pose_b, cov_b), lm_b, reads = run(True)
+    assert reads > 20
+    assert np.array_equal(pose_a, pose_b) and np.array_equal(cov_a, cov_b)
+    for a, b in zip(lm_a, lm_b):
+        assert np.array_equal(a, b)

@@ -306,43 +306,50 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     the accepted ones update the state together (:func:`update_stacked`; the frame's mast
     angles sit in the state, so the readings' remaining noise is independent and the
     stacked update is the exact EKF update of the whole frame). New ids are then augmented
-    from the updated pose (Eqs. (29)-(31)); a repeated new id in one frame is augmented
-    once. ``slots`` maps landmark id -> first state index. ``sensor`` (8,) holds the
-    state indices of the pose the landmarks are seen from (6) and of the mast angles (2):
-    the rover pose in G for EKF-SLAM, the motion increment for the body-fixed filter.
+    from the updated pose (Eqs. (29)-(31)); a new id read more than once in the frame is
+    augmented from its first reading and updated with the others. ``slots`` maps landmark
+    id -> first state index. ``sensor`` (8,) holds the state indices of the pose the
+    landmarks are seen from (6) and of the mast angles (2): the rover pose in G for
+    EKF-SLAM, the motion increment for the body-fixed filter.
     """
     sensor = np.asarray(sensor)
-    pose_idx, mast_idx = sensor[:6], sensor[6:]
+    z = np.asarray(z, dtype=float)
     stats = FrameStats()
-    x = buf.x
-    old = [i for i in range(len(ids)) if int(ids[i]) in slots]
-    if old:
-        js = np.array([slots[int(ids[i])] for i in old])
-        lm_idx = js[:, None] + np.arange(3)  # (k, 3) state indices of each landmark
-        zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x[pose_idx], x[lm_idx], x[mast_idx], geom)
-        r = np.asarray(z, dtype=float)[old] - zh
-        r[:, 1:] = wrap_angle(r[:, 1:])  # azimuth, elevation residuals
-        H_s = np.concatenate([H_pose, H_mast], axis=2)  # (k, 3, 8)
-        ok, _ = update_stacked(buf, sensor, js, H_s, H_lm, r, R, gate)
-        stats.updated = int(np.sum(ok))
-        stats.rejected = len(ok) - stats.updated
-    new, seen = [], set()
+    _update_known(buf, slots, ids, z, [i for i in range(len(ids)) if int(ids[i]) in slots], R, geom, gate, sensor,
+                  stats)
+    new, again, seen = [], [], set()
     for i in range(len(ids)):
         lid = int(ids[i])
-        if lid not in slots and lid not in seen:
-            new.append(i)
+        if lid not in slots:
+            (again if lid in seen else new).append(i)
             seen.add(lid)
     if new:
         # augmenting leaves the pose and mast entries as they are: one Jacobian pass for all
         x = buf.x
-        m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(np.asarray(z, dtype=float)[new], x[pose_idx],
-                                                                 x[mast_idx], geom)
+        m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(z[new], x[sensor[:6]], x[sensor[6:]], geom)
         start = augment(buf, sensor, m, np.concatenate([G_pose, G_mast], axis=2), G_z, R).start
         for j, i in enumerate(new):
             slots[int(ids[i])] = start + 3 * j
         stats.added = len(new)
+    _update_known(buf, slots, ids, z, again, R, geom, gate, sensor, stats)
     stats.landmarks = len(slots)
     return stats
+
+
+def _update_known(buf: StateBuffer, slots: dict, ids, z, which: list, R, geom, gate, sensor, stats: FrameStats):
+    """The stacked, gated update (:func:`update_stacked`) with readings ``which`` of landmarks
+    already in the state; their counts are added to ``stats``."""
+    if not which:
+        return
+    x = buf.x
+    js = np.array([slots[int(ids[i])] for i in which])
+    lm_idx = js[:, None] + np.arange(3)  # (k, 3) state indices of each landmark
+    zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x[sensor[:6]], x[lm_idx], x[sensor[6:]], geom)
+    r = z[which] - zh
+    r[:, 1:] = wrap_angle(r[:, 1:])  # azimuth, elevation residuals
+    ok, _ = update_stacked(buf, sensor, js, np.concatenate([H_pose, H_mast], axis=2), H_lm, r, R, gate)
+    stats.updated += int(np.sum(ok))
+    stats.rejected += len(ok) - int(np.sum(ok))
 
 
 def check_health(buf: StateBuffer, where: str, full: bool = True) -> None:

@@ -15,6 +15,7 @@ with the last, unfinished submap.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,11 +136,20 @@ class JoiningFilter(AnchoredPoses):
     rejected = property(lambda self: self._total("rejected"))
 
     def landmark_estimates(self):
-        """Global landmarks, with the current submap joined into a copy of the map."""
-        glob = self.glob.copy(room=3 * self.n_landmarks)
-        if self.n_landmarks:
-            glob.join(*self._local_map())
+        """Global landmarks, with the current submap joined into a copy of the map. The
+        filter is left as it was: with motion pending, the local map is read from a copy
+        (applying the motion to the live map would move later estimates at second order)."""
+        src = self if self._motion().empty else self._copy_local()
+        glob = self.glob.copy(room=3 * src.n_landmarks)
+        if src.n_landmarks:
+            glob.join(*src._local_map())
         return glob.landmark_estimates()
+
+    def _copy_local(self) -> "JoiningFilter":
+        """A copy with its own local map, sharing what a read-out does not write: the
+        global map, the template, the Run's prepared motion and the pose tokens' anchors."""
+        shared = (self.glob, self._template, self._prepared, self._anchors)
+        return copy.deepcopy(self, {id(obj): obj for obj in shared if obj is not None})
 
 
 class SubmapSlam(JoiningFilter):
