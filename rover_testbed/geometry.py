@@ -35,30 +35,40 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _components(euler):
+    """``(fn, (x, y, z), batch)``: for one vector (3,), the math module, three floats and
+    None; for a stack (..., 3), numpy, three arrays and the stack's shape. The rotation
+    helpers below write each formula once for both: single vectors take scalar math, whose
+    call overhead is far below numpy's."""
+    if np.ndim(euler) > 1:
+        e = np.asarray(euler, dtype=float)
+        return np, (e[..., 0], e[..., 1], e[..., 2]), e.shape[:-1]
+    return math, (float(euler[0]), float(euler[1]), float(euler[2])), None
+
+
+def _matrix(rows, batch):
+    """A (3, 3) matrix from 3 rows of 3 floats (``batch`` None), or a stack
+    (*batch, 3, 3) from rows of arrays of that shape (or floats, broadcast)."""
+    if batch is None:
+        return np.array(rows, dtype=float)
+    out = np.empty(batch + (3, 3))
+    for i, row in enumerate(rows):
+        for j, value in enumerate(row):
+            out[..., i, j] = value
+    return out
+
+
 def euler_to_matrix(euler) -> np.ndarray:
     """``C_R^G`` from ``[roll, pitch, yaw]``: Eq. (2) with the rows of NOTES.md.
 
     One attitude (3,) -> (3, 3), or a stack (..., 3) -> (..., 3, 3).
     """
-    if np.ndim(euler) > 1:
-        e = np.asarray(euler, dtype=float)
-        sx, sy, sz = np.sin(e[..., 0]), np.sin(e[..., 1]), np.sin(e[..., 2])
-        cx, cy, cz = np.cos(e[..., 0]), np.cos(e[..., 1]), np.cos(e[..., 2])
-        out = np.empty(e.shape[:-1] + (3, 3))
-        out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = cy * cz, -cx * sz + sx * sy * cz, sx * sz + cx * sy * cz
-        out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = cy * sz, cx * cz + sx * sy * sz, -sx * cz + cx * sy * sz
-        out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = -sy, sx * cy, cx * cy
-        return out
-    x, y, z = float(euler[0]), float(euler[1]), float(euler[2])
-    sx, sy, sz = math.sin(x), math.sin(y), math.sin(z)
-    cx, cy, cz = math.cos(x), math.cos(y), math.cos(z)
-    return np.array(
-        [
-            [cy * cz, -cx * sz + sx * sy * cz, sx * sz + cx * sy * cz],
-            [cy * sz, cx * cz + sx * sy * sz, -sx * cz + cx * sy * sz],
-            [-sy, sx * cy, cx * cy],
-        ]
-    )
+    fn, (x, y, z), batch = _components(euler)
+    sx, sy, sz = fn.sin(x), fn.sin(y), fn.sin(z)
+    cx, cy, cz = fn.cos(x), fn.cos(y), fn.cos(z)
+    return _matrix([[cy * cz, -cx * sz + sx * sy * cz, sx * sz + cx * sy * cz],
+                    [cy * sz, cx * cz + sx * sy * sz, -sx * cz + cx * sy * sz],
+                    [-sy, sx * cy, cx * cy]], batch)
 
 
 def matrix_to_euler(C) -> np.ndarray:
@@ -79,23 +89,11 @@ def matrix_to_euler(C) -> np.ndarray:
 
 def euler_rate_matrix(euler) -> np.ndarray:
     """``S_w^G`` of Eq. (3): Euler-angle rates = S @ body angular rates. (3,) or (..., 3)."""
-    if np.ndim(euler) > 1:
-        e = np.asarray(euler, dtype=float)
-        sx, cx, ty, cy = np.sin(e[..., 0]), np.cos(e[..., 0]), np.tan(e[..., 1]), np.cos(e[..., 1])
-        out = np.zeros(e.shape[:-1] + (3, 3))
-        out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = 1.0, sx * ty, cx * ty
-        out[..., 1, 1], out[..., 1, 2] = cx, -sx
-        out[..., 2, 1], out[..., 2, 2] = sx / cy, cx / cy
-        return out
-    sx, cx = math.sin(euler[0]), math.cos(euler[0])
-    ty, cy = math.tan(euler[1]), math.cos(euler[1])
-    return np.array(
-        [
-            [1.0, sx * ty, cx * ty],
-            [0.0, cx, -sx],
-            [0.0, sx / cy, cx / cy],
-        ]
-    )
+    fn, (x, y, _), batch = _components(euler)
+    sx, cx, ty, cy = fn.sin(x), fn.cos(x), fn.tan(y), fn.cos(y)
+    return _matrix([[1.0, sx * ty, cx * ty],
+                    [0.0, cx, -sx],
+                    [0.0, sx / cy, cx / cy]], batch)
 
 
 def quat_to_matrix(q) -> np.ndarray:
@@ -142,26 +140,14 @@ def euler_to_quat(euler) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 
 
-def skew(v) -> np.ndarray:
-    """``[v]x``: the matrix with ``skew(v) @ u == cross(v, u)``."""
-    x, y, z = float(v[0]), float(v[1]), float(v[2])
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def euler_rate_matrix_inverse(euler) -> np.ndarray:
     """``E = (S_w^G)^-1`` of Eq. (3): body angular rates = E @ Euler-angle rates.
     (3,) or (..., 3)."""
-    if np.ndim(euler) > 1:
-        e = np.asarray(euler, dtype=float)
-        sx, cx, sy, cy = np.sin(e[..., 0]), np.cos(e[..., 0]), np.sin(e[..., 1]), np.cos(e[..., 1])
-        out = np.zeros(e.shape[:-1] + (3, 3))
-        out[..., 0, 0], out[..., 0, 2] = 1.0, -sy
-        out[..., 1, 1], out[..., 1, 2] = cx, sx * cy
-        out[..., 2, 1], out[..., 2, 2] = -sx, cx * cy
-        return out
-    sx, cx = math.sin(euler[0]), math.cos(euler[0])
-    sy, cy = math.sin(euler[1]), math.cos(euler[1])
-    return np.array([[1.0, 0.0, -sy], [0.0, cx, sx * cy], [0.0, -sx, cx * cy]])
+    fn, (x, y, _), batch = _components(euler)
+    sx, cx, sy, cy = fn.sin(x), fn.cos(x), fn.sin(y), fn.cos(y)
+    return _matrix([[1.0, 0.0, -sy],
+                    [0.0, cx, sx * cy],
+                    [0.0, -sx, cx * cy]], batch)
 
 
 def compose(a, b, jacobians: bool = False):
