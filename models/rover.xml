@@ -89,9 +89,10 @@
     <velocity name="wheel_rear_left" joint="wheel_rear_left" kv="60" ctrlrange="-10 10" forcerange="-80 80"/>
     <velocity name="wheel_front_right" joint="wheel_front_right" kv="60" ctrlrange="-10 10" forcerange="-80 80"/>
     <velocity name="wheel_rear_right" joint="wheel_rear_right" kv="60" ctrlrange="-10 10" forcerange="-80 80"/>
-    <!-- position-controlled mast joints -->
-    <position name="mast_pan" joint="mast_pan" kp="60" kv="6" ctrlrange="-3.05 3.05"/>
-    <position name="mast_tilt" joint="mast_tilt" kp="60" kv="6" ctrlrange="-0.8 0.8"/>
+    <!-- position-controlled mast joints: stiff enough that gravity on the 1 m stick and camera
+         (about 3 N m at 12 deg tilt) bends the tilt by under 0.1 deg; kp 60 let it droop 4 deg -->
+    <position name="mast_pan" joint="mast_pan" kp="2000" kv="50" ctrlrange="-3.05 3.05"/>
+    <position name="mast_tilt" joint="mast_tilt" kp="2000" kv="50" ctrlrange="-0.8 0.8"/>
   </actuator>
 
   <sensor>

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError, is_finite_number, plain_number
-from .paths import data_dir
+from .paths import data_dir, physics_rate_hz
 from .terrain import PARAM_RANGES
 
 
@@ -282,16 +282,17 @@ def validate(s: Scenario) -> Scenario:
     positive("gravity_m_s2", s.gravity_m_s2)
     if s.gravity_m_s2 > MAX_GRAVITY_M_S2:
         raise InputError(f"gravity_m_s2: {s.gravity_m_s2} is beyond any planet's; use <= {MAX_GRAVITY_M_S2:g}")
-    if s.imu.rate_hz > 200:
-        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz is above the 200 Hz physics rate; use <= 200")
-    within("imu.rate_hz", s.imu.rate_hz, 1.0, 200.0, " Hz")
-    within("camera.rate_hz", s.camera.rate_hz, 0.01, 200.0, " Hz")
+    physics = physics_rate_hz()
+    if s.imu.rate_hz > physics:
+        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz is above the {physics:g} Hz physics rate; use <= {physics:g}")
+    within("imu.rate_hz", s.imu.rate_hz, 1.0, physics, " Hz")
+    within("camera.rate_hz", s.camera.rate_hz, 0.01, physics, " Hz")
     positive("encoders.rate_hz", s.encoders.rate_hz)
     if s.duration_s * s.imu.rate_hz < 2:
         raise InputError(f"duration_s: {s.duration_s} s holds fewer than 2 IMU readings at {s.imu.rate_hz} Hz; "
                          "make it longer")
-    if abs(200.0 / s.imu.rate_hz - round(200.0 / s.imu.rate_hz)) > 1e-9:
-        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz must divide the 200 Hz physics rate (e.g. 10, 20, 50)")
+    if abs(physics / s.imu.rate_hz - round(physics / s.imu.rate_hz)) > 1e-9:
+        raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz must divide the {physics:g} Hz physics rate (e.g. 10, 20, 50)")
     if s.encoders.rate_hz != s.imu.rate_hz:
         raise InputError(f"encoders.rate_hz: must equal imu.rate_hz ({s.imu.rate_hz}); both are sampled on the IMU tick")
     ratio = s.imu.rate_hz / s.camera.rate_hz

@@ -6,6 +6,8 @@ a missing folder is an InputError that says so, not a traceback later on.
 
 from __future__ import annotations
 
+import functools
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from .errors import InputError
@@ -20,3 +22,14 @@ def data_dir(name: str) -> Path:
         raise InputError(f"{path}: missing; rover-testbed reads models/, terrains/ and scenarios/ from its "
                          "checkout, so install it from there with `pip install -e .`")
     return path
+
+
+@functools.cache
+def physics_rate_hz() -> float:
+    """The simulator's step rate, 1 / the ``<option timestep>`` of ``models/scene.xml``
+    (Hz), read from the MJCF itself so that a scenario is checked against the timestep
+    the physics runs at; the file is parsed, not compiled."""
+    scene = data_dir("models") / "scene.xml"
+    option = ET.parse(scene).getroot().find("option")
+    timestep = float(option.get("timestep", 0.002)) if option is not None else 0.002  # MuJoCo's default
+    return 1.0 / timestep

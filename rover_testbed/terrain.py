@@ -53,7 +53,11 @@ class Heightmap:
         return np.all((xy >= lo) & (xy <= hi), axis=1)
 
     def height_at(self, x, y) -> np.ndarray:
-        """Bilinear terrain height (m) at global x, y (arrays broadcast); clamps at the edge."""
+        """Terrain height (m) at global x, y (arrays broadcast); clamps at the edge. On the
+        surface MuJoCo collides with: each grid cell is two triangles split along its
+        (i, j)-(i+1, j+1) diagonal, the triangles of :meth:`to_trimesh` too, so occlusion,
+        landmark placement, the ground checks and the exported mesh all see the physics'
+        ground (bilinear interpolation differed from it by up to 9 mm on ``rough``)."""
         H = self.heights
         u = (np.asarray(x, dtype=float) - self.origin[0]) / self.resolution
         v = (np.asarray(y, dtype=float) - self.origin[1]) / self.resolution
@@ -64,7 +68,9 @@ class Heightmap:
         fu, fv = u - j, v - i
         h00, h01 = H[i, j], H[i, j + 1]
         h10, h11 = H[i + 1, j], H[i + 1, j + 1]
-        return (h00 * (1 - fu) + h01 * fu) * (1 - fv) + (h10 * (1 - fu) + h11 * fu) * fv
+        # fu >= fv: triangle (i, j), (i, j+1), (i+1, j+1); else (i, j), (i+1, j+1), (i+1, j)
+        return np.where(fu >= fv, h00 + fu * (h01 - h00) + fv * (h11 - h01),
+                        h00 + fv * (h10 - h00) + fu * (h11 - h10))
 
     def slope_deg(self) -> np.ndarray:
         """Local slope angle (deg) at each grid point."""
@@ -74,10 +80,10 @@ class Heightmap:
     def line_of_sight(self, eye, targets, end_clearance: float = 0.3) -> np.ndarray:
         """Whether each target (M, 3) is visible from ``eye`` (3,) over the terrain.
 
-        Samples every segment at half the grid spacing against the bilinear surface; the
-        last ``end_clearance`` m before a target are not tested (the target sits on the
-        ground). Agrees with ``mujoco.mj_ray`` on the heightfield (tests/test_sensors.py)
-        at about a thousandth of its cost.
+        Samples every segment at half the grid spacing against the surface of
+        :meth:`height_at`; the last ``end_clearance`` m before a target are not tested (the
+        target sits on the ground). Agrees with ``mujoco.mj_ray`` on the heightfield
+        (tests/test_sensors.py) at about a tenth of its cost.
         """
         targets = np.atleast_2d(targets)
         if len(targets) == 0:
@@ -92,6 +98,18 @@ class Heightmap:
         pts = eye[None, None, :] + frac[..., None] * seg[:, None, :]
         ground = self.height_at(pts[..., 0], pts[..., 1])
         return np.all(pts[..., 2] > ground, axis=1)
+
+    def decimation_error(self, step: int, percentile: float = 100.0) -> float:
+        """Height difference (m) between this surface and the one through every
+        ``step``-th grid point (what ``to_trimesh(step)`` draws), at the grid points: the
+        largest, or the given percentile of them."""
+        if step <= 1:
+            return 0.0
+        coarse = Heightmap(self.heights[::step, ::step], self.origin, self.resolution * step)
+        r, c = coarse.heights.shape
+        H = self.heights[: (r - 1) * step + 1, : (c - 1) * step + 1]  # the part the coarse grid covers
+        y, x = np.mgrid[0 : H.shape[0], 0 : H.shape[1]] * self.resolution
+        return float(np.percentile(np.abs(coarse.height_at(x + self.origin[0], y + self.origin[1]) - H), percentile))
 
     def to_trimesh(self, step: int = 1):
         """The surface as a ``trimesh.Trimesh`` (every ``step``-th grid point)."""

@@ -58,3 +58,14 @@ def test_traverse_drives_straight_onto_new_ground():
     for frame, lid in zip(run.cam_frame, run.cam_landmark):
         first_seen.setdefault(int(lid), run.cam_t[frame])
     assert np.mean(np.array(list(first_seen.values())) > 30.0) > 0.2  # the map still grows halfway
+
+
+def test_mast_holds_its_set_point(paper_run):
+    """The mast servos follow the schedule: gravity on the stick and camera does not bend
+    the tilt away from it (with kp 60 it drooped 4 deg), and the pan sweep does not lag."""
+    from rover_testbed.sim.controller import mast_schedule
+
+    s = scenario("paper")
+    want = np.array([mast_schedule(s.mast, t) for t in paper_run.truth_t])
+    err = np.degrees(np.abs(paper_run.truth_mast - want))
+    assert err[:, 1].max() < 0.5 and err[:, 0].max() < 0.5

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rover_testbed.geometry import matrix_to_euler
+from rover_testbed.paths import physics_rate_hz
 from rover_testbed.sim.model import ModelIds, build_model, rover_geometry
 from rover_testbed.sim.simulate import place_rover
 from rover_testbed.terrain import generate
@@ -33,6 +34,25 @@ def test_geometry_is_read_from_the_compiled_model():
     body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "mast_platform")
     m.body_pos[body] = [0.1, 0.2, 0.3]
     assert rover_geometry(m).mast_offset == pytest.approx((0.1, 0.2, 0.3))
+    assert 1.0 / m.opt.timestep == pytest.approx(physics_rate_hz())  # what scenarios are checked against
+
+
+@pytest.mark.parametrize("change", ["rotated site", "tilted platform", "pan axis", "camera off the stick"])
+def test_a_mast_that_camera_model_cannot_describe_is_refused(change):
+    m = build_model(generate("flat", 0, (0, 0)))
+    body = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "camera")
+    q = [np.cos(0.1), np.sin(0.1), 0.0, 0.0]
+    if change == "rotated site":
+        m.site_quat[site] = q
+    elif change == "tilted platform":
+        m.body_quat[body("mast_platform")] = q
+    elif change == "pan axis":
+        m.jnt_axis[m.body_jntadr[body("mast_pan")]] = [0, 1, 0]
+    else:
+        m.site_pos[site][0] = 0.05
+    with pytest.raises(ValueError, match="as camera_model assumes"):
+        rover_geometry(m)
 
 
 def test_wheels_stay_in_contact_while_skid_turning_on_flat_ground():

@@ -124,3 +124,43 @@ def test_terrain_occlusion_agrees_with_mj_ray():
             assert ours == theirs, f"eye {e}, target {t}: mj_ray {dist:.3f} of {L:.3f} m"
     assert decisive > 0.8 * n
     assert agree / n >= 0.99
+
+
+def test_camera_noise_on_a_landmark_does_not_depend_on_the_other_landmarks():
+    """The noise on landmark i in frame f depends on (seed, f, i) alone: with more landmarks
+    in the world (some in view), the readings of the common ones are the same bit for bit;
+    another frame, or another seed, draws other noise."""
+    from rover_testbed.sim.sensors import NoiseStreams
+
+    base = _ridge_camera()
+    more = StereoCamera(np.vstack([base.landmarks, [[5.0, -2.0, 0.25], [8.0, 1.0, 0.5]]]), base.terrain, base.fov,
+                        base.range_limits, np.array([1.0, 0.07, 0.07]))
+    base.sigma = more.sigma
+    eye = np.array([0.0, 0.0, 1.5])
+    ids, z = base.read(eye, np.eye(3), NoiseStreams(4).camera_frame(3))
+    ids_more, z_more = more.read(eye, np.eye(3), NoiseStreams(4).camera_frame(3))
+    assert len(ids_more) == len(ids) + 2  # the two extra landmarks are in view
+    common = np.isin(ids_more, ids)
+    assert np.array_equal(ids_more[common], ids) and np.array_equal(z_more[common], z)
+    for other in (NoiseStreams(4).camera_frame(4), NoiseStreams(5).camera_frame(3)):
+        assert not np.any(base.read(eye, np.eye(3), other)[1] == z)
+
+
+def test_height_at_is_the_heightfield_mujoco_collides_with():
+    """Straight down onto the rough heightfield at random points, ``mj_ray`` meets the ground
+    at ``height_at`` (and at the exported mesh's triangles, the same surface)."""
+    hm = generate("rough", 3, (0.0, 0.0))
+    m = build_model(hm)
+    d = mujoco.MjData(m)
+    ids = ModelIds.of(m)
+    d.qpos[0:3] = [0, 0, 100]  # rover out of the way
+    mujoco.mj_forward(m, d)
+    m.geom_group[ids.terrain_geom] = 5
+    group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-40, 40, (300, 2))
+    geomid = np.zeros(1, np.int32)
+    top = 50.0
+    hit = np.array([top - mujoco.mj_ray(m, d, np.r_[p, top], np.array([0.0, 0.0, -1.0]), group, 1, -1, geomid)
+                    for p in xy])
+    np.testing.assert_allclose(hm.height_at(xy[:, 0], xy[:, 1]), hit, atol=1e-6)

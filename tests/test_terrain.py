@@ -80,3 +80,16 @@ def test_line_of_sight_over_flat_ground():
     eye = np.array([0.0, 0.0, 1.0])
     assert hm.line_of_sight(eye, np.array([[4.0, 4.0, 0.2]]))[0]
     assert not hm.line_of_sight(eye, np.array([[4.0, 4.0, -1.0]]))[0]  # under ground
+
+
+def test_the_drawn_terrain_is_as_fine_as_the_ground_needs():
+    """The Rerun mesh decimates gentle ground and keeps rough ground fine enough that it
+    stays within 6 cm of the physics' surface at 999 of 1000 grid points."""
+    from rover_testbed.viz.recording import TERRAIN_TOLERANCE_M, mesh_step_for
+
+    gentle, rough = generate("paper", 0, (0.0, 0.0)), generate("rough", 3, (0.0, 0.0))
+    assert gentle.decimation_error(1) == 0.0
+    assert mesh_step_for(gentle) == 4
+    step = mesh_step_for(rough)
+    assert step < 4 and rough.decimation_error(step, 99.9) <= TERRAIN_TOLERANCE_M
+    assert rough.decimation_error(step + 1, 99.9) > TERRAIN_TOLERANCE_M

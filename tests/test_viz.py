@@ -250,11 +250,13 @@ def test_camera_images_or_a_clear_error(short, monkeypatch):
     rec = vr.new_recording()
     rec.memory_recording()
     try:
-        n = vr.log_camera_images(rec, run, image_size=(60, 90))
+        renderer = vr.MastCameraRenderer(run, 60)
     except InputError as exc:
         assert "EGL" in str(exc) and "\n" not in str(exc)
-    else:
-        assert n == len(run.cam_t)
+    else:  # the image spans the stereo camera's field of view (90 x 60 deg by default)
+        (fov_h, fov_v), _ = vr.camera_settings(run)
+        assert renderer.fovy == fov_v and renderer.width == round(60 * np.tan(fov_h / 2) / np.tan(fov_v / 2))
+        assert vr.log_camera_images(rec, run, renderer=renderer) == len(run.cam_t)
     import mujoco
 
     def broken(*a, **k):

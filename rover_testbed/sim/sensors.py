@@ -1,6 +1,9 @@
 """Synthetic sensors: noise, and the stereo camera's field of view, range limits and
 terrain occlusion. Noise comes from seeded ``numpy.random.Generator`` streams, one per
-sensor, so switching one sensor's noise off leaves the others' draws unchanged."""
+sensor, so switching one sensor's noise off leaves the others' draws unchanged. The
+camera's noise on landmark i in frame f depends on (seed, f, i) alone, not on which other
+landmarks are in the world or in view: runs that differ in landmark count, field of view,
+range limits or occlusion keep common random numbers on the readings they share."""
 
 from __future__ import annotations
 
@@ -30,11 +33,18 @@ class NoiseStreams:
     """Independent generators for each sensor, spawned from the scenario seed."""
 
     def __init__(self, seed: int):
-        imu, enc, mast, cam = np.random.SeedSequence(seed).spawn(4)
+        root = np.random.SeedSequence(seed)
+        imu, enc, mast, cam = root.spawn(4)
         self.imu = np.random.default_rng(imu)
         self.encoders = np.random.default_rng(enc)
         self.mast = np.random.default_rng(mast)
-        self.camera = np.random.default_rng(cam)
+        self._camera_key = (root.entropy, cam.spawn_key)
+
+    def camera_frame(self, frame: int) -> np.random.Generator:
+        """The camera's generator for frame ``frame`` (counted from 0): the frame-th child
+        of the camera's seed, so a frame's draws do not depend on the frames before it."""
+        entropy, key = self._camera_key
+        return np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=key + (frame,)))
 
 
 @dataclass
@@ -63,8 +73,10 @@ class StereoCamera:
         return ids, z[ids]
 
     def read(self, cam_pos, cam_rot, rng: np.random.Generator):
-        """Ids and noisy readings (azimuth and elevation wrapped)."""
+        """Ids and noisy readings (azimuth and elevation wrapped). ``rng``: the frame's own
+        generator (:meth:`NoiseStreams.camera_frame`); it draws a noise vector for every
+        landmark in the world, and landmark i takes row i, whether or not it is seen."""
         ids, z = self.true_readings(cam_pos, cam_rot)
-        z = z + rng.standard_normal(z.shape) * self.sigma
+        z = z + rng.standard_normal((len(self.landmarks), 3))[ids] * self.sigma
         z[:, 1:] = wrap_angle(z[:, 1:])
         return ids, z

@@ -146,7 +146,7 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     def camera_frame(k):
         cam_pos = d.site_xpos[ids.camera_site].copy()
         cam_rot = d.site_xmat[ids.camera_site].reshape(3, 3).copy()
-        lm, z = camera.read(cam_pos, cam_rot, streams.camera)
+        lm, z = camera.read(cam_pos, cam_rot, streams.camera_frame(len(cam_t)))
         cam_t.append(k * tick)
         mast_meas.append(d.qpos[ids.mast_qpos] + streams.mast.standard_normal(2) * noise.mast)
         cam_frame.append(np.full(len(lm), len(cam_t) - 1, dtype=np.int32))

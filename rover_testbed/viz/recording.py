@@ -218,10 +218,23 @@ def _log_fov(rec, fov, range_limits) -> None:
                                                      colors=[(*RAY_COLOR, 110)]), static=True)
 
 
-def log_terrain(rec, heightmap, step: int = 4) -> int:
-    """The terrain surface (every ``step``-th grid point) as a static Mesh3D; returns the
-    number of triangles."""
-    mesh = heightmap.to_trimesh(step=max(1, int(step)))
+TERRAIN_TOLERANCE_M = 0.06  # how far the drawn ground may depart from the physics' (99.9 % of points)
+
+
+def mesh_step_for(heightmap, max_step: int = 4) -> int:
+    """The coarsest mesh step, up to ``max_step`` grid points, whose surface is within
+    ``TERRAIN_TOLERANCE_M`` of the ground at 999 of 1000 grid points: 4 on the paper's
+    gentle terrain, 2 on ``rough`` and ``craters``, so wheels neither float nor sink."""
+    for step in range(max_step, 1, -1):
+        if heightmap.decimation_error(step, 99.9) <= TERRAIN_TOLERANCE_M:
+            return step
+    return 1
+
+
+def log_terrain(rec, heightmap, step: int | None = None) -> int:
+    """The terrain surface (every ``step``-th grid point; by default :func:`mesh_step_for`)
+    as a static Mesh3D; returns the number of triangles."""
+    mesh = heightmap.to_trimesh(step=mesh_step_for(heightmap) if step is None else max(1, int(step)))
     rec.log("world/terrain", rr.Mesh3D(vertex_positions=mesh.vertices.astype(np.float32),
                                        triangle_indices=mesh.faces.astype(np.uint32),
                                        vertex_normals=mesh.vertex_normals.astype(np.float32),
@@ -263,8 +276,8 @@ def make_blueprint(camera_images: bool = False) -> rrb.Blueprint:
     )
 
 
-def log_run(rec: rr.RecordingStream, run, estimates=(), *, terrain_step: int = 4, camera_images: bool = False,
-            truth_rate_hz: float = 5.0, image_size=(320, 480)) -> dict:
+def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None = None, camera_images: bool = False,
+            truth_rate_hz: float = 5.0, image_height: int = 320) -> dict:
     """Log ``run`` and each of ``estimates`` (a list of :class:`Estimates`) to ``rec``.
 
     Time-indexed data goes in with ``send_columns`` (one call per entity). Returns counts
@@ -279,13 +292,13 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, terrain_step: int = 4
         if not n or "/" in n:
             raise InputError(f"estimates: filter name '{n}' can't name an entity; use letters, digits, '_' or '-'")
     counts: dict = {}
-    renderer = MastCameraRenderer(run, *image_size) if camera_images else None  # fails (InputError) before logging
+    renderer = MastCameraRenderer(run, image_height) if camera_images else None  # fails (InputError) before logging
     fov, range_limits = camera_settings(run)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
     # static scene
     hm = _heightmap(run)
-    counts["terrain_triangles"] = log_terrain(rec, hm, terrain_step)
+    counts["terrain_triangles"] = log_terrain(rec, hm, mesh_step)
     path = np.asarray(run.path, dtype=float)
     if len(path) >= 2:
         pz = hm.height_at(path[:, 0], path[:, 1]) + 0.05
@@ -436,10 +449,12 @@ def log_error_series(rec, run, est, color) -> None:
 
 class MastCameraRenderer:
     """Renders the model's ``mast_camera`` from a Run's truth with ``mujoco.Renderer`` on
-    EGL (headless). The model is rebuilt from the Run's terrain (rocks, if the scenario had
-    them, are not in the Run and are not drawn)."""
+    EGL (headless), with the field of view of the Run's stereo camera: the vertical one
+    as the camera's ``fovy``, the horizontal one by the image's width. The model is rebuilt
+    from the Run's terrain (rocks, if the scenario had them, are not in the Run and are not
+    drawn)."""
 
-    def __init__(self, run, height: int = 320, width: int = 480):
+    def __init__(self, run, height: int = 320):
         import mujoco
 
         from ..sim.model import ModelIds, build_model
@@ -454,8 +469,11 @@ class MastCameraRenderer:
         cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "mast_camera")
         if cam < 0:
             raise InputError("models/rover.xml: no camera named 'mast_camera'; the mast camera images need it")
-        self.fovy = math.radians(float(self.model.cam_fovy[cam]))
-        self.height, self.width = int(height), int(width)
+        (fov_h, fov_v), _ = camera_settings(run)
+        self.model.cam_fovy[cam] = math.degrees(fov_v)
+        self.fovy = fov_v
+        self.height = int(height)
+        self.width = max(1, int(round(self.height * math.tan(fov_h / 2) / math.tan(fov_v / 2))))
         self.renderer = _egl_renderer(self.model, self.height, self.width)
         self.run = run
 
@@ -515,12 +533,13 @@ def _egl_renderer(model, height: int, width: int):
     return renderer
 
 
-def log_camera_images(rec, run, image_size=(320, 480), quality: int = 85, renderer=None) -> int:
+def log_camera_images(rec, run, image_height: int = 320, quality: int = 85, renderer=None) -> int:
     """Render and log the mast camera at every camera frame as JPEG (with ``renderer``, a
-    :class:`MastCameraRenderer`, or a new one of ``image_size`` (H, W)); returns the count."""
+    :class:`MastCameraRenderer`, or a new one ``image_height`` pixels high, as wide as the
+    camera's field of view makes it); returns the count."""
     from PIL import Image
 
-    r = renderer if renderer is not None else MastCameraRenderer(run, *image_size)
+    r = renderer if renderer is not None else MastCameraRenderer(run, image_height)
     try:
         H, W = r.height, r.width
         rec.log(IMAGE_ENTITY, rr.Pinhole(fov_y=r.fovy, aspect_ratio=W / H, resolution=[W, H],
@@ -617,7 +636,7 @@ def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
 
 
 def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: str | None = None, *,
-           terrain_step: int = 4, camera_images: bool = False, port: int = DEFAULT_PORT) -> Path | None:
+           mesh_step: int | None = None, camera_images: bool = False, port: int = DEFAULT_PORT) -> Path | None:
     """Log ``run`` and ``estimates`` to an ``.rrd`` file (written atomically), a spawned
     viewer and/or a running viewer at ``connect_url``; returns the file's path (or None).
 
@@ -642,7 +661,7 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         """Log everything; returns the viewer's error, if the stream to it failed."""
         rec.set_sinks(*sinks, default_blueprint=blueprint)
         try:
-            log_run(rec, run, estimates, terrain_step=terrain_step, camera_images=camera_images)
+            log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=camera_images)
         finally:
             try:
                 rec.flush(timeout_sec=VIEWER_FLUSH_TIMEOUT_S if url else 600.0)
@@ -708,10 +727,10 @@ class LiveLogger:
         return cls(rec, geometry, fov=(math.radians(c.fov_deg[0]), math.radians(c.fov_deg[1])),
                    range_limits=(c.range_min_m, c.range_max_m), **kw)
 
-    def log_scene(self, heightmap=None, landmarks=None, path=None, terrain_step: int = 4) -> None:
+    def log_scene(self, heightmap=None, landmarks=None, path=None, mesh_step: int | None = None) -> None:
         rec = self.rec
         if heightmap is not None:
-            log_terrain(rec, heightmap, terrain_step)
+            log_terrain(rec, heightmap, mesh_step)
         if landmarks is not None and len(landmarks):
             rec.log("world/landmarks/truth", rr.Points3D(landmarks, radii=[0.25], colors=[LANDMARK_COLOR]), static=True)
         if path is not None and len(path) >= 2:
