@@ -380,3 +380,47 @@ def test_landmark_read_outs_mid_segment_leave_the_filter_as_it_was(noisy, name):
     assert np.array_equal(pose_a, pose_b) and np.array_equal(cov_a, cov_b)
     for a, b in zip(lm_a, lm_b):
         assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["ekf", "submap", "bodyfixed"])
+def test_the_per_frame_landmark_record_is_the_map_during_the_run(quiet, noisy, name):
+    """After every frame, the estimates of the landmarks it read: at the truth without noise;
+    with noise, uncertain at first sight and more certain by the end; for EKF-SLAM the last
+    frame's rows are its final estimates."""
+    settings = {} if name == "ekf" else {"submap_size": 8}
+    est = run_filter(quiet, name, settings)
+    assert len(est.seen_frame) == len(quiet.cam_frame)  # every reading's landmark, once a frame
+    assert np.array_equal(est.seen_frame, quiet.cam_frame)
+    np.testing.assert_allclose(est.seen_pos, quiet.landmarks[est.seen_landmark], atol=1e-6)
+
+    est = run_filter(noisy, name, settings)
+    first = {}
+    for k, lid in enumerate(est.seen_landmark):
+        first.setdefault(int(lid), k)
+    trace = np.trace(est.seen_cov, axis1=1, axis2=2)
+    later = [k for k in range(len(trace)) if first[int(est.seen_landmark[k])] != k]
+    assert np.median(trace[later]) < 0.8 * np.median(trace[list(first.values())])
+    if name == "ekf":
+        last = est.seen_frame == est.seen_frame.max()
+        at = np.searchsorted(est.landmark_ids, est.seen_landmark[last])
+        np.testing.assert_array_equal(est.seen_pos[last], est.landmark_pos[at])
+
+
+def test_bodyfixed_landmarks_in_the_base_frame_are_those_it_joins(noisy):
+    """The per-landmark read-out of the body-fixed local map (O(k)) equals the rows of the
+    whole local map in its base frame that a join takes (O(n^2))."""
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10_000})
+    for ev in filter_events(noisy, 0.2):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+        if ev.t > 30.0:
+            break
+    _, ids, m_base, P_base = flt._local_map()
+    pos, cov = flt._local_landmarks_in_base(ids)
+    np.testing.assert_allclose(pos, m_base, atol=1e-12)
+    blocks = np.array([P_base[6 + 3 * j : 9 + 3 * j, 6 + 3 * j : 9 + 3 * j] for j in range(len(ids))])
+    np.testing.assert_allclose(cov, blocks, rtol=1e-9, atol=1e-15)

@@ -296,3 +296,28 @@ def test_figures_need_matplotlib(short, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(InputError, match=r"pip install -e '\.\[figures\]'"):
         write_figures(run, [est], tmp_path)
+
+
+def test_the_recorded_map_is_the_filter_map_of_each_frame(short):
+    """Frame by frame, every landmark seen by then at its latest estimate: the same landmarks
+    as the final-estimate fallback shows, but their ellipsoids shrink as they are re-observed."""
+    import dataclasses
+
+    run, est = short
+    frames = np.asarray(run.cam_t)[: est.seen_frame.max() + 1]
+    first_seen = vr.landmark_first_seen(run)
+    ids, pos, half, _, rows, counts = vr._map_at_frames(est, frames, first_seen)
+    empty = dict(seen_frame=est.seen_frame[:0], seen_landmark=est.seen_landmark[:0], seen_pos=est.seen_pos[:0],
+                 seen_cov=est.seen_cov[:0])
+    f_ids, _, _, _, f_rows, f_counts = vr._map_at_frames(dataclasses.replace(est, **empty), frames, first_seen)
+    assert np.array_equal(counts, f_counts) and counts[-1] > 0
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    for f in range(len(frames)):
+        shown = ids[rows[starts[f] : starts[f] + counts[f]]]
+        assert sorted(shown) == sorted(f_ids[f_rows[starts[f] : starts[f] + counts[f]]])
+    last = rows[starts[-1] :]  # each landmark's latest row
+    first_rows = {int(ids[k]): k for k in range(len(ids) - 1, -1, -1)}
+    shrunk = [np.prod(half[k]) < np.prod(half[first_rows[int(ids[k])]]) for k in last
+              if first_rows[int(ids[k])] != k]
+    assert len(shrunk) > 5 and np.mean(shrunk) > 0.8
+    np.testing.assert_array_equal(pos[last], est.seen_pos[last])

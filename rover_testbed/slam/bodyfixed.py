@@ -177,6 +177,21 @@ class BodyFixedSlam(JoiningFilter):
         P_base = core.block_diag_rows(J_inv, J_m, core.block_diag_rows(J_inv, J_m, P[MOVING, MOVING], below).T, below)
         return rover, ids, m_base, 0.5 * (P_base + P_base.T)
 
+    def _local_slots(self) -> dict:
+        return self.slots
+
+    def _local_landmarks_in_base(self, ids):
+        """``m^B = ⊖ ^R X_B ⊕ ^R m`` with its covariance from the joint block of ^R X_B and
+        ^R m, per landmark (O(k)). Both sit in the rover frame of the last compounding, and
+        m^B does not depend on which rover frame that is, so no pending motion is needed."""
+        x, P = self.buf.x, self.buf.P
+        start = np.array([self.slots[i] for i in ids])
+        rows = np.concatenate([np.broadcast_to(np.arange(BASE.start, BASE.stop), (len(ids), 6)),
+                               start[:, None] + np.arange(3)], axis=1)  # (k, 9): ^R X_B, ^R m
+        m_B, J_a, Ct = inverse_compose_points(x[BASE], x[start[:, None] + np.arange(3)])
+        J = np.concatenate([J_a, np.broadcast_to(Ct, (len(ids), 3, 3))], axis=2)  # (k, 3, 9)
+        return m_B, J @ P[rows[:, :, None], rows[:, None, :]] @ np.swapaxes(J, 1, 2)
+
     def landmarks_in_rover_frame(self):
         """``(ids, ^R m (k, 3))``: the local landmarks in the current rover frame."""
         self._compound()

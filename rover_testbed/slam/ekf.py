@@ -128,13 +128,13 @@ class EkfSlam(AnchoredPoses):
 
     def landmark_estimates(self):
         """``(ids (N,), means (N, 3), covariances (N, 3, 3))`` of the landmarks in state."""
-        ids = np.array(sorted(self.slots), dtype=np.int64)
-        if not len(ids):
-            return ids, np.zeros((0, 3)), np.zeros((0, 3, 3))
-        j = np.array([self.slots[i] for i in ids])
-        rows = j[:, None] + np.arange(3)[None, :]
-        # the pending motion changes only the rover's rows: the landmark blocks are current
-        return ids, self.buf.x[rows], self.buf.P[rows[:, :, None], rows[:, None, :]]
+        return core.landmark_rows(self.buf, self.slots, sorted(self.slots))
+
+    def current_landmarks(self, ids):
+        """``(ids (k,), means (k, 3), covariances (k, 3, 3))`` in G now, of those of ``ids``
+        in the state, each once."""
+        return core.landmark_rows(self.buf, self.slots, [i for i in dict.fromkeys(int(i) for i in ids)
+                                                         if i in self.slots])
 
     # -- filter steps --------------------------------------------------------------------
     def prepare(self, events) -> None:

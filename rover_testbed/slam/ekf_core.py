@@ -352,6 +352,17 @@ def _update_known(buf: StateBuffer, slots: dict, ids, z, which: list, R, geom, g
     stats.rejected += len(ok) - int(np.sum(ok))
 
 
+def landmark_rows(buf: StateBuffer, slots: dict, ids):
+    """``(ids (k,), means (k, 3), covariances (k, 3, 3))`` of landmarks ``ids`` (all in
+    ``slots``) as the state holds them; a pending motion changes only the rover's rows, so
+    the landmark blocks are current without applying it."""
+    ids = np.asarray(list(ids), dtype=np.int64)
+    if not len(ids):
+        return ids, np.zeros((0, 3)), np.zeros((0, 3, 3))
+    rows = np.array([slots[int(i)] for i in ids])[:, None] + np.arange(3)[None, :]
+    return ids, buf.x[rows], buf.P[rows[:, :, None], rows[:, None, :]]
+
+
 def check_health(buf: StateBuffer, where: str, full: bool = True) -> None:
     """Raise FilterDiverged if the state or variances are non-finite or a variance is
     negative (beyond round-off). ``full=False`` checks the rover block only (O(1))."""

@@ -17,7 +17,15 @@ step_wall_time           (K,)        wall time spent on step k, its frames inclu
 landmark_ids             (N,)        ids of the landmarks estimated at the end
 landmark_pos             (N, 3)      their positions in G (m)
 landmark_cov             (N, 3, 3)   their covariances
+seen_frame               (S,)        camera frame (index into the Run's ``cam_t``) ...
+seen_landmark            (S,)        ... a landmark it read, still in the filter's state
+seen_pos                 (S, 3)      ... its position in G right after that frame (m)
+seen_cov                 (S, 3, 3)   ... and its covariance then
 =======================  ==========  ====================================================
+
+The ``seen_*`` rows are the map as the filter held it during the run (for a recording
+that shows the map converge): after every frame, the estimates of the landmarks that
+frame read, frame by frame in order.
 
 **Cumulative features counter** (``features_added``, Fig. 14 / Table 2 "features in
 state"): the running count of landmark insertions into the filter's state vector, i.e.
@@ -47,7 +55,7 @@ from ..export import write_tum
 from ..geometry import euler_to_quat
 from ..npzfile import ESTIMATES_KIND, check_meta, read_npz, validate_arrays, write_npz
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the per-frame landmark record (seen_*)
 # field -> (dtype kind, trailing shape, length group)
 _SCHEMA = {
     "t": ("f", (), "K"),
@@ -60,6 +68,10 @@ _SCHEMA = {
     "landmark_ids": ("i", (), "N"),
     "landmark_pos": ("f", (3,), "N"),
     "landmark_cov": ("f", (3, 3), "N"),
+    "seen_frame": ("i", (), "S"),
+    "seen_landmark": ("i", (), "S"),
+    "seen_pos": ("f", (3,), "S"),
+    "seen_cov": ("f", (3, 3), "S"),
 }
 _REMAKE = "make a new one with `rover-testbed slam RUN --out FILE`"
 _META = ("format_version", "kind", "filter_name", "settings", "diverged", "message", "rejected_readings")
@@ -80,6 +92,10 @@ class Estimates:
     landmark_ids: np.ndarray
     landmark_pos: np.ndarray
     landmark_cov: np.ndarray
+    seen_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    seen_landmark: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    seen_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    seen_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     settings: dict = field(default_factory=dict)
     diverged: bool = False
     message: str = ""
@@ -167,8 +183,12 @@ def check_matches_run(est: Estimates, run, where) -> None:
     if len(est.t) and (est.t[0] < t0 - 1e-6 or est.t[-1] > t1 + 1e-6):
         raise InputError(f"{where}: its times {est.t[0]:.1f}-{est.t[-1]:.1f} s lie outside the Run's "
                          f"{t0:.1f}-{t1:.1f} s; {remedy}")
-    ids = est.landmark_ids
+    ids = np.concatenate([est.landmark_ids, est.seen_landmark])
     bad = ids[(ids < 0) | (ids >= len(run.landmarks))]
     if len(bad):
         raise InputError(f"{where}: estimates landmark {int(bad[0])}, but the Run has landmarks 0.."
                          f"{len(run.landmarks) - 1}; {remedy}")
+    frames = est.seen_frame
+    if len(frames) and (frames.min() < 0 or frames.max() >= len(run.cam_t) or np.any(np.diff(frames) < 0)):
+        raise InputError(f"{where}: its per-frame landmark record names camera frames the Run does not have "
+                         f"(0..{len(run.cam_t) - 1}, in order); {remedy}")

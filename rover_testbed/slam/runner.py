@@ -7,8 +7,10 @@ a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega)``,
 :class:`.readout.AnchoredPoses` (``pose_later()`` tokens that ``resolve_poses(tokens)``
 turns into poses in one batch at the end, the cost spread over the steps' wall times),
 ``n_landmarks``, ``features_added``, ``readings_used``, ``rejected``,
-``landmark_estimates()``. It raises ``ekf_core.FilterDiverged`` when its
-numbers go bad.
+``landmark_estimates()`` (the final map) and ``current_landmarks(ids)`` (those of ``ids``
+in its state, as estimated now, in G; read after every frame for the Estimates'
+per-frame landmark record, its time left out of the steps' wall times). It raises
+``ekf_core.FilterDiverged`` when its numbers go bad.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
     check_memory(run, name)
     flt = cls.from_run(run, s)
     rows: dict[str, list] = {k: [] for k in ("t", "pose", "pose_cov", "n_lm", "added", "used", "wall")}
+    seen: dict[str, list] = {k: [] for k in ("frame", "ids", "pos", "cov")}  # after each frame
     diverged, message = False, ""
     t_now = float(run.truth_t[0])
     pending = None  # time of a finished step, recorded once its frames are in
@@ -99,6 +102,11 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
             t_now = ev.t
             if isinstance(ev, FrameEvent):
                 peak = max(peak, flt.update_frame(ev.mast, ev.ids, ev.z).landmarks)
+                before = time.perf_counter()
+                ids, pos, cov = flt.current_landmarks(ev.ids)
+                for key, val in (("frame", np.full(len(ids), ev.index)), ("ids", ids), ("pos", pos), ("cov", cov)):
+                    seen[key].append(val)
+                tick += time.perf_counter() - before  # a read-out for the record, not the filter's work
                 if bar is not None:
                     bar.update(i + 1 - shown)
                     shown = i + 1
@@ -139,7 +147,14 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         readings_used=np.array(rows["used"], dtype=np.int64),
         step_wall_time=np.array(rows["wall"], dtype=float),
         landmark_ids=ids, landmark_pos=pos, landmark_cov=cov,
+        seen_frame=_stacked(seen["frame"], (), np.int64), seen_landmark=_stacked(seen["ids"], (), np.int64),
+        seen_pos=_stacked(seen["pos"], (3,), float), seen_cov=_stacked(seen["cov"], (3, 3), float),
         settings=s.to_dict(), diverged=diverged, message=message,
         rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
         run_fingerprint=run.fingerprint,
     )
+
+
+def _stacked(parts: list, trailing: tuple, dtype) -> np.ndarray:
+    """The per-frame arrays in ``parts`` as one (n, *trailing) array (empty if none)."""
+    return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,) + trailing, dtype=dtype)

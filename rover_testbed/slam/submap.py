@@ -21,8 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import compose_gaussian
+from ..geometry import compose_gaussian, compose_points
 from .ekf import EkfSlam
+from . import ekf_core as core
 from .ekf_core import ReadingCounts
 from .joining import GlobalMap
 from .pending_motion import PreparedMotion
@@ -80,7 +81,9 @@ class JoiningFilter(AnchoredPoses):
     map; the motion prepared for the Run is ``self._prepared``), ``_motion()`` (the local
     map's :class:`~.pending_motion.PendingMotion`), the counters
     ``_local_counts()`` (a :class:`~.ekf_core.ReadingCounts`), ``_local_map()`` (rover pose, ids, landmarks and joint covariance
-    in the base frame) and the anchor parts of :class:`~.readout.AnchoredPoses`; it calls
+    in the base frame), ``_local_slots()`` (landmark id -> state index of the local map),
+    ``_local_landmarks_in_base(ids)`` (their means and covariances in the base frame) and
+    the anchor parts of :class:`~.readout.AnchoredPoses`; it calls
     ``_anchor_moved()`` when the anchor changes."""
 
     Settings = SubmapSettings
@@ -145,6 +148,25 @@ class JoiningFilter(AnchoredPoses):
             glob.join(*src._local_map())
         return glob.landmark_estimates()
 
+    def current_landmarks(self, ids):
+        """``(ids (k,), means (k, 3), covariances (k, 3, 3))`` in G now, of those of ``ids``
+        in the local map (``X_B ⊕ m^B``, the base uncorrelated with the local map, Eq. (39))
+        or, if not there, in the global map; each once. Does not change the filter."""
+        ids = list(dict.fromkeys(int(i) for i in ids))
+        local = [i for i in ids if i in self._local_slots()]
+        in_glob = set(self.glob.ids)
+        rest = [i for i in ids if i not in self._local_slots() and i in in_glob]
+        pos, cov = np.zeros((len(local) + len(rest), 3)), np.zeros((len(local) + len(rest), 3, 3))
+        if local:
+            m_B, cov_B = self._local_landmarks_in_base(local)
+            pos[: len(local)], J_B, C = compose_points(self.glob.base, m_B)
+            cov[: len(local)] = J_B @ self.glob.base_cov @ np.swapaxes(J_B, 1, 2) + C @ cov_B @ C.T
+        if rest:
+            g_ids, g_pos, g_cov = self.glob.landmark_estimates()
+            at = np.searchsorted(g_ids, rest)
+            pos[len(local):], cov[len(local):] = g_pos[at], g_cov[at]
+        return np.asarray(local + rest, dtype=np.int64), pos, cov
+
     def _copy_local(self) -> "JoiningFilter":
         """A copy with its own local map, sharing what a read-out does not write: the
         global map, the template, the Run's prepared motion and the pose tokens' anchors."""
@@ -176,6 +198,15 @@ class SubmapSlam(JoiningFilter):
 
     def _pose_in_anchor(self):
         return self.local._pose_in_anchor()
+
+    def _local_slots(self) -> dict:
+        return self.local.slots
+
+    def _local_landmarks_in_base(self, ids):
+        """Means (k, 3) and covariances (k, 3, 3) of local landmarks ``ids`` in the base
+        frame: the local EKF's own rows."""
+        _, pos, cov = core.landmark_rows(self.local.buf, self.local.slots, ids)
+        return pos, cov
 
     def _local_map(self):
         ids, idx, P = local_block(self.local.P, self.local.slots, np.arange(6))

@@ -33,10 +33,11 @@ Entity paths (S = static, T = on ``sim_time``)::
     plots/state_size/<filter>              T  Scalars [landmarks_in_state, features_added]
     plots/step_time_ms/<filter>            T  Scalars
 
-Estimates hold each landmark's *final* estimate only; at each camera frame the recording
-shows the final estimates of the landmarks the camera has seen by then, so the map fills
-in as the rover discovers it. :class:`LiveLogger` logs the filter's current estimates
-instead when it is given them.
+At each camera frame the recording shows every landmark seen by then at its latest
+estimate, from the Estimates' per-frame landmark record (``seen_*``), so the map fills in
+as the rover discovers it and its ellipsoids shrink as it is re-observed (Estimates
+without that record: each final estimate, from the frame it is first seen on).
+:class:`LiveLogger` logs a filter's current estimates when it is given them.
 """
 
 from __future__ import annotations
@@ -368,6 +369,35 @@ def _log_readings(rec, run) -> int:
     return F
 
 
+def _map_at_frames(est, frames, first_seen):
+    """A filter's landmark map at the first camera frames (times ``frames``), as rows into
+    per-landmark arrays: ``(ids, pos, half_sizes, quaternions, rows, counts)``, frame f
+    showing the ``counts[f]`` rows after ``sum(counts[:f])``. From the Estimates' per-frame
+    record when they have one (each landmark at its latest estimate by then); else each
+    final estimate from the frame the landmark is first seen on (``first_seen``: time per
+    landmark id)."""
+    if len(est.seen_frame):
+        ids, pos, cov = est.seen_landmark, est.seen_pos, est.seen_cov
+        latest, rows, counts, k = {}, [], np.zeros(len(frames), dtype=np.int64), 0
+        for f in range(len(frames)):
+            while k < len(ids) and est.seen_frame[k] <= f:
+                latest[int(ids[k])] = k
+                k += 1
+            rows.extend(latest.values())
+            counts[f] = len(latest)
+        rows = np.asarray(rows, dtype=np.int64)
+    else:
+        ids = np.asarray(est.landmark_ids, dtype=int)
+        order = np.argsort(first_seen[ids], kind="stable")
+        ids, pos, cov = ids[order], np.asarray(est.landmark_pos)[order], np.asarray(est.landmark_cov)[order]
+        counts = np.searchsorted(first_seen[ids], frames + 1e-9, side="right")  # landmarks seen by each frame
+        rows = np.concatenate([np.arange(m) for m in counts]) if counts.sum() else np.zeros(0, dtype=np.int64)
+    if not len(ids):
+        return ids, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), rows, counts
+    half, quat = covariance_ellipsoids(np.asarray(cov))
+    return ids, np.asarray(pos), half, quat, rows, counts
+
+
 def _log_estimate(rec, run, est, color, first_seen) -> None:
     name = est.filter_name
     base = f"world/{name}"
@@ -391,15 +421,8 @@ def _log_estimate(rec, run, est, color, first_seen) -> None:
         rec.log(f"{base}/pose_sigma3", rr.Ellipsoids3D.from_fields(colors=[color], line_radii=[0.02],
                                                                      fill_mode=rr.components.FillMode.MajorWireframe),
                 static=True)
-        ids = np.asarray(est.landmark_ids, dtype=int)
+        ids, pos, lhalf, lquat, rows, n = _map_at_frames(est, frames, first_seen)
         if len(ids):
-            seen = first_seen[ids]
-            order = np.argsort(seen, kind="stable")
-            ids, seen = ids[order], seen[order]
-            pos = np.asarray(est.landmark_pos)[order]
-            lhalf, lquat = covariance_ellipsoids(np.asarray(est.landmark_cov)[order])
-            n = np.searchsorted(seen, frames + 1e-9, side="right")  # landmarks seen by each frame
-            rows = np.concatenate([np.arange(m) for m in n]) if n.sum() else np.zeros(0, dtype=int)
             rec.send_columns(f"{base}/landmarks", _times(frames),
                              rr.Points3D.columns(positions=pos[rows], labels=[str(j) for j in ids[rows]]).partition(n))
             rec.send_columns(f"{base}/landmarks/sigma3", _times(frames),
