@@ -14,7 +14,7 @@ from pathlib import Path
 
 from . import __version__
 from .atomic import check_writable
-from .errors import InputError
+from .errors import InputError, ViewerStalled
 
 
 class _Parser(argparse.ArgumentParser):
@@ -66,15 +66,17 @@ def _naming_the_scenario(args):
         raise InputError(f"{source}: {exc}") from None
 
 
-def _check_out(path, option: str, suffix: str | None = None, folder: bool = False) -> None:
+def _check_out(path, option: str, suffix: str | tuple | None = None, folder: bool = False) -> None:
     """Fail now, before any work, on an output ``path`` that is wrong or cannot be written
-    (None: the option was not given)."""
+    (None: the option was not given). ``suffix``: the extension it must have (or one of
+    several), so that a slip of the keyboard cannot overwrite a file of another kind."""
     if path is None:
         return
     if not str(path).strip():  # Path("") would be the working folder
         raise InputError(f"{option}: the path is empty; give a {'folder' if folder else 'file'} name")
-    if suffix and Path(path).suffix != suffix:
-        raise InputError(f"{option}: '{path}' must end in {suffix}")
+    suffixes = (suffix,) if isinstance(suffix, str) else suffix
+    if suffixes and Path(path).suffix not in suffixes:
+        raise InputError(f"{option}: '{path}' must end in {' or '.join(suffixes)}")
     check_writable(path, option, folder)
 
 
@@ -149,7 +151,7 @@ def cmd_scenarios(args):
 def cmd_export(args):
     if args.format != "tum":
         raise InputError(f"--format: unknown format '{args.format}'; use tum")
-    _check_out(args.out, "--out")
+    _check_out(args.out, "--out", (".txt", ".tum"))
     _check_distinct([(args.file, "the input file")], [(args.out, "--out")])
     path = Path(args.file)
     if args.truth:
@@ -321,7 +323,7 @@ def cmd_slam(args):
         raise InputError("--out: give one --filter when writing an Estimates file")
     settings = _parse_filter_settings(args.set, names, "--filter")
     _check_out(args.out, "--out", ".npz")
-    _check_out(args.report, "--report")
+    _check_out(args.report, "--report", ".json")
     _check_distinct([(args.run, "the Run")], [(args.out, "--out"), (args.report, "--report")])
     run = load_run(args.run)
     _check_periods(names, settings, run.duration)
@@ -360,14 +362,11 @@ class _LiveView:
         run, _ = self.viz.simulate_live(self.rec, self.scenario, progress=not quiet)
         return run, time.perf_counter() - t0
 
-    def finish(self, run, estimates):
+    def finish(self, run, estimates, saved=None):
+        """The filters' results to the viewer, then close the stream; ``saved``: the .rrd
+        already written, for the message if the viewer fails."""
         self.viz.log_run(self.rec, run, estimates)
-        try:
-            self.rec.flush(timeout_sec=self.viz.VIEWER_FLUSH_TIMEOUT_S)
-        except RuntimeError as exc:
-            raise InputError(f"viewer at {self.url}: streaming failed ({exc}); save a recording with --rrd FILE instead") from None
-        finally:
-            self.rec.disconnect()
+        self.viz.flush_to_viewer(self.rec, self.url, saved)
 
 
 def cmd_run(args):
@@ -378,7 +377,7 @@ def cmd_run(args):
     s = _load_scenario_args(args)
     _check_periods(names, settings, s.duration_s)  # the scenario's length is known: fail now
     _check_out(args.save_run, "--save-run", ".npz")
-    _check_out(args.report, "--report")
+    _check_out(args.report, "--report", ".json")
     _check_out(args.rrd, "--rrd", ".rrd")
     _check_distinct(_scenario_inputs(args, s), [(args.save_run, "--save-run"), (args.report, "--report"),
                                                 (args.rrd, "--rrd")])
@@ -397,13 +396,13 @@ def cmd_run(args):
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
     estimates = [r[0] for r in results.values()]
-    if live:
-        live.finish(run, estimates)
-    if args.rrd:
+    if args.rrd:  # every file before the viewer, which may fail or stall
         from .viz import record
 
         record(run, estimates, rrd_path=args.rrd)
         print(f"wrote {args.rrd}")
+    if live:
+        live.finish(run, estimates, saved=args.rrd)
 
 
 def _load_run_and_estimates(args):
@@ -729,6 +728,13 @@ def _main(argv) -> int:
         if args.command is None:
             parser.error(f"give a command: {', '.join(parser.commands)}")
         args.func(args)
+    except ViewerStalled as exc:  # rerun's gRPC client would wait for the viewer without end
+        import os
+
+        print(f"rover-testbed: error: {exc}", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(2)
     except InputError as exc:
         print(f"rover-testbed: error: {exc}", file=sys.stderr)
         return 2

@@ -9,6 +9,13 @@ class InputError(Exception):
     """Bad input: the message says what was wrong, where, and how to fix it."""
 
 
+class ViewerStalled(InputError):
+    """A Rerun viewer took the connection but not the data. rerun-sdk's gRPC client then
+    waits for it without end on every way out, closing the stream or the interpreter's
+    exit included, so the command line ends the process at once after saying so
+    (``os._exit``); every file is written before anything is streamed."""
+
+
 def is_finite_number(value) -> bool:
     """A finite real number (Python's or numpy's), not a bool."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)

@@ -24,7 +24,7 @@ def validate_arrays(schema: dict, arrays: dict, where: str, remake: str) -> None
         if name not in arrays:
             raise InputError(f"{where}: missing field '{name}'; the file is incomplete, {remake}")
         a = np.asarray(arrays[name])
-        if a.dtype.kind not in ("f", "i", "u") or (kind == "f" and a.dtype.kind != "f"):
+        if a.dtype.kind not in (("f",) if kind == "f" else ("i", "u")):
             raise InputError(f"{where}: field '{name}' has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
         if trailing is None:
             if a.ndim != 2 or min(a.shape) < 2:

@@ -50,7 +50,11 @@ def test_output_paths_that_cannot_be_written(capsys, files, tmp_path):
     _fails(capsys, ["run", "--duration", "2", "--save-run", str(tmp_path / "r.txt")], None, ".npz")
     _fails(capsys, ["figures", run, "--out", str(a_file)], a_file, "is a file")
     _fails(capsys, ["table2", "--seeds", "1", "--duration", "2", "--out", str(a_file)], a_file, "is a file")
-    _fails(capsys, ["export", run, "--truth", "--out", str(a_dir)], a_file, "is a folder")
+    _fails(capsys, ["export", run, "--truth", "--out", str(a_dir)], a_file, "must end in .txt or .tum")
+    (tmp_path / "folder.tum").mkdir()
+    _fails(capsys, ["export", run, "--truth", "--out", str(tmp_path / "folder.tum")], a_file, "is a folder")
+    _fails(capsys, ["slam", run, "--filter", "ekf", "--report", str(tmp_path / "other_run.npz")], None,
+           "must end in .json")
     _fails(capsys, ["terrain", "flat", "--out", "/proc/t.npy"], None, "cannot write")
     _fails(capsys, ["view", run, "--rrd", str(a_file / "v.rrd")], a_file, "is a file")
 
@@ -250,11 +254,14 @@ def test_an_output_may_not_overwrite_an_input(capsys, files, tmp_path):
     run.write_bytes(files["run"].read_bytes())
     before = run.read_bytes()
     _fails(capsys, ["slam", str(run), "--out", str(run)], None, "is also the Run")
-    _fails(capsys, ["slam", str(run), "--report", str(run)], None, "is also the Run")
-    _fails(capsys, ["export", str(run), "--truth", "--out", str(run)], None, "is also the input")
+    _fails(capsys, ["slam", str(run), "--report", str(run)], None, "must end in .json")  # a report is JSON
+    _fails(capsys, ["export", str(run), "--truth", "--out", str(run)], None, "must end in .txt or .tum")
+    est = tmp_path / "est.tum"
+    est.write_text("not estimates")
+    _fails(capsys, ["export", str(est), "--out", str(est)], None, "is also the input")
     assert run.read_bytes() == before
     _fails(capsys, ["run", "--duration", "2", "--save-run", str(tmp_path / "x.npz"), "--report",
-                    str(tmp_path / "x.npz")], None, "is also --save-run")
+                    str(tmp_path / "x.npz")], None, "must end in .json")  # outputs of different kinds
 
 
 def test_estimates_of_another_scenario_with_the_same_seeds(capsys, files, tmp_path):
@@ -505,8 +512,14 @@ def test_outputs_may_not_overwrite_the_scenario_or_its_heightmap(capsys, tmp_pat
     p = tmp_path / "mine.toml"
     p.write_text('name = "mine"\nduration_s = 2.0\n[terrain]\nheightmap = "hm.npy"\nresolution_m = 0.5\n')
     text = p.read_text()
-    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(p)], None, "the scenario file")
-    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(tmp_path / "hm.npy")], None, "terrain file")
+    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(p)], None, "must end in .json")
+    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--report", str(tmp_path / "hm.npy")], None,
+           "must end in .json")
+    hm_npz = tmp_path / "hm.npz"  # an output of the same kind as an input is caught by name
+    np.savez(hm_npz, heights=np.zeros((241, 241)))
+    p.write_text(text.replace("hm.npy", "hm.npz"))
+    _fails(capsys, ["run", "--scenario", str(p), "--quiet", "--save-run", str(hm_npz)], None, "terrain file")
+    p.write_text(text)
     assert p.read_text() == text and np.load(tmp_path / "hm.npy").shape == (241, 241)
 
 
@@ -625,9 +638,9 @@ def test_outputs_may_not_overwrite_a_preset(capsys, tmp_path, monkeypatch):
     monkeypatch.setattr(terrain, "terrain_presets", lambda: {"paper": terrain_file})
     before = paper.read_bytes(), terrain_file.read_bytes()
     _fails(capsys, ["run", "--duration", "2", "--quiet", "--filters", "ekf", "--report", str(paper)], None,
-           "the scenario file")
+           "must end in .json")
     _fails(capsys, ["run", "--duration", "2", "--quiet", "--filters", "ekf", "--report", str(terrain_file)], None,
-           "terrain file")
+           "must end in .json")
     assert (paper.read_bytes(), terrain_file.read_bytes()) == before
 
 

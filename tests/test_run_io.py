@@ -85,6 +85,10 @@ def test_wrong_version_and_missing_field_are_rejected(short_runs, tmp_path):
     np.savez(tmp_path / "short.npz", **wrong)
     with pytest.raises(InputError, match="imu_gyro"):
         load_run(tmp_path / "short.npz")
+    for field, dtype, expected in (("cam_frame", float, "integer"), ("imu_gyro", np.int64, "float")):
+        np.savez(tmp_path / "dtype.npz", **dict(items, **{field: items[field].astype(dtype)}))
+        with pytest.raises(InputError, match=f"'{field}' has dtype .*, expected {expected}"):
+            load_run(tmp_path / "dtype.npz")
 
 
 def test_failed_save_leaves_the_old_file(short_runs, tmp_path, monkeypatch):

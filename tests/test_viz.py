@@ -321,3 +321,33 @@ def test_the_recorded_map_is_the_filter_map_of_each_frame(short):
               if first_rows[int(ids[k])] != k]
     assert len(shrunk) > 5 and np.mean(shrunk) > 0.8
     np.testing.assert_array_equal(pos[last], est.seen_pos[last])
+
+
+def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
+    """A listener that accepts and never reads: the command gives up after the flush timeout
+    with one line and exit 2 (rerun's gRPC client would otherwise wait without end), and the
+    .rrd file asked for is written whole first."""
+    import sys
+    import threading
+
+    run, _ = short
+    run.save(tmp_path / "run.npz")
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(5)
+    held = []
+    threading.Thread(target=lambda: [held.append(server.accept()) for _ in range(5)], daemon=True).start()
+    code = ("import sys; import rover_testbed.viz.recording as r; r.VIEWER_FLUSH_TIMEOUT_S = 1.0; "
+            "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
+    url = f"rerun+http://127.0.0.1:{server.getsockname()[1]}/proxy"
+    try:
+        t0 = time.monotonic()
+        proc = subprocess.run([sys.executable, "-c", code, "view", str(tmp_path / "run.npz"), "--connect", url,
+                               "--rrd", str(tmp_path / "v.rrd")], capture_output=True, text=True, timeout=60)
+    finally:
+        server.close()
+    assert proc.returncode == 2 and time.monotonic() - t0 < 30
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("rover-testbed:")]
+    assert len(lines) == 1 and "streaming failed" in lines[0] and "saved to" in lines[0]
+    assert (tmp_path / "v.rrd").stat().st_size > 100_000
+    assert not list(tmp_path.glob(".v.rrd.*"))

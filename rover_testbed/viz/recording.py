@@ -62,7 +62,7 @@ from scipy.spatial.transform import Rotation
 
 from ..camera_model import g as camera_g
 from ..camera_model import mast_rotation, reading_to_point
-from ..errors import InputError
+from ..errors import InputError, ViewerStalled
 from ..geometry import euler_to_matrix, euler_to_quat
 from ..metrics import pose_errors, truth_at
 
@@ -677,40 +677,51 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         check_matches_run(e, run, f"recording: Estimates of '{e.filter_name}'")
     url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
     blueprint = make_blueprint(camera_images)
-    rec = new_recording()
     from ..atomic import atomic_path
 
-    def run_to(sinks) -> str | None:
-        """Log everything; returns the viewer's error, if the stream to it failed."""
-        rec.set_sinks(*sinks, default_blueprint=blueprint)
-        try:
-            log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=camera_images)
-        finally:
-            try:
-                rec.flush(timeout_sec=VIEWER_FLUSH_TIMEOUT_S if url else 600.0)
-                failed = None
-            except RuntimeError as exc:  # a gRPC sink that broke or timed out
-                failed = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            rec.disconnect()
-        return failed
+    saved = None
+    if rrd_path is not None:  # the file first, in a stream of its own: a stalled viewer cannot hold it up
+        rec = new_recording()
+        stream = rr.binary_stream(rec)  # encoded in memory, written here: a full disk is an OSError
+        rec.send_blueprint(blueprint, make_active=True, make_default=True)
+        log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=camera_images)
+        data = stream.read(flush=True, flush_timeout_sec=600.0) or b""
+        rec.disconnect()
+        with atomic_path(rrd_path, suffix=".rrd") as tmp:
+            tmp.write_bytes(data)
+        saved = Path(rrd_path)
+    if url is not None:
+        rec = new_recording()
+        rec.set_sinks(rr.GrpcSink(url), default_blueprint=blueprint)
+        log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=camera_images)
+        flush_to_viewer(rec, url, saved)
+    return saved
 
-    def viewer_error(failed: str, saved: Path | None) -> InputError:
-        kept = f"; the recording was saved to {saved}" if saved else "; save a recording with --rrd FILE instead"
-        return InputError(f"viewer at {url}: streaming failed ({failed}){kept}")
 
-    if rrd_path is None:
-        failed = run_to([rr.GrpcSink(url)])
-        if failed:
-            raise viewer_error(failed, None)
-        return None
-    rrd_path = Path(rrd_path)
-    with atomic_path(rrd_path, suffix=".rrd") as tmp:
-        failed = run_to([rr.FileSink(str(tmp))] + ([rr.GrpcSink(url)] if url else []))
-        if failed and not url:
-            raise InputError(f"{rrd_path}: writing the recording failed ({failed})")
-    if failed:
-        raise viewer_error(failed, rrd_path)
-    return rrd_path
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def flush_to_viewer(rec: rr.RecordingStream, url: str, saved=None) -> None:
+    """Send what ``rec`` holds to the viewer at ``url`` and close the stream, waiting at most
+    ``VIEWER_FLUSH_TIMEOUT_S``. A viewer that does not take the data raises
+    :class:`~..errors.ViewerStalled` and the stream is left open (closing it would wait for
+    the viewer without end); ``saved``: the .rrd file already written, for the message."""
+    import threading
+
+    kept = f"; the recording was saved to {saved}" if saved else "; save a recording with --rrd FILE instead"
+    try:
+        rec.flush(timeout_sec=VIEWER_FLUSH_TIMEOUT_S)
+    except RuntimeError as exc:  # a gRPC sink that broke or timed out
+        raise ViewerStalled(f"viewer at {url}: streaming failed ({_first_line(exc)}){kept}") from None
+    # the flush can return once the data is in the socket; closing waits for the viewer's
+    # answer, so it runs aside, for as long again at most
+    closing = threading.Thread(target=rec.disconnect, name="rerun-disconnect", daemon=True)
+    closing.start()
+    closing.join(VIEWER_FLUSH_TIMEOUT_S)
+    if closing.is_alive():
+        raise ViewerStalled(f"viewer at {url}: it took the connection but does not answer{kept}")
 
 
 # -- live streaming -----------------------------------------------------------------------------
