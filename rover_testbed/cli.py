@@ -429,6 +429,9 @@ def cmd_view(args):
 def cmd_figures(args):
     from .viz import write_figures
 
+    if not args.estimates:
+        raise InputError("figures: give the Run and at least one Estimates file (from `rover-testbed slam RUN "
+                         "--out EST.npz`); the figures compare estimates with the truth")
     _check_out(args.out, "--out", folder=True)
     run, estimates = _load_run_and_estimates(args)
     for path in write_figures(run, estimates, args.out):

@@ -48,7 +48,8 @@ def test_output_paths_that_cannot_be_written(capsys, files, tmp_path):
     _fails(capsys, ["slam", run, "--out", str(a_dir)], a_file, "is a folder")
     _fails(capsys, ["slam", run, "--out", str(tmp_path / "e.txt")], a_file, ".npz")
     _fails(capsys, ["run", "--duration", "2", "--save-run", str(tmp_path / "r.txt")], None, ".npz")
-    _fails(capsys, ["figures", run, "--out", str(a_file)], a_file, "is a file")
+    _fails(capsys, ["figures", run, str(files["est"]), "--out", str(a_file)], a_file, "is a file")
+    _fails(capsys, ["figures", run, "--out", str(tmp_path / "f")], None, "at least one Estimates file")
     _fails(capsys, ["table2", "--seeds", "1", "--duration", "2", "--out", str(a_file)], a_file, "is a file")
     _fails(capsys, ["export", run, "--truth", "--out", str(a_dir)], a_file, "must end in .txt or .tum")
     (tmp_path / "folder.tum").mkdir()
@@ -412,6 +413,7 @@ def test_a_terrain_override_drops_the_other_presets_parameters(tmp_path):
     ("[path]\nlap_time_s = 1e300\n", "path.lap_time_s"),
     ("[mast]\npan_period_s = 1e-300\n", "mast.pan_period_s"),
     ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nspeed_m_s = 1e300\n', "speed_m_s"),
+    ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [100.0, 20.0]]\n', "the path is 0 m long"),
 ])
 def test_distances_and_times_out_of_range(capsys, tmp_path, body, match):
     err = _simulate_fails(capsys, tmp_path, body, match)

@@ -53,9 +53,11 @@ def check_memory(run, name: str) -> None:
         return
     if need > MEMORY_FRACTION * total:
         raise InputError(f"filter '{name}': {n_seen} landmarks seen need about {need / 2**30:.0f} GiB for the "
-                         f"covariance, this machine has {total / 2**30:.0f} GiB; use fewer landmarks")
+                         f"covariance, more than the {MEMORY_FRACTION * total / 2**30:.0f} GiB a filter may use "
+                         f"({MEMORY_FRACTION:.0%} of this machine's {total / 2**30:.0f} GiB); use fewer landmarks")
 
 
+@np.errstate(all="ignore")  # a Run's extreme values overflow in places: the filters' checks say so, once
 def run_filter(run, name: str = "ekf", settings=None, events=None, progress: bool = False) -> Estimates:
     """Run filter ``name`` over ``run`` (or over ``events``, an iterable of filter events,
     e.g. from a live source). Divergence stops the run and returns the steps so far with
