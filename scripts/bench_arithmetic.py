@@ -30,8 +30,9 @@ from rover_testbed.config import load_scenario, validate
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import bodyfixed, ekf_core, joining, run_filter, submap
 
-KERNELS = [(ekf_core, "predict_block"), (ekf_core, "update_stacked"), (ekf_core, "_correct"),
+KERNELS = [(ekf_core, "predict_block"), (ekf_core, "update_stacked"), (ekf_core, "correct"),
            (ekf_core, "augment"), (bodyfixed.BodyFixedSlam, "_compound"), (joining.GlobalMap, "join")]
+# (a join calls correct through its own import, not patched: its correction stays in the join)
 # the final read-out joins the last submap into a copy of the map, after the timed run
 READ_OUT = (submap.JoiningFilter, "landmark_estimates")
 NAMES = ("ekf", "submap", "bodyfixed")
@@ -57,7 +58,7 @@ def kernel_flops(name: str, args, kwargs=None) -> int:
         m = 3 * len(slots)
         c = len(sensor) + 3  # H's nonzeros in a row
         return 2 * buf.n * c * m + 2 * m * c * m + m**3 // 3
-    if name == "_correct":  # V = B L^-T (trsm), x += V a, P -= V V^T (syrk, then the subtraction)
+    if name == "correct":  # V = B L^-T (trsm), x += V a, P -= V V^T (syrk, then the subtraction)
         n, k = args[1].shape
         return n * k * k + 2 * n * k + _syrk(n, k) + n * n
     if name == "augment":  # cross = G P[idx, :], P_mm = cross[:, idx] G^T
