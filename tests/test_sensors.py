@@ -96,17 +96,22 @@ def test_landmark_behind_a_ridge_is_not_reported_one_in_plain_view_is():
     assert set(ids) >= {0}
 
 
-def test_terrain_occlusion_agrees_with_mj_ray():
+def _rough_ground_for_rays():
+    """The rough heightfield in a compiled model, the rover out of the way, and what
+    ``mj_ray`` needs to hit only the terrain: ``(hm, m, d, group, geomid)``."""
     hm = generate("rough", 3, (0.0, 0.0))
     m = build_model(hm)
     d = mujoco.MjData(m)
     ids = ModelIds.of(m)
-    d.qpos[0:3] = [0, 0, 100]  # rover out of the way
+    d.qpos[0:3] = [0, 0, 100]
     mujoco.mj_forward(m, d)
     m.geom_group[ids.terrain_geom] = 5
-    group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
+    return hm, m, d, np.array([0, 0, 0, 0, 0, 1], np.uint8), np.zeros(1, np.int32)
+
+
+def test_terrain_occlusion_agrees_with_mj_ray():
+    hm, m, d, group, geomid = _rough_ground_for_rays()
     rng = np.random.default_rng(0)
-    geomid = np.zeros(1, np.int32)
     agree, decisive, n = 0, 0, 400
     for _ in range(n):
         e = np.r_[rng.uniform(-40, 40, 2), 0.0]
@@ -149,17 +154,8 @@ def test_camera_noise_on_a_landmark_does_not_depend_on_the_other_landmarks():
 def test_height_at_is_the_heightfield_mujoco_collides_with():
     """Straight down onto the rough heightfield at random points, ``mj_ray`` meets the ground
     at ``height_at`` (and at the exported mesh's triangles, the same surface)."""
-    hm = generate("rough", 3, (0.0, 0.0))
-    m = build_model(hm)
-    d = mujoco.MjData(m)
-    ids = ModelIds.of(m)
-    d.qpos[0:3] = [0, 0, 100]  # rover out of the way
-    mujoco.mj_forward(m, d)
-    m.geom_group[ids.terrain_geom] = 5
-    group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
-    rng = np.random.default_rng(1)
-    xy = rng.uniform(-40, 40, (300, 2))
-    geomid = np.zeros(1, np.int32)
+    hm, m, d, group, geomid = _rough_ground_for_rays()
+    xy = np.random.default_rng(1).uniform(-40, 40, (300, 2))
     top = 50.0
     hit = np.array([top - mujoco.mj_ray(m, d, np.r_[p, top], np.array([0.0, 0.0, -1.0]), group, 1, -1, geomid)
                     for p in xy])

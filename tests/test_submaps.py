@@ -412,13 +412,10 @@ def test_bodyfixed_landmarks_in_the_base_frame_are_those_it_joins(noisy):
     from rover_testbed.slam.events import FrameEvent, filter_events
 
     flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10_000})
-    for ev in filter_events(noisy, 0.2):
-        if isinstance(ev, FrameEvent):
-            flt.update_frame(ev.mast, ev.ids, ev.z)
-        else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
-        if ev.t > 30.0:
-            break
+    events = [ev for ev in filter_events(noisy, 0.2) if ev.t <= 30.0]
+    for ev in events:  # frames and predictions in order, up to 30 s
+        (flt.update_frame(ev.mast, ev.ids, ev.z) if isinstance(ev, FrameEvent)
+         else flt.predict(ev.step.dt, ev.step.v, ev.step.omega))
     _, ids, m_base, P_base = flt._local_map()
     pos, cov = flt._local_landmarks_in_base(ids)
     np.testing.assert_allclose(pos, m_base, atol=1e-12)
