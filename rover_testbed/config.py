@@ -336,10 +336,11 @@ def validate(s: Scenario) -> Scenario:
             if not isinstance(w, (list, tuple)):
                 raise InputError(f"path.waypoints_m[{i}]: expected [x, y], got {w!r}")
             _check_numbers(f"path.waypoints_m[{i}]", w, n=2)
-        length = sum(math.dist(a, b) for a, b in zip(p.waypoints_m, p.waypoints_m[1:]))
+        points = [p.start_m] + list(p.waypoints_m)  # the rover drives from the start through them
+        length = sum(math.dist(a, b) for a, b in zip(points, points[1:]))
         if length < 1.0:
-            raise InputError(f"path.waypoints_m: the path is {length:.3g} m long; the rover needs at least 1 m "
-                             "to drive (the points may repeat one place)")
+            raise InputError(f"path.waypoints_m: the path from path.start_m through them is {length:.3g} m long; "
+                             "the rover needs at least 1 m to drive")
     if not 0 <= s.landmarks.count <= MAX_LANDMARKS:
         raise InputError(f"landmarks.count: must be within 0 to {MAX_LANDMARKS}, got {s.landmarks.count}")
     within("landmarks.margin_m", s.landmarks.margin_m, 0.0, 1e4, " m")

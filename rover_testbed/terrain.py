@@ -2,7 +2,8 @@
 
 A :class:`Heightmap` is a regular grid of heights (m) in the global frame: row ``i`` lies
 at ``y = y0 + i * res`` and column ``j`` at ``x = x0 + j * res`` (rows run along y, as in
-MuJoCo's heightfields). Heights between grid points are bilinear.
+MuJoCo's heightfields). Between grid points the surface is MuJoCo's: two triangles per
+cell, split along the cell's (i, j)-(i+1, j+1) diagonal.
 
 Presets live in ``terrains/<name>.toml``: a ``generator`` name, the map ``size_m`` and
 ``resolution_m``, and the generator's parameters. Generators draw from a

@@ -413,7 +413,7 @@ def test_a_terrain_override_drops_the_other_presets_parameters(tmp_path):
     ("[path]\nlap_time_s = 1e300\n", "path.lap_time_s"),
     ("[mast]\npan_period_s = 1e-300\n", "mast.pan_period_s"),
     ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nspeed_m_s = 1e300\n', "speed_m_s"),
-    ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [100.0, 20.0]]\n', "the path is 0 m long"),
+    ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [100.0, 20.0]]\n', "is 0 m long"),  # start 100, 20
 ])
 def test_distances_and_times_out_of_range(capsys, tmp_path, body, match):
     err = _simulate_fails(capsys, tmp_path, body, match)

@@ -121,3 +121,23 @@ def test_missing_data_folder_is_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(paths, "REPO_ROOT", tmp_path)
     with pytest.raises(InputError, match="pip install -e"):
         paths.data_dir("models")
+
+
+def test_estimates_of_format_version_1_still_load(short_runs, tmp_path):
+    """Files written before the per-frame landmark record (format 1) load without it."""
+    import json
+
+    from rover_testbed.slam import run_filter
+    from rover_testbed.slam.estimates import load_estimates
+
+    path = run_filter(short_runs[0], "ekf").save(tmp_path / "est.npz")
+    with np.load(path) as npz:
+        items = {k: npz[k] for k in npz.files if not k.startswith("seen_")}
+    meta = json.loads(str(items["meta"]))
+    meta["format_version"] = 1
+    np.savez(tmp_path / "v1.npz", **dict(items, meta=np.array(json.dumps(meta))))
+    old = load_estimates(tmp_path / "v1.npz")
+    assert len(old.seen_frame) == 0 and np.array_equal(old.pose, load_estimates(path).pose)
+    np.savez(tmp_path / "v2.npz", **dict(items, meta=np.array(json.dumps(dict(meta, format_version=2)))))
+    with pytest.raises(InputError, match="seen_frame"):  # version 2 must have it
+        load_estimates(tmp_path / "v2.npz")

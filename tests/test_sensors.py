@@ -153,7 +153,7 @@ def test_camera_noise_on_a_landmark_does_not_depend_on_the_other_landmarks():
 
 def test_height_at_is_the_heightfield_mujoco_collides_with():
     """Straight down onto the rough heightfield at random points, ``mj_ray`` meets the ground
-    at ``height_at`` (and at the exported mesh's triangles, the same surface)."""
+    at ``height_at``."""
     hm, m, d, group, geomid = _rough_ground_for_rays()
     xy = np.random.default_rng(1).uniform(-40, 40, (300, 2))
     top = 50.0

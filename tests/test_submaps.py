@@ -389,8 +389,13 @@ def test_the_per_frame_landmark_record_is_the_map_during_the_run(quiet, noisy, n
     frame's rows are its final estimates."""
     settings = {} if name == "ekf" else {"submap_size": 8}
     est = run_filter(quiet, name, settings)
-    assert len(est.seen_frame) == len(quiet.cam_frame)  # every reading's landmark, once a frame
-    assert np.array_equal(est.seen_frame, quiet.cam_frame)
+    for f in range(len(quiet.cam_t)):  # every landmark a frame read is in its rows, once
+        rows = est.seen_landmark[est.seen_frame == f]
+        assert len(set(rows)) == len(rows) and set(quiet.cam_landmark[quiet.cam_frame == f]) <= set(rows)
+    if name == "ekf":
+        assert np.array_equal(est.seen_frame, quiet.cam_frame)  # those alone
+    else:  # and after a join, the whole global map it moved
+        assert len(est.seen_frame) > len(quiet.cam_frame)
     np.testing.assert_allclose(est.seen_pos, quiet.landmarks[est.seen_landmark], atol=1e-6)
 
     est = run_filter(noisy, name, settings)
@@ -412,12 +417,51 @@ def test_bodyfixed_landmarks_in_the_base_frame_are_those_it_joins(noisy):
     from rover_testbed.slam.events import FrameEvent, filter_events
 
     flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10_000})
-    events = [ev for ev in filter_events(noisy, 0.2) if ev.t <= 30.0]
-    for ev in events:  # frames and predictions in order, up to 30 s
+    events = [ev for ev in filter_events(noisy, 0.2) if ev.t <= 30.5]
+    for ev in events:  # frames and predictions in order, to just after the frame at 30 s
         (flt.update_frame(ev.mast, ev.ids, ev.z) if isinstance(ev, FrameEvent)
          else flt.predict(ev.step.dt, ev.step.v, ev.step.omega))
-    _, ids, m_base, P_base = flt._local_map()
+    assert not flt.motion.empty  # read mid-segment: no compounding needed for it
+    ids = sorted(flt.slots, key=flt.slots.get)
     pos, cov = flt._local_landmarks_in_base(ids)
+    _, ids_joined, m_base, P_base = flt._local_map()  # compounds first
+    assert ids_joined == ids
     np.testing.assert_allclose(pos, m_base, atol=1e-12)
     blocks = np.array([P_base[6 + 3 * j : 9 + 3 * j, 6 + 3 * j : 9 + 3 * j] for j in range(len(ids))])
     np.testing.assert_allclose(cov, blocks, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("name", ["submap", "bodyfixed"])
+def test_a_landmark_in_both_maps_reads_as_its_own_join(noisy, name):
+    """The read-out of a landmark held in the local and the global map is what joining a
+    submap of that landmark alone (with the rover pose) would give: the constraint filter
+    of Eqs. (56)-(60) for one landmark."""
+    from rover_testbed.slam import FILTERS
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    flt = FILTERS[name].from_run(noisy, {"submap_size": 10})
+    checked = 0
+    for ev in filter_events(noisy, 0.2):
+        if not isinstance(ev, FrameEvent):
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            continue
+        flt.update_frame(ev.mast, ev.ids, ev.z)
+        glob_slots = flt.glob.slots()
+        both = [int(i) for i in ev.ids if int(i) in flt._local_slots() and int(i) in glob_slots]
+        if not both:
+            continue
+        ids, pos, cov = flt.current_landmarks(both)
+        rover, local_ids, m_base, P_base = flt._local_map()
+        for k, lid in enumerate(ids):
+            if lid not in both:
+                continue
+            j = local_ids.index(lid)
+            rows = np.r_[0:6, 6 + 3 * j : 9 + 3 * j]
+            alone = flt.glob.copy(room=3)
+            alone.join(rover, [lid], m_base[j : j + 1], P_base[np.ix_(rows, rows)])
+            g_ids, g_pos, g_cov = alone.landmark_estimates()
+            at = list(g_ids).index(lid)
+            np.testing.assert_allclose(pos[k], g_pos[at], atol=1e-12)
+            np.testing.assert_allclose(cov[k], g_cov[at], atol=1e-12 * np.abs(g_cov[at]).max())
+            checked += 1
+    assert checked > 30

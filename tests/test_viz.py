@@ -320,7 +320,8 @@ def test_the_recorded_map_is_the_filter_map_of_each_frame(short):
     shrunk = [np.prod(half[k]) < np.prod(half[first_rows[int(ids[k])]]) for k in last
               if first_rows[int(ids[k])] != k]
     assert len(shrunk) > 5 and np.mean(shrunk) > 0.8
-    np.testing.assert_array_equal(pos[last], est.seen_pos[last])
+    latest = {int(lid): k for k, lid in enumerate(est.seen_landmark)}  # by the end: each one's last row
+    assert sorted(last) == sorted(latest.values())
 
 
 def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
@@ -351,3 +352,21 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
     assert len(lines) == 1 and "streaming failed" in lines[0] and "saved to" in lines[0]
     assert (tmp_path / "v.rrd").stat().st_size > 100_000
     assert not list(tmp_path.glob(".v.rrd.*"))
+
+
+def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch):
+    """A view wider than the offscreen buffer's default renders at its own width; one too
+    wide for a pinhole image is refused with one line."""
+    run, _ = short
+    monkeypatch.setattr(vr, "camera_settings", lambda run: ((np.radians(120), np.radians(60)), (0.5, 30.0)))
+    try:
+        r = vr.MastCameraRenderer(run, 320)
+    except InputError as exc:
+        if "EGL" not in str(exc):
+            raise
+        pytest.skip("no EGL here")
+    assert (r.width, r.height) == (960, 320) and r.render(float(run.cam_t[0])).shape == (320, 960, 3)
+    r.close()
+    monkeypatch.setattr(vr, "camera_settings", lambda run: ((np.radians(200), np.radians(60)), (0.5, 30.0)))
+    with pytest.raises(InputError, match="below 170 deg"):
+        vr.MastCameraRenderer(run, 320)

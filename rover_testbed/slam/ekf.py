@@ -133,8 +133,7 @@ class EkfSlam(AnchoredPoses):
     def current_landmarks(self, ids):
         """``(ids (k,), means (k, 3), covariances (k, 3, 3))`` in G now, of those of ``ids``
         in the state, each once."""
-        return core.landmark_rows(self.buf, self.slots, [i for i in dict.fromkeys(int(i) for i in ids)
-                                                         if i in self.slots])
+        return core.landmark_rows(self.buf, self.slots, [i for i in core.unique_ids(ids) if i in self.slots])
 
     # -- filter steps --------------------------------------------------------------------
     def prepare(self, events) -> None:

@@ -352,6 +352,11 @@ def _update_known(buf: StateBuffer, slots: dict, ids, z, which: list, R, geom, g
     stats.rejected += len(ok) - int(np.sum(ok))
 
 
+def unique_ids(ids) -> list:
+    """Landmark ids as ints, each once, in the order given."""
+    return list(dict.fromkeys(int(i) for i in ids))
+
+
 def landmark_rows(buf: StateBuffer, slots: dict, ids):
     """``(ids (k,), means (k, 3), covariances (k, 3, 3))`` of landmarks ``ids`` (all in
     ``slots``) as the state holds them; a pending motion changes only the rover's rows, so

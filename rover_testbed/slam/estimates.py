@@ -18,14 +18,15 @@ landmark_ids             (N,)        ids of the landmarks estimated at the end
 landmark_pos             (N, 3)      their positions in G (m)
 landmark_cov             (N, 3, 3)   their covariances
 seen_frame               (S,)        camera frame (index into the Run's ``cam_t``) ...
-seen_landmark            (S,)        ... a landmark it read, still in the filter's state
+seen_landmark            (S,)        ... a landmark it read (or, after a join, any) ...
 seen_pos                 (S, 3)      ... its position in G right after that frame (m)
 seen_cov                 (S, 3, 3)   ... and its covariance then
 =======================  ==========  ====================================================
 
 The ``seen_*`` rows are the map as the filter held it during the run (for a recording
 that shows the map converge): after every frame, the estimates of the landmarks that
-frame read, frame by frame in order.
+frame read (for a submap filter, after a join, of every landmark of the global map too),
+frame by frame in order (``current_landmarks`` of the filters).
 
 **Cumulative features counter** (``features_added``, Fig. 14 / Table 2 "features in
 state"): the running count of landmark insertions into the filter's state vector, i.e.
@@ -55,7 +56,7 @@ from ..export import write_tum
 from ..geometry import euler_to_quat
 from ..npzfile import ESTIMATES_KIND, check_meta, read_npz, validate_arrays, write_npz
 
-FORMAT_VERSION = 2  # 2: the per-frame landmark record (seen_*)
+FORMAT_VERSION = 2  # 2: the per-frame landmark record (seen_*); version 1 files load without it
 # field -> (dtype kind, trailing shape, length group)
 _SCHEMA = {
     "t": ("f", (), "K"),
@@ -92,10 +93,6 @@ class Estimates:
     landmark_ids: np.ndarray
     landmark_pos: np.ndarray
     landmark_cov: np.ndarray
-    seen_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    seen_landmark: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    seen_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    seen_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     settings: dict = field(default_factory=dict)
     diverged: bool = False
     message: str = ""
@@ -104,6 +101,10 @@ class Estimates:
     run_world_seed: int | None = None
     run_fingerprint: str | None = None
     package_version: str = __version__
+    seen_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    seen_landmark: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    seen_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    seen_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
 
     @property
     def features_in_state_cumulative(self) -> int:
@@ -141,8 +142,12 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
     meta, data = read_npz(path, "Estimates", _REMAKE)
     if meta.get("kind") != ESTIMATES_KIND:
         raise InputError(f"{path}: not an Estimates file (is it a Run? {run_hint})")
+    schema = _SCHEMA
+    if meta.get("format_version") == 1:  # before the per-frame landmark record
+        schema = {k: v for k, v in _SCHEMA.items() if not k.startswith("seen_")}
+        meta = dict(meta, format_version=FORMAT_VERSION)
     check_meta(meta, path, "Estimates", _REMAKE, _META, FORMAT_VERSION)
-    validate_arrays(_SCHEMA, data, str(path), _REMAKE)
+    validate_arrays(schema, data, str(path), _REMAKE)
     if np.any(np.diff(data["t"]) <= 0):
         raise InputError(f"{path}: its times 't' do not increase; the file is corrupt, {_REMAKE}")
 
@@ -163,7 +168,7 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
             message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
             run_seed=seed("run_seed"), run_world_seed=seed("run_world_seed"), run_fingerprint=fingerprint,
             package_version=str(meta.get("package_version", "")),
-            **{k: data[k] for k in _SCHEMA},
+            **{k: data[k] for k in schema},
         )
     except (TypeError, ValueError) as exc:
         raise InputError(f"{path}: the meta entry is malformed ({exc}); {_REMAKE}") from None

@@ -69,6 +69,10 @@ class GlobalMap:
     def n_landmarks(self) -> int:
         return len(self.ids)
 
+    def slots(self) -> dict:
+        """Landmark id -> index of its first entry in the state."""
+        return {lid: 6 + 3 * j for j, lid in enumerate(self.ids)}
+
     def landmark_estimates(self):
         """``(ids (N,), means (N, 3), covariances (N, 3, 3))`` sorted by id."""
         if not self.ids:
@@ -105,7 +109,7 @@ class GlobalMap:
         dep = 0.5 * (dep + dep.T)  # covariance of the moving rows
         cross = J_top @ PG[:6, 6:]  # (6 + 3k, n - 6): moving rows x old landmarks
 
-        slot_old = {lid: 6 + 3 * j for j, lid in enumerate(self.ids)}
+        slot_old = self.slots()
         is_shared = np.array([lid in slot_old for lid in lm_ids], dtype=bool)
         new_lm = np.flatnonzero(~is_shared)
         kept = np.r_[0:6, (6 + 3 * new_lm[:, None] + np.arange(3)).ravel()]  # moving rows kept

@@ -24,7 +24,7 @@ from ..errors import InputError
 from ..geometry import compose_gaussian, compose_points
 from .ekf import EkfSlam
 from . import ekf_core as core
-from .ekf_core import ReadingCounts
+from .ekf_core import ReadingCounts, unique_ids
 from .joining import GlobalMap
 from .pending_motion import PreparedMotion
 from .readout import AnchoredPoses, stack_parts
@@ -95,6 +95,7 @@ class JoiningFilter(AnchoredPoses):
         self._done = ReadingCounts()  # of the joined submaps
         self._prepared: PreparedMotion | None = None  # the Run's motion, by prepare()
         self._anchor_version = 0
+        self._joins_recorded = 0  # joins whose moved landmarks current_landmarks has reported
         self._reset_local()
         self._anchor_moved()
 
@@ -150,22 +151,54 @@ class JoiningFilter(AnchoredPoses):
 
     def current_landmarks(self, ids):
         """``(ids (k,), means (k, 3), covariances (k, 3, 3))`` in G now, of those of ``ids``
-        in the local map (``X_B ⊕ m^B``, the base uncorrelated with the local map, Eq. (39))
-        or, if not there, in the global map; each once. Does not change the filter."""
-        ids = list(dict.fromkeys(int(i) for i in ids))
-        local = [i for i in ids if i in self._local_slots()]
-        in_glob = set(self.glob.ids)
-        rest = [i for i in ids if i not in self._local_slots() and i in in_glob]
+        the filter holds, each once; after a join, every landmark of the global map too (the
+        join moved them all). Does not change the filter.
+
+        A landmark only in the local map: ``X_B ⊕ m^B`` (the base uncorrelated with the
+        local map, Eq. (39)); only in the global map: its rows there; in both: the local
+        estimate fused into the global one by the constraint filter of the join (Eqs.
+        (56)-(60)) for that landmark alone, O(1) each. Departure: the join fuses a submap's
+        landmarks jointly, with their correlations in the local map; this read-out, for the
+        record of the map during a run, takes each landmark on its own."""
+        ids = unique_ids(ids)
+        if self.glob.joins != self._joins_recorded:  # a join moved every landmark of the global map
+            self._joins_recorded = self.glob.joins
+            ids = unique_ids(ids + list(self.glob.ids))
+        local_slots, glob_slots = self._local_slots(), self.glob.slots()
+        local = [i for i in ids if i in local_slots]
+        rest = [i for i in ids if i not in local_slots and i in glob_slots]
         pos, cov = np.zeros((len(local) + len(rest), 3)), np.zeros((len(local) + len(rest), 3, 3))
         if local:
             m_B, cov_B = self._local_landmarks_in_base(local)
-            pos[: len(local)], J_B, C = compose_points(self.glob.base, m_B)
+            m_G, J_B, C = compose_points(self.glob.base, m_B)
+            pos[: len(local)] = m_G
             cov[: len(local)] = J_B @ self.glob.base_cov @ np.swapaxes(J_B, 1, 2) + C @ cov_B @ C.T
+            both = np.array([i in glob_slots for i in local], dtype=bool)
+            if both.any():
+                pos[: len(local)][both], cov[: len(local)][both] = self._fused(
+                    [i for i in local if i in glob_slots], glob_slots, J_B[both], C @ cov_B[both] @ C.T, m_G[both])
         if rest:
-            g_ids, g_pos, g_cov = self.glob.landmark_estimates()
-            at = np.searchsorted(g_ids, rest)
-            pos[len(local):], cov[len(local):] = g_pos[at], g_cov[at]
+            _, pos[len(local):], cov[len(local):] = core.landmark_rows(self.glob.buf, glob_slots, rest)
         return np.asarray(local + rest, dtype=np.int64), pos, cov
+
+    def _fused(self, ids, glob_slots, J_B, cov_local, m_local):
+        """Each global landmark ``m_g`` of ``ids`` with its copy ``m_local = X_B ⊕ m^B`` from
+        the local map fused in: the constraint ``m_g - X_B ⊕ m^B = 0`` on ``[X_B, m_g]``
+        (joint covariance from the global map) and ``m^B`` (independent, ``cov_local`` its
+        covariance carried to G), linearised with ``J_B = d(X_B ⊕ m^B)/dX_B`` (k, 3, 6)."""
+        g = self.glob
+        _, m_g, P_gg = core.landmark_rows(g.buf, glob_slots, ids)
+        rows = np.array([glob_slots[i] for i in ids])[:, None] + np.arange(3)
+        P_Bg = g.P[:6][:, rows].transpose(1, 0, 2)  # (k, 6, 3): base x landmark
+        # with c = m_g - m_local: B_m = cov(m_g, c), S = cov(c)
+        B_m = P_gg - np.swapaxes(P_Bg, 1, 2) @ np.swapaxes(J_B, 1, 2)
+        S = (P_gg - J_B @ P_Bg - np.swapaxes(J_B @ P_Bg, 1, 2) + J_B @ g.base_cov @ np.swapaxes(J_B, 1, 2)
+             + cov_local)
+        W = np.linalg.solve(S, np.swapaxes(B_m, 1, 2))  # S^-1 B_m^T, (k, 3, 3)
+        W = np.swapaxes(W, 1, 2)  # B_m S^-1
+        pos = m_g - (W @ (m_g - m_local)[:, :, None])[:, :, 0]
+        cov = P_gg - W @ np.swapaxes(B_m, 1, 2)
+        return pos, 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
     def _copy_local(self) -> "JoiningFilter":
         """A copy with its own local map, sharing what a read-out does not write: the

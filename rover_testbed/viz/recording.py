@@ -52,6 +52,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -69,6 +70,8 @@ from ..metrics import pose_errors, truth_at
 TIMELINE = "sim_time"
 APP_ID = "rover_testbed"
 DEFAULT_PORT = 9876
+MAX_IMAGE_FOV_DEG = 170.0  # a pinhole image of a wider view is all edge
+MAX_IMAGE_WIDTH = 4096  # pixels
 VIEWER_FLUSH_TIMEOUT_S = 15.0  # longest wait for a viewer to take the data
 CAMERA_ENTITY = "world/truth/rover/mast/camera"
 IMAGE_ENTITY = f"{CAMERA_ENTITY}/image"
@@ -225,7 +228,7 @@ TERRAIN_TOLERANCE_M = 0.06  # how far the drawn ground may depart from the physi
 def mesh_step_for(heightmap, max_step: int = 4) -> int:
     """The coarsest mesh step, up to ``max_step`` grid points, whose surface is within
     ``TERRAIN_TOLERANCE_M`` of the ground at 999 of 1000 grid points: 4 on the paper's
-    gentle terrain, 2 on ``rough`` and ``craters``, so wheels neither float nor sink."""
+    gentle terrain, 2 on ``rough``, 3 on ``craters``, so wheels neither float nor sink."""
     for step in range(max_step, 1, -1):
         if heightmap.decimation_error(step, 99.9) <= TERRAIN_TOLERANCE_M:
             return step
@@ -277,13 +280,14 @@ def make_blueprint(camera_images: bool = False) -> rrb.Blueprint:
     )
 
 
-def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None = None, camera_images: bool = False,
-            truth_rate_hz: float = 5.0, image_height: int = 320) -> dict:
+def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None = None,
+            camera_images: "bool | CameraImages" = False, truth_rate_hz: float = 5.0, image_height: int = 320) -> dict:
     """Log ``run`` and each of ``estimates`` (a list of :class:`Estimates`) to ``rec``.
 
     Time-indexed data goes in with ``send_columns`` (one call per entity). Returns counts
-    of what was logged (for tests and benchmarks). ``camera_images`` renders the mast
-    camera at every camera frame (needs EGL; InputError if it is missing).
+    of what was logged (for tests and benchmarks). ``camera_images``: True renders the
+    mast camera at every camera frame (needs EGL; InputError if it is missing, before
+    anything is logged), or the :class:`CameraImages` rendered already.
     """
     estimates = list(estimates)
     names = [e.filter_name for e in estimates]
@@ -293,7 +297,7 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None
         if not n or "/" in n:
             raise InputError(f"estimates: filter name '{n}' can't name an entity; use letters, digits, '_' or '-'")
     counts: dict = {}
-    renderer = MastCameraRenderer(run, image_height) if camera_images else None  # fails (InputError) before logging
+    images = render_camera_images(run, image_height) if camera_images is True else camera_images or None
     fov, range_limits = camera_settings(run)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
@@ -331,8 +335,8 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None
         _log_estimate(rec, run, est, filter_color(i), first_seen)
     counts["filters"] = len(estimates)
 
-    if renderer is not None:
-        counts["images"] = log_camera_images(rec, run, renderer=renderer)
+    if images is not None:
+        counts["images"] = log_camera_images(rec, run, images=images)
     return counts
 
 
@@ -493,10 +497,19 @@ class MastCameraRenderer:
         if cam < 0:
             raise InputError("models/rover.xml: no camera named 'mast_camera'; the mast camera images need it")
         (fov_h, fov_v), _ = camera_settings(run)
+        if not (fov_h < math.radians(MAX_IMAGE_FOV_DEG) and fov_v < math.radians(MAX_IMAGE_FOV_DEG)):
+            raise InputError(f"camera images: a field of view of {math.degrees(fov_h):g} x {math.degrees(fov_v):g} deg "
+                             f"cannot be rendered as one pinhole image; it needs both below {MAX_IMAGE_FOV_DEG:g} deg "
+                             "(or leave camera images off)")
         self.model.cam_fovy[cam] = math.degrees(fov_v)
         self.fovy = fov_v
         self.height = int(height)
         self.width = max(1, int(round(self.height * math.tan(fov_h / 2) / math.tan(fov_v / 2))))
+        if self.width > MAX_IMAGE_WIDTH:
+            raise InputError(f"camera images: a {math.degrees(fov_h):g} deg wide view is {self.width} pixels at "
+                             f"{self.height} high, above {MAX_IMAGE_WIDTH}; narrow camera.fov_deg")
+        glob = self.model.vis.global_  # the offscreen buffer must hold the image
+        glob.offwidth, glob.offheight = max(glob.offwidth, self.width), max(glob.offheight, self.height)
         self.renderer = _egl_renderer(self.model, self.height, self.width)
         self.run = run
 
@@ -556,25 +569,48 @@ def _egl_renderer(model, height: int, width: int):
     return renderer
 
 
-def log_camera_images(rec, run, image_height: int = 320, quality: int = 85, renderer=None) -> int:
-    """Render and log the mast camera at every camera frame as JPEG (with ``renderer``, a
+@dataclass
+class CameraImages:
+    """The mast camera's view at every camera frame of a Run, as JPEG, with its pinhole:
+    vertical field of view ``fovy`` (rad) and the image's ``width`` x ``height`` (pixels)."""
+
+    fovy: float
+    width: int
+    height: int
+    jpegs: list
+
+
+def render_camera_images(run, image_height: int = 320, quality: int = 85, renderer=None) -> CameraImages:
+    """Render the mast camera at every camera frame (with ``renderer``, a
     :class:`MastCameraRenderer`, or a new one ``image_height`` pixels high, as wide as the
-    camera's field of view makes it); returns the count."""
+    camera's field of view makes it; closed after)."""
     from PIL import Image
 
     r = renderer if renderer is not None else MastCameraRenderer(run, image_height)
     try:
-        H, W = r.height, r.width
-        rec.log(IMAGE_ENTITY, rr.Pinhole(fov_y=r.fovy, aspect_ratio=W / H, resolution=[W, H],
-                                         camera_xyz=rr.ViewCoordinates.FLU, image_plane_distance=1.0), static=True)
+        jpegs = []
         for t in run.cam_t:
             buf = io.BytesIO()
             Image.fromarray(r.render(float(t))).save(buf, format="JPEG", quality=quality)
-            rec.set_time(TIMELINE, duration=float(t))
-            rec.log(IMAGE_ENTITY, rr.EncodedImage(contents=buf.getvalue(), media_type="image/jpeg"))
+            jpegs.append(buf.getvalue())
+        return CameraImages(r.fovy, r.width, r.height, jpegs)
     finally:
         r.close()
-    return len(run.cam_t)
+
+
+def log_camera_images(rec, run, image_height: int = 320, quality: int = 85, renderer=None,
+                      images: CameraImages | None = None) -> int:
+    """Log the mast camera's images (``images``, or rendered now as
+    :func:`render_camera_images` does) with their pinhole; returns the count."""
+    if images is None:
+        images = render_camera_images(run, image_height, quality, renderer)
+    W, H = images.width, images.height
+    rec.log(IMAGE_ENTITY, rr.Pinhole(fov_y=images.fovy, aspect_ratio=W / H, resolution=[W, H],
+                                     camera_xyz=rr.ViewCoordinates.FLU, image_plane_distance=1.0), static=True)
+    for t, jpeg in zip(run.cam_t, images.jpegs):
+        rec.set_time(TIMELINE, duration=float(t))
+        rec.log(IMAGE_ENTITY, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+    return len(images.jpegs)
 
 
 # -- sinks: file, viewer ------------------------------------------------------------------------
@@ -663,8 +699,12 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     """Log ``run`` and ``estimates`` to an ``.rrd`` file (written atomically), a spawned
     viewer and/or a running viewer at ``connect_url``; returns the file's path (or None).
 
-    Viewer problems raise InputError before anything is logged; nothing blocks on a viewer
-    that is not there.
+    A viewer that is not there raises InputError before anything is logged. The file is
+    written first, from a stream of its own; then the viewer's stream is logged, and a
+    viewer that takes the connection but not the data raises
+    :class:`~..errors.ViewerStalled` after ``VIEWER_FLUSH_TIMEOUT_S`` (its stream left
+    open: rerun-sdk would wait for it on close and at exit, so a program should end
+    without Python's shutdown, as the command line does with ``os._exit``).
     """
     if rrd_path is None and not spawn and connect_url is None:
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
@@ -677,6 +717,7 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         check_matches_run(e, run, f"recording: Estimates of '{e.filter_name}'")
     url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
     blueprint = make_blueprint(camera_images)
+    images = render_camera_images(run) if camera_images else None  # once, for the file and the viewer
     from ..atomic import atomic_path
 
     saved = None
@@ -684,8 +725,11 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         rec = new_recording()
         stream = rr.binary_stream(rec)  # encoded in memory, written here: a full disk is an OSError
         rec.send_blueprint(blueprint, make_active=True, make_default=True)
-        log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=camera_images)
-        data = stream.read(flush=True, flush_timeout_sec=600.0) or b""
+        log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=images or False)
+        try:
+            data = stream.read(flush=True, flush_timeout_sec=600.0) or b""
+        except RuntimeError as exc:
+            raise InputError(f"{rrd_path}: encoding the recording failed ({_first_line(exc)})") from None
         rec.disconnect()
         with atomic_path(rrd_path, suffix=".rrd") as tmp:
             tmp.write_bytes(data)
@@ -693,7 +737,7 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     if url is not None:
         rec = new_recording()
         rec.set_sinks(rr.GrpcSink(url), default_blueprint=blueprint)
-        log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=camera_images)
+        log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=images or False)
         flush_to_viewer(rec, url, saved)
     return saved
 
