@@ -3,8 +3,9 @@
 Each local submap is a standard EKF-SLAM (:class:`~rover_testbed.slam.ekf.EkfSlam`) whose
 frame is the rover's pose when the submap started: the rover starts at its origin with
 zero uncertainty (Sec. 4.1, Eq. (38)), uncorrelated with the global map (Eq. (39)), so
-prediction and updates touch only the local block (Eqs. (40)-(49)). When the submap holds ``submap_size`` landmarks it joins the global map
-(:mod:`.joining`, Eqs. (50)-(62)) and a new submap starts at the rover's current pose.
+prediction and updates touch only the local block (Eqs. (40)-(49)). When the submap holds
+``submap_size`` landmarks it joins the global map (:mod:`.joining`, Eqs. (50)-(62)) and a
+new submap starts at the rover's current pose.
 
 Read-outs for scoring: the global rover pose ``X_B ⊕ x_R^S`` and its covariance at every
 step (the anchor of :class:`JoiningFilter` is ``X_B``); ``n_landmarks`` is the size of
@@ -79,9 +80,10 @@ class JoiningFilter(AnchoredPoses):
 
     A subclass keeps its local map and provides ``_reset_local()`` (a new, empty local
     map; the motion prepared for the Run is ``self._prepared``), ``_motion()`` (the local
-    map's :class:`~.pending_motion.PendingMotion`), the counters
-    ``_local_counts()`` (a :class:`~.ekf_core.ReadingCounts`), ``_local_map()`` (rover pose, ids, landmarks and joint covariance
-    in the base frame), ``_local_slots()`` (landmark id -> state index of the local map),
+    map's :class:`~.pending_motion.PendingMotion`), the counters ``_local_counts()`` (a
+    :class:`~.ekf_core.ReadingCounts`), ``_local_map()`` (rover pose, ids, landmarks and
+    joint covariance in the base frame), ``_local_slots()`` (landmark id -> state index of
+    the local map),
     ``_local_landmarks_in_base(ids)`` (their means and covariances in the base frame) and
     the anchor parts of :class:`~.readout.AnchoredPoses`; it calls
     ``_anchor_moved()`` when the anchor changes."""
@@ -194,7 +196,10 @@ class JoiningFilter(AnchoredPoses):
         B_m = P_gg - np.swapaxes(P_Bg, 1, 2) @ np.swapaxes(J_B, 1, 2)
         S = (P_gg - J_B @ P_Bg - np.swapaxes(J_B @ P_Bg, 1, 2) + J_B @ g.base_cov @ np.swapaxes(J_B, 1, 2)
              + cov_local)
-        W = np.linalg.solve(S, np.swapaxes(B_m, 1, 2))  # S^-1 B_m^T, (k, 3, 3)
+        try:
+            W = np.linalg.solve(S, np.swapaxes(B_m, 1, 2))  # S^-1 B_m^T, (k, 3, 3)
+        except np.linalg.LinAlgError:  # a degenerate pair (no noise at all): the global copy alone
+            return m_g, P_gg
         W = np.swapaxes(W, 1, 2)  # B_m S^-1
         pos = m_g - (W @ (m_g - m_local)[:, :, None])[:, :, 0]
         cov = P_gg - W @ np.swapaxes(B_m, 1, 2)
