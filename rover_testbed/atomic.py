@@ -18,15 +18,14 @@ def atomic_path(path, suffix: str = ""):
     ``suffix`` keeps writers that look at the extension (numpy, trimesh) happy.
     """
     path = Path(path)
-    if path.is_dir():
-        raise InputError(f"cannot write '{path}': it is a folder")
     try:
+        if path.is_dir():
+            raise InputError(f"cannot write '{path}': it is a folder")
         path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
     except (FileExistsError, NotADirectoryError):
         raise InputError(f"cannot write '{path}': a part of '{path.parent}' is a file, not a folder") from None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
-    except OSError as exc:
+    except OSError as exc:  # a name too long, no permission, a read-only or full file system
         raise InputError(f"cannot write '{path}': {exc.strerror or exc}") from None
     os.close(fd)
     try:

@@ -141,3 +141,15 @@ def test_estimates_of_format_version_1_still_load(short_runs, tmp_path):
     np.savez(tmp_path / "v2.npz", **dict(items, meta=np.array(json.dumps(dict(meta, format_version=2)))))
     with pytest.raises(InputError, match="seen_frame"):  # version 2 must have it
         load_estimates(tmp_path / "v2.npz")
+
+
+def test_an_unwritable_path_is_one_input_error(tmp_path):
+    """Whatever the file system says (a name too long, a place nothing may be written),
+    writing atomically raises one InputError naming the file and leaves no temp file."""
+    from rover_testbed.atomic import atomic_path
+
+    for path in (tmp_path / ("x" * 300 + ".npz"), tmp_path / ("d" * 300) / "f.npz", "/proc/self/nope/f.npz"):
+        with pytest.raises(InputError, match="cannot write"):
+            with atomic_path(path) as tmp:
+                tmp.write_bytes(b"never")
+    assert list(tmp_path.iterdir()) == []

@@ -250,12 +250,12 @@ def test_camera_images_or_a_clear_error(short, monkeypatch):
     rec = vr.new_recording()
     rec.memory_recording()
     try:
-        renderer = vr.MastCameraRenderer(run, 60)
+        renderer = vr.MastCameraRenderer(run, 72)
     except InputError as exc:
         assert "EGL" in str(exc) and "\n" not in str(exc)
     else:  # the image spans the stereo camera's field of view (90 x 60 deg by default)
         (fov_h, fov_v), _ = vr.camera_settings(run)
-        assert renderer.fovy == fov_v and renderer.width == round(60 * np.tan(fov_h / 2) / np.tan(fov_v / 2))
+        assert renderer.fovy == fov_v and renderer.width == round(72 * np.tan(fov_h / 2) / np.tan(fov_v / 2))
         assert vr.log_camera_images(rec, run, renderer=renderer) == len(run.cam_t)
     import mujoco
 
@@ -349,7 +349,9 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
         server.close()
     assert proc.returncode == 2 and time.monotonic() - t0 < 30
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("rover-testbed:")]
-    assert len(lines) == 1 and "streaming failed" in lines[0] and "saved to" in lines[0]
+    # the flush may time out, or pass with the data in the socket and the close then wait
+    assert len(lines) == 1 and ("streaming failed" in lines[0] or "does not answer" in lines[0])
+    assert "saved to" in lines[0]
     assert (tmp_path / "v.rrd").stat().st_size > 100_000
     assert not list(tmp_path.glob(".v.rrd.*"))
 
@@ -370,3 +372,9 @@ def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch)
     monkeypatch.setattr(vr, "camera_settings", lambda run: ((np.radians(200), np.radians(60)), (0.5, 30.0)))
     with pytest.raises(InputError, match="below 170 deg"):
         vr.MastCameraRenderer(run, 320)
+    # a very wide or very tall view keeps its shape within the size limits
+    aspect = np.tan(np.radians(169) / 2) / np.tan(np.radians(30))
+    w, h = vr.image_size(320, aspect)
+    assert w == vr.MAX_IMAGE_SIDE and abs(w / h - aspect) < 0.01 * aspect
+    w, h = vr.image_size(320, 1 / aspect)
+    assert w == vr.MIN_IMAGE_SIDE and h <= vr.MAX_IMAGE_SIDE

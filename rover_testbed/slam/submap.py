@@ -154,7 +154,8 @@ class JoiningFilter(AnchoredPoses):
     def current_landmarks(self, ids):
         """``(ids (k,), means (k, 3), covariances (k, 3, 3))`` in G now, of those of ``ids``
         the filter holds, each once; after a join, every landmark of the global map too (the
-        join moved them all). Does not change the filter.
+        join moved them all, reported once: to the first caller after it). Does not change
+        the filter's estimates.
 
         A landmark only in the local map: ``X_B ⊕ m^B`` (the base uncorrelated with the
         local map, Eq. (39)); only in the global map: its rows there; in both: the local

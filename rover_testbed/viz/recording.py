@@ -71,7 +71,8 @@ TIMELINE = "sim_time"
 APP_ID = "rover_testbed"
 DEFAULT_PORT = 9876
 MAX_IMAGE_FOV_DEG = 170.0  # a pinhole image of a wider view is all edge
-MAX_IMAGE_WIDTH = 4096  # pixels
+MAX_IMAGE_SIDE = 4096  # pixels
+MIN_IMAGE_SIDE = 64
 VIEWER_FLUSH_TIMEOUT_S = 15.0  # longest wait for a viewer to take the data
 CAMERA_ENTITY = "world/truth/rover/mast/camera"
 IMAGE_ENTITY = f"{CAMERA_ENTITY}/image"
@@ -297,7 +298,8 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None
         if not n or "/" in n:
             raise InputError(f"estimates: filter name '{n}' can't name an entity; use letters, digits, '_' or '-'")
     counts: dict = {}
-    images = render_camera_images(run, image_height) if camera_images is True else camera_images or None
+    images = camera_images if isinstance(camera_images, CameraImages) else (
+        render_camera_images(run, image_height) if camera_images else None)
     fov, range_limits = camera_settings(run)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
@@ -474,6 +476,16 @@ def log_error_series(rec, run, est, color) -> None:
 
 # -- mast camera images (optional) ----------------------------------------------------------
 
+def image_size(height: int, aspect: float) -> tuple[int, int]:
+    """``(width, height)`` in pixels of an image ``height`` high with width / height
+    ``aspect``, scaled so that neither side exceeds ``MAX_IMAGE_SIDE`` nor falls below
+    ``MIN_IMAGE_SIDE`` (a very wide or very tall view keeps its shape)."""
+    width = height * aspect
+    scale = min(1.0, MAX_IMAGE_SIDE / max(width, height))
+    scale = max(scale, MIN_IMAGE_SIDE / min(width, height))
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
 class MastCameraRenderer:
     """Renders the model's ``mast_camera`` from a Run's truth with ``mujoco.Renderer`` on
     EGL (headless), with the field of view of the Run's stereo camera: the vertical one
@@ -503,11 +515,7 @@ class MastCameraRenderer:
                              "(or leave camera images off)")
         self.model.cam_fovy[cam] = math.degrees(fov_v)
         self.fovy = fov_v
-        self.height = int(height)
-        self.width = max(1, int(round(self.height * math.tan(fov_h / 2) / math.tan(fov_v / 2))))
-        if self.width > MAX_IMAGE_WIDTH:
-            raise InputError(f"camera images: a {math.degrees(fov_h):g} deg wide view is {self.width} pixels at "
-                             f"{self.height} high, above {MAX_IMAGE_WIDTH}; narrow camera.fov_deg")
+        self.width, self.height = image_size(int(height), math.tan(fov_h / 2) / math.tan(fov_v / 2))
         glob = self.model.vis.global_  # the offscreen buffer must hold the image
         glob.offwidth, glob.offheight = max(glob.offwidth, self.width), max(glob.offheight, self.height)
         self.renderer = _egl_renderer(self.model, self.height, self.width)
@@ -715,9 +723,9 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     estimates = list(estimates)
     for e in estimates:
         check_matches_run(e, run, f"recording: Estimates of '{e.filter_name}'")
-    url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
+    images = render_camera_images(run) if camera_images else None  # once, for the file and the viewer; first,
+    url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None  # as it may fail
     blueprint = make_blueprint(camera_images)
-    images = render_camera_images(run) if camera_images else None  # once, for the file and the viewer
     from ..atomic import atomic_path
 
     saved = None
