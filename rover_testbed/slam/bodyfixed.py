@@ -68,10 +68,6 @@ class BodyFixedSlam(JoiningFilter):
     def _local_counts(self) -> core.ReadingCounts:
         return self.counts
 
-    @property
-    def n_landmarks(self) -> int:
-        return len(self.slots)
-
     # -- filter steps ------------------------------------------------------------------
     def _motion(self):
         """The increment slot's motion; the slot restarts empty after every camera frame

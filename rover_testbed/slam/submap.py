@@ -131,6 +131,11 @@ class JoiningFilter(AnchoredPoses):
         return self._anchor_version
 
     @property
+    def n_landmarks(self) -> int:
+        """Landmarks in the filtered (local) state."""
+        return len(self._local_slots())
+
+    @property
     def n_submaps(self) -> int:
         return self.glob.joins + 1
 
@@ -253,10 +258,6 @@ class SubmapSlam(JoiningFilter):
 
     def _local_counts(self) -> ReadingCounts:
         return self.local.counts
-
-    @property
-    def n_landmarks(self) -> int:
-        return self.local.n_landmarks
 
     def _motion(self):
         return self.local.motion
