@@ -723,11 +723,24 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
+def _attach_dash_values(argv: list) -> list:
+    """``--shard -1/2`` -> ``--shard=-1/2``: argparse takes a value that starts with a dash
+    and is not a plain number (negative numbers, as in ``--seed -1``, it passes on) for an
+    option and answers "expected one argument", instead of letting ``--shard``'s own check
+    say what K/N must be."""
+    out = list(argv)
+    for i in range(len(out) - 1):
+        if out[i] == "--shard" and out[i + 1].startswith("-"):
+            out[i : i + 2] = [f"--shard={out[i + 1]}", None]
+    return [tok for tok in out if tok is not None]
+
+
 def _main(argv) -> int:
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
-        args.argv = list(sys.argv[1:] if argv is None else argv)  # as typed: which options were given
+        argv = list(sys.argv[1:] if argv is None else argv)
+        args = parser.parse_args(_attach_dash_values(argv))
+        args.argv = argv  # as typed: which options were given
         if args.command is None:
             parser.error(f"give a command: {', '.join(parser.commands)}")
         args.func(args)

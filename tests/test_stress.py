@@ -127,6 +127,11 @@ def test_bad_shard(tmp_path, capsys, shard):
     assert not (tmp_path / "s").exists()
 
 
+def test_dash_shard_as_a_separate_word_gets_the_shard_message(tmp_path, capsys):
+    # argparse alone would answer "expected one argument" for `--shard -1/3`
+    _fails(capsys, ["stress", "--shard", "-1/3", "--out", str(tmp_path / "s"), *SHORT], match="must be K/N")
+
+
 def test_more_shards_than_cases_is_refused(tmp_path, capsys):
     _fails(capsys, ["stress", "--seeds", "3", "--shard", "1/5", "--out", str(tmp_path / "s"), *SHORT],
            match="use N <= --seeds (3)")
