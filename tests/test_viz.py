@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import socket
@@ -289,6 +290,31 @@ def test_write_figures(short, tmp_path):
         rgb = (px[..., 0].astype(np.uint32) << 16) | (px[..., 1].astype(np.uint32) << 8) | px[..., 2]
         assert len(np.unique(rgb)) > 50, f"{p.name} is nearly a single colour"
     assert not list((tmp_path / "figs").glob(".*")), "temporary files left behind"
+
+
+def test_a_full_disk_leaves_the_old_figure_set_whole(short, tmp_path, monkeypatch):
+    """A write that fails part-way (the disk fills on the fourth figure) replaces none of a
+    set written before and leaves no temporary file."""
+    import errno
+    from pathlib import Path
+
+    pytest.importorskip("matplotlib")
+    run, est = short
+    folder = tmp_path / "figs"
+    old = {p.name: p.read_bytes() for p in write_figures(run, [est], folder)}
+    est2 = dataclasses.replace(est, pose=est.pose + 1.0)  # a different set of figures
+    calls, write_bytes = [], Path.write_bytes
+
+    def fills_up(self, data):
+        calls.append(self)
+        if len(calls) == 4:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write_bytes(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", fills_up)
+    with pytest.raises(InputError, match="No space left"):
+        write_figures(run, [est2], folder)
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == old
 
 
 def test_figures_need_matplotlib(short, tmp_path, monkeypatch):

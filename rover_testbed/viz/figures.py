@@ -25,6 +25,7 @@ and only the object API is used (no pyplot, no global backend switch).
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -97,9 +98,11 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
     for path, _ in paths:
         if path.is_dir():
             raise InputError(f"figures: '{path}' is a folder; remove it or choose another --out")
-    for path, png in paths:
-        with atomic_path(path, suffix=".png") as tmp:
-            tmp.write_bytes(png)
+    # every temporary file is written before any is renamed into place: a full disk fails on
+    # a write, and then every temporary goes and no figure is replaced (a set stays whole)
+    with contextlib.ExitStack() as stack:
+        for path, png in paths:
+            stack.enter_context(atomic_path(path, suffix=".png")).write_bytes(png)
     return [path for path, _ in paths]
 
 
