@@ -2,45 +2,94 @@
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing
 import os
 import signal
 import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+
+from .errors import InputError
 
 
-@contextlib.contextmanager
-def pool_deaf_to_interrupts(jobs: int):
-    """A process pool whose workers ignore Ctrl-C (SIGINT reaches the whole process group),
-    terminated on leaving the block, however it is left: the parent alone handles Ctrl-C.
+class WorkerDied(InputError):
+    """A worker process ended without a result (killed by the out-of-memory killer, a
+    crash in a library): the command stops with one line instead of waiting for it."""
 
-    Forked on Linux: a forked worker has nothing to import, and it starts
-    with SIGINT blocked, as the parent holds it while it makes the pool, until its
-    initializer ignores it (a spawned one would first spend a second in imports that
-    Ctrl-C cuts short). The parent unblocks it once the pool exists, inside the block that
-    terminates it, so a Ctrl-C meanwhile arrives then: a pool cut short while it starts
-    its workers would leave them waiting for work for ever. Elsewhere spawned (macOS: a
-    forked process may crash in its system libraries), ignoring Ctrl-C once started."""
+
+def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str = "case", resumes: bool = False):
+    """Yield ``func(w)`` for every ``w`` of ``work`` from ``jobs`` worker processes: in the
+    order of ``work``, or as they finish (``ordered=False``). ``what`` names one piece of
+    work in the message of a worker's death; ``resumes``: the caller keeps what finished,
+    so rerunning resumes (the message says so).
+
+    The workers ignore Ctrl-C (SIGINT reaches the whole process group): the parent alone
+    handles it, and however the iteration ends (done, an error, Ctrl-C, SIGTERM, the
+    generator closed) the workers are stopped at once. A worker that dies raises
+    :class:`WorkerDied` (``multiprocessing.Pool`` would start another and wait for the
+    lost task for ever).
+
+    Forked on Linux: a forked worker has nothing to import, and it starts with SIGINT
+    blocked, as the parent holds it while the workers are forked (at the first submit),
+    until their initializer ignores it; a spawned one would first spend a second in
+    imports that Ctrl-C cuts short. The parent unblocks it once the work is submitted, so a
+    Ctrl-C meanwhile arrives then. Elsewhere spawned (macOS: a forked process may crash in
+    its system libraries), ignoring Ctrl-C once started."""
     method = "fork" if sys.platform.startswith("linux") else "spawn"
     mask = getattr(signal, "pthread_sigmask", lambda how, signals: None)  # none on Windows
-    pool = None
+    executor, workers = None, []
     mask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
-        pool = multiprocessing.get_context(method).Pool(jobs, initializer=_ignore_interrupts)
-        mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C arrives here, the pool set
-        yield pool
+        executor = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context(method),
+                                       initializer=_ignore_interrupts)
+        futures = [executor.submit(func, w) for w in work]
+        # the worker processes, to stop them at once below: shutdown() alone waits for the
+        # running ones (Python 3.14 has terminate_workers(); until then, the executor's own
+        # table, which fork fills at the first submit)
+        workers = list((getattr(executor, "_processes", None) or {}).values())
+        mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C arrives here
+        for future in (futures if ordered else as_completed(futures)):
+            try:
+                result = future.result()
+            except BrokenProcessPool:
+                raise WorkerDied(_death_message(workers, what, resumes)) from None
+            yield result
     finally:
         mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # if making the pool failed
-        if pool is not None:
-            pool.terminate()  # every result is in, or the caller stopped: the workers go at once
-            pool.join()
+        if executor is not None:
+            executor.shutdown(wait=False, cancel_futures=True)
+            for w in workers:  # every result is in, or the caller stopped: the workers go now
+                if w.is_alive():
+                    w.terminate()
+            for w in workers:
+                w.join()
+
+
+def _death_message(workers, what: str, resumes: bool) -> str:
+    # the executor stops the other workers by SIGTERM once one has died: name the first
+    # death that is not one of those
+    codes = sorted((w.exitcode for w in workers if w.exitcode not in (None, 0)), key=lambda c: c == -signal.SIGTERM)
+    how = ""
+    if codes and codes[0] < 0:
+        name = signal.Signals(-codes[0]).name if -codes[0] in signal.valid_signals() else f"signal {-codes[0]}"
+        how = f" (killed by {name}" + (": out of memory?" if codes[0] == -signal.SIGKILL else "") + ")"
+    elif codes:
+        how = f" (exit status {codes[0]})"
+    kept = f"the {what}s finished so far are kept, so rerunning resumes; " if resumes else ""
+    return (f"a worker process died{how} before every {what} was done; {kept}rerun the command, with --jobs 1 "
+            f"to see the failing {what}'s own error")
 
 
 def _ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the pool ends its workers by SIGTERM: no handler of the parent's
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent ends its workers by SIGTERM: no handler of the parent's
 
 
 def default_jobs() -> int:
-    """Worker processes to use by default: the machine's cores, at most 4."""
-    return max(1, min(4, (os.cpu_count() or 1)))
+    """Worker processes to use by default: the cores this process may run on (a cluster
+    job's allocation, not the node's), at most 4."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(4, cores))

@@ -39,7 +39,7 @@ import numpy as np
 from . import __version__
 from .atomic import atomic_path, check_writable
 from .errors import InputError
-from .pool import pool_deaf_to_interrupts
+from .pool import in_workers
 from .progress import progress_bar
 from .table2 import FILTER_NAMES, mc_nees, run_seed
 
@@ -307,9 +307,8 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     ran = 0
     try:
         if jobs > 1 and len(work) > 1:
-            with pool_deaf_to_interrupts(min(jobs, len(work))) as pool:
-                for case in pool.imap_unordered(_run_case_unless_done, work):
-                    ran += _save_case(folder, case, plan, bar)
+            for case in in_workers(_run_case_unless_done, work, min(jobs, len(work)), ordered=False, resumes=True):
+                ran += _save_case(folder, case, plan, bar)
         else:
             for args in work:
                 ran += _save_case(folder, _run_case_unless_done(args), plan, bar)

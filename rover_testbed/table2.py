@@ -16,7 +16,7 @@ from scipy.stats import chi2  # here, not when the table is made: an interrupt m
 
 from . import __version__
 from .atomic import atomic_path
-from .pool import pool_deaf_to_interrupts
+from .pool import in_workers
 from .progress import progress_bar
 
 FILTER_NAMES = ("ekf", "submap", "bodyfixed")
@@ -191,11 +191,10 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     try:
         if jobs > 1:
             work = [(scenario, seed, FILTER_NAMES, settings, timing_runs) for seed in seed_list]
-            with pool_deaf_to_interrupts(min(jobs, seeds)) as pool:
-                for result in pool.imap(_run_seed_args, work):  # in seed order
-                    results.append(result)
-                    if bar is not None:
-                        bar.update(1)
+            for result in in_workers(_run_seed_args, work, min(jobs, seeds), what="seed"):  # in seed order
+                results.append(result)
+                if bar is not None:
+                    bar.update(1)
         else:
             for seed in seed_list:
                 results.append(run_seed(scenario, seed, FILTER_NAMES, settings, timing_runs, progress=bar is not None))

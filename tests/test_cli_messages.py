@@ -3,6 +3,7 @@ files of the wrong kind named as such, scenario errors that name their file, str
 lists and counts, the terrain export seeded as the scenario, filter progress bars, and
 table2's workers deaf to Ctrl-C."""
 
+import os
 import signal
 
 import numpy as np
@@ -125,13 +126,21 @@ def test_a_filter_run_moves_its_progress_bar_through_every_event(files, monkeypa
     np.testing.assert_array_equal(shown.pose, quiet.pose)
 
 
-def test_table2_workers_ignore_ctrl_c_and_the_parent_does_not():
-    from rover_testbed.pool import pool_deaf_to_interrupts
+def _worker_state(_):
+    return signal.getsignal(signal.SIGINT), os.getpid()
+
+
+def test_workers_ignore_ctrl_c_and_the_parent_does_not():
+    import multiprocessing
+
+    from rover_testbed.pool import in_workers
 
     before = signal.getsignal(signal.SIGINT)
-    with pool_deaf_to_interrupts(1) as pool:
-        assert pool.apply(signal.getsignal, (signal.SIGINT,)) == signal.SIG_IGN
-        assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the parent hears it
-        workers = list(pool._pool)
+    results = in_workers(_worker_state, [0, 1, 2], 2)
+    handler, pid = next(results)
+    assert handler == signal.SIG_IGN
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the parent hears it
+    assert pid in {c.pid for c in multiprocessing.active_children()}
+    results.close()  # the caller stops early (an error, Ctrl-C): the workers go at once
     assert signal.getsignal(signal.SIGINT) is before  # the parent's own, as it was (ignored in a background job)
-    assert not any(w.is_alive() for w in workers)  # gone with the block
+    assert multiprocessing.active_children() == []  # stopped and reaped

@@ -250,6 +250,30 @@ def test_sigterm_stops_the_run_with_one_line_and_no_workers_left(tmp_path):
     assert 1 <= done < 6 and not [p for p in (folder / "cases").iterdir() if p.name.startswith(".")]
 
 
+def test_a_worker_that_dies_stops_the_run_with_one_line(tmp_path, capsys, monkeypatch):
+    """A worker killed mid-case (the out-of-memory killer) ends the run with one line
+    instead of a wait for ever; the other cases are kept and a rerun does only the lost one."""
+    import os
+    import signal
+
+    real = stress_mod.run_case
+
+    def dies_on_seed_1(scenario, seed, *rest):  # forked workers inherit the patch
+        if seed == 1:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(scenario, seed, *rest)
+
+    monkeypatch.setattr(stress_mod, "run_case", dies_on_seed_1)
+    folder = tmp_path / "dies"
+    args = ["stress", "--seeds", "3", "--jobs", "2", "--out", str(folder), *SHORT]
+    err = _fails(capsys, args, match="a worker process died (killed by SIGKILL: out of memory?)")
+    assert "rerunning resumes" in err
+    assert not (folder / "cases" / "seed_1.json").exists() and not (folder / "stress.json").exists()
+    monkeypatch.setattr(stress_mod, "run_case", real)
+    assert main(args) == 0
+    assert sorted(p.name for p in (folder / "cases").glob("seed_*.json")) == [f"seed_{i}.json" for i in range(3)]
+
+
 def test_a_folder_that_cannot_take_cases_is_refused_before_any_work(tmp_path, capsys):
     folder = tmp_path / "k"
     folder.mkdir()
