@@ -375,8 +375,10 @@ def make_report(plan: dict, cases: list[dict]) -> dict:
         entry["position_error_max_m_median"] = np.median(axes, axis=0).tolist() if axes else [None] * 3
         entry["diverged_runs"] = int(sum(bool(r.get("diverged")) for r in rows))
         entry["mc_nees"] = mc_nees([c["nees"][name] for c in done])
+        # a diverged case ranks first: its error covers only the steps before it stopped
         ranked = sorted((c for c in done if _score(c["filters"][name], "position_error_max_norm_m") is not None),
-                        key=lambda c: -c["filters"][name]["position_error_max_norm_m"])
+                        key=lambda c: (not c["filters"][name].get("diverged"),
+                                       -c["filters"][name]["position_error_max_norm_m"]))
         entry["worst_cases"] = [{"seed": c["seed"], "world_seed": c["world_seed"],
                                  "position_error_max_norm_m": c["filters"][name]["position_error_max_norm_m"],
                                  "nees_pose_mean": c["filters"][name].get("nees_pose_mean"),
@@ -441,12 +443,13 @@ def to_markdown(report: dict) -> str:
                    + " |")
         out += ["", "## Consistency (Monte Carlo over the cases)", "",
                 "Per time step, the pose NEES averaged over the N completed cases, against the chi-square 95 % "
-                "bounds of that average, chi2(6N)/N.", "",
-                "| filter | mean NEES | 95 % bounds | steps within bounds |", "|---|---|---|---|"]
+                "bounds of that average, chi2(6N)/N; a case that stopped early (diverged) is left out of it.", "",
+                "| filter | mean NEES | 95 % bounds | steps within bounds | cases averaged |", "|---|---|---|---|---|"]
         for n in names:
             mc = scores[n]["mc_nees"]
             out.append(f"| {n} | {_num(mc['mean'])} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
-                       f"{100 * mc['in_bounds_fraction']:.0f} % |" if mc else f"| {n} | - | - | no step has a NEES |")
+                       f"{100 * mc['in_bounds_fraction']:.0f} % of {mc['steps']} | {mc['runs']} |" if mc
+                       else f"| {n} | - | - | no step has a NEES | 0 |")
         out += ["", "## Worst cases", "", "By max position error; the command redoes the case.", "",
                 "| filter | seed | world seed | max position error (m) | mean NEES | diverged | command |",
                 "|---|---|---|---|---|---|---|"]

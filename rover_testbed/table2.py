@@ -69,30 +69,39 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
 
 def _stat(values, worst_is_max=True):
     """Median and worst of the seeds' values that are defined (a filter with no steps has
-    None, or a list of None per axis); None when none is."""
+    None, or a list of None per axis); None when none is. For per-axis values (x, y, z):
+    median and worst over the seeds of each seed's largest axis (the paper's "max triaxial"
+    error), and under ``per_axis`` those of each axis."""
     vals = [v for v in values if v is not None and not (isinstance(v, list) and None in v)]
     if not vals:
         return {"median": None, "worst": None}
     arr = np.asarray(vals, dtype=float)
-    if arr.ndim == 2:  # per-axis lists: median and worst of each axis
-        worst = arr.max(axis=0) if worst_is_max else arr.min(axis=0)
-        return {"median": np.median(arr, axis=0).tolist(), "worst": worst.tolist()}
+    if arr.ndim == 2:  # per-axis maxima: the table's triaxial max is each seed's worst axis
+        per_seed = arr.max(axis=1)  # (a median per axis, then the max, would mix axes of different seeds)
+        return {"median": float(np.median(per_seed)), "worst": float(per_seed.max()),
+                "per_axis": {"median": np.median(arr, axis=0).tolist(), "worst": arr.max(axis=0).tolist()}}
     return {"median": float(np.median(arr)), "worst": float(arr.max() if worst_is_max else arr.min())}
 
 
 def mc_nees(series) -> dict | None:
     """Monte Carlo consistency of n runs' per-step pose NEES ``series`` (lists, None or nan
     where undefined): per step, the mean over the runs against the chi-square 95 % bounds
-    of that mean, chi2(6 n) / n. None when no step has a NEES in every run."""
-    n = len(series)
-    k = min((len(s) for s in series), default=0)
-    avg = np.mean([np.asarray(s[:k], dtype=float) for s in series], axis=0) if k else np.zeros(0)
+    of that mean, chi2(6 n) / n. A run that stopped early (a diverged filter keeps only the
+    steps before it stopped) is left out (``left_out``) rather than cutting every run to its
+    length. None when no step has a NEES in every full run."""
+    k = max((len(s) for s in series), default=0)
+    full = [np.asarray(s, dtype=float) for s in series if len(s) == k and k]
+    if not full:
+        return None
+    n = len(full)
+    avg = np.mean(full, axis=0)
     avg = avg[np.isfinite(avg)]  # steps where a run's covariance is singular have no NEES
     if not len(avg):
         return None
     lo, hi = chi2.ppf([0.025, 0.975], 6 * n) / n
     return {"mean": float(avg.mean()), "bounds": [float(lo), float(hi)],
-            "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))), "runs": n, "steps": len(avg)}
+            "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))), "runs": n,
+            "left_out": len(series) - n, "steps": len(avg)}
 
 
 def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
@@ -117,8 +126,6 @@ def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
 def _f(v, digits=3):
     if v is None:
         return "-"
-    if isinstance(v, list):
-        return "max " + _f(max(v), digits)
     return f"{v:.{digits}g}"
 
 
@@ -133,8 +140,6 @@ def to_markdown(table: dict) -> str:
         for n in names:
             st = F[n][field]
             med, worst = st["median"], st["worst"]
-            if isinstance(med, list):
-                med, worst = max(med), max(worst)
             cells.append(f"{_f(med, digits)} / {_f(worst, digits)}")
         return cells
 
@@ -146,7 +151,7 @@ def to_markdown(table: dict) -> str:
         + [f"O(n^2) per update, n <= {int(n_max[n])} landmarks" for n in names],
         ["max triaxial position error (m)", "≤ 1", "≤ 0.5"] + ours("position_error_max_m"),
         ["max triaxial angle error (deg)", "≤ 0.5", "≤ 0.5"] + ours("attitude_error_max_deg"),
-        ["time cost (s)", "69 (MATLAB)", "41 (MATLAB)"] + ours("wall_time_s"),
+        ["time cost (s)", "69", "41"] + ours("wall_time_s"),
         ["position RMSE (m)", "-", "-"] + ours("position_rmse_m"),
         ["mean pose NEES per run (6 expected)", "-", "-"] + ours("nees_pose_mean"),
     ]
@@ -166,13 +171,15 @@ def to_markdown(table: dict) -> str:
                 f"(paper: 41/69 = {PAPER['time_ratio_bodyfixed_over_ekf']:.2f})."]
     out += ["", "## Consistency (Monte Carlo over the seeds)", "",
             "Per time step, the pose NEES (6 dof) averaged over the N runs, against the chi-square 95% bounds "
-            "of that average, chi2(6N)/N.", "",
-            "| filter | mean NEES | 95% bounds | steps within bounds | diverged runs |", "|---|---|---|---|---|"]
+            "of that average, chi2(6N)/N; a run that stopped early (diverged) is left out of it.", "",
+            "| filter | mean NEES | 95% bounds | steps within bounds | runs averaged | diverged runs |",
+            "|---|---|---|---|---|---|"]
     for n in names:
         mc = F[n].get("mc_nees")
-        if mc:
-            out.append(f"| {n} | {mc['mean']:.2f} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
-                       f"{100 * mc['in_bounds_fraction']:.0f}% | {F[n]['diverged_runs']} |")
+        cells = ([f"{mc['mean']:.2f}", f"[{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}]",
+                  f"{100 * mc['in_bounds_fraction']:.0f}% of {mc['steps']}", str(mc["runs"])] if mc
+                 else ["-", "-", "no step has a NEES", "0"])
+        out.append(f"| {n} | " + " | ".join(cells) + f" | {F[n]['diverged_runs']} |")
     out += ["", "Definitions: *features added* counts every insertion of a landmark into a filter's state "
             "(a submap filter re-initialises a landmark in each submap it is seen in); *features in the "
             "filtered state* is the number of landmarks the per-step update works on (the whole map for "

@@ -50,7 +50,7 @@ def bench_paper(seeds: int, repeat: int = 3):
         print(f"seed {seed}: " + ", ".join(f"{n} {t:.3f} s ({1e3 * t / steps:.3f} ms/step)" for n, t in best.items())
               + f"; bodyfixed/ekf {best['bodyfixed'] / best['ekf']:.2f}, submap/ekf {best['submap'] / best['ekf']:.2f}")
     for n in names:
-        print(f"{n:9s} median {np.median([r[n] for r in rows]):.3f} s (paper's MATLAB: EKF 69 s, body-fixed 41 s)")
+        print(f"{n:9s} median {np.median([r[n] for r in rows]):.3f} s (paper: EKF 69 s, body-fixed 41 s)")
     ratios = [r["bodyfixed"] / r["ekf"] for r in rows]
     print(f"bodyfixed/ekf median {np.median(ratios):.2f}, range {min(ratios):.2f}-{max(ratios):.2f} (paper 0.59)")
 

@@ -59,7 +59,9 @@ def test_table2_writes_markdown_and_json(tmp_path, capsys):
     assert set(table["filters"]) == {"ekf", "submap", "bodyfixed"}
     assert table["paper"]["ekf"]["time_s"] == 69.0
     st = table["filters"]["bodyfixed"]["position_error_max_m"]
-    assert len(st["median"]) == 3 and all(w >= m for w, m in zip(st["worst"], st["median"]))
+    assert len(st["per_axis"]["median"]) == 3 and st["worst"] >= st["median"]
+    per_seed = [max(r["filters"]["bodyfixed"]["position_error_max_m"]) for r in table["per_seed"]]
+    assert (st["median"], st["worst"]) == (float(np.median(per_seed)), max(per_seed))  # each seed's worst axis first
     assert 0 < table["time_ratio_bodyfixed_over_ekf"]["median"]
     assert len(table["filters"]["ekf"]["mc_nees"]["bounds"]) == 2
     md = (out / "table2.md").read_text()
@@ -156,3 +158,18 @@ def test_filter_settings_on_the_command_line(run_file, tmp_path, capsys):
     _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "ekf.nope=1"], None, "nope")
     _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "submap.submap_size=3"], None, "submap")
     _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "ekf.speed_sd=fast"], None, "fast")
+
+
+def test_mc_nees_leaves_out_a_run_that_stopped_early():
+    """A diverged filter keeps only the steps before it stopped: its short series is left
+    out, instead of cutting every run to its length (which once made 273 read 7)."""
+    from scipy.stats import chi2
+
+    from rover_testbed.table2 import mc_nees
+
+    full = [np.linspace(5.0, 7.0, 50), np.linspace(6.0, 8.0, 50)]
+    mc = mc_nees(full + [np.full(10, 1e6)])
+    assert (mc["runs"], mc["left_out"], mc["steps"]) == (2, 1, 50)
+    assert mc["mean"] == pytest.approx(np.mean(full))
+    assert mc["bounds"] == pytest.approx(list(chi2.ppf([0.025, 0.975], 12) / 2))
+    assert mc_nees([[], []]) is None
