@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from contextlib import contextmanager
@@ -40,6 +41,15 @@ def atomic_path(path, suffix: str = ""):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_together(files) -> None:
+    """Write ``files``, pairs of (path, bytes), as one set: every temporary file is written
+    before any is renamed into place (:func:`atomic_path`), so a failure on a write (a full
+    disk, Ctrl-C) replaces none of them, and the old set stays whole."""
+    with contextlib.ExitStack() as stack:
+        for path, data in files:
+            stack.enter_context(atomic_path(path, suffix=Path(path).suffix)).write_bytes(data)
 
 
 def check_writable(path, option: str, folder: bool = False) -> Path:

@@ -530,7 +530,7 @@ def cmd_stress(args):
             raise InputError(f"--report-only reads the folder and runs nothing: drop {', '.join(given)}")
         for name in REPORT_FILES:
             _check_out(Path(args.out) / name, "--out")
-        report = write_report(args.out)
+        report = write_report(args.out, need_cases=True)
         _print_stress(report)
         return report
     jobs = default_jobs() if args.jobs is None else args.jobs
@@ -575,7 +575,8 @@ def _print_stress(report, run=None, folder=None) -> None:
         if missing:
             one = missing == 1
             line += (f"; {missing} of the {run['planned']} cases of --seeds {'is' if one else 'are'} not done yet"
-                     + ((": another shard runs it" if one else ": other shards run them") if n > 1 else "")
+                     + ((": another shard runs it" if one else ": other shards run them") + " if run with the same "
+                        "--seed and --seeds" if n > 1 else "")
                      + f". Once {'it is' if one else 'they are'}, `rover-testbed stress --report-only --out "
                      f"{shlex.quote(str(folder))}` writes the report")
         if report is not None and run["folder_cases"] > run["planned"]:

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_path, check_writable
+from .atomic import atomic_path, check_writable, write_together
 from .errors import InputError
 from .pool import in_workers
 from .progress import progress_bar
@@ -246,7 +246,7 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
     if "failed" in case:
         return None if isinstance(case["failed"], str) else "'failed' is not a message"
     names = plan["filters"]
-    if not isinstance(case.get("run"), dict) or not all(isinstance(case["run"].get(f), (int, float, type(None)))
+    if not isinstance(case.get("run"), dict) or not all(f in case["run"] and _number(case["run"][f])
                                                         for f, _, _ in RUN_ROWS):
         return "no facts of its run"
     for part in ("filters", "nees"):
@@ -467,26 +467,29 @@ def to_markdown(report: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def write_report(folder, plan: dict | None = None) -> dict:
+def write_report(folder, plan: dict | None = None, need_cases: bool = False) -> dict:
     """Write ``stress.json``, ``stress.md`` and (with matplotlib) ``stress.png`` into
-    ``folder`` from every case of ``plan`` (by default the folder's) saved there,
-    atomically; an older figure goes when none is drawn. Returns the report, with
-    ``"files"``: the paths written."""
+    ``folder`` from every case of ``plan`` (by default the folder's) saved there, as one
+    set; an older figure goes when none is drawn. ``need_cases``: refuse a folder without
+    a case (``--report-only``: a report of nothing would replace a good one). Returns the
+    report, with ``"files"``: the paths written."""
     folder = Path(folder)
     plan = read_plan(folder) if plan is None else plan
-    report = make_report(plan, read_cases(folder, plan))
-    text, markdown = json.dumps(report, indent=2, allow_nan=False), to_markdown(report)  # both before either is written
-    files = [folder / name for name in REPORT]
-    with atomic_path(files[0]) as tmp:
-        tmp.write_text(text)
-    with atomic_path(files[1]) as tmp:
-        tmp.write_text(markdown)
-    from .viz.stress_figure import write_stress_figure
+    cases = read_cases(folder, plan)
+    if need_cases and not cases:
+        raise InputError(f"'{folder / CASES}' holds no case of this stress test, so there is nothing to report; "
+                         f"run `rover-testbed stress --out {folder}` with the plan's options first")
+    report = make_report(plan, cases)
+    from .viz.stress_figure import stress_figure_png
 
-    figure = write_stress_figure(report, folder / FIGURE)
-    if figure is None:
+    text, markdown = json.dumps(report, indent=2, allow_nan=False), to_markdown(report)
+    png = stress_figure_png(report)  # all made before any is written, and written as one set
+    files = [(folder / REPORT[0], text.encode()), (folder / REPORT[1], markdown.encode())]
+    files += [(folder / FIGURE, png)] if png is not None else []
+    write_together(files)
+    if png is None:
         (folder / FIGURE).unlink(missing_ok=True)  # a figure of other cases must not stay beside this report
-    report["files"] = [str(p) for p in files + ([figure] if figure else [])]
+    report["files"] = [str(path) for path, _ in files]
     return report
 
 

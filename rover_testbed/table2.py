@@ -15,7 +15,7 @@ import numpy as np
 from scipy.stats import chi2  # here, not when the table is made: an interrupt may land in a late import
 
 from . import __version__
-from .atomic import atomic_path
+from .atomic import write_together
 from .pool import in_workers
 from .progress import progress_bar
 
@@ -217,10 +217,7 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     table["no_noise"] = scenario == scenario.without_noise()
     table["per_seed"] = [{"seed": r["seed"], "filters": r["filters"]} for r in results]
     text, markdown = json.dumps(table, indent=2, allow_nan=False), to_markdown(table)  # both made before either is written
-    with atomic_path(out_dir / "table2.json") as tmp:
-        tmp.write_text(text)
-    with atomic_path(out_dir / "table2.md") as tmp:
-        tmp.write_text(markdown)
+    write_together([(out_dir / "table2.json", text.encode()), (out_dir / "table2.md", markdown.encode())])
     return table
 
 

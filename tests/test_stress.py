@@ -153,6 +153,17 @@ def test_report_only_needs_a_stress_folder_and_takes_no_run_options(whole, tmp_p
                  match="drop --seeds")
 
 
+def test_report_only_without_cases_keeps_the_report_there(whole, tmp_path, capsys):
+    import shutil
+
+    folder = tmp_path / "gone"
+    shutil.copytree(whole, folder)
+    shutil.rmtree(folder / "cases")
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="holds no case of this stress test")
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+
+
 @pytest.mark.parametrize("name, text, why", [
     ("seed_5.json", '{"seed": 5', "not valid JSON"),  # cut short by something other than us
     ("seed_5.json", '{"seed": NaN}', "not valid JSON"),
@@ -165,6 +176,7 @@ def test_report_only_needs_a_stress_folder_and_takes_no_run_options(whole, tmp_p
     ("seed_1.json", "text score", "ekf: 'position_error_max_norm_m' is not a number"),
     ("seed_1.json", "two axes", "ekf: 'position_error_max_m' is not three numbers"),
     ("seed_1.json", "text nees", "bodyfixed: its NEES series holds something other than numbers"),
+    ("seed_1.json", "no facts", "no facts of its run"),
     ("seed_x.json", "{}", "not named seed_<seed>.json"),
     ("seed_5.json", "folder", "cannot be read"),
 ])
@@ -186,6 +198,8 @@ def test_a_file_in_cases_that_is_not_a_case_of_the_plan_is_refused(whole, tmp_pa
     elif text == "text nees":
         case["nees"]["bodyfixed"][3] = "a"
         text = json.dumps(case)
+    elif text == "no facts":
+        text = json.dumps({**case, "run": {}})
     if text == "folder":
         (folder / "cases" / name).mkdir()
     else:

@@ -25,12 +25,11 @@ and only the object API is used (no pyplot, no global backend switch).
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_path
+from ..atomic import write_together
 from ..errors import InputError
 from ..metrics import pose_errors
 from .recording import landmark_first_seen
@@ -98,11 +97,7 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
     for path, _ in paths:
         if path.is_dir():
             raise InputError(f"figures: '{path}' is a folder; remove it or choose another --out")
-    # every temporary file is written before any is renamed into place: a full disk fails on
-    # a write, and then every temporary goes and no figure is replaced (a set stays whole)
-    with contextlib.ExitStack() as stack:
-        for path, png in paths:
-            stack.enter_context(atomic_path(path, suffix=".png")).write_bytes(png)
+    write_together(paths)  # a full disk on the fourth leaves the old set whole
     return [path for path, _ in paths]
 
 

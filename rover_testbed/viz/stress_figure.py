@@ -8,19 +8,17 @@ a run (6 is consistent). matplotlib is optional: without it no figure is written
 from __future__ import annotations
 
 import io
-from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_path
 from .figures import DPI, FILTER_COLORS
 
 LINE_STYLES = ("-", "--", ":", "-.")  # filters whose curves coincide stay apart
 
 
-def write_stress_figure(report: dict, path) -> Path | None:
-    """Write ``stress.png`` at ``path`` from a stress report (:func:`..stress.make_report`);
-    returns the path, or None when matplotlib is missing or no case completed."""
+def stress_figure_png(report: dict) -> bytes | None:
+    """``stress.png`` of a stress report (:func:`..stress.make_report`), as PNG bytes, or
+    None when matplotlib is missing or no case completed."""
     try:
         from matplotlib.figure import Figure
     except ImportError:
@@ -38,8 +36,15 @@ def write_stress_figure(report: dict, path) -> Path | None:
                 ax.step(np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(vals), where="post", color=color,
                         linestyle=style, label=name)
     ax_nees.axvline(6.0, color="#555555", linewidth=0.8, label="6 (consistent)")
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
     for ax in (ax_err, ax_nees):  # log: a case gone wrong sits far out, and the bulk stays readable
         ax.set_xscale("log")
+        # labels at 1, 2 and 5 of each decade only: matplotlib labels the minor ticks too when
+        # the data span less than a decade, and those run into each other
+        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
     ax_err.set_xlabel("max 3-D position error of a run (m)")
     ax_nees.set_xlabel("mean pose NEES of a run")
     for ax in (ax_err, ax_nees):
@@ -52,7 +57,4 @@ def write_stress_figure(report: dict, path) -> Path | None:
                  + (", a world each" if plan["new_worlds"] else ""), fontsize=10)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.getvalue())
-    return path
+    return buf.getvalue()
