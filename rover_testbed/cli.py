@@ -18,6 +18,12 @@ from .errors import InputError, ViewerStalled
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        # whole option names only: the commands read which options were typed (args.argv),
+        # and an abbreviation such as --ou for --out would pass unrecognised there
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2; main() prints the program's name
         command = self.prog.removeprefix("rover-testbed").strip()
         raise InputError(f"{command + ': ' if command else ''}{message} (see --help)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +60,9 @@ def read_npz(path, what: str, remake: str, required=(), version: int | None = No
     meta keys that must be there; ``version``: the ``format_version`` this code reads;
     ``other_kinds``: {meta ``kind``: message} for files of another kind given instead."""
     path = Path(path)
+    a_what = f"{'an' if what[:1] in 'AEIOU' else 'a'} {what}"
     if path.is_dir():
-        raise InputError(f"{path}: is a folder, not a {what} file; {remake}")
+        raise InputError(f"{path}: is a folder, not {a_what} file; {remake}")
     if not path.is_file():
         raise InputError(f"{path}: no such {what} file; {remake}")
     try:
@@ -69,14 +71,14 @@ def read_npz(path, what: str, remake: str, required=(), version: int | None = No
     except OSError as exc:
         raise InputError(f"{path}: cannot read the {what} file ({exc.strerror or exc})") from None
     if magic[:2] != b"PK":  # every .npz is a zip archive
-        raise InputError(f"{path}: not a {what} file (not an .npz archive); {remake}")
+        raise InputError(f"{path}: not {a_what} file (not an .npz archive); {remake}")
     try:
         with np.load(path, allow_pickle=False) as npz:
             data = {k: npz[k] for k in npz.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError) as exc:  # zlib: a damaged byte
         raise InputError(f"{path}: not a readable {what} file ({type(exc).__name__}: {exc}); it may be truncated, {remake}") from None
     if "meta" not in data:
-        raise InputError(f"{path}: no 'meta' entry; this is not a {what} file")
+        raise InputError(f"{path}: no 'meta' entry; this is not {a_what} file")
     try:
         meta = json.loads(str(data.pop("meta")))
     except json.JSONDecodeError:

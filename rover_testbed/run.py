@@ -205,6 +205,12 @@ def _check_consistency(data: dict, where: str) -> None:
     for name in ("truth_t", "imu_t", "enc_t", "cam_t"):
         if np.any(np.diff(data[name]) <= 0):
             raise InputError(f"{where}: '{name}' does not increase; the file is corrupt, {_REMAKE}")
+    norm = np.linalg.norm(data["truth_quat"], axis=1)
+    off = np.flatnonzero(np.abs(norm - 1.0) > 1e-6)
+    if len(off):
+        i = int(off[0])
+        raise InputError(f"{where}: 'truth_quat' row {i} has norm {norm[i]:.6g}, not 1 (a unit quaternion); "
+                         f"the file is corrupt, {_REMAKE}")
     for name, limit, of in (("cam_frame", len(data["cam_t"]), "camera frames"),
                             ("cam_landmark", len(data["landmarks"]), "landmarks")):
         ids = data[name]

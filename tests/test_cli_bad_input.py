@@ -696,3 +696,10 @@ def test_an_old_run_with_a_multiline_description_loads(capsys, files, tmp_path):
     old = _rewrite_run(files["run"], tmp_path / "old.npz", meta={"scenario_toml": toml})  # as 39334e1 wrote it
     assert main(["slam", str(old), "--filter", "ekf", "--out", str(tmp_path / "e.npz")]) == 0
     _fails(capsys, ["slam", str(old), "--report", str(tmp_path / "r.json")], None, "its scenario")
+
+
+def test_abbreviated_options_are_refused(tmp_path, capsys):
+    # the commands read which options were typed: an abbreviation (--ou for --out) would
+    # slip past those checks, so only whole names are taken
+    _fails(capsys, ["stress", "--report-on", "--out", str(tmp_path)], match="unrecognized arguments: --report-on")
+    _fails(capsys, ["simulate", "--dur", "5", "--out", str(tmp_path / "r.npz")], match="unrecognized arguments: --dur")

@@ -67,6 +67,35 @@ def test_truncated_run_file_fails_with_one_line(short_runs, tmp_path):
         load_run(path)
 
 
+def test_a_damaged_byte_fails_with_one_line(short_runs, tmp_path):
+    """A flipped byte inside the compressed data (a bad disk, a copy gone wrong) is a
+    zlib error, a CRC error or a bad header depending on where it lands: each is one line."""
+    import zlib
+
+    path = short_runs[0].save(tmp_path / "run.npz")
+    data = path.read_bytes()
+    kinds = set()
+    for at in (200, 300, len(data) // 3, len(data) // 2):
+        bad = bytearray(data)
+        bad[at] ^= 0xFF
+        path.write_bytes(bytes(bad))
+        with pytest.raises(InputError, match="not a readable Run file") as info:
+            load_run(path)
+        kinds.add(str(info.value).split("(")[1].split(":")[0])
+    assert "error" in kinds  # zlib.error's name: the case that once gave a traceback
+    assert zlib.error.__name__ == "error"
+
+
+def test_a_quaternion_that_is_not_unit_is_refused(short_runs, tmp_path):
+    path = short_runs[0].save(tmp_path / "run.npz")
+    with np.load(path) as npz:
+        items = {k: npz[k] for k in npz.files}
+    items["truth_quat"] = items["truth_quat"] * 2.0
+    np.savez(tmp_path / "q2.npz", **items)
+    with pytest.raises(InputError, match="'truth_quat' row 0 has norm 2"):
+        load_run(tmp_path / "q2.npz")
+
+
 def test_wrong_version_and_missing_field_are_rejected(short_runs, tmp_path):
     path = short_runs[0].save(tmp_path / "run.npz")
     with np.load(path) as npz:
