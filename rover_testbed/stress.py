@@ -67,7 +67,7 @@ _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version")
 _PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
                "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
                "version": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,)}
-_IDENTITY_WORDS = {"scenario_toml": "scenario (its options: terrain, duration, landmarks, world seed, noise)",
+_IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
                    "version": "package version"}
 _CASE_NAME = re.compile(r"seed_(0|[1-9][0-9]*)\.json")  # one name per seed: no leading zeros
@@ -170,9 +170,37 @@ def claim_folder(folder, plan: dict) -> None:
             os.unlink(tmp)
     theirs = read_plan(folder)
     if theirs["id"] != plan["id"]:
-        differ = [_IDENTITY_WORDS[k] for k in _IDENTITY if theirs[k] != plan[k]]
-        raise InputError(f"'{folder}' holds a stress test of another plan (its {'; '.join(differ)} differ); "
+        differ = [_IDENTITY_WORDS[k] + _what_differs(theirs[k], plan[k]) for k in _IDENTITY if theirs[k] != plan[k]]
+        raise InputError(f"'{folder}' holds a stress test of another plan: {'; '.join(differ)}; "
                          "use another folder, or the options it was made with")
+
+
+def _what_differs(theirs, ours, shown: int = 3) -> str:
+    """`` (there: ..., here: ...)`` for two plan values; for two scenarios, the settings
+    that differ (up to ``shown``), e.g. ``duration_s 30.0 there, 31.0 here``."""
+    if not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
+        return f" (there: {json.dumps(theirs)}, here: {json.dumps(ours)})"
+    import tomllib
+
+    def flat(text, prefix=""):
+        try:
+            table = tomllib.loads(text) if isinstance(text, str) else text
+        except tomllib.TOMLDecodeError:
+            return {}
+        out = {}
+        for key, value in table.items():
+            if isinstance(value, dict):
+                out.update(flat(value, f"{prefix}{key}."))
+            else:
+                out[f"{prefix}{key}"] = value
+        return out
+
+    a, b = flat(theirs), flat(ours)
+    keys = [k for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]
+    if not keys:
+        return ""
+    items = [f"{k} {json.dumps(a.get(k))} there, {json.dumps(b.get(k))} here" for k in keys[:shown]]
+    return f" ({'; '.join(items)}{f'; {len(keys) - shown} more' if len(keys) > shown else ''})"
 
 
 def read_plan(folder) -> dict:

@@ -107,12 +107,12 @@ def test_a_failed_simulation_is_reported_and_the_others_run(tmp_path, monkeypatc
 def test_another_plan_in_the_folder_is_refused(whole, tmp_path, capsys):
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--filters", "ekf", "--out", str(whole), *SHORT],
                  match="holds a stress test of another plan")
-    assert "(its filters differ)" in err
+    assert 'filters (there: ["ekf", "submap", "bodyfixed"], here: ["ekf"])' in err
     err = _fails(capsys, ["stress", "--seeds", "3", "--out", str(whole), *SHORT], match="another plan")
-    assert "(its --new-worlds differ)" in err
+    assert "--new-worlds (there: true, here: false)" in err
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), "--duration", "11", "--quiet"],
                  match="another plan")
-    assert "(its scenario (its options: terrain, duration" in err
+    assert "scenario (duration_s 10.0 there, 11.0 here);" in err
 
 
 def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
