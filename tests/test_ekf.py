@@ -134,11 +134,13 @@ def test_gate_rejects_injected_outlier(noisy, noisy_est):
     bad.cam_z[i, 0] += 3.0  # 60 sigma in range
     est = run_filter(bad, "ekf")
     assert est.rejected_readings == noisy_est.rejected_readings + 1
-    # a rejected reading leaves no trace: same as a run without it
+    # a rejected reading leaves no trace: the same as a run without it, to round-off (the
+    # frame's products have one reading fewer, and BLAS may then round them another way:
+    # equal bit for bit on some CPUs' kernels, 1e-15 apart on others)
     dropped = copy.deepcopy(noisy)
     for name in ("cam_frame", "cam_landmark", "cam_z"):
         setattr(dropped, name, np.delete(getattr(dropped, name), i, axis=0))
-    assert np.array_equal(est.pose, run_filter(dropped, "ekf").pose)
+    np.testing.assert_allclose(est.pose, run_filter(dropped, "ekf").pose, rtol=0, atol=1e-12)
     ungated = run_filter(bad, "ekf", {"gate_probability": None})
     assert ungated.rejected_readings == 0
     assert np.abs(ungated.pose[:, :3] - noisy_est.pose[:, :3]).max() > 0.01  # it would have pulled the pose
