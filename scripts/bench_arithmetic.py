@@ -120,7 +120,7 @@ def peak_rate() -> float:
 
 
 def main(argv=None):
-    ap = Parser(description=__doc__.splitlines()[0])
+    ap = Parser(doc=__doc__)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sizes", type=positive_ints, default="30,54,80,120,180",
                     help="submap sizes for the body-fixed sweep, comma-separated")

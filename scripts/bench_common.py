@@ -11,7 +11,13 @@ from rover_testbed.errors import InputError
 
 
 class Parser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line (and exit 2), as the package's CLI."""
+    """An argument parser whose errors are one line (and exit 2), as the package's CLI.
+    ``doc``: a script's module docstring, whose first paragraph becomes the description."""
+
+    def __init__(self, *args, doc: str | None = None, **kwargs):
+        if doc is not None:
+            kwargs.setdefault("description", " ".join(doc.split("\n\n")[0].split()))
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)

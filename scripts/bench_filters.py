@@ -362,7 +362,7 @@ def bench_breakdown(seed: int = 0):
 
 
 def main(argv=None):
-    ap = Parser(description=__doc__.splitlines()[0])
+    ap = Parser(doc=__doc__)
     ap.add_argument("what", nargs="?", default="all",
                     choices=["all", "paper", "breakdown", "update", "growth", "explore", "submap"])
     ap.add_argument("--seeds", type=positive_int, default=3)

@@ -39,7 +39,7 @@ def main(argv=None) -> None:
     from rover_testbed.config import validate
     from rover_testbed.slam import FILTERS
 
-    ap = Parser(description=__doc__.splitlines()[0])
+    ap = Parser(doc=__doc__)
     ap.add_argument("--duration", type=float, default=400.0, help="simulated seconds (default 400, the paper's run)")
     ap.add_argument("--filters", nargs="+", default=["ekf"], choices=sorted(FILTERS), help="filters to run (default: ekf)")
     ap.add_argument("--repeat", type=positive_int, default=1, help="best of N timings")

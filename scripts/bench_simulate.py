@@ -68,7 +68,7 @@ def occlusion_costs(s, frames=50):
 
 
 def main(argv=None):
-    ap = Parser(description=__doc__.splitlines()[0])
+    ap = Parser(doc=__doc__)
     ap.add_argument("--repeat", type=positive_int, default=3)
     ap.add_argument("--scenario", default="paper")
     args = ap.parse_args(argv)
