@@ -159,7 +159,7 @@ def to_markdown(table: dict) -> str:
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     out = ["# Table 2, side by side", "",
            f"Scenario `{table.get('scenario', 'paper')}`, {table.get('duration_s', 400.0):g} s, "
-           f"{len(table['seeds'])} seeds of sensor noise ({table['seeds'][0]}..{table['seeds'][-1]}"
+           f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of sensor noise ({table['seeds'][0]}..{table['seeds'][-1]}"
            + ("; every noise is off, so every seed gives the same Run" if table.get("no_noise") else "") + "); "
            "our cells are median / worst over the seeds. Times: "
            + (f"the best of {runs} interleaved runs per filter and seed. " if (runs := table.get("timing_runs", 1)) > 1
