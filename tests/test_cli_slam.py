@@ -173,3 +173,33 @@ def test_mc_nees_leaves_out_a_run_that_stopped_early():
     assert mc["mean"] == pytest.approx(np.mean(full))
     assert mc["bounds"] == pytest.approx(list(chi2.ppf([0.025, 0.975], 12) / 2))
     assert mc_nees([[], []]) is None
+
+
+def _hand_results():
+    """Three seeds' hand-made scores of two filters: body-fixed's worst axis is x (1, 3, 2 m),
+    its in-bounds fraction 0.9, 0.5, 0.7, its time 1, 3, 2 s against EKF-SLAM's 4 s."""
+    out = []
+    for seed, (err, frac, t_bf) in enumerate([(1.0, 0.9, 1.0), (3.0, 0.5, 3.0), (2.0, 0.7, 2.0)]):
+        bf = {"position_error_max_norm_m": err, "nees_pose_in_bounds_fraction": frac, "wall_time_s": t_bf,
+              "position_error_max_m": [err, 0.1, 0.1], "attitude_error_max_deg": [0.3, 0.2, 0.1],
+              "features_in_state_max": 10}
+        ekf = dict(bf, wall_time_s=4.0, position_error_max_m=[9.0, 9.0, 9.0], attitude_error_max_deg=[8.0, 8.0, 8.0])
+        out.append({"seed": seed, "filters": {"bodyfixed": bf, "ekf": ekf},
+                    "nees": {"bodyfixed": [6.0, 6.0], "ekf": [6.0, 6.0]}})
+    return out
+
+
+def test_table2_aggregates_median_and_worst_and_puts_them_in_their_rows():
+    from scipy.stats import chi2
+
+    from rover_testbed.table2 import aggregate, to_markdown
+
+    table = aggregate(_hand_results(), filters=("ekf", "bodyfixed"))
+    bf = table["filters"]["bodyfixed"]
+    assert bf["position_error_max_norm_m"] == {"median": 2.0, "worst": 3.0}
+    assert bf["nees_pose_in_bounds_fraction"] == {"median": 0.7, "worst": 0.5}  # lower is worse
+    assert table["time_ratio_bodyfixed_over_ekf"] == {"median": 0.5, "worst": 0.75}
+    assert bf["mc_nees"]["bounds"] == pytest.approx(list(chi2.ppf([0.025, 0.975], 18) / 3))
+    rows = {line.split(" | ")[0]: line.split(" | ")[3:] for line in to_markdown(table).splitlines()}
+    assert rows["| max triaxial position error (m)"] == ["9 / 9", "2 / 3 |"]  # the ekf, bodyfixed columns
+    assert rows["| max triaxial angle error (deg)"] == ["8 / 8", "0.3 / 0.3 |"]

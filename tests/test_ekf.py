@@ -303,3 +303,25 @@ def test_a_new_landmark_read_twice_in_a_frame_uses_both_readings(noisy):
     assert (stats.added, stats.updated, stats.rejected, stats.landmarks) == (1, 1, 0, 1)
     assert np.linalg.norm(m - 0.5 * (m1 + m2)) < 0.05 * np.linalg.norm(m1 - m2)
     assert np.linalg.eigvalsh(cov1 - cov).min() > -1e-12 and np.trace(cov) < 0.85 * np.trace(cov1)
+
+
+def test_the_gate_takes_a_reading_just_inside_and_refuses_one_just_outside():
+    """With S = I the NIS is |r|^2: 0.99 and 1.01 of the gate fall on either side of it."""
+    import math
+
+    gate = core.chi2_quantile(0.999, 3)
+    buf = core.StateBuffer(np.zeros(11), np.zeros((11, 11)))
+    r = np.array([[math.sqrt(0.99 * gate), 0, 0], [math.sqrt(1.01 * gate), 0, 0]])
+    ok, nis = core.update_stacked(buf, np.arange(8), [8, 8], np.zeros((2, 3, 8)), np.zeros((2, 3, 3)), r, np.eye(3),
+                                  gate)
+    assert ok.tolist() == [True, False] and np.allclose(nis, [0.99 * gate, 1.01 * gate])
+
+
+@pytest.mark.parametrize("name", ["ekf", "submap", "bodyfixed"])
+def test_the_gate_is_the_chi_square_quantile_of_three_dof(name):
+    from scipy.stats import chi2
+
+    run = make_run(duration=4.0, add_noise=False)
+    flt = FILTERS[name].from_run(run, {"gate_probability": 0.99})
+    gate = flt.gate if name == "ekf" else flt._template.gate
+    assert gate == pytest.approx(chi2.ppf(0.99, 3), rel=1e-9)

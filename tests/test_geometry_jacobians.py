@@ -107,3 +107,13 @@ def test_compose_is_translation_then_rotation():
     b = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.1])
     c = G.compose(a, b)
     assert np.allclose(c, [1.0, 3.0, 3.0, 0.0, 0.0, np.pi / 2 + 0.1])
+
+
+def test_so3_exp_matches_scipy_at_the_angles_of_one_step():
+    """Rotations of a few degrees, a step's worth: the exact formula, not a small-angle
+    series (which a too-wide cut-off would use, 1e-9 off at these angles)."""
+    from scipy.spatial.transform import Rotation
+
+    for phi in (np.array([0.03, -0.05, 0.06]), np.array([1e-4, 2e-4, -1e-4])):
+        R, _ = G.so3_exp_and_right_jacobian(phi)
+        assert np.abs(R - Rotation.from_rotvec(phi).as_matrix()).max() < 1e-15

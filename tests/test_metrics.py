@@ -86,3 +86,35 @@ def test_to_tum_order(run, tmp_path):
     q = euler_to_quat(est.pose[:, 3:])  # [w, x, y, z]
     assert np.allclose(rows[:, 0], est.t) and np.allclose(rows[:, 1:4], est.pose[:, :3])
     assert np.allclose(rows[:, 4:7], q[:, 1:]) and np.allclose(rows[:, 7], q[:, 0])
+
+
+def test_truth_interpolates_across_the_yaw_wrap(run):
+    """Between a sample at pi - 0.02 and the next, stored as -pi, the truth is pi - 0.01:
+    interpolating the stored angles would give about 0."""
+    r = copy.deepcopy(run)
+    r.truth_euler[:, 2] = wrap_angle(np.pi - 0.5 + 0.02 * np.arange(len(r.truth_t)))
+    t = np.array([r.truth_t[24] + 0.5 * (r.truth_t[25] - r.truth_t[24])])
+    assert abs(r.truth_euler[25, 2] + np.pi) < 1e-9  # the two samples straddle the wrap
+    assert abs(wrap_angle(truth_at(r, t)[0, 5] - (np.pi - 0.01))) < 1e-12
+
+
+def test_the_max_error_per_axis_is_of_the_magnitudes(run):
+    est = hand_estimates(run, 0.2 * np.arange(1, 5))
+    est.pose[0, 1] += 0.3  # the y error is +0.1 at the first step and -0.2 at the others
+    assert np.allclose(summarize(run, est)["position_error_max_m"], [0.1, 0.2, 0.3])
+
+
+def test_nees_with_a_correlated_covariance(run):
+    est = hand_estimates(run, 0.2 * np.arange(1, 5))
+    A = np.random.default_rng(0).normal(size=(6, 6)) * 0.1 + np.eye(6) * 0.05
+    est.pose_cov[:] = A @ A.T
+    pe = pose_errors(run, est)
+    want = [e @ np.linalg.solve(P, e) for e, P in zip(pe.error, est.pose_cov)]
+    assert np.allclose(pe.nees, want, rtol=1e-10)
+
+
+def test_nees_bounds_are_the_two_sided_95_percent_interval(run):
+    from scipy.stats import chi2
+
+    pe = pose_errors(run, hand_estimates(run, np.array([0.2])))
+    assert pe.nees_bounds == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 6)))

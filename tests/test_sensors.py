@@ -160,3 +160,40 @@ def test_height_at_is_the_heightfield_mujoco_collides_with():
     hit = np.array([top - mujoco.mj_ray(m, d, np.r_[p, top], np.array([0.0, 0.0, -1.0]), group, 1, -1, geomid)
                     for p in xy])
     np.testing.assert_allclose(hm.height_at(xy[:, 0], xy[:, 1]), hit, atol=1e-6)
+
+
+def test_camera_noise_is_keyed_by_landmark_not_by_place_in_view():
+    """With the first landmark in view moved out of range, the next one's reading keeps its
+    noise bit for bit (a stream drawn in view order would hand it the first one's draw)."""
+    from rover_testbed.sim.sensors import NoiseStreams
+
+    base = _ridge_camera()
+    base.sigma = np.array([1.0, 0.07, 0.07])
+    near_cut = StereoCamera(base.landmarks, base.terrain, base.fov, (7.0, 30.0), base.sigma)  # landmark 1 out of range
+    eye = np.array([0.0, 0.0, 1.5])
+    ids, z = base.read(eye, np.eye(3), NoiseStreams(4).camera_frame(3))
+    ids_cut, z_cut = near_cut.read(eye, np.eye(3), NoiseStreams(4).camera_frame(3))
+    assert ids.tolist() == [1, 2] and ids_cut.tolist() == [2]
+    assert np.array_equal(z[1], z_cut[0])
+
+
+def test_range_limits_are_kept():
+    cam = _ridge_camera()
+    cam.landmarks = np.array([[0.3, 0.0, 1.5], [0.7, 0.0, 1.5], [29.0, 0.0, 1.5], [31.0, 0.0, 1.5]])
+    ids, _ = cam.true_readings(np.array([0.0, 0.0, 1.5]), np.eye(3))
+    assert ids.tolist() == [1]  # 0.3 m is under the 0.5 m minimum; the ridge hides 29 m; 31 m is over 30 m
+
+
+def test_encoder_and_accelerometer_noise_have_their_configured_spread():
+    """Noise on and off give the same physics, so the readings' difference is the noise
+    (the presets leave the encoders noiseless: set here as a user's scenario would)."""
+    from conftest import scenario
+
+    from rover_testbed.sim.simulate import simulate
+
+    noisy = simulate(scenario(encoders__noise_deg=0.5, duration_s=10.0))
+    quiet = simulate(scenario(encoders__noise_deg=0.5, duration_s=10.0).without_noise())
+    np.testing.assert_array_equal(noisy.truth_pos, quiet.truth_pos)
+    assert noisy.noise.encoder == pytest.approx(math.radians(0.5))
+    assert (noisy.enc_angles - quiet.enc_angles).std() == pytest.approx(math.radians(0.5), rel=0.1)
+    assert (noisy.imu_accel - quiet.imu_accel).std() == pytest.approx(0.002, rel=0.1)  # paper: 0.002 m/s^2

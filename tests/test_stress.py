@@ -301,3 +301,10 @@ def test_report_numbers_have_no_exponent_where_a_reader_would_not_expect_one():
 
     assert [_num(v) for v in (3811.4, 999.7, -999.7, 12.345, 0.05123, None)] == \
         ["3811", "1000", "-1000", "12.3", "0.0512", "-"]
+
+
+def test_spreads_and_the_worst_axis():
+    assert stress_mod.spread(list(range(1, 12))) == {"median": 6.0, "p90": 10.0, "worst": 11.0}
+    assert stress_mod.spread([None, 2.0]) == {"median": 2.0, "p90": 2.0, "worst": 2.0}
+    assert stress_mod.extent([3.0, 1.0, 2.0]) == {"min": 1.0, "median": 2.0, "max": 3.0}
+    assert stress_mod._score({"attitude_error_max_deg": [0.1, 0.5, 0.2]}, "attitude_error_max_deg") == 0.5

@@ -465,3 +465,51 @@ def test_a_landmark_in_both_maps_reads_as_its_own_join(noisy, name):
             np.testing.assert_allclose(cov[k], g_cov[at], atol=1e-12 * np.abs(g_cov[at]).max())
             checked += 1
     assert checked > 30
+
+
+@pytest.fixture(scope="module")
+def loop30():
+    return make_run(add_noise=True, seed=3, duration=30.0)
+
+
+@pytest.mark.parametrize("size", [8, 10, 13])
+def test_a_local_map_joins_as_soon_as_it_holds_submap_size(loop30, size):
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    flt = SubmapSlam.from_run(loop30, {"submap_size": size})
+    joins = 0
+    for ev in filter_events(loop30, 0.2):
+        if isinstance(ev, FrameEvent):
+            before = flt.glob.joins
+            stats = flt.update_frame(ev.mast, ev.ids, ev.z)
+            assert (flt.glob.joins - before == 1) == (stats.landmarks >= size)
+            joins += flt.glob.joins - before
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+    assert joins >= 2
+
+
+def test_a_local_landmark_read_out_carries_the_base_uncertainty():
+    """``current_landmarks`` of a landmark only in the local map: ``X_B ⊕ m^B`` with both
+    covariances carried (what the recording draws), the base's share not negligible."""
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    run = make_run(add_noise=True, seed=3)
+    flt = SubmapSlam.from_run(run, {"submap_size": 10})
+    for ev in filter_events(run, 0.2):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+            local_only = [i for i in flt.local.slots if i not in flt.glob.slots()]
+            if flt.glob.joins >= 2 and local_only:
+                break
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+    ids, _, cov = flt.current_landmarks(local_only)
+    k = len(local_only)
+    assert ids[:k].tolist() == local_only
+    m_B, cov_B = flt._local_landmarks_in_base(local_only)
+    _, J, C = compose_points(flt.glob.base, m_B)
+    base_part = J @ flt.glob.base_cov @ np.swapaxes(J, 1, 2)
+    want = base_part + C @ cov_B @ C.T
+    assert np.abs(cov[:k] - want).max() < 1e-12 * np.abs(want).max()
+    assert np.abs(base_part).max() > 1e-3 * np.abs(want).max()
