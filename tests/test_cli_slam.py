@@ -203,3 +203,23 @@ def test_table2_aggregates_median_and_worst_and_puts_them_in_their_rows():
     rows = {line.split(" | ")[0]: line.split(" | ")[3:] for line in to_markdown(table).splitlines()}
     assert rows["| max triaxial position error (m)"] == ["9 / 9", "2 / 3 |"]  # the ekf, bodyfixed columns
     assert rows["| max triaxial angle error (deg)"] == ["8 / 8", "0.3 / 0.3 |"]
+
+
+def test_timing_runs_keep_each_filters_fastest_run(monkeypatch):
+    """With three timing runs taking 3, 1 and 2 s, the table's time is the 1 s run's."""
+    import dataclasses
+
+    from conftest import scenario
+
+    from rover_testbed import slam
+    from rover_testbed.table2 import run_seed
+
+    real, scripted = slam.run_filter, iter([3.0, 1.0, 2.0])
+
+    def timed(*args, **kwargs):
+        est = real(*args, **kwargs)
+        return dataclasses.replace(est, step_wall_time=np.full(len(est.t), next(scripted) / len(est.t)))
+
+    monkeypatch.setattr(slam, "run_filter", timed)
+    out = run_seed(scenario(duration_s=4.0), 0, ("ekf",), timing_runs=3)
+    assert out["filters"]["ekf"]["wall_time_s"] == pytest.approx(1.0)
