@@ -66,8 +66,11 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
 
 
 def _death_message(workers, what: str, resumes: bool) -> str:
-    # the executor stops the other workers by SIGTERM once one has died: name the first
-    # death that is not one of those
+    # the executor's own thread reaps the dead worker too: an exit code read in the middle
+    # of that reads as none, so wait for each (the executor stops the rest by SIGTERM)
+    for w in workers:
+        w.join(timeout=2.0)
+    # name the first death that is not one of the executor's SIGTERMs
     codes = sorted((w.exitcode for w in workers if w.exitcode not in (None, 0)), key=lambda c: c == -signal.SIGTERM)
     how = ""
     if codes and codes[0] < 0:
