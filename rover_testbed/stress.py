@@ -219,7 +219,8 @@ def read_plan(folder) -> dict:
     else:
         why = _plan_fault(plan)
     if why:
-        raise InputError(f"'{path}' is not a stress test's plan ({why}); use another folder")
+        fix = "" if why.startswith("edited") else "; use another folder"
+        raise InputError(f"'{path}' is not a stress test's plan ({why}){fix}")
     return plan
 
 
