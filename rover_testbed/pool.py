@@ -6,6 +6,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 
@@ -37,7 +38,7 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
     its system libraries), ignoring Ctrl-C once started."""
     method = "fork" if sys.platform.startswith("linux") else "spawn"
     mask = getattr(signal, "pthread_sigmask", lambda how, signals: None)  # none on Windows
-    executor, workers = None, []
+    executor, workers, finished = None, [], False
     mask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         executor = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context(method),
@@ -54,22 +55,25 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
             except BrokenProcessPool:
                 raise WorkerDied(_death_message(workers, what, resumes)) from None
             yield result
+        finished = True
     finally:
         mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # if making the pool failed
         if executor is not None:
-            executor.shutdown(wait=False, cancel_futures=True)
-            for w in workers:  # every result is in, or the caller stopped: the workers go now
-                if w.is_alive():
-                    w.terminate()
-            for w in workers:
-                w.join()
+            if not finished:  # the caller stopped (an error, Ctrl-C): the workers go now
+                for w in workers:
+                    if w.is_alive():
+                        w.terminate()
+            # the executor's thread joins the workers; joining them here as well would race
+            # it for their exit status (the loser reads "still running")
+            executor.shutdown(wait=True, cancel_futures=True)
 
 
 def _death_message(workers, what: str, resumes: bool) -> str:
-    # the executor's own thread reaps the dead worker too: an exit code read in the middle
-    # of that reads as none, so wait for each (the executor stops the rest by SIGTERM)
-    for w in workers:
-        w.join(timeout=2.0)
+    # the executor's thread reaps the workers (and stops the rest by SIGTERM) and sets
+    # their exit codes as it does: wait for those a moment, rather than racing it to reap
+    deadline = time.monotonic() + 2.0
+    while any(w.exitcode is None for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.02)
     # name the first death that is not one of the executor's SIGTERMs
     codes = sorted((w.exitcode for w in workers if w.exitcode not in (None, 0)), key=lambda c: c == -signal.SIGTERM)
     how = ""

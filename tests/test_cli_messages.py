@@ -135,7 +135,7 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
 
     from rover_testbed.pool import in_workers
 
-    before = signal.getsignal(signal.SIGINT)
+    before, others = signal.getsignal(signal.SIGINT), set(multiprocessing.active_children())
     results = in_workers(_worker_state, [0, 1, 2], 2)
     handler, pid = next(results)
     assert handler == signal.SIG_IGN
@@ -143,4 +143,4 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
     assert pid in {c.pid for c in multiprocessing.active_children()}
     results.close()  # the caller stops early (an error, Ctrl-C): the workers go at once
     assert signal.getsignal(signal.SIGINT) is before  # the parent's own, as it was (ignored in a background job)
-    assert multiprocessing.active_children() == []  # stopped and reaped
+    assert set(multiprocessing.active_children()) <= others  # stopped and reaped
