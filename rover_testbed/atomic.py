@@ -45,8 +45,9 @@ def atomic_path(path, suffix: str = ""):
 
 def write_together(files) -> None:
     """Write ``files``, pairs of (path, bytes), as one set: every temporary file is written
-    before any is renamed into place (:func:`atomic_path`), so a failure on a write (a full
-    disk, Ctrl-C) replaces none of them, and the old set stays whole."""
+    before any is renamed into place (:func:`atomic_path`), so a failure while writing (a
+    full disk, Ctrl-C) replaces none of them and the old set stays whole. (The renames
+    that follow take microseconds; a Ctrl-C between two of them would still mix the sets.)"""
     with contextlib.ExitStack() as stack:
         for path, data in files:
             stack.enter_context(atomic_path(path, suffix=Path(path).suffix)).write_bytes(data)

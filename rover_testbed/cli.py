@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import re
 import sys
 import time
 from pathlib import Path
@@ -65,8 +66,12 @@ def _naming_the_scenario(args):
     """Errors that building or simulating the scenario's world raises (a terrain
     parameter, a heightmap, a path off the map, the physics) name the scenario they
     come from, as the errors in reading it do."""
+    from .pool import WorkerDied
+
     try:
         yield
+    except WorkerDied:  # a worker process's death, not the scenario's fault
+        raise
     except InputError as exc:
         source = args.scenario if str(args.scenario).endswith(".toml") else f"scenario '{args.scenario}'"
         raise InputError(f"{source}: {exc}") from None
@@ -495,7 +500,7 @@ def _parse_shard(text: str, seeds: int) -> tuple[int, int]:
     match = re.fullmatch(r"(\d+)/(\d+)", text, re.ASCII)
     k, n = (int(match.group(1)), int(match.group(2))) if match else (None, None)
     if match is None or not 0 <= k < n <= MAX_SHARDS:
-        raise InputError(f"--shard: '{text}' must be K/N with 0 <= K < N <= {MAX_SHARDS}, e.g. 0/4 for the first "
+        raise InputError(f"--shard: '{text}' must be K/N with 0 <= K < N <= --seeds, e.g. 0/4 for the first "
                          "of 4 shards")
     if n > seeds:
         raise InputError(f"--shard {text}: {n} shards of {seeds} cases leave some shards nothing to run; "
@@ -737,7 +742,7 @@ def _attach_dash_values(argv: list) -> list:
     say what K/N must be."""
     out = list(argv)
     for i in range(len(out) - 1):
-        if out[i] == "--shard" and out[i + 1].startswith("-"):
+        if out[i] == "--shard" and re.match(r"-[0-9]", out[i + 1] or ""):
             out[i : i + 2] = [f"--shard={out[i + 1]}", None]
     return [tok for tok in out if tok is not None]
 

@@ -59,6 +59,8 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
     finally:
         mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # if making the pool failed
         if executor is not None:
+            # (an error or SIGTERM during the submits comes before the table is read above)
+            workers = workers or list((getattr(executor, "_processes", None) or {}).values())
             if not finished:  # the caller stopped (an error, Ctrl-C): the workers go now
                 for w in workers:
                     if w.is_alive():

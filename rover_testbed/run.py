@@ -196,8 +196,8 @@ class Run:
 
 
 def _check_consistency(data: dict, where: str) -> None:
-    """What the schema cannot say: times run forward, and readings refer to camera frames
-    and landmarks that exist."""
+    """What the schema cannot say: times run forward, the true attitude's quaternions are
+    unit, and readings refer to camera frames and landmarks that exist."""
     for name in ("truth_t", "imu_t", "enc_t"):
         if len(data[name]) < 2:
             raise InputError(f"{where}: '{name}' holds {len(data[name])} samples, at least 2 are needed; "

@@ -403,7 +403,7 @@ def make_report(plan: dict, cases: list[dict]) -> dict:
         axes = [r["position_error_max_m"] for r in rows if None not in r.get("position_error_max_m", [None])]
         entry["position_error_max_m_median"] = np.median(axes, axis=0).tolist() if axes else [None] * 3
         entry["diverged_runs"] = int(sum(bool(r.get("diverged")) for r in rows))
-        entry["mc_nees"] = mc_nees([c["nees"][name] for c in done])
+        entry["mc_nees"] = mc_nees([c["nees"][name] for c in done], [bool(r.get("diverged")) for r in rows])
         # a diverged case ranks first: its error covers only the steps before it stopped
         ranked = sorted((c for c in done if _score(c["filters"][name], "position_error_max_norm_m") is not None),
                         key=lambda c: (not c["filters"][name].get("diverged"),
@@ -480,7 +480,7 @@ def to_markdown(report: dict) -> str:
             out.append(f"| {n} | {_num(mc['mean'])} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
                        f"{100 * mc['in_bounds_fraction']:.0f} % of {mc['steps']} | {mc['runs']} |" if mc
                        else f"| {n} | - | - | no step has a NEES | 0 |")
-        out += ["", "## Worst cases", "", "By max position error; the command redoes the case.", "",
+        out += ["", "## Worst cases", "", "Diverged cases first, then by max position error; the command redoes the case.", "",
                 "| filter | seed | world seed | max position error (m) | mean NEES | diverged | command |",
                 "|---|---|---|---|---|---|---|"]
         for n in names:

@@ -74,7 +74,8 @@ def _stat(values, worst_is_max=True):
     error), and under ``per_axis`` those of each axis."""
     vals = [v for v in values if v is not None and not (isinstance(v, list) and None in v)]
     if not vals:
-        return {"median": None, "worst": None}
+        return {"median": None, "worst": None} | ({"per_axis": {"median": None, "worst": None}}
+                                                  if any(isinstance(v, list) for v in values) else {})
     arr = np.asarray(vals, dtype=float)
     if arr.ndim == 2:  # per-axis maxima: the table's triaxial max is each seed's worst axis
         per_seed = arr.max(axis=1)  # (a median per axis, then the max, would mix axes of different seeds)
@@ -83,15 +84,18 @@ def _stat(values, worst_is_max=True):
     return {"median": float(np.median(arr)), "worst": float(arr.max() if worst_is_max else arr.min())}
 
 
-def mc_nees(series) -> dict | None:
+def mc_nees(series, stopped=None) -> dict | None:
     """Monte Carlo consistency of n runs' per-step pose NEES ``series`` (lists, None or nan
     where undefined): per step, the mean over the runs against the chi-square 95 % bounds
-    of that mean, chi2(6 n) / n. A run that stopped early (a diverged filter keeps only the
-    steps before it stopped) is left out (``left_out``) rather than cutting every run to its
-    length. None when no step has a NEES in every full run."""
-    k = max((len(s) for s in series), default=0)
-    full = [np.asarray(s, dtype=float) for s in series if len(s) == k and k]
-    if not full:
+    of that mean, chi2(6 n) / n. A run that stopped early (``stopped[i]`` true: a diverged
+    filter keeps only the steps before it stopped) is left out (``left_out``) rather than
+    cutting every run to its length; without ``stopped``, a run shorter than the longest is.
+    None when no full run is left or no step has a NEES in every one."""
+    if stopped is None:
+        k = max((len(s) for s in series), default=0)
+        stopped = [len(s) < k for s in series]
+    full = [np.asarray(s, dtype=float) for s, gone in zip(series, stopped) if not gone and len(s)]
+    if not full or len({len(s) for s in full}) != 1:  # the runs of one table share their steps
         return None
     n = len(full)
     avg = np.mean(full, axis=0)
@@ -111,7 +115,7 @@ def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
         rows = [r["filters"][name] for r in results]
         entry = {f: _stat([row.get(f) for row in rows], f not in _LOWER_IS_WORSE) for f in _FIELDS}
         entry["diverged_runs"] = int(sum(bool(row.get("diverged")) for row in rows))
-        consistency = mc_nees([r["nees"][name] for r in results])
+        consistency = mc_nees([r["nees"][name] for r in results], [bool(row.get("diverged")) for row in rows])
         if consistency:
             entry["mc_nees"] = consistency
         table["filters"][name] = entry

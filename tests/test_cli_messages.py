@@ -126,7 +126,11 @@ def test_a_filter_run_moves_its_progress_bar_through_every_event(files, monkeypa
     np.testing.assert_array_equal(shown.pose, quiet.pose)
 
 
-def _worker_state(_):
+def _worker_state(i):
+    if i:  # the rest are slow: stopping early must not wait for them
+        import time
+
+        time.sleep(30.0)
     return signal.getsignal(signal.SIGINT), os.getpid()
 
 
@@ -141,6 +145,10 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
     assert handler == signal.SIG_IGN
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the parent hears it
     assert pid in {c.pid for c in multiprocessing.active_children()}
+    import time
+
+    start = time.monotonic()
     results.close()  # the caller stops early (an error, Ctrl-C): the workers go at once
+    assert time.monotonic() - start < 5.0  # not the 30 s the running tasks would take
     assert signal.getsignal(signal.SIGINT) is before  # the parent's own, as it was (ignored in a background job)
     assert set(multiprocessing.active_children()) <= others  # stopped and reaped

@@ -173,6 +173,9 @@ def test_mc_nees_leaves_out_a_run_that_stopped_early():
     assert mc["mean"] == pytest.approx(np.mean(full))
     assert mc["bounds"] == pytest.approx(list(chi2.ppf([0.025, 0.975], 12) / 2))
     assert mc_nees([[], []]) is None
+    # with the runs' own flags: a run that stopped is left out even when every run stopped
+    assert mc_nees([np.full(10, 6.0), np.full(20, 1e6)], [False, True])["runs"] == 1
+    assert mc_nees([np.full(20, 1e6)], [True]) is None
 
 
 def _hand_results():
@@ -223,3 +226,26 @@ def test_timing_runs_keep_each_filters_fastest_run(monkeypatch):
     monkeypatch.setattr(slam, "run_filter", timed)
     out = run_seed(scenario(duration_s=4.0), 0, ("ekf",), timing_runs=3)
     assert out["filters"]["ekf"]["wall_time_s"] == pytest.approx(1.0)
+
+
+def test_table2_with_a_worker_that_dies_says_so_in_one_line(tmp_path, capsys, monkeypatch):
+    """A dead worker stops table2 at once (it has nothing to resume), and the line blames
+    the worker, not the scenario."""
+    import os
+    import signal
+
+    from rover_testbed import table2 as table2_mod
+
+    real = table2_mod.run_seed
+
+    def dies_on_seed_1(scenario, seed, *rest, **kwargs):  # forked workers inherit the patch
+        if seed == 1:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(scenario, seed, *rest, **kwargs)
+
+    monkeypatch.setattr(table2_mod, "run_seed", dies_on_seed_1)
+    out = tmp_path / "t2"
+    err = _fails(capsys, ["table2", "--seeds", "2", "--jobs", "2", "--duration", "4", "--quiet", "--out", str(out)],
+                 match="rover-testbed: error: a worker process died (killed by SIGKILL")
+    assert "before every seed was done" in err and "resumes" not in err
+    assert not out.exists()

@@ -116,4 +116,4 @@ def test_so3_exp_matches_scipy_at_the_angles_of_one_step():
 
     for phi in (np.array([0.03, -0.05, 0.06]), np.array([1e-4, 2e-4, -1e-4])):
         R, _ = G.so3_exp_and_right_jacobian(phi)
-        assert np.abs(R - Rotation.from_rotvec(phi).as_matrix()).max() < 1e-15
+        assert np.abs(R - Rotation.from_rotvec(phi).as_matrix()).max() < 1e-14  # a few ulp; a series is 1e-7 off

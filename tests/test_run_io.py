@@ -68,22 +68,27 @@ def test_truncated_run_file_fails_with_one_line(short_runs, tmp_path):
 
 
 def test_a_damaged_byte_fails_with_one_line(short_runs, tmp_path):
-    """A flipped byte inside the compressed data (a bad disk, a copy gone wrong) is a
-    zlib error, a CRC error or a bad header depending on where it lands: each is one line."""
-    import zlib
+    """A damaged byte inside the compressed data (a bad disk, a copy gone wrong) is one line:
+    the first byte of a member's deflate stream set to 0xFF (a reserved block type) is
+    always a zlib error, the one that once gave a traceback; bytes elsewhere give a CRC or
+    header error."""
+    import struct
+    import zipfile
 
     path = short_runs[0].save(tmp_path / "run.npz")
     data = path.read_bytes()
-    kinds = set()
-    for at in (200, 300, len(data) // 3, len(data) // 2):
+    with zipfile.ZipFile(path) as zf:
+        at = zf.getinfo("truth_pos.npy").header_offset
+    name_len, extra_len = struct.unpack("<HH", data[at + 26 : at + 30])  # the local file header
+    deflate_start = at + 30 + name_len + extra_len
+    for where, value in ((deflate_start, 0xFF), (len(data) // 3, None), (len(data) // 2, None)):
         bad = bytearray(data)
-        bad[at] ^= 0xFF
+        bad[where] = value if value is not None else bad[where] ^ 0xFF
         path.write_bytes(bytes(bad))
         with pytest.raises(InputError, match="not a readable Run file") as info:
             load_run(path)
-        kinds.add(str(info.value).split("(")[1].split(":")[0])
-    assert "error" in kinds  # zlib.error's name: the case that once gave a traceback
-    assert zlib.error.__name__ == "error"
+        if value is not None:
+            assert "(error: " in str(info.value)  # zlib.error
 
 
 def test_a_quaternion_that_is_not_unit_is_refused(short_runs, tmp_path):
