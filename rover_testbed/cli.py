@@ -15,7 +15,7 @@ from pathlib import Path
 
 from . import __version__
 from .atomic import check_writable
-from .errors import InputError, ViewerStalled
+from .errors import InputError, ViewerStalled, WorkerDied
 
 
 class _Parser(argparse.ArgumentParser):
@@ -66,12 +66,8 @@ def _naming_the_scenario(args):
     """Errors that building or simulating the scenario's world raises (a terrain
     parameter, a heightmap, a path off the map, the physics) name the scenario they
     come from, as the errors in reading it do."""
-    from .pool import WorkerDied
-
     try:
         yield
-    except WorkerDied:  # a worker process's death, not the scenario's fault
-        raise
     except InputError as exc:
         source = args.scenario if str(args.scenario).endswith(".toml") else f"scenario '{args.scenario}'"
         raise InputError(f"{source}: {exc}") from None
@@ -763,7 +759,7 @@ def _main(argv) -> int:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(2)
-    except InputError as exc:
+    except (InputError, WorkerDied) as exc:
         print(f"rover-testbed: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # the reader of our output went away (`| head`): not an error of ours

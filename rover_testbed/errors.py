@@ -1,4 +1,4 @@
-"""The one exception type for bad user input (the CLI prints its message on one line and
+"""The exception type for bad user input (the CLI prints its message on one line and
 exits with status 2), and what every numeric input shares: the check and the conversion."""
 
 import math
@@ -14,6 +14,12 @@ class ViewerStalled(InputError):
     waits for it without end on every way out, closing the stream or the interpreter's
     exit included, so the command line ends the process at once after saying so
     (``os._exit``); every file is written before anything is streamed."""
+
+
+class WorkerDied(Exception):
+    """A worker process ended without a result (killed by the out-of-memory killer, a
+    crash in a library). Not bad input, so nothing names an input as its cause; the
+    command line prints it on one line and exits with status 2, as for bad input."""
 
 
 def is_finite_number(value) -> bool:

@@ -10,12 +10,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 
-from .errors import InputError
-
-
-class WorkerDied(InputError):
-    """A worker process ended without a result (killed by the out-of-memory killer, a
-    crash in a library): the command stops with one line instead of waiting for it."""
+from .errors import WorkerDied
 
 
 def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str = "case", resumes: bool = False):
@@ -44,10 +39,7 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
         executor = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context(method),
                                        initializer=_ignore_interrupts)
         futures = [executor.submit(func, w) for w in work]
-        # the worker processes, to stop them at once below: shutdown() alone waits for the
-        # running ones (Python 3.14 has terminate_workers(); until then, the executor's own
-        # table, which fork fills at the first submit)
-        workers = list((getattr(executor, "_processes", None) or {}).values())
+        workers = _processes_of(executor)
         mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C arrives here
         for future in (futures if ordered else as_completed(futures)):
             try:
@@ -60,7 +52,7 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
         mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # if making the pool failed
         if executor is not None:
             # (an error or SIGTERM during the submits comes before the table is read above)
-            workers = workers or list((getattr(executor, "_processes", None) or {}).values())
+            workers = workers or _processes_of(executor)
             if not finished:  # the caller stopped (an error, Ctrl-C): the workers go now
                 for w in workers:
                     if w.is_alive():
@@ -68,6 +60,13 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
             # the executor's thread joins the workers; joining them here as well would race
             # it for their exit status (the loser reads "still running")
             executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _processes_of(executor) -> list:
+    """The executor's worker processes, to stop them at once: shutdown() alone waits for
+    the running ones (Python 3.14 has terminate_workers(); until then, the executor's own
+    table, which fork fills at the first submit)."""
+    return list((getattr(executor, "_processes", None) or {}).values())
 
 
 def _death_message(workers, what: str, resumes: bool) -> str:

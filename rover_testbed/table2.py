@@ -72,12 +72,13 @@ def _stat(values, worst_is_max=True):
     None, or a list of None per axis); None when none is. For per-axis values (x, y, z):
     median and worst over the seeds of each seed's largest axis (the paper's "max triaxial"
     error), and under ``per_axis`` those of each axis."""
+    per_axis = any(isinstance(v, list) for v in values)
     vals = [v for v in values if v is not None and not (isinstance(v, list) and None in v)]
     if not vals:
-        return {"median": None, "worst": None} | ({"per_axis": {"median": None, "worst": None}}
-                                                  if any(isinstance(v, list) for v in values) else {})
+        none = {"median": None, "worst": None}
+        return {**none, "per_axis": dict(none)} if per_axis else none
     arr = np.asarray(vals, dtype=float)
-    if arr.ndim == 2:  # per-axis maxima: the table's triaxial max is each seed's worst axis
+    if per_axis:  # per-axis maxima: the table's triaxial max is each seed's worst axis
         per_seed = arr.max(axis=1)  # (a median per axis, then the max, would mix axes of different seeds)
         return {"median": float(np.median(per_seed)), "worst": float(per_seed.max()),
                 "per_axis": {"median": np.median(arr, axis=0).tolist(), "worst": arr.max(axis=0).tolist()}}
