@@ -1,5 +1,6 @@
-"""The exception type for bad user input (the CLI prints its message on one line and
-exits with status 2), and what every numeric input shares: the check and the conversion."""
+"""The exception types the command line prints on one line with exit status 2 (bad user
+input; a worker process's death), and what every numeric input shares: the check and the
+conversion."""
 
 import math
 import numbers
