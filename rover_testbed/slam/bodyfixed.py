@@ -40,6 +40,7 @@ same information and makes the global pose ``X_B ⊕ (⊖ ^R X_B)`` directly ava
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import blas
 
 from ..geometry import compose_gaussian, compose_points, inverse, inverse_compose, inverse_compose_points, wrap_angle
 from . import ekf_core as core
@@ -120,16 +121,20 @@ class BodyFixedSlam(JoiningFilter):
         U[6:] = J_lm.reshape(3 * k, 6)
 
         # with T = blockdiag(J_b, Ct, ..., Ct) = d moved element / d element:
-        # P_ee <- T P_ee T^T + T P_ei U^T + U P_ie T^T + U P_ii U^T; the last three terms
-        # are G [[0, I], [I, P_ii]] G^T with G = [T P_ei, U], one rank-12 product
-        G = np.hstack([core.block_diag_rows(J_b, Ct, P[MOVING, INC]), U])
-        mid = np.zeros((12, 12))
-        mid[:6, 6:] = mid[6:, :6] = np.eye(6)
-        mid[6:, 6:] = P[INC, INC]
-        Pnew = core.block_diag_rows(J_b, Ct, core.block_diag_rows(J_b, Ct, P[MOVING, MOVING]).T)  # T P_ee T^T
-        Pnew += G @ (mid @ G.T)
-        np.add(Pnew, Pnew.T, out=P[MOVING, MOVING])
-        P[MOVING, MOVING] *= 0.5
+        # P_ee <- T P_ee T^T + T P_ei U^T + U P_ie T^T + U P_ii U^T
+        #       = T P_ee T^T + A U^T + U A^T,  A = T P_ei + U P_ii / 2 (rank 6 each)
+        A = core.block_diag_rows(J_b, Ct, P[MOVING, INC]) + 0.5 * (U @ P[INC, INC])
+        M, ne = P[MOVING, MOVING], buf.n - 8
+        # Z = T P_ee T^T / 2 + A U^T in two passes of 3 x 3 blocks (the landmarks' rotation Ct
+        # on each 3-column, then each 3-row group), then P_ee <- Z + Z^T, exactly symmetric
+        Y = buf.scratch(ne, slot=1)  # P_ee T^T / 2 (scaling by 1/2 is exact)
+        np.matmul(M[:, :6], 0.5 * J_b.T, out=Y[:, :6])
+        np.matmul(M[:, 6:].reshape(ne, k, 3), 0.5 * Ct.T, out=Y[:, 6:].reshape(ne, k, 3))
+        Z = buf.scratch(ne, slot=0)
+        np.matmul(J_b, Y[:6], out=Z[:6])
+        np.matmul(Ct, Y[6:].reshape(k, 3, ne), out=Z[6:].reshape(k, 3, ne))
+        Zt = blas.dgemm(1.0, U, A, beta=1.0, c=Z.T, trans_b=1, overwrite_c=1)  # Z^T + U A^T, in place
+        np.add(Zt, Zt.T, out=M)
         # the increment leaves the state, and the mast angles (a per-frame temporary) are
         # marginalised: their rows go
         P[:8, :] = 0.0

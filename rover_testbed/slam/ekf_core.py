@@ -43,7 +43,7 @@ class StateBuffer:
         self.n = n
         self._x[:n] = x0
         self._P[:n, :n] = P0
-        self._scratch = None  # see scratch()
+        self._scratch = [None, None]  # see scratch()
 
     @property
     def x(self) -> np.ndarray:
@@ -73,19 +73,23 @@ class StateBuffer:
 
     def copy(self, room: int = 0) -> "StateBuffer":
         """An independent copy with room for ``room`` more entries, and no more: the spare
-        capacity and the work array are not copied."""
+        capacity and the work arrays are not copied."""
         return StateBuffer(self.x, self.P, capacity=self.n + room)
 
-    def scratch(self) -> np.ndarray:
-        """A contiguous (n, n) work array for products the size of P, kept between calls
-        (its contents are whatever the last user left): a fresh n x n temporary at every
-        update costs the page faults of a new allocation, which grows with n. The filter
-        updates (:func:`correct`) use it; a join, rare, allocates its own."""
-        need = self.n * self.n
-        if self._scratch is None or len(self._scratch) < need:
-            self._scratch = None  # let the old one go first
-            self._scratch = np.empty(int(1.44 * need) + 1)  # room for n to grow 1.2x
-        return self._scratch[:need].reshape(self.n, self.n)
+    def scratch(self, m: int | None = None, slot: int = 0) -> np.ndarray:
+        """A contiguous (m, m) work array (``m``: by default n) for products the size of P,
+        kept between calls (its contents are whatever the last user left): a fresh n x n
+        temporary at every update costs the page faults of a new allocation, which grows
+        with n. ``slot`` 0 or 1: two independent arrays, for a computation that needs two.
+        The filter updates (:func:`correct`) and the body-fixed compounding use them; a
+        join, rare, allocates its own."""
+        m = self.n if m is None else m
+        need = m * m
+        work = self._scratch[slot]
+        if work is None or len(work) < need:
+            self._scratch[slot] = None  # let the old one go first
+            work = self._scratch[slot] = np.empty(int(1.44 * need) + 1)  # room for n to grow 1.2x
+        return work[:need].reshape(m, m)
 
 
 def block_diag_rows(J, C, M, below=None):
