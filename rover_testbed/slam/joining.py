@@ -127,20 +127,19 @@ class GlobalMap:
 
         # -- 2. fuse the shared landmarks (Eqs. (56)-(62)); 3. their new copies drop out --
         if len(dropped):
-            a = np.concatenate([np.arange(slot_old[lm_ids[i]], slot_old[lm_ids[i]] + 3)
-                                for i in np.flatnonzero(is_shared)])
-            # P C^T with C = [.. I .. -I ..] (see step 2 above) on the kept rows: old copy minus new
-            P_kb = np.empty((len(x), len(dropped)))  # kept rows x dropped (new shared) rows
-            P_kb[rows] = dep[np.ix_(kept, dropped)]
-            P_kb[6:n] = cross[dropped].T
-            B = P[:, a] - P_kb
-            # C P C^T (Eq. (60)): B at the old copies minus B at the new copies
-            S = B[a] - (cross[dropped][:, a - 6] - dep[np.ix_(dropped, dropped)])
+            a = (np.array([slot_old[lm_ids[i]] for i in np.flatnonzero(is_shared)])[:, None] + np.arange(3)).ravel()
+            # C P with C = [.. I .. -I ..] (see step 2 above) on the kept rows, as rows (3s, N)
+            # (row gathers of the symmetric P are contiguous): old copies minus new copies
+            Bt = P[a]
+            Bt[:, rows] -= dep[np.ix_(dropped, kept)]
+            Bt[:, 6:n] -= cross[dropped]
+            # C P C^T (Eq. (60)): Bt at the old copies minus Bt at the new copies
+            S = Bt[:, a] - (cross[dropped][:, a - 6].T - dep[np.ix_(dropped, dropped)])
             L = cholesky_lower(0.5 * (S + S.T), "join: constraint covariance S_c")
             resid = -(x[a] - m_new[is_shared].ravel())  # b - C x with b = 0
             # Eqs. (57)-(58), with the minus sign of NOTES.md: the EKF correction with
             # B = P C^T and S_c = L L^T, the same as a filter update's
-            correct(self.buf, B, L, solve_lower(L, resid), scratch=False)
+            correct(self.buf, Bt.T, L, solve_lower(L, resid), scratch=False)
             self.fused += int(np.sum(is_shared))
         self.ids = self.ids + [lm_ids[i] for i in new_lm]
         self.joins += 1
