@@ -125,16 +125,18 @@ class BodyFixedSlam(JoiningFilter):
         #       = T P_ee T^T + A U^T + U A^T,  A = T P_ei + U P_ii / 2 (rank 6 each)
         A = core.block_diag_rows(J_b, Ct, P[MOVING, INC]) + 0.5 * (U @ P[INC, INC])
         M, ne = P[MOVING, MOVING], buf.n - 8
-        # Z = T P_ee T^T / 2 + A U^T in two passes of 3 x 3 blocks (the landmarks' rotation Ct
-        # on each 3-column, then each 3-row group), then P_ee <- Z + Z^T, exactly symmetric
-        Y = buf.scratch(ne, slot=1)  # P_ee T^T / 2 (scaling by 1/2 is exact)
-        np.matmul(M[:, :6], 0.5 * J_b.T, out=Y[:, :6])
-        np.matmul(M[:, 6:].reshape(ne, k, 3), 0.5 * Ct.T, out=Y[:, 6:].reshape(ne, k, 3))
-        Z = buf.scratch(ne, slot=0)
-        np.matmul(J_b, Y[:6], out=Z[:6])
-        np.matmul(Ct, Y[6:].reshape(k, 3, ne), out=Z[6:].reshape(k, 3, ne))
-        Zt = blas.dgemm(1.0, U, A, beta=1.0, c=Z.T, trans_b=1, overwrite_c=1)  # Z^T + U A^T, in place
-        np.add(Zt, Zt.T, out=M)
+        # W = T P_ee T^T / 2 + A U^T in two passes of 3 x 3 blocks, then P_ee <- W + W^T
+        # (exactly symmetric; scaling by 1/2 is exact). First T P_ee / 2: J_b on the base's
+        # rows, Ct on each landmark's 3 rows; then that times T^T: Ct^T on every 3-column
+        # group of each row (6 + 3k = 3 (k + 2) columns), the base's two groups redone by J_b
+        Yt = buf.scratch(ne, slot=1)
+        np.matmul(0.5 * J_b, M[:6], out=Yt[:6])
+        np.matmul(0.5 * Ct, M[6:].reshape(k, 3, ne), out=Yt[6:].reshape(k, 3, ne))
+        W = buf.scratch(ne, slot=0)
+        np.matmul(Yt.reshape(-1, 3), Ct.T, out=W.reshape(-1, 3))
+        np.matmul(Yt[:, :6], J_b.T, out=W[:, :6])
+        Wt = blas.dgemm(1.0, U, A, beta=1.0, c=W.T, trans_b=1, overwrite_c=1)  # W^T + U A^T, in place
+        np.add(Wt, Wt.T, out=M)
         # the increment leaves the state, and the mast angles (a per-frame temporary) are
         # marginalised: their rows go
         P[:8, :] = 0.0
