@@ -85,12 +85,17 @@ class BodyFixedSlam(JoiningFilter):
         Jacobians, :class:`.pending_motion.PendingMotion`). Between frames the increment is
         uncorrelated with the map (a frame's update correlates them, and the compounding
         that follows it empties the slot), so only its own 6 x 6 block changes: O(1) a
-        step. The map itself is moved (Eqs. (70)-(74), O(n^2)) only when it is next used,
-        at a camera frame or a join.
+        step, and the slot is written only when the map is next used (:meth:`_load_motion`).
+        The map itself is moved (Eqs. (70)-(74), O(n^2)) then too, at a camera frame or a
+        join.
         Departure: the paper moves it every step; with no reading in between, both give
         the same estimate to first order, and this costs O(1) instead of O(n^2) a step.
         """
         self.motion.add(dt, v, omega)
+
+    def _load_motion(self) -> None:
+        """Write the pending motion into the increment slot (empty since the last
+        compounding, which zeroed its rows)."""
         inc, P_inc = self.motion.value()
         self.buf.x[INC] = inc
         self.buf.P[INC, INC] = P_inc
@@ -99,6 +104,7 @@ class BodyFixedSlam(JoiningFilter):
         """Eqs. (66)-(69) for one camera frame, seen from the new rover frame."""
         t = self._template
         self._anchor_moved()  # the update moves ^R X_B (and compounding below, again)
+        self._load_motion()
         stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, t.R, t.mast_var, t.geom, t.gate)
         self._compound(after_update=True)  # the frame's new landmarks sit in the old frame
         self._join_if_full()
@@ -107,8 +113,10 @@ class BodyFixedSlam(JoiningFilter):
     def _compound(self, after_update: bool = False) -> None:
         """Eqs. (70)-(74): move every local element into the new rover frame. Needed after
         a frame's update, and otherwise while motion is pending in the slot."""
-        if not after_update and self.motion.empty:
-            return
+        if not after_update:
+            if self.motion.empty:
+                return
+            self._load_motion()
         buf = self.buf
         x, P = buf.x, buf.P
         inc = x[INC].copy()
