@@ -267,7 +267,7 @@ def test_update_raises_on_non_positive_definite_innovation():
                                 -np.eye(3), gate)
 
 
-def test_nis_by_cofactors_matches_a_solver():
+def test_nis_by_cholesky_matches_a_solver():
     from rover_testbed.slam.ekf_core import FilterDiverged, _nis3
 
     rng = np.random.default_rng(4)

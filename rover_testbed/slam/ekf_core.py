@@ -242,22 +242,18 @@ def observe_frame(buf: StateBuffer, slots: dict, counts: ReadingCounts, mast, id
 
 def _nis3(S, r) -> np.ndarray:
     """``r_i^T S_i^-1 r_i`` for k 3 x 3 innovation covariances ``S`` (k, 3, 3) and residuals
-    ``r`` (k, 3), by cofactors in one vectorised pass (a general solver costs more in call
-    overhead than in arithmetic at this size). Raises FilterDiverged unless every S_i is
-    positive definite by Sylvester's criterion (its three leading minors positive; the
-    determinant alone would pass a matrix with two negative eigenvalues)."""
-    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
-    d, e, f = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
-    g, h, i = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
-    det = a * A + b * B + c * C
-    if not (np.all(a > 0.0) and np.all(a * e - b * d > 0.0) and np.all(det > 0.0)):
-        raise FilterDiverged("innovation covariance S is not positive definite")
-    x, y, z = r[:, 0], r[:, 1], r[:, 2]
-    adj_x = A * x + (c * h - b * i) * y + (b * f - c * e) * z
-    adj_y = B * x + (a * i - c * g) * y + (c * d - a * f) * z
-    adj_z = C * x + (b * g - a * h) * y + (a * e - b * d) * z
-    return (x * adj_x + y * adj_y + z * adj_z) / det
+    ``r`` (k, 3): ``|L_i^-1 r_i|^2`` with ``S_i = L_i L_i^T`` (one batched Cholesky, then
+    the 3 x 3 forward substitution written out, vectorised over the k readings). Raises
+    FilterDiverged unless every S_i is positive definite (the factorisation fails
+    otherwise)."""
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        raise FilterDiverged("innovation covariance S is not positive definite") from None
+    y0 = r[:, 0] / L[:, 0, 0]
+    y1 = (r[:, 1] - L[:, 1, 0] * y0) / L[:, 1, 1]
+    y2 = (r[:, 2] - L[:, 2, 0] * y0 - L[:, 2, 1] * y1) / L[:, 2, 2]
+    return y0 * y0 + y1 * y1 + y2 * y2
 
 
 def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate: float | None = None):
