@@ -65,12 +65,14 @@ def kernel_flops(name: str, args, kwargs=None) -> int:
         buf, idx, m = args[0], args[1], args[2]
         q = len(np.asarray(m).reshape(-1, 3))
         return 2 * 3 * q * len(idx) * buf.n + 2 * 3 * q * len(idx) * 3 * q
-    if name == "_compound":  # T P T^T (two block-diagonal passes), T P_ei, the rank-12 term G mid G^T, symmetrising
+    if name == "_compound":  # A = T P_ei + U P_ii / 2; T P_ee by its blocks, then by T^T (every 3-column
+        # group by Ct^T, the base's two redone by J_b); + A U^T (rank 6); + its transpose
         flt = args[0]
         if not (kwargs or {}).get("after_update") and flt.motion.empty:  # nothing to move: it returns at once
             return 0
         n, k = flt.buf.n - 8, len(flt.slots)
-        return _block_diag_rows(k, 6) + 2 * _block_diag_rows(k, n) + 2 * 12 * 12 * n + 2 * n * 12 * n + 3 * n * n
+        return (_block_diag_rows(k, 6) + 2 * n * 36 + _block_diag_rows(k, n) + 2 * 9 * n * n // 3 + 2 * 36 * n
+                + 2 * n * 6 * n + n * n)
     if name == "join":  # transform the submap (Eqs. 50-55), then the constraint filter (Eqs. 56-62)
         glob, lm_ids = args[0], [int(i) for i in args[2]]
         N, k = glob.buf.n, len(lm_ids)
