@@ -260,7 +260,7 @@ def test_chi2_quantile_matches_scipy():
 
 
 def test_update_raises_on_non_positive_definite_innovation():
-    for gate in (None, 16.0):  # by the Cholesky factor of S, or by the gate's determinants
+    for gate in (None, 16.0):  # by the Cholesky factor of S, or by the gate's per-reading factors
         buf = core.StateBuffer(np.zeros(11), np.eye(11) * 1e-6)
         with pytest.raises(core.FilterDiverged, match="not positive definite"):
             core.update_stacked(buf, core.SENSOR, [8], np.zeros((1, 3, 8)), np.eye(3)[None], np.ones((1, 3)),
@@ -280,6 +280,16 @@ def test_nis_by_cholesky_matches_a_solver():
         S_bad[7] = bad  # one indefinite covariance among good ones
         with pytest.raises(FilterDiverged):
             _nis3(S_bad, r)
+    # a non-finite S is refused too: LAPACK passes NaN through, and an infinite variance
+    # on the diagonal factorises (to a finite, wrong NIS)
+    for bad in (np.diag([np.inf, 1.0, 1.0]), np.full((3, 3), np.nan)):
+        S_bad = S.copy()
+        S_bad[3] = bad
+        with pytest.raises(FilterDiverged, match="non-finite"):
+            _nis3(S_bad, r)
+    # tiny and huge but valid covariances give the right NIS (no determinant to underflow)
+    for scale in (1e-150, 1e150):
+        np.testing.assert_allclose(_nis3(S * scale, r * np.sqrt(scale)), want, rtol=1e-9)
 
 
 def test_a_new_landmark_read_twice_in_a_frame_uses_both_readings(noisy):
@@ -325,3 +335,16 @@ def test_the_gate_is_the_chi_square_quantile_of_three_dof(name):
     flt = FILTERS[name].from_run(run, {"gate_probability": 0.99})
     gate = flt.gate if name == "ekf" else flt._template.gate
     assert gate == pytest.approx(chi2.ppf(0.99, 3), rel=1e-9)
+
+
+def test_state_buffer_deep_copy_keeps_the_state_not_the_work_arrays():
+    import copy
+
+    buf = core.StateBuffer(np.arange(3.0), np.diag([1.0, 2.0, 3.0]), capacity=10)
+    buf.scratch()[:] = 7.0
+    out = copy.deepcopy(buf)
+    assert out.n == 3 and np.array_equal(out.x, buf.x) and np.array_equal(out.P, buf.P)
+    assert out._P.shape == buf._P.shape  # the same capacity: the same strides for BLAS
+    assert out._scratch == [None, None]
+    out.P[0, 0] = 5.0
+    assert buf.P[0, 0] == 1.0  # independent

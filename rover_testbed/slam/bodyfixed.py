@@ -10,8 +10,9 @@ The increment sits where EKF-SLAM keeps the rover pose, so the shared update see
 landmarks from it unchanged, and what compounding moves (``8:``) is one contiguous block.
 
 * predict (Eq. (65)): the motion increment ``x_{k-1}^k`` (pose of the new rover frame in
-  the old one, Eq. (12) integrated from the zero pose) is put into its slot with covariance
-  ``Q`` and no correlation with the rest;
+  the old one, Eq. (12) integrated from the zero pose), with covariance ``Q`` and no
+  correlation with the rest, is kept as the pending motion and written into its slot when
+  the map is next used;
 * update (Eqs. (66)-(69)): a landmark is seen from the new frame as ``⊖x_{k-1}^k ⊕ ^R m``,
   i.e. ``h(x_{k-1}^k, ^R m, mast)`` with the shared camera model, so the shared EKF
   machinery (:func:`.ekf_core.observe`) runs with the increment as its rover pose; new
@@ -63,7 +64,7 @@ class BodyFixedSlam(JoiningFilter):
     def _reset_local(self) -> None:
         self.buf = core.StateBuffer(np.zeros(FIRST_LANDMARK), np.zeros((FIRST_LANDMARK, FIRST_LANDMARK)))
         self.slots: dict[int, int] = {}
-        self.motion = PendingMotion(self._template.motion_noise, self._prepared)  # what the INC slot holds
+        self.motion = PendingMotion(self._template.motion_noise, self._prepared)  # what the INC slot is to hold
         self.counts = core.ReadingCounts()
 
     def _local_counts(self) -> core.ReadingCounts:
@@ -80,8 +81,8 @@ class BodyFixedSlam(JoiningFilter):
     def predict(self, dt, v, omega) -> None:
         """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
 
-        The slot holds the motion since the map was last moved into the rover frame: a new
-        increment is composed onto it (``x <- x ⊕ dx``, covariances by the composition
+        The pending motion is the motion since the map was last moved into the rover frame:
+        a new increment is composed onto it (``x <- x ⊕ dx``, covariances by the composition
         Jacobians, :class:`.pending_motion.PendingMotion`). Between frames the increment is
         uncorrelated with the map (a frame's update correlates them, and the compounding
         that follows it empties the slot), so only its own 6 x 6 block changes: O(1) a
@@ -112,7 +113,7 @@ class BodyFixedSlam(JoiningFilter):
 
     def _compound(self, after_update: bool = False) -> None:
         """Eqs. (70)-(74): move every local element into the new rover frame. Needed after
-        a frame's update, and otherwise while motion is pending in the slot."""
+        a frame's update, and otherwise while motion is pending."""
         if not after_update:
             if self.motion.empty:
                 return
@@ -170,7 +171,7 @@ class BodyFixedSlam(JoiningFilter):
         return compose_gaussian(X_B, cov_B, inv, J_inv @ P_BB @ np.swapaxes(J_inv, 1, 2))
 
     def _pose_in_anchor(self):
-        """The increment in the slot (None after compounding), uncorrelated with the anchor
+        """The pending increment (None after compounding), uncorrelated with the anchor
         between frames (Eq. (39), and the increment as in :meth:`predict`)."""
         return None if self.motion.empty else self.motion.value()
 

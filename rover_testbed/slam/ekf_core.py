@@ -76,6 +76,14 @@ class StateBuffer:
         capacity and the work arrays are not copied."""
         return StateBuffer(self.x, self.P, capacity=self.n + room)
 
+    def __deepcopy__(self, memo) -> "StateBuffer":
+        """The same state and capacity, without the work arrays (whatever they hold is
+        never read before it is written, and they can be as large as P)."""
+        out = StateBuffer.__new__(StateBuffer)
+        memo[id(self)] = out
+        out.n, out._x, out._P, out._scratch = self.n, self._x.copy(), self._P.copy(), [None, None]
+        return out
+
     def scratch(self, m: int | None = None, slot: int = 0) -> np.ndarray:
         """A contiguous (m, m) work array (``m``: by default n) for products the size of P,
         kept between calls (its contents are whatever the last user left): a fresh n x n
@@ -122,9 +130,11 @@ def solve_lower(L, b) -> np.ndarray:
     return blas.dtrsv(L, b, lower=1)
 
 
-def right_solve_lower_t(B, L) -> np.ndarray:
-    """``B L^-T`` for ``B`` (n, m) and a lower-triangular ``L`` (m, m)."""
-    return blas.dtrsm(1.0, L, B, side=1, lower=1, trans_a=1)
+def right_solve_lower_t(B, L, overwrite: bool = False) -> np.ndarray:
+    """``B L^-T`` for ``B`` (n, m) and a lower-triangular ``L`` (m, m). ``overwrite``: the
+    result may take B's memory (in place when B is Fortran-ordered, e.g. the transpose of a
+    C-ordered array; otherwise BLAS works on a copy either way)."""
+    return blas.dtrsm(1.0, L, B, side=1, lower=1, trans_a=1, overwrite_b=int(overwrite))
 
 
 def predict_block(buf: StateBuffer, r: slice, x_r, F, Q) -> None:
@@ -178,8 +188,9 @@ def correct(buf: StateBuffer, B, L, a, scratch: bool = True) -> None:
     guarantee a positive semi-definite P in round-off, so :func:`check_health` watches the
     variances instead (tests/test_ekf.py checks the smallest eigenvalue over a run).
     ``scratch``: form ``V V^T`` in the buffer's kept work array (:meth:`StateBuffer.scratch`);
-    False for a rare caller (a join), whose temporary is freed again."""
-    V = right_solve_lower_t(B, L)  # B L^-T
+    False for a rare caller (a join), whose temporary is freed again. ``B`` may be
+    overwritten: callers pass a temporary."""
+    V = right_solve_lower_t(B, L, overwrite=True)  # B L^-T, in B's memory
     buf.x[:] += V @ a  # W r = B S^-1 r = V L^-1 r
     buf.P[...] -= np.matmul(V, V.T, out=buf.scratch()) if scratch else V @ V.T  # the same syrk, bit for bit
 
@@ -244,8 +255,10 @@ def _nis3(S, r) -> np.ndarray:
     """``r_i^T S_i^-1 r_i`` for k 3 x 3 innovation covariances ``S`` (k, 3, 3) and residuals
     ``r`` (k, 3): ``|L_i^-1 r_i|^2`` with ``S_i = L_i L_i^T`` (one batched Cholesky, then
     the 3 x 3 forward substitution written out, vectorised over the k readings). Raises
-    FilterDiverged unless every S_i is positive definite (the factorisation fails
-    otherwise)."""
+    FilterDiverged unless every S_i is finite (LAPACK lets NaN through, and an infinite
+    variance can factorise) and positive definite (the factorisation fails otherwise)."""
+    if not np.all(np.isfinite(S)):
+        raise FilterDiverged("non-finite innovation covariance S")
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
