@@ -85,16 +85,13 @@ def _stat(values, worst_is_max=True):
     return {"median": float(np.median(arr)), "worst": float(arr.max() if worst_is_max else arr.min())}
 
 
-def mc_nees(series, stopped=None) -> dict | None:
+def mc_nees(series, stopped) -> dict | None:
     """Monte Carlo consistency of n runs' per-step pose NEES ``series`` (lists, None or nan
     where undefined): per step, the mean over the runs against the chi-square 95 % bounds
     of that mean, chi2(6 n) / n. A run that stopped early (``stopped[i]`` true: a diverged
     filter keeps only the steps before it stopped) is left out (``left_out``) rather than
-    cutting every run to its length; without ``stopped``, a run shorter than the longest is.
-    None when no full run is left or no step has a NEES in every one."""
-    if stopped is None:
-        k = max((len(s) for s in series), default=0)
-        stopped = [len(s) < k for s in series]
+    cutting every run to its length. None when no full run is left or no step has a NEES in
+    every one."""
     full = [np.asarray(s, dtype=float) for s, gone in zip(series, stopped) if not gone and len(s)]
     if not full or len({len(s) for s in full}) != 1:  # the runs of one table share their steps
         return None

@@ -168,12 +168,12 @@ def test_mc_nees_leaves_out_a_run_that_stopped_early():
     from rover_testbed.table2 import mc_nees
 
     full = [np.linspace(5.0, 7.0, 50), np.linspace(6.0, 8.0, 50)]
-    mc = mc_nees(full + [np.full(10, 1e6)])
+    mc = mc_nees(full + [np.full(10, 1e6)], [False, False, True])
     assert (mc["runs"], mc["left_out"], mc["steps"]) == (2, 1, 50)
     assert mc["mean"] == pytest.approx(np.mean(full))
     assert mc["bounds"] == pytest.approx(list(chi2.ppf([0.025, 0.975], 12) / 2))
-    assert mc_nees([[], []]) is None
-    # with the runs' own flags: a run that stopped is left out even when every run stopped
+    assert mc_nees([[], []], [False, False]) is None
+    # a run that stopped is left out even when every run stopped
     assert mc_nees([np.full(10, 6.0), np.full(20, 1e6)], [False, True])["runs"] == 1
     assert mc_nees([np.full(20, 1e6)], [True]) is None
 

@@ -343,11 +343,13 @@ def test_filters_are_consistent_over_seeds(name):
     from rover_testbed.table2 import mc_nees
 
     settings = {} if name == "ekf" else {"submap_size": 10}
-    series = []
+    series, stopped = [], []
     for seed in range(10, 18):
         run = make_run(seed=seed)
-        series.append(pose_errors(run, run_filter(run, name, settings)).nees)
-    mc = mc_nees(series)
+        est = run_filter(run, name, settings)
+        series.append(pose_errors(run, est).nees)
+        stopped.append(est.diverged)
+    mc = mc_nees(series, stopped)
     lo, hi = mc["bounds"]
     assert mc["runs"] == 8 and lo < mc["mean"] < hi
 

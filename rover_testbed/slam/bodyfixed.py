@@ -125,7 +125,8 @@ class BodyFixedSlam(JoiningFilter):
         k = len(self.slots)
         # ⊖x ⊕ m for every landmark; Ct = d/dm is the same for all of them
         new_lm, J_lm, Ct = inverse_compose_points(inc, x[FIRST_LANDMARK:].reshape(k, 3))
-        U = np.empty((buf.n - 8, 6))  # d moved element / d increment
+        ne = buf.n - 8  # the moving elements' entries
+        U = np.empty((ne, 6))  # d moved element / d increment
         U[:6] = J_x
         U[6:] = J_lm.reshape(3 * k, 6)
 
@@ -133,7 +134,7 @@ class BodyFixedSlam(JoiningFilter):
         # P_ee <- T P_ee T^T + T P_ei U^T + U P_ie T^T + U P_ii U^T
         #       = T P_ee T^T + A U^T + U A^T,  A = T P_ei + U P_ii / 2 (rank 6 each)
         A = core.block_diag_rows(J_b, Ct, P[MOVING, INC]) + 0.5 * (U @ P[INC, INC])
-        M, ne = P[MOVING, MOVING], buf.n - 8
+        M = P[MOVING, MOVING]
         # W = T P_ee T^T / 2 + A U^T in two passes of 3 x 3 blocks, then P_ee <- W + W^T
         # (exactly symmetric; scaling by 1/2 is exact). First T P_ee / 2: J_b on the base's
         # rows, Ct on each landmark's 3 rows; then that times T^T: Ct^T on every 3-column
