@@ -1,6 +1,8 @@
 """The stereo camera on the two-DOF mast: reading ``h`` and its inverse ``g``.
 
-One model, used by the simulator to check its readings and by every filter.
+One model, used by every filter; the simulator makes its readings with the same
+``point_to_reading``, and the tests check that with noise off they equal ``h`` at the true
+pose and mast angles.
 
 Chain (Eq. (11), with the mast offset d of NOTES.md in place of Eq. (26)'s ``p_R``)::
 

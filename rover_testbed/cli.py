@@ -32,11 +32,17 @@ class _Parser(argparse.ArgumentParser):
 
 def _use_terrain_preset(s, preset: str) -> None:
     """Put terrain preset ``preset`` in scenario ``s`` in place of its terrain: its own
-    heightmap goes, and of its ``terrain.params`` those the new preset takes stay."""
+    heightmap goes (with the keys that describe it), and of its ``terrain.params`` those
+    the new preset takes stay."""
+    import dataclasses
+
+    from .config import HEIGHTMAP_KEYS, TerrainConfig
     from .terrain import params_for
 
-    s.terrain.preset, s.terrain.heightmap = preset, ""
-    s.terrain.params = params_for(preset, s.terrain.params)
+    default = TerrainConfig()
+    s.terrain = dataclasses.replace(s.terrain, preset=preset, heightmap="",
+                                    params=params_for(preset, s.terrain.params),
+                                    **{key: getattr(default, key) for key in HEIGHTMAP_KEYS})
 
 
 def _load_scenario_args(args):
@@ -185,6 +191,8 @@ def cmd_terrain(args):
     if out.suffix.lower() not in (".obj", ".ply", ".glb", ".npy"):
         raise InputError(f"--out: unknown format '{out.suffix}'; use .obj, .ply, .glb or .npy")
     s = load_scenario(args.scenario)
+    # the scenario's own files, its heightmap too even where a preset replaces it here
+    _check_distinct(_scenario_inputs(args, s), [(out, "--out")])
     _use_terrain_preset(s, args.preset)
     if args.world_seed is not None:
         s.world_seed = args.world_seed

@@ -3,8 +3,8 @@
 A scenario file has top-level keys ``name``, ``description``, ``seed`` (sensor noise),
 ``world_seed`` (terrain and landmarks), ``duration_s``, ``gravity_m_s2`` and the tables
 ``[terrain]``, ``[path]``, ``[landmarks]``, ``[mast]``, ``[imu]``, ``[encoders]``,
-``[mast_sensor]``, ``[camera]``. Degrees appear only here, where people type them; the
-``si`` helpers convert at the edge. Every key is optional; defaults are the paper's
+``[mast_sensor]``, ``[camera]``. Degrees appear only here, where people type them; they
+become radians where they are used (``sim.sensors.sensor_noise``, ``sim.controller``). Every key is optional; defaults are the paper's
 (Table 1). Unknown keys are errors, so a typo never passes silently.
 """
 
@@ -233,6 +233,7 @@ MAX_DURATION_S = 86400.0  # a day of driving: about 8 min to simulate, a few GB 
 MAX_LANDMARKS = 100_000
 MAX_SEED = 2**63 - 1  # numpy's generators take any non-negative int; a Run stores it as int64
 MAX_GRAVITY_M_S2 = 100.0
+MAX_RANGE_M = 1e3  # a camera's range limit; the paper's sees to 30 m
 MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^2)
 MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 1e-3, 2.0  # the planned speed; the paper drives 0.31
 
@@ -311,7 +312,8 @@ def validate(s: Scenario) -> Scenario:
     _check_numbers("camera.fov_deg", c.fov_deg, n=2)
     if not (0 < c.fov_deg[0] < 360 and 0 < c.fov_deg[1] < 180):
         raise InputError(f"camera.fov_deg: {c.fov_deg} must be within (0, 360) x (0, 180) degrees")
-    within("camera.range_min_m", c.range_min_m, 0.0, 1e4, " m")
+    within("camera.range_min_m", c.range_min_m, 0.0, MAX_RANGE_M, " m")
+    within("camera.range_max_m", c.range_max_m, 0.0, MAX_RANGE_M, " m")
     if not c.range_max_m > c.range_min_m:
         raise InputError(f"camera.range_max_m: must exceed range_min_m ({c.range_min_m}), got {c.range_max_m}")
     p = s.path
@@ -361,11 +363,31 @@ def validate(s: Scenario) -> Scenario:
                          "replaces the preset; remove one of them")
     if t.size_m and not min(t.size_m) > 0:
         raise InputError(f"terrain.size_m: {t.size_m} must be positive [sx, sy] in m")
+    if t.height_range_m and not t.height_range_m[0] <= t.height_range_m[1]:
+        raise InputError(f"terrain.height_range_m: {t.height_range_m} must be [lo, hi] with lo <= hi, in m")
+    _check_heightmap_keys(t)
     try:  # a Run stores the scenario as UTF-8 TOML: it must write and read back (no dates, no odd types)
         tomllib.loads(s.to_toml().encode("utf-8").decode("utf-8"))
     except (TypeError, UnicodeError, tomllib.TOMLDecodeError) as exc:
         raise InputError(f"scenario: cannot be stored with a Run ({exc}); use numbers, strings and lists") from None
     return s
+
+
+HEIGHTMAP_KEYS = {"size_m": ".png", "height_range_m": ".png", "resolution_m": ".npy"}  # key: the file it describes
+
+
+def _check_heightmap_keys(t: TerrainConfig) -> None:
+    """Refuse a [terrain] key the chosen terrain would ignore (:data:`HEIGHTMAP_KEYS`)."""
+    kind = Path(t.heightmap).suffix.lower() if t.heightmap else ""
+    if kind not in ("", ".png", ".npy"):
+        return  # an unknown format: load_heightmap says so
+    default = TerrainConfig()
+    for name, used_by in HEIGHTMAP_KEYS.items():
+        if getattr(t, name) != getattr(default, name) and kind != used_by:
+            this = f"a {kind} heightmap" if kind else "a preset"
+            fix = f"set terrain.params.{name} instead" if not kind and name in PARAM_RANGES else "remove it"
+            raise InputError(f"terrain.{name}: applies to a {used_by} heightmap only, and this terrain is {this}; "
+                             f"{fix}")
 
 
 def parse_scenario(text: str, where: str, check: bool = True) -> Scenario:

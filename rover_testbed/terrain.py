@@ -94,11 +94,15 @@ class Heightmap:
         step = 0.5 * self.resolution
         n = max(2, int(np.ceil(length.max() / step)))
         s = np.linspace(0.0, 1.0, n)[None, :]  # (1, n)
-        usable = (length - end_clearance) / np.maximum(length, 1e-9)
-        frac = s * usable[:, None]  # (M, n) fractions of each segment that are tested
-        pts = eye[None, None, :] + frac[..., None] * seg[:, None, :]
-        ground = self.height_at(pts[..., 0], pts[..., 1])
-        return np.all(pts[..., 2] > ground, axis=1)
+        usable = np.maximum(length - end_clearance, 0.0) / np.maximum(length, 1e-9)  # none behind the eye
+        seen = np.empty(len(targets), dtype=bool)
+        chunk = max(1, LOS_SAMPLES // n)  # targets at a time: memory bounded for long ranges
+        for a in range(0, len(targets), chunk):
+            frac = s * usable[a : a + chunk, None]  # (m, n) fractions of each segment that are tested
+            pts = eye[None, None, :] + frac[..., None] * seg[a : a + chunk, None, :]
+            ground = self.height_at(pts[..., 0], pts[..., 1])
+            seen[a : a + chunk] = np.all(pts[..., 2] > ground, axis=1)
+        return seen
 
     def decimation_error(self, step: int, percentile: float = 100.0) -> float:
         """Height difference (m) between this surface and the one through every
@@ -257,6 +261,7 @@ PARAM_RANGES = {
     "depth_ratio": ("num", 0.0, 10.0), "rim_ratio": ("num", 0.0, 10.0),
 }
 GRID_KEYS = ("size_m", "resolution_m")  # what every preset has, beside its generator's parameters
+LOS_SAMPLES = 1_000_000  # line-of-sight points tested at a time (24 MB of coordinates)
 MAX_CELLS = 4_000_000  # 2000 x 2000 cells (2001 x 2001 heights): the largest heightfield we build
 MAX_HEIGHT_M = 1e4  # no terrain is higher or deeper than this (m); beyond it, a unit mistake
 
@@ -337,6 +342,14 @@ def generate(preset: str, world_seed: int, center, params: dict | None = None) -
     return Heightmap(np.ascontiguousarray(Z, dtype=float), origin, res)
 
 
+def _check_cells(where: str, shape) -> None:
+    """Refuse a heightmap of more than :data:`MAX_CELLS` cells (``shape``: its heights'
+    rows and columns), before it is read."""
+    if len(shape) == 2 and (shape[0] - 1) * (shape[1] - 1) > MAX_CELLS:
+        raise InputError(f"{where}: {shape[1]} x {shape[0]} heights is more than the {MAX_CELLS} cells a terrain "
+                         "may have; crop or downsample it")
+
+
 def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()) -> Heightmap:
     """A user heightmap: ``.npy`` of heights in m (rows along y) at ``resolution_m``, or a
     16-bit ``.png`` with its metric ``size_m = [sx, sy]`` and ``height_range_m = [lo, hi]``
@@ -351,6 +364,14 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
         with open(path, "rb") as fh:
             if fh.read(6) != b"\x93NUMPY":  # numpy would try it as a pickle, and say so
                 raise InputError(f"{where}: not a .npy file (no NumPy header); save the heights with numpy.save")
+            try:  # the shape, before the heights are read
+                fh.seek(0)
+                major, _ = np.lib.format.read_magic(fh)
+                read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                shape = read_header(fh)[0]
+            except ValueError:
+                shape = ()  # np.load below says what is wrong
+        _check_cells(where, shape)
         try:
             Z = np.load(path, allow_pickle=False)
         except ValueError as exc:
@@ -372,6 +393,7 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
             with Image.open(path) as im:
                 if im.mode not in ("I;16", "I;16B", "I", "L"):
                     raise InputError(f"{where}: PNG mode {im.mode}; use a 16-bit greyscale PNG")
+                _check_cells(where, im.size[::-1])
                 raw = np.array(im)
         except (UnidentifiedImageError, OSError, SyntaxError) as exc:
             raise InputError(f"{where}: not a readable PNG ({exc})") from None
@@ -387,6 +409,10 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
         res = res_x
     else:
         raise InputError(f"{where}: unknown heightmap format '{path.suffix}'; use .npy (metres) or a 16-bit .png")
+    _, lo, hi = PARAM_RANGES["resolution_m"]
+    if not lo <= res <= hi:
+        raise InputError(f"{where}: its grid spacing is {res:.3g} m; it must be within {lo:g} to {hi:g} m "
+                         f"({'set by terrain.size_m and the image size' if path.suffix.lower() == '.png' else 'terrain.resolution_m'})")
     if not np.all(np.isfinite(Z)):
         raise InputError(f"{where}: holds non-finite heights")
     if np.max(np.abs(Z)) > MAX_HEIGHT_M:

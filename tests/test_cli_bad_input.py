@@ -125,6 +125,16 @@ def test_numbers_out_of_range(capsys, tmp_path, argv, match):
     ("[path]\nstart_m = [1e13, 1e13]\n", "start_m"),
     ('[terrain]\nheightmap = "flat.npy"\nresolution_m = 1e300\n', "resolution_m"),
     ('[terrain]\nheightmap = "h.png"\nsize_m = [0.0, 0.0]\nheight_range_m = [0.0, 1.0]\n', "positive"),
+    ('[terrain]\nheightmap = "h.png"\nsize_m = [9.0, 9.0]\nheight_range_m = [1.0, 0.0]\n', "lo <= hi"),
+    # keys the chosen terrain would ignore
+    ("[terrain]\nsize_m = [300.0, 300.0]\n", "terrain.size_m: applies to a .png heightmap only, and this terrain "
+                                            "is a preset; set terrain.params.size_m instead"),
+    ("[terrain]\nresolution_m = 1.0\n", "set terrain.params.resolution_m instead"),
+    ("[terrain]\nheight_range_m = [0.0, 50.0]\n", "height_range_m: applies to a .png heightmap only"),
+    ('[terrain]\nheightmap = "flat.npy"\nsize_m = [9.0, 9.0]\n', "this terrain is a .npy heightmap; remove it"),
+    ('[terrain]\nheightmap = "h.png"\nsize_m = [9.0, 9.0]\nheight_range_m = [0.0, 1.0]\nresolution_m = 0.5\n',
+     "resolution_m: applies to a .npy heightmap only"),
+    ("[camera]\nrange_max_m = 5000.0\n", "camera.range_max_m"),
 ])
 def test_scenario_values_out_of_range(capsys, tmp_path, body, match):
     _simulate_fails(capsys, tmp_path, body, match)
@@ -265,6 +275,16 @@ def test_an_output_may_not_overwrite_an_input(capsys, files, tmp_path):
                     str(tmp_path / "x.npz")], None, "must end in .json")  # outputs of different kinds
 
 
+def test_a_terrain_export_may_not_overwrite_the_scenarios_heightmap(capsys, tmp_path):
+    hm = tmp_path / "mine.npy"
+    np.save(hm, np.zeros((9, 9)))
+    before = hm.read_bytes()
+    scen = _scenario_file(tmp_path, '[terrain]\nheightmap = "mine.npy"\n')
+    _fails(capsys, ["terrain", "paper", "--scenario", str(scen), "--out", str(hm)], None,
+           "is also the scenario's terrain file")
+    assert hm.read_bytes() == before
+
+
 def test_estimates_of_another_scenario_with_the_same_seeds(capsys, files, tmp_path):
     flat = tmp_path / "flat.npz"
     assert main(["simulate", "--scenario", "flat", "--duration", "6", "--quiet", "--out", str(flat)]) == 0
@@ -403,6 +423,16 @@ def test_a_terrain_override_drops_the_other_presets_parameters(tmp_path):
     out = tmp_path / "t.npy"
     assert main(["terrain", "rough", "--scenario", str(p), "--out", str(out)]) == 0
     assert np.load(out).shape == (401, 401)  # the scenario's grid size stays: 100 m at 0.25 m
+
+
+def test_a_terrain_override_drops_the_heightmaps_keys_too(tmp_path):
+    from PIL import Image
+
+    Image.fromarray(np.zeros((9, 9), np.uint16)).save(tmp_path / "h.png")
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "h.png"\nsize_m = [8.0, 8.0]\nheight_range_m = [0.0, 1.0]\n')
+    out = tmp_path / "t.npy"
+    assert main(["terrain", "flat", "--scenario", str(p), "--out", str(out)]) == 0  # size_m is the PNG's, not flat's
+    assert np.load(out).shape == (481, 481)  # the preset's own 120 m at 0.25 m
 
 
 @pytest.mark.parametrize("body, match", [

@@ -69,3 +69,21 @@ def test_mast_holds_its_set_point(paper_run):
     want = np.array([mast_schedule(s.mast, t) for t in paper_run.truth_t])
     err = np.degrees(np.abs(paper_run.truth_mast - want))
     assert err[:, 1].max() < 0.5 and err[:, 0].max() < 0.5
+
+
+def test_a_physics_blowup_is_an_error_not_a_reset(capfd):
+    """MuJoCo resets MjData to the model's initial pose on a huge velocity (finite again):
+    the run must stop with one error, not carry on from the reset pose."""
+    import mujoco
+    import pytest
+
+    from rover_testbed.errors import InputError
+
+    def kick(k, d):
+        if k == 40:  # t = 2 s: a stand-in for a solver blow-up
+            d.qvel[0] = 1e11
+
+    with pytest.raises(InputError, match=r"physics went unstable at t = 2\.05 s \(MuJoCo: .*QVEL"):
+        simulate(scenario("traverse", duration_s=5.0), on_tick=kick)
+    assert capfd.readouterr().out == ""  # MuJoCo's own print went into the error
+    assert mujoco.get_mju_user_warning() is None  # its handler restored

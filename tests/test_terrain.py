@@ -4,6 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 from PIL import Image
+from rover_testbed.errors import InputError
 
 from rover_testbed.sim.model import ModelIds, build_model
 from rover_testbed.terrain import Heightmap, generate, load_heightmap, place_landmarks, terrain_presets
@@ -64,6 +65,38 @@ def test_png_heightmap_rows_are_flipped_and_16_bit(tmp_path):
     assert hm.heights[-1, 0] == pytest.approx(65.535)
     assert hm.heights[0, 0] == pytest.approx(0.0)
     assert hm.heights[2, 2] == pytest.approx(0.001)
+
+
+def test_a_heightmap_too_big_or_too_fine_is_refused_before_it_is_read(tmp_path, monkeypatch):
+    from rover_testbed import terrain
+
+    np.save(tmp_path / "h.npy", np.zeros((12, 11)))
+    monkeypatch.setattr(terrain, "MAX_CELLS", 100)  # 11 x 10 cells
+    with pytest.raises(InputError, match="11 x 12 heights is more than the 100 cells"):
+        load_heightmap(tmp_path / "h.npy", (0, 0))
+    Image.fromarray(np.zeros((12, 11), np.uint16)).save(tmp_path / "h.png")
+    with pytest.raises(InputError, match="11 x 12 heights"):
+        load_heightmap(tmp_path / "h.png", (0, 0), size_m=(10.0, 11.0), height_range_m=(0.0, 1.0))
+    monkeypatch.undo()
+    with pytest.raises(InputError, match="grid spacing is 0.001 m.*terrain.size_m"):
+        load_heightmap(tmp_path / "h.png", (0, 0), size_m=(0.01, 0.011), height_range_m=(0.0, 1.0))
+
+
+def test_line_of_sight_in_chunks_and_to_a_target_at_the_eye(monkeypatch):
+    from rover_testbed import terrain
+
+    hm = generate("rough", 0, (0, 0))
+    rng = np.random.default_rng(3)
+    eye = np.array([0.0, 0.0, hm.height_at(0.0, 0.0) + 1.5])
+    targets = np.column_stack([rng.uniform(-25, 25, (300, 2)), np.zeros(300)])
+    targets[:, 2] = hm.height_at(targets[:, 0], targets[:, 1]) + rng.uniform(0.0, 1.0, 300)
+    whole = hm.line_of_sight(eye, targets)
+    assert 0 < whole.sum() < 300  # some hidden, some seen: the comparison means something
+    monkeypatch.setattr(terrain, "LOS_SAMPLES", 1000)  # a few targets at a time
+    np.testing.assert_array_equal(hm.line_of_sight(eye, targets), whole)
+    # a target nearer than the end clearance: only the eye is tested, not points behind it
+    wall = Heightmap(np.where(np.arange(9)[None, :] < 4, 50.0, 0.0) * np.ones((9, 1)), (-4.0, -4.0), 1.0)  # x < 0
+    assert wall.line_of_sight(np.array([0.05, 0.0, 1.0]), np.array([[0.15, 0.0, 0.9]]))[0]
 
 
 def test_landmarks_sit_on_the_surface():

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import re
+import sys
 import time
 from dataclasses import dataclass
 
@@ -70,6 +73,18 @@ def place_rover(m, d, ids: ModelIds, hm: Heightmap, xy, yaw: float) -> None:
 
 
 UNSTABLE_HINT = "check gravity_m_s2 and the terrain's slopes"
+# MuJoCo answers a NaN, Inf or huge qpos / qvel / qacc by resetting MjData to the model's
+# initial pose (finite, so an isfinite test never sees it) and counting a warning
+_BLOWUP_WARNINGS = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                          mujoco.mjtWarning.mjWARN_BADQACC))
+
+
+def _blew_up(d) -> bool:
+    """Whether the physics has gone unstable since ``d`` was made: non-finite positions,
+    or a reset MuJoCo made for bad positions, velocities or accelerations."""
+    return any(d.warning[w].number for w in _BLOWUP_WARNINGS) or not np.all(np.isfinite(d.qpos))
+
+
 MAX_GROUND_GAP_M = 5.0  # the chassis is never this far from the ground while driving
 
 
@@ -85,6 +100,30 @@ def _check_on_ground(terrain, pos, t: float) -> None:
                          f"{UNSTABLE_HINT}")
 
 
+@contextlib.contextmanager
+def _mujoco_warnings():
+    """Collect MuJoCo's warnings (it prints them otherwise) into the list yielded; those
+    left unreported by the end are printed to stderr, one line each."""
+    said: list[str] = []
+    before = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(said.append)
+    try:
+        yield said
+    finally:
+        mujoco.set_mju_user_warning(before)
+        for msg in said:
+            print(f"MuJoCo: {msg}", file=sys.stderr)
+
+
+def _unstable(what: str, said: list, hint: str = UNSTABLE_HINT) -> InputError:
+    """The error for a physics blow-up, with MuJoCo's own words if it said any (then
+    consumed: the error reports them)."""
+    # MuJoCo's "Time = ..." counts the settling before t = 0 too: left out
+    why = f" (MuJoCo: {re.sub(r' Time = [^ ]*$', '', said[0]).rstrip('.')})" if said else ""
+    said.clear()
+    return InputError(f"{what}{why}; {hint}")
+
+
 def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | None = None) -> Run:
     """Run scenario ``s`` in physics and return the Run.
 
@@ -96,6 +135,12 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     the scenario's :func:`build_world`, if the caller has built it already. Raises
     InputError for a scenario that does not validate.
     """
+    with _mujoco_warnings() as said:
+        return _simulate(s, progress, on_tick, world, said)
+
+
+def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: list) -> Run:
+    """:func:`simulate`'s work; ``said`` collects MuJoCo's warnings."""
     if world is None:
         world = build_world(s)  # validates s
     else:
@@ -124,8 +169,9 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     for _ in range(int(round(SETTLE_S / dt))):
         mujoco.mj_step(m, d)
     mujoco.mj_kinematics(m, d)
-    if not np.all(np.isfinite(d.qpos)):
-        raise InputError("terrain: the rover could not settle at the start (physics went unstable); choose a gentler start")
+    if _blew_up(d):
+        raise _unstable("terrain: the rover could not settle at the start (physics went unstable)", said,
+                        "choose a gentler start")
 
     T = n_ticks + 1
     truth = {k: np.empty((T,) + sh) for k, sh in (
@@ -176,8 +222,8 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
                 acc += d.sensordata[accel_sl]
                 gyr += d.sensordata[gyro_sl]
             mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
-            if not np.all(np.isfinite(d.qpos)):
-                raise InputError(f"physics went unstable at t = {k * tick:.2f} s; {UNSTABLE_HINT}")
+            if _blew_up(d):
+                raise _unstable(f"physics went unstable at t = {k * tick:.2f} s", said)
             record(k, om / steps)
             imu_gyro[k - 1] = gyr / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
             imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
