@@ -369,10 +369,8 @@ class _LiveView:
         self.scenario = scenario
 
     def simulate(self, quiet: bool):
-        import rerun as rr
-
         self.rec = self.viz.new_recording()
-        self.rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=self.viz.make_blueprint())
+        self.viz.open_viewer_stream(self.rec, self.url, self.viz.make_blueprint())
         t0 = time.perf_counter()
         run, _ = self.viz.simulate_live(self.rec, self.scenario, progress=not quiet)
         return run, time.perf_counter() - t0
@@ -727,8 +725,12 @@ def _terminated(signum, frame):
 
 
 def main(argv=None) -> int:
+    import os
     import signal
 
+    # rerun-sdk's own log lines (a stream dropped, a slow flush) would break the one line an
+    # error gets; it reads this when first imported, which the commands do lazily
+    os.environ.setdefault("RUST_LOG", "error")
     try:
         previous = signal.signal(signal.SIGTERM, _terminated)
     except ValueError:  # not the main thread: signals are the host program's business
@@ -760,35 +762,47 @@ def _main(argv) -> int:
         if args.command is None:
             parser.error(f"give a command: {', '.join(parser.commands)}")
         args.func(args)
+    # each handler leaves from inside its except block: see _leave
     except ViewerStalled as exc:  # rerun's gRPC client would wait for the viewer without end
-        import os
-
-        print(f"rover-testbed: error: {exc}", file=sys.stderr)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(2)
+        return _leave(2, f"error: {exc}", hard=True)
     except (InputError, WorkerDied) as exc:
-        print(f"rover-testbed: error: {exc}", file=sys.stderr)
-        return 2
+        return _leave(2, f"error: {exc}")
     except BrokenPipeError:  # the reader of our output went away (`| head`): not an error of ours
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
+        return _leave(1, "")
     except OSError as exc:  # a file the checks up front could not foresee (a full disk, a vanished folder)
         where = f"'{exc.filename}': " if exc.filename else ""
-        print(f"rover-testbed: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 2
+        return _leave(2, f"error: {where}{exc.strerror or exc}")
     except MemoryError:
-        print("rover-testbed: error: out of memory; reduce --duration, --landmarks or the terrain's size", file=sys.stderr)
-        return 2
+        return _leave(2, "error: out of memory; reduce --duration, --landmarks or the terrain's size")
     except Terminated:
-        print("rover-testbed: terminated", file=sys.stderr)
-        return 143
+        return _leave(143, "terminated")
     except KeyboardInterrupt:
-        print("rover-testbed: interrupted", file=sys.stderr)
-        return 130
+        return _leave(130, "interrupted")
     return 0
+
+
+def _leave(code: int, line: str, hard: bool = False) -> int:
+    """Say ``line`` (if any) and return ``code``; with a Rerun viewer's stream still open
+    (or ``hard``), end the process here with ``os._exit``: rerun-sdk waits for that viewer
+    when the stream is freed (as the traceback that holds it goes, at the end of the except
+    block) and at exit, without end if the viewer took the connection but not the data."""
+    import os
+
+    if line:
+        print(f"rover-testbed: {line}", file=sys.stderr)
+    if hard or _viewer_stream_open():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _viewer_stream_open() -> bool:
+    recording = sys.modules.get("rover_testbed.viz.recording")  # not imported: no stream
+    return recording is not None and recording.viewer_stream_open()
 
 
 if __name__ == "__main__":

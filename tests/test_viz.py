@@ -108,8 +108,9 @@ def test_recording_time_series_rows(short, recorded):
     rows, _ = column(data, "/world/truth/rover/mast", "Transform3D:quaternion")
     assert len(rows) == int(run.duration * 5) + 1
     rows, t = column(data, "/world/ekf/rover", "Transform3D:translation")
-    assert len(rows) == K
-    np.testing.assert_allclose(t, est.t, atol=1e-9)
+    assert len(rows) == K + 1  # the first estimate from t = 0 too: not at the world origin before it
+    np.testing.assert_allclose(t, np.r_[0.0, est.t], atol=1e-9)
+    np.testing.assert_allclose(np.reshape(rows[:2], (2, 3)), est.pose[[0, 0], :3])
     for group, axes in (("position_error_m", "xyz"), ("attitude_error_deg", ("roll", "pitch", "yaw"))):
         for a in axes:
             rows, t = column(data, f"/plots/{group}/{a}/ekf", "Scalars:scalars")
@@ -206,6 +207,23 @@ def test_connect_to_unreachable_viewer_fails_fast(short):
     assert time.monotonic() - t0 < 5.0
 
 
+def test_an_ipv6_viewer_url_keeps_its_brackets():
+    try:
+        server = socket.socket(socket.AF_INET6)
+        server.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback here")
+    with server:
+        server.listen(1)
+        port = server.getsockname()[1]
+        url = vr.viewer_url(f"rerun+http://[::1]:{port}/proxy")
+    assert url == f"rerun+http://[::1]:{port}/proxy"
+    rr.GrpcSink(url)  # rerun takes it (without the brackets: "empty host")
+    with pytest.raises(InputError, match="empty host; use rerun"):
+        vr.open_viewer_stream(vr.new_recording(), f"rerun+http://::1:{port}/proxy", None)
+    assert not vr.viewer_stream_open()
+
+
 def test_spawn_without_display_or_binary_fails_fast(short, monkeypatch):
     run, _ = short
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -268,6 +286,31 @@ def test_camera_images_or_a_clear_error(short, monkeypatch):
         vr.log_camera_images(rec, run)
 
 
+def test_the_camera_pinhole_is_in_the_images_pixels(tmp_path):
+    """The frustum and the 2-D view take their size from the pinhole: it must be the
+    images' own (rr.Pinhole given fov_y and aspect_ratio would make it [aspect, 1])."""
+    import io
+    import math
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.zeros((32, 48, 3), np.uint8)).save(buf, format="JPEG")
+    images = vr.CameraImages(math.radians(60.0), 48, 32, [buf.getvalue()] * 2)
+    rec = vr.new_recording()
+    rec.save(tmp_path / "cam.rrd")
+    assert vr.log_camera_images(rec, dataclasses.make_dataclass("R", [("cam_t", object)])(np.array([0.0, 2.0])),
+                                images=images) == 2
+    rec.flush()
+    rec.disconnect()
+    data = read_rrd(tmp_path / "cam.rrd")
+    (res,), _ = column(data, "/" + vr.IMAGE_ENTITY, "Pinhole:resolution", "static")
+    (K,), _ = column(data, "/" + vr.IMAGE_ENTITY, "Pinhole:image_from_camera", "static")
+    assert res == [[48.0, 32.0]]
+    f = 16.0 / math.tan(math.radians(30.0))  # half the height over tan(half the vertical view)
+    np.testing.assert_allclose(np.reshape(K, (3, 3)).T, [[f, 0, 24], [0, f, 16], [0, 0, 1]], rtol=1e-6)
+
+
 # -- figures -------------------------------------------------------------------------------------
 
 def test_write_figures(short, tmp_path):
@@ -290,6 +333,29 @@ def test_write_figures(short, tmp_path):
         rgb = (px[..., 0].astype(np.uint32) << 16) | (px[..., 1].astype(np.uint32) << 8) | px[..., 2]
         assert len(np.unique(rgb)) > 50, f"{p.name} is nearly a single colour"
     assert not list((tmp_path / "figs").glob(".*")), "temporary files left behind"
+
+
+def test_coinciding_filters_both_show_and_a_folder_holds_one_set(short, tmp_path):
+    """Two filters with the same curves (the submap and body-fixed filters often agree to
+    a few mm) must both be visible; a later call's folder holds only its own filters."""
+    pytest.importorskip("matplotlib")
+    from PIL import Image
+
+    from rover_testbed.viz.figures import FILTER_COLORS
+
+    run, est = short
+    twin = dataclasses.replace(est, filter_name="twin")
+    out = tmp_path / "figs"
+    write_figures(run, [est, twin], out)
+    for name in ("nees.png", "fig13_pose_sigma.png", "fig09_landmark_cov_trace.png"):
+        with Image.open(out / name) as im:
+            px = np.asarray(im.convert("RGB")).astype(int)
+        for i in (0, 1):
+            rgb = np.array([int(FILTER_COLORS[i][k:k + 2], 16) for k in (1, 3, 5)])
+            assert (np.abs(px - rgb).sum(axis=2) < 40).sum() > 100, (name, i)  # both colours drawn, not hidden
+    (out / "notes.png").write_bytes(b"mine")
+    write_figures(run, [est], out)
+    assert not list(out.glob("*twin*")) and (out / "notes.png").read_bytes() == b"mine"
 
 
 def test_a_full_disk_leaves_the_old_figure_set_whole(short, tmp_path, monkeypatch):
@@ -380,6 +446,40 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
     assert "saved to" in lines[0]
     assert (tmp_path / "v.rrd").stat().st_size > 100_000
     assert not list(tmp_path.glob(".v.rrd.*"))
+
+
+def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
+    """With a viewer's stream open, rerun-sdk would wait for the viewer when the stream is
+    freed: an error, Ctrl-C or SIGTERM must still end the command with its one line."""
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(5)
+    held = []
+    threading.Thread(target=lambda: [held.append(server.accept()) for _ in range(5)], daemon=True).start()
+    url = f"127.0.0.1:{server.getsockname()[1]}"
+    no_memory = ("import os, sys; real = os.sysconf; "
+                 "os.sysconf = lambda n: 10 if n == 'SC_PHYS_PAGES' else real(n); "
+                 "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
+    run = [sys.executable, "-m", "rover_testbed.cli", "run", "--filters", "ekf", "--quiet", "--connect", url]
+    try:
+        t0 = time.monotonic()
+        proc = subprocess.run([sys.executable, "-c", no_memory] + run[3:] + ["--duration", "3"],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and time.monotonic() - t0 < 10, proc.stderr
+        assert proc.stderr.strip().count("\n") == 0 and "GiB for the covariance" in proc.stderr
+        for sig, code, line in ((signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")):
+            p = subprocess.Popen(run + ["--duration", "300"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                 text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+            time.sleep(3.0)  # simulating, streaming to the viewer
+            p.send_signal(sig)
+            t0 = time.monotonic()
+            _, err = p.communicate(timeout=30)
+            assert p.returncode == code and time.monotonic() - t0 < 5, err
+            assert err.strip() == f"rover-testbed: {line}"
+    finally:
+        server.close()
 
 
 def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch):

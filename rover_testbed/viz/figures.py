@@ -38,7 +38,24 @@ _TRUTH = "#1a9e3a"
 _PLANNED = "#9a9a9a"
 _LANDMARK = "#d4a400"
 FILTER_COLORS = ("#e0502a", "#3c82eb", "#c846c8", "#f09620", "#28beb4")
+LINE_STYLES = ("-", "--", ":", "-.")  # filters whose curves coincide stay apart
+MARKERS = ("o", "s", "^", "D", "v")
 DPI = 130
+
+
+def filter_line(i: int, lw: float = 1.1) -> dict:
+    """Line keywords for the ``i``-th filter of a figure: its colour and dash, and wider
+    lines under narrower ones, so that filters whose curves coincide (the submap and
+    body-fixed filters often do) both stay visible."""
+    return {"color": FILTER_COLORS[i % len(FILTER_COLORS)], "ls": LINE_STYLES[i % len(LINE_STYLES)],
+            "lw": lw * (1.0 + 0.6 * max(0, 2 - i)), "zorder": 3 + i}
+
+
+def filter_points(i: int, size: float = 12.0) -> dict:
+    """Scatter keywords for the ``i``-th filter: its colour and marker, larger marks under
+    smaller ones (see :func:`filter_line`)."""
+    return {"color": FILTER_COLORS[i % len(FILTER_COLORS)], "marker": MARKERS[i % len(MARKERS)],
+            "s": size * (1.0 + 1.0 * max(0, 2 - i)), "zorder": 3 + i}
 
 
 def _mpl():
@@ -70,10 +87,14 @@ def _check(estimates_list) -> list:
     return ests
 
 
+PER_FILTER = ("fig06_map_*.png", "fig07_position_error_*.png", "fig08_attitude_error_*.png")
+
+
 def write_figures(run, estimates_list, out_dir) -> list[Path]:
     """Write the figures listed in the module doc for ``run`` and every Estimates in
     ``estimates_list`` into ``out_dir`` (created if needed), each file atomically; returns
-    their paths."""
+    their paths. Per-filter figures there of filters not in ``estimates_list`` (from an
+    earlier call) are removed, so the folder holds one set."""
     from ..slam.estimates import check_matches_run
 
     Figure = _mpl()
@@ -98,6 +119,11 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
         if path.is_dir():
             raise InputError(f"figures: '{path}' is a folder; remove it or choose another --out")
     write_together(paths)  # a full disk on the fourth leaves the old set whole
+    written = {path for path, _ in paths}
+    for pattern in PER_FILTER:  # an earlier call's figures of filters not in this one: not this set
+        for old in out.glob(pattern):
+            if old not in written and old.is_file():
+                old.unlink()
     return [path for path, _ in paths]
 
 
@@ -136,8 +162,8 @@ def _fig_trajectory_3d(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
             zorder=10)
     for i, e in enumerate(ests):
         if len(e.t):
-            ax.plot(e.pose[:, 0], e.pose[:, 1], e.pose[:, 2] + lift, color=FILTER_COLORS[i % len(FILTER_COLORS)], lw=1.3,
-                    label=e.filter_name, zorder=11 + i)
+            ax.plot(e.pose[:, 0], e.pose[:, 1], e.pose[:, 2] + lift, label=e.filter_name,
+                    **{**filter_line(i, 1.3), "zorder": 11 + i})
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
@@ -223,7 +249,7 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
         if not len(ids):
             continue
         tr = np.trace(np.asarray(e.landmark_cov), axis1=1, axis2=2)
-        ax.scatter(first[ids], tr, s=12, color=FILTER_COLORS[i % len(FILTER_COLORS)], alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)")
+        ax.scatter(first[ids], tr, alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)", **filter_points(i))
     ax.set_yscale("log")
     ax.set_xlabel("time the landmark was first seen (s)")
     ax.set_ylabel("trace of final landmark covariance (m²)")
@@ -240,16 +266,15 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
 def _fig_pose_sigma(Figure, ests, path: Path) -> tuple[Path, bytes]:
     fig = Figure(figsize=(9.0, 6.5))
     ax_p, ax_a = fig.subplots(2, 1, sharex=True)
-    styles = ("-", "--", ":")
+    styles = ("-", "--", ":")  # per axis; the filters differ in colour and width (filter_line)
     for i, e in enumerate(ests):
         if not len(e.t):
             continue
-        c = FILTER_COLORS[i % len(FILTER_COLORS)]
         sd = np.sqrt(np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None))
         for j, (lab, ls) in enumerate(zip(("x", "y", "z"), styles)):
-            ax_p.plot(e.t, sd[:, j], color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ {lab}")
+            ax_p.plot(e.t, sd[:, j], label=f"{e.filter_name} σ {lab}", **{**filter_line(i), "ls": ls})
         for j, (lab, ls) in enumerate(zip(("roll", "pitch", "yaw"), styles)):
-            ax_a.plot(e.t, np.degrees(sd[:, 3 + j]), color=c, ls=ls, lw=1.1, label=f"{e.filter_name} σ {lab}")
+            ax_a.plot(e.t, np.degrees(sd[:, 3 + j]), label=f"{e.filter_name} σ {lab}", **{**filter_line(i), "ls": ls})
     ax_p.set_ylabel("position σ (m)")
     ax_a.set_ylabel("attitude σ (deg)")
     ax_a.set_xlabel("time (s)")
@@ -269,10 +294,10 @@ def _fig_features(Figure, ests, path: Path) -> tuple[Path, bytes]:
     for i, e in enumerate(ests):
         if not len(e.t):
             continue
-        c = FILTER_COLORS[i % len(FILTER_COLORS)]
-        ax.step(e.t, e.features_added, where="post", color=c, lw=3.0, alpha=0.45,
-                label=f"{e.filter_name}: features added (cumulative)")
-        ax.step(e.t, e.landmarks_in_state, where="post", color=c, lw=1.1, ls="--", label=f"{e.filter_name}: landmarks in state")
+        line = filter_line(i)
+        ax.step(e.t, e.features_added, where="post", alpha=0.45, label=f"{e.filter_name}: features added (cumulative)",
+                **{**line, "lw": 1.8 * line["lw"], "ls": "-"})
+        ax.step(e.t, e.landmarks_in_state, where="post", label=f"{e.filter_name}: landmarks in state", **line)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("count")
     ax.grid(True, lw=0.3, alpha=0.6)
@@ -290,7 +315,7 @@ def _fig_nees(Figure, ests, errs, path: Path) -> tuple[Path, bytes]:
         if pe is None:
             continue
         ok = np.isfinite(pe.nees)
-        ax.plot(pe.t[ok], pe.nees[ok], color=FILTER_COLORS[i % len(FILTER_COLORS)], lw=1.0, label=e.filter_name)
+        ax.plot(pe.t[ok], pe.nees[ok], label=e.filter_name, **filter_line(i, 1.0))
         bounds = pe.nees_bounds
     if bounds is not None:
         for b in bounds:

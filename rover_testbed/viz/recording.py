@@ -281,6 +281,17 @@ def make_blueprint(camera_images: bool = False) -> rrb.Blueprint:
     )
 
 
+def check_filter_names(estimates) -> None:
+    """InputError unless each of ``estimates`` names its own filter, with a name that can
+    name an entity (``world/<name>/...``)."""
+    names = [e.filter_name for e in estimates]
+    if len(set(names)) != len(names):
+        raise InputError(f"estimates: filter names {names} repeat; each filter may appear once in a recording")
+    for n in names:
+        if not n or "/" in n:
+            raise InputError(f"estimates: filter name '{n}' can't name an entity; use letters, digits, '_' or '-'")
+
+
 def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None = None,
             camera_images: "bool | CameraImages" = False, truth_rate_hz: float = 5.0, image_height: int = 320) -> dict:
     """Log ``run`` and each of ``estimates`` (a list of :class:`Estimates`) to ``rec``.
@@ -291,12 +302,7 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None
     anything is logged), or the :class:`CameraImages` rendered already.
     """
     estimates = list(estimates)
-    names = [e.filter_name for e in estimates]
-    if len(set(names)) != len(names):
-        raise InputError(f"estimates: filter names {names} repeat; each filter may appear once in a recording")
-    for n in names:
-        if not n or "/" in n:
-            raise InputError(f"estimates: filter name '{n}' can't name an entity; use letters, digits, '_' or '-'")
+    check_filter_names(estimates)
     counts: dict = {}
     images = camera_images if isinstance(camera_images, CameraImages) else (
         render_camera_images(run, image_height) if camera_images else None)
@@ -413,8 +419,13 @@ def _log_estimate(rec, run, est, color, first_seen) -> None:
     if K == 0:
         return
     rec.log(f"{base}/trajectory", rr.LineStrips3D([est.pose[:, :3]], radii=[0.04], colors=[color]), static=True)
-    rec.send_columns(f"{base}/rover", _times(est.t),
-                     rr.Transform3D.columns(translation=est.pose[:, :3], quaternion=_xyzw(euler_to_quat(est.pose[:, 3:6]))))
+    # the first estimate also from the Run's start (a filter's first step ends a period in):
+    # before it the body would sit at the world origin
+    lead = int(len(run.truth_t) > 0 and est.t[0] > run.truth_t[0])
+    t = np.r_[run.truth_t[:1], est.t] if lead else est.t
+    pose = np.r_[est.pose[:1], est.pose] if lead else est.pose
+    rec.send_columns(f"{base}/rover", _times(t),
+                     rr.Transform3D.columns(translation=pose[:, :3], quaternion=_xyzw(euler_to_quat(pose[:, 3:6]))))
 
     # position 3-sigma ellipsoid and the landmark map at camera frames
     frames = np.asarray(run.cam_t, dtype=float)
@@ -547,7 +558,10 @@ class MastCameraRenderer:
             scene.ngeom += 1
 
     def close(self) -> None:
-        self.renderer.close()
+        """Free the GL context (again: nothing)."""
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
 
 
 def _egl_renderer(model, height: int, width: int):
@@ -613,7 +627,8 @@ def log_camera_images(rec, run, image_height: int = 320, quality: int = 85, rend
     if images is None:
         images = render_camera_images(run, image_height, quality, renderer)
     W, H = images.width, images.height
-    rec.log(IMAGE_ENTITY, rr.Pinhole(fov_y=images.fovy, aspect_ratio=W / H, resolution=[W, H],
+    # in pixels: given fov_y and aspect_ratio, rr.Pinhole sets its resolution to [aspect, 1]
+    rec.log(IMAGE_ENTITY, rr.Pinhole(width=W, height=H, focal_length=0.5 * H / math.tan(0.5 * images.fovy),
                                      camera_xyz=rr.ViewCoordinates.FLU, image_plane_distance=1.0), static=True)
     for t, jpeg in zip(run.cam_t, images.jpegs):
         rec.set_time(TIMELINE, duration=float(t))
@@ -650,7 +665,8 @@ def viewer_url(connect_url: str, timeout: float = 1.0) -> str:
         raise InputError(f"--connect {connect_url}: no Rerun viewer answers at {host}:{port} ({err.strerror or err}); "
                          "start one with `rerun`, or save a recording with --rrd FILE")
     scheme = "rerun+https" if u.scheme in ("rerun+https", "https") else "rerun+http"
-    return f"{scheme}://{host}:{port}{u.path or '/proxy'}"
+    netloc = f"[{host}]" if ":" in host else host  # an IPv6 address
+    return f"{scheme}://{netloc}:{port}{u.path or '/proxy'}"
 
 
 def viewer_executable() -> str | None:
@@ -694,6 +710,26 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout: float = 10.0) -> str:
                      "save a recording with --rrd FILE instead")
 
 
+_viewer_streams: set[int] = set()  # ids of the recordings with a viewer's gRPC sink not yet closed
+
+
+def open_viewer_stream(rec: rr.RecordingStream, url: str, blueprint) -> None:
+    """Send ``rec`` to the viewer at ``url`` (from :func:`viewer_url` or
+    :func:`spawn_viewer`), counted open until :func:`flush_to_viewer` closes it."""
+    try:
+        sink = rr.GrpcSink(url)
+    except RuntimeError as exc:  # an endpoint rerun cannot parse
+        raise InputError(f"viewer at {url}: {_first_line(exc)}; use rerun+http://HOST:PORT/proxy") from None
+    _viewer_streams.add(id(rec))
+    rec.set_sinks(sink, default_blueprint=blueprint)
+
+
+def viewer_stream_open() -> bool:
+    """Whether a viewer's stream is open: rerun-sdk waits for that viewer when the stream
+    is freed and at exit, so a program leaving on an error should end with ``os._exit``."""
+    return bool(_viewer_streams)
+
+
 def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
     """A recording stream with only the ``sim_time`` timeline (no log_time / log_tick)."""
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
@@ -717,14 +753,20 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     if rrd_path is None and not spawn and connect_url is None:
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
     if spawn and connect_url is not None:
-        raise InputError("recording: --spawn and --connect both name a viewer; choose one")
+        raise InputError("--spawn and --connect both name a viewer; choose one")
     from ..slam.estimates import check_matches_run
 
     estimates = list(estimates)
     for e in estimates:
         check_matches_run(e, run, f"recording: Estimates of '{e.filter_name}'")
-    images = render_camera_images(run) if camera_images else None  # once, for the file and the viewer; first,
-    url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None  # as it may fail
+    check_filter_names(estimates)  # before any stream opens (rerun warns of a stream dropped unread)
+    renderer = MastCameraRenderer(run) if camera_images else None  # no EGL: said at once
+    try:
+        url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
+        images = render_camera_images(run, renderer=renderer) if camera_images else None  # once, for both sinks
+    finally:
+        if renderer is not None:
+            renderer.close()
     blueprint = make_blueprint(camera_images)
     from ..atomic import atomic_path
 
@@ -744,7 +786,7 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         saved = Path(rrd_path)
     if url is not None:
         rec = new_recording()
-        rec.set_sinks(rr.GrpcSink(url), default_blueprint=blueprint)
+        open_viewer_stream(rec, url, blueprint)
         log_run(rec, run, estimates, mesh_step=mesh_step, camera_images=images or False)
         flush_to_viewer(rec, url, saved)
     return saved
@@ -757,23 +799,31 @@ def _first_line(exc: BaseException) -> str:
 
 def flush_to_viewer(rec: rr.RecordingStream, url: str, saved=None) -> None:
     """Send what ``rec`` holds to the viewer at ``url`` and close the stream, waiting at most
-    ``VIEWER_FLUSH_TIMEOUT_S``. A viewer that does not take the data raises
+    ``VIEWER_FLUSH_TIMEOUT_S`` for each. A viewer that does not take the data raises
     :class:`~..errors.ViewerStalled` and the stream is left open (closing it would wait for
-    the viewer without end); ``saved``: the .rrd file already written, for the message."""
+    the viewer without end); ``saved``: the .rrd file already written, for the message.
+    The sending runs aside, so that Ctrl-C and SIGTERM reach the caller meanwhile."""
     import threading
 
     kept = f"; the recording was saved to {saved}" if saved else "; save a recording with --rrd FILE instead"
-    try:
-        rec.flush(timeout_sec=VIEWER_FLUSH_TIMEOUT_S)
-    except RuntimeError as exc:  # a gRPC sink that broke or timed out
-        raise ViewerStalled(f"viewer at {url}: streaming failed ({_first_line(exc)}){kept}") from None
-    # the flush can return once the data is in the socket; closing waits for the viewer's
-    # answer, so it runs aside, for as long again at most
-    closing = threading.Thread(target=rec.disconnect, name="rerun-disconnect", daemon=True)
-    closing.start()
-    closing.join(VIEWER_FLUSH_TIMEOUT_S)
-    if closing.is_alive():
+    failed: list = []
+
+    def send() -> None:
+        try:
+            rec.flush(timeout_sec=VIEWER_FLUSH_TIMEOUT_S)
+        except RuntimeError as exc:  # a gRPC sink that broke or timed out
+            failed.append(exc)
+            return
+        rec.disconnect()  # the flush can return once the data is in the socket; this waits for the viewer
+
+    sender = threading.Thread(target=send, name="rerun-flush", daemon=True)
+    sender.start()
+    sender.join(2 * VIEWER_FLUSH_TIMEOUT_S)
+    if failed:
+        raise ViewerStalled(f"viewer at {url}: streaming failed ({_first_line(failed[0])}){kept}")
+    if sender.is_alive():
         raise ViewerStalled(f"viewer at {url}: it took the connection but does not answer{kept}")
+    _viewer_streams.discard(id(rec))
 
 
 # -- live streaming -----------------------------------------------------------------------------

@@ -11,9 +11,7 @@ import io
 
 import numpy as np
 
-from .figures import DPI, FILTER_COLORS
-
-LINE_STYLES = ("-", "--", ":", "-.")  # filters whose curves coincide stay apart
+from .figures import DPI, FILTER_COLORS, LINE_STYLES
 
 
 def stress_figure_png(report: dict) -> bytes | None:
