@@ -34,6 +34,9 @@ _FIELDS = ("position_error_max_m", "position_error_max_norm_m", "position_rmse_m
            "features_in_state_final", "features_in_state_max", "rejected_readings", "wall_time_s",
            "step_time_ms_median")
 _LOWER_IS_WORSE = {"nees_pose_in_bounds_fraction"}
+_TIMES = {"wall_time_s", "step_time_ms_median"}  # of full runs only: a diverged run's are of its steps so far
+# in each filter's entry too, under the paper's names, so that the two line up row by row
+_PAPER_NAMES = {"features_in_state": "features_in_state_cumulative", "time_s": "wall_time_s"}
 
 
 def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_runs: int = 1,
@@ -111,18 +114,33 @@ def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
     table = {"paper": PAPER, "seeds": [r["seed"] for r in results], "version": __version__, "filters": {}}
     for name in filters:
         rows = [r["filters"][name] for r in results]
-        entry = {f: _stat([row.get(f) for row in rows], f not in _LOWER_IS_WORSE) for f in _FIELDS}
-        entry["diverged_runs"] = int(sum(bool(row.get("diverged")) for row in rows))
+        full = [row for row in rows if not row.get("diverged")]
+        entry = {f: _stat([row.get(f) for row in (full if f in _TIMES else rows)], f not in _LOWER_IS_WORSE)
+                 for f in _FIELDS}
+        entry.update({paper: entry[ours] for paper, ours in _PAPER_NAMES.items()})
+        entry["complexity"] = complexity(name, entry["features_in_state_max"]["worst"],
+                                         max((row.get("landmarks_estimated") or 0 for row in rows), default=0))
+        entry["diverged_runs"] = len(rows) - len(full)
         consistency = mc_nees([r["nees"][name] for r in results], [bool(row.get("diverged")) for row in rows])
         if consistency:
             entry["mc_nees"] = consistency
         table["filters"][name] = entry
     if "ekf" in filters and "bodyfixed" in filters:
-        times = [(r["filters"]["bodyfixed"]["wall_time_s"], r["filters"]["ekf"]["wall_time_s"]) for r in results]
-        ratios = [b / e for b, e in times if b is not None and e]  # a filter with no steps has no time
+        pairs = [(r["filters"]["bodyfixed"], r["filters"]["ekf"]) for r in results]
+        ratios = [b["wall_time_s"] / e["wall_time_s"] for b, e in pairs  # both whole runs, with steps
+                  if not (b.get("diverged") or e.get("diverged")) and b["wall_time_s"] and e["wall_time_s"]]
         if ratios:
-            table["time_ratio_bodyfixed_over_ekf"] = {"median": float(np.median(ratios)), "worst": float(max(ratios))}
+            table["time_ratio_bodyfixed_over_ekf"] = {"median": float(np.median(ratios)), "worst": float(max(ratios)),
+                                                      "runs": len(ratios)}
     return table
+
+
+def complexity(name: str, n, N: int) -> str:
+    """A filter's cost as the paper's complexity row states it, with the sizes of the
+    table's largest run: ``n`` landmarks in the filtered state (None: no steps) and, for the
+    submap filters, a join's global map of up to ``N`` landmarks (the final map's)."""
+    per_update = f"O(n^2) per update, n <= {'?' if n is None else int(n)} landmarks"
+    return per_update if name == "ekf" else f"{per_update}; a join O(N^2 s), N <= {N}, s landmarks shared"
 
 
 def _f(v, digits=3):
@@ -145,12 +163,11 @@ def to_markdown(table: dict) -> str:
             cells.append(f"{_f(med, digits)} / {_f(worst, digits)}")
         return cells
 
-    n_max = {n: F[n]["features_in_state_max"]["worst"] for n in names}
     rows = [
         ["features added to the state, cumulative (Fig. 14)", "700", "440"] + ours("features_in_state_cumulative", 4),
         ["features in the filtered state, max", "-", "-"] + ours("features_in_state_max", 4),
         ["computational complexity (as the paper states it)", "∝ (700)^3", "∝ (440)^3"]
-        + [f"O(n^2) per update, n <= {int(n_max[n])} landmarks" for n in names],
+        + [F[n]["complexity"] for n in names],
         ["max triaxial position error (m)", "≤ 1", "≤ 0.5"] + ours("position_error_max_m"),
         ["max triaxial angle error (deg)", "≤ 0.5", "≤ 0.5"] + ours("attitude_error_max_deg"),
         ["time cost (s)", "69", "41"] + ours("wall_time_s"),
@@ -171,6 +188,10 @@ def to_markdown(table: dict) -> str:
         r = table["time_ratio_bodyfixed_over_ekf"]
         out += ["", f"Time ratio body-fixed / EKF in the same run: median {r['median']:.2f}, worst {r['worst']:.2f} "
                 f"(paper: 41/69 = {PAPER['time_ratio_bodyfixed_over_ekf']:.2f})."]
+    gone = {n: F[n]["diverged_runs"] for n in names if F[n]["diverged_runs"]}
+    if gone:
+        out += ["", "Diverged runs (" + ", ".join(f"{n}: {k}" for n, k in gone.items()) + "): their errors are over "
+                "the steps before they stopped; their times, and the time ratio of their seeds, are left out."]
     out += ["", "## Consistency (Monte Carlo over the seeds)", "",
             "Per time step, the pose NEES (6 dof) averaged over the N runs, against the chi-square 95% bounds "
             "of that average, chi2(6N)/N; a run that stopped early (diverged) is left out of it.", "",

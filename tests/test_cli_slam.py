@@ -201,11 +201,27 @@ def test_table2_aggregates_median_and_worst_and_puts_them_in_their_rows():
     bf = table["filters"]["bodyfixed"]
     assert bf["position_error_max_norm_m"] == {"median": 2.0, "worst": 3.0}
     assert bf["nees_pose_in_bounds_fraction"] == {"median": 0.7, "worst": 0.5}  # lower is worse
-    assert table["time_ratio_bodyfixed_over_ekf"] == {"median": 0.5, "worst": 0.75}
+    assert table["time_ratio_bodyfixed_over_ekf"] == {"median": 0.5, "worst": 0.75, "runs": 3}
+    assert bf["time_s"] == bf["wall_time_s"] == {"median": 2.0, "worst": 3.0}  # the paper's name too
+    assert bf["features_in_state"] == bf["features_in_state_cumulative"]
+    assert bf["complexity"].startswith("O(n^2) per update, n <= 10 landmarks; a join O(N^2 s)")
     assert bf["mc_nees"]["bounds"] == pytest.approx(list(chi2.ppf([0.025, 0.975], 18) / 3))
     rows = {line.split(" | ")[0]: line.split(" | ")[3:] for line in to_markdown(table).splitlines()}
     assert rows["| max triaxial position error (m)"] == ["9 / 9", "2 / 3 |"]  # the ekf, bodyfixed columns
     assert rows["| max triaxial angle error (deg)"] == ["8 / 8", "0.3 / 0.3 |"]
+
+
+def test_a_diverged_run_is_left_out_of_the_times_and_the_ratio():
+    from rover_testbed.table2 import aggregate, to_markdown
+
+    results = _hand_results()
+    results[1]["filters"]["bodyfixed"]["diverged"] = True  # its 3 s are of the steps before it stopped
+    table = aggregate(results, filters=("ekf", "bodyfixed"))
+    bf = table["filters"]["bodyfixed"]
+    assert table["time_ratio_bodyfixed_over_ekf"] == {"median": 0.375, "worst": 0.5, "runs": 2}
+    assert bf["wall_time_s"] == {"median": 1.5, "worst": 2.0} and bf["diverged_runs"] == 1
+    assert bf["position_error_max_norm_m"] == {"median": 2.0, "worst": 3.0}  # its errors so far still count
+    assert "Diverged runs (bodyfixed: 1)" in to_markdown(table)
 
 
 def test_timing_runs_keep_each_filters_fastest_run(monkeypatch):

@@ -33,7 +33,7 @@ def filter_at(run, t_stop):
         if isinstance(ev, FrameEvent):
             flt.update_frame(ev.mast, ev.ids, ev.z)
         else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
     raise AssertionError("no frame after t_stop")
 
 
@@ -74,7 +74,7 @@ def test_covariance_stays_symmetric_psd(noisy):
             assert np.array_equal(flt.P, flt.P.T)
             assert np.linalg.eigvalsh(flt.P).min() > -1e-12
         else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
             assert np.array_equal(flt.P, flt.P.T)  # exactly, with no symmetrising pass
     assert flt.n_landmarks == len(np.unique(noisy.cam_landmark))
 
@@ -95,7 +95,7 @@ def test_prediction_deferred_to_the_next_frame_equals_step_by_step(noisy, name, 
             if isinstance(ev, FrameEvent):
                 flt.update_frame(ev.mast, ev.ids, ev.z)
             else:
-                flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+                flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
                 if every_step:
                     (flt if name == "ekf" else flt.local).P  # noqa: B018  (applies the pending motion now)
                 tokens.append(flt.pose_later())

@@ -141,3 +141,36 @@ def test_composing_the_increment_is_eq12_from_the_pose():
         np.testing.assert_allclose(np.cos(x[3:] - x_ref[3:]), 1.0, atol=1e-12)
         np.testing.assert_allclose(F, F_ref, atol=1e-10)
         np.testing.assert_allclose(J @ Q_inc[0] @ J.T, Q_ref, atol=1e-14, rtol=1e-8)
+
+
+def test_a_reading_cut_into_pieces_keeps_its_variance():
+    """A reading's error is one value over its interval: cutting it into pieces (a short
+    filter period) must not shrink the variance it adds, as independent pieces would."""
+    quiet = motion.MotionNoise(speed_sd=0.05, slip_fraction=0.1, encoder_sd=1e-3, wheel_radius=0.2, gyro_sd=1e-3,
+                               process_pos_sd=0.0, process_ang_sd=0.0)
+    v, w = 0.4, np.array([0.0, 0.0, 1e-9])  # straight: the Jacobian is constant over the reading
+    whole = motion.StepInput(0.0, 0.05, np.array([0.05]), np.array([v]), w[None])
+    dt = np.full(5, 0.01)
+    cut = motion.StepInput(0.0, 0.05, dt, np.full(5, v), np.tile(w, (5, 1)), np.full((5, 2), 0.05))
+    _, Q_whole = motion.motion_increments([whole], quiet)
+    inc, Q_cut = motion.motion_increments([cut], quiet)
+    along = [0, 3, 4, 5]  # x and the angles (the pieces' turns add a lateral term of 2e-13 m^2)
+    np.testing.assert_allclose(np.diag(Q_cut[0])[along], np.diag(Q_whole[0])[along], rtol=1e-6)
+    _, Q_indep = motion.motion_increments([motion.StepInput(0.0, 0.05, dt, np.full(5, v), np.tile(w, (5, 1)))], quiet)
+    assert Q_indep[0][0, 0] < 0.25 * Q_whole[0][0, 0]  # what independent pieces would give
+
+
+def test_the_pose_uncertainty_does_not_depend_on_the_filter_period():
+    from rover_testbed.slam import run_filter
+
+    run = make_run(duration=20.0)
+    sd = {}
+    for period in (0.2, 0.07, 0.01):
+        est = run_filter(run, "ekf", {"period": period})
+        k = int(np.argmin(np.abs(est.t - 18.2)))  # a time all three step at: 91 x 0.2 = 260 x 0.07 s
+        sd[period] = np.sqrt(np.diagonal(est.pose_cov[k]))
+        assert abs(est.t[k] - 18.2) < 1e-6
+    for period in (0.07, 0.01):
+        np.testing.assert_allclose(sd[period], sd[0.2], rtol=0.05)
+    steps = motion.step_inputs(run, 0.2)  # the default period: every piece is its whole reading
+    assert all(np.array_equal(st.spans, np.repeat(st.dt[:, None], 2, axis=1)) for st in steps)

@@ -173,7 +173,7 @@ def test_bodyfixed_global_pose_is_the_composition_of_its_parts(noisy):
                 assert np.abs(m_G - noisy.landmarks[ids]).max() < 0.3
                 checked += 1
         else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
     assert checked > 10 and flt.glob.joins >= 2
 
 
@@ -193,7 +193,7 @@ def test_submap_pose_tokens_are_the_base_composed_with_the_local_pose(noisy):
         if isinstance(ev, FrameEvent):
             flt.update_frame(ev.mast, ev.ids, ev.z)
         else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
             if i % 11 == 5:
                 flt.local.x  # noqa: B018  (applies the local motion mid-segment)
         if i % 3 == 0:
@@ -294,7 +294,7 @@ def test_bodyfixed_covariance_stays_exactly_symmetric(noisy):
         if isinstance(ev, FrameEvent):
             flt.update_frame(ev.mast, ev.ids, ev.z)
         else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
         assert np.array_equal(flt.buf.P, flt.buf.P.T)
         assert np.array_equal(flt.glob.P, flt.glob.P.T)
 
@@ -315,7 +315,7 @@ def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
             if isinstance(ev, FrameEvent):
                 flt.update_frame(ev.mast, ev.ids, ev.z)
             else:
-                flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+                flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
                 if interrupt and i % 7 == 3:
                     flt.landmarks_in_rover_frame()  # compounds mid-segment
                 if isinstance(ev, PredictEvent) and ev.record:
@@ -370,7 +370,7 @@ def test_landmark_read_outs_mid_segment_leave_the_filter_as_it_was(noisy, name):
             if isinstance(ev, FrameEvent):
                 flt.update_frame(ev.mast, ev.ids, ev.z)
             else:
-                flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+                flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
                 if read and i % 7 == 3 and flt.n_landmarks:
                     flt.landmark_estimates()
                     reads += 1
@@ -422,7 +422,7 @@ def test_bodyfixed_landmarks_in_the_base_frame_are_those_it_joins(noisy):
     events = [ev for ev in filter_events(noisy, 0.2) if ev.t <= 30.5]
     for ev in events:  # frames and predictions in order, to just after the frame at 30 s
         (flt.update_frame(ev.mast, ev.ids, ev.z) if isinstance(ev, FrameEvent)
-         else flt.predict(ev.step.dt, ev.step.v, ev.step.omega))
+         else flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans))
     assert not flt.motion.empty  # read mid-segment: no compounding needed for it
     ids = sorted(flt.slots, key=flt.slots.get)
     pos, cov = flt._local_landmarks_in_base(ids)
@@ -445,7 +445,7 @@ def test_a_landmark_in_both_maps_reads_as_its_own_join(noisy, name):
     checked = 0
     for ev in filter_events(noisy, 0.2):
         if not isinstance(ev, FrameEvent):
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
             continue
         flt.update_frame(ev.mast, ev.ids, ev.z)
         glob_slots = flt.glob.slots()
@@ -487,7 +487,7 @@ def test_a_local_map_joins_as_soon_as_it_holds_submap_size(loop30, size):
             assert (flt.glob.joins - before == 1) == (stats.landmarks >= size)
             joins += flt.glob.joins - before
         else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
     assert joins >= 2
 
 
@@ -505,7 +505,7 @@ def test_a_local_landmark_read_out_carries_the_base_uncertainty():
             if flt.glob.joins >= 2 and local_only:
                 break
         else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
     ids, _, cov = flt.current_landmarks(local_only)
     k = len(local_only)
     assert ids[:k].tolist() == local_only

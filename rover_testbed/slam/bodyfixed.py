@@ -78,8 +78,9 @@ class BodyFixedSlam(JoiningFilter):
         :meth:`prepare` computes it ahead."""
         return self.motion
 
-    def predict(self, dt, v, omega) -> None:
-        """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance.
+    def predict(self, dt, v, omega, spans=None) -> None:
+        """Eq. (65): the motion increment over sub-steps ``dt`` with its covariance
+        (inputs as :meth:`.ekf.EkfSlam.predict` takes them).
 
         The pending motion is the motion since the map was last moved into the rover frame:
         a new increment is composed onto it (``x <- x ⊕ dx``, covariances by the composition
@@ -92,7 +93,7 @@ class BodyFixedSlam(JoiningFilter):
         Departure: the paper moves it every step; with no reading in between, both give
         the same estimate to first order, and this costs O(1) instead of O(n^2) a step.
         """
-        self.motion.add(dt, v, omega)
+        self.motion.add(dt, v, omega, spans)
 
     def _load_motion(self) -> None:
         """Write the pending motion into the increment slot (empty since the last

@@ -31,16 +31,12 @@ from . import ekf_core as core
 from .motion import MotionNoise
 from .pending_motion import PendingMotion, PreparedMotion
 from .readout import AnchoredPoses, stack_parts
-from .settings import EkfSettings, make_settings
+from .settings import ANGLE_SD_FLOOR, RANGE_SD_FLOOR, EkfSettings, make_settings
 
 
-# Floors on the reading SDs a filter takes from a Run (not on SDs set in its settings): a
-# channel with zero noise (--no-noise, or a scenario that sets one to 0) would make the
-# innovation covariance of a new landmark's first re-observation singular. Departure (no
-# paper equation covers noise-free readings): the filter assumes at least this much noise,
-# far below the paper's (1 m, 4 deg); a channel's SD below its floor is raised to it.
-RANGE_SD_FLOOR = 1e-3  # m
-ANGLE_SD_FLOOR = 1e-4  # rad, on azimuth, elevation and the mast angles
+# Departure (no paper equation covers noise-free readings): a channel of a Run with zero
+# noise (--no-noise, or a scenario that sets one to 0) is taken at the floors of
+# settings.py, far below the paper's 1 m and 4 deg; settings below them are refused there.
 
 
 def _pick(value, default, floor: float = 0.0):
@@ -141,13 +137,14 @@ class EkfSlam(AnchoredPoses):
         depend on the state (:class:`.pending_motion.PreparedMotion`)."""
         self.motion.prepared = PreparedMotion(events, self.motion_noise)
 
-    def predict(self, dt, v, omega) -> None:
+    def predict(self, dt, v, omega, spans=None) -> None:
         """Eqs. (17)-(24) over sub-steps ``dt`` (n,) s with speeds ``v`` (n,) m/s and
-        gyro rates ``omega`` (n, 3) rad/s: the step's motion increment (Eq. (12)
-        integrated from the zero pose, with its covariance) is composed onto the pending
-        motion; :meth:`_apply_motion` puts it into the state when the state is next used.
-        O(1) a step."""
-        self.motion.add(dt, v, omega)
+        gyro rates ``omega`` (n, 3) rad/s (``spans`` (n, 2): their readings' intervals,
+        :class:`~.motion.StepInput`): the step's motion increment (Eq. (12) integrated
+        from the zero pose, with its covariance) is composed onto the pending motion;
+        :meth:`_apply_motion` puts it into the state when the state is next used. O(1) a
+        step."""
+        self.motion.add(dt, v, omega, spans)
 
     def _apply_motion(self) -> None:
         """The pending motion ``dx`` (covariance ``Q_dx``) onto the pose:

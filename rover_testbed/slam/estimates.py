@@ -160,6 +160,8 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
     try:
         if not isinstance(meta["settings"], dict) or not isinstance(meta["rejected_readings"], int):
             raise ValueError("settings or rejected_readings")
+        if not isinstance(meta["diverged"], bool):
+            raise ValueError(f"diverged = {meta['diverged']!r}")
         fingerprint = meta.get("run_fingerprint")
         if fingerprint is not None and not isinstance(fingerprint, str):
             raise ValueError(f"run_fingerprint = {fingerprint!r}")

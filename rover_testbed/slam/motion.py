@@ -48,11 +48,19 @@ class MotionNoise:
       setting, never derived from the truth.
     * ``slip_fraction``: extra speed SD proportional to ``|v|`` (slip grows with speed).
     * ``encoder_sd`` (rad): SD of one encoder angle reading (``run.noise.encoder``); the
-      speed from two readings of four wheels gets ``r_w encoder_sd / (sqrt(2) dt)``.
-      Treated as white per sub-step (conservative: differencing errors telescope).
+      speed from two readings of four wheels, ``tau`` s apart, gets
+      ``r_w encoder_sd / (sqrt(2) tau)``. Treated as white per reading (conservative:
+      differencing errors telescope).
     * ``gyro_sd`` (rad/s): SD of one gyro reading (``run.noise.gyro``). A reading is the
-      mean over its 50 ms tick of the true rate, plus noise that is white per reading, so
-      each sub-step's rate error is independent with this SD.
+      mean over its 50 ms tick of the true rate, plus noise that is white per reading.
+
+    A reading's error is one value over its interval ``tau``: where filter steps (or camera
+    frames) cut a reading into pieces, each piece of length ``dt`` gets the reading's
+    variance times ``tau / dt`` (:func:`input_variances`), so that the pieces together add
+    the reading's own ``sigma^2 tau^2`` (exact where the Jacobian is constant over the
+    reading; the correlation between pieces in different steps is not kept). A piece that
+    is its whole reading, as with the default 0.2 s period and 20 Hz readings, gets the
+    reading's variance as it is.
     * ``process_pos_sd`` (m/sqrt(s)), ``process_ang_sd`` (rad/sqrt(s)): small random-walk
       process noise Q of Eq. (21), ``Q = diag(pos^2 I3, ang^2 I3) * dT``.
     """
@@ -69,13 +77,16 @@ class MotionNoise:
 @dataclass(frozen=True)
 class StepInput:
     """Inputs of one prediction over ``(t_start, t_end]``: sub-step lengths ``dt`` (n,) s,
-    speeds ``v`` (n,) m/s and body rates ``omega`` (n, 3) rad/s."""
+    speeds ``v`` (n,) m/s and body rates ``omega`` (n, 3) rad/s; ``spans`` (n, 2) s: the
+    intervals of the gyro and encoder readings each sub-step is a piece of (None: each
+    sub-step is its whole readings; see :class:`MotionNoise`)."""
 
     t_start: float
     t_end: float
     dt: np.ndarray
     v: np.ndarray
     omega: np.ndarray
+    spans: np.ndarray | None = None
 
 
 def substep(pose, dt: float, v: float, omega):
@@ -141,27 +152,35 @@ def predict_poses(poses, dt, v, omega):
     return out, F, G
 
 
-def speed_sd(v, dt, noise: MotionNoise):
-    """SD (m/s) of the encoder speed(s) ``v`` over sub-step(s) ``dt``: floor, slip and
-    encoder-angle terms added in quadrature."""
-    v, dt = np.asarray(v, dtype=float), np.asarray(dt, dtype=float)
-    enc = noise.wheel_radius * noise.encoder_sd / (np.sqrt(2.0) * dt)
+def speed_sd(v, tau, noise: MotionNoise):
+    """SD (m/s) of the encoder speed(s) ``v`` over encoder interval(s) ``tau`` s: floor,
+    slip and encoder-angle terms added in quadrature."""
+    v, tau = np.asarray(v, dtype=float), np.asarray(tau, dtype=float)
+    enc = noise.wheel_radius * noise.encoder_sd / (np.sqrt(2.0) * tau)
     return np.sqrt(noise.speed_sd**2 + (noise.slip_fraction * v) ** 2 + enc**2)
 
 
-def input_variances(v, dt, noise: MotionNoise) -> np.ndarray:
+def input_variances(v, dt, noise: MotionNoise, spans=None) -> np.ndarray:
     """Variances (..., 4 n) of the inputs ``[v, wx, wy, wz]`` of each sub-step (Eq. (24)):
-    independent between sub-steps, so Q_u is their diagonal."""
+    independent between sub-steps, so Q_u is their diagonal. ``spans`` (..., n, 2): the
+    gyro and encoder reading intervals of each sub-step (:class:`StepInput`); a piece of a
+    reading gets its variance times ``span / dt`` (:class:`MotionNoise`)."""
     v, dt = np.asarray(v, dtype=float), np.asarray(dt, dtype=float)
     var = np.empty(dt.shape + (N_INPUT,))
-    var[..., 0] = speed_sd(v, dt, noise) ** 2
-    var[..., 1:] = noise.gyro_sd**2
+    if spans is None:
+        var[..., 0] = speed_sd(v, dt, noise) ** 2
+        var[..., 1:] = noise.gyro_sd**2
+    else:
+        spans = np.asarray(spans, dtype=float)
+        gyro, enc = spans[..., 0], spans[..., 1]
+        var[..., 0] = speed_sd(v, enc, noise) ** 2 * (enc / dt)
+        var[..., 1:] = noise.gyro_sd**2 * (gyro / dt)[..., None]
     return var.reshape(dt.shape[:-1] + (-1,))
 
 
-def input_covariance(v, dt, noise: MotionNoise) -> np.ndarray:
+def input_covariance(v, dt, noise: MotionNoise, spans=None) -> np.ndarray:
     """Q_u (4n, 4n) of Eq. (24)."""
-    return np.diag(input_variances(v, dt, noise))
+    return np.diag(input_variances(v, dt, noise, spans))
 
 
 def process_noise(period: float, noise: MotionNoise) -> np.ndarray:
@@ -175,7 +194,7 @@ def motion_step(pose, step: StepInput, noise: MotionNoise):
     :func:`motion_increments` onto their pose instead, which gives the same pose, F and
     ``G Q_u G^T`` (tests/test_motion.py)."""
     x, F, G = predict_pose(pose, step.dt, step.v, step.omega)
-    Q = G @ input_covariance(step.v, step.dt, noise) @ G.T + process_noise(float(np.sum(step.dt)), noise)
+    Q = G @ input_covariance(step.v, step.dt, noise, step.spans) @ G.T + process_noise(float(np.sum(step.dt)), noise)
     return x, F, Q
 
 
@@ -199,8 +218,10 @@ def motion_increments(steps, noise: MotionNoise):
         dt = np.array([steps[j].dt for j in idx], dtype=float).reshape(k, n)
         v = np.array([steps[j].v for j in idx], dtype=float).reshape(k, n)
         w = np.array([steps[j].omega for j in idx], dtype=float).reshape(k, n, 3)
+        spans = np.array([dt[i, :, None].repeat(2, axis=1) if steps[j].spans is None else steps[j].spans
+                          for i, j in enumerate(idx)], dtype=float).reshape(k, n, 2)
         inc[idx], _, G = predict_poses(np.zeros((k, 6)), dt, v, w)
-        Q[idx] = (G * input_variances(v, dt, noise)[:, None, :]) @ np.swapaxes(G, 1, 2) \
+        Q[idx] = (G * input_variances(v, dt, noise, spans)[:, None, :]) @ np.swapaxes(G, 1, 2) \
             + process_noise(1.0, noise)[None] * dt.sum(axis=1)[:, None, None]
     return inc, 0.5 * (Q + np.swapaxes(Q, 1, 2))
 
@@ -224,10 +245,11 @@ class IncrementsAhead:
         return None
 
 
-def increment_of(dt, v, omega, noise: MotionNoise):
+def increment_of(dt, v, omega, noise: MotionNoise, spans=None):
     """One step's increment and its symmetric covariance, ``(inc (1, 6), Q (1, 6, 6))``: the
     same arithmetic as :class:`IncrementsAhead`, for inputs that were not prepared."""
-    step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega))
+    step = StepInput(0.0, float(np.sum(dt)), np.asarray(dt), np.asarray(v), np.asarray(omega),
+                     None if spans is None else np.asarray(spans))
     return motion_increments([step], noise)
 
 
@@ -255,24 +277,43 @@ def _reading_index(stamps: np.ndarray, t_end: np.ndarray) -> np.ndarray:
     return np.minimum(idx, len(stamps) - 1)
 
 
+def _reading_intervals(stamps: np.ndarray) -> np.ndarray:
+    """Length (s) of the interval each reading covers, ``stamps[i] - stamps[i-1]``; the
+    first reading's is taken as the second's (as :func:`encoder_speeds` does its speed)."""
+    if len(stamps) < 2:
+        return np.ones(len(stamps))
+    tau = np.empty(len(stamps))
+    tau[1:] = np.diff(stamps)
+    tau[0] = tau[1]
+    return tau
+
+
 def inputs_between(edges, imu_t, imu_gyro, enc_t, enc_speed) -> list[StepInput]:
     """StepInputs for the consecutive intervals of ``edges`` (s, increasing).
 
     Each interval is cut at the IMU stamps inside it; every piece takes the gyro reading
-    and encoder speed that cover it (zero-order hold of the tick means).
+    and encoder speed that cover it (zero-order hold of the tick means), and the lengths
+    of those readings' intervals (``spans``; a piece within 1 ns of its reading's length is
+    the whole reading and gets that length exactly).
     """
     edges = np.asarray(edges, dtype=float)
     imu_t = np.asarray(imu_t, dtype=float)
+    enc_t = np.asarray(enc_t, dtype=float)
     inner = imu_t[(imu_t > edges[0]) & (imu_t < edges[-1])]
     cuts = np.unique(np.concatenate([edges, inner]))
     cuts = cuts[np.concatenate([[True], np.diff(cuts) > 1e-9])]  # stamps within 1 ns of an edge
     ends = cuts[1:]
-    gyro = np.asarray(imu_gyro)[_reading_index(imu_t, ends)]
-    speed = np.asarray(enc_speed)[_reading_index(np.asarray(enc_t, dtype=float), ends)]
+    i_imu, i_enc = _reading_index(imu_t, ends), _reading_index(enc_t, ends)
+    gyro = np.asarray(imu_gyro)[i_imu]
+    speed = np.asarray(enc_speed)[i_enc]
     dt = np.diff(cuts)
+    spans = np.stack([_reading_intervals(imu_t)[i_imu], _reading_intervals(enc_t)[i_enc]], axis=1)
+    whole = np.abs(spans - dt[:, None]) <= 1e-9
+    spans[whole] = np.broadcast_to(dt[:, None], spans.shape)[whole]
+    spans = np.maximum(spans, dt[:, None])  # a piece held past its reading (before the first) is all its own
     # piece j covers (cuts[j], cuts[j+1]]; edge i sits at cuts[pos[i]]
     pos = np.searchsorted(cuts, edges - 1e-9)
-    return [StepInput(float(a), float(b), dt[i0:i1], speed[i0:i1], gyro[i0:i1])
+    return [StepInput(float(a), float(b), dt[i0:i1], speed[i0:i1], gyro[i0:i1], spans[i0:i1])
             for a, b, i0, i1 in zip(edges[:-1], edges[1:], pos[:-1], pos[1:])]
 
 

@@ -65,9 +65,10 @@ class PendingMotion:
         self.inc, self.cov = np.zeros(6), np.zeros((6, 6))
         self.step = None  # which prepared step's accumulation this is, if any
 
-    def add(self, dt, v, omega) -> None:
+    def add(self, dt, v, omega, spans=None) -> None:
         """Compose one step's increment (sub-steps ``dt`` (n,) s, speeds ``v`` (n,) m/s,
-        gyro rates ``omega`` (n, 3) rad/s) onto the pending motion. Raises FilterDiverged
+        gyro rates ``omega`` (n, 3) rad/s, their readings' intervals ``spans`` (n, 2) s or
+        None, :class:`~.motion.StepInput`) onto the pending motion. Raises FilterDiverged
         on a non-finite increment."""
         prep = self.prepared
         j = prep.ahead.take(dt) if prep is not None else None
@@ -81,7 +82,7 @@ class PendingMotion:
             if j is not None:
                 dx, Q = prep.ahead.inc[j : j + 1], prep.ahead.Q[j : j + 1]  # the step's own increment
             else:
-                dx, Q = increment_of(dt, v, omega, self.noise)
+                dx, Q = increment_of(dt, v, omega, self.noise, spans)
             if not self.empty:
                 dx, Q = compose_gaussian(self.inc[None], self.cov[None], dx, Q)
             if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(Q))):

@@ -1,7 +1,8 @@
 """Run any registered filter over a Run's event stream and collect :class:`Estimates`.
 
 A filter class in ``FILTERS`` provides: ``name``, ``Settings`` (a settings dataclass with
-a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega)``,
+a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega, spans)`` (a step's
+:class:`~.motion.StepInput` fields),
 ``update_frame(mast, ids, z)`` (returning the frame's ``ekf_core.FrameStats``),
 ``prepare(events)`` (what it computes ahead for a Run's events), and the read-outs of
 :class:`.readout.AnchoredPoses` (``pose_later()`` tokens that ``resolve_poses(tokens)``
@@ -116,7 +117,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
             if pending is not None:
                 record(pending)
                 pending = None
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega)
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
             if ev.record:
                 pending = ev.t
         if pending is not None:

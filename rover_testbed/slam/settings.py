@@ -48,6 +48,12 @@ class EkfSettings:
             elif not 0 <= val <= MAX_SETTING:
                 raise InputError(f"filter setting '{f.name}' = {val!r}: must be within 0 to {MAX_SETTING:g} "
                                  "(SI units: m, rad, s)")
+        for name, floor in READING_SD_FLOORS.items():
+            val = getattr(self, name)
+            if val is not None and val < floor:
+                raise InputError(f"filter setting '{name}' = {val!r}: below the {floor:g} (m or rad) a filter needs "
+                                 "(a reading without noise makes its innovation covariance singular); use at least "
+                                 f"{floor:g}, or none for the Run's own")
         if self.gate_probability is not None and not 0.0 < self.gate_probability < 1.0:
             raise InputError(f"filter setting 'gate_probability' = {self.gate_probability!r}: must be in (0, 1), or none to disable the gate")
 
@@ -55,6 +61,14 @@ class EkfSettings:
         return asdict(self)
 
 
+# The least noise a filter assumes on a camera or mast reading (no paper equation covers
+# noise-free readings: a landmark's first re-observation would have a singular innovation
+# covariance); far below the paper's 1 m and 4 deg. A Run's own SD below it is raised to
+# it (ekf.py); a setting below it is refused.
+RANGE_SD_FLOOR = 1e-3  # m
+ANGLE_SD_FLOOR = 1e-4  # rad, on azimuth, elevation and the mast angles
+READING_SD_FLOORS = {"range_sd": RANGE_SD_FLOOR, "azimuth_sd": ANGLE_SD_FLOOR, "elevation_sd": ANGLE_SD_FLOOR,
+                     "mast_sd": ANGLE_SD_FLOOR}
 PERIOD_RANGE_S = (1e-3, 1e4)  # a filter period outside this is a typo, not a design
 MAX_SETTING = 1e6  # no SD or fraction in SI units is this large; squares must stay finite
 _OPTIONAL = {"gate_probability", "gyro_sd", "encoder_sd", "mast_sd", "range_sd", "azimuth_sd", "elevation_sd"}

@@ -262,8 +262,8 @@ class SubmapSlam(JoiningFilter):
     def _motion(self):
         return self.local.motion
 
-    def predict(self, dt, v, omega) -> None:
-        self.local.predict(dt, v, omega)
+    def predict(self, dt, v, omega, spans=None) -> None:
+        self.local.predict(dt, v, omega, spans)
 
     def update_frame(self, mast, ids, z):
         stats = self.local.update_frame(mast, ids, z)
