@@ -301,7 +301,7 @@ TABLE_ROWS = (
     ("rejected_readings", "gated readings"),
     ("diverged", "diverged"),
     ("wall_time_s", "wall time (s)"),
-    ("step_time_ms_median", "median step (ms)"),
+    ("step_time_ms_median", "median step, most predict only (ms)"),
 )
 
 
@@ -598,7 +598,9 @@ def _print_stress(report, run=None, folder=None) -> None:
     if report is not None:
         print("wrote " + " and ".join(report["files"]))
         if report["completed"] and not any(f.endswith(".png") for f in report["files"]):
-            print("no stress.png: the figure needs matplotlib (pip install -e '.[figures]')")
+            from .paths import extra_install_hint
+
+            print(f"no stress.png: the figure needs matplotlib ({extra_install_hint('figures')})")
 
 
 def _add_scenario_args(p, *, duration=True, scenario="paper"):
@@ -658,13 +660,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_viewer_args(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("view", help="record a Run and its Estimates for the Rerun viewer")
+    p = sub.add_parser("view", help="record a Run and its Estimates for the Rerun viewer",
+                       usage="%(prog)s RUN [EST ...] [--rrd FILE.rrd] [--spawn | --connect URL] [--camera-images] "
+                             "(at least one of --rrd, --spawn, --connect)")
     _add_run_and_estimates_args(p)
     _add_viewer_args(p)
     p.add_argument("--camera-images", action="store_true", help="render the mast camera's view at each frame (slow; needs EGL)")
     p.set_defaults(func=cmd_view)
 
-    p = sub.add_parser("figures", help="PNG figures like the paper's Figs. 5-14")
+    p = sub.add_parser("figures", help="PNG figures like the paper's Figs. 5-14", usage="%(prog)s RUN EST [EST ...] [--out DIR]")
     _add_run_and_estimates_args(p)
     p.add_argument("--out", default="figures", help="output folder (default: figures)")
     p.set_defaults(func=cmd_figures)

@@ -33,3 +33,12 @@ def physics_rate_hz() -> float:
     option = ET.parse(scene).getroot().find("option")
     timestep = float(option.get("timestep", 0.002)) if option is not None else 0.002  # MuJoCo's default
     return 1.0 / timestep
+
+
+def extra_install_hint(extra: str) -> str:
+    """The command that installs optional extra ``extra`` into this interpreter, from this
+    checkout (an editable install, as the README's)."""
+    import shlex
+    import sys
+
+    return f"{shlex.quote(sys.executable)} -m pip install -e {shlex.quote(f'{REPO_ROOT}[{extra}]')}"

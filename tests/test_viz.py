@@ -386,7 +386,14 @@ def test_a_full_disk_leaves_the_old_figure_set_whole(short, tmp_path, monkeypatc
 def test_figures_need_matplotlib(short, tmp_path, monkeypatch):
     run, est = short
     monkeypatch.setitem(sys.modules, "matplotlib", None)
-    with pytest.raises(InputError, match=r"pip install -e '\.\[figures\]'"):
+    import re
+    import shlex
+
+    from rover_testbed.paths import REPO_ROOT
+
+    # this interpreter's pip, from this checkout: a plain `pip` may be another Python's
+    hint = f"{shlex.quote(sys.executable)} -m pip install -e {shlex.quote(f'{REPO_ROOT}[figures]')}"
+    with pytest.raises(InputError, match=re.escape(hint)):
         write_figures(run, [est], tmp_path)
 
 

@@ -63,7 +63,9 @@ def _mpl():
         import matplotlib  # noqa: F401
         from matplotlib.figure import Figure
     except ImportError:
-        raise InputError("figures need matplotlib: pip install -e '.[figures]'") from None
+        from ..paths import extra_install_hint
+
+        raise InputError(f"figures need matplotlib: {extra_install_hint('figures')}") from None
     return Figure
 
 
