@@ -362,8 +362,7 @@ class _LiveView:
     def __init__(self, args, scenario):
         from .viz import recording as viz
 
-        if args.spawn and args.connect:
-            raise InputError("--spawn and --connect both name a viewer; choose one")
+        viz.check_one_viewer(args.spawn, args.connect)
         self.viz = viz
         self.url = viz.spawn_viewer() if args.spawn else viz.viewer_url(args.connect)  # fail fast
         self.scenario = scenario
@@ -441,14 +440,18 @@ def cmd_view(args):
 
 def cmd_figures(args):
     from .viz import write_figures
+    from .viz.figures import remove_stale_figures
 
     if not args.estimates:
         raise InputError("figures: give the Run and at least one Estimates file (from `rover-testbed slam RUN "
                          "--out EST.npz`); the figures compare estimates with the truth")
     _check_out(args.out, "--out", folder=True)
     run, estimates = _load_run_and_estimates(args)
-    for path in write_figures(run, estimates, args.out):
+    written = write_figures(run, estimates, args.out)
+    for path in written:
         print(f"wrote {path}")
+    for path in remove_stale_figures(args.out, written):
+        print(f"removed {path} (of a filter not in this call)")
 
 
 MAX_SEEDS = 10_000  # a few seconds each on the paper scenario: the Monte Carlo of a long day
@@ -785,6 +788,13 @@ def _main(argv) -> int:
         return _leave(143, "terminated")
     except KeyboardInterrupt:
         return _leave(130, "interrupted")
+    except BaseException:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
+        if not _viewer_stream_open():
+            raise
+        import traceback
+
+        traceback.print_exc()
+        return _leave(1, "", hard=True)
     return 0
 
 
@@ -798,8 +808,11 @@ def _leave(code: int, line: str, hard: bool = False) -> int:
     if line:
         print(f"rover-testbed: {line}", file=sys.stderr)
     if hard or _viewer_stream_open():
-        sys.stdout.flush()
-        sys.stderr.flush()
+        import contextlib
+
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError):  # a reader gone (BrokenPipeError): nothing more to say
+                stream.flush()
         os._exit(code)
     return code
 

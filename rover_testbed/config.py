@@ -4,7 +4,7 @@ A scenario file has top-level keys ``name``, ``description``, ``seed`` (sensor n
 ``world_seed`` (terrain and landmarks), ``duration_s``, ``gravity_m_s2`` and the tables
 ``[terrain]``, ``[path]``, ``[landmarks]``, ``[mast]``, ``[imu]``, ``[encoders]``,
 ``[mast_sensor]``, ``[camera]``. Degrees appear only here, where people type them; they
-become radians where they are used (``sim.sensors.sensor_noise``, ``sim.controller``). Every key is optional; defaults are the paper's
+become radians where they are used (e.g. ``sim.sensors.sensor_noise``, ``sim.controller``). Every key is optional; defaults are the paper's
 (Table 1). Unknown keys are errors, so a typo never passes silently.
 """
 
@@ -385,9 +385,10 @@ def _check_heightmap_keys(t: TerrainConfig) -> None:
     for name, used_by in HEIGHTMAP_KEYS.items():
         if getattr(t, name) != getattr(default, name) and kind != used_by:
             this = f"a {kind} heightmap" if kind else "a preset"
-            fix = f"set terrain.params.{name} instead" if not kind and name in PARAM_RANGES else "remove it"
-            raise InputError(f"terrain.{name}: applies to a {used_by} heightmap only, and this terrain is {this}; "
-                             f"{fix}")
+            # a Run of an earlier version may hold one: removing it gives that Run's terrain again
+            own = f" (a preset's own is terrain.params.{name})" if not kind and name in PARAM_RANGES else ""
+            raise InputError(f"terrain.{name}: applies to a {used_by} heightmap only and has no effect on {this}; "
+                             f"remove it{own}")
 
 
 def parse_scenario(text: str, where: str, check: bool = True) -> Scenario:

@@ -127,11 +127,11 @@ def test_numbers_out_of_range(capsys, tmp_path, argv, match):
     ('[terrain]\nheightmap = "h.png"\nsize_m = [0.0, 0.0]\nheight_range_m = [0.0, 1.0]\n', "positive"),
     ('[terrain]\nheightmap = "h.png"\nsize_m = [9.0, 9.0]\nheight_range_m = [1.0, 0.0]\n', "lo <= hi"),
     # keys the chosen terrain would ignore
-    ("[terrain]\nsize_m = [300.0, 300.0]\n", "terrain.size_m: applies to a .png heightmap only, and this terrain "
-                                            "is a preset; set terrain.params.size_m instead"),
-    ("[terrain]\nresolution_m = 1.0\n", "set terrain.params.resolution_m instead"),
+    ("[terrain]\nsize_m = [300.0, 300.0]\n", "terrain.size_m: applies to a .png heightmap only and has no effect "
+                                            "on a preset; remove it (a preset's own is terrain.params.size_m)"),
+    ("[terrain]\nresolution_m = 1.0\n", "(a preset's own is terrain.params.resolution_m)"),
     ("[terrain]\nheight_range_m = [0.0, 50.0]\n", "height_range_m: applies to a .png heightmap only"),
-    ('[terrain]\nheightmap = "flat.npy"\nsize_m = [9.0, 9.0]\n', "this terrain is a .npy heightmap; remove it"),
+    ('[terrain]\nheightmap = "flat.npy"\nsize_m = [9.0, 9.0]\n', "no effect on a .npy heightmap; remove it"),
     ('[terrain]\nheightmap = "h.png"\nsize_m = [9.0, 9.0]\nheight_range_m = [0.0, 1.0]\nresolution_m = 0.5\n',
      "resolution_m: applies to a .npy heightmap only"),
     ("[camera]\nrange_max_m = 5000.0\n", "camera.range_max_m"),

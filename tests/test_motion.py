@@ -174,3 +174,22 @@ def test_the_pose_uncertainty_does_not_depend_on_the_filter_period():
         np.testing.assert_allclose(sd[period], sd[0.2], rtol=0.05)
     steps = motion.step_inputs(run, 0.2)  # the default period: every piece is its whole reading
     assert all(np.array_equal(st.spans, np.repeat(st.dt[:, None], 2, axis=1)) for st in steps)
+
+
+@pytest.mark.parametrize("enc_hz", [15.0, 40.0])
+def test_pieces_of_every_reading_add_its_own_variance(enc_hz):
+    """Readings at another rate than the IMU's (a Run made elsewhere): the steps are cut at
+    both readings' stamps, and the pieces of each whole reading add sigma^2 tau^2."""
+    imu_t = np.arange(1, 41) * 0.05
+    enc_t = np.arange(1, int(2.0 * enc_hz) + 1) / enc_hz
+    edges = np.arange(0, 10) * 0.2  # steps of 0.2 s up to 1.8 s
+    steps = motion.inputs_between(edges, imu_t, np.zeros((40, 3)), enc_t, np.full(len(enc_t), 0.3))
+    dt = np.concatenate([st.dt for st in steps])
+    var = np.concatenate([motion.input_variances(st.v, st.dt, NOISE, st.spans).reshape(-1, 4) for st in steps])
+    ends = np.cumsum(dt)
+    for stamps, col, sd in ((enc_t, 0, lambda tau: motion.speed_sd(0.3, tau, NOISE)), (imu_t, 1, lambda tau: 1e-3)):
+        for a, b in zip(stamps[:-1], stamps[1:]):
+            if b > edges[-1] + 1e-9:
+                break
+            inside = (ends > a + 1e-9) & (ends <= b + 1e-9)
+            assert np.isclose(np.sum(var[inside, col] * dt[inside] ** 2), (sd(b - a) * (b - a)) ** 2, rtol=1e-9)

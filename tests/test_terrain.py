@@ -71,10 +71,16 @@ def test_a_heightmap_too_big_or_too_fine_is_refused_before_it_is_read(tmp_path, 
     from rover_testbed import terrain
 
     np.save(tmp_path / "h.npy", np.zeros((12, 11)))
+    Image.fromarray(np.zeros((12, 11), np.uint16)).save(tmp_path / "h.png")
     monkeypatch.setattr(terrain, "MAX_CELLS", 100)  # 11 x 10 cells
+
+    def no_reading(*args, **kwargs):
+        raise AssertionError("the heights were read")
+
+    monkeypatch.setattr(np, "load", no_reading)
+    monkeypatch.setattr(Image.Image, "load", no_reading)
     with pytest.raises(InputError, match="11 x 12 heights is more than the 100 cells"):
         load_heightmap(tmp_path / "h.npy", (0, 0))
-    Image.fromarray(np.zeros((12, 11), np.uint16)).save(tmp_path / "h.png")
     with pytest.raises(InputError, match="11 x 12 heights"):
         load_heightmap(tmp_path / "h.png", (0, 0), size_m=(10.0, 11.0), height_range_m=(0.0, 1.0))
     monkeypatch.undo()

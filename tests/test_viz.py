@@ -354,7 +354,12 @@ def test_coinciding_filters_both_show_and_a_folder_holds_one_set(short, tmp_path
             rgb = np.array([int(FILTER_COLORS[i][k:k + 2], 16) for k in (1, 3, 5)])
             assert (np.abs(px - rgb).sum(axis=2) < 40).sum() > 100, (name, i)  # both colours drawn, not hidden
     (out / "notes.png").write_bytes(b"mine")
-    write_figures(run, [est], out)
+    from rover_testbed.viz.figures import remove_stale_figures
+
+    written = write_figures(run, [est], out)
+    assert len(list(out.glob("*twin*"))) == 3  # written alone, the folder keeps the others
+    assert [p.name for p in remove_stale_figures(out, written)] == [
+        "fig06_map_twin.png", "fig07_position_error_twin.png", "fig08_attitude_error_twin.png"]
     assert not list(out.glob("*twin*")) and (out / "notes.png").read_bytes() == b"mine"
 
 

@@ -102,8 +102,9 @@ def _check_on_ground(terrain, pos, t: float) -> None:
 
 @contextlib.contextmanager
 def _mujoco_warnings():
-    """Collect MuJoCo's warnings (it prints them otherwise) into the list yielded; those
-    left unreported by the end are printed to stderr, one line each."""
+    """Collect MuJoCo's warnings (it prints them otherwise) into the list yielded; after a
+    simulation that succeeds, they are printed to stderr, one line each (after one that
+    fails, its error is the one line)."""
     said: list[str] = []
     before = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(said.append)
@@ -111,16 +112,17 @@ def _mujoco_warnings():
         yield said
     finally:
         mujoco.set_mju_user_warning(before)
-        for msg in said:
-            print(f"MuJoCo: {msg}", file=sys.stderr)
+    for msg in said:
+        print(f"MuJoCo: {msg}", file=sys.stderr)
 
 
 def _unstable(what: str, said: list, hint: str = UNSTABLE_HINT) -> InputError:
-    """The error for a physics blow-up, with MuJoCo's own words if it said any (then
-    consumed: the error reports them)."""
+    """The error for a physics blow-up, with MuJoCo's own words if it said any: the
+    warning of its reset (bad qpos / qvel / qacc) before any other."""
+    resets = [msg for msg in said if re.search(r"\bQ(POS|VEL|ACC)\b", msg)]
+    first = (resets or said or [""])[0]
     # MuJoCo's "Time = ..." counts the settling before t = 0 too: left out
-    why = f" (MuJoCo: {re.sub(r' Time = [^ ]*$', '', said[0]).rstrip('.')})" if said else ""
-    said.clear()
+    why = f" (MuJoCo: {re.sub(r' Time = [^ ]*$', '', first).rstrip('.')})" if first else ""
     return InputError(f"{what}{why}; {hint}")
 
 

@@ -56,11 +56,13 @@ class MotionNoise:
 
     A reading's error is one value over its interval ``tau``: where filter steps (or camera
     frames) cut a reading into pieces, each piece of length ``dt`` gets the reading's
-    variance times ``tau / dt`` (:func:`input_variances`), so that the pieces together add
-    the reading's own ``sigma^2 tau^2`` (exact where the Jacobian is constant over the
-    reading; the correlation between pieces in different steps is not kept). A piece that
-    is its whole reading, as with the default 0.2 s period and 20 Hz readings, gets the
-    reading's variance as it is.
+    variance times ``tau / dt`` (:func:`input_variances`), so that all the pieces of a
+    reading together add its own ``sigma^2 tau^2`` (where the Jacobian is constant over the
+    reading; the correlation between pieces in different steps is not kept, and a reading
+    cut by the first or last step edge, or a step ending within a reading, is counted
+    conservatively, up to ``tau / dt`` times its share). A piece that is its whole reading,
+    as with the default 0.2 s period and 20 Hz readings, gets the reading's variance as it
+    is.
     * ``process_pos_sd`` (m/sqrt(s)), ``process_ang_sd`` (rad/sqrt(s)): small random-walk
       process noise Q of Eq. (21), ``Q = diag(pos^2 I3, ang^2 I3) * dT``.
     """
@@ -166,15 +168,12 @@ def input_variances(v, dt, noise: MotionNoise, spans=None) -> np.ndarray:
     gyro and encoder reading intervals of each sub-step (:class:`StepInput`); a piece of a
     reading gets its variance times ``span / dt`` (:class:`MotionNoise`)."""
     v, dt = np.asarray(v, dtype=float), np.asarray(dt, dtype=float)
+    spans = np.repeat(dt[..., None], 2, axis=-1) if spans is None else np.asarray(spans, dtype=float)
+    gyro, enc = spans[..., 0], spans[..., 1]
     var = np.empty(dt.shape + (N_INPUT,))
-    if spans is None:
-        var[..., 0] = speed_sd(v, dt, noise) ** 2
-        var[..., 1:] = noise.gyro_sd**2
-    else:
-        spans = np.asarray(spans, dtype=float)
-        gyro, enc = spans[..., 0], spans[..., 1]
-        var[..., 0] = speed_sd(v, enc, noise) ** 2 * (enc / dt)
-        var[..., 1:] = noise.gyro_sd**2 * (gyro / dt)[..., None]
+    # a piece held past its reading (before the first one) gets the reading's variance as it is
+    var[..., 0] = speed_sd(v, enc, noise) ** 2 * np.maximum(enc / dt, 1.0)
+    var[..., 1:] = noise.gyro_sd**2 * np.maximum(gyro / dt, 1.0)[..., None]
     return var.reshape(dt.shape[:-1] + (-1,))
 
 
@@ -218,7 +217,7 @@ def motion_increments(steps, noise: MotionNoise):
         dt = np.array([steps[j].dt for j in idx], dtype=float).reshape(k, n)
         v = np.array([steps[j].v for j in idx], dtype=float).reshape(k, n)
         w = np.array([steps[j].omega for j in idx], dtype=float).reshape(k, n, 3)
-        spans = np.array([dt[i, :, None].repeat(2, axis=1) if steps[j].spans is None else steps[j].spans
+        spans = np.array([np.repeat(dt[i, :, None], 2, axis=1) if steps[j].spans is None else steps[j].spans
                           for i, j in enumerate(idx)], dtype=float).reshape(k, n, 2)
         inc[idx], _, G = predict_poses(np.zeros((k, 6)), dt, v, w)
         Q[idx] = (G * input_variances(v, dt, noise, spans)[:, None, :]) @ np.swapaxes(G, 1, 2) \
@@ -291,15 +290,16 @@ def _reading_intervals(stamps: np.ndarray) -> np.ndarray:
 def inputs_between(edges, imu_t, imu_gyro, enc_t, enc_speed) -> list[StepInput]:
     """StepInputs for the consecutive intervals of ``edges`` (s, increasing).
 
-    Each interval is cut at the IMU stamps inside it; every piece takes the gyro reading
-    and encoder speed that cover it (zero-order hold of the tick means), and the lengths
-    of those readings' intervals (``spans``; a piece within 1 ns of its reading's length is
-    the whole reading and gets that length exactly).
+    Each interval is cut at the IMU and encoder stamps inside it; every piece takes the
+    gyro reading and encoder speed that cover it (zero-order hold of the tick means), and
+    the lengths of those readings' intervals (``spans``; a piece within 1 ns of its
+    reading's length is the whole reading and gets that length exactly).
     """
     edges = np.asarray(edges, dtype=float)
     imu_t = np.asarray(imu_t, dtype=float)
     enc_t = np.asarray(enc_t, dtype=float)
-    inner = imu_t[(imu_t > edges[0]) & (imu_t < edges[-1])]
+    stamps = np.concatenate([imu_t, enc_t])  # the same stamps, as the simulator makes them: no extra cuts
+    inner = stamps[(stamps > edges[0]) & (stamps < edges[-1])]
     cuts = np.unique(np.concatenate([edges, inner]))
     cuts = cuts[np.concatenate([[True], np.diff(cuts) > 1e-9])]  # stamps within 1 ns of an edge
     ends = cuts[1:]
@@ -310,7 +310,6 @@ def inputs_between(edges, imu_t, imu_gyro, enc_t, enc_speed) -> list[StepInput]:
     spans = np.stack([_reading_intervals(imu_t)[i_imu], _reading_intervals(enc_t)[i_enc]], axis=1)
     whole = np.abs(spans - dt[:, None]) <= 1e-9
     spans[whole] = np.broadcast_to(dt[:, None], spans.shape)[whole]
-    spans = np.maximum(spans, dt[:, None])  # a piece held past its reading (before the first) is all its own
     # piece j covers (cuts[j], cuts[j+1]]; edge i sits at cuts[pos[i]]
     pos = np.searchsorted(cuts, edges - 1e-9)
     return [StepInput(float(a), float(b), dt[i0:i1], speed[i0:i1], gyro[i0:i1], spans[i0:i1])

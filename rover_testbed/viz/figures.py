@@ -19,7 +19,7 @@ fig14_features_in_state.png        cumulative features added and landmarks in th
 nees.png                           pose NEES with its 95 % chi-square bounds
 =================================  =========================================================
 
-matplotlib is an optional extra (``pip install -e '.[figures]'``); it is imported only here,
+matplotlib is an optional extra (``figures``; the error without it gives the install command); it is imported only here,
 and only the object API is used (no pyplot, no global backend switch).
 """
 
@@ -95,8 +95,7 @@ PER_FILTER = ("fig06_map_*.png", "fig07_position_error_*.png", "fig08_attitude_e
 def write_figures(run, estimates_list, out_dir) -> list[Path]:
     """Write the figures listed in the module doc for ``run`` and every Estimates in
     ``estimates_list`` into ``out_dir`` (created if needed), each file atomically; returns
-    their paths. Per-filter figures there of filters not in ``estimates_list`` (from an
-    earlier call) are removed, so the folder holds one set."""
+    their paths (:func:`remove_stale_figures` then clears an earlier call's others)."""
     from ..slam.estimates import check_matches_run
 
     Figure = _mpl()
@@ -121,12 +120,18 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
         if path.is_dir():
             raise InputError(f"figures: '{path}' is a folder; remove it or choose another --out")
     write_together(paths)  # a full disk on the fourth leaves the old set whole
-    written = {path for path, _ in paths}
-    for pattern in PER_FILTER:  # an earlier call's figures of filters not in this one: not this set
-        for old in out.glob(pattern):
-            if old not in written and old.is_file():
-                old.unlink()
     return [path for path, _ in paths]
+
+
+def remove_stale_figures(out_dir, written) -> list[Path]:
+    """Remove the per-filter figures in ``out_dir`` that are not among ``written`` (an
+    earlier call's, of filters not in this one), so the folder holds one set; returns
+    them."""
+    keep = {Path(p) for p in written}
+    stale = sorted(p for pattern in PER_FILTER for p in Path(out_dir).glob(pattern) if p not in keep and p.is_file())
+    for p in stale:
+        p.unlink()
+    return stale
 
 
 def _subtitle(run) -> str:

@@ -710,7 +710,14 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout: float = 10.0) -> str:
                      "save a recording with --rrd FILE instead")
 
 
-_viewer_streams: set[int] = set()  # ids of the recordings with a viewer's gRPC sink not yet closed
+# the recordings with a viewer's gRPC sink not yet closed, held here: freeing one waits for its viewer
+_viewer_streams: list = []
+
+
+def check_one_viewer(spawn: bool, connect_url: str | None) -> None:
+    """InputError if both ``--spawn`` and ``--connect`` are given."""
+    if spawn and connect_url is not None:
+        raise InputError("--spawn and --connect both name a viewer; choose one")
 
 
 def open_viewer_stream(rec: rr.RecordingStream, url: str, blueprint) -> None:
@@ -720,7 +727,7 @@ def open_viewer_stream(rec: rr.RecordingStream, url: str, blueprint) -> None:
         sink = rr.GrpcSink(url)
     except RuntimeError as exc:  # an endpoint rerun cannot parse
         raise InputError(f"viewer at {url}: {_first_line(exc)}; use rerun+http://HOST:PORT/proxy") from None
-    _viewer_streams.add(id(rec))
+    _viewer_streams.append(rec)
     rec.set_sinks(sink, default_blueprint=blueprint)
 
 
@@ -752,8 +759,7 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     """
     if rrd_path is None and not spawn and connect_url is None:
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
-    if spawn and connect_url is not None:
-        raise InputError("--spawn and --connect both name a viewer; choose one")
+    check_one_viewer(spawn, connect_url)
     from ..slam.estimates import check_matches_run
 
     estimates = list(estimates)
@@ -823,7 +829,7 @@ def flush_to_viewer(rec: rr.RecordingStream, url: str, saved=None) -> None:
         raise ViewerStalled(f"viewer at {url}: streaming failed ({_first_line(failed[0])}){kept}")
     if sender.is_alive():
         raise ViewerStalled(f"viewer at {url}: it took the connection but does not answer{kept}")
-    _viewer_streams.discard(id(rec))
+    _viewer_streams[:] = [r for r in _viewer_streams if r is not rec]
 
 
 # -- live streaming -----------------------------------------------------------------------------
