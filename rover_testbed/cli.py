@@ -324,7 +324,7 @@ def _write_report(path, run, summaries):
 
     scenario = parse_scenario(run.scenario_toml, "run", check=False)
     report = {"scenario": scenario.name, "seed": run.seed, "world_seed": run.world_seed,
-              "version": __version__, "filters": summaries}
+              "version": __version__, "mujoco": run.extra.get("mujoco_version"), "filters": summaries}
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(report, indent=2))
     print(f"wrote {path}")
@@ -788,6 +788,10 @@ def _main(argv) -> int:
         return _leave(143, "terminated")
     except KeyboardInterrupt:
         return _leave(130, "interrupted")
+    except ImportError as exc:
+        if "mujoco" not in f"{exc.name} {exc}".lower():
+            raise
+        return _leave(2, f"error: {_mujoco_import_fault(exc)}")
     except BaseException:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
         if not _viewer_stream_open():
             raise
@@ -796,6 +800,23 @@ def _main(argv) -> int:
         traceback.print_exc()
         return _leave(1, "", hard=True)
     return 0
+
+
+def _mujoco_import_fault(exc: ImportError) -> str:
+    """One line for a MuJoCo that cannot be imported, with the command that repairs it in
+    this interpreter."""
+    import shlex
+
+    from .paths import REPO_ROOT
+
+    pip = f"{shlex.quote(sys.executable)} -m pip"
+    if isinstance(exc, ModuleNotFoundError) and exc.name == "mujoco":
+        return f"MuJoCo is not installed in this environment; install rover-testbed's dependencies: {pip} install -e {shlex.quote(str(REPO_ROOT))}"
+    # e.g. MuJoCo 3 upgraded in place to 4, which split the package: mujoco-core is missing
+    why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    why = re.split(r"\.?\s+Repair\b", why)[0].rstrip(":.")  # its own fix is the one below
+    return (f"MuJoCo cannot be imported ({why}); repair this environment with "
+            f"{pip} install --force-reinstall --no-deps mujoco mujoco-core mujoco-studio")
 
 
 def _leave(code: int, line: str, hard: bool = False) -> int:
@@ -808,8 +829,6 @@ def _leave(code: int, line: str, hard: bool = False) -> int:
     if line:
         print(f"rover-testbed: {line}", file=sys.stderr)
     if hard or _viewer_stream_open():
-        import contextlib
-
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(OSError):  # a reader gone (BrokenPipeError): nothing more to say
                 stream.flush()

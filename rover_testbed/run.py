@@ -36,7 +36,8 @@ terrain_heights        (R, C)      terrain height grid (m); row i at y0 + i*res,
 ``scenario_toml`` (the resolved scenario as TOML text), ``geometry`` (r_w, B, wheelbase,
 mast offset d, stick length L_a, as read from the compiled MJCF), ``noise`` (the sensor
 standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0] (m) and
-``terrain_resolution`` (m).
+``terrain_resolution`` (m), and ``extra``: ``physics_wall_s`` (s) and ``mujoco_version``
+(the MuJoCo release that made the Run: another one gives other trajectories).
 """
 
 from __future__ import annotations

@@ -152,3 +152,38 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
     assert time.monotonic() - start < 5.0  # not the 30 s the running tasks would take
     assert signal.getsignal(signal.SIGINT) is before  # the parent's own, as it was (ignored in a background job)
     assert set(multiprocessing.active_children()) <= others  # stopped and reaped
+
+
+@pytest.mark.parametrize("fake, said", [
+    (None, "MuJoCo is not installed in this environment; install rover-testbed's dependencies: "),
+    # what MuJoCo 4 says after a MuJoCo 3 was upgraded in place (pip install -U mujoco)
+    ("raise ImportError(\"The 'mujoco' package is installed, but its core bindings ('mujoco-core') are missing. "
+     "Repair your environment with:\\n  pip install --force-reinstall --no-deps mujoco mujoco-core\")",
+     "MuJoCo cannot be imported (The 'mujoco' package is installed, but its core bindings ('mujoco-core') are "
+     "missing); repair this environment with "),
+])
+def test_a_mujoco_that_cannot_be_imported_gets_one_line_with_its_repair(tmp_path, fake, said):
+    import subprocess
+    import sys
+
+    if fake is None:  # no mujoco at all
+        code = "import sys; sys.modules['mujoco'] = None"
+    else:
+        (tmp_path / "mujoco").mkdir()
+        (tmp_path / "mujoco" / "__init__.py").write_text(fake + "\n")
+        code = f"import sys; sys.path.insert(0, {str(tmp_path)!r})"
+    code += "; from rover_testbed.cli import main; sys.exit(main(['simulate', '--quiet', '--out', 'r.npz']))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.count("\n") == 1 and done.stderr.startswith(f"rover-testbed: error: {said}"), done.stderr
+    assert f"{sys.executable} -m pip install" in done.stderr and not (tmp_path / "r.npz").exists()
+
+
+def test_a_run_and_its_report_record_the_mujoco_that_made_it(files, tmp_path):
+    import json
+
+    import mujoco
+
+    assert load_run(files["run"]).extra["mujoco_version"] == mujoco.__version__
+    assert main(["slam", str(files["run"]), "--quiet", "--report", str(tmp_path / "r.json")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["mujoco"] == mujoco.__version__

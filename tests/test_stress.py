@@ -115,6 +115,17 @@ def test_another_plan_in_the_folder_is_refused(whole, tmp_path, capsys):
     assert "scenario (duration_s 10.0 there, 11.0 here);" in err
 
 
+def test_a_node_with_another_mujoco_does_not_join_the_folder(whole, tmp_path, capsys, monkeypatch):
+    """The same seeds give other trajectories on another MuJoCo release: its cases are not mixed in."""
+    plan = json.loads((whole / "plan.json").read_text())
+    import mujoco
+
+    assert plan["mujoco"] == mujoco.__version__
+    monkeypatch.setattr(stress_mod, "mujoco_version", lambda: "2.0.0")
+    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
+    assert f'MuJoCo version (its physics gives other trajectories) (there: "{mujoco.__version__}", here: "2.0.0")' in err
+
+
 def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
     _fails(capsys, ["stress", "--new-worlds", "--world-seed", "3", "--out", str(tmp_path / "s"), *SHORT],
            match="--world-seed and --new-worlds")

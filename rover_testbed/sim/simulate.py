@@ -256,5 +256,5 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
         landmarks=world.landmarks, path=world.path.points, terrain_heights=world.terrain.heights.astype(np.float32),
         geometry=geom, noise=noise, seed=s.seed, world_seed=s.world_seed, scenario_toml=s.to_toml(),
         terrain_origin=tuple(world.terrain.origin), terrain_resolution=world.terrain.resolution,
-        package_version=__version__, extra={"physics_wall_s": wall},
+        package_version=__version__, extra={"physics_wall_s": wall, "mujoco_version": mujoco.__version__},
     )
