@@ -42,7 +42,7 @@ from .errors import InputError
 from .pool import in_workers
 from .progress import progress_bar
 from .sim import mujoco_version
-from .table2 import FILTER_NAMES, mc_nees, run_seed
+from .table2 import FILTER_NAMES, format_number, mc_nees, run_seed
 
 PLAN_FILE = "plan.json"
 CASES = "cases"
@@ -433,15 +433,8 @@ def reproduce_command(plan: dict, case: dict) -> str | None:
     return plan["reproduce"] + seeds
 
 
-def _num(v, digits: int = 3) -> str:
-    """``v`` to ``digits`` significant digits, but no exponent for large values."""
-    if v is None:
-        return "-"
-    return f"{v:.0f}" if abs(float(f"{v:.{digits}g}")) >= 10**digits else f"{v:.{digits}g}"
-
-
 def _cells(stats: dict, keys, scale: float = 1.0) -> str:
-    return " / ".join("-" if stats[k] is None else _num(scale * stats[k]) for k in keys)
+    return " / ".join("-" if stats[k] is None else format_number(scale * stats[k]) for k in keys)
 
 
 def _seed_span(seeds) -> str:
@@ -473,7 +466,7 @@ def to_markdown(report: dict) -> str:
         out += [f"| {label} | " + " | ".join(_cells(scores[n][f], ("median", "p90", "worst")) for n in names) + " |"
                 for f, label in SPREAD_ROWS]
         out.append("| max position error per axis, x / y / z (m), median | "
-                   + " | ".join(" / ".join(_num(v) for v in scores[n]["position_error_max_m_median"]) for n in names)
+                   + " | ".join(" / ".join(format_number(v) for v in scores[n]["position_error_max_m_median"]) for n in names)
                    + " |")
         out += ["", "## Consistency (Monte Carlo over the cases)", "",
                 "Per time step, the pose NEES averaged over the N completed cases, against the chi-square 95 % "
@@ -481,7 +474,7 @@ def to_markdown(report: dict) -> str:
                 "| filter | mean NEES | 95 % bounds | steps within bounds | cases averaged |", "|---|---|---|---|---|"]
         for n in names:
             mc = scores[n]["mc_nees"]
-            out.append(f"| {n} | {_num(mc['mean'])} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
+            out.append(f"| {n} | {format_number(mc['mean'])} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
                        f"{100 * mc['in_bounds_fraction']:.0f} % of {mc['steps']} | {mc['runs']} |" if mc
                        else f"| {n} | - | - | no step has a NEES | 0 |")
         out += ["", "## Worst cases", "", "Diverged cases first, then by max position error; the command redoes the case.", "",
@@ -490,8 +483,8 @@ def to_markdown(report: dict) -> str:
         for n in names:
             for w in scores[n]["worst_cases"]:
                 command = f"`{w['reproduce']}`" if w["reproduce"] else "-"
-                out.append(f"| {n} | {w['seed']} | {w['world_seed']} | {_num(w['position_error_max_norm_m'])} | "
-                           f"{_num(w['nees_pose_mean'])} | {'yes' if w['diverged'] else 'no'} | {command} |")
+                out.append(f"| {n} | {w['seed']} | {w['world_seed']} | {format_number(w['position_error_max_norm_m'])} | "
+                           f"{format_number(w['nees_pose_mean'])} | {'yes' if w['diverged'] else 'no'} | {command} |")
     else:
         out += ["No case has completed yet."]
     if report["failed"]:

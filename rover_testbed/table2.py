@@ -146,10 +146,12 @@ def complexity(name: str, n, N: int) -> str:
     return per_update if name == "ekf" else f"{per_update}; a join O(N^2 s), N <= {N}, s landmarks shared"
 
 
-def _f(v, digits=3):
+def format_number(v, digits: int = 3) -> str:
+    """``v`` to ``digits`` significant digits, but no exponent for large values (10150 landmark
+    insertions, not 1.015e+04); None as "-"."""
     if v is None:
         return "-"
-    return f"{v:.{digits}g}"
+    return f"{v:.0f}" if abs(float(f"{v:.{digits}g}")) >= 10**digits else f"{v:.{digits}g}"
 
 
 def to_markdown(table: dict) -> str:
@@ -163,7 +165,7 @@ def to_markdown(table: dict) -> str:
         for n in names:
             st = F[n][field]
             med, worst = st["median"], st["worst"]
-            cells.append(f"{_f(med, digits)} / {_f(worst, digits)}")
+            cells.append(f"{format_number(med, digits)} / {format_number(worst, digits)}")
         return cells
 
     rows = [

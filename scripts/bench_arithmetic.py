@@ -47,6 +47,13 @@ def _syrk(n: int, k: int) -> int:
     return n * (n + 1) * k
 
 
+def join_shares(args) -> tuple[int, int]:
+    """``(s, k)`` of a join: the submap's landmarks the global map already holds, of its k."""
+    glob, lm_ids = args[0], [int(i) for i in args[2]]
+    known = set(glob.ids)
+    return sum(1 for i in lm_ids if i in known), len(lm_ids)
+
+
 def kernel_flops(name: str, args, kwargs=None) -> int:
     """Flops of one call of kernel ``name`` with ``args`` and ``kwargs`` (before it runs)."""
     if name == "predict_block":  # rows = F P[r, :], P_rr = rows[:, r] F^T
@@ -74,10 +81,8 @@ def kernel_flops(name: str, args, kwargs=None) -> int:
         return (_block_diag_rows(k, 6) + 2 * n * 36 + _block_diag_rows(k, n) + 2 * 9 * n * n // 3 + 2 * 36 * n
                 + 2 * n * 6 * n + n * n)
     if name == "join":  # transform the submap (Eqs. 50-55), then the constraint filter (Eqs. 56-62)
-        glob, lm_ids = args[0], [int(i) for i in args[2]]
-        N, k = glob.buf.n, len(lm_ids)
-        known = set(glob.ids)
-        s = sum(1 for i in lm_ids if i in known)
+        N = args[0].buf.n
+        s, k = join_shares(args)
         mv = 6 + 3 * k
         flops = 2 * mv * 36 + 2 * mv * 6 * mv + 2 * _block_diag_rows(k, mv) + 2 * mv * 6 * (N - 6)
         if s:
@@ -89,9 +94,11 @@ def kernel_flops(name: str, args, kwargs=None) -> int:
 
 def count(run, name: str, settings=None):
     """``(flops, seconds, calls)`` per kernel of one run of filter ``name`` (exclusive
-    times), up to the final read-out, which runs after the timed part of a run."""
+    times), up to the final read-out, which runs after the timed part of a run, and the
+    ``(s, k)`` of each join (:func:`join_shares`)."""
     flops: dict[str, int] = {}
     calls: dict[str, int] = {}
+    shares: list[tuple[int, int]] = []
     at_read_out: dict[str, float] = {}
 
     def add(kernel, args, kwargs):
@@ -100,10 +107,12 @@ def count(run, name: str, settings=None):
         elif not at_read_out:
             flops[kernel] = flops.get(kernel, 0) + kernel_flops(kernel, args, kwargs)
             calls[kernel] = calls.get(kernel, 0) + 1
+            if kernel == "join":
+                shares.append(join_shares(args))
 
     with instrumented(KERNELS + [READ_OUT], exclusive=True, before=add) as (spent, _calls):
         run_filter(run, name, settings)
-    return flops, dict(at_read_out or spent), calls
+    return flops, dict(at_read_out or spent), calls, shares
 
 
 def best_wall(run, name: str, settings=None, repeat: int = 3) -> float:
@@ -142,20 +151,26 @@ def main(argv=None):
     kernels = [k for _, k in KERNELS]
     print("| filter | " + " | ".join(kernels) + " | total Mflop | vs ekf | wall s (best of 3) | vs ekf | GFlop/s |")
     print("|---" * (len(kernels) + 6) + "|")
-    totals, walls = {}, {}
+    totals, walls, shares = {}, {}, {}
     for name in NAMES:
-        flops, spent, _ = count(run, name)
+        flops, spent, _, shares[name] = count(run, name)
         totals[name], walls[name] = sum(flops.values()), best_wall(run, name)
         cells = [f"{flops[k] / 1e6:.0f} ({1e-9 * flops[k] / spent[k]:.1f})" if flops.get(k) else "-" for k in kernels]
         print(f"| {name} | " + " | ".join(cells) + f" | {totals[name] / 1e6:.0f} | {totals[name] / totals['ekf']:.2f} | "
               f"{walls[name]:.3f} | {walls[name] / walls['ekf']:.2f} | {1e-9 * totals[name] / walls[name]:.1f} |")
+
+    later = shares["bodyfixed"][1:]  # the first join starts the global map: nothing shared
+    if later:
+        s, k = zip(*later)
+        print(f"\nbody-fixed's joins after the first: {min(s)}-{max(s)} of the submap's {min(k)}-{max(k)} landmarks "
+              f"already in the global map (median {np.median(np.array(s) / np.array(k)):.0%})")
 
     print("\n== body-fixed against the submap size: arithmetic and wall time relative to EKF-SLAM ==")
     print("| submap size | joins | local Mflop | join Mflop | flop ratio | wall ratio |")
     print("|---|---|---|---|---|---|")
     for size in sizes:
         settings = {"submap_size": size}
-        flops, _, calls = count(run, "bodyfixed", settings)
+        flops, _, calls, _ = count(run, "bodyfixed", settings)
         total = sum(flops.values())
         print(f"| {size} | {calls.get('join', 0)} | {(total - flops.get('join', 0)) / 1e6:.0f} | "
               f"{flops.get('join', 0) / 1e6:.0f} | {total / totals['ekf']:.2f} | "

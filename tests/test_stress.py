@@ -308,10 +308,11 @@ def test_a_folder_that_cannot_take_cases_is_refused_before_any_work(tmp_path, ca
 
 
 def test_report_numbers_have_no_exponent_where_a_reader_would_not_expect_one():
-    from rover_testbed.stress import _num
+    from rover_testbed.table2 import format_number
 
-    assert [_num(v) for v in (3811.4, 999.7, -999.7, 12.345, 0.05123, None)] == \
+    assert [format_number(v) for v in (3811.4, 999.7, -999.7, 12.345, 0.05123, None)] == \
         ["3811", "1000", "-1000", "12.3", "0.0512", "-"]
+    assert format_number(10150.0, 4) == "10150" and format_number(1121, 4) == "1121"  # Table 2's counts
 
 
 def test_spreads_and_the_worst_axis():
