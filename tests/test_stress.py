@@ -126,6 +126,26 @@ def test_a_node_with_another_mujoco_does_not_join_the_folder(whole, tmp_path, ca
     assert f'MuJoCo version (its physics gives other trajectories) (there: "{mujoco.__version__}", here: "2.0.0")' in err
 
 
+def test_a_folder_of_a_version_that_did_not_record_mujoco_still_reports_and_is_not_extended(whole, tmp_path, capsys):
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(whole, old)
+    plan = json.loads((old / "plan.json").read_text())
+    del plan["mujoco"]
+    plan["id"] = stress_mod.plan_id(plan)
+    plan["digest"] = stress_mod._digest({k: v for k, v in plan.items() if k != "digest"})
+    (old / "plan.json").write_text(json.dumps(plan))
+    for path in (old / "cases").glob("seed_*.json"):
+        case = json.loads(path.read_text())
+        case["plan"] = plan["id"]
+        path.write_text(json.dumps(case))
+    assert main(["stress", "--report-only", "--out", str(old)]) == 0
+    assert "MuJoCo not recorded" in (old / "stress.md").read_text()
+    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(old), *SHORT], match="another plan")
+    assert 'MuJoCo version (its physics gives other trajectories) (there: "not recorded", here: "' in err
+
+
 def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
     _fails(capsys, ["stress", "--new-worlds", "--world-seed", "3", "--out", str(tmp_path / "s"), *SHORT],
            match="--world-seed and --new-worlds")
