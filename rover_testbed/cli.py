@@ -788,10 +788,11 @@ def _main(argv) -> int:
         return _leave(143, "terminated")
     except KeyboardInterrupt:
         return _leave(130, "interrupted")
-    except ImportError as exc:
-        if "mujoco" not in f"{exc.name} {exc}".lower():
+    except ImportError:
+        fault = _mujoco_import_fault()
+        if fault is None:  # MuJoCo imports: another fault, whose traceback stands
             raise
-        return _leave(2, f"error: {_mujoco_import_fault(exc)}")
+        return _leave(2, f"error: {fault}")
     except BaseException:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
         if not _viewer_stream_open():
             raise
@@ -802,21 +803,46 @@ def _main(argv) -> int:
     return 0
 
 
-def _mujoco_import_fault(exc: ImportError) -> str:
+def _mujoco_import_fault() -> str | None:
     """One line for a MuJoCo that cannot be imported, with the command that repairs it in
-    this interpreter."""
+    this interpreter; None if it imports."""
     import shlex
 
+    try:
+        import mujoco  # noqa: F401  (tried again: a module whose import failed is not kept)
+    except ImportError as exc:
+        fault = exc
+    else:
+        return None
     from .paths import REPO_ROOT
 
     pip = f"{shlex.quote(sys.executable)} -m pip"
-    if isinstance(exc, ModuleNotFoundError) and exc.name == "mujoco":
+    if isinstance(fault, ModuleNotFoundError) and fault.name == "mujoco":
         return f"MuJoCo is not installed in this environment; install rover-testbed's dependencies: {pip} install -e {shlex.quote(str(REPO_ROOT))}"
-    # e.g. MuJoCo 3 upgraded in place to 4, which split the package: mujoco-core is missing
-    why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    why = str(fault).strip().splitlines()[0] if str(fault).strip() else type(fault).__name__
     why = re.split(r"\.?\s+Repair\b", why)[0].rstrip(":.")  # its own fix is the one below
-    return (f"MuJoCo cannot be imported ({why}); repair this environment with "
-            f"{pip} install --force-reinstall --no-deps mujoco mujoco-core mujoco-studio")
+    return f"MuJoCo cannot be imported ({why}); repair this environment with {pip} install {_mujoco_reinstall()}"
+
+
+def _mujoco_reinstall() -> str:
+    """pip's arguments that reinstall this environment's MuJoCo at its own release (MuJoCo 4
+    split its package in three: a MuJoCo 3 upgraded in place lacks mujoco-core); where pip
+    records no MuJoCo release, the range rover-testbed asks for."""
+    import shlex
+    from importlib import metadata
+
+    try:
+        release = metadata.version("mujoco")
+        major = int(release.split(".")[0])
+    except (metadata.PackageNotFoundError, ValueError):
+        try:
+            ours = [r for r in metadata.requires("rover-testbed") or [] if re.match(r"mujoco\b(?!-)", r)]
+        except metadata.PackageNotFoundError:  # run from a source tree, not installed
+            ours = []
+        return f"--force-reinstall {shlex.quote(ours[0] if ours else 'mujoco')}"
+    if major >= 4:
+        return "--force-reinstall --no-deps " + " ".join(f"{p}=={release}" for p in ("mujoco", "mujoco-core", "mujoco-studio"))
+    return f"--force-reinstall mujoco=={release}"
 
 
 def _leave(code: int, line: str, hard: bool = False) -> int:

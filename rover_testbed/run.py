@@ -238,6 +238,9 @@ def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run
         if not (isinstance(meta["scenario_toml"], str) and len(origin) == 2 and max(map(abs, origin)) <= 1e8
                 and 1e-6 <= resolution <= 1e8):  # far wider than any scenario validate() accepts
             raise ValueError("scenario_toml, terrain_origin (within 1e8 m) or terrain_resolution (1e-6 to 1e8 m)")
+        extra = meta.get("extra", {})
+        if not isinstance(extra, dict) or not isinstance(extra.get("mujoco_version", ""), str):
+            raise ValueError("extra must be a table, its mujoco_version a string")
     except (TypeError, KeyError, ValueError) as exc:
         raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
     return Run(
@@ -251,5 +254,5 @@ def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run
         terrain_resolution=resolution,
         package_version=meta["package_version"],
         format_version=meta["format_version"],
-        extra=meta.get("extra", {}),
+        extra=extra,
     )

@@ -73,7 +73,7 @@ _LATER_KEYS = ("mujoco",)
 _IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
                    "version": "package version",
-                   "mujoco": "MuJoCo version (its physics gives other trajectories)"}
+                   "mujoco": "MuJoCo version"}
 _CASE_NAME = re.compile(r"seed_(0|[1-9][0-9]*)\.json")  # one name per seed: no leading zeros
 
 
@@ -176,10 +176,19 @@ def claim_folder(folder, plan: dict) -> None:
             os.unlink(tmp)
     theirs = read_plan(folder)
     if theirs["id"] != plan["id"]:
-        differ = [_IDENTITY_WORDS[k] + _what_differs(theirs.get(k, "not recorded"), plan.get(k, "not recorded")) for k in _IDENTITY
-                  if theirs.get(k, "not recorded") != plan.get(k, "not recorded")]
-        raise InputError(f"'{folder}' holds a stress test of another plan: {'; '.join(differ)}; "
-                         "use another folder, or the options it was made with")
+        keys = [k for k in _IDENTITY if k not in theirs or theirs[k] != plan[k]]
+        differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k]) if k in theirs
+                                        else f" (there: not recorded, here: {json.dumps(plan[k])})") for k in keys]
+        if "mujoco" not in keys:
+            fix = "use another folder, or the options it was made with"
+        elif "mujoco" not in theirs:
+            fix = ("it was made before plans recorded the MuJoCo version, so it takes no new cases (`rover-testbed "
+                   f"stress --report-only --out {folder}` still reports them); use another folder")
+        else:
+            fix = ("another MuJoCo release simulates other trajectories from the same seeds, so its cases would not "
+                   f"match: use another folder, or {'the options it was made with in ' if len(keys) > 1 else ''}"
+                   f"a venv with MuJoCo {theirs['mujoco']}")
+        raise InputError(f"'{folder}' holds a stress test of another plan: {'; '.join(differ)}; {fix}")
 
 
 def _what_differs(theirs, ours, shown: int = 3) -> str:

@@ -63,7 +63,7 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
             est = run_filter(run, name, (settings or {}).get(name), progress=progress)
             if name not in best or est.wall_time < best[name].wall_time:
                 best[name] = est
-    out = {"seed": seed, "run": run_facts(run), "filters": {}, "nees": {}}
+    out = {"seed": seed, "mujoco": run.extra.get("mujoco_version"), "run": run_facts(run), "filters": {}, "nees": {}}
     for name in filters:
         out["filters"][name] = summarize(run, best[name])
         out["nees"][name] = pose_errors(run, best[name]).nees.tolist()
@@ -111,10 +111,9 @@ def mc_nees(series, stopped) -> dict | None:
 
 def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
     """Median and worst over seeds per filter and field, time ratios and MC consistency."""
-    from .sim import mujoco_version
-
+    made_with = sorted({r.get("mujoco") or "not recorded" for r in results})  # one, unless Runs were mixed
     table = {"paper": PAPER, "seeds": [r["seed"] for r in results], "version": __version__,
-             "mujoco": mujoco_version(), "filters": {}}
+             "mujoco": ", ".join(made_with), "filters": {}}
     for name in filters:
         rows = [r["filters"][name] for r in results]
         full = [row for row in rows if not row.get("diverged")]

@@ -177,6 +177,26 @@ def test_a_mujoco_that_cannot_be_imported_gets_one_line_with_its_repair(tmp_path
     assert done.returncode == 2 and done.stdout == ""
     assert done.stderr.count("\n") == 1 and done.stderr.startswith(f"rover-testbed: error: {said}"), done.stderr
     assert f"{sys.executable} -m pip install" in done.stderr and not (tmp_path / "r.npz").exists()
+    if fake is not None:  # the release installed, not whatever is newest: its physics is the one Runs record
+        from importlib import metadata
+
+        release = metadata.version("mujoco")
+        pinned = f"mujoco-core=={release}" if int(release.split(".")[0]) >= 4 else f"mujoco=={release}"
+        assert done.stderr.rstrip().endswith(pinned) or f"{pinned} " in done.stderr, done.stderr
+
+
+def test_an_import_error_that_is_not_mujocos_keeps_its_traceback(monkeypatch, tmp_path):
+    """Only a MuJoCo that does not import gets the one line: a bug of ours (whatever its
+    message or its path says) keeps its traceback."""
+    from rover_testbed import cli
+
+    def broken(args):  # as a checkout under ~/mujoco/ would word a missing name of ours
+        raise ImportError("cannot import name 'no_such_helper' from 'rover_testbed.sim.model' "
+                          "(/home/u/mujoco/rover-testbed/rover_testbed/sim/model.py)")
+
+    monkeypatch.setattr(cli, "cmd_simulate", broken)
+    with pytest.raises(ImportError, match="no_such_helper"):
+        main(["simulate", "--quiet", "--out", str(tmp_path / "r.npz")])
 
 
 def test_a_run_and_its_report_record_the_mujoco_that_made_it(files, tmp_path):

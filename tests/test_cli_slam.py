@@ -67,6 +67,9 @@ def test_table2_writes_markdown_and_json(tmp_path, capsys):
     md = (out / "table2.md").read_text()
     assert "| max triaxial position error (m) | ≤ 1 | ≤ 0.5 |" in md
     assert "one run per filter and seed" in md
+    import mujoco
+
+    assert table["mujoco"] == mujoco.__version__ and f"MuJoCo {mujoco.__version__})" in md  # what made its Runs
 
 
 def test_table2_with_worker_processes_gives_the_same_table(tmp_path):

@@ -123,7 +123,8 @@ def test_a_node_with_another_mujoco_does_not_join_the_folder(whole, tmp_path, ca
     assert plan["mujoco"] == mujoco.__version__
     monkeypatch.setattr(stress_mod, "mujoco_version", lambda: "2.0.0")
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
-    assert f'MuJoCo version (its physics gives other trajectories) (there: "{mujoco.__version__}", here: "2.0.0")' in err
+    assert f'MuJoCo version (there: "{mujoco.__version__}", here: "2.0.0"); another MuJoCo release' in err
+    assert err.endswith(f"use another folder, or a venv with MuJoCo {mujoco.__version__}")
 
 
 def test_a_folder_of_a_version_that_did_not_record_mujoco_still_reports_and_is_not_extended(whole, tmp_path, capsys):
@@ -143,7 +144,7 @@ def test_a_folder_of_a_version_that_did_not_record_mujoco_still_reports_and_is_n
     assert main(["stress", "--report-only", "--out", str(old)]) == 0
     assert "MuJoCo not recorded" in (old / "stress.md").read_text()
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(old), *SHORT], match="another plan")
-    assert 'MuJoCo version (its physics gives other trajectories) (there: "not recorded", here: "' in err
+    assert 'MuJoCo version (there: not recorded, here: "' in err and "takes no new cases" in err and "--report-only" in err
 
 
 def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):

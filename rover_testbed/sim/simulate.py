@@ -19,6 +19,7 @@ from ..geometry import euler_to_quat, matrix_to_euler
 from ..progress import progress_bar
 from ..run import Run
 from ..terrain import Heightmap, generate, load_heightmap, place_landmarks, rock_meshes
+from . import mujoco_version
 from .controller import PathFollower, mast_schedule
 from .model import ModelIds, build_model, rover_geometry
 from .paths import Path2D, build_path, check_path_in_map
@@ -256,5 +257,5 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
         landmarks=world.landmarks, path=world.path.points, terrain_heights=world.terrain.heights.astype(np.float32),
         geometry=geom, noise=noise, seed=s.seed, world_seed=s.world_seed, scenario_toml=s.to_toml(),
         terrain_origin=tuple(world.terrain.origin), terrain_resolution=world.terrain.resolution,
-        package_version=__version__, extra={"physics_wall_s": wall, "mujoco_version": mujoco.__version__},
+        package_version=__version__, extra={"physics_wall_s": wall, "mujoco_version": mujoco_version()},
     )
