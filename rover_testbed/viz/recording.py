@@ -572,7 +572,11 @@ def _egl_renderer(model, height: int, width: int):
     hint = "mast camera images need headless OpenGL (EGL): install libegl1 / a GPU driver, run with MUJOCO_GL=egl, or leave camera images off"
     try:
         import mujoco
-        from mujoco.rendering.classic import gl_context
+
+        try:
+            from mujoco.rendering.classic import gl_context  # where mujoco.Renderer takes it from (4.x, late 3.x)
+        except ImportError:
+            from mujoco import gl_context  # earlier 3.x (3.3)
 
         egl_cls = getattr(gl_context, "GLContext", None)
         if egl_cls is None or egl_cls.__module__.split(".")[1:2] != ["egl"]:
