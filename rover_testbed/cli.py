@@ -634,9 +634,24 @@ def _add_viewer_args(p):
     p.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer (rerun+http://HOST:PORT/proxy)")
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: this package's version and the MuJoCo release its physics runs on
+    (looked up only when asked: --help works without MuJoCo)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from importlib import metadata
+
+        try:
+            physics = f"MuJoCo {metadata.version('mujoco')}"
+        except metadata.PackageNotFoundError:
+            physics = "MuJoCo not installed"
+        print(f"rover-testbed {__version__} ({physics})")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rover-testbed", description="MuJoCo physics testbed for planetary-rover SLAM filters.")
-    parser.add_argument("--version", action="version", version=f"rover-testbed {__version__}")
+    parser.add_argument("--version", action=_VersionAction, nargs=0, help="show the version and MuJoCo's, and exit")
     # not required=True: argparse would report a missing command before an unknown option
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 

@@ -207,3 +207,14 @@ def test_a_run_and_its_report_record_the_mujoco_that_made_it(files, tmp_path):
     assert load_run(files["run"]).extra["mujoco_version"] == mujoco.__version__
     assert main(["slam", str(files["run"]), "--quiet", "--report", str(tmp_path / "r.json")]) == 0
     assert json.loads((tmp_path / "r.json").read_text())["mujoco"] == mujoco.__version__
+
+
+def test_version_names_the_mujoco_release(capsys):
+    import mujoco
+
+    from rover_testbed import __version__
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code in (0, None)
+    assert capsys.readouterr().out == f"rover-testbed {__version__} (MuJoCo {mujoco.__version__})\n"
