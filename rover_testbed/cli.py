@@ -803,12 +803,9 @@ def _main(argv) -> int:
         return _leave(143, "terminated")
     except KeyboardInterrupt:
         return _leave(130, "interrupted")
-    except ImportError:
-        fault = _mujoco_import_fault()
-        if fault is None:  # MuJoCo imports: another fault, whose traceback stands
-            raise
-        return _leave(2, f"error: {fault}")
-    except BaseException:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
+    except BaseException as exc:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
+        if isinstance(exc, ImportError) and (fault := _mujoco_import_fault()) is not None:
+            return _leave(2, f"error: {fault}")  # MuJoCo itself does not import: not a bug of ours
         if not _viewer_stream_open():
             raise
         import traceback
