@@ -15,7 +15,7 @@ from pathlib import Path
 
 from . import __version__
 from .atomic import check_writable
-from .errors import InputError, ViewerStalled, WorkerDied
+from .errors import InputError, UserFilterFailed, ViewerStalled, WorkerDied
 
 
 class _Parser(argparse.ArgumentParser):
@@ -205,16 +205,27 @@ def cmd_terrain(args):
 
 
 def _parse_filters(text: str, option: str = "--filters") -> list[str]:
-    from .slam import FILTERS
+    """Filter names from ``text``, comma-separated: built-in names, or a user's filter as
+    ``FILE.py:Class`` / ``module:Class`` (loaded now; its name in the list)."""
+    from .slam import FILTERS, use_filter
+    from .slam.external import registered_spec
 
     names = [n.strip() for n in text.split(",")]
-    choose = f"choose from {', '.join(FILTERS)} (comma-separated)"
+    choose = f"choose from {', '.join(FILTERS)} (comma-separated), or give your own as FILE.py:Class"
     if "" in names:  # a name typed over, or a stray comma
         raise InputError(f"{option}: an empty filter name in '{text}'; {choose}")
-    unknown = [n for n in names if n not in FILTERS]
-    if unknown:
-        raise InputError(f"{option}: unknown filter '{unknown[0]}'; {choose}")
-    return list(dict.fromkeys(names))  # a filter named twice runs once
+    given: dict[str, tuple[str, str]] = {}  # name -> (as typed, the class it is)
+    for n in names:
+        try:
+            name = use_filter(n)
+        except InputError as exc:
+            raise InputError(f"{option}: {exc}") from None
+        which = registered_spec(name) or name
+        first, known = given.setdefault(name, (n, which))
+        if known != which:
+            raise InputError(f"{option}: '{first}' and '{n}' are both filters named '{name}'; set one class's "
+                             "'name' to another")
+    return list(given)  # a filter named twice runs once
 
 
 def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
@@ -239,12 +250,12 @@ def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
             except ValueError:
                 raise InputError(f"--set {item}: '{text}' is not a number or none") from None
         out.setdefault(flt, {})[name] = value
-    from .slam import FILTERS
+    from .slam import filter_class
     from .slam.settings import make_settings
 
     for flt, values in out.items():  # now, before anything is simulated or written
         try:
-            make_settings(FILTERS[flt].Settings, values)
+            make_settings(filter_class(flt).Settings, values)
         except InputError as exc:
             raise InputError(f"--set {flt}: {exc}") from None
     return out
@@ -252,12 +263,12 @@ def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
 
 def _check_periods(names, settings, duration: float) -> None:
     """Fail if a filter's period leaves no filter step in ``duration`` s."""
-    from .slam import FILTERS
+    from .slam import filter_class
     from .slam.runner import period_too_long
     from .slam.settings import make_settings
 
     for name in names:
-        period = make_settings(FILTERS[name].Settings, settings.get(name)).period
+        period = make_settings(filter_class(name).Settings, settings.get(name)).period
         if period > duration:
             raise InputError(f"--set {name}: {period_too_long(period, duration)}")
 
@@ -528,7 +539,9 @@ def _reproduce_prefix(args, names, settings_items) -> str:
         cmd += ["--world-seed", str(args.world_seed)]
     if args.no_noise:
         cmd.append("--no-noise")
-    cmd += ["--filters", ",".join(names)]
+    from .slam.external import registered_spec
+
+    cmd += ["--filters", ",".join(registered_spec(n) or n for n in names)]  # a user's filter by its absolute path
     for item in settings_items or []:
         cmd += ["--set", item]
     return shlex.join(cmd)
@@ -788,6 +801,9 @@ def _main(argv) -> int:
     except ViewerStalled as exc:  # rerun's gRPC client would wait for the viewer without end
         return _leave(2, f"error: {exc}", hard=True)
     except (InputError, WorkerDied) as exc:
+        return _leave(2, f"error: {exc}")
+    except UserFilterFailed as exc:  # a bug in the user's filter: its traceback, then the line
+        print(exc.trace, end="", file=sys.stderr)
         return _leave(2, f"error: {exc}")
     except BrokenPipeError:  # the reader of our output went away (`| head`): not an error of ours
         import os

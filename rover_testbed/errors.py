@@ -1,6 +1,6 @@
 """The exception types the command line prints on one line with exit status 2 (bad user
-input; a worker process's death), and what every numeric input shares: the check and the
-conversion."""
+input; a worker process's death; a user's filter that raised, after its traceback), and
+what every numeric input shares: the check and the conversion."""
 
 import math
 import numbers
@@ -21,6 +21,19 @@ class WorkerDied(Exception):
     """A worker process ended without a result (killed by the out-of-memory killer, a
     crash in a library). Not bad input, so nothing names an input as its cause; the
     command line prints it on one line and exits with status 2, as for bad input."""
+
+
+class UserFilterFailed(Exception):
+    """A user's filter (``FILE.py:Class``) raised: ``args = (message, the traceback of its
+    own code)``. The command line prints that traceback, then the message on one line, and
+    exits with status 2: the fault is in that code, not ours."""
+
+    def __init__(self, message: str, trace: str = ""):
+        super().__init__(message, trace)
+        self.message, self.trace = message, trace
+
+    def __str__(self) -> str:
+        return self.message
 
 
 def is_finite_number(value) -> bool:

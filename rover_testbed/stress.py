@@ -14,7 +14,8 @@ case is simulated, filtered and scored on its own and saved as
 - extendable: a run with more seeds reuses the cases done.
 
 The folder's ``plan.json`` fixes what the cases are of (the scenario but its seeds, the
-filters and their settings, new worlds or not, the package and MuJoCo versions) and every case
+filters and their settings, new worlds or not, the package and MuJoCo versions, and the
+source file of each filter of the user's, by its SHA-256) and every case
 carries the plan's id: a run with another plan is refused, and a case of another plan
 is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
 matplotlib, ``stress.png``) is made from every case saved in the folder.
@@ -64,16 +65,18 @@ RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
             ("roll_max_deg", "max roll (deg)", 1.0),
             ("pitch_max_deg", "max pitch (deg)", 1.0),
             ("landmarks_seen", "landmarks seen", 1.0))
-_IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco")
+_IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco", "filter_sources")
 _PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
                "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
-               "version": (str,), "mujoco": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,)}
-# recorded since the plan has held it; a folder of an earlier version lacks it (its report still reads)
-_LATER_KEYS = ("mujoco",)
+               "version": (str,), "mujoco": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,),
+               "filter_sources": (dict,)}
+# recorded since the plan has held it; a folder of an earlier version lacks it (its report
+# still reads); "filter_sources" is there only with a filter of the user's (FILE.py:Class)
+_LATER_KEYS = ("mujoco", "filter_sources")
 _IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
                    "version": "package version",
-                   "mujoco": "MuJoCo version"}
+                   "mujoco": "MuJoCo version", "filter_sources": "your filters' code"}
 _CASE_NAME = re.compile(r"seed_(0|[1-9][0-9]*)\.json")  # one name per seed: no leading zeros
 
 
@@ -96,9 +99,21 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
         "mujoco": mujoco_version(),
         "reproduce": reproduce,
     }
+    sources = filter_sources(filters)
+    if sources:  # only then: a plan of the built-in filters keeps the id it had before
+        plan["filter_sources"] = sources
     plan["id"] = plan_id(plan)
     plan["digest"] = _digest({k: v for k, v in plan.items() if k != "digest"})
     return plan
+
+
+def filter_sources(filters) -> dict:
+    """``{name: {"spec", "sha256"}}`` for each of ``filters`` of the user's (registered from
+    ``FILE.py:Class``): where its class is and its source file's hash, so that an edited
+    filter does not mix its cases with the old one's and a worker can load it."""
+    from .slam.external import registered_spec, source_digest
+
+    return {n: {"spec": registered_spec(n), "sha256": source_digest(n)} for n in filters if registered_spec(n)}
 
 
 def plan_id(plan: dict) -> str:
@@ -115,10 +130,16 @@ def case_path(folder, seed: int) -> Path:
     return Path(folder) / CASES / f"seed_{seed}.json"
 
 
-def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False) -> dict:
+def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
+             specs=()) -> dict:
     """One case: the Run's facts (:func:`~.metrics.run_facts`), each filter's scores
     (:func:`~.metrics.summarize`) and its per-step pose NEES (6 significant digits, None
-    where undefined); or ``failed`` with the message of what stopped it."""
+    where undefined); or ``failed`` with the message of what stopped it. ``specs``: the
+    user's filters to load first (a spawned worker has not)."""
+    from .slam import use_filter
+
+    for spec in specs:
+        use_filter(spec)
     world = seed if new_worlds else scenario.world_seed
     case = {"seed": int(seed), "world_seed": int(world)}
     try:
@@ -176,9 +197,10 @@ def claim_folder(folder, plan: dict) -> None:
             os.unlink(tmp)
     theirs = read_plan(folder)
     if theirs["id"] != plan["id"]:
-        keys = [k for k in _IDENTITY if k not in theirs or theirs[k] != plan[k]]
-        differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k]) if k in theirs
-                                        else f" (there: not recorded, here: {json.dumps(plan[k])})") for k in keys]
+        keys = [k for k in _IDENTITY if (k in theirs) != (k in plan) or theirs.get(k) != plan.get(k)]
+        differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k]) if k in theirs and k in plan
+                                        else f" (there: {_recorded(theirs, k)}, here: {_recorded(plan, k)})")
+                  for k in keys]
         if "mujoco" not in keys:
             fix = "use another folder, or the options it was made with"
         elif "mujoco" not in theirs:
@@ -191,9 +213,20 @@ def claim_folder(folder, plan: dict) -> None:
         raise InputError(f"'{folder}' holds a stress test of another plan: {'; '.join(differ)}; {fix}")
 
 
+def _recorded(plan: dict, key: str) -> str:
+    """A plan's value of ``key`` as JSON, or what its absence means."""
+    if key in plan:
+        return json.dumps(plan[key])
+    return "none" if key == "filter_sources" else "not recorded"
+
+
 def _what_differs(theirs, ours, shown: int = 3) -> str:
     """`` (there: ..., here: ...)`` for two plan values; for two scenarios, the settings
     that differ (up to ``shown``), e.g. ``duration_s 30.0 there, 31.0 here``."""
+    if isinstance(theirs, dict) and isinstance(ours, dict) and all(isinstance(v, dict) for v in
+                                                                    (*theirs.values(), *ours.values())):
+        changed = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+        return f" (changed: {', '.join(changed)})"  # the filters' sources: which files differ
     if not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
         return f" (there: {json.dumps(theirs)}, here: {json.dumps(ours)})"
     import tomllib
@@ -252,6 +285,10 @@ def _plan_fault(plan) -> str | None:
             return f"'{key}' is a {type(plan[key]).__name__}"
     if not plan["filters"] or not all(isinstance(f, str) for f in plan["filters"]):
         return "'filters' is not a list of filter names"
+    sources = plan.get("filter_sources", {})
+    if not all(isinstance(v, dict) and isinstance(v.get("spec"), str) and isinstance(v.get("sha256"), str)
+               for v in sources.values()) or not set(sources) <= set(plan["filters"]):
+        return "'filter_sources' is not a table of the plan's filters' spec and sha256"
     if plan["id"] != plan_id(plan) or plan["digest"] != _digest({k: v for k, v in plan.items() if k != "digest"}):
         return "edited: its id does not match its contents; restore it, or delete it and rerun with the options it was made with"
     return None
@@ -350,7 +387,9 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     bar = progress_bar(progress, len(mine), "stress", "case")
     if bar is not None:
         bar.update(len(mine) - len(todo))
-    work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"]) for s in todo]
+    specs = [v["spec"] for v in plan.get("filter_sources", {}).values()]
+    work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs)
+            for s in todo]
     ran = 0
     try:
         if jobs > 1 and len(work) > 1:

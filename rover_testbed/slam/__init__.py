@@ -1,7 +1,9 @@
 """SLAM filters: shared motion/camera maths, the event stream, and the filters.
 
-``FILTERS`` maps a filter name to its class; :func:`run_filter` runs one over a Run and
-returns :class:`Estimates`, the same shape for every filter.
+``FILTERS`` maps a built-in filter's name to its class, :func:`filter_class` any filter's
+(a user's too, once registered from ``FILE.py:Class`` by :func:`use_filter`, see
+:mod:`.external`); :func:`run_filter` runs one over a Run and returns :class:`Estimates`,
+the same shape for every filter.
 
 * ``ekf``: standard EKF-SLAM (paper Sec. 3)
 * ``submap``: EKF-SLAM with local submaps, sequential map joining (Sec. 4)
@@ -15,6 +17,36 @@ from .submap import SubmapSlam
 
 FILTERS = {"ekf": EkfSlam, "submap": SubmapSlam, "bodyfixed": BodyFixedSlam}
 
+
+def use_filter(text) -> str:
+    """The name of the filter ``text`` gives: a built-in filter's name, or a user's class as
+    ``FILE.py:Class`` / ``module:Class`` or the class itself (loaded and registered; its
+    name returned)."""
+    from ..errors import InputError
+    from .external import is_spec, register_filter
+
+    if isinstance(text, type) or is_spec(text):
+        return register_filter(text, FILTERS)
+    if text not in FILTERS and filter_class(text, None) is None:
+        raise InputError(f"unknown filter '{text}'; choose one of {', '.join(FILTERS)}, or give your own as "
+                         "FILE.py:Class")
+    return text
+
+
+def filter_class(name: str, default=KeyError):
+    """The class of filter ``name``: built-in or registered by :func:`use_filter`; else
+    ``default``, or KeyError."""
+    from .external import registered_class
+
+    cls = FILTERS.get(name) or registered_class(name)
+    if cls is None:
+        if default is KeyError:
+            raise KeyError(name)
+        return default
+    return cls
+
+
 from .runner import run_filter  # noqa: E402  (needs FILTERS at call time only)
 
-__all__ = ["FILTERS", "BodyFixedSlam", "EkfSlam", "Estimates", "SubmapSlam", "load_estimates", "run_filter"]
+__all__ = ["FILTERS", "BodyFixedSlam", "EkfSlam", "Estimates", "SubmapSlam", "filter_class", "load_estimates",
+           "run_filter", "use_filter"]

@@ -44,6 +44,22 @@ def _pick(value, default, floor: float = 0.0):
     return max(default, floor) if value is None else value
 
 
+def motion_noise(run, settings: EkfSettings) -> MotionNoise:
+    """The motion model's noise for ``run`` under ``settings``: the Run's own gyro and
+    encoder SDs where the settings leave them None. Shared by every filter that predicts
+    with :mod:`.motion` (a user's too: ``examples/dead_reckoning.py``)."""
+    nz = run.noise
+    return MotionNoise(speed_sd=settings.speed_sd, slip_fraction=settings.slip_fraction,
+                       encoder_sd=_pick(settings.encoder_sd, nz.encoder), wheel_radius=run.geometry.wheel_radius,
+                       gyro_sd=_pick(settings.gyro_sd, nz.gyro),
+                       process_pos_sd=settings.process_pos_sd, process_ang_sd=settings.process_ang_sd)
+
+
+def initial_covariance(settings: EkfSettings) -> np.ndarray:
+    """The (6, 6) covariance of the known start (diagonal, from ``init_pos_sd`` / ``init_ang_sd``)."""
+    return np.diag([settings.init_pos_sd**2] * 3 + [settings.init_ang_sd**2] * 3)
+
+
 class EkfSlam(AnchoredPoses):
     """EKF-SLAM filter; state in plain arrays ``x`` (n,) and ``P`` (n, n)."""
 
@@ -73,18 +89,11 @@ class EkfSlam(AnchoredPoses):
         position) with the tiny covariance of ``settings``."""
         s = make_settings(cls.Settings, settings)
         nz = run.noise
-        noise = MotionNoise(
-            speed_sd=s.speed_sd, slip_fraction=s.slip_fraction,
-            encoder_sd=_pick(s.encoder_sd, nz.encoder), wheel_radius=run.geometry.wheel_radius,
-            gyro_sd=_pick(s.gyro_sd, nz.gyro),
-            process_pos_sd=s.process_pos_sd, process_ang_sd=s.process_ang_sd,
-        )
         R = np.diag([_pick(s.range_sd, nz.range, RANGE_SD_FLOOR), _pick(s.azimuth_sd, nz.azimuth, ANGLE_SD_FLOOR),
                      _pick(s.elevation_sd, nz.elevation, ANGLE_SD_FLOOR)]) ** 2
         gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
-        pose0 = run.truth_pose[0]
-        cov0 = np.diag([s.init_pos_sd**2] * 3 + [s.init_ang_sd**2] * 3)
-        return cls(pose0, cov0, run.geometry.mast, noise, R, _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
+        return cls(run.truth_pose[0], initial_covariance(s), run.geometry.mast, motion_noise(run, s), R,
+                   _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
 
     # -- state views: the pending motion applied first; the caller may write to them ------
     @property

@@ -1,6 +1,7 @@
-"""Run any registered filter over a Run's event stream and collect :class:`Estimates`.
+"""Run any filter over a Run's event stream and collect :class:`Estimates`.
 
-A filter class in ``FILTERS`` provides: ``name``, ``Settings`` (a settings dataclass with
+A filter class (built-in, in ``FILTERS``, or a user's behind :class:`.external.ExternalFilter`)
+provides: ``name``, ``Settings`` (a settings dataclass with
 a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega, spans)`` (a step's
 :class:`~.motion.StepInput` fields),
 ``update_frame(mast, ids, z)`` (returning the frame's ``ekf_core.FrameStats``),
@@ -39,13 +40,18 @@ MEMORY_FRACTION = 0.8  # of the machine's memory, at most, for the filter's cova
 
 def check_memory(run, name: str) -> None:
     """Raise InputError if the covariance over every landmark the Run sees cannot fit in
-    memory: EKF-SLAM's state and the submap filters' global map hold all of them. Counted:
+    memory: EKF-SLAM's state and the submap filters' global map hold all of them (a user's
+    filter is not checked). Counted:
     8-byte n x n entries, 6.5 times over: EKF-SLAM's buffer with room to grow 2x in each
     dimension (4), the old one while it grows (1) and the work array of an update's
     product (1.44); a submap filter's global map (4), the copy its final read-out joins the
     last submap into (1) and that join's product (1)."""
     import os
 
+    from . import FILTERS
+
+    if name not in FILTERS:  # a user's filter: its memory is its own
+        return
     n_seen = len(np.unique(run.cam_landmark))
     need = 8.0 * (8 + 3 * n_seen) ** 2 * 6.5
     try:
@@ -60,16 +66,18 @@ def check_memory(run, name: str) -> None:
 
 @np.errstate(all="ignore")  # a Run's extreme values overflow in places: the filters' checks say so, once
 def run_filter(run, name: str = "ekf", settings=None, events=None, progress: bool = False) -> Estimates:
-    """Run filter ``name`` over ``run`` (or over ``events``, an iterable of filter events,
+    """Run filter ``name`` (a built-in's name, a user's ``FILE.py:Class``, or that class:
+    :mod:`.external`) over ``run`` (or over ``events``, an iterable of filter events,
     e.g. from a live source). Divergence stops the run and returns the steps so far with
     ``diverged=True`` and the reason in ``message``. ``progress``: a bar over the events
     on a terminal, moved at each camera frame (its cost, about 0.4 us a frame between
     refreshes, is in the steps' wall times)."""
-    from . import FILTERS
+    from . import filter_class, use_filter
 
-    if not isinstance(name, str) or name not in FILTERS:
-        raise InputError(f"unknown filter '{name}'; choose one of {', '.join(sorted(FILTERS))}")
-    cls = FILTERS[name]
+    if not isinstance(name, (str, type)):
+        raise InputError(f"unknown filter {name!r}: a filter is a built-in's name, FILE.py:Class or a class")
+    name = use_filter(name)
+    cls = filter_class(name)
     s = make_settings(cls.Settings, settings)
     check_memory(run, name)
     flt = cls.from_run(run, s)

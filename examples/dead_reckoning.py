@@ -1,0 +1,67 @@
+"""Dead reckoning: a filter of your own, run by rover-testbed like its built-in ones.
+
+The rover's pose from the wheel encoders and the gyro alone, with its covariance; the
+camera is not used. It is the baseline a SLAM filter has to beat, and a small example of
+the interface in ``rover_testbed/slam/external.py``::
+
+    .venv/bin/rover-testbed run --filters ekf,examples/dead_reckoning.py:DeadReckoning
+
+It predicts with the same motion model as the built-in filters (Eq. (12) integrated from
+the zero pose, then composed onto the pose: ``rover_testbed.slam.motion``), so on a Run
+without camera readings it gives EKF-SLAM's pose and covariance (tests/test_external.py).
+Its time, about 1 ms a step, is that model's vectorised code run on one step at a time
+(the built-in filters compute every step's increment ahead, in one pass).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from rover_testbed.errors import InputError, is_finite_number
+from rover_testbed.geometry import compose_gaussian, wrap_angle
+from rover_testbed.slam.ekf import initial_covariance, motion_noise
+from rover_testbed.slam.external import FilterSettings
+from rover_testbed.slam.motion import increment_of
+from rover_testbed.slam.settings import EkfSettings
+
+
+@dataclasses.dataclass(frozen=True)
+class DeadReckoningSettings(FilterSettings):
+    """The period (FilterSettings) and the odometry noise, as EKF-SLAM's (SI units)."""
+
+    speed_sd: float = EkfSettings.speed_sd  # m/s, floor on the encoder-speed SD (wheel slip)
+    slip_fraction: float = EkfSettings.slip_fraction  # extra speed SD per unit |v|
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("speed_sd", "slip_fraction"):
+            value = getattr(self, name)
+            if not is_finite_number(value) or not 0 <= value <= 1e6:
+                raise InputError(f"filter setting '{name}' = {value!r}: must be a number within 0 to 1e6")
+
+
+class DeadReckoning:
+    """Odometry only: ``x <- x ⊕ dx`` at every step, ``P <- J_x P J_x^T + J_dx Q_dx J_dx^T``."""
+
+    name = "deadreckoning"
+    Settings = DeadReckoningSettings
+
+    def __init__(self, run, settings: DeadReckoningSettings):
+        ekf = EkfSettings(speed_sd=settings.speed_sd, slip_fraction=settings.slip_fraction)
+        self.noise = motion_noise(run, ekf)  # the Run's gyro and encoder SDs
+        self.x = np.array(run.truth_pose[0], dtype=float)  # the known start, as the built-in filters'
+        self.P = initial_covariance(ekf)
+
+    def predict(self, dt, v, omega, spans=None):
+        dx, Q_dx = increment_of(dt, v, omega, self.noise, spans)
+        x, P = compose_gaussian(self.x[None], self.P[None], dx, Q_dx)
+        self.x, self.P = x[0], P[0]
+        self.x[5] = wrap_angle(self.x[5])
+
+    def update(self, mast, ids, z):
+        return 0  # no reading used
+
+    def pose_estimate(self):
+        return self.x, self.P
