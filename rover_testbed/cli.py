@@ -223,8 +223,8 @@ def _parse_filters(text: str, option: str = "--filters") -> list[str]:
         which = registered_spec(name) or name
         first, known = given.setdefault(name, (n, which))
         if known != which:
-            raise InputError(f"{option}: '{first}' and '{n}' are both filters named '{name}'; set one class's "
-                             "'name' to another")
+            raise InputError(f"{option}: '{first}' and '{n}' are both filters named '{name}'; name one class "
+                             "one way (FILE.py:Class or module:Class), or set one class's 'name' to another")
     return list(given)  # a filter named twice runs once
 
 

@@ -66,13 +66,15 @@ RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
             ("pitch_max_deg", "max pitch (deg)", 1.0),
             ("landmarks_seen", "landmarks seen", 1.0))
 _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco", "filter_sources")
+# not in the identity: where a user's filter was found (another node's checkout may be elsewhere)
 _PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
                "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
                "version": (str,), "mujoco": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,),
-               "filter_sources": (dict,)}
+               "filter_sources": (dict,), "filter_specs": (dict,)}
 # recorded since the plan has held it; a folder of an earlier version lacks it (its report
-# still reads); "filter_sources" is there only with a filter of the user's (FILE.py:Class)
-_LATER_KEYS = ("mujoco", "filter_sources")
+# still reads); "filter_sources" and "filter_specs" are there only with a filter of the
+# user's (FILE.py:Class)
+_LATER_KEYS = ("mujoco", "filter_sources", "filter_specs")
 _IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
                    "version": "package version",
@@ -101,19 +103,24 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
     }
     sources = filter_sources(filters)
     if sources:  # only then: a plan of the built-in filters keeps the id it had before
-        plan["filter_sources"] = sources
+        plan["filter_sources"] = {n: {"class": v["class"], "sha256": v["sha256"]} for n, v in sources.items()}
+        plan["filter_specs"] = {n: v["spec"] for n, v in sources.items()}
     plan["id"] = plan_id(plan)
     plan["digest"] = _digest({k: v for k, v in plan.items() if k != "digest"})
     return plan
 
 
 def filter_sources(filters) -> dict:
-    """``{name: {"spec", "sha256"}}`` for each of ``filters`` of the user's (registered from
-    ``FILE.py:Class``): where its class is and its source file's hash, so that an edited
-    filter does not mix its cases with the old one's and a worker can load it."""
+    """``{name: {"spec", "class", "sha256"}}`` for each of ``filters`` of the user's
+    (registered from ``FILE.py:Class``): where its class is, its name and its source file's
+    hash. The plan's identity holds the class and the hash, so that an edited filter does
+    not mix its cases with the old one's while the same code elsewhere (another node's
+    checkout) joins; the spec tells a worker where to load it from. Modules the file
+    imports are not hashed."""
     from .slam.external import registered_spec, source_digest
 
-    return {n: {"spec": registered_spec(n), "sha256": source_digest(n)} for n in filters if registered_spec(n)}
+    return {n: {"spec": registered_spec(n), "class": registered_spec(n).rpartition(":")[2],
+                "sha256": source_digest(n)} for n in filters if registered_spec(n)}
 
 
 def plan_id(plan: dict) -> str:
@@ -135,11 +142,14 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
     """One case: the Run's facts (:func:`~.metrics.run_facts`), each filter's scores
     (:func:`~.metrics.summarize`) and its per-step pose NEES (6 significant digits, None
     where undefined); or ``failed`` with the message of what stopped it. ``specs``: the
-    user's filters to load first (a spawned worker has not)."""
+    user's filters to load first, ``(spec, sha256)`` each (a spawned worker has not loaded
+    them; a file that changed since the plan was made stops the run). A user's filter that
+    raises stops it too, named with the case."""
+    from .errors import UserFilterFailed
     from .slam import use_filter
 
-    for spec in specs:
-        use_filter(spec)
+    for spec, sha256 in specs:
+        use_filter(spec, sha256)
     world = seed if new_worlds else scenario.world_seed
     case = {"seed": int(seed), "world_seed": int(world)}
     try:
@@ -147,6 +157,8 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
     except InputError as exc:  # this world or this noise: the rover left the map, the physics blew up, no memory
         case["failed"] = str(exc)
         return case
+    except UserFilterFailed as exc:  # the user's code: not a result of this world
+        raise UserFilterFailed(f"{exc.message} (in the case of seed {seed}, world seed {world})", exc.trace) from None
     case["run"] = result["run"]
     case["filters"] = result["filters"]
     case["nees"] = {name: [float(f"{v:.6g}") if np.isfinite(v) else None for v in series]
@@ -198,7 +210,7 @@ def claim_folder(folder, plan: dict) -> None:
     theirs = read_plan(folder)
     if theirs["id"] != plan["id"]:
         keys = [k for k in _IDENTITY if (k in theirs) != (k in plan) or theirs.get(k) != plan.get(k)]
-        differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k]) if k in theirs and k in plan
+        differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k], k) if k in theirs and k in plan
                                         else f" (there: {_recorded(theirs, k)}, here: {_recorded(plan, k)})")
                   for k in keys]
         if "mujoco" not in keys:
@@ -220,13 +232,12 @@ def _recorded(plan: dict, key: str) -> str:
     return "none" if key == "filter_sources" else "not recorded"
 
 
-def _what_differs(theirs, ours, shown: int = 3) -> str:
+def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
     """`` (there: ..., here: ...)`` for two plan values; for two scenarios, the settings
     that differ (up to ``shown``), e.g. ``duration_s 30.0 there, 31.0 here``."""
-    if isinstance(theirs, dict) and isinstance(ours, dict) and all(isinstance(v, dict) for v in
-                                                                    (*theirs.values(), *ours.values())):
+    if key == "filter_sources":  # which of the user's filters differ, not their hashes
         changed = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
-        return f" (changed: {', '.join(changed)})"  # the filters' sources: which files differ
+        return f" (changed: {', '.join(changed)})"
     if not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
         return f" (there: {json.dumps(theirs)}, here: {json.dumps(ours)})"
     import tomllib
@@ -285,10 +296,12 @@ def _plan_fault(plan) -> str | None:
             return f"'{key}' is a {type(plan[key]).__name__}"
     if not plan["filters"] or not all(isinstance(f, str) for f in plan["filters"]):
         return "'filters' is not a list of filter names"
-    sources = plan.get("filter_sources", {})
-    if not all(isinstance(v, dict) and isinstance(v.get("spec"), str) and isinstance(v.get("sha256"), str)
+    sources, specs = plan.get("filter_sources", {}), plan.get("filter_specs", {})
+    if not all(isinstance(v, dict) and set(v) == {"class", "sha256"} and all(isinstance(x, str) for x in v.values())
                for v in sources.values()) or not set(sources) <= set(plan["filters"]):
-        return "'filter_sources' is not a table of the plan's filters' spec and sha256"
+        return "'filter_sources' is not a table of the plan's filters' class and sha256"
+    if set(specs) != set(sources) or not all(isinstance(v, str) for v in specs.values()):
+        return "'filter_specs' does not name a file or module for each of 'filter_sources'"
     if plan["id"] != plan_id(plan) or plan["digest"] != _digest({k: v for k, v in plan.items() if k != "digest"}):
         return "edited: its id does not match its contents; restore it, or delete it and rerun with the options it was made with"
     return None
@@ -387,7 +400,7 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     bar = progress_bar(progress, len(mine), "stress", "case")
     if bar is not None:
         bar.update(len(mine) - len(todo))
-    specs = [v["spec"] for v in plan.get("filter_sources", {}).values()]
+    specs = [(plan["filter_specs"][n], v["sha256"]) for n, v in plan.get("filter_sources", {}).items()]
     work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs)
             for s in todo]
     ran = 0

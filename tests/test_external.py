@@ -160,6 +160,20 @@ GOOD = """
 """
 
 
+SETTINGS_NO_DEFAULT = """import dataclasses
+    from rover_testbed.slam.external import FilterSettings
+
+
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class S(FilterSettings):
+        gain: float
+
+
+    class Mine:
+        Settings = S"""
+SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
+
+
 @pytest.mark.parametrize("body, cls, match", [
     (None, "Mine", "no file"),
     (GOOD, "Other", "has no class 'Other'"),
@@ -170,17 +184,107 @@ GOOD = """
     (GOOD.replace("return np.zeros(6), np.eye(6)", "return np.zeros(3), np.eye(3)"), "Mine",
      "must return a pose (6,) and its covariance (6, 6)"),
     (GOOD.replace("pass\n\n        def pose", "return 99\n\n        def pose"), "Mine", "update() returned 99"),
-], ids=["no-file", "no-class", "no-method", "builtin-name", "bad-name", "bad-settings", "bad-pose", "bad-count"])
+    (GOOD.replace("class Mine:", "class Mine:\n        n_landmarks = 2**70"), "Mine", "its n_landmarks is 1180591620717411303424"),
+    (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT), "Mine", "Settings' defaults: filter settings S:"),
+    (GOOD.replace("class Mine:", SETTINGS_ARRAY), "Mine", "each a number, string, bool or None"),
+    (GOOD.replace("def update(self, mast, ids, z):", "def update(self, mast):"), "Mine",
+     "Mine.update(self, mast) must take (self, mast, ids, z)"),
+    (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
+                                 "            return [-1], np.zeros((1, 3)), np.eye(3)[None]\n"), "Mine",
+     "landmarks() gave id -1; the Run's landmarks are 0 to 199"),
+    (GOOD.replace("return np.zeros(6), np.eye(6)", "return np.zeros(6) * 1j, np.eye(6)"), "Mine", "real numbers"),
+], ids=["no-file", "no-class", "no-method", "builtin-name", "bad-name", "bad-settings", "bad-pose", "bad-count",
+        "huge-count", "settings-no-default", "settings-array", "bad-signature", "landmark-id", "complex-pose"])
 def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):
     path = tmp_path / "absent.py" if body is None else _filter_file(tmp_path, body, f"f_{cls}_{len(body)}.py")
     rep = tmp_path / "r.json"
     _fails(capsys, ["slam", str(run_file), "--filter", f"{path}:{cls}", "--report", str(rep)], rep, match=match)
 
 
-def test_bad_spec_and_module(capsys, run_file):
+def test_bad_spec_and_module(capsys, run_file, tmp_path):
+    (tmp_path / "mine.txt").write_text(GOOD)
     for spec, match in (("nosuchpackage.filters:Mine", "no module nosuchpackage"), ("x.py:", "expected FILE.py:Class"),
-                        ("nope", "unknown filter 'nope'")):
+                        ("nope", "unknown filter 'nope'"), (f"{tmp_path}/mine.txt:Mine", "is not a .py file"),
+                        (f"{tmp_path}:Mine", "is a folder")):
         _fails(capsys, ["slam", str(run_file), "--filter", spec], match=match)
+
+
+def test_a_package_filter_and_its_missing_import(capsys, run_file, tmp_path, monkeypatch):
+    """module:Class from a package on sys.path; a module it imports that is missing is its
+    fault, shown with its traceback, even where that module's name begins the package's."""
+    pkg = tmp_path / "pkgs" / "rover_filters"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "mine.py").write_text(textwrap.dedent(GOOD))
+    (pkg / "broken.py").write_text("import rover_f\n" + textwrap.dedent(GOOD))
+    monkeypatch.syspath_prepend(str(tmp_path / "pkgs"))
+    assert main(["slam", str(run_file), "--filter", "rover_filters.mine:Mine", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["slam", str(run_file), "--filter", "rover_filters.broken:Mine", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "broken.py\", line 1, in <module>" in err and "importlib" not in err
+    assert err.strip().splitlines()[-1].endswith("importing it raised ModuleNotFoundError: No module named 'rover_f'")
+
+
+def test_a_filter_file_imports_the_modules_beside_it(short_run, tmp_path):
+    (tmp_path / "sib").mkdir()
+    (tmp_path / "sib" / "helpers.py").write_text("import numpy as np\n\ndef cov():\n    return 3 * np.eye(6)\n")
+    path = _filter_file(tmp_path / "sib", GOOD.replace("import numpy as np", "import numpy as np\n    import helpers")
+                        .replace("np.eye(6)", "helpers.cov()"), "mine_sib.py")
+    est = run_filter(short_run, f"{path}:Mine")
+    assert est.pose_cov[0, 0, 0] == 3.0
+
+
+@pytest.mark.parametrize("change, last", [
+    (("def update(self, mast, ids, z):\n            pass", "def update(self, mast, ids, z):\n            raise SystemExit(0)"),
+     "Mine.update() raised SystemExit: 0"),
+    (("class Mine:", "class Mine:\n        n_landmarks = property(lambda self: 1 / 0)"),
+     "Mine.n_landmarks raised ZeroDivisionError: division by zero"),
+    (("def __init__(self, run, settings):\n            pass",
+      "def __init__(self, run, settings):\n            from rover_testbed.slam.ekf_core import FilterDiverged\n"
+      "            raise FilterDiverged('at the start')"), "Mine.__init__() raised FilterDiverged: at the start"),
+    (("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "gain: float = 1.0\n\n"
+                                                 "        def validate(self):\n            self.nothing.here")),
+     "its validate() raised AttributeError"),
+], ids=["system-exit", "property-raises", "diverged-at-start", "validate-raises"])
+def test_what_a_filter_raises_is_its_traceback_and_one_line(run_file, tmp_path, capsys, change, last):
+    path = _filter_file(tmp_path, GOOD.replace(*change), "raises.py")
+    rep = tmp_path / "r.json"
+    assert main(["slam", str(run_file), "--filter", f"{path}:Mine", "--report", str(rep), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert last in err.splitlines()[-1] and err.splitlines()[-1].startswith("rover-testbed: error: ")
+    assert "rover_testbed/" not in err  # none of our frames
+    assert not rep.exists()
+
+
+def test_a_filter_cannot_change_the_readings_of_the_next(short_run, tmp_path):
+    path = _filter_file(tmp_path, GOOD.replace("def update(self, mast, ids, z):\n            pass",
+                                               "def update(self, mast, ids, z):\n            mast += 0.5\n"
+                                               "            z[:] = 0\n            ids[:] = 0")
+                        .replace("def predict(self, dt, v, omega, spans):\n            pass",
+                                 "def predict(self, dt, v, omega, spans):\n            v *= 2"), "vandal.py")
+    alone = run_filter(short_run, "ekf")
+    run_filter(short_run, f"{path}:Mine")
+    after = run_filter(short_run, "ekf")
+    np.testing.assert_array_equal(after.pose, alone.pose)
+
+
+@pytest.mark.parametrize("change, why", [
+    (("class Mine:", "class Mine:\n        def landmarks(self):\n"
+                     "            return [3], np.full((1, 3), np.nan), np.eye(3)[None]\n"),
+     "its landmark estimates are not finite"),
+    (("return np.zeros(6), np.eye(6)", "return np.full(6, 1e308), np.eye(6)"), "beyond 1e+07 m or rad"),
+], ids=["nan-landmark", "huge-pose"])
+def test_bad_numbers_are_divergence(short_run, tmp_path, change, why):
+    est = run_filter(short_run, f"{_filter_file(tmp_path, GOOD.replace(*change), 'div.py')}:Mine")
+    assert est.diverged and why in est.message
+
+
+def test_no_landmarks_yet_is_an_empty_map(short_run, tmp_path):
+    path = _filter_file(tmp_path, GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
+                                                              "            return [], [], []\n"), "empty.py")
+    est = run_filter(short_run, f"{path}:Mine")
+    assert not est.diverged and len(est.landmark_ids) == 0
 
 
 def test_filter_that_raises_shows_its_own_traceback(run_file, tmp_path, capsys):
@@ -231,7 +335,7 @@ def test_an_edited_filter_file_is_read_again(short_run, tmp_path):
     assert first.pose_cov[0, 0, 0] == 1.0 and second.pose_cov[0, 0, 0] == 2.0
 
 
-def test_a_class_object_is_a_filter(short_run):
+def test_a_class_object_is_a_filter(short_run, monkeypatch):
     """From Python the class itself will do."""
     import importlib.util
 
@@ -239,7 +343,7 @@ def test_a_class_object_is_a_filter(short_run):
     module = importlib.util.module_from_spec(loader)
     import sys
 
-    sys.modules["dead_reckoning_example"] = module
+    monkeypatch.setitem(sys.modules, "dead_reckoning_example", module)
     loader.loader.exec_module(module)
     est = run_filter(short_run, module.DeadReckoning)
     assert est.filter_name == "deadreckoning" and len(est.t) == 150
@@ -247,29 +351,67 @@ def test_a_class_object_is_a_filter(short_run):
 
 def test_stress_with_own_filter_records_its_source(tmp_path, capsys):
     """A stress test of a user's filter: its cases score it; the plan records its file's
-    hash, so an edited filter does not mix its cases with the old one's; the worst case's
-    command names the file by its absolute path."""
+    hash, so an edited filter does not mix its cases with the old one's (before the run or
+    during it), while the same code at another path (another node's checkout) joins; the
+    worst case's command names the file by its absolute path."""
     src = tmp_path / "dr.py"
     src.write_text((REPO_ROOT / "examples" / "dead_reckoning.py").read_text())
     folder = tmp_path / "stress"
-    argv = ["stress", "--seeds", "2", "--jobs", "2", "--filters", f"ekf,{src}:DeadReckoning", "--out", str(folder),
-            "--duration", "10", "--quiet"]
-    assert main(argv) == 0
+
+    def argv(path, seeds=2):
+        return ["stress", "--seeds", str(seeds), "--jobs", "2", "--filters", f"ekf,{path}:DeadReckoning",
+                "--out", str(folder), "--duration", "10", "--quiet"]
+
+    assert main(argv(src)) == 0
     plan = json.loads((folder / "plan.json").read_text())
     assert plan["filters"] == ["ekf", "deadreckoning"]
-    assert plan["filter_sources"]["deadreckoning"]["spec"] == f"{src.resolve()}:DeadReckoning"
+    assert plan["filter_specs"] == {"deadreckoning": f"{src.resolve()}:DeadReckoning"}
+    assert plan["filter_sources"]["deadreckoning"]["class"] == "DeadReckoning"
     report = json.loads((folder / "stress.json").read_text())
     assert report["completed"] == 2 and len(report["filters"]["deadreckoning"]["worst_cases"]) == 2
     assert f"--filters ekf,{src.resolve()}:DeadReckoning" in report["filters"]["deadreckoning"]["worst_cases"][0][
         "reproduce"]
-    capsys.readouterr()
+    moved = tmp_path / "elsewhere" / "dr.py"
+    moved.parent.mkdir()
+    moved.write_text(src.read_text())
+    assert main(argv(moved, 3)) == 0  # the same code elsewhere adds a case
+    assert "ran 1 case, 2 already done" in capsys.readouterr().out
     src.write_text(src.read_text() + "\n# edited\n")
-    _fails(capsys, argv[:2] + ["3"] + argv[3:], match="your filters' code (changed: deadreckoning)")
-    # a spawned worker (macOS) loads the filter from the plan: run_case with the specs alone
-    from rover_testbed.stress import run_case
+    _fails(capsys, argv(src, 4), match="your filters' code (changed: deadreckoning)")
+    # a worker loads the filter from the plan's spec, and only the code the plan holds
     from rover_testbed.config import load_scenario
+    from rover_testbed.errors import UserFilterFailed
+    from rover_testbed.stress import run_case
 
     s = load_scenario("rough")
     s.duration_s = 10.0
-    case = run_case(s, 0, ["deadreckoning"], {}, False, [f"{src.resolve()}:DeadReckoning"])
+    spec = f"{moved.resolve()}:DeadReckoning"
+    case = run_case(s, 0, ["deadreckoning"], {}, False, [(spec, plan["filter_sources"]["deadreckoning"]["sha256"])])
     assert case["filters"]["deadreckoning"]["steps"] == 50
+    with pytest.raises(UserFilterFailed, match="changed since this stress test started"):
+        run_case(s, 0, ["deadreckoning"], {}, False, [(f"{src.resolve()}:DeadReckoning", plan["filter_sources"][
+            "deadreckoning"]["sha256"])])
+
+
+def test_a_filter_that_fails_in_a_stress_case_names_the_case(tmp_path, capsys):
+    path = _filter_file(tmp_path, GOOD.replace("def __init__(self, run, settings):\n            pass",
+                                               "def __init__(self, run, settings):\n"
+                                               "            if run.seed == 1:\n"
+                                               "                raise RuntimeError('only on one seed')"), "seedfail.py")
+    rc = main(["stress", "--seeds", "2", "--jobs", "1", "--filters", f"{path}:Mine", "--out", str(tmp_path / "s"),
+               "--duration", "10", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "seedfail.py\", line 7, in __init__" in err
+    assert err.strip().splitlines()[-1] == ("rover-testbed: error: filter 'mine': Mine.__init__() raised RuntimeError: "
+                                            "only on one seed (in the case of seed 1, world seed 0)")
+    assert not (tmp_path / "s" / "cases" / "seed_1.json").exists()
+
+
+def test_the_set_settings_message_is_unchanged_by_the_sources(tmp_path, capsys):
+    """A stress folder made with other --set settings says which, as before."""
+    folder = tmp_path / "s"
+    base = ["stress", "--seeds", "1", "--filters", "ekf", "--out", str(folder), "--duration", "10", "--quiet"]
+    assert main(base + ["--set", "ekf.speed_sd=0.1"]) == 0
+    capsys.readouterr()
+    _fails(capsys, base + ["--set", "ekf.speed_sd=0.2"],
+           match='--set settings (there: {"ekf": {"speed_sd": 0.1}}, here: {"ekf": {"speed_sd": 0.2}})')

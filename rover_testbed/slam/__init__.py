@@ -18,15 +18,15 @@ from .submap import SubmapSlam
 FILTERS = {"ekf": EkfSlam, "submap": SubmapSlam, "bodyfixed": BodyFixedSlam}
 
 
-def use_filter(text) -> str:
+def use_filter(text, sha256: str | None = None) -> str:
     """The name of the filter ``text`` gives: a built-in filter's name, or a user's class as
     ``FILE.py:Class`` / ``module:Class`` or the class itself (loaded and registered; its
-    name returned)."""
+    name returned; with ``sha256``, its source file must hash to it)."""
     from ..errors import InputError
     from .external import is_spec, register_filter
 
     if isinstance(text, type) or is_spec(text):
-        return register_filter(text, FILTERS)
+        return register_filter(text, FILTERS, sha256)
     if text not in FILTERS and filter_class(text, None) is None:
         raise InputError(f"unknown filter '{text}'; choose one of {', '.join(FILTERS)}, or give your own as "
                          "FILE.py:Class")

@@ -40,10 +40,13 @@ ekf,my_filter.py:MyFilter``, ``stress --filters ...``). The class needs::
         rejected: int          # readings a gate of yours rejected so far (default 0)
 
 The filter's time is its methods' time (``pose_estimate`` included), as for the built-in
-filters. A non-finite pose ends the run as diverged, as a built-in filter's bad numbers do
-(or raise :class:`~.ekf_core.FilterDiverged` with the reason); any other exception stops
-the command with the traceback of the filter's own code. ``examples/dead_reckoning.py``
-in the checkout is a complete one.
+filters. A pose or map that is not finite ends the run as diverged, as a built-in filter's
+bad numbers do (or raise :class:`~.ekf_core.FilterDiverged` with the reason); any other
+exception (``SystemExit`` too) stops the command with the traceback of the filter's own
+code and one line, and so does a broken contract (a pose of the wrong shape, a landmark id
+the Run does not have), with the line alone. A file's folder goes first on ``sys.path``
+while it loads, as for a script, so it can import modules beside it.
+``examples/dead_reckoning.py`` in the checkout is a complete one.
 """
 
 from __future__ import annotations
@@ -51,10 +54,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import importlib
-import importlib.util
 import re
 import sys
 import traceback
+import types
 from pathlib import Path
 
 import numpy as np
@@ -93,33 +96,46 @@ def is_spec(text: str) -> bool:
 # filter_class; forked workers inherit it. A name registered again (the file edited, or
 # another class of that name) is replaced: one command's filters are checked apart.
 _REGISTERED: dict[str, tuple[str, type]] = {}
+MAX_COUNT = 2**62  # a count beyond this is a bug (int64 must hold it)
+MAX_POSE = 1e7  # m or rad: a pose beyond this has diverged (the scenarios' coordinates stay within it)
+SIGNATURES = {"__init__": ("run", "settings"), "predict": ("dt", "v", "omega", "spans"),
+              "update": ("mast", "ids", "z"), "pose_estimate": ()}
 
 
-def register_filter(spec, builtin_names=()) -> str:
+def register_filter(spec, builtin_names=(), sha256: str | None = None) -> str:
     """Load the class that ``spec`` names (``FILE.py:Class``, ``module:Class``, or the class
     itself), check it, and make it a filter under its name, which is returned. A file is
-    read again if it changed since it was last loaded."""
+    read again if it changed since it was last loaded; with ``sha256`` its source must be
+    that (a stress test's cases run the code its plan recorded)."""
     if isinstance(spec, type):
         return register_class(spec, f"{spec.__module__}:{spec.__qualname__}", builtin_names)
     target, _, cls_name = spec.rpartition(":")
     if not target or not cls_name.isidentifier():
         raise InputError(f"filter '{spec}': expected FILE.py:Class or package.module:Class")
-    resolved, module = _import_target(spec, target)
+    resolved, module, digest = _import_target(spec, target)
+    if sha256 is not None and digest != sha256:
+        raise UserFilterFailed(f"filter '{spec}': {resolved} changed since this stress test started (its plan "
+                               f"holds the code of SHA-256 {sha256[:12]}..., the file now {digest[:12]}...); put "
+                               "the old code back to finish it, or use another folder")
     user_cls = getattr(module, cls_name, None)
     if not isinstance(user_cls, type):
         raise InputError(f"filter '{spec}': {target} has no class '{cls_name}'")
-    return register_class(user_cls, f"{resolved}:{cls_name}", builtin_names, spec)
+    return register_class(user_cls, f"{resolved}:{cls_name}", builtin_names, spec, digest)
 
 
-def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | None = None) -> str:
+def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | None = None,
+                   digest: str | None = None) -> str:
     """Check ``user_cls`` and register it as a filter under its name (returned);
-    ``resolved`` identifies it (a file's absolute path or a module, then ``:Class``)."""
+    ``resolved`` identifies it (a file's absolute path or a module, then ``:Class``),
+    ``digest`` is its source file's SHA-256 (None: looked up)."""
     spec = resolved if spec is None else spec
     cls_name = user_cls.__name__
     missing = [m for m in REQUIRED if not callable(getattr(user_cls, m, None))]
     if missing:
         raise InputError(f"filter '{spec}': class {cls_name} has no method {', '.join(missing)}; a filter needs "
                          f"{', '.join(REQUIRED)} (see rover_testbed/slam/external.py)")
+    for method, args in SIGNATURES.items():
+        _check_signature(spec, user_cls, method, args)
     name = getattr(user_cls, "name", None)
     name = cls_name.lower() if name is None else name
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
@@ -129,16 +145,47 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
         raise InputError(f"filter '{spec}': its name '{name}' is a built-in filter's; set the class's 'name' to "
                          "another")
     settings_cls = getattr(user_cls, "Settings", FilterSettings)
+    _check_settings(spec, cls_name, settings_cls)
+    known = _REGISTERED.get(name)
+    if known is None or known[1].user_class is not user_cls:
+        adapter = type(f"External_{name}", (ExternalFilter,), {
+            "name": name, "Settings": settings_cls, "user_class": user_cls,
+            "sha256": _module_digest_of(sys.modules.get(user_cls.__module__)) if digest is None else digest})
+        _REGISTERED[name] = (resolved, adapter)
+    return name
+
+
+def _check_signature(spec: str, user_cls: type, method: str, args) -> None:
+    """InputError unless ``user_cls.method`` takes ``args`` (by position)."""
+    import inspect
+
+    try:
+        sig = inspect.signature(getattr(user_cls, method))
+    except (TypeError, ValueError):  # a builtin without a signature: nothing to check
+        return
+    try:
+        sig.bind(None, *args)  # None for self
+    except TypeError:
+        shown = ", ".join(("self",) + args)
+        raise InputError(f"filter '{spec}': {user_cls.__name__}.{method}{sig} must take ({shown})") from None
+
+
+def _check_settings(spec: str, cls_name: str, settings_cls) -> None:
+    """InputError unless ``settings_cls`` is a FilterSettings dataclass whose defaults
+    make valid, JSON-able settings."""
+    import json
+
     if not (isinstance(settings_cls, type) and issubclass(settings_cls, FilterSettings)
             and dataclasses.is_dataclass(settings_cls)):
         raise InputError(f"filter '{spec}': {cls_name}.Settings must be a dataclass subclassing "
                          "rover_testbed.slam.external.FilterSettings")
-    known = _REGISTERED.get(name)
-    if known is None or known[1].user_class is not user_cls:
-        adapter = type(f"External_{name}", (ExternalFilter,), {"name": name, "Settings": settings_cls,
-                                                              "user_class": user_cls})
-        _REGISTERED[name] = (resolved, adapter)
-    return name
+    try:
+        json.dumps(make_settings(settings_cls).to_dict(), allow_nan=False)
+    except InputError as exc:
+        raise InputError(f"filter '{spec}': {cls_name}.Settings' defaults: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"filter '{spec}': {cls_name}.Settings needs a default for every field, each a number, "
+                         f"string, bool or None ({type(exc).__name__}: {exc})") from None
 
 
 def registered_class(name: str):
@@ -155,36 +202,59 @@ def registered_spec(name: str) -> str | None:
 
 
 def source_digest(name: str) -> str:
-    """SHA-256 of the source file of a registered filter's class (what a stress test's plan
-    records, so that an edited filter is not mixed with results of the old one)."""
-    path = getattr(sys.modules.get(_REGISTERED[name][1].user_class.__module__), "__file__", None)
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else "unknown"
+    """SHA-256 of the source file of a registered filter's class, as it was loaded (what a
+    stress test's plan records, so that an edited filter is not mixed with results of the
+    old one). Modules it imports are not covered."""
+    return _REGISTERED[name][1].sha256
+
+
+def _module_digest_of(module) -> str:
+    """SHA-256 of a module's source file ("unknown" without one)."""
+    path = getattr(module, "__file__", None)
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else "unknown"
+    except OSError:
+        return "unknown"
 
 
 def _import_target(spec: str, target: str):
-    """``(what identifies it, module)`` for a spec's file path or module name."""
-    if target.endswith(".py") or "/" in target or "\\" in target:
-        path = Path(target).expanduser().resolve()
-        if not path.is_file():
-            raise InputError(f"filter '{spec}': no file {target}; give FILE.py:Class with the path to your filter")
-        key = f"rover_testbed_user_{hashlib.sha256(str(path).encode()).hexdigest()[:12]}"
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
-        if key in sys.modules and getattr(sys.modules[key], "_rover_testbed_digest", None) == digest:
-            return str(path), sys.modules[key]
-        loader = importlib.util.spec_from_file_location(key, path)
-        module = importlib.util.module_from_spec(loader)
-        module._rover_testbed_digest = digest  # read again once the file changes
-        sys.modules[key] = module  # before it runs: dataclasses look their module up
-        try:
-            loader.loader.exec_module(module)
-        except BaseException as exc:
-            del sys.modules[key]
-            _import_failed(spec, exc)
-        return str(path), module
+    """``(what identifies it, module, its source's SHA-256)`` for a spec's file path or
+    module name. A file is run from the bytes that were hashed, with its folder first on
+    ``sys.path`` (as Python does for a script) so that it can import modules beside it."""
+    if not (target.endswith(".py") or "/" in target or "\\" in target):
+        module = _import_module(spec, target)
+        return target, module, _module_digest_of(module)
+    path = Path(target).expanduser().resolve()
+    if path.is_dir():
+        raise InputError(f"filter '{spec}': {target} is a folder; give FILE.py:Class with the path to your filter")
+    if not path.is_file():
+        raise InputError(f"filter '{spec}': no file {target}; give FILE.py:Class with the path to your filter")
+    if path.suffix != ".py":
+        raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class")
+    source = path.read_bytes()
+    digest = hashlib.sha256(source).hexdigest()
+    key = f"rover_testbed_user_{hashlib.sha256(str(path).encode()).hexdigest()[:12]}"
+    if key in sys.modules and getattr(sys.modules[key], "_rover_testbed_digest", None) == digest:
+        return str(path), sys.modules[key], digest
+    module = types.ModuleType(key)
+    module.__file__ = str(path)
+    module._rover_testbed_digest = digest  # read again once the file changes
+    if str(path.parent) not in sys.path:
+        sys.path.insert(0, str(path.parent))
+    sys.modules[key] = module  # before it runs: dataclasses look their module up
     try:
-        return target, importlib.import_module(target)
+        exec(compile(source, str(path), "exec"), module.__dict__)
+    except BaseException as exc:
+        del sys.modules[key]
+        _import_failed(spec, exc)
+    return str(path), module, digest
+
+
+def _import_module(spec: str, target: str):
+    try:
+        return importlib.import_module(target)
     except ModuleNotFoundError as exc:
-        if exc.name and target.startswith(exc.name):
+        if exc.name and (exc.name == target or target.startswith(exc.name + ".")):
             raise InputError(f"filter '{spec}': no module {exc.name}; give FILE.py:Class, or install or add to "
                              "PYTHONPATH the package it is in") from None
         _import_failed(spec, exc)
@@ -193,84 +263,109 @@ def _import_target(spec: str, target: str):
 
 
 def _import_failed(spec: str, exc: BaseException):
-    if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+    if isinstance(exc, KeyboardInterrupt):  # Ctrl-C while it imports
         raise exc
     raise UserFilterFailed(f"filter '{spec}': importing it raised {type(exc).__name__}: {exc}",
                            _user_trace(exc)) from None
+
+
+_IMPORTLIB = str(Path(importlib.__file__).parent)
 
 
 def _user_trace(exc: BaseException) -> str:
     """The traceback of ``exc`` from the first frame that is not ours or the import
     machinery's: the user's code."""
     tb = exc.__traceback__
-    while tb is not None and tb.tb_next is not None and (
-            tb.tb_frame.f_code.co_filename == __file__ or tb.tb_frame.f_code.co_filename.startswith("<frozen")):
+    while tb is not None and tb.tb_next is not None and _not_theirs(tb.tb_frame.f_code.co_filename):
         tb = tb.tb_next
     return "".join(traceback.format_exception(type(exc), exc, tb))
 
 
+def _not_theirs(filename: str) -> bool:
+    return filename == __file__ or filename.startswith("<frozen") or filename.startswith(_IMPORTLIB)
+
+
 class ExternalFilter:
     """The runner's filter interface (:mod:`.runner`) over a user's class (``user_class``).
-    What breaks the interface's contract (a pose of the wrong shape, say) raises
-    UserFilterFailed, as the filter's own exceptions do: never InputError, which a stress
-    test would save as a failed case of its world."""
+
+    The filter gets copies of the readings (one that writes to them cannot change what the
+    next filter reads). What breaks the interface's contract (a pose of the wrong shape, a
+    landmark id the Run does not have) raises UserFilterFailed, as the filter's own
+    exceptions do: never InputError, which a stress test would save as a failed case of
+    its world. A pose or map that is not finite, or a pose beyond ``MAX_POSE``, is
+    divergence."""
 
     name = "external"
     Settings = FilterSettings
     user_class: type = object
+    sha256 = "unknown"
 
-    def __init__(self, user):
+    def __init__(self, user, run_landmarks: int):
         self.user = user
+        self.run_landmarks = run_landmarks  # ids are 0 .. run_landmarks - 1
         self.readings_used = 0
         self._most = 0
 
     @classmethod
     def from_run(cls, run, settings=None):
         s = make_settings(cls.Settings, settings)
-        return cls(cls._call(cls.user_class, "__init__", run, s))
+        try:
+            user = cls._call(cls.user_class, "__init__()", run, s)
+        except FilterDiverged as exc:  # outside the runner's steps: not a result with steps
+            raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.__init__() raised "
+                                   f"FilterDiverged: {exc}", _user_trace(exc)) from None
+        return cls(user, len(run.landmarks))
 
     @classmethod
     def _call(cls, method, what: str, *args):
-        """``method(*args)``; what it raises, but divergence, becomes UserFilterFailed."""
+        """``method(*args)``; what it raises, but divergence and Ctrl-C, becomes
+        UserFilterFailed (SystemExit too: a filter does not end the command)."""
         try:
             return method(*args)
-        except (FilterDiverged, KeyboardInterrupt, SystemExit):
+        except (FilterDiverged, KeyboardInterrupt):
             raise
-        except Exception as exc:
-            raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.{what}() raised "
+        except BaseException as exc:
+            raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.{what} raised "
                                    f"{type(exc).__name__}: {exc}", _user_trace(exc)) from None
+
+    def _fault(self, text: str) -> UserFilterFailed:
+        return UserFilterFailed(f"filter '{self.name}': {text}")
 
     # -- steps ------------------------------------------------------------------------
     def prepare(self, events) -> None:
         """Nothing to compute ahead for a filter we do not know."""
 
     def predict(self, dt, v, omega, spans=None) -> None:
-        self._call(self.user.predict, "predict", dt, v, omega, spans)
+        self._call(self.user.predict, "predict()", np.array(dt), np.array(v), np.array(omega),
+                   None if spans is None else np.array(spans))
 
     def update_frame(self, mast, ids, z) -> FrameStats:
-        used = self._call(self.user.update, "update", mast, ids, z)
+        used = self._call(self.user.update, "update()", np.array(mast), np.array(ids), np.array(z))
         m = len(ids)
         if used is None:
             used = m
         if isinstance(used, bool) or not isinstance(used, (int, np.integer)) or not 0 <= used <= m:
-            raise UserFilterFailed(f"filter '{self.name}': update() returned {used!r}; return the number of the frame's "
-                             f"{m} readings it used (0 to {m}), or nothing")
+            raise self._fault(f"update() returned {used!r}; return the number of the frame's {m} readings it used "
+                              f"(0 to {m}), or nothing")
         self.readings_used += int(used)
         return FrameStats(updated=int(used), landmarks=self.n_landmarks)
 
     # -- read-outs ----------------------------------------------------------------------
     def pose_estimate(self):
-        out = self._call(self.user.pose_estimate, "pose_estimate")
+        out = self._call(self.user.pose_estimate, "pose_estimate()")
         try:
             pose, cov = out
-            pose, cov = np.array(pose, dtype=float), np.array(cov, dtype=float)
+            pose, cov = np.asarray(pose), np.asarray(cov)
+            ok = pose.shape == (6,) and cov.shape == (6, 6) and _real(pose) and _real(cov)
         except (TypeError, ValueError):
-            pose = cov = None
-        if pose is None or pose.shape != (6,) or cov.shape != (6, 6):
-            raise UserFilterFailed(f"filter '{self.name}': pose_estimate() must return a pose (6,) and its covariance "
-                             "(6, 6)")
+            ok = False
+        if not ok:
+            raise self._fault("pose_estimate() must return a pose (6,) and its covariance (6, 6), real numbers")
+        pose, cov = pose.astype(float), cov.astype(float)
         if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(cov))):
             raise FilterDiverged("its pose estimate is not finite")
+        if np.abs(pose).max() > MAX_POSE:
+            raise FilterDiverged(f"its pose estimate is beyond {MAX_POSE:g} m or rad")
         return pose, cov
 
     def pose_later(self):
@@ -283,46 +378,60 @@ class ExternalFilter:
 
     @property
     def n_landmarks(self) -> int:
-        n = getattr(self.user, "n_landmarks", 0)
-        n = self._count(n, "n_landmarks")
+        n = self._count("n_landmarks", 0)
         self._most = max(self._most, n)
         return n
 
     @property
     def features_added(self) -> int:
-        n = getattr(self.user, "features_added", None)
-        if n is None:
-            self.n_landmarks  # noqa: B018  (updates the most held)
-            return self._most
-        return self._count(n, "features_added")
+        most = self.n_landmarks  # the default: the most it has held
+        return self._count("features_added", max(most, self._most))
 
     @property
     def rejected(self) -> int:
-        return self._count(getattr(self.user, "rejected", 0), "rejected")
+        return self._count("rejected", 0)
 
-    def _count(self, n, what: str) -> int:
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-            raise UserFilterFailed(f"filter '{self.name}': its {what} is {n!r}; it must be a count (an int >= 0)")
+    def _count(self, what: str, default: int) -> int:
+        """The user's counter ``what`` (an attribute or property), or ``default`` without one."""
+        n = self._call(lambda: getattr(self.user, what, None), what)
+        if n is None:
+            return default
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_COUNT:
+            raise self._fault(f"its {what} is {n!r}; it must be a count (an int, 0 to 2**62)")
         return int(n)
 
     def landmark_estimates(self):
         if not callable(getattr(self.user, "landmarks", None)):
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
-        out = self._call(self.user.landmarks, "landmarks")
+        out = self._call(self.user.landmarks, "landmarks()")
         try:
             ids, pos, cov = out
-            ids, pos, cov = np.asarray(ids), np.array(pos, dtype=float), np.array(cov, dtype=float)
+            ids, pos, cov = np.asarray(ids), np.asarray(pos), np.asarray(cov)
             k = len(ids)
+            if k == 0:  # [], [], []: no landmarks yet
+                ids, pos, cov = ids.astype(np.int64), pos.reshape(0, 3), cov.reshape(0, 3, 3)
             ok = ids.ndim == 1 and np.issubdtype(ids.dtype, np.integer) and pos.shape == (k, 3) \
-                and cov.shape == (k, 3, 3) and len(np.unique(ids)) == k
+                and cov.shape == (k, 3, 3) and _real(pos) and _real(cov) and len(np.unique(ids)) == k
         except (TypeError, ValueError):
             ok = False
         if not ok:
-            raise UserFilterFailed(f"filter '{self.name}': landmarks() must return distinct integer ids (k,), positions "
-                             "(k, 3) and covariances (k, 3, 3)")
-        return ids.astype(np.int64), pos.reshape(-1, 3), cov.reshape(-1, 3, 3)
+            raise self._fault("landmarks() must return distinct integer ids (k,), positions (k, 3) and covariances "
+                              "(k, 3, 3), real numbers")
+        if k and (ids.min() < 0 or ids.max() >= self.run_landmarks):
+            bad = ids[(ids < 0) | (ids >= self.run_landmarks)][0]
+            raise self._fault(f"landmarks() gave id {bad}; the Run's landmarks are 0 to {self.run_landmarks - 1} "
+                              "(the ids update() reads)")
+        pos, cov = pos.astype(float), cov.astype(float)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))):
+            raise FilterDiverged("its landmark estimates are not finite")
+        return ids.astype(np.int64), pos, cov
 
     def current_landmarks(self, ids):
         lm_ids, pos, cov = self.landmark_estimates()
         keep = np.isin(lm_ids, np.asarray(ids))
         return lm_ids[keep], pos[keep], cov[keep]
+
+
+def _real(a: np.ndarray) -> bool:
+    """Real numbers (ints, floats, bools as numbers), not complex, strings or objects."""
+    return a.dtype.kind in "iufb"

@@ -78,16 +78,27 @@ def make_settings(cls, settings=None):
     """``settings`` as an instance of dataclass ``cls``: None (defaults), an instance, or a
     mapping of field names (unknown names raise InputError). Validated."""
     if settings is None:
-        out = cls()
-    elif isinstance(settings, cls):
+        settings = {}
+    if isinstance(settings, cls):
         out = settings
     elif isinstance(settings, Mapping):
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(settings) - known)
         if unknown:
             raise InputError(f"unknown filter setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        out = cls(**{k: plain_number(v) for k, v in settings.items()})
+        try:
+            out = cls(**{k: plain_number(v) for k, v in settings.items()})
+        except TypeError as exc:  # a user's Settings with a field that has no default
+            raise InputError(f"filter settings {cls.__name__}: {exc}") from None
     else:
         raise InputError(f"filter settings must be a mapping or {cls.__name__}, got {type(settings).__name__}")
-    out.validate()
+    try:
+        out.validate()
+    except InputError:
+        raise
+    except Exception as exc:  # a user's validate() that broke: name it, as a user's filter's error
+        from ..errors import UserFilterFailed
+
+        raise UserFilterFailed(f"filter settings {cls.__name__}: its validate() raised {type(exc).__name__}: {exc} "
+                               f"(settings {out.to_dict()})") from None
     return out
