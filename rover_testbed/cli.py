@@ -233,6 +233,7 @@ def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
     SI units, or ``none`` for the settings that take it (a reading SD: the Run's own; the
     gate: off; the submap size: its default rule). Checked here, before any work."""
     import json
+    import math
 
     out: dict[str, dict] = {}
     for item in items or []:
@@ -249,6 +250,8 @@ def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
                 value = float(text)
             except ValueError:
                 raise InputError(f"--set {item}: '{text}' is not a number or none") from None
+        if isinstance(value, (list, dict)) or (isinstance(value, float) and not math.isfinite(value)):
+            raise InputError(f"--set {item}: '{text}' is not a finite number or none")
         out.setdefault(flt, {})[name] = value
     from .slam import filter_class
     from .slam.settings import make_settings

@@ -186,7 +186,7 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("pass\n\n        def pose", "return 99\n\n        def pose"), "Mine", "update() returned 99"),
     (GOOD.replace("class Mine:", "class Mine:\n        n_landmarks = 2**70"), "Mine", "its n_landmarks is 1180591620717411303424"),
     (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT), "Mine", "Settings' defaults: filter settings S:"),
-    (GOOD.replace("class Mine:", SETTINGS_ARRAY), "Mine", "each a number, string, bool or None"),
+    (GOOD.replace("class Mine:", SETTINGS_ARRAY), "Mine", "holds a value that is not a finite number, a string"),
     (GOOD.replace("def update(self, mast, ids, z):", "def update(self, mast):"), "Mine",
      "Mine.update(self, mast) must take (self, mast, ids, z)"),
     (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
@@ -227,12 +227,47 @@ def test_a_package_filter_and_its_missing_import(capsys, run_file, tmp_path, mon
 
 
 def test_a_filter_file_imports_the_modules_beside_it(short_run, tmp_path):
+    """While it loads; then its folder leaves sys.path (a glob.py there must not shadow the
+    standard library's for the rest of the process)."""
+    import sys
+
     (tmp_path / "sib").mkdir()
     (tmp_path / "sib" / "helpers.py").write_text("import numpy as np\n\ndef cov():\n    return 3 * np.eye(6)\n")
     path = _filter_file(tmp_path / "sib", GOOD.replace("import numpy as np", "import numpy as np\n    import helpers")
                         .replace("np.eye(6)", "helpers.cov()"), "mine_sib.py")
     est = run_filter(short_run, f"{path}:Mine")
     assert est.pose_cov[0, 0, 0] == 3.0
+    assert str(tmp_path / "sib") not in sys.path
+
+
+def test_static_methods_and_a_package_class_hash(tmp_path, monkeypatch):
+    """A static predict is a method like any; a package's class is hashed by the file it is
+    defined in, not the package's __init__.py that imports it."""
+    import hashlib
+
+    from rover_testbed.slam import use_filter
+    from rover_testbed.slam.external import source_digest
+
+    body = GOOD.replace("def predict(self, dt, v, omega, spans):", "@staticmethod\n        def predict(dt, v, omega, spans):")
+    assert use_filter(f"{_filter_file(tmp_path, body, 'static.py')}:Mine") == "mine"
+    pkg = tmp_path / "pk" / "mypkg"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("from .impl import Mine\n")
+    (pkg / "impl.py").write_text(textwrap.dedent(GOOD))
+    monkeypatch.syspath_prepend(str(tmp_path / "pk"))
+    name = use_filter("mypkg:Mine")
+    assert source_digest(name) == hashlib.sha256((pkg / "impl.py").read_bytes()).hexdigest()
+
+
+def test_set_values_a_filter_cannot_keep(run_file, tmp_path, capsys):
+    """Not finite, or not a number, string, bool or none: refused before any work."""
+    path = _filter_file(tmp_path, GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float",
+                                                                                          "gain: object = 1.0")),
+                        "loose.py")
+    for value in ("NaN", "Infinity", "[1, 2]", '{"a": 1}'):
+        _fails(capsys, ["slam", str(run_file), "--filter", f"{path}:Mine", "--set", f"mine.gain={value}"],
+               match=f"--set mine.gain={value}: '{value}' is not a finite number or none")
+    assert main(["slam", str(run_file), "--filter", f"{path}:Mine", "--set", 'mine.gain="fast"', "--quiet"]) == 0
 
 
 @pytest.mark.parametrize("change, last", [
@@ -245,8 +280,17 @@ def test_a_filter_file_imports_the_modules_beside_it(short_run, tmp_path):
       "            raise FilterDiverged('at the start')"), "Mine.__init__() raised FilterDiverged: at the start"),
     (("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "gain: float = 1.0\n\n"
                                                  "        def validate(self):\n            self.nothing.here")),
-     "its validate() raised AttributeError"),
-], ids=["system-exit", "property-raises", "diverged-at-start", "validate-raises"])
+     "filter settings S raised AttributeError"),
+    (("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "gain: float = 1.0\n\n"
+                                                 "        def __post_init__(self):\n            raise SystemExit(4)")),
+     "filter settings S raised SystemExit: 4"),
+    (("class Mine:", "class Mine:\n        landmarks = property(lambda self: {}['x'])"),
+     "Mine.landmarks raised KeyError: 'x'"),
+    (("def __init__(self, run, settings):\n            pass",
+      "def __init__(self, run, settings):\n            run.landmarks[0] += 0.5"),
+     "Mine.__init__() raised ValueError: output array is read-only"),
+], ids=["system-exit", "property-raises", "diverged-at-start", "validate-raises", "post-init-exits",
+        "landmarks-property-raises", "run-is-read-only"])
 def test_what_a_filter_raises_is_its_traceback_and_one_line(run_file, tmp_path, capsys, change, last):
     path = _filter_file(tmp_path, GOOD.replace(*change), "raises.py")
     rep = tmp_path / "r.json"
@@ -302,8 +346,9 @@ def test_filter_that_raises_shows_its_own_traceback(run_file, tmp_path, capsys):
     broken = _filter_file(tmp_path, "def oops(:\n", "broken.py")
     assert main(["slam", str(run_file), "--filter", f"{broken}:Mine"]) == 2
     err = capsys.readouterr().err
-    assert "SyntaxError" in err and "broken.py" in err and err.strip().splitlines()[-1].startswith(
+    assert "SyntaxError" in err and "broken.py\", line 1" in err and err.strip().splitlines()[-1].startswith(
         "rover-testbed: error: filter ") and "importing it raised SyntaxError" in err
+    assert "rover_testbed/" not in err.replace(str(tmp_path), "")
 
 
 def test_non_finite_pose_is_divergence(short_run, tmp_path):
@@ -388,9 +433,12 @@ def test_stress_with_own_filter_records_its_source(tmp_path, capsys):
     spec = f"{moved.resolve()}:DeadReckoning"
     case = run_case(s, 0, ["deadreckoning"], {}, False, [(spec, plan["filter_sources"]["deadreckoning"]["sha256"])])
     assert case["filters"]["deadreckoning"]["steps"] == 50
+    marker = tmp_path / "EDITED_CODE_RAN"
+    src.write_text(src.read_text() + f"\nopen({str(marker)!r}, 'w').write('yes')\n")
     with pytest.raises(UserFilterFailed, match="changed since this stress test started"):
         run_case(s, 0, ["deadreckoning"], {}, False, [(f"{src.resolve()}:DeadReckoning", plan["filter_sources"][
             "deadreckoning"]["sha256"])])
+    assert not marker.exists()  # refused before any of the new code ran
 
 
 def test_a_filter_that_fails_in_a_stress_case_names_the_case(tmp_path, capsys):

@@ -45,7 +45,9 @@ bad numbers do (or raise :class:`~.ekf_core.FilterDiverged` with the reason); an
 exception (``SystemExit`` too) stops the command with the traceback of the filter's own
 code and one line, and so does a broken contract (a pose of the wrong shape, a landmark id
 the Run does not have), with the line alone. A file's folder goes first on ``sys.path``
-while it loads, as for a script, so it can import modules beside it.
+while it loads, as for a script, so it can import modules beside it (by their bare names:
+two filters' folders with a ``utils.py`` each share the first one loaded). The Run it gets
+is read-only, and so are the readings it is handed copies of.
 ``examples/dead_reckoning.py`` in the checkout is a complete one.
 """
 
@@ -54,6 +56,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import importlib
+import os
 import re
 import sys
 import traceback
@@ -112,15 +115,22 @@ def register_filter(spec, builtin_names=(), sha256: str | None = None) -> str:
     target, _, cls_name = spec.rpartition(":")
     if not target or not cls_name.isidentifier():
         raise InputError(f"filter '{spec}': expected FILE.py:Class or package.module:Class")
-    resolved, module, digest = _import_target(spec, target)
-    if sha256 is not None and digest != sha256:
-        raise UserFilterFailed(f"filter '{spec}': {resolved} changed since this stress test started (its plan "
-                               f"holds the code of SHA-256 {sha256[:12]}..., the file now {digest[:12]}...); put "
-                               "the old code back to finish it, or use another folder")
+    resolved, module, digest = _import_target(spec, target, sha256)
     user_cls = getattr(module, cls_name, None)
     if not isinstance(user_cls, type):
         raise InputError(f"filter '{spec}': {target} has no class '{cls_name}'")
+    if digest is None:  # a module's class: the file it is defined in (a package may import it from another)
+        digest = _module_digest_of(sys.modules.get(user_cls.__module__))
+        _check_unchanged(spec, target, digest, sha256)
     return register_class(user_cls, f"{resolved}:{cls_name}", builtin_names, spec, digest)
+
+
+def _check_unchanged(spec: str, where: str, digest: str, sha256: str | None) -> None:
+    """UserFilterFailed if ``sha256`` is given and is not ``digest``."""
+    if sha256 is not None and digest != sha256:
+        raise UserFilterFailed(f"filter '{spec}': {where} changed since this stress test started (its plan "
+                               f"holds the code of SHA-256 {sha256[:12]}..., the file now {digest[:12]}...); put "
+                               "the old code back to finish it, or use another folder")
 
 
 def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | None = None,
@@ -156,36 +166,35 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
 
 
 def _check_signature(spec: str, user_cls: type, method: str, args) -> None:
-    """InputError unless ``user_cls.method`` takes ``args`` (by position)."""
+    """InputError unless ``user_cls.method`` takes ``args`` by position (after ``self``,
+    for a plain method; the class's constructor for ``__init__``)."""
     import inspect
 
+    raw = inspect.getattr_static(user_cls, method, None)
+    bound = method == "__init__" or isinstance(raw, (staticmethod, classmethod))
     try:
-        sig = inspect.signature(getattr(user_cls, method))
+        sig = inspect.signature(user_cls if method == "__init__" else getattr(user_cls, method))
     except (TypeError, ValueError):  # a builtin without a signature: nothing to check
         return
     try:
-        sig.bind(None, *args)  # None for self
+        sig.bind(*args) if bound else sig.bind(None, *args)  # None for self
     except TypeError:
-        shown = ", ".join(("self",) + args)
+        shown = ", ".join(args if bound else ("self",) + args)
         raise InputError(f"filter '{spec}': {user_cls.__name__}.{method}{sig} must take ({shown})") from None
 
 
 def _check_settings(spec: str, cls_name: str, settings_cls) -> None:
     """InputError unless ``settings_cls`` is a FilterSettings dataclass whose defaults
     make valid, JSON-able settings."""
-    import json
-
     if not (isinstance(settings_cls, type) and issubclass(settings_cls, FilterSettings)
             and dataclasses.is_dataclass(settings_cls)):
         raise InputError(f"filter '{spec}': {cls_name}.Settings must be a dataclass subclassing "
                          "rover_testbed.slam.external.FilterSettings")
     try:
-        json.dumps(make_settings(settings_cls).to_dict(), allow_nan=False)
+        make_settings(settings_cls)
     except InputError as exc:
-        raise InputError(f"filter '{spec}': {cls_name}.Settings' defaults: {exc}") from None
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"filter '{spec}': {cls_name}.Settings needs a default for every field, each a number, "
-                         f"string, bool or None ({type(exc).__name__}: {exc})") from None
+        raise InputError(f"filter '{spec}': {cls_name}.Settings' defaults: {exc}; give every field a default: a "
+                         "finite number, a string, a bool or None") from None
 
 
 def registered_class(name: str):
@@ -217,13 +226,14 @@ def _module_digest_of(module) -> str:
         return "unknown"
 
 
-def _import_target(spec: str, target: str):
+def _import_target(spec: str, target: str, sha256: str | None = None):
     """``(what identifies it, module, its source's SHA-256)`` for a spec's file path or
-    module name. A file is run from the bytes that were hashed, with its folder first on
-    ``sys.path`` (as Python does for a script) so that it can import modules beside it."""
+    module name (None for a module: the caller hashes its class's file). A file is run from
+    the bytes that were hashed, once they are known to be ``sha256`` if that is given,
+    with its folder first on ``sys.path`` while it runs (as Python does for a script) so
+    that it can import the modules beside it."""
     if not (target.endswith(".py") or "/" in target or "\\" in target):
-        module = _import_module(spec, target)
-        return target, module, _module_digest_of(module)
+        return target, _import_module(spec, target), None
     path = Path(target).expanduser().resolve()
     if path.is_dir():
         raise InputError(f"filter '{spec}': {target} is a folder; give FILE.py:Class with the path to your filter")
@@ -233,20 +243,23 @@ def _import_target(spec: str, target: str):
         raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class")
     source = path.read_bytes()
     digest = hashlib.sha256(source).hexdigest()
+    _check_unchanged(spec, str(path), digest, sha256)  # before any of it runs
     key = f"rover_testbed_user_{hashlib.sha256(str(path).encode()).hexdigest()[:12]}"
     if key in sys.modules and getattr(sys.modules[key], "_rover_testbed_digest", None) == digest:
         return str(path), sys.modules[key], digest
     module = types.ModuleType(key)
     module.__file__ = str(path)
     module._rover_testbed_digest = digest  # read again once the file changes
-    if str(path.parent) not in sys.path:
-        sys.path.insert(0, str(path.parent))
+    folder = str(path.parent)
+    sys.path.insert(0, folder)  # taken off again: the rest of the process imports as before
     sys.modules[key] = module  # before it runs: dataclasses look their module up
     try:
         exec(compile(source, str(path), "exec"), module.__dict__)
     except BaseException as exc:
         del sys.modules[key]
         _import_failed(spec, exc)
+    finally:
+        sys.path.remove(folder)
     return str(path), module, digest
 
 
@@ -276,13 +289,17 @@ def _user_trace(exc: BaseException) -> str:
     """The traceback of ``exc`` from the first frame that is not ours or the import
     machinery's: the user's code."""
     tb = exc.__traceback__
-    while tb is not None and tb.tb_next is not None and _not_theirs(tb.tb_frame.f_code.co_filename):
-        tb = tb.tb_next
+    while tb is not None and _not_theirs(tb.tb_frame.f_code.co_filename):
+        tb = tb.tb_next  # None when no frame is theirs (a syntax error: the exception says where)
     return "".join(traceback.format_exception(type(exc), exc, tb))
 
 
+_PACKAGE = os.path.join(str(Path(__file__).resolve().parents[1]), "")  # rover_testbed/, with its separator
+
+
 def _not_theirs(filename: str) -> bool:
-    return filename == __file__ or filename.startswith("<frozen") or filename.startswith(_IMPORTLIB)
+    """A frame of ours, of the import machinery or of generated code (a dataclass's __init__)."""
+    return filename.startswith((_PACKAGE, "<frozen", "<string>", _IMPORTLIB))
 
 
 class ExternalFilter:
@@ -310,7 +327,7 @@ class ExternalFilter:
     def from_run(cls, run, settings=None):
         s = make_settings(cls.Settings, settings)
         try:
-            user = cls._call(cls.user_class, "__init__()", run, s)
+            user = cls._call(cls.user_class, "__init__()", read_only_run(run), s)
         except FilterDiverged as exc:  # outside the runner's steps: not a result with steps
             raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.__init__() raised "
                                    f"FilterDiverged: {exc}", _user_trace(exc)) from None
@@ -393,7 +410,11 @@ class ExternalFilter:
 
     def _count(self, what: str, default: int) -> int:
         """The user's counter ``what`` (an attribute or property), or ``default`` without one."""
-        n = self._call(lambda: getattr(self.user, what, None), what)
+        try:
+            n = self._call(lambda: getattr(self.user, what, None), what)
+        except FilterDiverged as exc:  # read where no step can end as diverged (and a count cannot)
+            raise UserFilterFailed(f"filter '{self.name}': {self.user_class.__name__}.{what} raised "
+                                   f"FilterDiverged: {exc}", _user_trace(exc)) from None
         if n is None:
             return default
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_COUNT:
@@ -401,9 +422,10 @@ class ExternalFilter:
         return int(n)
 
     def landmark_estimates(self):
-        if not callable(getattr(self.user, "landmarks", None)):
+        method = self._call(lambda: getattr(self.user, "landmarks", None), "landmarks")
+        if not callable(method):
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
-        out = self._call(self.user.landmarks, "landmarks()")
+        out = self._call(method, "landmarks()")
         try:
             ids, pos, cov = out
             ids, pos, cov = np.asarray(ids), np.asarray(pos), np.asarray(cov)
@@ -430,6 +452,22 @@ class ExternalFilter:
         lm_ids, pos, cov = self.landmark_estimates()
         keep = np.isin(lm_ids, np.asarray(ids))
         return lm_ids[keep], pos[keep], cov[keep]
+
+
+def read_only_run(run):
+    """``run`` with every array a read-only view (and its ``extra`` a copy): what a user's
+    filter gets, so that it cannot change what the filters after it read and are scored
+    on."""
+    import copy
+
+    arrays = {}
+    for f in dataclasses.fields(run):
+        value = getattr(run, f.name)
+        if isinstance(value, np.ndarray):
+            value = value.view()
+            value.flags.writeable = False
+            arrays[f.name] = value
+    return dataclasses.replace(run, **arrays, extra=copy.deepcopy(run.extra))
 
 
 def _real(a: np.ndarray) -> bool:

@@ -76,9 +76,37 @@ _OPTIONAL = {"gate_probability", "gyro_sd", "encoder_sd", "mast_sd", "range_sd",
 
 def make_settings(cls, settings=None):
     """``settings`` as an instance of dataclass ``cls``: None (defaults), an instance, or a
-    mapping of field names (unknown names raise InputError). Validated."""
-    if settings is None:
-        settings = {}
+    mapping of field names (unknown names raise InputError). Validated. For a user's
+    Settings (a :class:`~.external.FilterSettings` subclass) what its own code raises, but
+    InputError and Ctrl-C, becomes UserFilterFailed with its traceback, and values JSON
+    cannot hold are refused."""
+    from .external import FilterSettings
+
+    users = isinstance(cls, type) and issubclass(cls, FilterSettings) and cls is not FilterSettings
+    try:
+        out = _settings(cls, {} if settings is None else settings)
+    except (InputError, KeyboardInterrupt):
+        raise
+    except BaseException as exc:
+        if not users:
+            raise
+        from ..errors import UserFilterFailed
+        from .external import _user_trace
+
+        raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {exc}",
+                               _user_trace(exc)) from None
+    if users:
+        import json
+
+        try:
+            json.dumps(out.to_dict(), allow_nan=False)
+        except (TypeError, ValueError):
+            raise InputError(f"filter settings {cls.__name__}: {out.to_dict()} holds a value that is not a finite "
+                             "number, a string, a bool or None") from None
+    return out
+
+
+def _settings(cls, settings):
     if isinstance(settings, cls):
         out = settings
     elif isinstance(settings, Mapping):
@@ -92,13 +120,5 @@ def make_settings(cls, settings=None):
             raise InputError(f"filter settings {cls.__name__}: {exc}") from None
     else:
         raise InputError(f"filter settings must be a mapping or {cls.__name__}, got {type(settings).__name__}")
-    try:
-        out.validate()
-    except InputError:
-        raise
-    except Exception as exc:  # a user's validate() that broke: name it, as a user's filter's error
-        from ..errors import UserFilterFailed
-
-        raise UserFilterFailed(f"filter settings {cls.__name__}: its validate() raised {type(exc).__name__}: {exc} "
-                               f"(settings {out.to_dict()})") from None
+    out.validate()
     return out
