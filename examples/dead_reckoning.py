@@ -24,7 +24,7 @@ from rover_testbed.geometry import compose_gaussian, wrap_angle
 from rover_testbed.slam.ekf import initial_covariance, motion_noise
 from rover_testbed.slam.external import FilterSettings
 from rover_testbed.slam.motion import increment_of
-from rover_testbed.slam.settings import EkfSettings
+from rover_testbed.slam.settings import MAX_SETTING, EkfSettings
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,8 +38,8 @@ class DeadReckoningSettings(FilterSettings):
         super().validate()
         for name in ("speed_sd", "slip_fraction"):
             value = getattr(self, name)
-            if not is_finite_number(value) or not 0 <= value <= 1e6:
-                raise InputError(f"filter setting '{name}' = {value!r}: must be a number within 0 to 1e6")
+            if not is_finite_number(value) or not 0 <= value <= MAX_SETTING:
+                raise InputError(f"filter setting '{name}' = {value!r}: must be a number within 0 to {MAX_SETTING:g}")
 
 
 class DeadReckoning:

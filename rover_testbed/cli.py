@@ -207,13 +207,12 @@ def cmd_terrain(args):
 def _parse_filters(text: str, option: str = "--filters") -> list[str]:
     """Filter names from ``text``, comma-separated: built-in names, or a user's filter as
     ``FILE.py:Class`` / ``module:Class`` (loaded now; its name in the list)."""
-    from .slam import FILTERS, use_filter
+    from .slam import CHOOSE, use_filter
     from .slam.external import registered_spec
 
     names = [n.strip() for n in text.split(",")]
-    choose = f"choose from {', '.join(FILTERS)} (comma-separated), or give your own as FILE.py:Class"
     if "" in names:  # a name typed over, or a stray comma
-        raise InputError(f"{option}: an empty filter name in '{text}'; {choose}")
+        raise InputError(f"{option}: an empty filter name in '{text}'; {CHOOSE} (comma-separated)")
     given: dict[str, tuple[str, str]] = {}  # name -> (as typed, the class it is)
     for n in names:
         try:
@@ -231,9 +230,9 @@ def _parse_filters(text: str, option: str = "--filters") -> list[str]:
 def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
     """``--set FILTER.KEY=VALUE`` options -> {filter: {key: value}}: values are numbers in
     SI units, or ``none`` for the settings that take it (a reading SD: the Run's own; the
-    gate: off; the submap size: its default rule). Checked here, before any work."""
+    gate: off; the submap size: its default rule); a user's filter may take JSON too
+    (``true``, ``"text"``). Checked here, before any work, by the filter's Settings."""
     import json
-    import math
 
     out: dict[str, dict] = {}
     for item in items or []:
@@ -250,8 +249,6 @@ def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
                 value = float(text)
             except ValueError:
                 raise InputError(f"--set {item}: '{text}' is not a number or none") from None
-        if isinstance(value, (list, dict)) or (isinstance(value, float) and not math.isfinite(value)):
-            raise InputError(f"--set {item}: '{text}' is not a finite number or none")
         out.setdefault(flt, {})[name] = value
     from .slam import filter_class
     from .slam.settings import make_settings

@@ -119,8 +119,9 @@ def filter_sources(filters) -> dict:
     imports are not hashed."""
     from .slam.external import registered_spec, source_digest
 
-    return {n: {"spec": registered_spec(n), "class": registered_spec(n).rpartition(":")[2],
-                "sha256": source_digest(n)} for n in filters if registered_spec(n)}
+    specs = {n: registered_spec(n) for n in filters}
+    return {n: {"spec": spec, "class": spec.rpartition(":")[2], "sha256": source_digest(n)}
+            for n, spec in specs.items() if spec is not None}
 
 
 def plan_id(plan: dict) -> str:
@@ -215,6 +216,8 @@ def claim_folder(folder, plan: dict) -> None:
                   for k in keys]
         if "mujoco" not in keys:
             fix = "use another folder, or the options it was made with"
+            if "filter_sources" in keys:
+                fix += " and your filters' code as it was"
         elif "mujoco" not in theirs:
             fix = ("it was made before plans recorded the MuJoCo version, so it takes no new cases (`rover-testbed "
                    f"stress --report-only --out {folder}` still reports them); use another folder")
@@ -227,9 +230,11 @@ def claim_folder(folder, plan: dict) -> None:
 
 def _recorded(plan: dict, key: str) -> str:
     """A plan's value of ``key`` as JSON, or what its absence means."""
+    if key == "filter_sources":  # the filters, not their hashes
+        return ", ".join(plan[key]) if key in plan else "none"
     if key in plan:
         return json.dumps(plan[key])
-    return "none" if key == "filter_sources" else "not recorded"
+    return "not recorded"
 
 
 def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:

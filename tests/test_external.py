@@ -180,7 +180,7 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("def update", "def upd"), "Mine", "has no method update"),
     (GOOD.replace("class Mine:", "class Mine:\n        name = 'ekf'"), "Mine", "is a built-in filter's"),
     (GOOD.replace("class Mine:", "class Mine:\n        name = 'a/b'"), "Mine", "its name 'a/b' must be"),
-    (GOOD.replace("class Mine:", "class Mine:\n        Settings = dict"), "Mine", "must be a dataclass subclassing"),
+    (GOOD.replace("class Mine:", "class Mine:\n        Settings = dict"), "Mine", "must be a @dataclasses.dataclass(frozen=True) subclassing"),
     (GOOD.replace("return np.zeros(6), np.eye(6)", "return np.zeros(3), np.eye(3)"), "Mine",
      "must return a pose (6,) and its covariance (6, 6)"),
     (GOOD.replace("pass\n\n        def pose", "return 99\n\n        def pose"), "Mine", "update() returned 99"),
@@ -193,8 +193,17 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
                                  "            return [-1], np.zeros((1, 3)), np.eye(3)[None]\n"), "Mine",
      "landmarks() gave id -1; the Run's landmarks are 0 to 199"),
     (GOOD.replace("return np.zeros(6), np.eye(6)", "return np.zeros(6) * 1j, np.eye(6)"), "Mine", "real numbers"),
+    (GOOD.replace("class Mine:", "class Mine:\n        name = 'truth'"), "Mine", "its name 'truth' names part of the "
+     "recording"),
+    (GOOD.replace("np.eye(6)", "np.eye(6) + np.triu(np.ones((6, 6)), 1)"), "Mine", "covariance that is not symmetric"),
+    (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("@dataclasses.dataclass(frozen=True, kw_only=True)\n    ", "")
+                  .replace("gain: float", "gain: float = 1.0")), "Mine", "must be a @dataclasses.dataclass(frozen=True)"),
+    (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "period: float = 0.0\n\n"
+                                                             "        def validate(self):\n            pass")),
+     "Mine", "filter setting 'period' = 0.0: must be within 0.001 to 10000 s"),
 ], ids=["no-file", "no-class", "no-method", "builtin-name", "bad-name", "bad-settings", "bad-pose", "bad-count",
-        "huge-count", "settings-no-default", "settings-array", "bad-signature", "landmark-id", "complex-pose"])
+        "huge-count", "settings-no-default", "settings-array", "bad-signature", "landmark-id", "complex-pose",
+        "reserved-name", "asymmetric-cov", "settings-undecorated", "period-unchecked-by-its-validate"])
 def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):
     path = tmp_path / "absent.py" if body is None else _filter_file(tmp_path, body, f"f_{cls}_{len(body)}.py")
     rep = tmp_path / "r.json"
@@ -264,9 +273,9 @@ def test_set_values_a_filter_cannot_keep(run_file, tmp_path, capsys):
     path = _filter_file(tmp_path, GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float",
                                                                                           "gain: object = 1.0")),
                         "loose.py")
-    for value in ("NaN", "Infinity", "[1, 2]", '{"a": 1}'):
+    for value in ("NaN", "Infinity", "-1e400"):
         _fails(capsys, ["slam", str(run_file), "--filter", f"{path}:Mine", "--set", f"mine.gain={value}"],
-               match=f"--set mine.gain={value}: '{value}' is not a finite number or none")
+               match="--set mine: filter settings S: {'period': 0.2, 'gain': ")
     assert main(["slam", str(run_file), "--filter", f"{path}:Mine", "--set", 'mine.gain="fast"', "--quiet"]) == 0
 
 
@@ -289,8 +298,12 @@ def test_set_values_a_filter_cannot_keep(run_file, tmp_path, capsys):
     (("def __init__(self, run, settings):\n            pass",
       "def __init__(self, run, settings):\n            run.landmarks[0] += 0.5"),
      "Mine.__init__() raised ValueError: output array is read-only"),
+    (("class Mine:", "class Mine:\n        n_landmarks = property(lambda self: self.idz)"),
+     "Mine.n_landmarks raised AttributeError: 'Mine' object has no attribute 'idz'"),
+    (("class Mine:", "class Mine:\n        landmarks = property(lambda self: self.idz)"),
+     "Mine.landmarks raised AttributeError"),
 ], ids=["system-exit", "property-raises", "diverged-at-start", "validate-raises", "post-init-exits",
-        "landmarks-property-raises", "run-is-read-only"])
+        "landmarks-property-raises", "run-is-read-only", "counter-attribute-error", "landmarks-attribute-error"])
 def test_what_a_filter_raises_is_its_traceback_and_one_line(run_file, tmp_path, capsys, change, last):
     path = _filter_file(tmp_path, GOOD.replace(*change), "raises.py")
     rep = tmp_path / "r.json"
@@ -349,6 +362,19 @@ def test_filter_that_raises_shows_its_own_traceback(run_file, tmp_path, capsys):
     assert "SyntaxError" in err and "broken.py\", line 1" in err and err.strip().splitlines()[-1].startswith(
         "rover-testbed: error: filter ") and "importing it raised SyntaxError" in err
     assert "rover_testbed/" not in err.replace(str(tmp_path), "")
+
+
+def test_its_settings_are_recorded_as_fields_whatever_its_to_dict(short_run, tmp_path):
+    path = _filter_file(tmp_path, GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace(
+        "gain: float", "gain: float = 2.0\n\n        def to_dict(self):\n            return [1]")), "todict.py")
+    assert run_filter(short_run, f"{path}:Mine").settings == {"period": 0.2, "gain": 2.0}
+
+
+def test_a_pose_bad_from_the_first_step_diverges_at_that_step(short_run, tmp_path):
+    path = _filter_file(tmp_path, GOOD.replace("return np.zeros(6), np.eye(6)", "return np.full(6, np.nan), np.eye(6)"),
+                        "nan0.py")
+    est = run_filter(short_run, f"{path}:Mine")
+    assert est.diverged and est.message.startswith("mine diverged at t = 0.200 s")
 
 
 def test_non_finite_pose_is_divergence(short_run, tmp_path):

@@ -18,6 +18,9 @@ from .submap import SubmapSlam
 FILTERS = {"ekf": EkfSlam, "submap": SubmapSlam, "bodyfixed": BodyFixedSlam}
 
 
+CHOOSE = f"choose one of {', '.join(FILTERS)}, or give your own as FILE.py:Class"
+
+
 def use_filter(text, sha256: str | None = None) -> str:
     """The name of the filter ``text`` gives: a built-in filter's name, or a user's class as
     ``FILE.py:Class`` / ``module:Class`` or the class itself (loaded and registered; its
@@ -27,23 +30,17 @@ def use_filter(text, sha256: str | None = None) -> str:
 
     if isinstance(text, type) or is_spec(text):
         return register_filter(text, FILTERS, sha256)
-    if text not in FILTERS and filter_class(text, None) is None:
-        raise InputError(f"unknown filter '{text}'; choose one of {', '.join(FILTERS)}, or give your own as "
-                         "FILE.py:Class")
+    if filter_class(text) is None:
+        raise InputError(f"unknown filter '{text}'; {CHOOSE}")
     return text
 
 
-def filter_class(name: str, default=KeyError):
-    """The class of filter ``name``: built-in or registered by :func:`use_filter`; else
-    ``default``, or KeyError."""
+def filter_class(name: str):
+    """The class of filter ``name``, built-in or registered by :func:`use_filter`; None if
+    there is none."""
     from .external import registered_class
 
-    cls = FILTERS.get(name) or registered_class(name)
-    if cls is None:
-        if default is KeyError:
-            raise KeyError(name)
-        return default
-    return cls
+    return FILTERS.get(name) or registered_class(name)
 
 
 from .runner import run_filter  # noqa: E402  (needs FILTERS at call time only)

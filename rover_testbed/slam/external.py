@@ -65,28 +65,52 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed, is_finite_number
+from ..errors import InputError, UserFilterFailed
 from .ekf_core import FilterDiverged, FrameStats
-from .settings import PERIOD_RANGE_S, make_settings
+from .settings import build_settings, check_period, make_settings
 
 NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
+# the recording's own entities under world/ (viz/recording.py): a filter's would overwrite them
+RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planned_path"})
 REQUIRED = ("predict", "update", "pose_estimate")
 
 
 @dataclasses.dataclass(frozen=True)
 class FilterSettings:
     """The settings every filter has; subclass it (a frozen dataclass) to add your own and
-    extend :meth:`validate` (raise :class:`~rover_testbed.errors.InputError`)."""
+    extend :meth:`validate` (raise :class:`~rover_testbed.errors.InputError`). The period is
+    checked whether or not your ``validate`` calls this one."""
 
     period: float = 0.2  # s, filter period (Table 1): a pose is scored at the end of each
 
     def validate(self) -> None:
-        if not is_finite_number(self.period) or not PERIOD_RANGE_S[0] <= self.period <= PERIOD_RANGE_S[1]:
-            raise InputError(f"filter setting 'period' = {self.period!r}: must be within {PERIOD_RANGE_S[0]:g} to "
-                             f"{PERIOD_RANGE_S[1]:g} s")
+        check_period(self.period)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def guarded_settings(cls, settings) -> "FilterSettings":
+        """:func:`~.settings.make_settings` for a user's Settings: what its own code raises,
+        but InputError and Ctrl-C, becomes UserFilterFailed with its traceback; the period is
+        checked; values JSON cannot hold (what Estimates and reports store) are refused."""
+        import json
+
+        try:
+            out = build_settings(cls, settings)
+        except (InputError, KeyboardInterrupt):
+            raise
+        except BaseException as exc:
+            raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {exc}",
+                                   _user_trace(exc)) from None
+        FilterSettings.validate(out)
+        values = dataclasses.asdict(out)  # not its to_dict, which it may have changed
+        try:
+            json.dumps(values, allow_nan=False)
+        except (TypeError, ValueError):
+            raise InputError(f"filter settings {cls.__name__}: {values} holds a value that is not a finite number, "
+                             "a string, a bool or None") from None
+        return out
 
 
 def is_spec(text: str) -> bool:
@@ -95,11 +119,12 @@ def is_spec(text: str) -> bool:
     return ":" in text
 
 
-# name -> (spec as resolved, the adapter class): filled by register_filter, read by
-# filter_class; forked workers inherit it. A name registered again (the file edited, or
+# name -> (spec as resolved, the adapter class): filled by register_class, read through
+# registered_class / registered_spec / source_digest; forked workers inherit it. A name registered again (the file edited, or
 # another class of that name) is replaced: one command's filters are checked apart.
 _REGISTERED: dict[str, tuple[str, type]] = {}
 MAX_COUNT = 2**62  # a count beyond this is a bug (int64 must hold it)
+SYMMETRY_TOL = 1e-6  # relative: far above round-off, far below a covariance computed wrong
 MAX_POSE = 1e7  # m or rad: a pose beyond this has diverged (the scenarios' coordinates stay within it)
 SIGNATURES = {"__init__": ("run", "settings"), "predict": ("dt", "v", "omega", "spans"),
               "update": ("mast", "ids", "z"), "pose_estimate": ()}
@@ -154,6 +179,9 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
     if name in builtin_names:
         raise InputError(f"filter '{spec}': its name '{name}' is a built-in filter's; set the class's 'name' to "
                          "another")
+    if name in RESERVED_NAMES:
+        raise InputError(f"filter '{spec}': its name '{name}' names part of the recording "
+                         f"({', '.join(sorted(RESERVED_NAMES))}); set the class's 'name' to another")
     settings_cls = getattr(user_cls, "Settings", FilterSettings)
     _check_settings(spec, cls_name, settings_cls)
     known = _REGISTERED.get(name)
@@ -187,9 +215,9 @@ def _check_settings(spec: str, cls_name: str, settings_cls) -> None:
     """InputError unless ``settings_cls`` is a FilterSettings dataclass whose defaults
     make valid, JSON-able settings."""
     if not (isinstance(settings_cls, type) and issubclass(settings_cls, FilterSettings)
-            and dataclasses.is_dataclass(settings_cls)):
-        raise InputError(f"filter '{spec}': {cls_name}.Settings must be a dataclass subclassing "
-                         "rover_testbed.slam.external.FilterSettings")
+            and "__dataclass_fields__" in vars(settings_cls)):  # decorated itself: its fields are fields
+        raise InputError(f"filter '{spec}': {cls_name}.Settings must be a @dataclasses.dataclass(frozen=True) "
+                         "subclassing rover_testbed.slam.external.FilterSettings")
     try:
         make_settings(settings_cls)
     except InputError as exc:
@@ -383,6 +411,9 @@ class ExternalFilter:
             raise FilterDiverged("its pose estimate is not finite")
         if np.abs(pose).max() > MAX_POSE:
             raise FilterDiverged(f"its pose estimate is beyond {MAX_POSE:g} m or rad")
+        if np.abs(cov - cov.T).max() > SYMMETRY_TOL * max(np.abs(cov).max(), np.finfo(float).tiny):
+            raise self._fault("pose_estimate() returned a covariance that is not symmetric; symmetrise it "
+                              "(0.5 * (P + P.T))")
         return pose, cov
 
     def pose_later(self):
@@ -401,17 +432,29 @@ class ExternalFilter:
 
     @property
     def features_added(self) -> int:
-        most = self.n_landmarks  # the default: the most it has held
-        return self._count("features_added", max(most, self._most))
+        if self._has("features_added"):
+            return self._count("features_added", 0)
+        self.n_landmarks  # noqa: B018  (the default: the most it has held, read now too)
+        return self._most
 
     @property
     def rejected(self) -> int:
         return self._count("rejected", 0)
 
+    def _has(self, what: str) -> bool:
+        """Whether the user's filter has ``what`` (looked up without running a property, whose
+        own AttributeError must not read as "none")."""
+        import inspect
+
+        return what in getattr(self.user, "__dict__", {}) or \
+            inspect.getattr_static(type(self.user), what, _MISSING) is not _MISSING
+
     def _count(self, what: str, default: int) -> int:
         """The user's counter ``what`` (an attribute or property), or ``default`` without one."""
+        if not self._has(what):
+            return default
         try:
-            n = self._call(lambda: getattr(self.user, what, None), what)
+            n = self._call(lambda: getattr(self.user, what), what)
         except FilterDiverged as exc:  # read where no step can end as diverged (and a count cannot)
             raise UserFilterFailed(f"filter '{self.name}': {self.user_class.__name__}.{what} raised "
                                    f"FilterDiverged: {exc}", _user_trace(exc)) from None
@@ -422,7 +465,7 @@ class ExternalFilter:
         return int(n)
 
     def landmark_estimates(self):
-        method = self._call(lambda: getattr(self.user, "landmarks", None), "landmarks")
+        method = self._call(lambda: getattr(self.user, "landmarks"), "landmarks") if self._has("landmarks") else None
         if not callable(method):
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
         out = self._call(method, "landmarks()")
@@ -452,6 +495,9 @@ class ExternalFilter:
         lm_ids, pos, cov = self.landmark_estimates()
         keep = np.isin(lm_ids, np.asarray(ids))
         return lm_ids[keep], pos[keep], cov[keep]
+
+
+_MISSING = object()
 
 
 def read_only_run(run):

@@ -17,6 +17,7 @@ per-frame landmark record, its time left out of the steps' wall times). It raise
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -123,12 +124,14 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
                     shown = i + 1
                 continue
             if pending is not None:
+                t_now = pending  # a read-out that fails names its step's time
                 record(pending)
-                pending = None
+                pending, t_now = None, ev.t
             flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
             if ev.record:
                 pending = ev.t
         if pending is not None:
+            t_now = pending
             record(pending)
     except FilterDiverged as exc:
         diverged, message = True, f"{name} diverged at t = {t_now:.3f} s: {exc}"
@@ -160,7 +163,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         landmark_ids=ids, landmark_pos=pos, landmark_cov=cov,
         seen_frame=_stacked(seen["frame"], (), np.int64), seen_landmark=_stacked(seen["ids"], (), np.int64),
         seen_pos=_stacked(seen["pos"], (3,), float), seen_cov=_stacked(seen["cov"], (3, 3), float),
-        settings=s.to_dict(), diverged=diverged, message=message,
+        settings=dataclasses.asdict(s), diverged=diverged, message=message,  # a user's to_dict is not trusted
         rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
         run_fingerprint=run.fingerprint,
     )

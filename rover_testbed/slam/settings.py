@@ -42,9 +42,7 @@ class EkfSettings:
             if not is_finite_number(val):
                 raise InputError(f"filter setting '{f.name}' = {val!r}: expected a finite number")
             if f.name == "period":
-                if not PERIOD_RANGE_S[0] <= val <= PERIOD_RANGE_S[1]:
-                    raise InputError(f"filter setting 'period' = {val!r}: must be within {PERIOD_RANGE_S[0]:g} to "
-                                     f"{PERIOD_RANGE_S[1]:g} s")
+                check_period(val)
             elif not 0 <= val <= MAX_SETTING:
                 raise InputError(f"filter setting '{f.name}' = {val!r}: must be within 0 to {MAX_SETTING:g} "
                                  "(SI units: m, rad, s)")
@@ -74,39 +72,24 @@ MAX_SETTING = 1e6  # no SD or fraction in SI units is this large; squares must s
 _OPTIONAL = {"gate_probability", "gyro_sd", "encoder_sd", "mast_sd", "range_sd", "azimuth_sd", "elevation_sd"}
 
 
+def check_period(period) -> None:
+    """InputError unless ``period`` (s) is a finite number within PERIOD_RANGE_S."""
+    if not is_finite_number(period) or not PERIOD_RANGE_S[0] <= period <= PERIOD_RANGE_S[1]:
+        raise InputError(f"filter setting 'period' = {period!r}: must be within {PERIOD_RANGE_S[0]:g} to "
+                         f"{PERIOD_RANGE_S[1]:g} s")
+
+
 def make_settings(cls, settings=None):
     """``settings`` as an instance of dataclass ``cls``: None (defaults), an instance, or a
-    mapping of field names (unknown names raise InputError). Validated. For a user's
-    Settings (a :class:`~.external.FilterSettings` subclass) what its own code raises, but
-    InputError and Ctrl-C, becomes UserFilterFailed with its traceback, and values JSON
-    cannot hold are refused."""
-    from .external import FilterSettings
-
-    users = isinstance(cls, type) and issubclass(cls, FilterSettings) and cls is not FilterSettings
-    try:
-        out = _settings(cls, {} if settings is None else settings)
-    except (InputError, KeyboardInterrupt):
-        raise
-    except BaseException as exc:
-        if not users:
-            raise
-        from ..errors import UserFilterFailed
-        from .external import _user_trace
-
-        raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {exc}",
-                               _user_trace(exc)) from None
-    if users:
-        import json
-
-        try:
-            json.dumps(out.to_dict(), allow_nan=False)
-        except (TypeError, ValueError):
-            raise InputError(f"filter settings {cls.__name__}: {out.to_dict()} holds a value that is not a finite "
-                             "number, a string, a bool or None") from None
-    return out
+    mapping of field names (unknown names raise InputError). Validated. A class with a
+    ``guarded_settings`` class method (a user's Settings, :mod:`.external`) is built by it."""
+    settings = {} if settings is None else settings
+    guarded = getattr(cls, "guarded_settings", None)
+    return guarded(settings) if guarded is not None else build_settings(cls, settings)
 
 
-def _settings(cls, settings):
+def build_settings(cls, settings):
+    """:func:`make_settings`'s work: ``settings`` (an instance or a mapping) as a validated ``cls``."""
     if isinstance(settings, cls):
         out = settings
     elif isinstance(settings, Mapping):

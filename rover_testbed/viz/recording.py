@@ -287,9 +287,14 @@ def check_filter_names(estimates) -> None:
     names = [e.filter_name for e in estimates]
     if len(set(names)) != len(names):
         raise InputError(f"estimates: filter names {names} repeat; each filter may appear once in a recording")
+    from ..slam.external import RESERVED_NAMES
+
     for n in names:
         if not n or "/" in n:
             raise InputError(f"estimates: filter name '{n}' can't name an entity; use letters, digits, '_' or '-'")
+        if n in RESERVED_NAMES:
+            raise InputError(f"estimates: filter name '{n}' names part of the recording ({', '.join(sorted(RESERVED_NAMES))}); "
+                             "rerun the filter under another name")
 
 
 def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None = None,
