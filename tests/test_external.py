@@ -135,6 +135,9 @@ def test_own_filter_on_the_command_line(run_file, tmp_path, capsys):
     rrd = tmp_path / "dr.rrd"
     assert main(["view", str(run_file), str(est_path), "--rrd", str(rrd)]) == 0
     assert rrd.stat().st_size > 0
+    figs = tmp_path / "figs"
+    assert main(["figures", str(run_file), str(est_path), "--out", str(figs)]) == 0
+    assert (figs / "fig06_map_deadreckoning.png").stat().st_size > 0
     capsys.readouterr()
     _fails(capsys, ["slam", str(run_file), "--filter", DEAD_RECKONING, "--set", "deadreckoning.bogus=1"],
            match="unknown filter setting(s) bogus")
