@@ -101,27 +101,26 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
         "mujoco": mujoco_version(),
         "reproduce": reproduce,
     }
-    sources = filter_sources(filters)
+    sources, specs = filter_sources(filters)
     if sources:  # only then: a plan of the built-in filters keeps the id it had before
-        plan["filter_sources"] = {n: {"class": v["class"], "sha256": v["sha256"]} for n, v in sources.items()}
-        plan["filter_specs"] = {n: v["spec"] for n, v in sources.items()}
+        plan["filter_sources"], plan["filter_specs"] = sources, specs
     plan["id"] = plan_id(plan)
     plan["digest"] = _digest({k: v for k, v in plan.items() if k != "digest"})
     return plan
 
 
-def filter_sources(filters) -> dict:
-    """``{name: {"spec", "class", "sha256"}}`` for each of ``filters`` of the user's
-    (registered from ``FILE.py:Class``): where its class is, its name and its source file's
-    hash. The plan's identity holds the class and the hash, so that an edited filter does
-    not mix its cases with the old one's while the same code elsewhere (another node's
-    checkout) joins; the spec tells a worker where to load it from. Modules the file
-    imports are not hashed."""
-    from .slam.external import registered_spec, source_digest
+def filter_sources(filters) -> tuple[dict, dict]:
+    """For the user's ``filters`` (registered from ``FILE.py:Class``): ``{name: {"class",
+    "sha256"}}``, its class and its source file's hash, and ``{name: spec}``, where it was
+    loaded from. The plan's identity holds the first, so that an edited filter does not mix
+    its cases with the old one's while the same code elsewhere (another node's checkout)
+    joins; the spec tells a worker where to load it from. Modules the file imports are not
+    hashed."""
+    from .slam.external import registered_class
 
-    specs = {n: registered_spec(n) for n in filters}
-    return {n: {"spec": spec, "class": spec.rpartition(":")[2], "sha256": source_digest(n)}
-            for n, spec in specs.items() if spec is not None}
+    adapters = {n: registered_class(n) for n in filters if registered_class(n) is not None}
+    return ({n: {"class": a.user_class.__name__, "sha256": a.sha256} for n, a in adapters.items()},
+            {n: a.spec for n, a in adapters.items()})
 
 
 def plan_id(plan: dict) -> str:

@@ -258,7 +258,7 @@ def test_static_methods_and_a_package_class_hash(tmp_path, monkeypatch):
     import hashlib
 
     from rover_testbed.slam import use_filter
-    from rover_testbed.slam.external import source_digest
+    from rover_testbed.slam.external import registered_class
 
     body = GOOD.replace("def predict(self, dt, v, omega, spans):", "@staticmethod\n        def predict(dt, v, omega, spans):")
     assert use_filter(f"{_filter_file(tmp_path, body, 'static.py')}:Mine") == "mine"
@@ -268,7 +268,7 @@ def test_static_methods_and_a_package_class_hash(tmp_path, monkeypatch):
     (pkg / "impl.py").write_text(textwrap.dedent(GOOD))
     monkeypatch.syspath_prepend(str(tmp_path / "pk"))
     name = use_filter("mypkg:Mine")
-    assert source_digest(name) == hashlib.sha256((pkg / "impl.py").read_bytes()).hexdigest()
+    assert registered_class(name).sha256 == hashlib.sha256((pkg / "impl.py").read_bytes()).hexdigest()
 
 
 def test_set_values_a_filter_cannot_keep(run_file, tmp_path, capsys):

@@ -72,7 +72,6 @@ from .settings import build_settings, check_period, make_settings
 NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
 # the recording's own entities under world/ (viz/recording.py): a filter's would overwrite them
 RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planned_path"})
-REQUIRED = ("predict", "update", "pose_estimate")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,9 +84,6 @@ class FilterSettings:
 
     def validate(self) -> None:
         check_period(self.period)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
     @classmethod
     def guarded_settings(cls, settings) -> "FilterSettings":
@@ -104,7 +100,7 @@ class FilterSettings:
             raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {exc}",
                                    _user_trace(exc)) from None
         FilterSettings.validate(out)
-        values = dataclasses.asdict(out)  # not its to_dict, which it may have changed
+        values = dataclasses.asdict(out)  # what the Estimates record (runner.py)
         try:
             json.dumps(values, allow_nan=False)
         except (TypeError, ValueError):
@@ -119,15 +115,18 @@ def is_spec(text: str) -> bool:
     return ":" in text
 
 
-# name -> (spec as resolved, the adapter class): filled by register_class, read through
-# registered_class / registered_spec / source_digest; forked workers inherit it. A name registered again (the file edited, or
-# another class of that name) is replaced: one command's filters are checked apart.
-_REGISTERED: dict[str, tuple[str, type]] = {}
+# name -> its adapter class (which holds its spec and hash): filled by register_class, read
+# through registered_class / registered_spec; forked workers inherit it. A
+# name registered again (the file edited, or another class of that name) is replaced: one
+# command's filters are checked apart.
+_REGISTERED: dict[str, type] = {}
 MAX_COUNT = 2**62  # a count beyond this is a bug (int64 must hold it)
 SYMMETRY_TOL = 1e-6  # relative: far above round-off, far below a covariance computed wrong
 MAX_POSE = 1e7  # m or rad: a pose beyond this has diverged (the scenarios' coordinates stay within it)
+# the methods a filter needs, and the arguments each takes after self
 SIGNATURES = {"__init__": ("run", "settings"), "predict": ("dt", "v", "omega", "spans"),
               "update": ("mast", "ids", "z"), "pose_estimate": ()}
+REQUIRED = tuple(m for m in SIGNATURES if m != "__init__")  # every class has an __init__
 
 
 def register_filter(spec, builtin_names=(), sha256: str | None = None) -> str:
@@ -185,11 +184,10 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
     settings_cls = getattr(user_cls, "Settings", FilterSettings)
     _check_settings(spec, cls_name, settings_cls)
     known = _REGISTERED.get(name)
-    if known is None or known[1].user_class is not user_cls:
-        adapter = type(f"External_{name}", (ExternalFilter,), {
-            "name": name, "Settings": settings_cls, "user_class": user_cls,
+    if known is None or known.user_class is not user_cls:
+        _REGISTERED[name] = type(f"External_{name}", (ExternalFilter,), {
+            "name": name, "Settings": settings_cls, "user_class": user_cls, "spec": resolved,
             "sha256": _module_digest_of(sys.modules.get(user_cls.__module__)) if digest is None else digest})
-        _REGISTERED[name] = (resolved, adapter)
     return name
 
 
@@ -227,22 +225,14 @@ def _check_settings(spec: str, cls_name: str, settings_cls) -> None:
 
 def registered_class(name: str):
     """The adapter class of a registered filter, or None."""
-    entry = _REGISTERED.get(name)
-    return None if entry is None else entry[1]
+    return _REGISTERED.get(name)
 
 
 def registered_spec(name: str) -> str | None:
     """The spec (a file's absolute path, or a module, then ``:Class``) a filter was
     registered from, or None for one that was not."""
-    entry = _REGISTERED.get(name)
-    return None if entry is None else entry[0]
-
-
-def source_digest(name: str) -> str:
-    """SHA-256 of the source file of a registered filter's class, as it was loaded (what a
-    stress test's plan records, so that an edited filter is not mixed with results of the
-    old one). Modules it imports are not covered."""
-    return _REGISTERED[name][1].sha256
+    adapter = _REGISTERED.get(name)
+    return None if adapter is None else adapter.spec
 
 
 def _module_digest_of(module) -> str:
@@ -343,7 +333,8 @@ class ExternalFilter:
     name = "external"
     Settings = FilterSettings
     user_class: type = object
-    sha256 = "unknown"
+    spec = ""  # where it was loaded from: a file's absolute path or a module, then :Class
+    sha256 = "unknown"  # of the file its class was loaded from
 
     def __init__(self, user, run_landmarks: int):
         self.user = user

@@ -163,7 +163,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         landmark_ids=ids, landmark_pos=pos, landmark_cov=cov,
         seen_frame=_stacked(seen["frame"], (), np.int64), seen_landmark=_stacked(seen["ids"], (), np.int64),
         seen_pos=_stacked(seen["pos"], (3,), float), seen_cov=_stacked(seen["cov"], (3, 3), float),
-        settings=dataclasses.asdict(s), diverged=diverged, message=message,  # a user's to_dict is not trusted
+        settings=dataclasses.asdict(s), diverged=diverged, message=message,
         rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
         run_fingerprint=run.fingerprint,
     )

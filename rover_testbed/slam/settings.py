@@ -6,7 +6,7 @@ edge. Inside, every angle is in rad and every SD in SI units.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import Mapping
 
 from ..errors import InputError, is_finite_number, plain_number
@@ -54,9 +54,6 @@ class EkfSettings:
                                  f"{floor:g}, or none for the Run's own")
         if self.gate_probability is not None and not 0.0 < self.gate_probability < 1.0:
             raise InputError(f"filter setting 'gate_probability' = {self.gate_probability!r}: must be in (0, 1), or none to disable the gate")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 # The least noise a filter assumes on a camera or mast reading (no paper equation covers
