@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -414,7 +415,14 @@ def cmd_run(args):
     if args.save_run:
         run.save(args.save_run)
         print(f"wrote {args.save_run}")
-    results = _run_filters(run, names, settings, progress=not args.quiet)
+    try:
+        results = _run_filters(run, names, settings, progress=not args.quiet)
+    except UserFilterFailed as exc:  # the simulation need not be repeated to try a fix
+        if args.save_run:
+            again = ["rover-testbed", "slam", args.save_run, "--filter", args.filters]
+            again += [tok for kv in args.set or () for tok in ("--set", kv)]
+            exc.message += f" (the Run is saved: `{shlex.join(again)}` runs the filters on it again)"
+        raise
     print_table({n: r[1] for n, r in results.items()})
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})

@@ -367,6 +367,24 @@ def test_filter_that_raises_shows_its_own_traceback(run_file, tmp_path, capsys):
     assert "rover_testbed/" not in err.replace(str(tmp_path), "")
 
 
+def test_run_that_saved_its_run_says_how_to_rerun_the_filters(tmp_path, capsys):
+    """`run --save-run` writes the Run before the filters: a user's filter that then fails
+    is told how to run them again on it, without simulating, and that command does so."""
+    import shlex
+
+    path = _filter_file(tmp_path, GOOD.replace("def update(self, mast, ids, z):\n            pass",
+                                               "def update(self, mast, ids, z):\n            return ids[99]"), "buggy.py")
+    saved = tmp_path / "my run.npz"  # a space: the command is quoted for a shell
+    assert main(["run", "--duration", "5", "--save-run", str(saved), "--filters", f"ekf,{path}:Mine",
+                 "--set", "ekf.speed_sd=0.1", "--quiet"]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "Mine.update() raised IndexError" in last and "the Run is saved: `" in last
+    again = shlex.split(last.split("`")[1])
+    assert again[:3] == ["rover-testbed", "slam", str(saved)] and again[-2:] == ["--set", "ekf.speed_sd=0.1"]
+    assert main(again[1:] + ["--quiet"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == last.split(" (the Run is saved")[0]
+
+
 def test_its_settings_are_recorded_as_fields_whatever_its_to_dict(short_run, tmp_path):
     path = _filter_file(tmp_path, GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace(
         "gain: float", "gain: float = 2.0\n\n        def to_dict(self):\n            return [1]")), "todict.py")
