@@ -51,7 +51,7 @@ class DeadReckoning:
     def __init__(self, run, settings: DeadReckoningSettings):
         ekf = EkfSettings(speed_sd=settings.speed_sd, slip_fraction=settings.slip_fraction)
         self.noise = motion_noise(run, ekf)  # the Run's gyro and encoder SDs
-        self.x = np.array(run.truth_pose[0], dtype=float)  # the known start, as the built-in filters'
+        self.x = np.array(run.start_pose)  # the known start, as the built-in filters'
         self.P = initial_covariance(ekf)
 
     def predict(self, dt, v, omega, spans=None):

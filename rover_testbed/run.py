@@ -156,6 +156,17 @@ class Run:
         return np.hstack([self.truth_pos, self.truth_euler])
 
     @property
+    def start_time(self) -> float:
+        """Time of the first truth sample (s): where the filters start."""
+        return float(self.truth_t[0])
+
+    @property
+    def start_pose(self) -> np.ndarray:
+        """(6,) the true pose at the start: the known initial pose the filters start from
+        (as a user's filter does, from its :class:`~.slam.sensor_log.SensorLog`)."""
+        return np.r_[self.truth_pos[0], self.truth_euler[0]].astype(float)
+
+    @property
     def duration(self) -> float:
         return float(self.truth_t[-1])
 

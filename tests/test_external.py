@@ -299,7 +299,7 @@ def test_set_values_a_filter_cannot_keep(run_file, tmp_path, capsys):
     (("class Mine:", "class Mine:\n        landmarks = property(lambda self: {}['x'])"),
      "Mine.landmarks raised KeyError: 'x'"),
     (("def __init__(self, run, settings):\n            pass",
-      "def __init__(self, run, settings):\n            run.landmarks[0] += 0.5"),
+      "def __init__(self, run, settings):\n            run.cam_z[0] += 0.5"),
      "Mine.__init__() raised ValueError: output array is read-only"),
     (("class Mine:", "class Mine:\n        n_landmarks = property(lambda self: self.idz)"),
      "Mine.n_landmarks raised AttributeError: 'Mine' object has no attribute 'idz'"),
@@ -315,6 +315,68 @@ def test_what_a_filter_raises_is_its_traceback_and_one_line(run_file, tmp_path, 
     assert last in err.splitlines()[-1] and err.splitlines()[-1].startswith("rover-testbed: error: ")
     assert "rover_testbed/" not in err  # none of our frames
     assert not rep.exists()
+
+
+PROBE = """
+    import numpy as np
+
+    class Probe:
+        calls = []  # (method, t, ...) in the order the testbed made them
+
+        def __init__(self, run, settings):
+            Probe.run = run
+
+        def predict(self, dt, v, omega, spans, t):
+            Probe.calls.append(("predict", t, float(np.sum(dt))))
+
+        def update(self, mast, ids, z, *, t):
+            Probe.calls.append(("update", t, len(ids)))
+
+        def pose_estimate(self):
+            return np.array(Probe.run.start_pose), np.eye(6)
+"""
+
+
+def test_a_filter_gets_the_readings_and_their_times_not_the_truth(short_run, tmp_path):
+    """The Run a user's filter gets has the readings, the set-up and the known start, and
+    none of the truth (nor the seeds and scenario it could be simulated again from); a
+    method that takes ``t`` gets each event's time, exactly."""
+    from rover_testbed.run import Run
+    from rover_testbed.slam.external import registered_class
+
+    run_filter(short_run, f"{_filter_file(tmp_path, PROBE, 'probe.py')}:Probe")
+    probe = registered_class("probe").user_class
+    log = probe.run
+    hidden = [f for f in Run.__dataclass_fields__ if f.startswith("truth")] + [
+        "landmarks", "terrain_heights", "path", "scenario_toml", "seed", "world_seed", "extra", "truth_pose"]
+    assert not [name for name in hidden if hasattr(log, name)]
+    for name in ("imu_t", "imu_gyro", "imu_accel", "enc_t", "enc_angles", "mast_t", "mast_angles", "cam_t",
+                 "cam_frame", "cam_landmark", "cam_z"):
+        np.testing.assert_array_equal(getattr(log, name), getattr(short_run, name), err_msg=name)
+    np.testing.assert_array_equal(log.start_pose, short_run.truth_pose[0])
+    assert log.start_time == short_run.truth_t[0] and log.duration == short_run.duration
+    assert log.noise == short_run.noise and log.geometry == short_run.geometry
+    assert log.gravity == 9.81 and log.n_landmarks == len(short_run.landmarks)
+    expected = [("update", ev.t, len(ev.ids)) if isinstance(ev, FrameEvent) else ("predict", ev.t, ev.step.t_end -
+                ev.step.t_start) for ev in filter_events(short_run, 0.2)]
+    assert [c[:2] for c in probe.calls] == [e[:2] for e in expected]  # the times exactly, in order
+    np.testing.assert_allclose([c[2] for c in probe.calls], [e[2] for e in expected], atol=1e-12)
+    assert {c[1] for c in probe.calls if c[0] == "update"} == set(short_run.cam_t[short_run.cam_t <= short_run.duration])
+
+
+def test_a_filters_time_is_its_own_codes(short_run, tmp_path):
+    """A step's wall time is the time in the filter's methods: a predict that sleeps 1 ms
+    makes every step at least that long; the map read after each frame for the record
+    (here 0.1 s a frame) is not in it, as for the built-in filters."""
+    body = GOOD.replace("import numpy as np", "import time\n    import numpy as np").replace(
+        "def predict(self, dt, v, omega, spans):\n            pass",
+        "def predict(self, dt, v, omega, spans):\n            time.sleep(0.001)").replace(
+        "class Mine:", "class Mine:\n        def landmarks(self):\n            time.sleep(0.1)\n"
+                       "            return [], [], []\n")
+    est = run_filter(short_run, f"{_filter_file(tmp_path, body, 'slow.py')}:Mine")
+    frames = int(np.sum(short_run.cam_t <= est.t[-1]))  # each read the (empty) map once
+    assert frames >= 10 and est.step_wall_time.min() >= 0.001
+    assert est.step_wall_time.sum() < 0.1 * frames * 0.6  # most of the map's sleeps would be far more
 
 
 def test_a_filter_cannot_change_the_readings_of_the_next(short_run, tmp_path):
@@ -489,14 +551,17 @@ def test_stress_with_own_filter_records_its_source(tmp_path, capsys):
 
 
 def test_a_filter_that_fails_in_a_stress_case_names_the_case(tmp_path, capsys):
+    marker = tmp_path / "first_case_ran"  # the cases run in seed order with one job: the second fails
     path = _filter_file(tmp_path, GOOD.replace("def __init__(self, run, settings):\n            pass",
                                                "def __init__(self, run, settings):\n"
-                                               "            if run.seed == 1:\n"
-                                               "                raise RuntimeError('only on one seed')"), "seedfail.py")
+                                               f"            if os.path.exists({str(marker)!r}):\n"
+                                               "                raise RuntimeError('only on one seed')\n"
+                                               f"            open({str(marker)!r}, 'w').close()")
+                        .replace("import numpy as np", "import os\n    import numpy as np"), "seedfail.py")
     rc = main(["stress", "--seeds", "2", "--jobs", "1", "--filters", f"{path}:Mine", "--out", str(tmp_path / "s"),
                "--duration", "10", "--quiet"])
     err = capsys.readouterr().err
-    assert rc == 2 and "seedfail.py\", line 7, in __init__" in err
+    assert rc == 2 and "seedfail.py\", line 8, in __init__" in err
     assert err.strip().splitlines()[-1] == ("rover-testbed: error: filter 'mine': Mine.__init__() raised RuntimeError: "
                                             "only on one seed (in the case of seed 1, world seed 0)")
     assert not (tmp_path / "s" / "cases" / "seed_1.json").exists()

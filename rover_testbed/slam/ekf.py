@@ -92,7 +92,7 @@ class EkfSlam(AnchoredPoses):
         R = np.diag([_pick(s.range_sd, nz.range, RANGE_SD_FLOOR), _pick(s.azimuth_sd, nz.azimuth, ANGLE_SD_FLOOR),
                      _pick(s.elevation_sd, nz.elevation, ANGLE_SD_FLOOR)]) ** 2
         gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
-        return cls(run.truth_pose[0], initial_covariance(s), run.geometry.mast, motion_noise(run, s), R,
+        return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), R,
                    _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
 
     # -- state views: the pending motion applied first; the caller may write to them ------

@@ -11,21 +11,31 @@ ekf,my_filter.py:MyFilter``, ``stress --filters ...``). The class needs::
                                # (its fields are what ``--set mine.KEY=VALUE`` changes)
 
         def __init__(self, run, settings): ...
-            # run: the Run (rover_testbed.run.Run: noise levels, rover and mast geometry,
-            # run.truth_pose[0] the known start); settings: an instance of Settings
+            # run: the Run's readings and set-up without its truth (sensor_log.SensorLog:
+            # run.start_pose the known start, run.noise the readings' SDs, run.geometry,
+            # run.gravity, run.imu_accel and the other raw readings); settings: an
+            # instance of Settings
 
         def predict(self, dt, v, omega, spans): ...
             # one filter step (settings.period s, or the part of one before/after a camera
             # frame), as sub-steps, one per piece of a 20 Hz reading: lengths dt (n,) s,
-            # encoder speeds v (n,) m/s, gyro rates omega (n, 3) rad/s in the rover frame;
-            # spans (n, 2) s or None: the gyro and encoder reading each sub-step is a piece
-            # of (rover_testbed.slam.motion.StepInput), for the noise; may be ignored
+            # encoder speeds v (n,) m/s (the four wheels' mean), gyro rates omega (n, 3)
+            # rad/s in the rover frame; spans (n, 2) s or None: the lengths of the gyro
+            # reading [:, 0] and of the encoder reading [:, 1] that each sub-step is a
+            # piece of (50 ms, or less at the start: rover_testbed.slam.motion.StepInput),
+            # for the noise of a piece; may be ignored
 
         def update(self, mast, ids, z): ...
-            # one camera frame: mast [pan, tilt] (2,) rad, landmark ids (m,) (known
-            # association), readings z (m, 3) [range m, azimuth rad, elevation rad];
+            # one camera frame: the mast reading [pan, tilt] (2,) rad (noisy: SD
+            # run.noise.mast, one error shared by the frame's readings), landmark ids (m,)
+            # (known association), readings z (m, 3) [range m, azimuth rad, elevation rad]
+            # from the optical centre in the camera frame C (rover_testbed.camera_model:
+            # h() and h_jacobians_batch() are the camera model, with its Jacobians);
             # may return how many of the m readings it used (default: all); the
             # report's readings_used adds them up
+
+        # either method may also take a keyword argument t: then it gets the time (s) at
+        # the end of the step, or of the frame (a frame at a step's end comes after it)
 
         def pose_estimate(self): ...
             # the rover pose now, [x, y, z, roll, pitch, yaw] (6,) in G (m, rad, Z-Y-X
@@ -47,8 +57,8 @@ code and one line, and so does a broken contract (a pose of the wrong shape, a l
 the Run does not have), with the line alone. A file's folder goes first on ``sys.path``
 while it loads, as for a script, so it can import modules beside it (by their bare names:
 two filters' folders with a ``utils.py`` each share the first one loaded). The Run it gets
-is read-only, and so are the readings it is handed copies of.
-``examples/dead_reckoning.py`` in the checkout is a complete one.
+has no truth in it, and its arrays are read-only, as are the readings its methods get
+(copies). ``examples/dead_reckoning.py`` in the checkout is a complete one.
 """
 
 from __future__ import annotations
@@ -59,6 +69,7 @@ import importlib
 import os
 import re
 import sys
+import time
 import traceback
 import types
 from pathlib import Path
@@ -67,6 +78,7 @@ import numpy as np
 
 from ..errors import InputError, UserFilterFailed
 from .ekf_core import FilterDiverged, FrameStats
+from .sensor_log import SensorLog
 from .settings import build_settings, check_period, make_settings
 
 NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
@@ -127,6 +139,8 @@ MAX_POSE = 1e7  # m or rad: a pose beyond this has diverged (the scenarios' coor
 SIGNATURES = {"__init__": ("run", "settings"), "predict": ("dt", "v", "omega", "spans"),
               "update": ("mast", "ids", "z"), "pose_estimate": ()}
 REQUIRED = tuple(m for m in SIGNATURES if m != "__init__")  # every class has an __init__
+TIMED = ("predict", "update")  # the methods that may take the time as a keyword t
+COUNTERS = ("n_landmarks", "features_added", "rejected", "landmarks")  # optional members
 
 
 def register_filter(spec, builtin_names=(), sha256: str | None = None) -> str:
@@ -168,8 +182,7 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
     if missing:
         raise InputError(f"filter '{spec}': class {cls_name} has no method {', '.join(missing)}; a filter needs "
                          f"{', '.join(REQUIRED)} (see rover_testbed/slam/external.py)")
-    for method, args in SIGNATURES.items():
-        _check_signature(spec, user_cls, method, args)
+    timed = {method for method, args in SIGNATURES.items() if _check_signature(spec, user_cls, method, args)}
     name = getattr(user_cls, "name", None)
     name = cls_name.lower() if name is None else name
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
@@ -186,14 +199,16 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
     known = _REGISTERED.get(name)
     if known is None or known.user_class is not user_cls:
         _REGISTERED[name] = type(f"External_{name}", (ExternalFilter,), {
-            "name": name, "Settings": settings_cls, "user_class": user_cls, "spec": resolved,
+            "name": name, "Settings": settings_cls, "user_class": user_cls, "spec": resolved, "timed": frozenset(timed),
+            "on_class": frozenset(m for m in COUNTERS if _on_class(user_cls, m)),
             "sha256": _module_digest_of(sys.modules.get(user_cls.__module__)) if digest is None else digest})
     return name
 
 
-def _check_signature(spec: str, user_cls: type, method: str, args) -> None:
+def _check_signature(spec: str, user_cls: type, method: str, args) -> bool:
     """InputError unless ``user_cls.method`` takes ``args`` by position (after ``self``,
-    for a plain method; the class's constructor for ``__init__``)."""
+    for a plain method; the class's constructor for ``__init__``), and maybe a keyword
+    ``t`` too: returns whether it takes ``t`` (the time, for :data:`TIMED`)."""
     import inspect
 
     raw = inspect.getattr_static(user_cls, method, None)
@@ -201,12 +216,18 @@ def _check_signature(spec: str, user_cls: type, method: str, args) -> None:
     try:
         sig = inspect.signature(user_cls if method == "__init__" else getattr(user_cls, method))
     except (TypeError, ValueError):  # a builtin without a signature: nothing to check
-        return
+        return False
+    params = sig.parameters.values()
+    timed = method in TIMED and any(p.kind is p.VAR_KEYWORD or (p.name == "t" and p.kind in (
+        p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)) for p in params)
+    extra = {"t": 0.0} if timed else {}
     try:
-        sig.bind(*args) if bound else sig.bind(None, *args)  # None for self
+        sig.bind(*args, **extra) if bound else sig.bind(None, *args, **extra)  # None for self
     except TypeError:
         shown = ", ".join(args if bound else ("self",) + args)
-        raise InputError(f"filter '{spec}': {user_cls.__name__}.{method}{sig} must take ({shown})") from None
+        raise InputError(f"filter '{spec}': {user_cls.__name__}.{method}{sig} must take ({shown})"
+                         + (", and t as a keyword if it takes t" if method in TIMED else "")) from None
+    return timed
 
 
 def _check_settings(spec: str, cls_name: str, settings_cls) -> None:
@@ -323,8 +344,8 @@ def _not_theirs(filename: str) -> bool:
 class ExternalFilter:
     """The runner's filter interface (:mod:`.runner`) over a user's class (``user_class``).
 
-    The filter gets copies of the readings (one that writes to them cannot change what the
-    next filter reads). What breaks the interface's contract (a pose of the wrong shape, a
+    The filter gets the Run as a :class:`~.sensor_log.SensorLog` (no truth) and copies of
+    the readings (one that writes to them cannot change what the next filter reads). What breaks the interface's contract (a pose of the wrong shape, a
     landmark id the Run does not have) raises UserFilterFailed, as the filter's own
     exceptions do: never InputError, which a stress test would save as a failed case of
     its world. A pose or map that is not finite, or a pose beyond ``MAX_POSE``, is
@@ -335,25 +356,29 @@ class ExternalFilter:
     user_class: type = object
     spec = ""  # where it was loaded from: a file's absolute path or a module, then :Class
     sha256 = "unknown"  # of the file its class was loaded from
+    timed: frozenset = frozenset()  # of TIMED: the user's methods that take the time t
+    on_class: frozenset = frozenset()  # of COUNTERS: those its class defines (an instance may set them too)
+    takes_time = True  # the runner passes t= to predict and update_frame (runner.py)
 
     def __init__(self, user, run_landmarks: int):
         self.user = user
         self.run_landmarks = run_landmarks  # ids are 0 .. run_landmarks - 1
         self.readings_used = 0
         self._most = 0
+        self.own_time = 0.0  # s, in the user's methods (but landmarks()): the runner's clock for it
 
     @classmethod
     def from_run(cls, run, settings=None):
         s = make_settings(cls.Settings, settings)
         try:
-            user = cls._call(cls.user_class, "__init__()", read_only_run(run), s)
+            user = cls._guarded(cls.user_class, "__init__()", SensorLog.of(run), s)
         except FilterDiverged as exc:  # outside the runner's steps: not a result with steps
             raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.__init__() raised "
                                    f"FilterDiverged: {exc}", _user_trace(exc)) from None
         return cls(user, len(run.landmarks))
 
     @classmethod
-    def _call(cls, method, what: str, *args):
+    def _guarded(cls, method, what: str, *args):
         """``method(*args)``; what it raises, but divergence and Ctrl-C, becomes
         UserFilterFailed (SystemExit too: a filter does not end the command)."""
         try:
@@ -364,6 +389,15 @@ class ExternalFilter:
             raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.{what} raised "
                                    f"{type(exc).__name__}: {exc}", _user_trace(exc)) from None
 
+    def _call(self, method, what: str, *args):
+        """:meth:`_guarded`, its time added to ``own_time``: a step's time is the time the
+        filter's own code took (runner.py), not the testbed's checks of what it returned."""
+        start = time.perf_counter()
+        try:
+            return self._guarded(method, what, *args)
+        finally:
+            self.own_time += time.perf_counter() - start
+
     def _fault(self, text: str) -> UserFilterFailed:
         return UserFilterFailed(f"filter '{self.name}': {text}")
 
@@ -371,12 +405,19 @@ class ExternalFilter:
     def prepare(self, events) -> None:
         """Nothing to compute ahead for a filter we do not know."""
 
-    def predict(self, dt, v, omega, spans=None) -> None:
-        self._call(self.user.predict, "predict()", np.array(dt), np.array(v), np.array(omega),
-                   None if spans is None else np.array(spans))
+    def predict(self, dt, v, omega, spans=None, t=None) -> None:
+        args = (np.array(dt), np.array(v), np.array(omega), None if spans is None else np.array(spans))
+        if "predict" in self.timed:
+            self._call(lambda: self.user.predict(*args, t=t), "predict()")
+        else:
+            self._call(self.user.predict, "predict()", *args)
 
-    def update_frame(self, mast, ids, z) -> FrameStats:
-        used = self._call(self.user.update, "update()", np.array(mast), np.array(ids), np.array(z))
+    def update_frame(self, mast, ids, z, t=None) -> FrameStats:
+        args = (np.array(mast), np.array(ids), np.array(z))
+        if "update" in self.timed:
+            used = self._call(lambda: self.user.update(*args, t=t), "update()")
+        else:
+            used = self._call(self.user.update, "update()", *args)
         m = len(ids)
         if used is None:
             used = m
@@ -396,10 +437,13 @@ class ExternalFilter:
         except (TypeError, ValueError):
             ok = False
         if not ok:
-            raise self._fault("pose_estimate() must return a pose (6,) and its covariance (6, 6), real numbers")
+            raise self._fault("pose_estimate() must return a pose (6,) and its covariance (6, 6), real numbers; "
+                              f"it returned {_shapes(out)}")
         pose, cov = pose.astype(float), cov.astype(float)
-        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(cov))):
+        if not np.all(np.isfinite(pose)):
             raise FilterDiverged("its pose estimate is not finite")
+        if not np.all(np.isfinite(cov)):
+            raise FilterDiverged("its pose covariance is not finite")
         if np.abs(pose).max() > MAX_POSE:
             raise FilterDiverged(f"its pose estimate is beyond {MAX_POSE:g} m or rad")
         if np.abs(cov - cov.T).max() > SYMMETRY_TOL * max(np.abs(cov).max(), np.finfo(float).tiny):
@@ -433,12 +477,10 @@ class ExternalFilter:
         return self._count("rejected", 0)
 
     def _has(self, what: str) -> bool:
-        """Whether the user's filter has ``what`` (looked up without running a property, whose
-        own AttributeError must not read as "none")."""
-        import inspect
-
-        return what in getattr(self.user, "__dict__", {}) or \
-            inspect.getattr_static(type(self.user), what, _MISSING) is not _MISSING
+        """Whether the user's filter has ``what`` (of COUNTERS; looked up without running a
+        property, whose own AttributeError must not read as "none"): its class's members are
+        looked up once, at registration, its instance's every time."""
+        return what in self.on_class or what in getattr(self.user, "__dict__", ())
 
     def _count(self, what: str, default: int) -> int:
         """The user's counter ``what`` (an attribute or property), or ``default`` without one."""
@@ -456,10 +498,11 @@ class ExternalFilter:
         return int(n)
 
     def landmark_estimates(self):
-        method = self._call(lambda: getattr(self.user, "landmarks"), "landmarks") if self._has("landmarks") else None
+        # untimed: the runner reads the map after every frame for the record, outside the filter's time
+        method = self._guarded(lambda: getattr(self.user, "landmarks"), "landmarks") if self._has("landmarks") else None
         if not callable(method):
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
-        out = self._call(method, "landmarks()")
+        out = self._guarded(method, "landmarks()")
         try:
             ids, pos, cov = out
             ids, pos, cov = np.asarray(ids), np.asarray(pos), np.asarray(cov)
@@ -491,20 +534,26 @@ class ExternalFilter:
 _MISSING = object()
 
 
-def read_only_run(run):
-    """``run`` with every array a read-only view (and its ``extra`` a copy): what a user's
-    filter gets, so that it cannot change what the filters after it read and are scored
-    on."""
-    import copy
+def _on_class(user_cls: type, what: str) -> bool:
+    """Whether ``user_cls`` defines ``what`` (without running a property)."""
+    import inspect
 
-    arrays = {}
-    for f in dataclasses.fields(run):
-        value = getattr(run, f.name)
-        if isinstance(value, np.ndarray):
-            value = value.view()
-            value.flags.writeable = False
-            arrays[f.name] = value
-    return dataclasses.replace(run, **arrays, extra=copy.deepcopy(run.extra))
+    return inspect.getattr_static(user_cls, what, _MISSING) is not _MISSING
+
+
+def _shapes(out) -> str:
+    """What a pose_estimate() returned, in a few words: its parts' shapes and types."""
+    if not isinstance(out, (tuple, list)):
+        return f"a {type(out).__name__}"
+
+    def one(part):
+        try:
+            a = np.asarray(part)
+        except (TypeError, ValueError):
+            return f"a {type(part).__name__}"
+        return f"shape {a.shape} of {a.dtype}"
+
+    return f"{len(out)} parts: " + ", ".join(one(p) for p in out[:3]) + (", ..." if len(out) > 3 else "")
 
 
 def _real(a: np.ndarray) -> bool:

@@ -317,7 +317,7 @@ def inputs_between(edges, imu_t, imu_gyro, enc_t, enc_speed) -> list[StepInput]:
 
 
 def step_inputs(run, period: float = 0.2) -> list[StepInput]:
-    """Per-filter-step inputs of a Run: steps of ``period`` s from ``truth_t[0]`` up to the
+    """Per-filter-step inputs of a Run: steps of ``period`` s from ``run.start_time`` up to the
     last IMU/encoder reading, each cut into the 20 Hz readings' sub-steps."""
     edges = step_times(run, period)
     v = encoder_speeds(run.enc_t, run.enc_angles, run.geometry.wheel_radius)
@@ -326,7 +326,7 @@ def step_inputs(run, period: float = 0.2) -> list[StepInput]:
 
 def step_times(run, period: float) -> np.ndarray:
     """Filter step edges ``t0, t0 + period, ...`` (s) covered by the IMU and encoder data."""
-    t0 = float(run.truth_t[0])
+    t0 = run.start_time
     t_last = min(float(run.imu_t[-1]), float(run.enc_t[-1]))
     k = int(np.floor((t_last - t0) / period + 1e-9))
     return t0 + period * np.arange(k + 1)

@@ -5,7 +5,11 @@ provides: ``name``, ``Settings`` (a settings dataclass with
 a ``period`` field), ``from_run(run, settings)``, ``predict(dt, v, omega, spans)`` (a step's
 :class:`~.motion.StepInput` fields),
 ``update_frame(mast, ids, z)`` (returning the frame's ``ekf_core.FrameStats``),
-``prepare(events)`` (what it computes ahead for a Run's events), and the read-outs of
+``prepare(events)`` (what it computes ahead for a Run's events), optionally ``takes_time``
+(True: ``predict`` and ``update_frame`` also get the event's time as a keyword ``t``, s;
+a user's filter may want its clock) and ``own_time`` (s spent in the filter's own code so
+far: then the steps' wall times are measured on it, not on the wall clock, leaving out the
+testbed's checks of a user's filter), and the read-outs of
 :class:`.readout.AnchoredPoses` (``pose_later()`` tokens that ``resolve_poses(tokens)``
 turns into poses in one batch at the end, the cost spread over the steps' wall times),
 ``n_landmarks``, ``features_added``, ``readings_used``, ``rejected``,
@@ -87,20 +91,23 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
     diverged, message = False, ""
     t_now = float(run.truth_t[0])
     pending = None  # time of a finished step, recorded once its frames are in
-    tick = time.perf_counter()
+    # a user's filter is timed in its own methods (own_time), the testbed's checks of it left out
+    clock = (lambda: flt.own_time) if hasattr(flt, "own_time") else time.perf_counter
+    tick = clock()
 
     peak = 0  # landmarks in the filtered state at the step's frames (before any join)
 
     def record(t: float) -> None:
         nonlocal tick, peak
         rows["pose"].append(flt.pose_later())  # a token: resolved with the others at the end
-        now = time.perf_counter()
+        now = clock()
         for key, val in (("t", t), ("n_lm", max(peak, flt.n_landmarks)), ("added", flt.features_added),
                          ("used", flt.readings_used), ("wall", now - tick)):
             rows[key].append(val)
         tick = now
         peak = 0
 
+    timed = bool(getattr(flt, "takes_time", False))
     bar = None
     try:
         if events is None:
@@ -113,12 +120,14 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         for i, ev in enumerate(events):
             t_now = ev.t
             if isinstance(ev, FrameEvent):
-                peak = max(peak, flt.update_frame(ev.mast, ev.ids, ev.z).landmarks)
-                before = time.perf_counter()
+                stats = flt.update_frame(ev.mast, ev.ids, ev.z, t=ev.t) if timed else \
+                    flt.update_frame(ev.mast, ev.ids, ev.z)
+                peak = max(peak, stats.landmarks)
+                before = clock()
                 ids, pos, cov = flt.current_landmarks(ev.ids)
                 for key, val in (("frame", np.full(len(ids), ev.index)), ("ids", ids), ("pos", pos), ("cov", cov)):
                     seen[key].append(val)
-                tick += time.perf_counter() - before  # a read-out for the record, not the filter's work
+                tick += clock() - before  # a read-out for the record, not the filter's work
                 if bar is not None:
                     bar.update(i + 1 - shown)
                     shown = i + 1
@@ -127,7 +136,11 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
                 t_now = pending  # a read-out that fails names its step's time
                 record(pending)
                 pending, t_now = None, ev.t
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
+            step = ev.step
+            if timed:
+                flt.predict(step.dt, step.v, step.omega, step.spans, t=ev.t)
+            else:
+                flt.predict(step.dt, step.v, step.omega, step.spans)
             if ev.record:
                 pending = ev.t
         if pending is not None:
@@ -140,7 +153,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
             bar.close()
     if rows["pose"]:  # the batched read-outs' time is spread over the steps
         rows["pose"], rows["pose_cov"] = flt.resolve_poses(rows["pose"])
-        spent = time.perf_counter() - tick
+        spent = clock() - tick
         rows["wall"] = [w + spent / len(rows["wall"]) for w in rows["wall"]]
     try:
         ids, pos, cov = flt.landmark_estimates()
