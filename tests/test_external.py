@@ -11,6 +11,7 @@ from rover_testbed.cli import main
 from rover_testbed.geometry import wrap_angle
 from rover_testbed.metrics import summarize
 from rover_testbed.paths import REPO_ROOT
+from rover_testbed.run import load_run as load_run_file
 from rover_testbed.slam import load_estimates, run_filter
 from rover_testbed.slam.events import FrameEvent, filter_events
 
@@ -280,6 +281,45 @@ def test_set_values_a_filter_cannot_keep(run_file, tmp_path, capsys):
         _fails(capsys, ["slam", str(run_file), "--filter", f"{path}:Mine", "--set", f"mine.gain={value}"],
                match="--set mine: filter settings S: {'period': 0.2, 'gain': ")
     assert main(["slam", str(run_file), "--filter", f"{path}:Mine", "--set", 'mine.gain="fast"', "--quiet"]) == 0
+
+
+TYPED_SETTINGS = """import dataclasses
+    from rover_testbed.slam.external import FilterSettings
+
+
+    @dataclasses.dataclass(frozen=True)
+    class S(FilterSettings):
+        count: int = 3
+        flag: bool = True
+        mode: str = "a"
+        ks: tuple[int, ...] = (1, 2)
+        gain: float = 1.0
+        cap: float | None = None
+        anything: object = 0
+
+
+    class Mine:
+        Settings = S
+"""
+
+
+def test_set_values_must_be_of_the_fields_types(run_file, tmp_path, capsys):
+    """`--set` on a user's Settings: each value of its field's annotated type, before any
+    of its code runs; a list for a tuple becomes a tuple, an integer passes for a float."""
+    path = _filter_file(tmp_path, GOOD.replace("class Mine:", TYPED_SETTINGS), "typed.py")
+    spec = f"{path}:Mine"
+    for value, match in (("count=2.5", "S.count takes an integer"), ("count=true", "S.count takes an integer"),
+                         ('flag="no"', "S.flag takes true or false"), ("mode=3", "S.mode takes a string"),
+                         ("ks=3", "S.ks takes a list"), ("gain=none", "S.gain is not optional"),
+                         ('gain="x"', "S.gain takes a number")):
+        _fails(capsys, ["slam", str(run_file), "--filter", spec, "--set", f"mine.{value}"], match=match)
+    s = run_filter(load_run_file(run_file), spec, {"count": 4, "ks": [4, 5], "gain": 2, "cap": None,
+                                                    "anything": "x"}).settings
+    assert (s["count"], s["ks"], s["gain"], s["cap"], s["anything"]) == (4, (4, 5), 2, None, "x")  # a tuple, as its field
+    est = tmp_path / "e.npz"
+    assert main(["slam", str(run_file), "--filter", spec, "--set", "mine.cap=0.5", "--set", "mine.ks=[7]",
+                 "--out", str(est), "--quiet"]) == 0
+    assert load_estimates(est).settings["cap"] == 0.5
 
 
 @pytest.mark.parametrize("change, last", [

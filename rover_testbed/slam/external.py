@@ -73,6 +73,7 @@ import time
 import traceback
 import types
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
@@ -104,6 +105,8 @@ class FilterSettings:
         checked; values JSON cannot hold (what Estimates and reports store) are refused."""
         import json
 
+        if isinstance(settings, Mapping):  # --set values: of the fields' types, before its own code sees them
+            settings = _typed_values(cls, settings)
         try:
             out = build_settings(cls, settings)
         except (InputError, KeyboardInterrupt):
@@ -119,6 +122,55 @@ class FilterSettings:
             raise InputError(f"filter settings {cls.__name__}: {values} holds a value that is not a finite number, "
                              "a string, a bool or None") from None
         return out
+
+
+_TAKES = {bool: "true or false", int: "an integer", float: "a number", str: 'a string (in JSON quotes: \'"text"\')',
+          tuple: "a list (JSON: [1, 2])"}
+
+
+def _field_kinds(cls) -> dict:
+    """Field name -> ``(kind, optional)`` for the Settings fields annotated as one of the
+    plain kinds of ``_TAKES`` (``tuple[...]`` too), or that, or None; others are unchecked."""
+    import types
+    import typing
+
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:  # an annotation that does not resolve: nothing to check against
+        return {}
+    out = {}
+    for f in dataclasses.fields(cls):
+        hint = hints.get(f.name)
+        args = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+        kinds = [typing.get_origin(a) or a for a in args if a is not type(None)]
+        if len(kinds) == 1 and kinds[0] in _TAKES:
+            out[f.name] = (kinds[0], len(kinds) < len(args))
+    return out
+
+
+def _typed_values(cls, values: Mapping) -> dict:
+    """``values`` for fields of Settings ``cls``, each of its field's annotated type (a bool
+    for a bool, an integer for an int, a number for a float, a string for a str, a list
+    for a tuple, made a tuple); none only where the annotation allows None. Fields of other
+    annotations, and unknown names (:func:`~.settings.build_settings` refuses them), pass."""
+    out = dict(values)
+    kinds = _field_kinds(cls)
+    for key, value in values.items():
+        if key not in kinds:
+            continue
+        kind, optional = kinds[key]
+        if value is None:
+            if not optional:
+                raise InputError(f"filter setting '{key}' = none: {cls.__name__}.{key} is not optional; give "
+                                 f"{_TAKES[kind]}, or annotate it '{kind.__name__} | None'")
+            continue
+        if kind is tuple and isinstance(value, list):
+            out[key] = value = tuple(value)
+        numeric = kind in (int, float) and not isinstance(value, bool)
+        if not (isinstance(value, kind) or (kind is float and numeric and isinstance(value, int))) or (
+                kind is int and isinstance(value, bool)):
+            raise InputError(f"filter setting '{key}' = {value!r}: {cls.__name__}.{key} takes {_TAKES[kind]}")
+    return out
 
 
 def is_spec(text: str) -> bool:
