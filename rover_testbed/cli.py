@@ -308,6 +308,7 @@ TABLE_ROWS = (
     ("attitude_error_max_deg", "max |att error| r/p/y (deg)"),
     ("nees_pose_mean", "mean pose NEES (dof 6)"),
     ("nees_pose_in_bounds_fraction", "NEES in 95% bounds"),
+    ("nees_pose_undefined_steps", "steps without NEES (P not pos. def.)"),
     ("features_in_state_cumulative", "features in state (cum.)"),
     ("features_in_state_final", "landmarks in state (end)"),
     ("rejected_readings", "gated readings"),
@@ -317,14 +318,24 @@ TABLE_ROWS = (
 )
 
 
+SPARSE_ROWS = {"nees_pose_undefined_steps"}  # shown only where some filter has one
+
+
+def _cell(summary: dict, key: str) -> str:
+    if key == "diverged" and summary.get("diverged"):  # its scores cover the steps before it stopped
+        return f"yes: scored to {_fmt(summary.get('duration_s'))} s"
+    return _fmt(summary.get(key))
+
+
 def print_table(summaries: dict) -> None:
     """A summary table: one row per metric, one column per filter."""
     names = list(summaries)
-    w0 = max(len(label) for _, label in TABLE_ROWS)
-    cols = {n: [_fmt(summaries[n].get(k)) for k, _ in TABLE_ROWS] for n in names}
+    rows = [(k, label) for k, label in TABLE_ROWS if k not in SPARSE_ROWS or any(summaries[n].get(k) for n in names)]
+    w0 = max(len(label) for _, label in rows)
+    cols = {n: [_cell(summaries[n], k) for k, _ in rows] for n in names}
     widths = {n: max(len(n), *(len(c) for c in cols[n])) for n in names}
     print("  ".join([" " * w0] + [n.rjust(widths[n]) for n in names]))
-    for i, (_, label) in enumerate(TABLE_ROWS):
+    for i, (_, label) in enumerate(rows):
         print("  ".join([label.ljust(w0)] + [cols[n][i].rjust(widths[n]) for n in names]))
 
 

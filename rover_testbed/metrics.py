@@ -100,7 +100,9 @@ def summarize(run, est) -> dict:
 
     Keys: position_error_max_m [x, y, z], position_error_max_norm_m, position_rmse_m
     (RMS of the 3-D error norm), position_error_final_m, attitude_error_max_deg
-    [roll, pitch, yaw], nees_pose_mean, nees_pose_in_bounds_fraction, nees_pose_bounds,
+    [roll, pitch, yaw], nees_pose_mean (over the steps that have one), nees_pose_in_bounds_fraction
+    (of all the steps: one whose covariance is not positive definite has no NEES and is not
+    within the bounds), nees_pose_undefined_steps (those steps), nees_pose_bounds,
     landmark_error_rmse_m, landmark_error_max_m, landmarks_estimated,
     features_in_state_cumulative, features_in_state_final, features_in_state_max
     (the largest filtered state, in landmarks), readings_used, rejected_readings,
@@ -128,7 +130,8 @@ def summarize(run, est) -> dict:
         "position_error_final_m": _f(norm[-1]) if K else None,
         "attitude_error_max_deg": [_f(v) for v in np.degrees(np.max(np.abs(att), axis=0))] if K else none3,
         "nees_pose_mean": _f(finite.mean()) if len(finite) else None,
-        "nees_pose_in_bounds_fraction": _f(np.mean((finite >= lo) & (finite <= hi))) if len(finite) else None,
+        "nees_pose_in_bounds_fraction": _f(np.sum((finite >= lo) & (finite <= hi)) / K) if len(finite) else None,
+        "nees_pose_undefined_steps": int(K - len(finite)),
         "nees_pose_bounds": [lo, hi],
         "landmark_error_rmse_m": _f(np.sqrt(np.mean(lm**2))) if len(lm) else None,
         "landmark_error_max_m": _f(lm.max()) if len(lm) else None,

@@ -2,6 +2,7 @@
 like the built-in ones; examples/dead_reckoning.py is one."""
 
 import json
+import re
 import textwrap
 
 import numpy as np
@@ -417,6 +418,29 @@ def test_a_filters_time_is_its_own_codes(short_run, tmp_path):
     frames = int(np.sum(short_run.cam_t <= est.t[-1]))  # each read the (empty) map once
     assert frames >= 10 and est.step_wall_time.min() >= 0.001
     assert est.step_wall_time.sum() < 0.1 * frames * 0.6  # most of the map's sleeps would be far more
+
+
+def test_the_table_says_what_a_score_leaves_out(run_file, tmp_path, capsys):
+    """A filter whose covariance stops being positive definite at 10 s, and one whose pose
+    turns NaN at 20 s: the table counts the steps without NEES and says to when a diverged
+    filter was scored (its scores would otherwise look like a whole run's)."""
+    timed = GOOD.replace("def predict(self, dt, v, omega, spans):\n            pass",
+                         "def predict(self, dt, v, omega, spans, t):\n            self.t = t")
+    bad_cov = _filter_file(tmp_path, timed.replace("return np.zeros(6), np.eye(6)",
+                                                   "return np.zeros(6), np.diag([-1.0 if self.t > 10 else 1.0] + [1.0] * 5)")
+                           .replace("class Mine:", "class Mine:\n        name = 'badcov'"), "badcov.py")
+    gone = _filter_file(tmp_path, timed.replace("return np.zeros(6), np.eye(6)",
+                                                "return np.full(6, np.nan if self.t > 20 else 0.0), np.eye(6)")
+                        .replace("class Mine:", "class Mine:\n        name = 'gone'"), "gone.py")
+    assert main(["slam", str(run_file), "--filter", f"ekf,{bad_cov}:Mine,{gone}:Mine", "--quiet"]) == 0
+    captured = capsys.readouterr()
+    rows = {cells[0]: cells[1:] for line in captured.out.splitlines()[1:]
+            if (cells := re.split(r"\s{2,}", line.strip()))}
+    assert rows["steps without NEES (P not pos. def.)"] == ["0", "100", "0"]  # of 30 s: the steps after 10 s
+    assert rows["diverged"] == ["no", "no", "yes: scored to 20 s"]
+    assert "gone diverged at t = 20.200 s: its pose estimate is not finite" in captured.err
+    ekf_only = main(["slam", str(run_file), "--filter", "ekf", "--quiet"])
+    assert ekf_only == 0 and "without NEES" not in capsys.readouterr().out  # shown only where there is one
 
 
 def test_a_filter_cannot_change_the_readings_of_the_next(short_run, tmp_path):

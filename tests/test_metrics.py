@@ -71,6 +71,18 @@ def test_summarize_on_hand_case(run):
     assert np.isclose(s["wall_time_s"], 0.02) and np.isclose(s["step_time_ms_median"], 2.0)
 
 
+def test_steps_without_a_nees_are_counted_and_not_within_the_bounds(run):
+    """A covariance that is not positive definite (a filter's bug) has no NEES: the mean is
+    over the other steps, the in-bounds fraction over all of them, and the count is said."""
+    t = 0.2 * np.arange(1, 11)
+    est = hand_estimates(run, t)  # NEES 9 on every step, within the bounds
+    est.pose_cov[2:, 0, 0] = -1.0  # 8 of 10 steps: a negative variance
+    s = summarize(run, est)
+    assert s["nees_pose_undefined_steps"] == 8 and np.isclose(s["nees_pose_mean"], 9.0)
+    assert s["nees_pose_in_bounds_fraction"] == 0.2
+    assert summarize(run, hand_estimates(run, t))["nees_pose_undefined_steps"] == 0
+
+
 def test_summarize_without_steps_has_no_nan(run):
     est = hand_estimates(run, np.zeros(0))
     est.diverged, est.message = True, "ekf diverged at t = 0.000 s: test"

@@ -3,6 +3,7 @@
 import json
 import shlex
 
+import numpy as np
 import pytest
 
 from rover_testbed import stress as stress_mod
@@ -341,3 +342,19 @@ def test_spreads_and_the_worst_axis():
     assert stress_mod.spread([None, 2.0]) == {"median": 2.0, "p90": 2.0, "worst": 2.0}
     assert stress_mod.extent([3.0, 1.0, 2.0]) == {"min": 1.0, "median": 2.0, "max": 3.0}
     assert stress_mod._score({"attitude_error_max_deg": [0.1, 0.5, 0.2]}, "attitude_error_max_deg") == 0.5
+
+
+def test_the_figure_counts_a_diverged_run_as_beyond_every_value():
+    """A diverged run's scores cover only its steps before it stopped: in the figure's
+    distribution it never arrives, so the curve ends at the fraction that did not diverge."""
+    from rover_testbed.viz.stress_figure import distribution
+
+    def case(err, diverged=False):
+        return {"filters": {"mine": {"position_error_max_norm_m": err, "diverged": diverged}}}
+
+    x, y, label = distribution([case(0.4), case(0.01, True), case(0.2), case(0.3)], "mine", "position_error_max_norm_m")
+    np.testing.assert_array_equal(x, [0.2, 0.2, 0.3, 0.4])
+    np.testing.assert_array_equal(y, [0.0, 0.25, 0.5, 0.75])
+    assert label == "mine (1 of 4 diverged)"
+    x, y, label = distribution([case(0.4), case(0.2)], "mine", "position_error_max_norm_m")
+    assert y[-1] == 1.0 and label == "mine"

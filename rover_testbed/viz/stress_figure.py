@@ -2,7 +2,10 @@
 
 Two panels of empirical distribution functions over the completed cases, one curve per
 filter, on log scales: the max 3-D position error of a run (m), and the mean pose NEES of
-a run (6 is consistent). matplotlib is optional: without it no figure is written.
+a run (6 is consistent). A run that diverged counts as beyond every value (its scores
+cover only the steps before it stopped, which would make it look good): a filter's curve
+then ends below 1, at the fraction of its runs that did not diverge, and its label says
+how many did. matplotlib is optional: without it no figure is written.
 """
 
 from __future__ import annotations
@@ -12,6 +15,19 @@ import io
 import numpy as np
 
 from .figures import DPI, FILTER_COLORS, LINE_STYLES
+
+
+def distribution(cases: list, name: str, field: str):
+    """The empirical distribution of filter ``name``'s ``field`` over ``cases`` (per-case
+    entries of a stress report) as a step curve ``(x, y)`` (y the fraction of all the
+    cases at or below x; the diverged ones never arrive), and its legend label."""
+    kept = [c["filters"][name] for c in cases if not c["filters"][name].get("diverged")]
+    gone = len(cases) - len(kept)
+    label = name + (f" ({gone} of {len(cases)} diverged)" if gone else "")
+    vals = np.sort([v for f in kept if (v := f.get(field)) is not None])
+    if not len(vals):
+        return vals, vals, label
+    return np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(cases), label
 
 
 def stress_figure_png(report: dict) -> bytes | None:
@@ -29,10 +45,11 @@ def stress_figure_png(report: dict) -> bytes | None:
     for i, name in enumerate(report["filters"]):
         color, style = FILTER_COLORS[i % len(FILTER_COLORS)], LINE_STYLES[i % len(LINE_STYLES)]
         for ax, field in ((ax_err, "position_error_max_norm_m"), (ax_nees, "nees_pose_mean")):
-            vals = np.sort([v for c in cases if (v := c["filters"][name].get(field)) is not None])
-            if len(vals):
-                ax.step(np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(vals), where="post", color=color,
-                        linestyle=style, label=name)
+            x, y, label = distribution(cases, name, field)
+            if len(x):
+                ax.step(x, y, where="post", color=color, linestyle=style, label=label)
+            elif label != name:  # no curve to draw: the label still says why
+                ax.plot([], [], color=color, linestyle=style, label=label)
     ax_nees.axvline(6.0, color="#555555", linewidth=0.8, label="6 (consistent)")
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
