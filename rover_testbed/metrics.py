@@ -106,7 +106,8 @@ def summarize(run, est) -> dict:
     landmark_error_rmse_m, landmark_error_max_m, landmarks_estimated,
     features_in_state_cumulative, features_in_state_final, features_in_state_max
     (the largest filtered state, in landmarks), readings_used, rejected_readings,
-    diverged, message, steps, duration_s, wall_time_s, step_time_ms_median, filter.
+    diverged, message, steps, duration_s, wall_time_s, step_time_ms_median, filter, and
+    filter_source (a user's filter's file and its SHA-256, None for a built-in).
     Raises InputError if ``est`` was not made from ``run``.
     """
     from .slam.estimates import check_matches_run
@@ -145,4 +146,5 @@ def summarize(run, est) -> dict:
         "message": est.message,
         "wall_time_s": _f(np.sum(est.step_wall_time)),
         "step_time_ms_median": _f(1e3 * np.median(est.step_wall_time)) if K else None,
+        "filter_source": est.filter_source,
     }

@@ -379,7 +379,8 @@ def test_crafted_estimates_are_refused(capsys, files, tmp_path):
 
     t = load_estimates(files["est"]).t
     cases = [({"meta": {"settings": "x"}}, "malformed"), ({"meta": {"rejected_readings": None}}, "malformed"),
-             ({"meta": {"run_seed": "x"}}, "malformed"), ({"t": t[::-1].copy()}, "do not increase")]
+             ({"meta": {"run_seed": "x"}}, "malformed"), ({"meta": {"filter_source": {"spec": 1}}}, "malformed"),
+             ({"t": t[::-1].copy()}, "do not increase")]
     for i, (changes, match) in enumerate(cases):
         bad = _rewrite_estimates(files["est"], tmp_path / f"bad{i}.npz", **changes)
         _fails(capsys, ["export", str(bad), "--out", str(tmp_path / "x.tum")], None, match)

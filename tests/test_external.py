@@ -1,6 +1,7 @@
 """A user's own filter (``FILE.py:Class``, rover_testbed/slam/external.py), run and scored
 like the built-in ones; examples/dead_reckoning.py is one."""
 
+import hashlib
 import json
 import re
 import textwrap
@@ -124,11 +125,16 @@ def test_own_filter_on_the_command_line(run_file, tmp_path, capsys):
     assert "deadreckoning" in out.splitlines()[0]
     report = json.loads(rep.read_text())
     assert set(report["filters"]) == {"ekf", "deadreckoning"}
+    digest = hashlib.sha256((REPO_ROOT / "examples" / "dead_reckoning.py").read_bytes()).hexdigest()
+    source = {"spec": DEAD_RECKONING, "sha256": digest}  # which code made the scores
+    assert report["filters"]["deadreckoning"]["filter_source"] == source
+    assert report["filters"]["ekf"]["filter_source"] is None
     loose = tmp_path / "loose.npz"
     assert main(["slam", str(run_file), "--filter", DEAD_RECKONING, "--out", str(est_path), "--quiet"]) == 0
     assert main(["slam", str(run_file), "--filter", DEAD_RECKONING, "--out", str(loose), "--quiet",
                  "--set", "deadreckoning.speed_sd=0.2"]) == 0
     tight, wide = load_estimates(est_path), load_estimates(loose)
+    assert tight.filter_source == source
     assert tight.settings["speed_sd"] == 0.05 and wide.settings["speed_sd"] == 0.2
     assert wide.pose_cov[-1, 0, 0] > 2 * tight.pose_cov[-1, 0, 0]
     tum = tmp_path / "dr.tum"

@@ -39,7 +39,9 @@ is the instantaneous state size, the other curve one may want for Fig. 14.
 
 Meta: ``filter_name``, ``settings`` (the filter's settings as a dict), ``diverged`` with
 ``message``, ``rejected_readings`` (gate rejections), ``run_seed``, ``run_world_seed`` and
-``run_fingerprint`` (of the Run it was made from), ``package_version``.
+``run_fingerprint`` (of the Run it was made from), ``package_version``, and for a user's
+filter ``filter_source``: ``{"spec": its absolute FILE.py:Class or module:Class, "sha256":
+of the file its class is in}`` (which version of the code made it; None for a built-in).
 A diverged result holds the steps before the failure.
 """
 
@@ -101,6 +103,7 @@ class Estimates:
     run_world_seed: int | None = None
     run_fingerprint: str | None = None
     package_version: str = __version__
+    filter_source: dict | None = None
     seen_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     seen_landmark: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     seen_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -124,7 +127,7 @@ class Estimates:
                 "settings": self.settings, "diverged": bool(self.diverged), "message": self.message,
                 "rejected_readings": int(self.rejected_readings), "run_seed": self.run_seed,
                 "run_world_seed": self.run_world_seed, "run_fingerprint": self.run_fingerprint,
-                "package_version": self.package_version}
+                "package_version": self.package_version, "filter_source": self.filter_source}
 
     def save(self, path) -> Path:
         """Write to ``path`` (.npz) atomically; returns the path."""
@@ -162,6 +165,10 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
             raise ValueError("settings or rejected_readings")
         if not isinstance(meta["diverged"], bool):
             raise ValueError(f"diverged = {meta['diverged']!r}")
+        source = meta.get("filter_source")
+        if source is not None and not (isinstance(source, dict) and all(
+                isinstance(source.get(k), str) for k in ("spec", "sha256"))):
+            raise ValueError(f"filter_source = {source!r}")
         fingerprint = meta.get("run_fingerprint")
         if fingerprint is not None and not isinstance(fingerprint, str):
             raise ValueError(f"run_fingerprint = {fingerprint!r}")
@@ -169,7 +176,7 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
             filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
             message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
             run_seed=seed("run_seed"), run_world_seed=seed("run_world_seed"), run_fingerprint=fingerprint,
-            package_version=str(meta.get("package_version", "")),
+            package_version=str(meta.get("package_version", "")), filter_source=source,
             **{k: data[k] for k in schema},
         )
     except (TypeError, ValueError) as exc:

@@ -31,6 +31,7 @@ from ..progress import progress_bar
 from .ekf_core import FilterDiverged
 from .estimates import Estimates
 from .events import FrameEvent, filter_events
+from .external import ExternalFilter
 from .settings import make_settings
 
 
@@ -179,6 +180,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         settings=dataclasses.asdict(s), diverged=diverged, message=message,
         rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
         run_fingerprint=run.fingerprint,
+        filter_source={"spec": cls.spec, "sha256": cls.sha256} if issubclass(cls, ExternalFilter) else None,
     )
 
 
