@@ -64,8 +64,17 @@ def _load_scenario_args(args):
         s = s.without_noise()
     try:
         return validate(s)
-    except InputError as exc:
-        raise InputError(f"command line: {exc}") from None
+    except InputError as exc:  # the scenario file was valid: an option made it wrong, named as typed
+        text = str(exc)
+        for key, option in _OPTION_OF_FIELD.items():
+            if text.startswith(f"{key}:") and getattr(args, option[2:].replace("-", "_"), None) is not None:
+                raise InputError(f"{option}: {text[len(key) + 1:].strip()}") from None
+        raise InputError(f"command line: {text}") from None
+
+
+# the scenario fields the scenario options set, for their errors
+_OPTION_OF_FIELD = {"duration_s": "--duration", "landmarks.count": "--landmarks", "world_seed": "--world-seed",
+                    "seed": "--seed"}
 
 
 @contextlib.contextmanager

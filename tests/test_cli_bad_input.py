@@ -89,14 +89,15 @@ def _simulate_fails(capsys, tmp_path, body, match):
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["--seed", "-1"], "seed"),
-    (["--world-seed", "-1"], "world_seed"),
-    (["--duration", "0.01"], "duration_s"),
-    (["--duration", "inf"], "duration_s"),
-    (["--duration", "1e9"], "duration_s"),
-    (["--landmarks", "99999999999999"], "landmarks.count"),
+    (["--seed", "-1"], "error: --seed: must be within 0 to 2^63 - 1, got -1"),
+    (["--world-seed", "-1"], "error: --world-seed: must be"),
+    (["--duration", "0.01"], "error: --duration: must be within 1 to 86400 s"),
+    (["--duration", "inf"], "error: --duration: "),
+    (["--duration", "1e9"], "error: --duration: "),
+    (["--landmarks", "99999999999999"], "error: --landmarks: must be within 0 to 100000"),
 ])
 def test_numbers_out_of_range(capsys, tmp_path, argv, match):
+    """Named by the option typed, not the scenario field it sets."""
     out = tmp_path / "r.npz"
     _fails(capsys, ["simulate", "--quiet", "--out", str(out)] + argv, out, match)
 
