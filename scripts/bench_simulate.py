@@ -86,7 +86,7 @@ def main(argv=None):
     print(f"physics alone:                            {phys:.0f}x real time")
     print(f"occlusion, numpy segment sampling:        {per_frame * 1e3:.2f} ms per frame (landmarks within range, {n_mean:.0f} on average)")
     print(f"occlusion, mujoco.mj_ray:                 {per_ray * 1e3:.3f} ms per ray "
-          f"({per_ray * n_mean * 1e3:.1f} ms per frame, {per_ray * n_mean / per_frame:.0f}x slower); "
+          f"({per_ray * n_mean * 1e3:.1f} ms per frame, {per_ray * n_mean / per_frame:.2f} of numpy's cost); "
           f"agreement {100 * agree:.2f}%")
 
 
