@@ -472,7 +472,7 @@ def cmd_view(args):
         raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
     run, estimates = _load_run_and_estimates(args)
     record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
-           camera_images=args.camera_images)
+           camera_images=args.camera_images, progress=True)  # a bar on a terminal only
     if args.rrd:
         print(f"wrote {args.rrd}")
 

@@ -611,21 +611,30 @@ class CameraImages:
     jpegs: list
 
 
-def render_camera_images(run, image_height: int = 320, quality: int = 85, renderer=None) -> CameraImages:
+def render_camera_images(run, image_height: int = 320, quality: int = 85, renderer=None,
+                         progress: bool = False) -> CameraImages:
     """Render the mast camera at every camera frame (with ``renderer``, a
     :class:`MastCameraRenderer`, or a new one ``image_height`` pixels high, as wide as the
-    camera's field of view makes it; closed after)."""
+    camera's field of view makes it; closed after). ``progress``: a bar over the frames on
+    a terminal (rendering takes most of a second a frame without a GPU)."""
     from PIL import Image
 
+    from ..progress import progress_bar
+
     r = renderer if renderer is not None else MastCameraRenderer(run, image_height)
+    bar = progress_bar(progress, len(run.cam_t), "camera images", "frame")
     try:
         jpegs = []
         for t in run.cam_t:
             buf = io.BytesIO()
             Image.fromarray(r.render(float(t))).save(buf, format="JPEG", quality=quality)
             jpegs.append(buf.getvalue())
+            if bar is not None:
+                bar.update(1)
         return CameraImages(r.fovy, r.width, r.height, jpegs)
     finally:
+        if bar is not None:
+            bar.close()
         r.close()
 
 
@@ -755,7 +764,8 @@ def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
 
 
 def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: str | None = None, *,
-           mesh_step: int | None = None, camera_images: bool = False, port: int = DEFAULT_PORT) -> Path | None:
+           mesh_step: int | None = None, camera_images: bool = False, port: int = DEFAULT_PORT,
+           progress: bool = False) -> Path | None:
     """Log ``run`` and ``estimates`` to an ``.rrd`` file (written atomically), a spawned
     viewer and/or a running viewer at ``connect_url``; returns the file's path (or None).
 
@@ -764,7 +774,8 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     viewer that takes the connection but not the data raises
     :class:`~..errors.ViewerStalled` after ``VIEWER_FLUSH_TIMEOUT_S`` (its stream left
     open: rerun-sdk would wait for it on close and at exit, so a program should end
-    without Python's shutdown, as the command line does with ``os._exit``).
+    without Python's shutdown, as the command line does with ``os._exit``). ``progress``:
+    a bar over the camera images being rendered, on a terminal.
     """
     if rrd_path is None and not spawn and connect_url is None:
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
@@ -778,7 +789,7 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     renderer = MastCameraRenderer(run) if camera_images else None  # no EGL: said at once
     try:
         url = spawn_viewer(port) if spawn else viewer_url(connect_url) if connect_url is not None else None
-        images = render_camera_images(run, renderer=renderer) if camera_images else None  # once, for both sinks
+        images = render_camera_images(run, renderer=renderer, progress=progress) if camera_images else None  # once
     finally:
         if renderer is not None:
             renderer.close()
