@@ -203,6 +203,9 @@ def cmd_terrain(args):
     s = load_scenario(args.scenario)
     # the scenario's own files, its heightmap too even where a preset replaces it here
     _check_distinct(_scenario_inputs(args, s), [(out, "--out")])
+    own = f"its heightmap {s.terrain.heightmap}" if s.terrain.heightmap else f"the '{s.terrain.preset}' preset"
+    given = any(a == "--scenario" or a.startswith("--scenario=") for a in getattr(args, "argv", ()))
+    other = given and (bool(s.terrain.heightmap) or s.terrain.preset != args.preset)
     _use_terrain_preset(s, args.preset)
     if args.world_seed is not None:
         s.world_seed = args.world_seed
@@ -212,6 +215,9 @@ def cmd_terrain(args):
     hm = world.terrain
     print(f"wrote {out}: {hm.shape[1]} x {hm.shape[0]} grid at {hm.resolution} m, "
           f"x from {hm.origin[0]:.1f} m, y from {hm.origin[1]:.1f} m")
+    if other:  # what simulate drives on is another ground: say so, the file is not that
+        print(f"note: this is the '{args.preset}' preset placed as scenario '{s.name}' places its terrain; "
+              f"`simulate` drives on {own} (or on this one with --terrain {args.preset})")
 
 
 def _parse_filters(text: str, option: str = "--filters") -> list[str]:

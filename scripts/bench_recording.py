@@ -36,15 +36,17 @@ def best(fn, repeat):
 
 
 def main(argv=None) -> None:
+    from rover_testbed.cli import _parse_filters
     from rover_testbed.config import validate
-    from rover_testbed.slam import FILTERS
 
     ap = Parser(doc=__doc__)
     ap.add_argument("--duration", type=float, default=400.0, help="simulated seconds (default 400, the paper's run)")
-    ap.add_argument("--filters", nargs="+", default=["ekf"], choices=sorted(FILTERS), help="filters to run (default: ekf)")
+    ap.add_argument("--filters", default="ekf", help="comma-separated filters to run, as the command line takes them "
+                                                     "(default: ekf)")
     ap.add_argument("--repeat", type=positive_int, default=1, help="best of N timings")
     ap.add_argument("--camera-images", action="store_true", help="also render the mast camera (needs EGL)")
     args = ap.parse_args(argv)
+    args.filters = _parse_filters(args.filters)  # one line on a bad name, before any work
 
     s = load_scenario("paper")
     s.duration_s = args.duration

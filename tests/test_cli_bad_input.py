@@ -603,6 +603,7 @@ def test_benchmark_scripts_refuse_bad_arguments_in_one_line():
     for args in (["bench_filters.py", "paper", "--seeds", "0"], ["bench_filters.py", "paper", "--plot", "x.png"],
                  ["bench_arithmetic.py", "--sizes", "x"], ["bench_arithmetic.py", "--landmarks", "-1"],
                  ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"],
+                 ["bench_recording.py", "--filters", "ekf,nope"],
                  ["bench_filters.py", "growth", "--plot", "growth.txt"]):
         done = subprocess.run([sys.executable, str(scripts / args[0]), *args[1:]], capture_output=True, text=True,
                               timeout=120)

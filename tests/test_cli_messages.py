@@ -89,6 +89,11 @@ def test_terrain_export_uses_the_scenarios_world_seed(tmp_path, capsys):
     np.testing.assert_allclose(np.load(heights), simulated, atol=1e-3)  # the Run keeps float32 heights
     assert main(["terrain", "rough", "--scenario", str(p), "--world-seed", "6", "--out", str(heights)]) == 0
     assert np.abs(np.load(heights) - simulated).max() > 0.1
+    assert "note:" not in capsys.readouterr().out  # the scenario's own preset: what simulate drives on
+    assert main(["terrain", "craters", "--scenario", str(p), "--out", str(heights)]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == (
+        "note: this is the 'craters' preset placed as scenario 't' places its terrain; "
+        "`simulate` drives on the 'rough' preset (or on this one with --terrain craters)")
 
 
 def test_run_says_it_wrote_the_run(tmp_path, capsys):
