@@ -490,6 +490,8 @@ def test_filter_that_raises_shows_its_own_traceback(run_file, tmp_path, capsys):
     assert err.startswith("Traceback") and "buggy.py\", line 12, in update" in err and "IndexError" in err
     assert "rover_testbed" not in err.split("IndexError")[0].replace(str(path), "")  # none of our frames
     assert err.strip().splitlines()[-1].startswith("rover-testbed: error: filter 'mine': Mine.update() raised IndexError")
+    first_frame = np.sort(load_run_file(run_file).cam_t)[0]
+    assert err.strip().endswith(f"(at t = {first_frame:.3f} s)")  # when, for its author
     assert rep.read_text() == "GOOD"
     broken = _filter_file(tmp_path, "def oops(:\n", "broken.py")
     assert main(["slam", str(run_file), "--filter", f"{broken}:Mine"]) == 2

@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, UserFilterFailed
 from ..progress import progress_bar
 from .ekf_core import FilterDiverged
 from .estimates import Estimates
@@ -149,6 +149,9 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
             record(pending)
     except FilterDiverged as exc:
         diverged, message = True, f"{name} diverged at t = {t_now:.3f} s: {exc}"
+    except UserFilterFailed as exc:  # a user's filter raised or broke the contract: when, for its author
+        exc.message = f"{exc.message} (at t = {t_now:.3f} s)"
+        raise
     finally:
         if bar is not None:
             bar.close()
