@@ -50,17 +50,17 @@ class SensorLog:
     noise: SensorNoise
     gravity: float
     n_landmarks: int
-    imu_t: np.ndarray
-    imu_gyro: np.ndarray
-    imu_accel: np.ndarray
-    enc_t: np.ndarray
-    enc_angles: np.ndarray
-    mast_t: np.ndarray
-    mast_angles: np.ndarray
-    cam_t: np.ndarray
-    cam_frame: np.ndarray
-    cam_landmark: np.ndarray
-    cam_z: np.ndarray
+    readings: dict  # name in READINGS -> its array: each is an attribute too (log.imu_accel)
+
+    def __getattr__(self, name: str):
+        readings = object.__getattribute__(self, "readings")
+        if name in readings:
+            return readings[name]
+        raise AttributeError(f"a filter's Run has no '{name}' (it has the readings {', '.join(READINGS)}, "
+                             "start_time, start_pose, duration, geometry, noise, gravity and n_landmarks; no truth)")
+
+    def __dir__(self):
+        return [*super().__dir__(), *READINGS]
 
     @classmethod
     def of(cls, run) -> "SensorLog":
@@ -78,7 +78,7 @@ class SensorLog:
         gravity = parse_scenario(run.scenario_toml, "run", check=False).gravity_m_s2
         return cls(start_time=run.start_time, start_pose=start, duration=float(run.duration),
                    geometry=run.geometry, noise=run.noise, gravity=float(gravity), n_landmarks=len(run.landmarks),
-                   **{name: frozen(getattr(run, name)) for name in READINGS})
+                   readings={name: frozen(getattr(run, name)) for name in READINGS})
 
     def frame_readings(self, k: int):
         """``(landmark_ids, z)`` of camera frame ``k``, as :meth:`Run.frame_readings`."""
