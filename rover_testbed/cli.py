@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import re
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -436,19 +435,13 @@ def cmd_run(args):
         run, wall = live.simulate(args.quiet) if live else _simulate(args, s)
     _print_sim_summary(run, wall)
     _check_periods(names, settings, run.duration)  # the Run's own length: ticks round the scenario's
-    for name in names:  # what could still stop the filters, before the Run replaces a file
+    for name in names:  # what could still stop the filters
         check_memory(run, name)
+    # the filters first: one of the user's that raises stops the command before any file is replaced
+    results = _run_filters(run, names, settings, progress=not args.quiet)
     if args.save_run:
         run.save(args.save_run)
         print(f"wrote {args.save_run}")
-    try:
-        results = _run_filters(run, names, settings, progress=not args.quiet)
-    except UserFilterFailed as exc:  # the simulation need not be repeated to try a fix
-        if args.save_run:
-            again = ["rover-testbed", "slam", args.save_run, "--filter", args.filters]
-            again += [tok for kv in args.set or () for tok in ("--set", kv)]
-            exc.message += f" (the Run is saved: `{shlex.join(again)}` runs the filters on it again)"
-        raise
     print_table({n: r[1] for n, r in results.items()})
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})

@@ -501,22 +501,17 @@ def test_filter_that_raises_shows_its_own_traceback(run_file, tmp_path, capsys):
     assert "rover_testbed/" not in err.replace(str(tmp_path), "")
 
 
-def test_run_that_saved_its_run_says_how_to_rerun_the_filters(tmp_path, capsys):
-    """`run --save-run` writes the Run before the filters: a user's filter that then fails
-    is told how to run them again on it, without simulating, and that command does so."""
-    import shlex
-
+def test_a_failing_filter_leaves_the_saved_run_alone(tmp_path, capsys):
+    """`run --save-run` writes the Run once the filters have run: a user's filter that
+    raises stops the command before it replaces the file there."""
     path = _filter_file(tmp_path, GOOD.replace("def update(self, mast, ids, z):\n            pass",
                                                "def update(self, mast, ids, z):\n            return ids[99]"), "buggy.py")
-    saved = tmp_path / "my run.npz"  # a space: the command is quoted for a shell
-    assert main(["run", "--duration", "5", "--save-run", str(saved), "--filters", f"ekf,{path}:Mine",
-                 "--set", "ekf.speed_sd=0.1", "--quiet"]) == 2
-    last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "Mine.update() raised IndexError" in last and "the Run is saved: `" in last
-    again = shlex.split(last.split("`")[1])
-    assert again[:3] == ["rover-testbed", "slam", str(saved)] and again[-2:] == ["--set", "ekf.speed_sd=0.1"]
-    assert main(again[1:] + ["--quiet"]) == 2
-    assert capsys.readouterr().err.strip().splitlines()[-1] == last.split(" (the Run is saved")[0]
+    saved = tmp_path / "run.npz"
+    saved.write_bytes(b"GOOD")
+    assert main(["run", "--duration", "5", "--save-run", str(saved), "--report", str(tmp_path / "r.json"),
+                 "--filters", f"ekf,{path}:Mine", "--quiet"]) == 2
+    assert "Mine.update() raised IndexError" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert saved.read_bytes() == b"GOOD" and not (tmp_path / "r.json").exists()
 
 
 def test_its_settings_are_recorded_as_fields_whatever_its_to_dict(short_run, tmp_path):
