@@ -259,6 +259,9 @@ def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
             raise InputError(f"--set {item}: filter '{flt}' is not among {option} ({', '.join(names)})")
         try:
             value = None if text.strip().lower() == "none" else json.loads(text)
+        except RecursionError:
+            raise InputError(f"--set {key}=...: the value is nested too deeply; give a number, a string or a "
+                             "short list") from None
         except json.JSONDecodeError:
             try:  # numbers JSON does not spell: .2, 1., +0.1
                 value = float(text)

@@ -399,6 +399,8 @@ def parse_scenario(text: str, where: str, check: bool = True) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{where}: not valid TOML ({exc})") from None
+    except RecursionError:  # thousands of nested brackets
+        raise InputError(f"{where}: not a scenario (its values are nested too deeply to read)") from None
     try:
         scenario = _build(Scenario, data, "")
     except InputError as exc:
@@ -433,7 +435,7 @@ def load_scenario(name_or_file: str) -> Scenario:
         if not path.is_file():
             raise InputError(f"--scenario: no such file '{path}'")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")  # TOML is UTF-8, whatever the locale
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read scenario ({exc})") from None
     scenario = parse_scenario(text, str(path))

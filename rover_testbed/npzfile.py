@@ -81,7 +81,7 @@ def read_npz(path, what: str, remake: str, required=(), version: int | None = No
         raise InputError(f"{path}: no 'meta' entry; this is not {a_what} file")
     try:
         meta = json.loads(str(data.pop("meta")))
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, RecursionError):  # or nested too deeply to read
         raise InputError(f"{path}: the 'meta' entry is not valid JSON; the file is corrupt") from None
     if not isinstance(meta, dict):
         raise InputError(f"{path}: the 'meta' entry is not a table; the file is corrupt")
@@ -96,6 +96,7 @@ def check_meta(meta: dict, path, what: str, remake: str, required=(), version: i
     missing = [k for k in required if k not in meta]
     if missing:
         raise InputError(f"{path}: meta lacks {', '.join(missing)}; this is not a complete {what} file")
-    if version is not None and meta.get("format_version") != version:
-        raise InputError(f"{path}: {what} format version {meta.get('format_version')}, this rover-testbed reads "
+    found = meta.get("format_version")
+    if version is not None and (type(found) is not int or found != version):  # not "1", 1.0 or true
+        raise InputError(f"{path}: {what} format version {found!r}, this rover-testbed reads "
                          f"version {version}; {remake}")

@@ -49,7 +49,9 @@ import numpy as np
 
 from .camera_model import MastGeometry
 from .errors import InputError, is_finite_number
+from .config import MAX_DURATION_S
 from .npzfile import ESTIMATES_KIND, read_npz, validate_arrays, write_npz
+from .terrain import MAX_HEIGHT_M
 
 FORMAT_VERSION = 1
 WHEELS = ("front_left", "rear_left", "front_right", "rear_right")
@@ -80,6 +82,7 @@ _SCHEMA: dict[str, tuple[str, tuple, str]] = {
     "terrain_heights": ("f", None, "-"),
 }
 _REMAKE = "make a new one with `rover-testbed simulate`"
+MAX_RUN_S = MAX_DURATION_S + 60.0  # the longest scenario, with room
 _META_KEYS = ("format_version", "package_version", "seed", "world_seed", "scenario_toml",
               "geometry", "noise", "terrain_origin", "terrain_resolution")
 
@@ -214,9 +217,21 @@ def _check_consistency(data: dict, where: str) -> None:
         if len(data[name]) < 2:
             raise InputError(f"{where}: '{name}' holds {len(data[name])} samples, at least 2 are needed; "
                              f"the file is corrupt, {_REMAKE}")
-    for name in ("truth_t", "imu_t", "enc_t", "cam_t"):
+    for name in ("truth_t", "imu_t", "enc_t", "cam_t", "mast_t"):
         if np.any(np.diff(data[name]) <= 0):
             raise InputError(f"{where}: '{name}' does not increase; the file is corrupt, {_REMAKE}")
+    t0, t1 = float(data["truth_t"][0]), float(data["truth_t"][-1])
+    if not (0.0 <= t0 and t1 <= MAX_RUN_S):
+        raise InputError(f"{where}: 'truth_t' spans {t0:.6g} to {t1:.6g} s, not within 0 to {MAX_RUN_S:g} s; "
+                         f"the file is corrupt, {_REMAKE}")
+    for name in ("imu_t", "enc_t", "cam_t", "mast_t"):  # every reading within the truth's span
+        t = data[name]
+        if len(t) and (t[0] < t0 - 1e-6 or t[-1] > t1 + 1e-6):
+            raise InputError(f"{where}: '{name}' spans {t[0]:.6g} to {t[-1]:.6g} s, outside the truth's {t0:.6g} to "
+                             f"{t1:.6g} s; the file is corrupt, {_REMAKE}")
+    if np.max(np.abs(data["terrain_heights"])) > MAX_HEIGHT_M:  # the schema checked its shape
+        raise InputError(f"{where}: 'terrain_heights' holds heights beyond +-{MAX_HEIGHT_M:g} m; the file is corrupt, "
+                         f"{_REMAKE}")
     norm = np.linalg.norm(data["truth_quat"], axis=1)
     off = np.flatnonzero(np.abs(norm - 1.0) > 1e-6)
     if len(off):
@@ -244,7 +259,9 @@ def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run
         numbers += list(geometry.mast_offset) + [getattr(noise, f.name) for f in fields(SensorNoise)]
         if len(geometry.mast_offset) != 3 or not all(is_finite_number(v) for v in numbers):
             raise ValueError("geometry and noise must hold finite numbers (mast_offset: 3 of them)")
-        seeds = int(meta["seed"]), int(meta["world_seed"])
+        seeds = meta["seed"], meta["world_seed"]
+        if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**63 for v in seeds):
+            raise ValueError(f"seed and world_seed must be integers within 0 to 2^63 - 1, not {seeds}")
         origin, resolution = tuple(float(v) for v in meta["terrain_origin"]), float(meta["terrain_resolution"])
         if not (isinstance(meta["scenario_toml"], str) and len(origin) == 2 and max(map(abs, origin)) <= 1e8
                 and 1e-6 <= resolution <= 1e8):  # far wider than any scenario validate() accepts

@@ -176,7 +176,10 @@ def _strict_json(text: str):
     def refuse(name):
         raise ValueError(f"{name} is not a number")
 
-    return json.loads(text, parse_constant=refuse)
+    try:
+        return json.loads(text, parse_constant=refuse)
+    except RecursionError:  # nested too deeply to read: not a file of ours
+        raise ValueError("nested too deeply") from None
 
 
 def claim_folder(folder, plan: dict) -> None:
@@ -249,7 +252,7 @@ def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
     def flat(text, prefix=""):
         try:
             table = tomllib.loads(text) if isinstance(text, str) else text
-        except tomllib.TOMLDecodeError:
+        except (tomllib.TOMLDecodeError, RecursionError):
             return {}
         out = {}
         for key, value in table.items():
@@ -277,7 +280,7 @@ def read_plan(folder) -> dict:
     if not path.exists():
         raise InputError(f"'{folder}' holds no stress test (no {PLAN_FILE}); run `rover-testbed stress --out {folder}`")
     try:
-        plan = _strict_json(path.read_text())
+        plan = _strict_json(path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError, OSError):
         plan, why = None, "not valid JSON"
     else:
@@ -318,7 +321,7 @@ def read_cases(folder, plan: dict) -> list[dict]:
     for path in (Path(folder) / CASES).glob("seed_*.json"):
         name = _CASE_NAME.fullmatch(path.name)
         try:
-            case = _strict_json(path.read_text())
+            case = _strict_json(path.read_text(encoding="utf-8"))
         except (ValueError, UnicodeDecodeError):
             case, why = None, "not valid JSON"
         except OSError as exc:  # a folder, a broken link, unreadable

@@ -290,9 +290,11 @@ def load_preset_spec(name: str) -> dict:
         raise InputError(f"terrain preset '{name}' is unknown; use one of {', '.join(presets)} or set terrain.heightmap")
     path = presets[name]
     try:
-        spec = tomllib.loads(path.read_text())
+        spec = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not valid TOML ({exc})") from None
+    except RecursionError:
+        raise InputError(f"{path}: not a terrain preset (nested too deeply to read)") from None
     generator = spec.get("generator")
     if generator not in GENERATORS:
         raise InputError(f"{path}: generator {generator!r} is unknown; use one of {', '.join(GENERATORS)}")

@@ -200,11 +200,48 @@ def test_crafted_runs_are_refused(capsys, files, tmp_path):
         ({"imu_t": run.imu_t[::-1].copy()}, "imu_t"),
         ({"terrain_heights": np.full_like(run.terrain_heights, np.inf)}, "terrain_heights"),
         ({"meta": {"seed": "x"}}, "malformed"),
+        ({"meta": {"seed": 1.5}}, "seed and world_seed must be integers"),
+        ({"meta": {"world_seed": True}}, "seed and world_seed must be integers"),
+        ({"meta": {"seed": 2**70}}, "seed and world_seed must be integers"),
+        ({"meta": {"format_version": "1"}}, "Run format version '1', this rover-testbed reads version 1"),
+        ({"meta": {"format_version": True}}, "format version True"),
         ({"meta": {"geometry": dict(run.meta()["geometry"], mast_offset=None)}}, "malformed"),
+        ({"truth_t": run.truth_t + 1000}, "'imu_t' spans 0.05 to 6 s, outside the truth's 1000 to 1006 s"),
+        ({"truth_t": run.truth_t - 1000}, "'truth_t' spans -1000 to -994 s, not within 0 to 86460 s"),
+        ({"imu_t": np.r_[run.imu_t[:-1], 1e300], "enc_t": np.r_[run.enc_t[:-1], 1e300]}, "'imu_t' spans"),
+        ({"mast_t": run.mast_t[::-1].copy()}, "'mast_t' does not increase"),
+        ({"terrain_heights": np.zeros((2, 1))}, "field 'terrain_heights' has shape (2, 1), expected a 2-D grid"),
+        ({"terrain_heights": np.full_like(run.terrain_heights, 1e20)}, "heights beyond +-10000 m"),
     ]
     for i, (changes, match) in enumerate(cases):
         bad = _rewrite_run(files["run"], tmp_path / f"bad{i}.npz", **changes)
         _fails(capsys, ["slam", str(bad)], None, match)
+
+
+def test_inputs_nested_too_deeply_are_one_line(capsys, files, tmp_path):
+    """Thousands of nested brackets overflow Python's parsers (a RecursionError): a
+    scenario file, a Run's meta entry, a --set value and a stress test's case file."""
+    deep = "[" * 5000 + "]" * 5000
+    scenario = tmp_path / "deep.toml"
+    scenario.write_text(f"name = {deep}\n")
+    _fails(capsys, ["simulate", "--scenario", str(scenario), "--out", str(tmp_path / "r.npz")], tmp_path / "r.npz",
+           "deep.toml: not a scenario (its values are nested too deeply to read)")
+    run = load_run(files["run"])
+    bad = tmp_path / "deep.npz"
+    write_npz(bad, {}, run.arrays())
+    with np.load(bad) as z:
+        arrays = dict(z)
+    arrays["meta"] = np.array(deep)
+    np.savez(bad, **arrays)
+    _fails(capsys, ["slam", str(bad)], None, "the 'meta' entry is not valid JSON")
+    _fails(capsys, ["slam", str(files["run"]), "--set", f"ekf.speed_sd={deep}"], None,
+           "--set ekf.speed_sd=...: the value is nested too deeply")
+    folder = tmp_path / "st"
+    assert main(["stress", "--seeds", "1", "--duration", "3", "--filters", "ekf", "--out", str(folder), "--quiet"]) == 0
+    (folder / "cases" / "seed_0.json").write_text(deep)
+    capsys.readouterr()
+    rc = main(["stress", "--report-only", "--out", str(folder)])
+    assert rc == 2 and "Traceback" not in capsys.readouterr().err
 
 
 def test_table2_starts_at_the_given_seed(tmp_path, capsys):
