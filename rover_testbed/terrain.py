@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -346,8 +347,10 @@ def generate(preset: str, world_seed: int, center, params: dict | None = None) -
 
 def _check_cells(where: str, shape) -> None:
     """Refuse a heightmap of more than :data:`MAX_CELLS` cells (``shape``: its heights'
-    rows and columns), before it is read."""
-    if len(shape) == 2 and (shape[0] - 1) * (shape[1] - 1) > MAX_CELLS:
+    rows and columns), or of another shape than a grid of at least 2 x 2, before it is read."""
+    if len(shape) != 2 or min(shape) < 2:
+        raise InputError(f"{where}: expected a 2-D grid of at least 2 x 2 heights, got shape {tuple(shape)}")
+    if (shape[0] - 1) * (shape[1] - 1) > MAX_CELLS:
         raise InputError(f"{where}: {shape[1]} x {shape[0]} heights is more than the {MAX_CELLS} cells a terrain "
                          "may have; crop or downsample it")
 
@@ -372,8 +375,9 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
                 read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
                 shape = read_header(fh)[0]
             except ValueError:
-                shape = ()  # np.load below says what is wrong
-        _check_cells(where, shape)
+                shape = None  # np.load below says what is wrong
+        if shape is not None:
+            _check_cells(where, shape)
         try:
             Z = np.load(path, allow_pickle=False)
         except ValueError as exc:
@@ -392,11 +396,16 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
         if len(size_m) != 2 or len(height_range_m) != 2:
             raise InputError(f"{where}: a PNG heightmap needs terrain.size_m = [sx, sy] and terrain.height_range_m = [lo, hi]")
         try:
-            with Image.open(path) as im:
-                if im.mode not in ("I;16", "I;16B", "I", "L"):
-                    raise InputError(f"{where}: PNG mode {im.mode}; use a 16-bit greyscale PNG")
-                _check_cells(where, im.size[::-1])
-                raw = np.array(im)
+            with warnings.catch_warnings():  # Pillow's warning of a large image: _check_cells refuses it
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                with Image.open(path) as im:
+                    if im.mode not in ("I;16", "I;16B", "I", "L"):
+                        raise InputError(f"{where}: PNG mode {im.mode}; use a 16-bit greyscale PNG")
+                    _check_cells(where, im.size[::-1])
+                    raw = np.array(im)
+        except Image.DecompressionBombError:  # its header declares far more pixels than a terrain may have
+            raise InputError(f"{where}: the image is larger than the {MAX_CELLS} cells a terrain may have; crop or "
+                             "downsample it") from None
         except (UnidentifiedImageError, OSError, SyntaxError) as exc:
             raise InputError(f"{where}: not a readable PNG ({exc})") from None
         full = 255.0 if raw.dtype == np.uint8 else 65535.0

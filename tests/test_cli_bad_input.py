@@ -3,6 +3,7 @@ parameters, files of the wrong kind or from another Run. Each gives one line, ex
 leaves any existing output as it was."""
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -774,3 +775,30 @@ def test_abbreviated_options_are_refused(tmp_path, capsys):
     # slip past those checks, so only whole names are taken
     _fails(capsys, ["stress", "--report-on", "--out", str(tmp_path)], match="unrecognized arguments: --report-on")
     _fails(capsys, ["simulate", "--dur", "5", "--out", str(tmp_path / "r.npz")], match="unrecognized arguments: --dur")
+
+
+def test_heightmaps_whose_headers_declare_too_many_cells(capsys, tmp_path):
+    """A PNG header of 20000 x 20000 pixels (Pillow's decompression-bomb error) or 10000 x
+    10000 (its warning), and a .npy header of shape (1, 1e10): refused from the header,
+    in one line, before anything is read."""
+    import struct
+    import zlib
+
+    def png(name, side):
+        def chunk(kind, data):
+            return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        (tmp_path / name).write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 16, 0, 0, 0, 0))
+                                      + chunk(b"IDAT", zlib.compress(b"\0" * 10)) + chunk(b"IEND", b""))
+
+    png("bomb.png", 20000)
+    png("big.png", 10000)
+    with open(tmp_path / "wide.npy", "wb") as fh:
+        np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (1, 10**10)})
+    png_keys = "size_m = [124.75, 124.75]\nheight_range_m = [0.0, 1.0]\n"
+    for body, match in ((f'[terrain]\nheightmap = "bomb.png"\n{png_keys}', "the image is larger than the 4000000 cells"),
+                        (f'[terrain]\nheightmap = "big.png"\n{png_keys}', "10000 x 10000 heights is more than"),
+                        ('[terrain]\nheightmap = "wide.npy"\n', "expected a 2-D grid of at least 2 x 2 heights, got shape "
+                                                                "(1, 10000000000)")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no warning of Pillow's on the way
+            _simulate_fails(capsys, tmp_path, body, match)
