@@ -15,7 +15,7 @@ from pathlib import Path
 
 from . import __version__
 from .atomic import check_writable
-from .errors import InputError, UserFilterFailed, ViewerStalled, WorkerDied
+from .errors import InputError, UserFilterFailed, ViewerStalled, WorkerDied, one_line
 
 
 class _Parser(argparse.ArgumentParser):
@@ -302,7 +302,7 @@ def _run_filters(run, names, settings=None, progress=False):
         est = run_filter(run, name, (settings or {}).get(name), progress=progress)
         results[name] = (est, summarize(run, est))
         if est.diverged:
-            print(f"warning: {est.message}", file=sys.stderr)
+            print(f"warning: {one_line(est.message)}", file=sys.stderr)
     return results
 
 
@@ -911,7 +911,7 @@ def _leave(code: int, line: str, hard: bool = False) -> int:
     import os
 
     if line:
-        print(f"rover-testbed: {line}", file=sys.stderr)
+        print(f"rover-testbed: {one_line(line)}", file=sys.stderr)
     if hard or _viewer_stream_open():
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(OSError):  # a reader gone (BrokenPipeError): nothing more to say

@@ -36,6 +36,22 @@ class UserFilterFailed(Exception):
         return self.message
 
 
+def one_line(text: str) -> str:
+    """``text`` on one line: its line breaks (and the spaces around them) become one space
+    (a message of a user's code may hold several lines; ours are said on one)."""
+    import re
+
+    return re.sub(r"\s*[\r\n]+\s*", " ", str(text)).strip()
+
+
+def safe_str(exc: BaseException) -> str:
+    """``str(exc)``, or its type's name if even that raises (a user's exception class)."""
+    try:
+        return str(exc)
+    except Exception:
+        return f"(a {type(exc).__name__} that cannot be printed)"
+
+
 def is_finite_number(value) -> bool:
     """A finite real number (Python's or numpy's), not a bool."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)

@@ -449,6 +449,58 @@ def test_the_table_says_what_a_score_leaves_out(run_file, tmp_path, capsys):
     assert ekf_only == 0 and "without NEES" not in capsys.readouterr().out  # shown only where there is one
 
 
+@pytest.mark.parametrize("change, last", [
+    (("return np.zeros(6), np.eye(6)", "return Bad()"), "pose_estimate() must return a pose (6,) and its covariance"),
+    (("return np.zeros(6), np.eye(6)", "return Odd(), Odd()"), "pose_estimate() must return a pose (6,)"),
+    (("def update(self, mast, ids, z):\n            pass", "def update(self, mast, ids, z):\n            raise Mute()"),
+     "Mine.update() raised Mute: (a Mute that cannot be printed)"),
+    (("def update(self, mast, ids, z):\n            pass",
+      "def update(self, mast, ids, z):\n            raise ValueError('one\\ntwo\\n  three')"),
+     "Mine.update() raised ValueError: one two three"),
+    (("class Mine:", "class Mine(metaclass=Meta):"), "looking at its class raised RuntimeError: no Settings"),
+], ids=["unpacking-raises", "array-raises", "str-raises", "multi-line-message", "metaclass-raises"])
+def test_what_its_objects_raise_is_its_fault_in_one_line(run_file, tmp_path, capsys, change, last):
+    """The objects a filter returns, its exceptions and its class run its own code: what
+    that raises is one line (exit 2), never a traceback through ours."""
+    helpers = textwrap.dedent("""
+        class Bad:
+            def __iter__(self):
+                return 1 / 0
+
+        class Odd:
+            def __array__(self, *args, **kwargs):
+                raise RuntimeError("no array")
+
+        class Mute(Exception):
+            def __str__(self):
+                raise RuntimeError("no words")
+
+        class Meta(type):
+            def __getattr__(cls, name):
+                if name == "Settings":
+                    raise RuntimeError("no Settings")
+                raise AttributeError(name)
+    """)
+    path = _filter_file(tmp_path, GOOD.replace(*change).replace("class Mine", helpers.replace("\n", "\n    ")
+                                                                + "\n    class Mine", 1), "odd.py")
+    rc = main(["slam", str(run_file), "--filter", f"{path}:Mine", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and last in err[-1] and err[-1].startswith("rover-testbed: error: filter ")
+    assert not any("rover_testbed/" in line for line in err)
+
+
+def test_what_it_does_to_its_settings_stays_its_own(short_run, tmp_path):
+    """The filter gets a copy of its settings: forcing a frozen field (the period) there
+    cannot change the steps the testbed runs it at."""
+    path = _filter_file(tmp_path, GOOD.replace("def __init__(self, run, settings):\n            pass",
+                                               "def __init__(self, run, settings):\n"
+                                               "            object.__setattr__(settings, 'period', float('nan'))"),
+                        "forcing.py")
+    est = run_filter(short_run, f"{path}:Mine")
+    np.testing.assert_allclose(np.diff(est.t), 0.2)
+    assert est.settings["period"] == 0.2
+
+
 def test_a_filter_cannot_change_the_readings_of_the_next(short_run, tmp_path):
     path = _filter_file(tmp_path, GOOD.replace("def update(self, mast, ids, z):\n            pass",
                                                "def update(self, mast, ids, z):\n            mast += 0.5\n"

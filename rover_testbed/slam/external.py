@@ -63,6 +63,7 @@ has no truth in it, and its arrays are read-only, as are the readings its method
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import importlib
@@ -77,7 +78,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed
+from ..errors import InputError, UserFilterFailed, safe_str
 from .ekf_core import FilterDiverged, FrameStats
 from .sensor_log import SensorLog
 from .settings import build_settings, check_period, make_settings
@@ -112,7 +113,7 @@ class FilterSettings:
         except (InputError, KeyboardInterrupt):
             raise
         except BaseException as exc:
-            raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {exc}",
+            raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {safe_str(exc)}",
                                    _user_trace(exc)) from None
         FilterSettings.validate(out)
         values = dataclasses.asdict(out)  # what the Estimates record (runner.py)
@@ -227,8 +228,18 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
                    digest: str | None = None) -> str:
     """Check ``user_cls`` and register it as a filter under its name (returned);
     ``resolved`` identifies it (a file's absolute path or a module, then ``:Class``),
-    ``digest`` is its source file's SHA-256 (None: looked up)."""
-    spec = resolved if spec is None else spec
+    ``digest`` is its source file's SHA-256 (None: looked up). What the class's own code
+    raises while it is looked at (a metaclass's, a descriptor's) is UserFilterFailed."""
+    try:
+        return _register_class(user_cls, resolved, builtin_names, resolved if spec is None else spec, digest)
+    except (InputError, UserFilterFailed, KeyboardInterrupt):
+        raise
+    except Exception as exc:
+        raise UserFilterFailed(f"filter '{spec or resolved}': looking at its class raised {type(exc).__name__}: "
+                               f"{safe_str(exc)}", _user_trace(exc)) from None
+
+
+def _register_class(user_cls: type, resolved: str, builtin_names, spec: str, digest: str | None) -> str:
     cls_name = user_cls.__name__
     missing = [m for m in REQUIRED if not callable(getattr(user_cls, m, None))]
     if missing:
@@ -369,7 +380,7 @@ def _import_module(spec: str, target: str):
 def _import_failed(spec: str, exc: BaseException):
     if isinstance(exc, KeyboardInterrupt):  # Ctrl-C while it imports
         raise exc
-    raise UserFilterFailed(f"filter '{spec}': importing it raised {type(exc).__name__}: {exc}",
+    raise UserFilterFailed(f"filter '{spec}': importing it raised {type(exc).__name__}: {safe_str(exc)}",
                            _user_trace(exc)) from None
 
 
@@ -422,11 +433,11 @@ class ExternalFilter:
     @classmethod
     def from_run(cls, run, settings=None):
         s = make_settings(cls.Settings, settings)
-        try:
-            user = cls._guarded(cls.user_class, "__init__()", SensorLog.of(run), s)
+        try:  # a copy: what it does to its settings cannot change the runner's (the period)
+            user = cls._guarded(cls.user_class, "__init__()", SensorLog.of(run), copy.copy(s))
         except FilterDiverged as exc:  # outside the runner's steps: not a result with steps
             raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.__init__() raised "
-                                   f"FilterDiverged: {exc}", _user_trace(exc)) from None
+                                   f"FilterDiverged: {safe_str(exc)}", _user_trace(exc)) from None
         return cls(user, len(run.landmarks))
 
     @classmethod
@@ -439,7 +450,7 @@ class ExternalFilter:
             raise
         except BaseException as exc:
             raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.{what} raised "
-                                   f"{type(exc).__name__}: {exc}", _user_trace(exc)) from None
+                                   f"{type(exc).__name__}: {safe_str(exc)}", _user_trace(exc)) from None
 
     def _call(self, method, what: str, *args):
         """:meth:`_guarded`, its time added to ``own_time``: a step's time is the time the
@@ -486,7 +497,7 @@ class ExternalFilter:
             pose, cov = out
             pose, cov = np.asarray(pose), np.asarray(cov)
             ok = pose.shape == (6,) and cov.shape == (6, 6) and _real(pose) and _real(cov)
-        except (TypeError, ValueError):
+        except Exception:  # what it returned cannot even be unpacked or made an array: its objects' fault
             ok = False
         if not ok:
             raise self._fault("pose_estimate() must return a pose (6,) and its covariance (6, 6), real numbers; "
@@ -542,7 +553,7 @@ class ExternalFilter:
             n = self._call(lambda: getattr(self.user, what), what)
         except FilterDiverged as exc:  # read where no step can end as diverged (and a count cannot)
             raise UserFilterFailed(f"filter '{self.name}': {self.user_class.__name__}.{what} raised "
-                                   f"FilterDiverged: {exc}", _user_trace(exc)) from None
+                                   f"FilterDiverged: {safe_str(exc)}", _user_trace(exc)) from None
         if n is None:
             return default
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_COUNT:
@@ -555,7 +566,7 @@ class ExternalFilter:
         if not callable(method):
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
         out = self._guarded(method, "landmarks()")
-        try:
+        try:  # any exception of unpacking it is the returned objects' (theirs)
             ids, pos, cov = out
             ids, pos, cov = np.asarray(ids), np.asarray(pos), np.asarray(cov)
             k = len(ids)
@@ -563,7 +574,7 @@ class ExternalFilter:
                 ids, pos, cov = ids.astype(np.int64), pos.reshape(0, 3), cov.reshape(0, 3, 3)
             ok = ids.ndim == 1 and np.issubdtype(ids.dtype, np.integer) and pos.shape == (k, 3) \
                 and cov.shape == (k, 3, 3) and _real(pos) and _real(cov) and len(np.unique(ids)) == k
-        except (TypeError, ValueError):
+        except Exception:
             ok = False
         if not ok:
             raise self._fault("landmarks() must return distinct integer ids (k,), positions (k, 3) and covariances "
@@ -595,6 +606,13 @@ def _on_class(user_cls: type, what: str) -> bool:
 
 def _shapes(out) -> str:
     """What a pose_estimate() returned, in a few words: its parts' shapes and types."""
+    try:
+        return _described(out)
+    except Exception:  # its objects' own code raised: say no more
+        return f"a {type(out).__name__} that cannot be inspected"
+
+
+def _described(out) -> str:
     if not isinstance(out, (tuple, list)):
         return f"a {type(out).__name__}"
 

@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed
+from ..errors import InputError, UserFilterFailed, one_line, safe_str
 from ..progress import progress_bar
 from .ekf_core import FilterDiverged
 from .estimates import Estimates
@@ -148,7 +148,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
             t_now = pending
             record(pending)
     except FilterDiverged as exc:
-        diverged, message = True, f"{name} diverged at t = {t_now:.3f} s: {exc}"
+        diverged, message = True, f"{name} diverged at t = {t_now:.3f} s: {one_line(safe_str(exc))}"
     except UserFilterFailed as exc:  # a user's filter raised or broke the contract: when, for its author
         exc.message = f"{exc.message} (at t = {t_now:.3f} s)"
         raise
