@@ -175,11 +175,15 @@ class Run:
 
     @property
     def fingerprint(self) -> str:
-        """A short hash of the scenario the Run was made from (its seeds included):
-        Estimates record it, so they can be matched to their Run."""
+        """A short hash of the scenario the Run was made from (its seeds included, and its
+        heightmap file's contents where it has one): Estimates record it, so they can be
+        matched to their Run."""
         import hashlib
 
-        return hashlib.sha256(self.scenario_toml.encode()).hexdigest()[:16]
+        text = self.scenario_toml
+        if self.extra.get("heightmap_sha256"):  # a Run from before it was recorded keeps its fingerprint
+            text += f"\nheightmap_sha256 = {self.extra['heightmap_sha256']!r}"
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def frame_readings(self, k: int):
         """``(landmark_ids, z)`` of camera frame ``k``."""
@@ -267,8 +271,9 @@ def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run
                 and 1e-6 <= resolution <= 1e8):  # far wider than any scenario validate() accepts
             raise ValueError("scenario_toml, terrain_origin (within 1e8 m) or terrain_resolution (1e-6 to 1e8 m)")
         extra = meta.get("extra", {})
-        if not isinstance(extra, dict) or not isinstance(extra.get("mujoco_version", ""), str):
-            raise ValueError("extra must be a table, its mujoco_version a string")
+        if not isinstance(extra, dict) or not all(isinstance(extra.get(k, ""), str) for k in (
+                "mujoco_version", "heightmap_sha256")):
+            raise ValueError("extra must be a table, its mujoco_version and heightmap_sha256 strings")
     except (TypeError, KeyError, ValueError) as exc:
         raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
     return Run(

@@ -44,6 +44,7 @@ from .pool import in_workers
 from .progress import progress_bar
 from .sim import mujoco_version
 from .table2 import FILTER_NAMES, format_number, mc_nees, run_seed
+from .terrain import heightmap_digest
 
 PLAN_FILE = "plan.json"
 CASES = "cases"
@@ -65,20 +66,22 @@ RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
             ("roll_max_deg", "max roll (deg)", 1.0),
             ("pitch_max_deg", "max pitch (deg)", 1.0),
             ("landmarks_seen", "landmarks seen", 1.0))
-_IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco", "filter_sources")
+_IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco", "filter_sources",
+             "heightmap_sha256")
 # not in the identity: where a user's filter was found (another node's checkout may be elsewhere)
 _PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
                "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
                "version": (str,), "mujoco": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,),
-               "filter_sources": (dict,), "filter_specs": (dict,)}
+               "filter_sources": (dict,), "filter_specs": (dict,), "heightmap_sha256": (str,)}
 # recorded since the plan has held it; a folder of an earlier version lacks it (its report
 # still reads); "filter_sources" and "filter_specs" are there only with a filter of the
-# user's (FILE.py:Class)
-_LATER_KEYS = ("mujoco", "filter_sources", "filter_specs")
+# user's (FILE.py:Class), "heightmap_sha256" only for a scenario with a heightmap file
+_LATER_KEYS = ("mujoco", "filter_sources", "filter_specs", "heightmap_sha256")
 _IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
                    "version": "package version",
-                   "mujoco": "MuJoCo version", "filter_sources": "your filters' code"}
+                   "mujoco": "MuJoCo version", "filter_sources": "your filters' code",
+                   "heightmap_sha256": "the heightmap file's contents"}
 _CASE_NAME = re.compile(r"seed_(0|[1-9][0-9]*)\.json")  # one name per seed: no leading zeros
 
 
@@ -101,6 +104,9 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
         "mujoco": mujoco_version(),
         "reproduce": reproduce,
     }
+    digest = heightmap_digest(scenario.terrain.heightmap)
+    if digest is not None:  # the scenario text names the file only: an edited one must not mix in
+        plan["heightmap_sha256"] = digest
     sources, specs = filter_sources(filters)
     if sources:  # only then: a plan of the built-in filters keeps the id it had before
         plan["filter_sources"], plan["filter_specs"] = sources, specs
@@ -220,6 +226,8 @@ def claim_folder(folder, plan: dict) -> None:
             fix = "use another folder, or the options it was made with"
             if "filter_sources" in keys:
                 fix += " and your filters' code as it was"
+            if "heightmap_sha256" in keys:
+                fix += " and the heightmap as it was"
         elif "mujoco" not in theirs:
             fix = ("it was made before plans recorded the MuJoCo version, so it takes no new cases (`rover-testbed "
                    f"stress --report-only --out {folder}` still reports them); use another folder")
@@ -245,6 +253,8 @@ def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
     if key == "filter_sources":  # which of the user's filters differ, not their hashes
         changed = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
         return f" (changed: {', '.join(changed)})"
+    if key == "heightmap_sha256":
+        return f" (SHA-256 there {theirs[:12]}..., here {ours[:12]}...)"
     if not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
         return f" (there: {json.dumps(theirs)}, here: {json.dumps(ours)})"
     import tomllib

@@ -345,6 +345,21 @@ def generate(preset: str, world_seed: int, center, params: dict | None = None) -
     return Heightmap(np.ascontiguousarray(Z, dtype=float), origin, res)
 
 
+def heightmap_digest(heightmap: str) -> str | None:
+    """SHA-256 of a scenario's heightmap file (``terrain.heightmap``), or None for a preset's
+    terrain (or a file that cannot be read: loading it says so). A scenario's text holds
+    the file's path only; Runs and stress plans hold this too, so that an edited file is
+    told apart."""
+    import hashlib
+
+    if not heightmap:
+        return None
+    try:
+        return hashlib.sha256(Path(heightmap).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def _check_cells(where: str, shape) -> None:
     """Refuse a heightmap of more than :data:`MAX_CELLS` cells (``shape``: its heights'
     rows and columns), or of another shape than a grid of at least 2 x 2, before it is read."""

@@ -358,3 +358,34 @@ def test_the_figure_counts_a_diverged_run_as_beyond_every_value():
     assert label == "mine (1 of 4 diverged)"
     x, y, label = distribution([case(0.4), case(0.2)], "mine", "position_error_max_norm_m")
     assert y[-1] == 1.0 and label == "mine"
+
+
+def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
+    """A scenario names its heightmap by path: the file's SHA-256 is in the stress plan's
+    identity and in the Run's fingerprint, so an edited file neither mixes its cases in
+    nor lets Estimates of the old ground be scored against a Run of the new."""
+    from rover_testbed.run import load_run
+
+    heights = tmp_path / "h.npy"
+    np.save(heights, np.zeros((200, 200)))
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('name = "flatmap"\nduration_s = 3.0\n[terrain]\nheightmap = "h.npy"\n[landmarks]\ncount = 50\n')
+    folder = tmp_path / "st"
+    base = ["stress", "--scenario", str(scenario), "--filters", "ekf", "--out", str(folder), "--quiet"]
+    assert main(base + ["--seeds", "1"]) == 0
+    run_a, est_a = tmp_path / "a.npz", tmp_path / "a_ekf.npz"
+    assert main(["simulate", "--scenario", str(scenario), "--out", str(run_a), "--quiet"]) == 0
+    assert main(["slam", str(run_a), "--out", str(est_a), "--quiet"]) == 0
+    x = np.linspace(0.0, 6.0, 200)
+    np.save(heights, 0.2 * np.add.outer(np.sin(x), np.cos(x)))
+    capsys.readouterr()
+    assert main(base + ["--seeds", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds a stress test of another plan: the heightmap file's contents (SHA-256 there" in err
+    assert err.endswith("and the heightmap as it was")
+    run_b = tmp_path / "b.npz"
+    assert main(["simulate", "--scenario", str(scenario), "--out", str(run_b), "--quiet"]) == 0
+    a, b = load_run(run_a), load_run(run_b)
+    assert a.scenario_toml == b.scenario_toml and a.fingerprint != b.fingerprint
+    _fails(capsys, ["figures", str(run_b), str(est_a), "--out", str(tmp_path / "f")], None,
+           "made from another Run (its scenario or heightmap differs)")

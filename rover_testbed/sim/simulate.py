@@ -18,7 +18,7 @@ from ..errors import InputError
 from ..geometry import euler_to_quat, matrix_to_euler
 from ..progress import progress_bar
 from ..run import Run
-from ..terrain import Heightmap, generate, load_heightmap, place_landmarks, rock_meshes
+from ..terrain import Heightmap, generate, heightmap_digest, load_heightmap, place_landmarks, rock_meshes
 from . import mujoco_version
 from .controller import PathFollower, mast_schedule
 from .model import ModelIds, build_model, rover_geometry
@@ -144,6 +144,7 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
 
 def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: list) -> Run:
     """:func:`simulate`'s work; ``said`` collects MuJoCo's warnings."""
+    digest = heightmap_digest(s.terrain.heightmap)  # of the file as it is read now
     if world is None:
         world = build_world(s)  # validates s
     else:
@@ -245,6 +246,9 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     wall = time.perf_counter() - wall0
 
     t = np.arange(T) * tick
+    extra = {"physics_wall_s": wall, "mujoco_version": mujoco_version()}
+    if digest is not None:  # the scenario names its heightmap by path: its contents tell Runs apart
+        extra["heightmap_sha256"] = digest
     return Run(
         truth_t=t, truth_pos=truth["pos"], truth_quat=truth["quat"], truth_euler=truth["euler"],
         truth_vel=truth["vel"], truth_omega=truth["omega"], truth_wheel_angles=truth["wheel"],
@@ -257,5 +261,5 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
         landmarks=world.landmarks, path=world.path.points, terrain_heights=world.terrain.heights.astype(np.float32),
         geometry=geom, noise=noise, seed=s.seed, world_seed=s.world_seed, scenario_toml=s.to_toml(),
         terrain_origin=tuple(world.terrain.origin), terrain_resolution=world.terrain.resolution,
-        package_version=__version__, extra={"physics_wall_s": wall, "mujoco_version": mujoco_version()},
+        package_version=__version__, extra=extra,
     )

@@ -192,7 +192,7 @@ def check_matches_run(est: Estimates, run, where) -> None:
         if theirs is not None and int(theirs) != int(ours):
             raise InputError(f"{where}: made from a Run with {what} {theirs}, not this Run's {what} {ours}; {remedy}")
     if est.run_fingerprint is not None and est.run_fingerprint != run.fingerprint:
-        raise InputError(f"{where}: made from another Run (its scenario text differs); {remedy}")
+        raise InputError(f"{where}: made from another Run (its scenario or heightmap differs); {remedy}")
     t0, t1 = float(run.truth_t[0]), float(run.truth_t[-1])
     if len(est.t) and (est.t[0] < t0 - 1e-6 or est.t[-1] > t1 + 1e-6):
         raise InputError(f"{where}: its times {est.t[0]:.1f}-{est.t[-1]:.1f} s lie outside the Run's "
