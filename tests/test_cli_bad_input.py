@@ -419,6 +419,9 @@ def test_crafted_estimates_are_refused(capsys, files, tmp_path):
     t = load_estimates(files["est"]).t
     cases = [({"meta": {"settings": "x"}}, "malformed"), ({"meta": {"rejected_readings": None}}, "malformed"),
              ({"meta": {"run_seed": "x"}}, "malformed"), ({"meta": {"filter_source": {"spec": 1}}}, "malformed"),
+             ({"meta": {"filter_name": "a\x00b"}}, "its filter name 'a\\x00b' is not a filter's"),
+             ({"meta": {"filter_name": "x" * 300}}, "is not a filter's"),
+             ({"pose": np.full((len(t), 6), 1e300)}, "'pose' holds values beyond 1e+08"),
              ({"t": t[::-1].copy()}, "do not increase")]
     for i, (changes, match) in enumerate(cases):
         bad = _rewrite_estimates(files["est"], tmp_path / f"bad{i}.npz", **changes)

@@ -57,6 +57,7 @@ from ..errors import InputError
 from ..export import write_tum
 from ..geometry import euler_to_quat
 from ..npzfile import ESTIMATES_KIND, check_meta, read_npz, validate_arrays, write_npz
+from .external import MAX_POSE, NAME_PATTERN
 
 FORMAT_VERSION = 2  # 2: the per-frame landmark record (seen_*); version 1 files load without it
 # field -> (dtype kind, trailing shape, length group)
@@ -77,6 +78,7 @@ _SCHEMA = {
     "seen_cov": ("f", (3, 3), "S"),
 }
 _REMAKE = "make a new one with `rover-testbed slam RUN --out FILE`"
+MAX_ESTIMATE = 10 * MAX_POSE  # m or rad: beyond it, a filter had diverged before it could have written them
 _META = ("format_version", "kind", "filter_name", "settings", "diverged", "message", "rejected_readings")
 
 
@@ -153,6 +155,14 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
     validate_arrays(schema, data, str(path), _REMAKE)
     if np.any(np.diff(data["t"]) <= 0):
         raise InputError(f"{path}: its times 't' do not increase; the file is corrupt, {_REMAKE}")
+    for name in ("pose", "landmark_pos", "seen_pos"):  # a filter's numbers beyond any map have diverged
+        if name in data and len(data[name]) and np.max(np.abs(data[name])) > MAX_ESTIMATE:
+            raise InputError(f"{path}: '{name}' holds values beyond {MAX_ESTIMATE:g} (m or rad); the file is corrupt, "
+                             f"{_REMAKE}")
+    name = meta.get("filter_name")
+    if not (isinstance(name, str) and NAME_PATTERN.fullmatch(name)):
+        raise InputError(f"{path}: its filter name {name!r} is not a filter's (a letter, then up to 39 letters, "
+                         f"digits, '_' or '-'); the file is corrupt, {_REMAKE}")
 
     def seed(key):
         v = meta.get(key)
