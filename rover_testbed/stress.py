@@ -60,12 +60,14 @@ SPREAD_ROWS = (("position_error_max_norm_m", "max position error, 3-D (m)"),
                ("nees_pose_mean", "mean pose NEES of a run (6 expected)"),
                ("rejected_readings", "readings the gate rejected in a run"),
                ("wall_time_s", "filter wall time per run (s)"))
+_COUNTS = ("rejected_readings", "steps", "readings_used")  # of a filter's scores in a case: whole numbers
 # facts of the runs as min / median / max: (field, label, scale of the printed number)
 RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
             ("odometry_excess", "wheel odometry's excess over the true distance (slip), %", 100.0),
             ("roll_max_deg", "max roll (deg)", 1.0),
             ("pitch_max_deg", "max pitch (deg)", 1.0),
             ("landmarks_seen", "landmarks seen", 1.0))
+_DEFINED_FACTS = ("distance_m", "roll_max_deg", "pitch_max_deg", "landmarks_seen")  # never null (odometry_excess is, at 0 m)
 _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco", "filter_sources",
              "heightmap_sha256")
 # not in the identity: where a user's filter was found (another node's checkout may be elsewhere)
@@ -360,9 +362,11 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
     if "failed" in case:
         return None if isinstance(case["failed"], str) else "'failed' is not a message"
     names = plan["filters"]
-    if not isinstance(case.get("run"), dict) or not all(f in case["run"] and _number(case["run"][f])
-                                                        for f, _, _ in RUN_ROWS):
+    facts = case.get("run")
+    if not isinstance(facts, dict) or not all(f in facts and _number(facts[f]) for f, _, _ in RUN_ROWS):
         return "no facts of its run"
+    if not all(facts[f] is not None for f in _DEFINED_FACTS) or not an_int(facts["landmarks_seen"]):
+        return f"its run's facts {', '.join(_DEFINED_FACTS)} are not all numbers (landmarks_seen a count)"
     for part in ("filters", "nees"):
         value = case.get(part)
         if not isinstance(value, dict) or sorted(value) != sorted(names):
@@ -386,9 +390,13 @@ def _scores_fault(scores, nees) -> str | None:
         v = scores.get(field)
         if not (isinstance(v, list) and len(v) == 3 and all(_number(x) for x in v)):
             return f"'{field}' is not three numbers"
-    for field, _ in SPREAD_ROWS:
-        if field != "attitude_error_max_deg" and not _number(scores.get(field)):
+    for field, _ in SPREAD_ROWS:  # there, and a number, or null where the run left it undefined
+        if field != "attitude_error_max_deg" and not (field in scores and _number(scores[field])):
             return f"'{field}' is not a number"
+    for field in _COUNTS:
+        v = scores.get(field)
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+            return f"'{field}' is not a count"
     if not isinstance(scores.get("diverged"), bool) or not isinstance(scores.get("message"), str):
         return "'diverged' or 'message' is malformed"
     if not all(_number(v) for v in nees):

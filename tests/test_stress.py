@@ -210,6 +210,10 @@ def test_report_only_without_cases_keeps_the_report_there(whole, tmp_path, capsy
     ("seed_1.json", "two axes", "ekf: 'position_error_max_m' is not three numbers"),
     ("seed_1.json", "text nees", "bodyfixed: its NEES series holds something other than numbers"),
     ("seed_1.json", "no facts", "no facts of its run"),
+    ("seed_1.json", "no nees field", "ekf: 'nees_pose_mean' is not a number"),
+    ("seed_1.json", "half a reading", "ekf: 'rejected_readings' is not a count"),
+    ("seed_1.json", "negative steps", "ekf: 'steps' is not a count"),
+    ("seed_1.json", "no distance", "its run's facts distance_m, roll_max_deg, pitch_max_deg, landmarks_seen are not"),
     ("seed_x.json", "{}", "not named seed_<seed>.json"),
     ("seed_5.json", "folder", "cannot be read"),
 ])
@@ -233,6 +237,15 @@ def test_a_file_in_cases_that_is_not_a_case_of_the_plan_is_refused(whole, tmp_pa
         text = json.dumps(case)
     elif text == "no facts":
         text = json.dumps({**case, "run": {}})
+    elif text in ("no nees field", "half a reading", "negative steps"):
+        scores = case["filters"]["ekf"]
+        if text == "no nees field":
+            del scores["nees_pose_mean"]  # null is "undefined"; a missing field is not a case of ours
+        else:
+            scores.update({"rejected_readings": 1.5} if text == "half a reading" else {"steps": -5})
+        text = json.dumps(case)
+    elif text == "no distance":
+        text = json.dumps({**case, "run": {**case["run"], "distance_m": None}})
     if text == "folder":
         (folder / "cases" / name).mkdir()
     else:
