@@ -8,7 +8,7 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, OutputError
 
 
 @contextmanager
@@ -25,9 +25,9 @@ def atomic_path(path, suffix: str = ""):
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
     except (FileExistsError, NotADirectoryError):
-        raise InputError(f"cannot write '{path}': a part of '{path.parent}' is a file, not a folder") from None
+        raise OutputError(f"cannot write '{path}': a part of '{path.parent}' is a file, not a folder") from None
     except OSError as exc:  # a name too long, no permission, a read-only or full file system
-        raise InputError(f"cannot write '{path}': {exc.strerror or exc}") from None
+        raise OutputError(f"cannot write '{path}': {exc.strerror or exc}") from None
     os.close(fd)
     try:
         yield Path(tmp)
@@ -37,7 +37,7 @@ def atomic_path(path, suffix: str = ""):
         os.replace(tmp, path)
     except OSError as exc:  # a full disk, a vanished folder: say which file
         Path(tmp).unlink(missing_ok=True)
-        raise InputError(f"cannot write '{path}': {exc.strerror or exc}") from None
+        raise OutputError(f"cannot write '{path}': {exc.strerror or exc}") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

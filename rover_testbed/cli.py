@@ -15,7 +15,7 @@ from pathlib import Path
 
 from . import __version__
 from .atomic import check_writable
-from .errors import InputError, UserFilterFailed, ViewerStalled, WorkerDied, one_line
+from .errors import InputError, OutputError, UserFilterFailed, ViewerStalled, WorkerDied, one_line
 
 
 class _Parser(argparse.ArgumentParser):
@@ -83,6 +83,8 @@ def _naming_the_scenario(args):
     come from, as the errors in reading it do."""
     try:
         yield
+    except OutputError:  # a file that could not be written: no fault of the scenario's
+        raise
     except InputError as exc:
         source = args.scenario if str(args.scenario).endswith(".toml") else f"scenario '{args.scenario}'"
         raise InputError(f"{source}: {exc}") from None

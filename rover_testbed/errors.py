@@ -10,6 +10,11 @@ class InputError(Exception):
     """Bad input: the message says what was wrong, where, and how to fix it."""
 
 
+class OutputError(InputError):
+    """A file that could not be written (a full disk, a read-only folder): the message
+    names the file; it is no input's fault, so nothing prefixes an input's name to it."""
+
+
 class ViewerStalled(InputError):
     """A Rerun viewer took the connection but not the data. rerun-sdk's gRPC client then
     waits for it without end on every way out, closing the stream or the interpreter's

@@ -39,7 +39,7 @@ import numpy as np
 
 from . import __version__
 from .atomic import atomic_path, check_writable, write_together
-from .errors import InputError
+from .errors import InputError, OutputError
 from .pool import in_workers
 from .progress import progress_bar
 from .sim import mujoco_version
@@ -201,8 +201,11 @@ def claim_folder(folder, plan: dict) -> None:
         text = json.dumps(plan, indent=2, allow_nan=False)
         fd, tmp = tempfile.mkstemp(prefix=f".{PLAN_FILE}.", dir=path.parent)
         try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
+            try:
+                with os.fdopen(fd, "w") as f:
+                    f.write(text)
+            except OSError as exc:  # a full disk: say which file
+                raise OutputError(f"cannot write '{path}': {exc.strerror or exc}") from None
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(tmp, 0o666 & ~umask)  # as a file the user made

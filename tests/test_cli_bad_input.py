@@ -805,3 +805,23 @@ def test_heightmaps_whose_headers_declare_too_many_cells(capsys, tmp_path):
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # no warning of Pillow's on the way
             _simulate_fails(capsys, tmp_path, body, match)
+
+
+def test_a_full_disk_names_the_file_not_the_scenario(capsys, tmp_path, monkeypatch):
+    """A file that cannot be written is no fault of the scenario: its line names the file
+    only (table2 runs its work inside the scenario's error context)."""
+    import errno
+    from pathlib import Path
+
+    write_bytes = Path.write_bytes
+
+    def full(self, data):
+        if ".table2.json" in self.name:  # the temporary file beside table2.json
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write_bytes(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    out = tmp_path / "t2"
+    err = _fails(capsys, ["table2", "--seeds", "1", "--duration", "2", "--quiet", "--out", str(out)], None,
+                 f"rover-testbed: error: cannot write '{out / 'table2.json'}': No space left on device")
+    assert "scenario" not in err and not list(out.iterdir())
