@@ -388,10 +388,10 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
                 fh.seek(0)
                 major, _ = np.lib.format.read_magic(fh)
                 read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
-                shape = read_header(fh)[0]
+                shape, _, dtype = read_header(fh)
             except ValueError:
-                shape = None  # np.load below says what is wrong
-        if shape is not None:
+                shape, dtype = None, None  # np.load below says what is wrong
+        if shape is not None and not dtype.hasobject:  # Python objects: np.load below says so first
             _check_cells(where, shape)
         try:
             Z = np.load(path, allow_pickle=False)
