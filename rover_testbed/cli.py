@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -268,7 +269,8 @@ def _parse_filter_settings(items, names, option: str = "--filters") -> dict:
             try:  # numbers JSON does not spell: .2, 1., +0.1
                 value = float(text)
             except ValueError:
-                raise InputError(f"--set {item}: '{text}' is not a number or none") from None
+                raise InputError(f"--set {item}: '{text}' is not a value: give a number, true or false, none, or a "
+                                 f"string in JSON quotes ('\"{text}\"')") from None
         out.setdefault(flt, {})[name] = value
     from .slam import filter_class
     from .slam.settings import make_settings
@@ -342,7 +344,8 @@ SPARSE_ROWS = {"nees_pose_undefined_steps"}  # shown only where some filter has 
 
 def _cell(summary: dict, key: str) -> str:
     if key == "diverged" and summary.get("diverged"):  # its scores cover the steps before it stopped
-        return f"yes: scored to {_fmt(summary.get('duration_s'))} s"
+        span = summary.get("duration_s")
+        return f"yes: scored to {span:.1f} s" if isinstance(span, (int, float)) else "yes"
     return _fmt(summary.get(key))
 
 
@@ -423,6 +426,11 @@ class _LiveView:
         self.viz.flush_to_viewer(self.rec, self.url, saved)
 
 
+def _save_run(run, path) -> None:
+    run.save(path)
+    print(f"wrote {path}")
+
+
 def cmd_run(args):
     from .slam.runner import check_memory
 
@@ -442,11 +450,21 @@ def cmd_run(args):
     _check_periods(names, settings, run.duration)  # the Run's own length: ticks round the scenario's
     for name in names:  # what could still stop the filters
         check_memory(run, name)
-    # the filters first: one of the user's that raises stops the command before any file is replaced
-    results = _run_filters(run, names, settings, progress=not args.quiet)
-    if args.save_run:
-        run.save(args.save_run)
-        print(f"wrote {args.save_run}")
+    # a new file now, so that a user's filter that raises does not lose the simulation; over an
+    # existing one only once the filters have run: a failing command replaces no file
+    early = bool(args.save_run) and not Path(args.save_run).exists()
+    if early:
+        _save_run(run, args.save_run)
+    try:
+        results = _run_filters(run, names, settings, progress=not args.quiet)
+    except UserFilterFailed as exc:
+        if early:
+            again = ["rover-testbed", "slam", args.save_run, "--filter", args.filters]
+            again += [tok for kv in args.set or () for tok in ("--set", kv)]
+            exc.message += f" (the Run is saved: `{shlex.join(again)}` runs the filters on it again)"
+        raise
+    if args.save_run and not early:
+        _save_run(run, args.save_run)
     print_table({n: r[1] for n, r in results.items()})
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})

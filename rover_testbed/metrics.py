@@ -131,7 +131,7 @@ def summarize(run, est) -> dict:
         "position_error_final_m": _f(norm[-1]) if K else None,
         "attitude_error_max_deg": [_f(v) for v in np.degrees(np.max(np.abs(att), axis=0))] if K else none3,
         "nees_pose_mean": _f(finite.mean()) if len(finite) else None,
-        "nees_pose_in_bounds_fraction": _f(np.sum((finite >= lo) & (finite <= hi)) / K) if len(finite) else None,
+        "nees_pose_in_bounds_fraction": _f(np.sum((finite >= lo) & (finite <= hi)) / K) if K else None,
         "nees_pose_undefined_steps": int(K - len(finite)),
         "nees_pose_bounds": [lo, hi],
         "landmark_error_rmse_m": _f(np.sqrt(np.mean(lm**2))) if len(lm) else None,

@@ -49,7 +49,7 @@ import numpy as np
 
 from .camera_model import MastGeometry
 from .errors import InputError, is_finite_number
-from .config import MAX_DURATION_S
+from .config import MAX_DURATION_S, MAX_SEED
 from .npzfile import ESTIMATES_KIND, read_npz, validate_arrays, write_npz
 from .terrain import MAX_HEIGHT_M
 
@@ -264,7 +264,7 @@ def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run
         if len(geometry.mast_offset) != 3 or not all(is_finite_number(v) for v in numbers):
             raise ValueError("geometry and noise must hold finite numbers (mast_offset: 3 of them)")
         seeds = meta["seed"], meta["world_seed"]
-        if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**63 for v in seeds):
+        if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_SEED for v in seeds):
             raise ValueError(f"seed and world_seed must be integers within 0 to 2^63 - 1, not {seeds}")
         origin, resolution = tuple(float(v) for v in meta["terrain_origin"]), float(meta["terrain_resolution"])
         if not (isinstance(meta["scenario_toml"], str) and len(origin) == 2 and max(map(abs, origin)) <= 1e8

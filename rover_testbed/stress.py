@@ -146,18 +146,23 @@ def case_path(folder, seed: int) -> Path:
 
 
 def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
-             specs=()) -> dict:
+             specs=(), heightmap_sha256: str | None = None) -> dict:
     """One case: the Run's facts (:func:`~.metrics.run_facts`), each filter's scores
     (:func:`~.metrics.summarize`) and its per-step pose NEES (6 significant digits, None
     where undefined); or ``failed`` with the message of what stopped it. ``specs``: the
     user's filters to load first, ``(spec, sha256)`` each (a spawned worker has not loaded
     them; a file that changed since the plan was made stops the run). A user's filter that
-    raises stops it too, named with the case."""
+    raises stops it too, named with the case, and so does a heightmap file whose SHA-256
+    is no longer ``heightmap_sha256`` (the plan's)."""
     from .errors import UserFilterFailed
     from .slam import use_filter
 
     for spec, sha256 in specs:
         use_filter(spec, sha256)
+    if heightmap_sha256 is not None and heightmap_digest(scenario.terrain.heightmap) != heightmap_sha256:
+        raise InputError(f"terrain.heightmap '{scenario.terrain.heightmap}' changed since this stress test started "
+                         f"(its plan holds SHA-256 {heightmap_sha256[:12]}...); put the old file back to finish it, "
+                         "or use another folder")
     world = seed if new_worlds else scenario.world_seed
     case = {"seed": int(seed), "world_seed": int(world)}
     try:
@@ -227,7 +232,10 @@ def claim_folder(folder, plan: dict) -> None:
         differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k], k) if k in theirs and k in plan
                                         else f" (there: {_recorded(theirs, k)}, here: {_recorded(plan, k)})")
                   for k in keys]
-        if "mujoco" not in keys:
+        if keys == ["heightmap_sha256"] and "heightmap_sha256" not in theirs:
+            fix = ("it was made before plans recorded the heightmap's SHA-256, so it takes no new cases (`rover-testbed "
+                   f"stress --report-only --out {folder}` still reports them); use another folder")
+        elif "mujoco" not in keys:
             fix = "use another folder, or the options it was made with"
             if "filter_sources" in keys:
                 fix += " and your filters' code as it was"
@@ -429,8 +437,8 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     if bar is not None:
         bar.update(len(mine) - len(todo))
     specs = [(plan["filter_specs"][n], v["sha256"]) for n, v in plan.get("filter_sources", {}).items()]
-    work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs)
-            for s in todo]
+    work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs,
+             plan.get("heightmap_sha256")) for s in todo]
     ran = 0
     try:
         if jobs > 1 and len(work) > 1:

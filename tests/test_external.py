@@ -320,8 +320,12 @@ def test_set_values_must_be_of_the_fields_types(run_file, tmp_path, capsys):
                          ("ks=3", "S.ks takes a list"), ("gain=none", "S.gain is not optional"),
                          ('gain="x"', "S.gain takes a number")):
         _fails(capsys, ["slam", str(run_file), "--filter", spec, "--set", f"mine.{value}"], match=match)
-    s = run_filter(load_run_file(run_file), spec, {"count": 4, "ks": [4, 5], "gain": 2, "cap": None,
-                                                    "anything": "x"}).settings
+    _fails(capsys, ["slam", str(run_file), "--filter", spec, "--set", "mine.period=none"],
+           match="S.period is not optional; give a number")  # ours: no annotation of theirs to change
+    _fails(capsys, ["slam", str(run_file), "--filter", spec, "--set", "mine.mode=fast"],
+           match="""'fast' is not a value: give a number, true or false, none, or a string in JSON quotes ('"fast"')""")
+    s = run_filter(load_run_file(run_file), spec, {"count": np.int64(4), "ks": [4, 5], "gain": np.float32(2),
+                                                    "cap": None, "anything": "x"}).settings
     assert (s["count"], s["ks"], s["gain"], s["cap"], s["anything"]) == (4, (4, 5), 2, None, "x")  # a tuple, as its field
     est = tmp_path / "e.npz"
     assert main(["slam", str(run_file), "--filter", spec, "--set", "mine.cap=0.5", "--set", "mine.ks=[7]",
@@ -401,6 +405,11 @@ def test_a_filter_gets_the_readings_and_their_times_not_the_truth(short_run, tmp
                  "cam_frame", "cam_landmark", "cam_z"):
         np.testing.assert_array_equal(getattr(log, name), getattr(short_run, name), err_msg=name)
     np.testing.assert_array_equal(log.start_pose, short_run.truth_pose[0])
+    log.imu_gyro.flags.writeable = True  # a copy of its own: what it writes there reaches no Run
+    log.imu_gyro[:] = 99.0
+    assert not np.any(short_run.imu_gyro == 99.0)
+    with pytest.raises(AttributeError, match="for the known start, use run.start_pose and run.start_time"):
+        log.truth_pose
     assert log.start_time == short_run.truth_t[0] and log.duration == short_run.duration
     assert log.noise == short_run.noise and log.geometry == short_run.geometry
     assert log.gravity == 9.81 and log.n_landmarks == len(short_run.landmarks)
@@ -411,19 +420,23 @@ def test_a_filter_gets_the_readings_and_their_times_not_the_truth(short_run, tmp
     assert {c[1] for c in probe.calls if c[0] == "update"} == set(short_run.cam_t[short_run.cam_t <= short_run.duration])
 
 
-def test_a_filters_time_is_its_own_codes(short_run, tmp_path):
-    """A step's wall time is the time in the filter's methods: a predict that sleeps 1 ms
-    makes every step at least that long; the map read after each frame for the record
-    (here 0.1 s a frame) is not in it, as for the built-in filters."""
-    body = GOOD.replace("import numpy as np", "import time\n    import numpy as np").replace(
-        "def predict(self, dt, v, omega, spans):\n            pass",
-        "def predict(self, dt, v, omega, spans):\n            time.sleep(0.001)").replace(
-        "class Mine:", "class Mine:\n        def landmarks(self):\n            time.sleep(0.1)\n"
-                       "            return [], [], []\n")
-    est = run_filter(short_run, f"{_filter_file(tmp_path, body, 'slow.py')}:Mine")
-    frames = int(np.sum(short_run.cam_t <= est.t[-1]))  # each read the (empty) map once
-    assert frames >= 10 and est.step_wall_time.min() >= 0.001
-    assert est.step_wall_time.sum() < 0.1 * frames * 0.6  # most of the map's sleeps would be far more
+def test_a_filters_time_is_its_own_codes(short_run, tmp_path, monkeypatch):
+    """A step's wall time is the time in the filter's own methods, measured around each
+    call (predict, update, pose_estimate), and nothing else: not the testbed's checks, nor
+    the map read after each frame for the record (as for the built-in filters). With a
+    clock that advances 1 s at every reading, each timed call adds exactly 1 s."""
+    from rover_testbed.slam import external
+
+    body = GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n            return [], [], []\n")
+    spec = f"{_filter_file(tmp_path, body, 'counted.py')}:Mine"
+    run_filter(short_run, spec)  # loaded and registered before the clock is replaced
+    ticks = iter(range(10**9))
+    monkeypatch.setattr(external.time, "perf_counter", lambda: float(next(ticks)))
+    est = run_filter(short_run, spec)
+    monkeypatch.undo()
+    events = list(filter_events(short_run, 0.2))
+    calls = len(events) + len(est.t)  # a predict or an update per event, a pose_estimate per step
+    assert est.step_wall_time.sum() == calls and est.step_wall_time.min() >= 2.0  # a predict and a read-out
 
 
 def test_the_table_says_what_a_score_leaves_out(run_file, tmp_path, capsys):
@@ -443,7 +456,7 @@ def test_the_table_says_what_a_score_leaves_out(run_file, tmp_path, capsys):
     rows = {cells[0]: cells[1:] for line in captured.out.splitlines()[1:]
             if (cells := re.split(r"\s{2,}", line.strip()))}
     assert rows["steps without NEES (P not pos. def.)"] == ["0", "100", "0"]  # of 30 s: the steps after 10 s
-    assert rows["diverged"] == ["no", "no", "yes: scored to 20 s"]
+    assert rows["diverged"] == ["no", "no", "yes: scored to 20.0 s"]
     assert "gone diverged at t = 20.200 s: its pose estimate is not finite" in captured.err
     ekf_only = main(["slam", str(run_file), "--filter", "ekf", "--quiet"])
     assert ekf_only == 0 and "without NEES" not in capsys.readouterr().out  # shown only where there is one
@@ -518,7 +531,10 @@ def test_a_filter_cannot_change_the_readings_of_the_next(short_run, tmp_path):
                      "            return [3], np.full((1, 3), np.nan), np.eye(3)[None]\n"),
      "its landmark estimates are not finite"),
     (("return np.zeros(6), np.eye(6)", "return np.full(6, 1e308), np.eye(6)"), "beyond 1e+07 m or rad"),
-], ids=["nan-landmark", "huge-pose"])
+    (("class Mine:", "class Mine:\n        def landmarks(self):\n"
+                     "            return [3], np.full((1, 3), 2e8), np.eye(3)[None]\n"),
+     "its landmark estimates are beyond 1e+07 m"),
+], ids=["nan-landmark", "huge-pose", "far-landmark"])
 def test_bad_numbers_are_divergence(short_run, tmp_path, change, why):
     est = run_filter(short_run, f"{_filter_file(tmp_path, GOOD.replace(*change), 'div.py')}:Mine")
     assert est.diverged and why in est.message
@@ -553,9 +569,28 @@ def test_filter_that_raises_shows_its_own_traceback(run_file, tmp_path, capsys):
     assert "rover_testbed/" not in err.replace(str(tmp_path), "")
 
 
+def test_a_failing_filter_keeps_a_new_run_and_says_how_to_rerun_the_filters(tmp_path, capsys):
+    """`run --save-run` to a new file writes the Run before the filters (it replaces
+    nothing): a user's filter that then raises is told the `slam` command that runs the
+    filters again on it without simulating, and that command does so."""
+    import shlex
+
+    path = _filter_file(tmp_path, GOOD.replace("def update(self, mast, ids, z):\n            pass",
+                                               "def update(self, mast, ids, z):\n            return ids[99]"), "buggy.py")
+    saved = tmp_path / "my run.npz"  # a space: the command is quoted for a shell
+    assert main(["run", "--duration", "5", "--save-run", str(saved), "--filters", f"ekf,{path}:Mine",
+                 "--set", "ekf.speed_sd=0.1", "--quiet"]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "Mine.update() raised IndexError" in last and "the Run is saved: `" in last
+    again = shlex.split(last.split("`")[1])
+    assert again[:3] == ["rover-testbed", "slam", str(saved)] and again[-2:] == ["--set", "ekf.speed_sd=0.1"]
+    assert main(again[1:] + ["--quiet"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == last.split(" (the Run is saved")[0]
+
+
 def test_a_failing_filter_leaves_the_saved_run_alone(tmp_path, capsys):
-    """`run --save-run` writes the Run once the filters have run: a user's filter that
-    raises stops the command before it replaces the file there."""
+    """`run --save-run` over an existing file writes the Run once the filters have run: a
+    user's filter that raises stops the command before it replaces the file there."""
     path = _filter_file(tmp_path, GOOD.replace("def update(self, mast, ids, z):\n            pass",
                                                "def update(self, mast, ids, z):\n            return ids[99]"), "buggy.py")
     saved = tmp_path / "run.npz"

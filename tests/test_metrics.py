@@ -81,6 +81,9 @@ def test_steps_without_a_nees_are_counted_and_not_within_the_bounds(run):
     assert s["nees_pose_undefined_steps"] == 8 and np.isclose(s["nees_pose_mean"], 9.0)
     assert s["nees_pose_in_bounds_fraction"] == 0.2
     assert summarize(run, hand_estimates(run, t))["nees_pose_undefined_steps"] == 0
+    est.pose_cov[:, 0, 0] = -1.0  # none has a NEES: no mean, and none of the steps within the bounds
+    s = summarize(run, est)
+    assert s["nees_pose_mean"] is None and s["nees_pose_in_bounds_fraction"] == 0.0
 
 
 def test_summarize_without_steps_has_no_nan(run):

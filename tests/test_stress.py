@@ -371,12 +371,15 @@ def test_the_figure_counts_a_diverged_run_as_beyond_every_value():
     assert label == "mine (1 of 4 diverged)"
     x, y, label = distribution([case(0.4), case(0.2)], "mine", "position_error_max_norm_m")
     assert y[-1] == 1.0 and label == "mine"
+    x, y, label = distribution([case(0.4), case(None), case(0.1, True)], "mine", "position_error_max_norm_m")
+    assert y[-1] == 1 / 3 and label == "mine (1 of 3 diverged, 1 without one)"
 
 
 def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
     """A scenario names its heightmap by path: the file's SHA-256 is in the stress plan's
     identity and in the Run's fingerprint, so an edited file neither mixes its cases in
     nor lets Estimates of the old ground be scored against a Run of the new."""
+    from rover_testbed.config import load_scenario
     from rover_testbed.run import load_run
 
     heights = tmp_path / "h.npy"
@@ -396,6 +399,16 @@ def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "holds a stress test of another plan: the heightmap file's contents (SHA-256 there" in err
     assert err.endswith("and the heightmap as it was")
+    with pytest.raises(InputError, match="changed since this stress test started"):  # a case's worker checks too
+        stress_mod.run_case(load_scenario(str(scenario)), 1, ["ekf"],
+                            heightmap_sha256=json.loads((folder / "plan.json").read_text())["heightmap_sha256"])
+    plan = json.loads((folder / "plan.json").read_text())  # as a plan made before it held the heightmap's hash
+    del plan["heightmap_sha256"]
+    plan["id"] = stress_mod.plan_id(plan)
+    plan["digest"] = stress_mod._digest({k: v for k, v in plan.items() if k != "digest"})
+    (folder / "plan.json").write_text(json.dumps(plan))
+    assert main(base + ["--seeds", "2"]) == 2
+    assert "made before plans recorded the heightmap's SHA-256" in capsys.readouterr().err
     run_b = tmp_path / "b.npz"
     assert main(["simulate", "--scenario", str(scenario), "--out", str(run_b), "--quiet"]) == 0
     a, b = load_run(run_a), load_run(run_b)

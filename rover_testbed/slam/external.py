@@ -67,6 +67,7 @@ import copy
 import dataclasses
 import hashlib
 import importlib
+import numbers
 import os
 import re
 import sys
@@ -149,6 +150,9 @@ def _field_kinds(cls) -> dict:
     return out
 
 
+_BASE_FIELDS = frozenset(f.name for f in dataclasses.fields(FilterSettings))  # ours: their types are not the user's
+
+
 def _typed_values(cls, values: Mapping) -> dict:
     """``values`` for fields of Settings ``cls``, each of its field's annotated type (a bool
     for a bool, an integer for an int, a number for a float, a string for a str, a list
@@ -162,14 +166,17 @@ def _typed_values(cls, values: Mapping) -> dict:
         kind, optional = kinds[key]
         if value is None:
             if not optional:
+                fix = "" if key in _BASE_FIELDS else f", or annotate it '{kind.__name__} | None'"
                 raise InputError(f"filter setting '{key}' = none: {cls.__name__}.{key} is not optional; give "
-                                 f"{_TAKES[kind]}, or annotate it '{kind.__name__} | None'")
+                                 f"{_TAKES[kind]}{fix}")
             continue
         if kind is tuple and isinstance(value, list):
             out[key] = value = tuple(value)
-        numeric = kind in (int, float) and not isinstance(value, bool)
-        if not (isinstance(value, kind) or (kind is float and numeric and isinstance(value, int))) or (
-                kind is int and isinstance(value, bool)):
+        if kind in (int, float):  # numpy's numbers too (from Python), never a bool
+            ok = isinstance(value, numbers.Integral if kind is int else numbers.Real) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, kind)
+        if not ok:
             raise InputError(f"filter setting '{key}' = {value!r}: {cls.__name__}.{key} takes {_TAKES[kind]}")
     return out
 
@@ -586,6 +593,8 @@ class ExternalFilter:
         pos, cov = pos.astype(float), cov.astype(float)
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))):
             raise FilterDiverged("its landmark estimates are not finite")
+        if k and np.abs(pos).max() > MAX_POSE:
+            raise FilterDiverged(f"its landmark estimates are beyond {MAX_POSE:g} m")
         return ids.astype(np.int64), pos, cov
 
     def current_landmarks(self, ids):

@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import InputError, UserFilterFailed, one_line, safe_str
 from ..progress import progress_bar
 from .ekf_core import FilterDiverged
-from .estimates import Estimates
+from .estimates import MAX_ESTIMATE, Estimates
 from .events import FrameEvent, filter_events
 from .external import ExternalFilter
 from .settings import make_settings
@@ -90,7 +90,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
     rows: dict[str, list] = {k: [] for k in ("t", "pose", "pose_cov", "n_lm", "added", "used", "wall")}
     seen: dict[str, list] = {k: [] for k in ("frame", "ids", "pos", "cov")}  # after each frame
     diverged, message = False, ""
-    t_now = float(run.truth_t[0])
+    t_now = run.start_time
     pending = None  # time of a finished step, recorded once its frames are in
     # a user's filter is timed in its own methods (own_time), the testbed's checks of it left out
     clock = (lambda: flt.own_time) if hasattr(flt, "own_time") else time.perf_counter
@@ -165,8 +165,8 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         ids, pos, cov = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
         if not diverged:
             diverged, message = True, f"{name} diverged in the final landmark read-out: {exc}"
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))):
-        ids, pos, cov = ids[:0], np.zeros((0, 3)), np.zeros((0, 3, 3))
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))) or (len(pos) and np.abs(pos).max() > MAX_ESTIMATE):
+        ids, pos, cov = ids[:0], np.zeros((0, 3)), np.zeros((0, 3, 3))  # what an Estimates file may not hold
     K = len(rows["t"])
     return Estimates(
         filter_name=name,

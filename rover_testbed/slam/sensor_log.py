@@ -56,22 +56,23 @@ class SensorLog:
         readings = object.__getattribute__(self, "readings")
         if name in readings:
             return readings[name]
+        hint = "; for the known start, use run.start_pose and run.start_time" if name.startswith("truth") else ""
         raise AttributeError(f"a filter's Run has no '{name}' (it has the readings {', '.join(READINGS)}, "
-                             "start_time, start_pose, duration, geometry, noise, gravity and n_landmarks; no truth)")
+                             f"start_time, start_pose, duration, geometry, noise, gravity and n_landmarks; no truth){hint}")
 
     def __dir__(self):
         return [*super().__dir__(), *READINGS]
 
     @classmethod
     def of(cls, run) -> "SensorLog":
-        """The log of ``run``: read-only views of its readings (a filter cannot change what
-        the filters after it read) and a copy of its start pose."""
+        """The log of ``run``: read-only copies of its readings (a filter cannot change what
+        the filters after it read) and of its start pose."""
         from ..config import parse_scenario
 
-        def frozen(a):
-            view = np.asarray(a).view()
-            view.flags.writeable = False
-            return view
+        def frozen(a):  # a copy (a view's base would be the Run's own array), read-only
+            out = np.array(a)
+            out.flags.writeable = False
+            return out
 
         start = run.start_pose
         start.flags.writeable = False

@@ -20,11 +20,14 @@ from .figures import DPI, FILTER_COLORS, LINE_STYLES
 def distribution(cases: list, name: str, field: str):
     """The empirical distribution of filter ``name``'s ``field`` over ``cases`` (per-case
     entries of a stress report) as a step curve ``(x, y)`` (y the fraction of all the
-    cases at or below x; the diverged ones never arrive), and its legend label."""
+    cases at or below x; the diverged ones, and those without the score, never arrive),
+    and its legend label, which counts both."""
     kept = [c["filters"][name] for c in cases if not c["filters"][name].get("diverged")]
     gone = len(cases) - len(kept)
-    label = name + (f" ({gone} of {len(cases)} diverged)" if gone else "")
     vals = np.sort([v for f in kept if (v := f.get(field)) is not None])
+    blank = len(kept) - len(vals)  # runs without this score (no step with a NEES): they never arrive either
+    said = [f"{gone} of {len(cases)} diverged"] * bool(gone) + [f"{blank} without one"] * bool(blank)
+    label = name + (f" ({', '.join(said)})" if said else "")
     if not len(vals):
         return vals, vals, label
     return np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(cases), label
