@@ -1,6 +1,7 @@
 """A user's own filter (``FILE.py:Class``, rover_testbed/slam/external.py), run and scored
 like the built-in ones; examples/dead_reckoning.py is one."""
 
+import dataclasses
 import hashlib
 import json
 import re
@@ -66,6 +67,46 @@ def test_dead_reckoning_with_the_camera_ignores_it(short_run):
     assert s["readings_used"] == 0 and s["rejected_readings"] == 0 and s["features_in_state_cumulative"] == 0
     assert len(dr.landmark_ids) == 0 and len(dr.seen_landmark) == 0
     assert np.isfinite(s["nees_pose_mean"]) and s["position_error_max_norm_m"] > 0
+
+
+MAP_LOCALISATION = f"{REPO_ROOT / 'examples' / 'map_localisation.py'}:MapLocalisation"
+
+
+def test_a_prior_map_is_the_true_one_with_its_sd_of_error(short_run, tmp_path):
+    """`prior_map_sd` gives a filter a surveyed map: the true landmarks with that SD of
+    Gaussian error per axis, the same for the same Run, another for another noise seed;
+    without it there is none."""
+    from rover_testbed.slam.sensor_log import SensorLog
+
+    assert SensorLog.of(short_run).prior_map is None
+    a, b = SensorLog.of(short_run, 0.5), SensorLog.of(short_run, 0.5)
+    np.testing.assert_array_equal(a.prior_map, b.prior_map)
+    err = a.prior_map - short_run.landmarks
+    assert a.prior_map_sd == 0.5 and abs(err.std() - 0.5) < 0.05 and abs(err.mean()) < 0.05  # 600 draws
+    other = dataclasses.replace(short_run, seed=short_run.seed + 1)
+    assert not np.allclose(SensorLog.of(other, 0.5).prior_map, a.prior_map)
+    with pytest.raises(ValueError):
+        a.prior_map[0, 0] = 1.0  # read-only
+
+
+def test_map_localisation_uses_the_prior_map(run_file, capsys):
+    """The example localises on the prior map: on 150 s of the paper circle, well closer to
+    the truth than dead reckoning on the same readings (0.18 against 0.42 m), and about
+    consistent (mean NEES 5.2)."""
+    from rover_testbed.config import load_scenario
+    from rover_testbed.sim.simulate import simulate
+
+    s = load_scenario("paper")
+    s.duration_s = 150.0
+    run = simulate(s)
+    dr = summarize(run, run_filter(run, DEAD_RECKONING))
+    on_map = summarize(run, run_filter(run, MAP_LOCALISATION, {"prior_map_sd": 0.05}))
+    assert on_map["readings_used"] > 0 and on_map["position_error_max_norm_m"] < 0.6 * dr["position_error_max_norm_m"]
+    assert 3 < on_map["nees_pose_mean"] < 9
+    _fails(capsys, ["slam", str(run_file), "--filter", MAP_LOCALISATION, "--set", "maploc.prior_map_sd=none"],
+           match="map localisation needs a map")
+    _fails(capsys, ["slam", str(run_file), "--filter", DEAD_RECKONING, "--set", "deadreckoning.prior_map_sd=-1"],
+           match="'prior_map_sd' = -1: must be within 0 to 1e+06 m")
 
 
 WRAPPED_EKF = """
@@ -286,7 +327,7 @@ def test_set_values_a_filter_cannot_keep(run_file, tmp_path, capsys):
                         "loose.py")
     for value in ("NaN", "Infinity", "-1e400"):
         _fails(capsys, ["slam", str(run_file), "--filter", f"{path}:Mine", "--set", f"mine.gain={value}"],
-               match="--set mine: filter settings S: {'period': 0.2, 'gain': ")
+               match="--set mine: filter settings S: {'period': 0.2, 'prior_map_sd': None, 'gain': ")
     assert main(["slam", str(run_file), "--filter", f"{path}:Mine", "--set", 'mine.gain="fast"', "--quiet"]) == 0
 
 
@@ -604,7 +645,7 @@ def test_a_failing_filter_leaves_the_saved_run_alone(tmp_path, capsys):
 def test_its_settings_are_recorded_as_fields_whatever_its_to_dict(short_run, tmp_path):
     path = _filter_file(tmp_path, GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace(
         "gain: float", "gain: float = 2.0\n\n        def to_dict(self):\n            return [1]")), "todict.py")
-    assert run_filter(short_run, f"{path}:Mine").settings == {"period": 0.2, "gain": 2.0}
+    assert run_filter(short_run, f"{path}:Mine").settings == {"period": 0.2, "prior_map_sd": None, "gain": 2.0}
 
 
 def test_a_pose_bad_from_the_first_step_diverges_at_that_step(short_run, tmp_path):

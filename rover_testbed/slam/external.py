@@ -13,8 +13,9 @@ ekf,my_filter.py:MyFilter``, ``stress --filters ...``). The class needs::
         def __init__(self, run, settings): ...
             # run: the Run's readings and set-up without its truth (sensor_log.SensorLog:
             # run.start_pose the known start, run.noise the readings' SDs, run.geometry,
-            # run.gravity, run.imu_accel and the other raw readings); settings: an
-            # instance of Settings
+            # run.gravity, run.imu_accel and the other raw readings; run.prior_map, a
+            # surveyed landmark map, if its prior_map_sd setting asks for one); settings:
+            # an instance of Settings
 
         def predict(self, dt, v, omega, spans): ...
             # one filter step (settings.period s, or the part of one before/after a camera
@@ -79,10 +80,10 @@ from typing import Mapping
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed, safe_str
+from ..errors import InputError, UserFilterFailed, is_finite_number, safe_str
 from .ekf_core import FilterDiverged, FrameStats
 from .sensor_log import SensorLog
-from .settings import build_settings, check_period, make_settings
+from .settings import MAX_SETTING, build_settings, check_period, make_settings
 
 NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
 # the recording's own entities under world/ (viz/recording.py): a filter's would overwrite them
@@ -92,13 +93,20 @@ RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planne
 @dataclasses.dataclass(frozen=True)
 class FilterSettings:
     """The settings every filter has; subclass it (a frozen dataclass) to add your own and
-    extend :meth:`validate` (raise :class:`~rover_testbed.errors.InputError`). The period is
-    checked whether or not your ``validate`` calls this one."""
+    extend :meth:`validate` (raise :class:`~rover_testbed.errors.InputError`). These fields
+    are checked whether or not your ``validate`` calls this one."""
 
     period: float = 0.2  # s, filter period (Table 1): a pose is scored at the end of each
+    # m: a surveyed landmark map for a localisation filter (run.prior_map, the true map with
+    # this SD of error per axis, its own for each noise seed); None: no map (SLAM)
+    prior_map_sd: float | None = None
 
     def validate(self) -> None:
         check_period(self.period)
+        sd = self.prior_map_sd
+        if sd is not None and not (is_finite_number(sd) and 0.0 <= sd <= MAX_SETTING):
+            raise InputError(f"filter setting 'prior_map_sd' = {sd!r}: must be within 0 to {MAX_SETTING:g} m, or none "
+                             "for no prior map")
 
     @classmethod
     def guarded_settings(cls, settings) -> "FilterSettings":
@@ -441,7 +449,7 @@ class ExternalFilter:
     def from_run(cls, run, settings=None):
         s = make_settings(cls.Settings, settings)
         try:  # a copy: what it does to its settings cannot change the runner's (the period)
-            user = cls._guarded(cls.user_class, "__init__()", SensorLog.of(run), copy.copy(s))
+            user = cls._guarded(cls.user_class, "__init__()", SensorLog.of(run, s.prior_map_sd), copy.copy(s))
         except FilterDiverged as exc:  # outside the runner's steps: not a result with steps
             raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.__init__() raised "
                                    f"FilterDiverged: {safe_str(exc)}", _user_trace(exc)) from None

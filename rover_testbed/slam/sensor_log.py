@@ -19,6 +19,7 @@ import numpy as np
 from ..run import RoverGeometry, SensorNoise
 
 # the Run's reading streams a filter gets, by their names in the Run (run.py documents each)
+PRIOR_MAP_STREAM = 0x6D6170  # "map": the prior map's own random stream, apart from the sensors'
 READINGS = ("imu_t", "imu_gyro", "imu_accel", "enc_t", "enc_angles", "mast_t", "mast_angles",
             "cam_t", "cam_frame", "cam_landmark", "cam_z")
 
@@ -41,7 +42,9 @@ class SensorLog:
     (F, 2) [pan, tilt] rad; ``cam_t`` (F,), and per reading ``cam_frame`` (M,) (index
     into cam_t), ``cam_landmark`` (M,) and ``cam_z`` (M, 3) [range, azimuth, elevation].
     The filter's methods are handed the same readings in time order with their times;
-    the log holds the later ones too, which a causal filter leaves alone."""
+    the log holds the later ones too, which a causal filter leaves alone. ``prior_map``
+    (n_landmarks, 3) m in G and ``prior_map_sd`` (m): a surveyed landmark map and its
+    error's SD, when the filter's ``prior_map_sd`` setting asks for one (else None)."""
 
     start_time: float
     start_pose: np.ndarray
@@ -51,6 +54,8 @@ class SensorLog:
     gravity: float
     n_landmarks: int
     readings: dict  # name in READINGS -> its array: each is an attribute too (log.imu_accel)
+    prior_map: np.ndarray | None = None  # (n_landmarks, 3) m in G, row = landmark id: a surveyed map
+    prior_map_sd: float | None = None  # m per axis, its error's SD (None: no map)
 
     def __getattr__(self, name: str):
         readings = object.__getattribute__(self, "readings")
@@ -64,9 +69,13 @@ class SensorLog:
         return [*super().__dir__(), *READINGS]
 
     @classmethod
-    def of(cls, run) -> "SensorLog":
+    def of(cls, run, prior_map_sd: float | None = None) -> "SensorLog":
         """The log of ``run``: read-only copies of its readings (a filter cannot change what
-        the filters after it read) and of its start pose."""
+        the filters after it read) and of its start pose; with ``prior_map_sd`` (m), a
+        surveyed map: the true landmarks with independent Gaussian errors of that SD per
+        axis, drawn from the Run's seeds (the same for the same Run, another for another
+        noise seed, so a Monte Carlo over seeds varies the map's error too). Not a paper
+        model: for localisation filters on a known map, which the paper's SLAM has not."""
         from ..config import parse_scenario
 
         def frozen(a):  # a copy (a view's base would be the Run's own array), read-only
@@ -77,7 +86,11 @@ class SensorLog:
         start = run.start_pose
         start.flags.writeable = False
         gravity = parse_scenario(run.scenario_toml, "run", check=False).gravity_m_s2
-        return cls(start_time=run.start_time, start_pose=start, duration=float(run.duration),
+        prior = None
+        if prior_map_sd is not None:
+            rng = np.random.default_rng([run.seed, run.world_seed, PRIOR_MAP_STREAM])
+            prior = frozen(run.landmarks + rng.normal(0.0, prior_map_sd, np.shape(run.landmarks)))
+        return cls(prior_map=prior, prior_map_sd=prior_map_sd, start_time=run.start_time, start_pose=start, duration=float(run.duration),
                    geometry=run.geometry, noise=run.noise, gravity=float(gravity), n_landmarks=len(run.landmarks),
                    readings={name: frozen(getattr(run, name)) for name in READINGS})
 
