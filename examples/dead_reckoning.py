@@ -9,8 +9,8 @@ the interface in ``rover_testbed/slam/external.py``::
 It predicts with the same motion model as the built-in filters (Eq. (12) integrated from
 the zero pose, then composed onto the pose: ``rover_testbed.slam.motion``), so on a Run
 without camera readings it gives EKF-SLAM's pose and covariance (tests/test_external.py).
-Its time, about 1 ms a step, is that model's vectorised code run on one step at a time
-(the built-in filters compute every step's increment ahead, in one pass).
+The increments do not depend on the estimate, so :meth:`DeadReckoning.prepare` computes
+every step's ahead, in one pass, as the built-in filters do; ``predict`` composes them.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from rover_testbed.errors import InputError, is_finite_number
 from rover_testbed.geometry import compose_gaussian, wrap_angle
 from rover_testbed.slam.ekf import initial_covariance, motion_noise
 from rover_testbed.slam.external import FilterSettings
-from rover_testbed.slam.motion import increment_of
+from rover_testbed.slam.motion import increment_of, motion_increments
 from rover_testbed.slam.settings import MAX_SETTING, EkfSettings
 
 
@@ -53,9 +53,19 @@ class DeadReckoning:
         self.noise = motion_noise(run, ekf)  # the Run's gyro and encoder SDs
         self.x = np.array(run.start_pose)  # the known start, as the built-in filters'
         self.P = initial_covariance(ekf)
+        self.ahead, self.next = None, 0  # the steps' increments, if prepared
+
+    def prepare(self, steps):
+        """Every step's increment and its covariance, in one pass (the inputs of the steps
+        ``predict`` will get, in its order)."""
+        self.ahead, self.next = motion_increments(steps, self.noise), 0
 
     def predict(self, dt, v, omega, spans=None):
-        dx, Q_dx = increment_of(dt, v, omega, self.noise, spans)
+        if self.ahead is not None and self.next < len(self.ahead[0]):  # prepared: the next step's
+            j, self.next = self.next, self.next + 1
+            dx, Q_dx = self.ahead[0][j : j + 1], self.ahead[1][j : j + 1]
+        else:  # an online source: none prepared
+            dx, Q_dx = increment_of(dt, v, omega, self.noise, spans)
         x, P = compose_gaussian(self.x[None], self.P[None], dx, Q_dx)
         self.x, self.P = x[0], P[0]
         self.x[5] = wrap_angle(self.x[5])

@@ -61,6 +61,15 @@ def test_dead_reckoning_is_ekf_slam_without_the_camera(short_run):
     assert np.all(np.diff(np.trace(dr.pose_cov[:, :3, :3], axis1=1, axis2=2)) > 0)  # odometry only grows
 
 
+def test_dead_reckoning_prepared_ahead_is_dead_reckoning_step_by_step(short_run):
+    """Its prepare() computes every step's increment in one pass; fed the events one by
+    one (an online source: nothing prepared) it computes each as it comes: the same poses."""
+    ahead = run_filter(short_run, DEAD_RECKONING)
+    online = run_filter(short_run, DEAD_RECKONING, events=iter(list(filter_events(short_run, 0.2))))
+    np.testing.assert_allclose(ahead.pose, online.pose, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ahead.pose_cov, online.pose_cov, rtol=1e-12, atol=1e-18)
+
+
 def test_dead_reckoning_with_the_camera_ignores_it(short_run):
     dr = run_filter(short_run, DEAD_RECKONING)
     s = summarize(short_run, dr)
@@ -253,9 +262,13 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "period: float = 0.0\n\n"
                                                              "        def validate(self):\n            pass")),
      "Mine", "filter setting 'period' = 0.0: must be within 0.001 to 10000 s"),
+    (GOOD.replace("class Mine:", "class Mine:\n        def prepare(self):\n            pass\n"), "Mine",
+     "Mine.prepare(self) must take (self, steps)"),
+    (GOOD.replace("class Mine:", "class Mine:\n        prepare = 3\n"), "Mine", "Mine.prepare is not a method"),
 ], ids=["no-file", "no-class", "no-method", "builtin-name", "bad-name", "bad-settings", "bad-pose", "bad-count",
         "huge-count", "settings-no-default", "settings-array", "bad-signature", "landmark-id", "complex-pose",
-        "reserved-name", "asymmetric-cov", "settings-undecorated", "period-unchecked-by-its-validate"])
+        "reserved-name", "asymmetric-cov", "settings-undecorated", "period-unchecked-by-its-validate",
+        "prepare-signature", "prepare-not-a-method"])
 def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):
     path = tmp_path / "absent.py" if body is None else _filter_file(tmp_path, body, f"f_{cls}_{len(body)}.py")
     rep = tmp_path / "r.json"
@@ -418,6 +431,9 @@ PROBE = """
         def __init__(self, run, settings):
             Probe.run = run
 
+        def prepare(self, steps):
+            Probe.prepared = [(s.t_end, s.dt.copy()) for s in steps]
+
         def predict(self, dt, v, omega, spans, t):
             Probe.calls.append(("predict", t, float(np.sum(dt))))
 
@@ -459,6 +475,9 @@ def test_a_filter_gets_the_readings_and_their_times_not_the_truth(short_run, tmp
     assert [c[:2] for c in probe.calls] == [e[:2] for e in expected]  # the times exactly, in order
     np.testing.assert_allclose([c[2] for c in probe.calls], [e[2] for e in expected], atol=1e-12)
     assert {c[1] for c in probe.calls if c[0] == "update"} == set(short_run.cam_t[short_run.cam_t <= short_run.duration])
+    # prepare(steps): every step's inputs ahead, in the order predict gets them
+    assert [t for t, _ in probe.prepared] == [c[1] for c in probe.calls if c[0] == "predict"]
+    np.testing.assert_allclose([dt.sum() for _, dt in probe.prepared], [c[2] for c in probe.calls if c[0] == "predict"])
 
 
 def test_a_filters_time_is_its_own_codes(short_run, tmp_path, monkeypatch):

@@ -43,6 +43,11 @@ ekf,my_filter.py:MyFilter``, ``stress --filters ...``). The class needs::
             # Euler), and its (6, 6) covariance: read after every filter step
 
         # optional
+        def prepare(self, steps): ...
+            # once, before the first predict (on a Run's events, not on a live source's):
+            # every step's inputs ahead (rover_testbed.slam.motion.StepInput: t_start,
+            # t_end, dt, v, omega, spans), in the order predict gets them, to compute
+            # what does not depend on the estimate in one pass (motion_increments)
         def landmarks(self): ...
             # ids (k,), positions (k, 3) in G (m), covariances (k, 3, 3): the map now
         n_landmarks: int       # landmarks in the filtered state now (default 0)
@@ -82,6 +87,8 @@ import numpy as np
 
 from ..errors import InputError, UserFilterFailed, is_finite_number, safe_str
 from .ekf_core import FilterDiverged, FrameStats
+from .events import PredictEvent
+from .motion import StepInput
 from .sensor_log import SensorLog
 from .settings import MAX_SETTING, build_settings, check_period, make_settings
 
@@ -207,8 +214,9 @@ MAX_POSE = 1e7  # m or rad: a pose beyond this has diverged (the scenarios' coor
 SIGNATURES = {"__init__": ("run", "settings"), "predict": ("dt", "v", "omega", "spans"),
               "update": ("mast", "ids", "z"), "pose_estimate": ()}
 REQUIRED = tuple(m for m in SIGNATURES if m != "__init__")  # every class has an __init__
+OPTIONAL_SIGNATURES = {"prepare": ("steps",)}  # checked where the class has them
 TIMED = ("predict", "update")  # the methods that may take the time as a keyword t
-COUNTERS = ("n_landmarks", "features_added", "rejected", "landmarks")  # optional members
+COUNTERS = ("n_landmarks", "features_added", "rejected", "landmarks", "prepare")  # optional members
 
 
 def register_filter(spec, builtin_names=(), sha256: str | None = None) -> str:
@@ -261,6 +269,11 @@ def _register_class(user_cls: type, resolved: str, builtin_names, spec: str, dig
         raise InputError(f"filter '{spec}': class {cls_name} has no method {', '.join(missing)}; a filter needs "
                          f"{', '.join(REQUIRED)} (see rover_testbed/slam/external.py)")
     timed = {method for method, args in SIGNATURES.items() if _check_signature(spec, user_cls, method, args)}
+    for method, args in OPTIONAL_SIGNATURES.items():
+        if _on_class(user_cls, method):
+            if not callable(getattr(user_cls, method)):
+                raise InputError(f"filter '{spec}': {cls_name}.{method} is not a method")
+            _check_signature(spec, user_cls, method, args)
     name = getattr(user_cls, "name", None)
     name = cls_name.lower() if name is None else name
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
@@ -481,7 +494,14 @@ class ExternalFilter:
 
     # -- steps ------------------------------------------------------------------------
     def prepare(self, events) -> None:
-        """Nothing to compute ahead for a filter we do not know."""
+        """The user's ``prepare(steps)``, if it has one: every prediction step's inputs
+        ahead (copies), in the order ``predict`` gets them, so that it can compute what
+        does not depend on its estimate in one pass, as the built-in filters do."""
+        if "prepare" not in self.on_class:
+            return
+        steps = [StepInput(ev.step.t_start, ev.step.t_end, *(None if a is None else np.array(a) for a in (
+            ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans))) for ev in events if isinstance(ev, PredictEvent)]
+        self._call(self.user.prepare, "prepare()", steps)
 
     def predict(self, dt, v, omega, spans=None, t=None) -> None:
         args = (np.array(dt), np.array(v), np.array(omega), None if spans is None else np.array(spans))
