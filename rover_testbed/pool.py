@@ -78,7 +78,9 @@ def _death_message(workers, what: str, resumes: bool) -> str:
     # name the first death that is not one of the executor's SIGTERMs
     codes = sorted((w.exitcode for w in workers if w.exitcode not in (None, 0)), key=lambda c: c == -signal.SIGTERM)
     how = ""
-    if codes and codes[0] < 0:
+    if (not codes or codes[0] == -signal.SIGTERM) and any(w.exitcode == 0 for w in workers):
+        how = " (one ended by itself, exit status 0, with work in hand: code that calls os._exit?)"
+    elif codes and codes[0] < 0:
         name = signal.Signals(-codes[0]).name if -codes[0] in signal.valid_signals() else f"signal {-codes[0]}"
         how = f" (killed by {name}" + (": out of memory?" if codes[0] == -signal.SIGKILL else "") + ")"
     elif codes:

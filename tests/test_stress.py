@@ -415,3 +415,20 @@ def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
     assert a.scenario_toml == b.scenario_toml and a.fingerprint != b.fingerprint
     _fails(capsys, ["figures", str(run_b), str(est_a), "--out", str(tmp_path / "f")], None,
            "made from another Run (its scenario or heightmap differs)")
+
+
+def test_a_worker_that_ends_itself_is_said_so(tmp_path, capsys, monkeypatch):
+    """Code that ends its worker with os._exit(0) mid-case: the line says so, not the
+    SIGTERM the other workers were stopped with."""
+    import os
+
+    real = stress_mod.run_case
+
+    def exits_on_seed_1(scenario, seed, *rest):  # forked workers inherit the patch
+        if seed == 1:
+            os._exit(0)
+        return real(scenario, seed, *rest)
+
+    monkeypatch.setattr(stress_mod, "run_case", exits_on_seed_1)
+    args = ["stress", "--seeds", "3", "--jobs", "2", "--out", str(tmp_path / "ends"), *SHORT]
+    _fails(capsys, args, match="a worker process died (one ended by itself, exit status 0, with work in hand")
