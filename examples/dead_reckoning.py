@@ -58,13 +58,15 @@ class DeadReckoning:
     def prepare(self, steps):
         """Every step's increment and its covariance, in one pass (the inputs of the steps
         ``predict`` will get, in its order)."""
-        self.ahead, self.next = motion_increments(steps, self.noise), 0
+        self.ahead, self.next = (motion_increments(steps, self.noise), [st.dt for st in steps]), 0
 
     def predict(self, dt, v, omega, spans=None):
-        if self.ahead is not None and self.next < len(self.ahead[0]):  # prepared: the next step's
-            j, self.next = self.next, self.next + 1
-            dx, Q_dx = self.ahead[0][j : j + 1], self.ahead[1][j : j + 1]
-        else:  # an online source: none prepared
+        j = self.next
+        if self.ahead is not None and j < len(self.ahead[1]) and np.array_equal(dt, self.ahead[1][j]):
+            self.next += 1  # the step prepared for this call
+            (inc, Q), _ = self.ahead
+            dx, Q_dx = inc[j : j + 1], Q[j : j + 1]
+        else:  # an online source, or other steps: computed now
             dx, Q_dx = increment_of(dt, v, omega, self.noise, spans)
         x, P = compose_gaussian(self.x[None], self.P[None], dx, Q_dx)
         self.x, self.P = x[0], P[0]

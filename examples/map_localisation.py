@@ -15,7 +15,7 @@ overconfident). ::
 The update stacks a frame's readings: ``z = h(x, m, mast)`` (``rover_testbed.camera_model``)
 with ``R = R_z + H_mast R_mast H_mast^T + H_m (sd^2 I) H_m^T``, the mast angles' and the
 map's errors carried by their Jacobians (one mast error shared by the frame, one map error
-per landmark), and a chi-square gate on the frame's NIS.
+per landmark), and a chi-square gate on each reading's NIS, as the built-in filters'.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from scipy.stats import chi2
 from rover_testbed.camera_model import h_jacobians_batch
 from rover_testbed.errors import InputError
 from rover_testbed.geometry import wrap_angle
+from rover_testbed.slam.settings import ANGLE_SD_FLOOR, RANGE_SD_FLOOR
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,16 +59,16 @@ class MapLocalisation(DeadReckoning):
         super().__init__(run, settings)
         self.map, self.map_var = run.prior_map, run.prior_map_sd**2
         self.geom = run.geometry.mast
-        nz = run.noise
-        self.R_z = np.diag([nz.range, nz.azimuth, nz.elevation]) ** 2
-        self.R_mast = nz.mast**2 * np.eye(2)
-        self.gate_probability = settings.gate_probability
+        nz = run.noise  # at least the built-in filters' floors: a noise-free Run keeps S invertible
+        self.R_z = np.diag([max(nz.range, RANGE_SD_FLOOR), max(nz.azimuth, ANGLE_SD_FLOOR),
+                            max(nz.elevation, ANGLE_SD_FLOOR)]) ** 2
+        self.R_mast = max(nz.mast, ANGLE_SD_FLOOR) ** 2 * np.eye(2)
+        self.gate = chi2.ppf(settings.gate_probability, 3)  # on each reading's NIS, as the built-in filters
         self.rejected = 0
 
-    def update(self, mast, ids, z):
+    def _stacked(self, mast, ids, z):
+        """Residuals ``r`` (3k,), ``H`` (3k, 6), ``R`` (3k, 3k) and ``S`` of a frame's readings."""
         k = len(ids)
-        if k == 0:
-            return 0
         z_hat, H_pose, H_m, H_mast = h_jacobians_batch(self.x, self.map[ids], mast, self.geom)
         H = H_pose.reshape(3 * k, 6)
         H_mast = H_mast.reshape(3 * k, 2)
@@ -75,15 +76,25 @@ class MapLocalisation(DeadReckoning):
         R = np.kron(np.eye(k), self.R_z) + H_mast @ self.R_mast @ H_mast.T + self.map_var * H_map @ H_map.T
         r = z - z_hat
         r[:, 1:] = wrap_angle(r[:, 1:])
-        r = r.ravel()
-        S = H @ self.P @ H.T + R
-        if r @ np.linalg.solve(S, r) > chi2.ppf(self.gate_probability, 3 * k):
-            self.rejected += k
+        return r.ravel(), H, R, H @ self.P @ H.T + R
+
+    def update(self, mast, ids, z):
+        if len(ids) == 0:
             return 0
+        r, H, R, S = self._stacked(mast, ids, z)
+        k = len(ids)
+        blocks = S.reshape(k, 3, k, 3)[np.arange(k), :, np.arange(k), :]  # each reading's own 3 x 3 S
+        nis = np.einsum("ki,kij,kj->k", r.reshape(k, 3), np.linalg.inv(blocks), r.reshape(k, 3))
+        keep = nis <= self.gate
+        self.rejected += int(np.sum(~keep))
+        if not keep.any():
+            return 0
+        if not keep.all():  # the frame again, without the readings the gate rejected
+            r, H, R, S = self._stacked(mast, ids[keep], z[keep])
         K = np.linalg.solve(S, H @ self.P).T
         self.x = self.x + K @ r
         self.x[3:] = wrap_angle(self.x[3:])
         A = np.eye(6) - K @ H
         self.P = A @ self.P @ A.T + K @ R @ K.T  # Joseph form: symmetric and positive in round-off
         self.P = 0.5 * (self.P + self.P.T)
-        return k
+        return int(np.sum(keep))

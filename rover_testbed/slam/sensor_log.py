@@ -89,7 +89,8 @@ class SensorLog:
         prior = None
         if prior_map_sd is not None:
             rng = np.random.default_rng([run.seed, run.world_seed, PRIOR_MAP_STREAM])
-            prior = frozen(run.landmarks + rng.normal(0.0, prior_map_sd, np.shape(run.landmarks)))
+            # one standard-normal draw scaled by the SD: maps of two SDs err alike, in proportion
+            prior = frozen(run.landmarks + abs(prior_map_sd) * rng.standard_normal(np.shape(run.landmarks)))
         return cls(prior_map=prior, prior_map_sd=prior_map_sd, start_time=run.start_time, start_pose=start, duration=float(run.duration),
                    geometry=run.geometry, noise=run.noise, gravity=float(gravity), n_landmarks=len(run.landmarks),
                    readings={name: frozen(getattr(run, name)) for name in READINGS})
