@@ -122,8 +122,8 @@ def filter_sources(filters) -> tuple[dict, dict]:
     "sha256"}}``, its class and its source file's hash, and ``{name: spec}``, where it was
     loaded from. The plan's identity holds the first, so that an edited filter does not mix
     its cases with the old one's while the same code elsewhere (another node's checkout)
-    joins; the spec tells a worker where to load it from. Modules the file imports are not
-    hashed."""
+    joins; the spec tells a worker where to load it from. The hash covers the modules beside
+    the file that it uses (slam/external.py), not packages or modules elsewhere."""
     from .slam.external import registered_class
 
     adapters = {n: registered_class(n) for n in filters if registered_class(n) is not None}

@@ -314,6 +314,36 @@ def test_a_filter_file_imports_the_modules_beside_it(short_run, tmp_path):
     assert str(tmp_path / "sib") not in sys.path
 
 
+def test_the_modules_beside_it_are_part_of_its_code(short_run, tmp_path, capsys):
+    """A module beside the filter's file that it uses (through another one too; names of
+    their own: modules are shared by name in a process) is hashed
+    with it and read again when it changes: its Estimates' source changes, a Python session
+    runs the new code, and a stress test of the old one refuses it."""
+    import time
+
+    folder = tmp_path / "two"
+    folder.mkdir()
+    (folder / "scale_two.py").write_text("FACTOR = 3.0\n")
+    (folder / "helpers_two.py").write_text("import numpy as np\nfrom scale_two import FACTOR\n\n\n"
+                                       "def cov():\n    return FACTOR * np.eye(6)\n")
+    path = _filter_file(folder, GOOD.replace("import numpy as np", "import numpy as np\n    from helpers_two import cov")
+                        .replace("np.eye(6)", "cov()"), "uses.py")
+    spec = f"{path}:Mine"
+    first = run_filter(short_run, spec)
+    assert first.pose_cov[0, 0, 0] == 3.0
+    own = hashlib.sha256(path.read_bytes()).hexdigest()
+    assert first.filter_source["sha256"] != own  # its own bytes and its modules'
+    stress = ["stress", "--seeds", "1", "--filters", spec, "--out", str(tmp_path / "st"), "--duration", "3", "--quiet"]
+    assert main(stress) == 0
+    time.sleep(0.01)
+    (folder / "scale_two.py").write_text("FACTOR = 5.0\n")  # two imports away
+    second = run_filter(short_run, spec)
+    assert second.pose_cov[0, 0, 0] == 5.0 and second.filter_source["sha256"] != first.filter_source["sha256"]
+    capsys.readouterr()
+    assert main(stress[:2] + ["2"] + stress[3:]) == 2
+    assert "holds a stress test of another plan: your filters' code (changed: mine)" in capsys.readouterr().err
+
+
 def test_static_methods_and_a_package_class_hash(tmp_path, monkeypatch):
     """A static predict is a method like any; a package's class is hashed by the file it is
     defined in, not the package's __init__.py that imports it."""

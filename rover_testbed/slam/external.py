@@ -62,7 +62,9 @@ exception (``SystemExit`` too) stops the command with the traceback of the filte
 code and one line, and so does a broken contract (a pose of the wrong shape, a landmark id
 the Run does not have), with the line alone. A file's folder goes first on ``sys.path``
 while it loads, as for a script, so it can import modules beside it (by their bare names:
-two filters' folders with a ``utils.py`` each share the first one loaded). The Run it gets
+two filters' folders with a ``utils.py`` each share the first one loaded); those it uses
+are hashed with it (its ``sha256``, in Estimates and stress plans) and read again with it
+when they change. The Run it gets
 has no truth in it, and its arrays are read-only, as are the readings its methods get
 (copies). ``examples/dead_reckoning.py`` in the checkout is a complete one.
 """
@@ -372,17 +374,23 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     if path.suffix != ".py":
         raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class")
     source = path.read_bytes()
-    digest = hashlib.sha256(source).hexdigest()
-    _check_unchanged(spec, str(path), digest, sha256)  # before any of it runs
+    own = hashlib.sha256(source).hexdigest()
     key = f"rover_testbed_user_{hashlib.sha256(str(path).encode()).hexdigest()[:12]}"
-    if key in sys.modules and getattr(sys.modules[key], "_rover_testbed_digest", None) == digest:
-        return str(path), sys.modules[key], digest
+    known = sys.modules.get(key)
+    siblings = getattr(known, "_rover_testbed_siblings", {})  # as last loaded: {module name: its file}
+    digest = _combined_digest(own, siblings)
+    if known is not None or sha256 is None or sha256 == own:  # a file that imports none beside it: known now
+        _check_unchanged(spec, str(path), digest, sha256)  # before any of it runs
+    if known is not None and getattr(known, "_rover_testbed_digest", None) == digest:
+        return str(path), known, digest
+    for name in siblings:  # edited modules beside it are read again with it
+        sys.modules.pop(name, None)
     module = types.ModuleType(key)
     module.__file__ = str(path)
-    module._rover_testbed_digest = digest  # read again once the file changes
     folder = str(path.parent)
     sys.path.insert(0, folder)  # taken off again: the rest of the process imports as before
     sys.modules[key] = module  # before it runs: dataclasses look their module up
+    before = set(sys.modules)
     try:
         exec(compile(source, str(path), "exec"), module.__dict__)
     except BaseException as exc:
@@ -390,7 +398,52 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
         _import_failed(spec, exc)
     finally:
         sys.path.remove(folder)
+    module._rover_testbed_siblings = _sibling_modules(module, path.parent, set(sys.modules) - before)
+    module._rover_testbed_digest = digest = _combined_digest(own, module._rover_testbed_siblings)  # read again on a change
+    _check_unchanged(spec, str(path), digest, sha256)  # a file with modules beside it: once they are known
     return str(path), module, digest
+
+
+def _sibling_modules(module, folder: Path, new=()) -> dict:
+    """``{name: file}`` of the modules beside a user's file (``.py`` files in its folder) that
+    it uses: those imported while it ran (``new``, module names), and those its namespace
+    refers to (a module, or an object of one), and theirs in turn: a module imported
+    before it ran is found so. Packages and modules elsewhere are left out."""
+    found, todo = {}, [module]
+
+    def consider(name) -> None:
+        other = sys.modules.get(name) if isinstance(name, str) and name not in found else None
+        path = getattr(other, "__file__", None)
+        if other is None or other is module or not isinstance(path, str):
+            return
+        try:
+            beside = Path(path).resolve().parent == folder and Path(path).suffix == ".py"
+        except (OSError, ValueError):
+            beside = False
+        if beside:
+            found[name] = str(Path(path).resolve())
+            todo.append(other)
+
+    for name in new:
+        consider(name)
+    while todo:
+        for value in list(vars(todo.pop()).values()):
+            consider(value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None))
+    return dict(sorted(found.items()))
+
+
+def _combined_digest(own: str, siblings: dict) -> str:
+    """A user file's SHA-256, or with modules beside it that it uses, the SHA-256 of its own
+    and theirs (an unreadable one counts as changed)."""
+    if not siblings:
+        return own
+    parts = [f"{own}\n"]
+    for name, path in siblings.items():
+        try:
+            parts.append(f"{name}:{hashlib.sha256(Path(path).read_bytes()).hexdigest()}\n")
+        except OSError:
+            parts.append(f"{name}:missing\n")
+    return hashlib.sha256("".join(parts).encode()).hexdigest()
 
 
 def _import_module(spec: str, target: str):
