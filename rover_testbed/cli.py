@@ -629,7 +629,8 @@ def cmd_stress(args):
               file=sys.stderr)
     plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, names, args.set))
     # a case that fails to simulate is a result, reported: the errors that stop this are the folder's, named by it
-    result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet)
+    result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet,
+                    keep_going=args.keep_going)
     _print_stress(result["report"], result, args.out)
     return result
 
@@ -779,6 +780,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "a rerun resumes there")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: rewrite the report from the cases in --out (after the shards are done)")
+    p.add_argument("--keep-going", action="store_true",
+                   help="a filter of yours (FILE.py:Class) that raises in a case fails that case, with its message, "
+                        "instead of stopping the run")
     p.set_defaults(func=cmd_stress)
 
     p = sub.add_parser("scenarios", help="list the scenario and terrain presets")

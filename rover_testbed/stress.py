@@ -146,14 +146,15 @@ def case_path(folder, seed: int) -> Path:
 
 
 def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
-             specs=(), heightmap_sha256: str | None = None) -> dict:
+             specs=(), heightmap_sha256: str | None = None, keep_going: bool = False) -> dict:
     """One case: the Run's facts (:func:`~.metrics.run_facts`), each filter's scores
     (:func:`~.metrics.summarize`) and its per-step pose NEES (6 significant digits, None
     where undefined); or ``failed`` with the message of what stopped it. ``specs``: the
     user's filters to load first, ``(spec, sha256)`` each (a spawned worker has not loaded
     them; a file that changed since the plan was made stops the run). A user's filter that
-    raises stops it too, named with the case, and so does a heightmap file whose SHA-256
-    is no longer ``heightmap_sha256`` (the plan's)."""
+    raises stops it too, named with the case (with ``keep_going``, the case is ``failed``
+    with its message instead), and so does a heightmap file whose SHA-256 is no longer
+    ``heightmap_sha256`` (the plan's)."""
     from .errors import UserFilterFailed
     from .slam import use_filter
 
@@ -170,7 +171,10 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
     except InputError as exc:  # this world or this noise: the rover left the map, the physics blew up, no memory
         case["failed"] = str(exc)
         return case
-    except UserFilterFailed as exc:  # the user's code: not a result of this world
+    except UserFilterFailed as exc:  # the user's code: not a result of this world, unless asked to go on
+        if keep_going:
+            case["failed"] = exc.message
+            return case
         raise UserFilterFailed(f"{exc.message} (in the case of seed {seed}, world seed {world})", exc.trace) from None
     case["run"] = result["run"]
     case["filters"] = result["filters"]
@@ -416,7 +420,7 @@ def _scores_fault(scores, nees) -> str | None:
 
 
 def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int, int] = (0, 1),
-           progress: bool = True) -> dict:
+           progress: bool = True, keep_going: bool = False) -> dict:
     """Run this shard's cases that ``folder`` does not hold yet, saving each as it
     finishes, and write the report (:func:`write_report`) once the folder holds every
     case of ``seeds``, or after a run of every case (``shard`` ``(0, 1)``).
@@ -438,7 +442,7 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
         bar.update(len(mine) - len(todo))
     specs = [(plan["filter_specs"][n], v["sha256"]) for n, v in plan.get("filter_sources", {}).items()]
     work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs,
-             plan.get("heightmap_sha256")) for s in todo]
+             plan.get("heightmap_sha256"), keep_going) for s in todo]
     ran = 0
     try:
         if jobs > 1 and len(work) > 1:

@@ -809,6 +809,13 @@ def test_a_filter_that_fails_in_a_stress_case_names_the_case(tmp_path, capsys):
     assert err.strip().splitlines()[-1] == ("rover-testbed: error: filter 'mine': Mine.__init__() raised RuntimeError: "
                                             "only on one seed (in the case of seed 1, world seed 0)")
     assert not (tmp_path / "s" / "cases" / "seed_1.json").exists()
+    # --keep-going: the case fails with the filter's message, the run goes on and is reported
+    rc = main(["stress", "--seeds", "2", "--jobs", "1", "--filters", f"{path}:Mine", "--out", str(tmp_path / "s"),
+               "--duration", "10", "--quiet", "--keep-going"])
+    assert rc == 0
+    case = json.loads((tmp_path / "s" / "cases" / "seed_1.json").read_text())
+    assert case["failed"] == "filter 'mine': Mine.__init__() raised RuntimeError: only on one seed"
+    assert "only on one seed" in (tmp_path / "s" / "stress.md").read_text()
 
 
 def test_the_set_settings_message_is_unchanged_by_the_sources(tmp_path, capsys):
