@@ -344,6 +344,33 @@ def test_the_modules_beside_it_are_part_of_its_code(short_run, tmp_path, capsys)
     assert "holds a stress test of another plan: your filters' code (changed: mine)" in capsys.readouterr().err
 
 
+def test_a_module_two_filters_share_is_read_fresh_and_hashed_alike(short_run, tmp_path):
+    """Two filters beside one module of constants (values without a module of their own):
+    each load runs the module's bytes as they are now (an edit between the two loads is
+    seen by the second, and by the first when next named), and each filter's hash is the
+    same whichever was loaded first."""
+    from rover_testbed.slam.external import _siblings
+
+    folder = tmp_path / "shared"
+    folder.mkdir()
+    (folder / "consts_shared.py").write_text("K = 3.0\n")
+    specs = []
+    for cls in ("FA", "FB"):
+        body = GOOD.replace("import numpy as np", "import numpy as np\n    from consts_shared import K").replace(
+            "class Mine:", f"class {cls}:").replace("np.eye(6)", "K * np.eye(6)")
+        specs.append(f"{_filter_file(folder, body, cls.lower() + '.py')}:{cls}")
+    a1 = run_filter(short_run, specs[0])
+    (folder / "consts_shared.py").write_text("K = 7.0\n")
+    b1 = run_filter(short_run, specs[1])
+    a2 = run_filter(short_run, specs[0])
+    assert (a1.pose_cov[0, 0, 0], b1.pose_cov[0, 0, 0], a2.pose_cov[0, 0, 0]) == (3.0, 7.0, 7.0)
+    b2 = run_filter(short_run, specs[1])  # loaded after the other this time: the same hash
+    assert b2.filter_source == b1.filter_source and a2.filter_source != a1.filter_source
+    # imports of a package (rover_testbed.slam.external beside slam/'s files) are no siblings
+    assert _siblings(b"from rover_testbed.slam.external import FilterSettings\nimport os\n",
+                     REPO_ROOT / "rover_testbed" / "slam") == {}
+
+
 def test_static_methods_and_a_package_class_hash(tmp_path, monkeypatch):
     """A static predict is a method like any; a package's class is hashed by the file it is
     defined in, not the package's __init__.py that imports it."""

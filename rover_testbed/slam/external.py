@@ -62,9 +62,9 @@ exception (``SystemExit`` too) stops the command with the traceback of the filte
 code and one line, and so does a broken contract (a pose of the wrong shape, a landmark id
 the Run does not have), with the line alone. A file's folder goes first on ``sys.path``
 while it loads, as for a script, so it can import modules beside it (by their bare names:
-two filters' folders with a ``utils.py`` each share the first one loaded); those it uses
-are hashed with it (its ``sha256``, in Estimates and stress plans) and read again with it
-when they change. The Run it gets
+a name the process already holds from another file is that one); those it imports are
+hashed with it (its ``sha256``, in Estimates and stress plans) and run from the bytes
+hashed, read again at every load. The Run it gets
 has no truth in it, and its arrays are read-only, as are the readings its methods get
 (copies). ``examples/dead_reckoning.py`` in the checkout is a complete one.
 """
@@ -363,7 +363,8 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     module name (None for a module: the caller hashes its class's file). A file is run from
     the bytes that were hashed, once they are known to be ``sha256`` if that is given,
     with its folder first on ``sys.path`` while it runs (as Python does for a script) so
-    that it can import the modules beside it."""
+    that it can import the modules beside it; those it imports (:func:`_siblings`) are
+    hashed with it and run from their hashed bytes too, read again at every load."""
     if not (target.endswith(".py") or "/" in target or "\\" in target):
         return target, _import_module(spec, target), None
     path = Path(target).expanduser().resolve()
@@ -374,76 +375,111 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     if path.suffix != ".py":
         raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class")
     source = path.read_bytes()
-    own = hashlib.sha256(source).hexdigest()
+    siblings = _siblings(source, path.parent)  # {name: (file, bytes)}, found before any of it runs
+    digest = _combined_digest(source, siblings)
+    where = str(path) + (f" (or a module beside it that it imports: {', '.join(siblings)})" if siblings else "")
+    _check_unchanged(spec, where, digest, sha256)  # before any of it runs
     key = f"rover_testbed_user_{hashlib.sha256(str(path).encode()).hexdigest()[:12]}"
     known = sys.modules.get(key)
-    siblings = getattr(known, "_rover_testbed_siblings", {})  # as last loaded: {module name: its file}
-    digest = _combined_digest(own, siblings)
-    if known is not None or sha256 is None or sha256 == own:  # a file that imports none beside it: known now
-        _check_unchanged(spec, str(path), digest, sha256)  # before any of it runs
     if known is not None and getattr(known, "_rover_testbed_digest", None) == digest:
         return str(path), known, digest
-    for name in siblings:  # edited modules beside it are read again with it
-        sys.modules.pop(name, None)
     module = types.ModuleType(key)
     module.__file__ = str(path)
     folder = str(path.parent)
+    for name in siblings:  # loaded again, from the bytes just hashed
+        sys.modules.pop(name, None)
+    finder = _HashedSiblings(siblings)
+    sys.meta_path.insert(0, finder)
     sys.path.insert(0, folder)  # taken off again: the rest of the process imports as before
     sys.modules[key] = module  # before it runs: dataclasses look their module up
-    before = set(sys.modules)
     try:
         exec(compile(source, str(path), "exec"), module.__dict__)
     except BaseException as exc:
         del sys.modules[key]
+        for name in siblings:  # half-run modules of a failed load are not kept
+            sys.modules.pop(name, None)
         _import_failed(spec, exc)
     finally:
         sys.path.remove(folder)
-    module._rover_testbed_siblings = _sibling_modules(module, path.parent, set(sys.modules) - before)
-    module._rover_testbed_digest = digest = _combined_digest(own, module._rover_testbed_siblings)  # read again on a change
-    _check_unchanged(spec, str(path), digest, sha256)  # a file with modules beside it: once they are known
+        sys.meta_path.remove(finder)
+    module._rover_testbed_digest = digest  # read again once it or a module beside it changes
     return str(path), module, digest
 
 
-def _sibling_modules(module, folder: Path, new=()) -> dict:
-    """``{name: file}`` of the modules beside a user's file (``.py`` files in its folder) that
-    it uses: those imported while it ran (``new``, module names), and those its namespace
-    refers to (a module, or an object of one), and theirs in turn: a module imported
-    before it ran is found so. Packages and modules elsewhere are left out."""
-    found, todo = {}, [module]
+def _siblings(source: bytes, folder: Path) -> dict:
+    """``{name: (file, bytes)}`` of the modules beside a user's file that it imports: the
+    names of its ``import`` statements (anywhere in it, plain names, not relative ones)
+    that are ``.py`` files in its folder, and theirs in turn; found in the sources, so the
+    same whatever the process has imported. A name the process already holds from another
+    file (a standard module of the same name) is what the file gets, so not one of them."""
+    import ast
 
-    def consider(name) -> None:
-        other = sys.modules.get(name) if isinstance(name, str) and name not in found else None
-        path = getattr(other, "__file__", None)
-        if other is None or other is module or not isinstance(path, str):
-            return
-        try:
-            beside = Path(path).resolve().parent == folder and Path(path).suffix == ".py"
-        except (OSError, ValueError):
-            beside = False
-        if beside:
-            found[name] = str(Path(path).resolve())
-            todo.append(other)
-
-    for name in new:
-        consider(name)
+    found: dict = {}
+    todo = [source]
     while todo:
-        for value in list(vars(todo.pop()).values()):
-            consider(value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None))
+        try:
+            tree = ast.parse(todo.pop())
+        except (SyntaxError, ValueError):  # running it says what is wrong
+            continue
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                names = [alias.name.partition(".")[0] for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                names = [node.module.partition(".")[0]]
+            else:
+                continue
+            for name in names:
+                file = folder / f"{name}.py"
+                held = getattr(sys.modules.get(name), "__file__", None)
+                if name in found or not file.is_file() or (held is not None and Path(held).resolve() != file):
+                    continue
+                if name in sys.modules and held is None:  # a built-in module of that name
+                    continue
+                try:
+                    data = file.read_bytes()
+                except OSError:
+                    continue
+                found[name] = (str(file), data)
+                todo.append(data)
     return dict(sorted(found.items()))
 
 
-def _combined_digest(own: str, siblings: dict) -> str:
-    """A user file's SHA-256, or with modules beside it that it uses, the SHA-256 of its own
-    and theirs (an unreadable one counts as changed)."""
+def _combined_digest(source: bytes, siblings: dict) -> str:
+    """The SHA-256 of a user's file, or with modules beside it that it imports, of its own
+    and theirs."""
+    own = hashlib.sha256(source).hexdigest()
     if not siblings:
         return own
-    parts = [f"{own}\n"]
-    for name, path in siblings.items():
-        try:
-            parts.append(f"{name}:{hashlib.sha256(Path(path).read_bytes()).hexdigest()}\n")
-        except OSError:
-            parts.append(f"{name}:missing\n")
+    parts = [f"{own}\n"] + [f"{name}:{hashlib.sha256(data).hexdigest()}\n" for name, (_, data) in siblings.items()]
     return hashlib.sha256("".join(parts).encode()).hexdigest()
+
+
+class _HashedSiblings:
+    """A meta-path finder, while a user's file runs: its sibling modules are made from the
+    bytes that were hashed (not from a cached .pyc, nor from a file edited since)."""
+
+    def __init__(self, siblings: dict):
+        self.siblings = siblings
+
+    def find_spec(self, name, path=None, target=None):
+        import importlib.util
+
+        if name not in self.siblings:
+            return None
+        file, data = self.siblings[name]
+        return importlib.util.spec_from_loader(name, _BytesLoader(file, data), origin=file)
+
+
+class _BytesLoader:
+    def __init__(self, file: str, data: bytes):
+        self.file, self.data = file, data
+
+    def create_module(self, spec):
+        return None
+
+    def exec_module(self, module):
+        module.__file__ = self.file
+        exec(compile(self.data, self.file, "exec"), module.__dict__)
 
 
 def _import_module(spec: str, target: str):
