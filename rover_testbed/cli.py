@@ -578,8 +578,6 @@ def _reproduce_prefix(args, names, settings_items) -> str:
     """``rover-testbed run`` with the scenario options of ``args``: a stress case's command
     once its seeds are appended. A scenario file is named by its absolute path, so the
     command works from any folder."""
-    import shlex
-
     scenario = str(Path(args.scenario).resolve()) if args.scenario.endswith(".toml") else args.scenario
     cmd = ["rover-testbed", "run", "--scenario", scenario]
     for option in ("terrain", "duration", "landmarks"):
@@ -641,8 +639,6 @@ def _plural(n: int, word: str) -> str:
 
 def _print_stress(report, run=None, folder=None) -> None:
     """The report (if there is one), then what this run did and what is left."""
-    import shlex
-
     from .stress import to_markdown
 
     if report is not None:
@@ -888,8 +884,6 @@ def _main(argv) -> int:
 def _mujoco_import_fault() -> str | None:
     """One line for a MuJoCo that cannot be imported, with the command that repairs it in
     this interpreter; None if it imports."""
-    import shlex
-
     try:
         import mujoco  # noqa: F401  (tried again: a module whose import failed is not kept)
     except ImportError as exc:
@@ -910,7 +904,6 @@ def _mujoco_reinstall() -> str:
     """pip's arguments that reinstall this environment's MuJoCo at its own release (MuJoCo 4
     split its package in three: a MuJoCo 3 upgraded in place lacks mujoco-core); where pip
     records no MuJoCo release, the range rover-testbed asks for."""
-    import shlex
     from importlib import metadata
 
     try:

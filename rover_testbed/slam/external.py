@@ -553,9 +553,14 @@ class ExternalFilter:
         try:  # a copy: what it does to its settings cannot change the runner's (the period)
             user = cls._guarded(cls.user_class, "__init__()", SensorLog.of(run, s.prior_map_sd), copy.copy(s))
         except FilterDiverged as exc:  # outside the runner's steps: not a result with steps
-            raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.__init__() raised "
-                                   f"FilterDiverged: {safe_str(exc)}", _user_trace(exc)) from None
+            raise cls._divergence_outside_steps("__init__()", exc) from None
         return cls(user, len(run.landmarks))
+
+    @classmethod
+    def _divergence_outside_steps(cls, what: str, exc: FilterDiverged) -> UserFilterFailed:
+        """FilterDiverged raised where no step can end as diverged (construction, a count)."""
+        return UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.{what} raised FilterDiverged: "
+                                f"{safe_str(exc)}", _user_trace(exc))
 
     @classmethod
     def _guarded(cls, method, what: str, *args):
@@ -594,17 +599,13 @@ class ExternalFilter:
 
     def predict(self, dt, v, omega, spans=None, t=None) -> None:
         args = (np.array(dt), np.array(v), np.array(omega), None if spans is None else np.array(spans))
-        if "predict" in self.timed:
-            self._call(lambda: self.user.predict(*args, t=t), "predict()")
-        else:
-            self._call(self.user.predict, "predict()", *args)
+        kw = {"t": t} if "predict" in self.timed else {}
+        self._call(lambda: self.user.predict(*args, **kw), "predict()")
 
     def update_frame(self, mast, ids, z, t=None) -> FrameStats:
         args = (np.array(mast), np.array(ids), np.array(z))
-        if "update" in self.timed:
-            used = self._call(lambda: self.user.update(*args, t=t), "update()")
-        else:
-            used = self._call(self.user.update, "update()", *args)
+        kw = {"t": t} if "update" in self.timed else {}
+        used = self._call(lambda: self.user.update(*args, **kw), "update()")
         m = len(ids)
         if used is None:
             used = m
@@ -676,8 +677,7 @@ class ExternalFilter:
         try:
             n = self._call(lambda: getattr(self.user, what), what)
         except FilterDiverged as exc:  # read where no step can end as diverged (and a count cannot)
-            raise UserFilterFailed(f"filter '{self.name}': {self.user_class.__name__}.{what} raised "
-                                   f"FilterDiverged: {safe_str(exc)}", _user_trace(exc)) from None
+            raise self._divergence_outside_steps(what, exc) from None
         if n is None:
             return default
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_COUNT:
