@@ -36,8 +36,11 @@ terrain_heights        (R, C)      terrain height grid (m); row i at y0 + i*res,
 ``scenario_toml`` (the resolved scenario as TOML text), ``geometry`` (r_w, B, wheelbase,
 mast offset d, stick length L_a, as read from the compiled MJCF), ``noise`` (the sensor
 standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0] (m) and
-``terrain_resolution`` (m), and ``extra``: ``physics_wall_s`` (s) and ``mujoco_version``
-(the MuJoCo release that made the Run: another one gives other trajectories).
+``terrain_resolution`` (m), and ``extra``: ``physics_wall_s`` (s), ``mujoco_version``
+(the MuJoCo release that made the Run: another one gives other trajectories),
+``numpy_version`` (its noise streams), ``code_sha256`` and ``commit`` (the checkout's code,
+:mod:`~.provenance`; commit only where git knows it) and, for a scenario with a heightmap
+file, ``heightmap_sha256``; Runs of earlier versions lack some of them.
 """
 
 from __future__ import annotations
@@ -85,6 +88,9 @@ _REMAKE = "make a new one with `rover-testbed simulate`"
 MAX_RUN_S = MAX_DURATION_S + 60.0  # the longest scenario, with room
 _META_KEYS = ("format_version", "package_version", "seed", "world_seed", "scenario_toml",
               "geometry", "noise", "terrain_origin", "terrain_resolution")
+
+
+_EXTRA_TEXT = ("mujoco_version", "heightmap_sha256", "numpy_version", "code_sha256", "commit")  # strings where present
 
 
 @dataclass(frozen=True)
@@ -271,9 +277,8 @@ def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run
                 and 1e-6 <= resolution <= 1e8):  # far wider than any scenario validate() accepts
             raise ValueError("scenario_toml, terrain_origin (within 1e8 m) or terrain_resolution (1e-6 to 1e8 m)")
         extra = meta.get("extra", {})
-        if not isinstance(extra, dict) or not all(isinstance(extra.get(k, ""), str) for k in (
-                "mujoco_version", "heightmap_sha256")):
-            raise ValueError("extra must be a table, its mujoco_version and heightmap_sha256 strings")
+        if not isinstance(extra, dict) or not all(isinstance(extra.get(k, ""), str) for k in _EXTRA_TEXT):
+            raise ValueError(f"extra must be a table, its {', '.join(_EXTRA_TEXT)} strings")
     except (TypeError, KeyError, ValueError) as exc:
         raise InputError(f"{path}: the meta entry is malformed ({type(exc).__name__}: {exc}); {_REMAKE}") from None
     return Run(

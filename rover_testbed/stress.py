@@ -42,6 +42,7 @@ from .atomic import atomic_path, check_writable, write_together
 from .errors import InputError, OutputError
 from .pool import in_workers
 from .progress import progress_bar
+from .provenance import code_digest, git_commit, numpy_version
 from .sim import mujoco_version
 from .table2 import FILTER_NAMES, format_number, mc_nees, run_seed
 from .terrain import heightmap_digest
@@ -69,21 +70,29 @@ RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
             ("landmarks_seen", "landmarks seen", 1.0))
 _DEFINED_FACTS = ("distance_m", "roll_max_deg", "pitch_max_deg", "landmarks_seen")  # never null (odometry_excess is, at 0 m)
 _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco", "filter_sources",
-             "heightmap_sha256")
-# not in the identity: where a user's filter was found (another node's checkout may be elsewhere)
+             "heightmap_sha256", "code_sha256", "numpy")
+# not in the identity: where a user's filter was found (another node's checkout may be
+# elsewhere), and the git commit (for people: the code's hash tells checkouts apart)
 _PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
                "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
                "version": (str,), "mujoco": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,),
-               "filter_sources": (dict,), "filter_specs": (dict,), "heightmap_sha256": (str,)}
+               "filter_sources": (dict,), "filter_specs": (dict,), "heightmap_sha256": (str,),
+               "code_sha256": (str,), "numpy": (str,), "commit": (str, type(None))}
 # recorded since the plan has held it; a folder of an earlier version lacks it (its report
 # still reads); "filter_sources" and "filter_specs" are there only with a filter of the
 # user's (FILE.py:Class), "heightmap_sha256" only for a scenario with a heightmap file
-_LATER_KEYS = ("mujoco", "filter_sources", "filter_specs", "heightmap_sha256")
+_LATER_KEYS = ("mujoco", "filter_sources", "filter_specs", "heightmap_sha256", "code_sha256", "numpy", "commit")
 _IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
                    "version": "package version",
                    "mujoco": "MuJoCo version", "filter_sources": "your filters' code",
-                   "heightmap_sha256": "the heightmap file's contents"}
+                   "heightmap_sha256": "the heightmap file's contents",
+                   "code_sha256": "rover-testbed's code (its .py files, models/, terrains/)",
+                   "numpy": "numpy version"}
+# identity keys that every new plan holds but folders of earlier versions lack
+_RECORDED_SINCE = ("mujoco", "code_sha256", "numpy")
+_RELEASE_WORDS = {"mujoco": ("MuJoCo", "another MuJoCo release simulates other trajectories"),
+                  "numpy": ("numpy", "another numpy release may draw other noise")}
 _CASE_NAME = re.compile(r"seed_(0|[1-9][0-9]*)\.json")  # one name per seed: no leading zeros
 
 
@@ -104,6 +113,9 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
         "new_worlds": bool(new_worlds),
         "version": __version__,
         "mujoco": mujoco_version(),
+        "numpy": numpy_version(),  # its random streams may change between releases (provenance.py)
+        "code_sha256": code_digest(),  # the version does not change with every commit
+        "commit": git_commit(),
         "reproduce": reproduce,
     }
     digest = heightmap_digest(scenario.terrain.heightmap)
@@ -146,7 +158,8 @@ def case_path(folder, seed: int) -> Path:
 
 
 def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
-             specs=(), heightmap_sha256: str | None = None, keep_going: bool = False) -> dict:
+             specs=(), heightmap_sha256: str | None = None, keep_going: bool = False,
+             code_sha256: str | None = None) -> dict:
     """One case: the Run's facts (:func:`~.metrics.run_facts`), each filter's scores
     (:func:`~.metrics.summarize`) and its per-step pose NEES (6 significant digits, None
     where undefined); or ``failed`` with the message of what stopped it. ``specs``: the
@@ -154,7 +167,8 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
     them; a file that changed since the plan was made stops the run). A user's filter that
     raises stops it too, named with the case (with ``keep_going``, the case is ``failed``
     with its message instead), and so does a heightmap file whose SHA-256 is no longer
-    ``heightmap_sha256`` (the plan's)."""
+    ``heightmap_sha256`` (the plan's), or a checkout whose code is not ``code_sha256``'s
+    (edited since the run started: a worker reads its code when it starts)."""
     from .errors import UserFilterFailed
     from .slam import use_filter
 
@@ -164,6 +178,9 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
         raise InputError(f"terrain.heightmap '{scenario.terrain.heightmap}' changed since this stress test started "
                          f"(its plan holds SHA-256 {heightmap_sha256[:12]}...); put the old file back to finish it, "
                          "or use another folder")
+    if code_sha256 is not None and code_digest() != code_sha256:
+        raise InputError("rover-testbed's code (its .py files, models/, terrains/) changed since this stress test "
+                         "started; check out the code it was made with to finish it, or use another folder")
     world = seed if new_worlds else scenario.world_seed
     case = {"seed": int(seed), "world_seed": int(world)}
     try:
@@ -236,22 +253,26 @@ def claim_folder(folder, plan: dict) -> None:
         differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k], k) if k in theirs and k in plan
                                         else f" (there: {_recorded(theirs, k)}, here: {_recorded(plan, k)})")
                   for k in keys]
-        if keys == ["heightmap_sha256"] and "heightmap_sha256" not in theirs:
-            fix = ("it was made before plans recorded the heightmap's SHA-256, so it takes no new cases (`rover-testbed "
-                   f"stress --report-only --out {folder}` still reports them); use another folder")
-        elif "mujoco" not in keys:
+        older = [k for k in keys if k not in theirs and k in _RECORDED_SINCE]
+        releases = [k for k in ("mujoco", "numpy") if k in keys]
+        if older:
+            fix = (f"it was made before plans recorded {' and '.join(_IDENTITY_WORDS[k] for k in older)}, so it takes "
+                   f"no new cases (`rover-testbed stress --report-only --out {folder}` still reports them); use "
+                   "another folder")
+        elif releases:
+            fix = (f"{' and '.join(_RELEASE_WORDS[k][1] for k in releases)} from the same seeds, so its cases would not "
+                   f"match: use another folder, or "
+                   f"{'the options it was made with in ' if len(keys) > len(releases) else ''}a venv with "
+                   + " and ".join(f"{_RELEASE_WORDS[k][0]} {theirs[k]}" for k in releases))
+        else:
             fix = "use another folder, or the options it was made with"
             if "filter_sources" in keys:
                 fix += " and your filters' code as it was"
             if "heightmap_sha256" in keys:
                 fix += " and the heightmap as it was"
-        elif "mujoco" not in theirs:
-            fix = ("it was made before plans recorded the MuJoCo version, so it takes no new cases (`rover-testbed "
-                   f"stress --report-only --out {folder}` still reports them); use another folder")
-        else:
-            fix = ("another MuJoCo release simulates other trajectories from the same seeds, so its cases would not "
-                   f"match: use another folder, or {'the options it was made with in ' if len(keys) > 1 else ''}"
-                   f"a venv with MuJoCo {theirs['mujoco']}")
+            if "code_sha256" in keys:
+                fix += (" and rover-testbed's code as it was" + (f" (commit {theirs['commit']})" if theirs.get("commit")
+                                                                else ""))
         raise InputError(f"'{folder}' holds a stress test of another plan: {'; '.join(differ)}; {fix}")
 
 
@@ -270,7 +291,7 @@ def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
     if key == "filter_sources":  # which of the user's filters differ, not their hashes
         changed = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
         return f" (changed: {', '.join(changed)})"
-    if key == "heightmap_sha256":
+    if key in ("heightmap_sha256", "code_sha256"):
         return f" (SHA-256 there {theirs[:12]}..., here {ours[:12]}...)"
     if not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
         return f" (there: {json.dumps(theirs)}, here: {json.dumps(ours)})"
@@ -442,7 +463,7 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
         bar.update(len(mine) - len(todo))
     specs = [(plan["filter_specs"][n], v["sha256"]) for n, v in plan.get("filter_sources", {}).items()]
     work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs,
-             plan.get("heightmap_sha256"), keep_going) for s in todo]
+             plan.get("heightmap_sha256"), keep_going, plan.get("code_sha256")) for s in todo]
     ran = 0
     try:
         if jobs > 1 and len(work) > 1:

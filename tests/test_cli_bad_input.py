@@ -433,7 +433,7 @@ def test_runs_with_malformed_geometry_or_noise_are_refused(capsys, files, tmp_pa
     meta = load_run(files["run"]).meta()
     cases = [{"noise": dict(meta["noise"], range="x")}, {"geometry": dict(meta["geometry"], wheel_radius="x")},
              {"geometry": dict(meta["geometry"], mast_offset=[0.1, 0.2])}, {"extra": None},
-             {"extra": dict(meta["extra"], mujoco_version=4.2)}]
+             {"extra": dict(meta["extra"], mujoco_version=4.2)}, {"extra": dict(meta["extra"], code_sha256=None)}]
     for i, change in enumerate(cases):
         bad = _rewrite_run(files["run"], tmp_path / f"bad{i}.npz", meta=change)
         _fails(capsys, ["slam", str(bad)], None, "malformed")

@@ -204,12 +204,18 @@ def test_an_import_error_that_is_not_mujocos_keeps_its_traceback(monkeypatch, tm
         main(["simulate", "--quiet", "--out", str(tmp_path / "r.npz")])
 
 
-def test_a_run_and_its_report_record_the_mujoco_that_made_it(files, tmp_path):
+def test_a_run_and_its_report_record_the_mujoco_and_code_that_made_it(files, tmp_path):
     import json
 
     import mujoco
 
-    assert load_run(files["run"]).extra["mujoco_version"] == mujoco.__version__
+    import numpy
+
+    from rover_testbed.provenance import code_digest
+
+    extra = load_run(files["run"]).extra
+    assert extra["mujoco_version"] == mujoco.__version__ and extra["numpy_version"] == numpy.__version__
+    assert extra["code_sha256"] == code_digest()
     assert main(["slam", str(files["run"]), "--quiet", "--report", str(tmp_path / "r.json")]) == 0
     assert json.loads((tmp_path / "r.json").read_text())["mujoco"] == mujoco.__version__
 

@@ -8,6 +8,7 @@ import pytest
 
 from rover_testbed import stress as stress_mod
 from rover_testbed.cli import main
+from rover_testbed.config import load_scenario
 from rover_testbed.errors import InputError
 
 from test_cli import _fails
@@ -126,6 +127,45 @@ def test_a_node_with_another_mujoco_does_not_join_the_folder(whole, tmp_path, ca
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
     assert f'MuJoCo version (there: "{mujoco.__version__}", here: "2.0.0"); another MuJoCo release' in err
     assert err.endswith(f"use another folder, or a venv with MuJoCo {mujoco.__version__}")
+
+
+def test_a_node_with_another_numpy_does_not_join_the_folder(whole, capsys, monkeypatch):
+    """numpy's Generator keeps its streams only within a release: another may draw other noise."""
+    plan = json.loads((whole / "plan.json").read_text())
+    assert plan["numpy"] == np.__version__
+    monkeypatch.setattr(stress_mod, "numpy_version", lambda: "1.0.0")
+    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
+    assert f'numpy version (there: "{np.__version__}", here: "1.0.0"); another numpy release may draw other noise' in err
+    assert err.endswith(f"use another folder, or a venv with numpy {np.__version__}")
+    monkeypatch.setattr(stress_mod, "mujoco_version", lambda: "2.0.0")
+    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
+    assert "another MuJoCo release simulates other trajectories and another numpy release may draw other noise" in err
+    assert err.endswith(f"a venv with MuJoCo {plan['mujoco']} and numpy {np.__version__}")
+
+
+def test_a_checkout_with_other_code_does_not_join_the_folder(whole, tmp_path, capsys, monkeypatch):
+    """The package version does not change with every commit: the code's own hash is in the
+    plan's identity (an edited terrain preset, a changed filter), and the commit is there for
+    people to read; a worker whose checkout changed since the run started stops it."""
+    import shutil
+
+    from rover_testbed.provenance import code_digest
+
+    whole = shutil.copytree(whole, tmp_path / "copy")  # its plan is edited below
+    plan = json.loads((whole / "plan.json").read_text())
+
+    assert plan["code_sha256"] == code_digest() and len(plan["code_sha256"]) == 64
+    theirs = dict(plan, commit="0123456789ab")  # whatever git said where the tests run (maybe none)
+    theirs["digest"] = stress_mod._digest({k: v for k, v in theirs.items() if k != "digest"})
+    (whole / "plan.json").write_text(json.dumps(theirs, indent=2))
+    assert stress_mod.read_plan(whole)["id"] == plan["id"]  # the commit is not in the identity
+    monkeypatch.setattr(stress_mod, "code_digest", lambda: "f" * 64)
+    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
+    assert f"rover-testbed's code (its .py files, models/, terrains/) (SHA-256 there {plan['code_sha256'][:12]}..., here ffffffffffff...)" in err
+    assert err.endswith("use another folder, or the options it was made with and rover-testbed's code as it was "
+                        "(commit 0123456789ab)")
+    with pytest.raises(InputError, match="rover-testbed's code .* changed since this stress test started"):
+        stress_mod.run_case(load_scenario("flat"), 1, ["ekf"], code_sha256=plan["code_sha256"])
 
 
 def test_a_folder_of_a_version_that_did_not_record_mujoco_still_reports_and_is_not_extended(whole, tmp_path, capsys):
@@ -403,12 +443,16 @@ def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
         stress_mod.run_case(load_scenario(str(scenario)), 1, ["ekf"],
                             heightmap_sha256=json.loads((folder / "plan.json").read_text())["heightmap_sha256"])
     plan = json.loads((folder / "plan.json").read_text())  # as a plan made before it held the heightmap's hash
-    del plan["heightmap_sha256"]
+    for key in ("heightmap_sha256", "code_sha256", "numpy", "commit"):  # and the code's: they came in that order
+        del plan[key]
     plan["id"] = stress_mod.plan_id(plan)
     plan["digest"] = stress_mod._digest({k: v for k, v in plan.items() if k != "digest"})
     (folder / "plan.json").write_text(json.dumps(plan))
     assert main(base + ["--seeds", "2"]) == 2
-    assert "made before plans recorded the heightmap's SHA-256" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "the heightmap file's contents (there: not recorded" in err
+    assert "made before plans recorded rover-testbed's code (its .py files, models/, terrains/) and numpy version" in err
+    assert "takes no new cases" in err
     run_b = tmp_path / "b.npz"
     assert main(["simulate", "--scenario", str(scenario), "--out", str(run_b), "--quiet"]) == 0
     a, b = load_run(run_a), load_run(run_b)

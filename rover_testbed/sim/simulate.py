@@ -17,6 +17,7 @@ from ..config import Scenario, validate
 from ..errors import InputError
 from ..geometry import euler_to_quat, matrix_to_euler
 from ..progress import progress_bar
+from ..provenance import code_digest, git_commit, numpy_version
 from ..run import Run
 from ..terrain import Heightmap, generate, heightmap_digest, load_heightmap, place_landmarks, rock_meshes
 from . import mujoco_version
@@ -246,7 +247,11 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     wall = time.perf_counter() - wall0
 
     t = np.arange(T) * tick
-    extra = {"physics_wall_s": wall, "mujoco_version": mujoco_version()}
+    extra = {"physics_wall_s": wall, "mujoco_version": mujoco_version(), "numpy_version": numpy_version(),
+             "code_sha256": code_digest()}
+    commit = git_commit()
+    if commit is not None:  # for people: which checkout made it
+        extra["commit"] = commit
     if digest is not None:  # the scenario names its heightmap by path: its contents tell Runs apart
         extra["heightmap_sha256"] = digest
     return Run(

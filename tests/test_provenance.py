@@ -1,0 +1,68 @@
+"""The checkout's code hash (provenance.py): what it covers and what it does not."""
+
+import shutil
+
+import pytest
+
+from rover_testbed import provenance
+
+
+def _tree(root):
+    (root / "rover_testbed" / "slam" / "__pycache__").mkdir(parents=True)
+    (root / "rover_testbed" / "slam" / "ekf.py").write_text("A = 1\n")
+    (root / "rover_testbed" / "slam" / "__pycache__" / "ekf.cpython-311.pyc").write_bytes(b"\0compiled")
+    (root / "rover_testbed" / "notes.txt").write_text("not code")
+    (root / "models").mkdir()
+    (root / "models" / "rover.xml").write_text("<mujoco/>")
+    (root / "models" / ".rover.xml.swp").write_text("an editor's")
+    (root / "terrains").mkdir()
+    (root / "terrains" / "paper.toml").write_text("generator = 'fbm'\n")
+    (root / "scenarios").mkdir()
+    (root / "scenarios" / "paper.toml").write_text("name = 'paper'\n")
+    return root
+
+
+@pytest.fixture
+def digest_of(monkeypatch):
+    def digest(root):
+        monkeypatch.setattr(provenance, "REPO_ROOT", root)
+        return provenance.code_digest.__wrapped__()  # uncached: the process's own is cached
+    return digest
+
+
+def test_the_hash_covers_the_modules_models_and_terrain_presets_only(tmp_path, digest_of, monkeypatch):
+    root = _tree(tmp_path / "a")
+    monkeypatch.setattr(provenance, "REPO_ROOT", root)
+    assert [p.as_posix() for p in provenance.code_files()] == [
+        "models/rover.xml", "rover_testbed/slam/ekf.py", "terrains/paper.toml"]
+    before = digest_of(root)
+    (root / "rover_testbed" / "notes.txt").write_text("edited")
+    (root / "scenarios" / "paper.toml").write_text("name = 'edited'\n")  # a plan holds its scenario, resolved
+    (root / "rover_testbed" / "slam" / "__pycache__" / "ekf.cpython-311.pyc").write_bytes(b"\0other")
+    assert digest_of(root) == before
+    for path, text in (("terrains/paper.toml", "generator = 'ridged'\n"), ("models/rover.xml", "<mujoco model='x'/>"),
+                       ("rover_testbed/slam/ekf.py", "A = 2\n")):
+        (root / path).write_text(text)
+        assert digest_of(root) != before, path
+        before = digest_of(root)
+
+
+def test_the_hash_is_the_same_wherever_the_checkout_is_and_sees_renames(tmp_path, digest_of):
+    a = _tree(tmp_path / "a")
+    b = shutil.copytree(a, tmp_path / "elsewhere" / "b")
+    assert digest_of(a) == digest_of(b)
+    (b / "terrains" / "paper.toml").rename(b / "terrains" / "rough.toml")  # same bytes, another preset
+    assert digest_of(a) != digest_of(b)
+
+
+def test_the_commit_is_none_outside_a_git_checkout(tmp_path, monkeypatch):
+    monkeypatch.setattr(provenance, "REPO_ROOT", _tree(tmp_path / "a"))
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path))  # not the checkout of a folder above
+    assert provenance.git_commit() is None
+
+
+def test_this_checkouts_hash_is_cached_and_matches_its_files():
+    assert provenance.code_digest() == provenance.code_digest.__wrapped__()
+    names = {p.as_posix() for p in provenance.code_files()}
+    assert {"rover_testbed/provenance.py", "models/rover.xml", "terrains/rough.toml"} <= names
+    assert not any("__pycache__" in n for n in names)
