@@ -400,6 +400,11 @@ def cmd_slam(args):
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
 
 
+def _check_connect(url) -> None:
+    if url is not None and not url.strip():
+        raise InputError("--connect: the URL is empty; give the viewer's, e.g. rerun+http://127.0.0.1:9876/proxy")
+
+
 class _LiveView:
     """Streams a simulation to a Rerun viewer while it runs (``--spawn`` / ``--connect``),
     then the filters' results once they are in."""
@@ -422,7 +427,7 @@ class _LiveView:
     def finish(self, run, estimates, saved=None):
         """The filters' results to the viewer, then close the stream; ``saved``: the .rrd
         already written, for the message if the viewer fails."""
-        self.viz.log_run(self.rec, run, estimates)
+        self.viz.log_run(self.rec, run, estimates, truth_series=False)  # streamed as it was simulated
         self.viz.flush_to_viewer(self.rec, self.url, saved)
 
 
@@ -443,6 +448,7 @@ def cmd_run(args):
     _check_out(args.rrd, "--rrd", ".rrd")
     _check_distinct(_scenario_inputs(args, s), [(args.save_run, "--save-run"), (args.report, "--report"),
                                                 (args.rrd, "--rrd")])
+    _check_connect(args.connect)
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     with _naming_the_scenario(args):
         run, wall = live.simulate(args.quiet) if live else _simulate(args, s)
@@ -482,7 +488,12 @@ def _load_run_and_estimates(args):
     from .run import load_run
     from .slam import load_estimates
 
-    return load_run(args.run), [load_estimates(p) for p in args.estimates]  # matched to the Run where used
+    from .slam.estimates import check_matches_run
+
+    run, estimates = load_run(args.run), [load_estimates(p) for p in args.estimates]
+    for path, est in zip(args.estimates, estimates):  # here too, where the message can name the file
+        check_matches_run(est, run, f"{path} (Estimates of '{est.filter_name}')")
+    return run, estimates
 
 
 def cmd_view(args):
@@ -490,6 +501,7 @@ def cmd_view(args):
 
     _check_out(args.rrd, "--rrd", ".rrd")
     _check_distinct([(p, "an input") for p in [args.run, *args.estimates]], [(args.rrd, "--rrd")])
+    _check_connect(args.connect)
     if not (args.rrd or args.spawn or args.connect):
         raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
     run, estimates = _load_run_and_estimates(args)
@@ -542,6 +554,8 @@ def cmd_table2(args):
     _check_seeds_and_jobs(args.seeds, args.jobs)
     if not 1 <= args.timing_runs <= MAX_TIMING_RUNS:
         raise InputError(f"--timing-runs: must be 1 to {MAX_TIMING_RUNS}, got {args.timing_runs}")
+    if args.new_worlds and args.world_seed is not None:
+        raise InputError("--world-seed and --new-worlds: a world per seed takes the seed's number; choose one")
     s = _load_scenario_args(args)
     first = _seed_list(s.seed, args.seeds).start  # --seed, else the scenario's (0 for the presets)
     _check_out(args.out, "--out", folder=True)
@@ -549,7 +563,7 @@ def cmd_table2(args):
         _check_out(Path(args.out) / name, "--out")
     with _naming_the_scenario(args):
         table = table2(s, args.seeds, args.out, jobs=args.jobs, progress=not args.quiet,
-                       timing_runs=args.timing_runs, first_seed=first)
+                       timing_runs=args.timing_runs, first_seed=first, new_worlds=args.new_worlds)
     out = Path(args.out)
     print((out / "table2.md").read_text())
     print(f"wrote {out / 'table2.md'} and {out / 'table2.json'}")
@@ -609,6 +623,7 @@ def cmd_stress(args):
             _check_out(Path(args.out) / name, "--out")
         report = write_report(args.out, need_cases=True)
         _print_stress(report)
+        _note_missing_seeds(report["seeds"])
         return report
     jobs = default_jobs() if args.jobs is None else args.jobs
     _check_seeds_and_jobs(args.seeds, jobs)
@@ -631,6 +646,18 @@ def cmd_stress(args):
                     keep_going=args.keep_going)
     _print_stress(result["report"], result, args.out)
     return result
+
+
+def _note_missing_seeds(seeds, shown: int = 10) -> None:
+    """A note on stderr naming the seeds between the first and the last case that have no
+    case file (a cluster job that did not finish), if any."""
+    have = set(seeds)
+    gaps = [s for s in range(min(have), max(have) + 1) if s not in have] if have else []
+    if gaps:
+        more = f" and {len(gaps) - shown} more" if len(gaps) > shown else ""
+        print(f"note: no case of seed{'s' if len(gaps) > 1 else ''} {', '.join(map(str, gaps[:shown]))}{more} "
+              f"(between {min(have)} and {max(have)}): a shard that did not finish? Rerun it with the options it was "
+              "given; the report is of the cases there are", file=sys.stderr)
 
 
 def _plural(n: int, word: str) -> str:
@@ -757,6 +784,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1, for fair timings)")
     p.add_argument("--timing-runs", type=int, default=1,
                    help="time each filter as the best of this many interleaved runs (default: 1)")
+    p.add_argument("--new-worlds", action="store_true",
+                   help="a world per seed (terrain, rocks, landmarks: the wheel slip differs too), so that the runs "
+                        "are independent, as the Monte Carlo NEES bounds assume (default: the scenario's one world)")
     p.add_argument("--out", default="table2", help="output folder for table2.md and table2.json (default: table2)")
     p.set_defaults(func=cmd_table2)
 
@@ -838,7 +868,15 @@ def _attach_dash_values(argv: list) -> list:
     return [tok for tok in out if tok is not None]
 
 
+def _resumes(args) -> str:
+    """What a stress run that stopped keeps (its cases so far), for its interrupt line."""
+    if getattr(args, "command", None) == "stress" and not getattr(args, "report_only", True):
+        return "; the cases finished so far are kept: rerun the same command to resume"
+    return ""
+
+
 def _main(argv) -> int:
+    args = None
     try:
         parser = build_parser()
         argv = list(sys.argv[1:] if argv is None else argv)
@@ -866,9 +904,9 @@ def _main(argv) -> int:
     except MemoryError:
         return _leave(2, "error: out of memory; reduce --duration, --landmarks or the terrain's size")
     except Terminated:
-        return _leave(143, "terminated")
+        return _leave(143, "terminated" + _resumes(args))
     except KeyboardInterrupt:
-        return _leave(130, "interrupted")
+        return _leave(130, "interrupted" + _resumes(args))
     except BaseException as exc:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
         if isinstance(exc, ImportError) and (fault := _mujoco_import_fault()) is not None:
             return _leave(2, f"error: {fault}")  # MuJoCo itself does not import: not a bug of ours

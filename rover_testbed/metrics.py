@@ -30,34 +30,61 @@ def truth_at(run, t) -> np.ndarray:
 
 @dataclass
 class PoseErrors:
-    """Per-step pose errors (K, 6), 3-sigma bounds (K, 6), NEES (K,) and its bounds."""
+    """Per-step pose errors (K, 6), 3-sigma bounds (K, 6), the pose NEES (K,) and its
+    bounds, and the NEES of the position and of the attitude alone (K,) each, 3 dof, on
+    the marginal 3 x 3 blocks: a pose NEES near 6 can hide an overconfident position
+    beside a conservative attitude, which these tell apart."""
 
     t: np.ndarray
     error: np.ndarray
     sigma3: np.ndarray
     nees: np.ndarray
     nees_bounds: tuple[float, float]
+    nees_position: np.ndarray
+    nees_attitude: np.ndarray
+
+    @property
+    def normalized_sq_error(self) -> np.ndarray:
+        """(K, 6) ``e_i^2 / P_ii`` per axis (1 expected of a consistent filter; nan where
+        the variance is not positive)."""
+        var = (self.sigma3 / 3.0) ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(var > 0, self.error**2 / np.where(var > 0, var, 1.0), np.nan)
 
 
-def pose_errors(run, est) -> PoseErrors:
-    """Errors of ``est.pose`` against the truth, their 3-sigma bounds and the 6-dof NEES
-    ``e^T P^-1 e`` per step (``nan`` where P is singular)."""
-    truth = truth_at(run, est.t)
-    err = np.asarray(est.pose, dtype=float) - truth
-    err[:, 3:] = wrap_angle(err[:, 3:])
-    var = np.diagonal(est.pose_cov, axis1=1, axis2=2)
-    sigma3 = 3.0 * np.sqrt(np.clip(var, 0.0, None))
-    nees = np.full(len(est.t), np.nan)
-    for k in range(len(est.t)):
+def nees_bounds(dof: int, runs: int = 1) -> tuple[float, float]:
+    """Two-sided :data:`NEES_CONFIDENCE` bounds of the mean of ``runs`` independent NEES
+    values of ``dof`` degrees of freedom each: chi2(dof runs) / runs."""
+    alpha = 1.0 - NEES_CONFIDENCE
+    lo, hi = chi2.ppf([alpha / 2, 1 - alpha / 2], dof * runs) / runs
+    return float(lo), float(hi)
+
+
+def _nees(err, cov) -> np.ndarray:
+    """``e^T P^-1 e`` per step for errors (K, d) and covariances (K, d, d); ``nan`` where P
+    is not positive definite."""
+    out = np.full(len(err), np.nan)
+    for k in range(len(err)):
         try:
-            L = np.linalg.cholesky(est.pose_cov[k])
+            L = np.linalg.cholesky(cov[k])
         except np.linalg.LinAlgError:
             continue
         a = np.linalg.solve(L, err[k])
-        nees[k] = a @ a
-    alpha = 1.0 - NEES_CONFIDENCE
-    bounds = (float(chi2.ppf(alpha / 2, 6)), float(chi2.ppf(1 - alpha / 2, 6)))
-    return PoseErrors(np.asarray(est.t, dtype=float), err, sigma3, nees, bounds)
+        out[k] = a @ a
+    return out
+
+
+def pose_errors(run, est) -> PoseErrors:
+    """Errors of ``est.pose`` against the truth, their 3-sigma bounds and the NEES
+    ``e^T P^-1 e`` per step: of the pose (6 dof), the position and the attitude (3 each)."""
+    truth = truth_at(run, est.t)
+    err = np.asarray(est.pose, dtype=float) - truth
+    err[:, 3:] = wrap_angle(err[:, 3:])
+    cov = np.asarray(est.pose_cov, dtype=float)
+    var = np.diagonal(cov, axis1=1, axis2=2)
+    sigma3 = 3.0 * np.sqrt(np.clip(var, 0.0, None))
+    return PoseErrors(np.asarray(est.t, dtype=float), err, sigma3, _nees(err, cov), nees_bounds(6),
+                      _nees(err[:, :3], cov[:, :3, :3]), _nees(err[:, 3:], cov[:, 3:, 3:]))
 
 
 def landmark_errors(run, est) -> np.ndarray:
@@ -95,6 +122,12 @@ def _f(x):
     return x if np.isfinite(x) else None
 
 
+def _mean(values):
+    """Mean of the finite ``values``, or None when none is."""
+    finite = values[np.isfinite(values)]
+    return _f(finite.mean()) if len(finite) else None
+
+
 def summarize(run, est) -> dict:
     """JSON-able scores of ``est`` on ``run``; no NaN (None where undefined, e.g. no steps).
 
@@ -103,6 +136,8 @@ def summarize(run, est) -> dict:
     [roll, pitch, yaw], nees_pose_mean (over the steps that have one), nees_pose_in_bounds_fraction
     (of all the steps: one whose covariance is not positive definite has no NEES and is not
     within the bounds), nees_pose_undefined_steps (those steps), nees_pose_bounds,
+    nees_position_mean and nees_attitude_mean (3 dof each, 3 expected),
+    nees_axis_mean [x, y, z, roll, pitch, yaw] (the mean of ``e_i^2 / P_ii``, 1 expected),
     landmark_error_rmse_m, landmark_error_max_m, landmarks_estimated,
     features_in_state_cumulative, features_in_state_final, features_in_state_max
     (the largest filtered state, in landmarks), readings_used, rejected_readings,
@@ -134,6 +169,9 @@ def summarize(run, est) -> dict:
         "nees_pose_in_bounds_fraction": _f(np.sum((finite >= lo) & (finite <= hi)) / K) if K else None,
         "nees_pose_undefined_steps": int(K - len(finite)),
         "nees_pose_bounds": [lo, hi],
+        "nees_position_mean": _mean(pe.nees_position),
+        "nees_attitude_mean": _mean(pe.nees_attitude),
+        "nees_axis_mean": [_mean(v) for v in pe.normalized_sq_error.T] if K else [None] * 6,
         "landmark_error_rmse_m": _f(np.sqrt(np.mean(lm**2))) if len(lm) else None,
         "landmark_error_max_m": _f(lm.max()) if len(lm) else None,
         "landmarks_estimated": int(len(lm)),

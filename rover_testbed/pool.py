@@ -37,7 +37,7 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
     mask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         executor = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context(method),
-                                       initializer=_ignore_interrupts)
+                                       initializer=_ignore_interrupts, initargs=(os.getpid(),))
         futures = [executor.submit(func, w) for w in work]
         workers = _processes_of(executor)
         mask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C arrives here
@@ -45,7 +45,7 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
             try:
                 result = future.result()
             except BrokenProcessPool:
-                raise WorkerDied(_death_message(workers, what, resumes)) from None
+                raise WorkerDied(_death_message(workers, what, resumes, jobs)) from None
             yield result
         finished = True
     finally:
@@ -69,7 +69,7 @@ def _processes_of(executor) -> list:
     return list((getattr(executor, "_processes", None) or {}).values())
 
 
-def _death_message(workers, what: str, resumes: bool) -> str:
+def _death_message(workers, what: str, resumes: bool, jobs: int = 2) -> str:
     # the executor's thread reaps the workers (and stops the rest by SIGTERM) and sets
     # their exit codes as it does: wait for those a moment, rather than racing it to reap
     deadline = time.monotonic() + 2.0
@@ -86,13 +86,34 @@ def _death_message(workers, what: str, resumes: bool) -> str:
     elif codes:
         how = f" (exit status {codes[0]})"
     kept = f"the {what}s finished so far are kept, so rerunning resumes; " if resumes else ""
-    return (f"a worker process died{how} before every {what} was done; {kept}rerun the command, with --jobs 1 "
-            f"to see the failing {what}'s own error")
+    rerun = ("rerun the command" if jobs == 1 else  # one worker: its error, if it had one, would have come back
+             f"rerun the command, with --jobs 1 to see the failing {what}'s own error")
+    return f"a worker process died{how} before every {what} was done; {kept}{rerun}"
 
 
-def _ignore_interrupts() -> None:
+def _ignore_interrupts(parent: int | None = None) -> None:
+    """A worker's start: Ctrl-C is the parent's; SIGTERM ends it; and on Linux it gets
+    SIGTERM when the parent dies, however (a ``kill -9``, the out-of-memory killer), so that
+    it does not wait for work for ever, holding its memory."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent ends its workers by SIGTERM: no handler of the parent's
+    if sys.platform.startswith("linux") and parent is not None:
+        _end_with_parent(parent)
+
+
+def _end_with_parent(parent: int) -> None:
+    """``prctl(PR_SET_PDEATHSIG, SIGTERM)``: this process gets SIGTERM when the thread that
+    made it ends (the parent's main thread, which submits the work); if the parent died
+    before this ran, it ends now."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # no prctl (another libc): the worker keeps the old behaviour
+        return
+    if os.getppid() != parent:
+        os._exit(1)
 
 
 def default_jobs() -> int:

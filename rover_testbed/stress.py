@@ -59,8 +59,11 @@ SPREAD_ROWS = (("position_error_max_norm_m", "max position error, 3-D (m)"),
                ("position_rmse_m", "position RMSE (m)"),
                ("attitude_error_max_deg", "max attitude error, worst axis (deg)"),
                ("nees_pose_mean", "mean pose NEES of a run (6 expected)"),
+               ("nees_position_mean", "mean position NEES of a run (3 expected)"),
+               ("nees_attitude_mean", "mean attitude NEES of a run (3 expected)"),
                ("rejected_readings", "readings the gate rejected in a run"),
                ("wall_time_s", "filter wall time per run (s)"))
+_LATER_SCORES = ("nees_position_mean", "nees_attitude_mean")  # cases of earlier versions lack them: "-"
 _COUNTS = ("rejected_readings", "steps", "readings_used")  # of a filter's scores in a case: whole numbers
 # facts of the runs as min / median / max: (field, label, scale of the printed number)
 RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
@@ -145,8 +148,30 @@ def filter_sources(filters) -> tuple[dict, dict]:
 
 def plan_id(plan: dict) -> str:
     """A hash of what identifies a plan (its scenario, filters, settings, worlds, versions):
-    two runs with the same id make the same cases."""
-    return _digest({k: plan[k] for k in _IDENTITY if k in plan or k not in _LATER_KEYS})
+    two runs with the same id make the same cases. A heightmap file counts by its contents
+    (``heightmap_sha256``), not its path: another node's copy elsewhere joins."""
+    return _digest(_identity(plan))
+
+
+def _identity(plan: dict) -> dict:
+    """What :func:`plan_id` hashes: the plan's identity keys, a heightmap's path left out."""
+    identity = {k: plan[k] for k in _IDENTITY if k in plan or k not in _LATER_KEYS}
+    if "heightmap_sha256" in identity:
+        identity["scenario_toml"] = _without_heightmap_path(identity["scenario_toml"])
+    return identity
+
+
+def _without_heightmap_path(scenario_toml: str):
+    """A scenario's TOML text as a table without ``terrain.heightmap`` (the text itself if
+    it does not parse: then it cannot be a plan's)."""
+    import tomllib
+
+    try:
+        table = tomllib.loads(scenario_toml)
+    except (tomllib.TOMLDecodeError, RecursionError):
+        return scenario_toml
+    table.get("terrain", {}).pop("heightmap", None)
+    return json.loads(json.dumps(table, default=str))  # TOML dates as text: the digest is of JSON
 
 
 def _digest(obj) -> str:
@@ -222,7 +247,8 @@ def claim_folder(folder, plan: dict) -> None:
     naming what differs."""
     path = Path(folder) / PLAN_FILE
     check_writable(folder, "the stress folder", folder=True)
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
+        _refuse_cases_without_a_plan(folder)
         path.parent.mkdir(parents=True, exist_ok=True)
         text = json.dumps(plan, indent=2, allow_nan=False)
         fd, tmp = tempfile.mkstemp(prefix=f".{PLAN_FILE}.", dir=path.parent)
@@ -247,10 +273,11 @@ def claim_folder(folder, plan: dict) -> None:
                     pass
         finally:
             os.unlink(tmp)
-    theirs = read_plan(folder)
+    theirs = _read_plan_written(folder)
     if theirs["id"] != plan["id"]:
-        keys = [k for k in _IDENTITY if (k in theirs) != (k in plan) or theirs.get(k) != plan.get(k)]
-        differ = [_IDENTITY_WORDS[k] + (_what_differs(theirs[k], plan[k], k) if k in theirs and k in plan
+        a, b = _identity(theirs), _identity(plan)
+        keys = [k for k in _IDENTITY if (k in a) != (k in b) or a.get(k) != b.get(k)]
+        differ = [_IDENTITY_WORDS[k] + (_what_differs(a[k], b[k], k) if k in a and k in b
                                         else f" (there: {_recorded(theirs, k)}, here: {_recorded(plan, k)})")
                   for k in keys]
         older = [k for k in keys if k not in theirs and k in _RECORDED_SINCE]
@@ -276,6 +303,33 @@ def claim_folder(folder, plan: dict) -> None:
         raise InputError(f"'{folder}' holds a stress test of another plan: {'; '.join(differ)}; {fix}")
 
 
+def _read_plan_written(folder, wait_s: float = 2.0) -> dict:
+    """:func:`read_plan`, waiting up to ``wait_s`` for a plan that another process is still
+    writing (where the file system has no hard links, it is made empty, then written)."""
+    import time
+
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return read_plan(folder)
+        except InputError as exc:
+            if "(not valid JSON)" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
+def _refuse_cases_without_a_plan(folder) -> None:
+    """InputError if ``folder`` holds cases but no plan (deleted, or left behind by a copy):
+    a new plan would take the folder from them, and every later run be refused."""
+    saved = sum(1 for p in (Path(folder) / CASES).glob("seed_*.json")) if (Path(folder) / CASES).is_dir() else 0
+    if saved:
+        copy = Path(folder) / REPORT[0]
+        where = (f"{copy} holds a copy of it under \"plan\": save that object as {Path(folder) / PLAN_FILE}"
+                 if copy.is_file() else "restore it from where the folder was copied")
+        raise InputError(f"'{folder}' holds {saved} case file{'s' if saved != 1 else ''} in {CASES}/ but no {PLAN_FILE}, "
+                         f"which says what they are cases of; put it back ({where}), or use another folder")
+
+
 def _recorded(plan: dict, key: str) -> str:
     """A plan's value of ``key`` as JSON, or what its absence means."""
     if key == "filter_sources":  # the filters, not their hashes
@@ -293,7 +347,7 @@ def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
         return f" (changed: {', '.join(changed)})"
     if key in ("heightmap_sha256", "code_sha256"):
         return f" (SHA-256 there {theirs[:12]}..., here {ours[:12]}...)"
-    if not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
+    if key != "scenario_toml" and not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
         return f" (there: {json.dumps(theirs)}, here: {json.dumps(ours)})"
     import tomllib
 
@@ -326,6 +380,7 @@ def read_plan(folder) -> dict:
     if path.exists() and not path.is_file():
         raise InputError(f"'{path}' is not a stress test's plan (not a file); move it out of the way")
     if not path.exists():
+        _refuse_cases_without_a_plan(folder)
         raise InputError(f"'{folder}' holds no stress test (no {PLAN_FILE}); run `rover-testbed stress --out {folder}`")
     try:
         plan = _strict_json(path.read_text(encoding="utf-8"))
@@ -427,7 +482,8 @@ def _scores_fault(scores, nees) -> str | None:
         if not (isinstance(v, list) and len(v) == 3 and all(_number(x) for x in v)):
             return f"'{field}' is not three numbers"
     for field, _ in SPREAD_ROWS:  # there, and a number, or null where the run left it undefined
-        if field != "attitude_error_max_deg" and not (field in scores and _number(scores[field])):
+        if field != "attitude_error_max_deg" and not (_number(scores.get(field)) and (
+                field in scores or field in _LATER_SCORES)):
             return f"'{field}' is not a number"
     for field in _COUNTS:
         v = scores.get(field)
@@ -458,15 +514,15 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     read_cases(folder, plan)  # a broken case stops the run now, not after the work
     mine = seeds[k::n]
     todo = [s for s in mine if not case_path(folder, s).is_file()]
-    bar = progress_bar(progress, len(mine), "stress", "case")
-    if bar is not None:
-        bar.update(len(mine) - len(todo))
+    bar = progress_bar(progress, len(mine), "stress", "case", initial=len(mine) - len(todo), log_lines=True)
     specs = [(plan["filter_specs"][n], v["sha256"]) for n, v in plan.get("filter_sources", {}).items()]
     work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs,
              plan.get("heightmap_sha256"), keep_going, plan.get("code_sha256")) for s in todo]
     ran = 0
     try:
-        if jobs > 1 and len(work) > 1:
+        # a user's filter runs in a worker even with one job: code that ends its process
+        # (os._exit, a crash in a C extension) is then a worker's death, said so, not a silent exit 0
+        if (jobs > 1 and len(work) > 1) or (specs and work):
             for case in in_workers(_run_case_unless_done, work, min(jobs, len(work)), ordered=False, resumes=True):
                 ran += _save_case(folder, case, plan, bar)
         else:
@@ -476,7 +532,8 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
         if bar is not None:
             bar.close()
     planned_done = sum(case_path(folder, s).is_file() for s in seeds)
-    report = write_report(folder, plan) if n == 1 or planned_done == len(seeds) else None
+    # the folder's plan, not this process's: the report is the same whichever shard writes it
+    report = write_report(folder) if n == 1 or planned_done == len(seeds) else None
     return {"report": report, "ran": ran, "already_done": len(mine) - len(todo), "shard": [k, n],
             "planned": len(seeds), "planned_done": planned_done,
             "folder_cases": len(list((Path(folder) / CASES).glob("seed_*.json")))}

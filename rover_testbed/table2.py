@@ -1,9 +1,16 @@
 """The paper's Table 2, reproduced side by side over seeds of the paper scenario.
 
-For each seed (sensor noise; the world is the scenario's): simulate, run the three
-filters on the same Run, score them. Across seeds: the median and the worst of each field,
-the body-fixed / EKF time ratio within each run, and the Monte Carlo consistency (mean
-pose NEES per time step over the seeds against its chi-square 95% bounds).
+For each seed (sensor noise; the world is the scenario's, or with ``new_worlds`` the
+seed's too): simulate, run the three filters on the same Run, score them. Across seeds:
+the median and the worst of each field, the body-fixed / EKF time ratio within each run,
+and the Monte Carlo consistency (mean NEES per time step over the seeds, of the pose, the
+position and the attitude, against the chi-square 95% bounds of that mean).
+
+The bounds assume independent runs. In one world they are not: the guidance steers on
+the true pose, so every seed drives the same trajectory with the same wheel slip, the
+odometry's largest error, and only the sensor noise differs (tests/test_cli_slam.py
+checks that the seeds' true trajectories are the same). ``new_worlds`` makes them
+independent.
 """
 
 from __future__ import annotations
@@ -12,10 +19,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import chi2  # here, not when the table is made: an interrupt may land in a late import
-
 from . import __version__
 from .atomic import write_together
+from .metrics import nees_bounds  # here, not when the table is made: an interrupt may land in a late import
 from .pool import in_workers
 from .progress import progress_bar
 
@@ -35,6 +41,8 @@ _FIELDS = ("position_error_max_m", "position_error_max_norm_m", "position_rmse_m
            "step_time_ms_median")
 _LOWER_IS_WORSE = {"nees_pose_in_bounds_fraction"}
 _TIMES = {"wall_time_s", "step_time_ms_median"}  # of full runs only: a diverged run's are of its steps so far
+# Monte Carlo consistency: (entry key, run_seed's per-step series, degrees of freedom)
+_MC_SERIES = (("mc_nees", "nees", 6), ("mc_nees_position", "nees_position", 3), ("mc_nees_attitude", "nees_attitude", 3))
 # in each filter's entry too, under the paper's names, so that the two line up row by row
 _PAPER_NAMES = {"features_in_state": "features_in_state_cumulative", "time_s": "wall_time_s"}
 
@@ -63,10 +71,15 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
             est = run_filter(run, name, (settings or {}).get(name), progress=progress)
             if name not in best or est.wall_time < best[name].wall_time:
                 best[name] = est
-    out = {"seed": seed, "mujoco": run.extra.get("mujoco_version"), "run": run_facts(run), "filters": {}, "nees": {}}
+    out = {"seed": seed, "world_seed": run.world_seed, "mujoco": run.extra.get("mujoco_version"), "run": run_facts(run),
+           "filters": {}, "nees": {},
+           "nees_position": {}, "nees_attitude": {}}
     for name in filters:
         out["filters"][name] = summarize(run, best[name])
-        out["nees"][name] = pose_errors(run, best[name]).nees.tolist()
+        pe = pose_errors(run, best[name])
+        out["nees"][name] = pe.nees.tolist()
+        out["nees_position"][name] = pe.nees_position.tolist()
+        out["nees_attitude"][name] = pe.nees_attitude.tolist()
     return out
 
 
@@ -88,13 +101,13 @@ def _stat(values, worst_is_max=True):
     return {"median": float(np.median(arr)), "worst": float(arr.max() if worst_is_max else arr.min())}
 
 
-def mc_nees(series, stopped) -> dict | None:
-    """Monte Carlo consistency of n runs' per-step pose NEES ``series`` (lists, None or nan
-    where undefined): per step, the mean over the runs against the chi-square 95 % bounds
-    of that mean, chi2(6 n) / n. A run that stopped early (``stopped[i]`` true: a diverged
-    filter keeps only the steps before it stopped) is left out (``left_out``) rather than
-    cutting every run to its length. None when no full run is left or no step has a NEES in
-    every one."""
+def mc_nees(series, stopped, dof: int = 6) -> dict | None:
+    """Monte Carlo consistency of n runs' per-step NEES ``series`` of ``dof`` degrees of
+    freedom (lists, None or nan where undefined): per step, the mean over the runs against
+    the chi-square 95 % bounds of that mean, chi2(dof n) / n (independent runs). A run that
+    stopped early (``stopped[i]`` true: a diverged filter keeps only the steps before it
+    stopped) is left out (``left_out``) rather than cutting every run to its length. None
+    when no full run is left or no step has a NEES in every one."""
     full = [np.asarray(s, dtype=float) for s, gone in zip(series, stopped) if not gone and len(s)]
     if not full or len({len(s) for s in full}) != 1:  # the runs of one table share their steps
         return None
@@ -103,8 +116,8 @@ def mc_nees(series, stopped) -> dict | None:
     avg = avg[np.isfinite(avg)]  # steps where a run's covariance is singular have no NEES
     if not len(avg):
         return None
-    lo, hi = chi2.ppf([0.025, 0.975], 6 * n) / n
-    return {"mean": float(avg.mean()), "bounds": [float(lo), float(hi)],
+    lo, hi = nees_bounds(dof, n)
+    return {"mean": float(avg.mean()), "bounds": [lo, hi], "dof": dof,
             "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))), "runs": n,
             "left_out": len(series) - n, "steps": len(avg)}
 
@@ -123,9 +136,12 @@ def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
         entry["complexity"] = complexity(name, entry["features_in_state_max"]["worst"],
                                          max((row.get("landmarks_estimated") or 0 for row in rows), default=0))
         entry["diverged_runs"] = len(rows) - len(full)
-        consistency = mc_nees([r["nees"][name] for r in results], [bool(row.get("diverged")) for row in rows])
-        if consistency:
-            entry["mc_nees"] = consistency
+        stopped = [bool(row.get("diverged")) for row in rows]
+        for key, series, dof in _MC_SERIES:
+            if all(series in r for r in results):  # a caller's results may hold the pose's only
+                consistency = mc_nees([r[series][name] for r in results], stopped, dof)
+                if consistency:
+                    entry[key] = consistency
         table["filters"][name] = entry
     if "ekf" in filters and "bodyfixed" in filters:
         pairs = [(r["filters"]["bodyfixed"], r["filters"]["ekf"]) for r in results]
@@ -182,7 +198,8 @@ def to_markdown(table: dict) -> str:
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     out = ["# Table 2, side by side", "",
            f"Scenario `{table.get('scenario', 'paper')}`, {table.get('duration_s', 400.0):g} s, "
-           f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of sensor noise ({table['seeds'][0]}..{table['seeds'][-1]}"
+           f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of sensor noise"
+           + (" and world" if table.get("new_worlds") else "") + f" ({table['seeds'][0]}..{table['seeds'][-1]}"
            + ("; every noise is off, so every seed gives the same Run" if table.get("no_noise") else "") + "); "
            "our cells are median / worst over the seeds. Times: "
            + (f"the best of {runs} interleaved runs per filter and seed. " if (runs := table.get("timing_runs", 1)) > 1
@@ -197,41 +214,61 @@ def to_markdown(table: dict) -> str:
         out += ["", "Diverged runs (" + ", ".join(f"{n}: {k}" for n, k in gone.items()) + "): their errors are over "
                 "the steps before they stopped; their times, and the time ratio of their seeds, are left out."]
     out += ["", "## Consistency (Monte Carlo over the seeds)", "",
-            "Per time step, the pose NEES (6 dof) averaged over the N runs, against the chi-square 95% bounds "
-            "of that average, chi2(6N)/N; a run that stopped early (diverged) is left out of it.", "",
-            "| filter | mean NEES | 95% bounds | steps within bounds | runs averaged | diverged runs |",
-            "|---|---|---|---|---|---|"]
+            "Per time step, the NEES averaged over the N runs against the chi-square 95% bounds of that average, "
+            "chi2(dN)/N for d degrees of freedom: of the pose (d = 6), and of the position and the attitude alone "
+            "(d = 3 each: a pose NEES near 6 can hide an overconfident position beside a conservative attitude). "
+            "A run that stopped early (diverged) is left out. Cells: the mean over the steps, and the steps "
+            "within the bounds.", "",
+            ("Each seed is a world of its own (terrain, rocks, landmarks, and so the wheel slip): the runs are "
+             "independent, as the bounds assume." if table.get("new_worlds") else
+             "The seeds vary the sensor noise only: every run drives the same trajectory over the same ground "
+             "with the same wheel slip, the odometry's largest error, so the runs' errors are correlated and the "
+             "bounds, which assume independent runs, are not a test here; the means are those of this one "
+             "trajectory. `--new-worlds` makes a world per seed, for independent runs."), "",
+            "| filter | pose NEES (6 expected) | position NEES (3 expected) | attitude NEES (3 expected) "
+            "| runs averaged | diverged runs |", "|---|---|---|---|---|---|"]
     for n in names:
-        mc = F[n].get("mc_nees")
-        cells = ([f"{mc['mean']:.2f}", f"[{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}]",
-                  f"{100 * mc['in_bounds_fraction']:.0f}% of {mc['steps']}", str(mc["runs"])] if mc
-                 else ["-", "-", "no step has a NEES", "0"])
-        out.append(f"| {n} | " + " | ".join(cells) + f" | {F[n]['diverged_runs']} |")
+        cells = []
+        for key, _, _ in _MC_SERIES:
+            mc = F[n].get(key)
+            cells.append(f"{mc['mean']:.2f}, {100 * mc['in_bounds_fraction']:.0f}% of {mc['steps']} in "
+                         f"[{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}]" if mc else "- (no step has one)")
+        runs = next((F[n][key]["runs"] for key, _, _ in _MC_SERIES if F[n].get(key)), 0)
+        out.append(f"| {n} | " + " | ".join(cells) + f" | {runs} | {F[n]['diverged_runs']} |")
     out += ["", "Definitions: *features added* counts every insertion of a landmark into a filter's state "
             "(a submap filter re-initialises a landmark in each submap it is seen in); *features in the "
             "filtered state* is the number of landmarks the per-step update works on (the whole map for "
-            "EKF-SLAM, the local submap otherwise).", ""]
+            "EKF-SLAM, the local submap otherwise). Counted so, EKF-SLAM's features added are at most the "
+            "landmarks it sees (200 in the paper's scenario), so the paper's 700 for it must count something else that "
+            "its Fig. 14 does not define: that row's paper and ours are not the same measure.", ""]
     return "\n".join(out)
 
 
 def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, settings=None,
-           timing_runs: int = 1, first_seed: int = 0) -> dict:
+           timing_runs: int = 1, first_seed: int = 0, new_worlds: bool = False) -> dict:
     """Run ``seeds`` seeds (``first_seed`` onwards), write ``table2.json`` and ``table2.md``
-    to ``out_dir`` atomically, and return the table. ``timing_runs``: see :func:`run_seed`."""
+    to ``out_dir`` atomically, and return the table. ``timing_runs``: see :func:`run_seed`;
+    ``new_worlds``: each seed seeds the world too (terrain, rocks, landmarks), as stress's."""
+    import dataclasses
+
     seed_list = range(first_seed, first_seed + seeds)
+
+    def scenario_of(seed):
+        return dataclasses.replace(scenario, world_seed=seed) if new_worlds else scenario
     out_dir = Path(out_dir)
-    bar = progress_bar(progress, seeds, "table2", "seed")
+    bar = progress_bar(progress, seeds, "table2", "seed", log_lines=True)
     results = []
     try:
         if jobs > 1:
-            work = [(scenario, seed, FILTER_NAMES, settings, timing_runs) for seed in seed_list]
+            work = [(scenario_of(seed), seed, FILTER_NAMES, settings, timing_runs) for seed in seed_list]
             for result in in_workers(_run_seed_args, work, min(jobs, seeds), what="seed"):  # in seed order
                 results.append(result)
                 if bar is not None:
                     bar.update(1)
         else:
             for seed in seed_list:
-                results.append(run_seed(scenario, seed, FILTER_NAMES, settings, timing_runs, progress=bar is not None))
+                results.append(run_seed(scenario_of(seed), seed, FILTER_NAMES, settings, timing_runs,
+                                        progress=bar is not None))
                 if bar is not None:
                     bar.update(1)
     finally:  # closed before any error is printed, so the error gets its own line
@@ -241,8 +278,9 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     table["scenario"] = scenario.name
     table["duration_s"] = scenario.duration_s
     table["timing_runs"] = timing_runs
+    table["new_worlds"] = bool(new_worlds)
     table["no_noise"] = scenario == scenario.without_noise()
-    table["per_seed"] = [{"seed": r["seed"], "filters": r["filters"]} for r in results]
+    table["per_seed"] = [{"seed": r["seed"], "world_seed": r["world_seed"], "filters": r["filters"]} for r in results]
     text, markdown = json.dumps(table, indent=2, allow_nan=False), to_markdown(table)  # both made before either is written
     write_together([(out_dir / "table2.json", text.encode()), (out_dir / "table2.md", markdown.encode())])
     return table

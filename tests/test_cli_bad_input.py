@@ -178,7 +178,9 @@ def test_estimates_of_another_run_are_refused_before_any_figure(capsys, files, t
     out = tmp_path / "figs"
     _fails(capsys, ["figures", str(files["other"]), str(files["est"]), "--out", str(out)], None, "seed 0")
     assert not out.exists() or not list(out.iterdir())
-    _fails(capsys, ["view", str(files["other"]), str(files["est"]), "--rrd", str(tmp_path / "v.rrd")], None, "seed 0")
+    err = _fails(capsys, ["view", str(files["other"]), str(files["est"]), "--rrd", str(tmp_path / "v.rrd")], None,
+                 "seed 0")
+    assert f"{files['est']} (Estimates of 'ekf'): made from a Run with seed 0" in err  # which of the files
     assert not (tmp_path / "v.rrd").exists()
     _fails(capsys, ["figures", str(files["world"]), str(files["est"]), "--out", str(out)], None, "world seed 0")
 

@@ -5,6 +5,7 @@ table2's workers deaf to Ctrl-C."""
 
 import os
 import signal
+import sys
 
 import numpy as np
 import pytest
@@ -157,6 +158,45 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
     assert time.monotonic() - start < 5.0  # not the 30 s the running tasks would take
     assert signal.getsignal(signal.SIGINT) is before  # the parent's own, as it was (ignored in a background job)
     assert set(multiprocessing.active_children()) <= others  # stopped and reaped
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG) is Linux's")
+def test_workers_end_when_their_parent_is_killed(tmp_path):
+    """A parent killed by SIGKILL (kill -9, the out-of-memory killer) cannot stop its
+    workers: they end by themselves instead of waiting for work for ever."""
+    import subprocess
+    import time
+
+    pids = tmp_path / "pids"
+    code = ("import os, sys, time\n"
+            "from rover_testbed.pool import in_workers\n"
+            "def work(i):\n"
+            f"    open({str(pids)!r}, 'a').write(f'{{os.getpid()}}\\n')\n"
+            "    time.sleep(60)\n"
+            "if __name__ == '__main__':\n"
+            "    for _ in in_workers(work, [0, 1], 2): pass\n")
+    parent = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
+        time.sleep(0.05)
+    workers = [int(p) for p in pids.read_text().split()]
+    assert len(workers) == 2
+    parent.kill()
+    parent.wait()
+
+    def alive(pid):
+        try:
+            return not open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(alive(p) for p in workers):
+        time.sleep(0.05)
+    left = [p for p in workers if alive(p)]
+    for pid in left:  # not to leave them behind when this fails
+        os.kill(pid, signal.SIGKILL)
+    assert not left
 
 
 @pytest.mark.parametrize("fake, said", [

@@ -1,5 +1,6 @@
 """`slam`, `run` and `table2` on the command line, and their bad-input cases."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -70,6 +71,40 @@ def test_table2_writes_markdown_and_json(tmp_path, capsys):
     import mujoco
 
     assert table["mujoco"] == mujoco.__version__ and f"MuJoCo {mujoco.__version__})" in md  # what made its Runs
+
+
+def test_table2_in_one_world_or_a_world_per_seed(tmp_path, capsys):
+    """In one world the guidance drives every seed along the same true trajectory (it
+    steers on the truth), so the runs share their slip and the Monte Carlo bounds are said
+    not to be a test; --new-worlds gives every seed its world, and the table says the runs
+    are independent. Position and attitude have their own Monte Carlo NEES, 3 dof each."""
+    from rover_testbed.config import load_scenario
+    from rover_testbed.metrics import nees_bounds
+    from rover_testbed.sim.simulate import simulate
+
+    s = load_scenario("paper")
+    s.duration_s = 8.0
+    a, b = simulate(s), simulate(dataclasses.replace(s, seed=1))
+    assert np.array_equal(a.truth_pos, b.truth_pos) and not np.array_equal(a.cam_z, b.cam_z)
+    assert not np.array_equal(a.truth_pos, simulate(dataclasses.replace(s, seed=1, world_seed=1)).truth_pos)
+    tables = {}
+    for flag in ([], ["--new-worlds"]):
+        out = tmp_path / ("new" if flag else "one")
+        assert main(["table2", "--seeds", "2", "--seed", "3", "--duration", "8", "--quiet", "--out", str(out), *flag]) == 0
+        tables[bool(flag)] = (json.loads((out / "table2.json").read_text()), (out / "table2.md").read_text())
+    one, md_one = tables[False]
+    new, md_new = tables[True]
+    assert [r["world_seed"] for r in one["per_seed"]] == [s.world_seed] * 2 and one["new_worlds"] is False
+    assert [r["world_seed"] for r in new["per_seed"]] == [3, 4] and new["new_worlds"] is True
+    assert "are not a test here" in md_one and "seeds of sensor noise (3..4)" in md_one
+    assert "the runs are independent" in md_new and "seeds of sensor noise and world (3..4)" in md_new
+    for key, dof in (("mc_nees", 6), ("mc_nees_position", 3), ("mc_nees_attitude", 3)):
+        mc = new["filters"]["ekf"][key]
+        assert mc["dof"] == dof and mc["bounds"] == pytest.approx(list(nees_bounds(dof, 2)))
+    row = next(line for line in md_new.splitlines() if line.startswith("| ekf |"))
+    assert f"{new['filters']['ekf']['mc_nees_position']['mean']:.2f}, " in row
+    _fails(capsys, ["table2", "--new-worlds", "--world-seed", "2", "--out", str(tmp_path / "x")], None,
+           "--world-seed and --new-worlds")
 
 
 def test_table2_with_worker_processes_gives_the_same_table(tmp_path):

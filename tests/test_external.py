@@ -344,6 +344,49 @@ def test_the_modules_beside_it_are_part_of_its_code(short_run, tmp_path, capsys)
     assert "holds a stress test of another plan: your filters' code (changed: mine)" in capsys.readouterr().err
 
 
+def test_a_package_beside_it_is_part_of_its_code_and_runs_from_the_bytes_hashed(short_run, tmp_path):
+    """``from mylib.gain import SCALE`` with ``mylib/`` beside the file: every module of the
+    package is hashed (an edit deep in it changes the filter's hash and is run), relative
+    imports inside it work, and a folder without ``__init__.py`` is not part of it."""
+    from rover_testbed.slam.external import _siblings
+
+    folder = tmp_path / "pk"
+    (folder / "mylib_pk" / "inner").mkdir(parents=True)
+    (folder / "mylib_pk" / "loose").mkdir()
+    (folder / "mylib_pk" / "__init__.py").write_text("from .inner.gain import SCALE\n")
+    (folder / "mylib_pk" / "inner" / "__init__.py").write_text("")
+    (folder / "mylib_pk" / "inner" / "gain.py").write_text("SCALE = 3.0\n")
+    (folder / "mylib_pk" / "loose" / "notes.py").write_text("X = 1\n")
+    path = _filter_file(folder, GOOD.replace("import numpy as np", "import numpy as np\n    from mylib_pk import SCALE")
+                        .replace("np.eye(6)", "SCALE * np.eye(6)"), "uses_pk.py")
+    assert list(_siblings(path.read_bytes(), folder)) == ["mylib_pk", "mylib_pk.inner", "mylib_pk.inner.gain"]
+    first = run_filter(short_run, f"{path}:Mine")
+    assert first.pose_cov[0, 0, 0] == 3.0
+    (folder / "mylib_pk" / "inner" / "gain.py").write_text("SCALE = 5.0\n")
+    (folder / "mylib_pk" / "inner" / "__pycache__").mkdir(exist_ok=True)  # a stale cache is never read
+    second = run_filter(short_run, f"{path}:Mine")
+    assert second.pose_cov[0, 0, 0] == 5.0 and second.filter_source["sha256"] != first.filter_source["sha256"]
+    (folder / "mylib_pk" / "loose" / "notes.py").write_text("X = 2\n")  # not in the package: not its code
+    assert run_filter(short_run, f"{path}:Mine").filter_source == second.filter_source
+
+
+def test_a_module_beside_it_imported_inside_a_method_is_found_and_hashed(short_run, tmp_path):
+    """An import inside a method runs after the file has loaded, when its folder is no
+    longer on sys.path: it gets the hashed bytes all the same."""
+    folder = tmp_path / "lazy"
+    folder.mkdir()
+    (folder / "lazy_gain.py").write_text("K = 4.0\n")
+    body = GOOD.replace("            return np.zeros(6), np.eye(6)",
+                        "            import lazy_gain\n            return np.zeros(6), lazy_gain.K * np.eye(6)")
+    assert body != GOOD
+    path = _filter_file(folder, body, "uses_lazy.py")
+    first = run_filter(short_run, f"{path}:Mine")
+    assert first.pose_cov[0, 0, 0] == 4.0
+    (folder / "lazy_gain.py").write_text("K = 6.0\n")
+    second = run_filter(short_run, f"{path}:Mine")
+    assert second.pose_cov[0, 0, 0] == 6.0 and second.filter_source["sha256"] != first.filter_source["sha256"]
+
+
 def test_a_module_two_filters_share_is_read_fresh_and_hashed_alike(short_run, tmp_path):
     """Two filters beside one module of constants (values without a module of their own):
     each load runs the module's bytes as they are now (an edit between the two loads is
@@ -843,6 +886,18 @@ def test_a_filter_that_fails_in_a_stress_case_names_the_case(tmp_path, capsys):
     case = json.loads((tmp_path / "s" / "cases" / "seed_1.json").read_text())
     assert case["failed"] == "filter 'mine': Mine.__init__() raised RuntimeError: only on one seed"
     assert "only on one seed" in (tmp_path / "s" / "stress.md").read_text()
+
+
+def test_a_filter_that_ends_the_process_in_a_stress_case_is_a_failure_not_a_silent_success(tmp_path, capsys):
+    """With one job a user's filter runs in a worker all the same: its os._exit(0) is a
+    worker's death (exit status 2, the cases so far kept), not a run that stops with 0."""
+    path = _filter_file(tmp_path, GOOD.replace("def update(self, mast, ids, z):\n            pass",
+                                               "def update(self, mast, ids, z):\n            os._exit(0)")
+                        .replace("import numpy as np", "import os\n    import numpy as np"), "ender.py")
+    err = _fails(capsys, ["stress", "--seeds", "2", "--jobs", "1", "--filters", f"ekf,{path}:Mine", "--out",
+                          str(tmp_path / "s"), "--duration", "10", "--quiet"],
+                 match="a worker process died (one ended by itself, exit status 0, with work in hand")
+    assert err.endswith("the cases finished so far are kept, so rerunning resumes; rerun the command")
 
 
 def test_the_set_settings_message_is_unchanged_by_the_sources(tmp_path, capsys):

@@ -52,6 +52,29 @@ def test_pose_errors_on_hand_case(run):
     assert pe.nees_bounds[0] < 9.0 < pe.nees_bounds[1]
 
 
+def test_position_and_attitude_nees_tell_apart_what_the_pose_nees_averages(run):
+    """DELTA / SIG = [1, -2, 1 | 1, -1, 1]: position NEES 6, attitude 3, pose 9, and per
+    axis the squares; a correlated block is scored with its off-diagonal terms. Then a
+    position twice as sure as its errors allow beside an attitude far too unsure: the pose
+    NEES is the 6 expected, only the parts show what is wrong."""
+    t = np.array([0.2, 0.4, 0.625, 1.0])
+    pe = pose_errors(run, hand_estimates(run, t))
+    assert np.allclose(pe.nees_position, 6.0) and np.allclose(pe.nees_attitude, 3.0)
+    assert np.allclose(pe.normalized_sq_error, (DELTA / SIG) ** 2)
+    est = hand_estimates(run, t)
+    est.pose_cov[:, 0, 1] = est.pose_cov[:, 1, 0] = 0.5 * SIG[0] * SIG[1]  # x and y correlated
+    est.pose_cov[:, 0, 3] = est.pose_cov[:, 3, 0] = 0.3 * SIG[0] * SIG[3]  # and x with roll
+    pe = pose_errors(run, est)
+    e, P = DELTA[:3], est.pose_cov[0, :3, :3]
+    assert np.allclose(pe.nees_position, e @ np.linalg.solve(P, e))
+    assert np.allclose(pe.nees, DELTA @ np.linalg.solve(est.pose_cov[0], DELTA))
+    tilted = np.r_[np.abs(DELTA[:3]) / np.sqrt(2.0), 100.0 * np.abs(DELTA[3:])]  # 2 per position axis, ~0 else
+    s = summarize(run, hand_estimates(run, t, sig=tilted))
+    assert np.isclose(s["nees_pose_mean"], 6.0, atol=1e-3) and np.isclose(s["nees_position_mean"], 6.0)
+    assert np.isclose(s["nees_attitude_mean"], 3e-4)
+    assert np.allclose(s["nees_axis_mean"], [2, 2, 2, 1e-4, 1e-4, 1e-4])
+
+
 def test_summarize_on_hand_case(run):
     t = 0.2 * np.arange(1, 11)
     est = hand_estimates(run, t)

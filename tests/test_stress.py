@@ -188,6 +188,26 @@ def test_a_folder_of_a_version_that_did_not_record_mujoco_still_reports_and_is_n
     assert 'MuJoCo version (there: not recorded, here: "' in err and "takes no new cases" in err and "--report-only" in err
 
 
+def test_position_and_attitude_nees_are_reported_and_cases_from_before_them_still_read(whole, tmp_path):
+    import shutil
+
+    md = (whole / "stress.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| mean position NEES of a run (3 expected)"))
+    cases = [json.loads(p.read_text()) for p in (whole / "cases").glob("seed_*.json")]
+    median = np.median([c["filters"]["ekf"]["nees_position_mean"] for c in cases])
+    assert row.split(" | ")[1].startswith(stress_mod.format_number(median) + " / "), row
+    old = shutil.copytree(whole, tmp_path / "old")
+    for path in (old / "cases").glob("seed_*.json"):
+        case = json.loads(path.read_text())
+        for scores in case["filters"].values():
+            del scores["nees_position_mean"], scores["nees_attitude_mean"]
+        path.write_text(json.dumps(case))
+    assert main(["stress", "--report-only", "--out", str(old)]) == 0
+    row = next(line for line in (old / "stress.md").read_text().splitlines()
+               if line.startswith("| mean attitude NEES of a run"))
+    assert set(row.strip("|").split("|")[1:]) == {" - / - / - "}, row
+
+
 def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
     _fails(capsys, ["stress", "--new-worlds", "--world-seed", "3", "--out", str(tmp_path / "s"), *SHORT],
            match="--world-seed and --new-worlds")
@@ -341,7 +361,8 @@ def test_sigterm_stops_the_run_with_one_line_and_no_workers_left(tmp_path):
         time.sleep(0.1)
     os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143 and err.decode() == "rover-testbed: terminated\n"
+    assert proc.returncode == 143 and err.decode() == ("rover-testbed: terminated; the cases finished so far are kept: "
+                                                       "rerun the same command to resume\n")
     time.sleep(0.5)
     survivors = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True).stdout.split()
     assert survivors == []  # the workers went with the parent
@@ -413,6 +434,52 @@ def test_the_figure_counts_a_diverged_run_as_beyond_every_value():
     assert y[-1] == 1.0 and label == "mine"
     x, y, label = distribution([case(0.4), case(None), case(0.1, True)], "mine", "position_error_max_norm_m")
     assert y[-1] == 1 / 3 and label == "mine (1 of 3 diverged, 1 without one)"
+
+
+def test_the_same_heightmap_at_another_path_joins_the_folder(tmp_path, capsys):
+    """A cluster node with its own copy of the data: the heightmap counts by its contents."""
+    heights = 0.1 * np.add.outer(np.sin(np.linspace(0, 6, 120)), np.cos(np.linspace(0, 6, 120)))
+    for node in ("a", "b"):
+        (tmp_path / node).mkdir()
+        np.save(tmp_path / node / "h.npy", heights)
+        (tmp_path / node / "s.toml").write_text('name = "hm"\nduration_s = 2.0\n[terrain]\nheightmap = "h.npy"\n'
+                                                '[landmarks]\ncount = 30\n')
+    folder = tmp_path / "st"
+    for k, node in enumerate("ab"):
+        assert main(["stress", "--scenario", str(tmp_path / node / "s.toml"), "--filters", "ekf", "--seeds", "2",
+                     "--shard", f"{k}/2", "--out", str(folder), "--quiet"]) == 0
+    assert sorted(p.name for p in (folder / "cases").iterdir()) == ["seed_0.json", "seed_1.json"]
+    capsys.readouterr()
+    (tmp_path / "b" / "s.toml").write_text('name = "hm"\nduration_s = 3.0\n[terrain]\nheightmap = "h.npy"\n'
+                                           '[landmarks]\ncount = 30\n')
+    err = _fails(capsys, ["stress", "--scenario", str(tmp_path / "b" / "s.toml"), "--filters", "ekf", "--seeds", "3",
+                          "--out", str(folder), "--quiet"], match="another plan")
+    assert "scenario (duration_s 2.0 there, 3.0 here);" in err and "terrain.heightmap" not in err
+
+
+def test_cases_without_a_plan_are_not_taken_over(whole, tmp_path, capsys):
+    """A folder whose plan.json went (deleted, not copied): a run of other options must not
+    write its own plan there, which would make every case another plan's."""
+    import shutil
+
+    folder = shutil.copytree(whole, tmp_path / "copy")
+    (folder / "plan.json").unlink()
+    for cmd in (["stress", "--out", str(folder), "--quiet"], ["stress", "--report-only", "--out", str(folder)]):
+        err = _fails(capsys, cmd, match="holds 3 case files in cases/ but no plan.json")
+        assert f"{folder / 'stress.json'} holds a copy of it under \"plan\"" in err
+    assert not (folder / "plan.json").exists()
+    (folder / "plan.json").write_text(json.dumps(json.loads((folder / "stress.json").read_text())["plan"]))
+    assert main(["stress", "--seeds", "3", "--new-worlds", "--out", str(folder), *SHORT]) == 0  # as it was
+
+
+def test_report_only_names_the_seeds_missing_between_the_cases(whole, tmp_path, capsys):
+    import shutil
+
+    folder = shutil.copytree(whole, tmp_path / "copy")
+    (folder / "cases" / "seed_1.json").unlink()
+    capsys.readouterr()
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    assert "note: no case of seed 1 (between 0 and 2): a shard that did not finish?" in capsys.readouterr().err
 
 
 def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):

@@ -23,6 +23,7 @@ from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
 from rover_testbed.viz import recording as vr
 from rover_testbed.viz import record, write_figures
+from test_cli import _fails
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +76,17 @@ def free_port() -> int:
 
 
 # -- the recording ---------------------------------------------------------------------------
+
+def test_a_run_ending_between_frames_gets_the_final_map_at_its_last_step(tmp_path):
+    run = simulate(scenario(duration_s=21.0))  # frames every 2 s up to 20 s, steps to 21 s
+    est = run_filter(run, "ekf")
+    data = read_rrd(record(run, [est], tmp_path / "r.rrd"))
+    pts, t = column(data, "/world/ekf/landmarks", "Points3D:positions")
+    assert len(pts) == len(run.cam_t) + 1 and t[-1] == pytest.approx(21.0) and t[-2] == pytest.approx(run.cam_t[-1])
+    np.testing.assert_allclose(np.reshape(pts[-1], (-1, 3)), est.landmark_pos, rtol=1e-6, atol=1e-5)
+    labels, _ = column(data, "/world/ekf/landmarks", "Points3D:labels")
+    assert labels[-1] == [str(i) for i in est.landmark_ids]
+
 
 def test_recording_holds_scene_and_has_no_warnings(short, recorded):
     run, est = short
@@ -129,15 +141,21 @@ def test_recording_time_series_rows(short, recorded):
     assert len(rays) == F and sum(len(r) for r in rays) == len(run.cam_z)
     np.testing.assert_allclose(t, run.cam_t, atol=1e-9)
 
-    # the landmark map and its 3-sigma ellipsoids at camera frames, all of them at the end
+    # the landmark map and its 3-sigma ellipsoids at camera frames, all of them at the end:
+    # the filter's final map (the last frame is the last step here, so it takes that row)
     ell, _ = column(data, "/world/ekf/landmarks/sigma3", "Ellipsoids3D:half_sizes")
-    pts, _ = column(data, "/world/ekf/landmarks", "Points3D:positions")
+    pts, t = column(data, "/world/ekf/landmarks", "Points3D:positions")
+    assert est.t[-1] == pytest.approx(run.cam_t[-1]) and t[-1] == pytest.approx(est.t[-1])
     assert len(ell) == F and len(ell[-1]) == len(est.landmark_ids) == len(pts[-1])
+    np.testing.assert_allclose(np.reshape(pts[-1], (-1, 3)), est.landmark_pos, rtol=1e-6, atol=1e-5)
     assert [len(e) for e in ell] == sorted(len(e) for e in ell)  # the map only grows
     (mode,), _ = column(data, "/world/ekf/landmarks/sigma3", "Ellipsoids3D:fill_mode", "static")
     assert mode == [rr.components.FillMode.MajorWireframe.value]
-    pose_ell, _ = column(data, "/world/ekf/pose_sigma3", "Ellipsoids3D:centers")
-    assert len(pose_ell) == F
+    # the pose ellipsoid moves with the body: at every step, where the estimate is
+    pose_ell, t = column(data, "/world/ekf/pose_sigma3", "Ellipsoids3D:centers")
+    assert len(pose_ell) == K + 1
+    np.testing.assert_allclose(t, np.r_[0.0, est.t], atol=1e-9)
+    np.testing.assert_allclose(np.reshape(pose_ell, (-1, 3))[1:], est.pose[:, :3], rtol=1e-6, atol=1e-4)
 
 
 def test_rays_end_at_the_landmarks_without_noise(tmp_path):
@@ -235,6 +253,25 @@ def test_spawn_without_display_or_binary_fails_fast(short, monkeypatch):
     with pytest.raises(InputError, match="not on PATH"):
         record(run, [], spawn=True, port=free_port())
     assert time.monotonic() - t0 < 5.0
+
+
+def test_a_live_stream_sends_the_true_pose_once(tmp_path):
+    """`run --connect` streams the truth as it simulates, then the filters' results: the
+    truth is not sent a second time with them."""
+    rec = vr.new_recording()
+    rec.save(str(tmp_path / "live.rrd"))
+    run, _ = vr.simulate_live(rec, scenario(duration_s=6.0))
+    counts = vr.log_run(rec, run, [run_filter(run, "ekf")], truth_series=False)
+    rec.flush()
+    rec.disconnect()
+    assert counts["truth_transforms"] == 0
+    _, t = column(read_rrd(tmp_path / "live.rrd"), "/world/truth/rover", "Transform3D:translation")
+    assert len(t) > 20 and len(np.unique(t)) == len(t)
+
+
+def test_an_empty_connect_url_is_refused(capsys):
+    for cmd in (["run", "--duration", "2", "--connect", ""], ["view", "x.npz", "--connect", " "]):
+        _fails(capsys, cmd, None, "--connect: the URL is empty")
 
 
 def test_connect_to_a_running_server(short, tmp_path):

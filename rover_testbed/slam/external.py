@@ -83,7 +83,7 @@ import time
 import traceback
 import types
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, NamedTuple
 
 import numpy as np
 
@@ -375,7 +375,7 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     if path.suffix != ".py":
         raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class")
     source = path.read_bytes()
-    siblings = _siblings(source, path.parent)  # {name: (file, bytes)}, found before any of it runs
+    siblings = _siblings(source, path.parent)  # {name: _Source}, found before any of it runs
     digest = _combined_digest(source, siblings)
     where = str(path) + (f" (or a module beside it that it imports: {', '.join(siblings)})" if siblings else "")
     _check_unchanged(spec, where, digest, sha256)  # before any of it runs
@@ -402,16 +402,30 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     finally:
         sys.path.remove(folder)
         sys.meta_path.remove(finder)
+    _LATER.siblings.update(siblings)
+    if siblings and _LATER not in sys.meta_path:
+        sys.meta_path.append(_LATER)
     module._rover_testbed_digest = digest  # read again once it or a module beside it changes
     return str(path), module, digest
 
 
+class _Source(NamedTuple):
+    """A module beside a user's file: its path, its bytes, and whether it is a package's
+    ``__init__.py``."""
+
+    file: str
+    data: bytes
+    package: bool = False
+
+
 def _siblings(source: bytes, folder: Path) -> dict:
-    """``{name: (file, bytes)}`` of the modules beside a user's file that it imports: the
-    names of its ``import`` statements (anywhere in it, plain names, not relative ones)
-    that are ``.py`` files in its folder, and theirs in turn; found in the sources, so the
-    same whatever the process has imported. A name the process already holds from another
-    file (a standard module of the same name) is what the file gets, so not one of them."""
+    """``{name: _Source}`` of the modules beside a user's file that it imports: the names
+    of its ``import`` statements (anywhere in it, plain names, not relative ones) that are
+    packages (a folder with an ``__init__.py``: every module in it, by its dotted name) or
+    ``.py`` files in its folder, and theirs in turn; found in the sources, so the same
+    whatever the process has imported. A name the process already holds from another file
+    (a standard module of the same name) is what the file gets, so not one of them; nor is
+    rover_testbed itself (a filter in the checkout's root)."""
     import ast
 
     found: dict = {}
@@ -429,34 +443,59 @@ def _siblings(source: bytes, folder: Path) -> dict:
             else:
                 continue
             for name in names:
-                file = folder / f"{name}.py"
+                if name in found or name == __name__.partition(".")[0]:
+                    continue
+                package = folder / name / "__init__.py"
+                file = package if package.is_file() else folder / f"{name}.py"  # a package first, as Python does
                 held = getattr(sys.modules.get(name), "__file__", None)
-                if name in found or not file.is_file() or (held is not None and Path(held).resolve() != file):
+                if not file.is_file() or (held is not None and Path(held).resolve() != file.resolve()):
                     continue
                 if name in sys.modules and held is None:  # a built-in module of that name
                     continue
-                try:
-                    data = file.read_bytes()
-                except OSError:
-                    continue
-                found[name] = (str(file), data)
-                todo.append(data)
+                modules = _package_modules(folder, name) if file is package else {name: _Source(str(file), b"")}
+                for dotted, src in modules.items():
+                    try:
+                        data = Path(src.file).read_bytes()
+                    except OSError:
+                        continue
+                    found[dotted] = src._replace(data=data)
+                    todo.append(data)
     return dict(sorted(found.items()))
+
+
+def _package_modules(folder: Path, name: str) -> dict:
+    """``{dotted name: _Source}`` (bytes not read yet) of package ``name`` in ``folder``:
+    its ``__init__.py`` files (packages) and the other ``.py`` files of folders that have
+    one (a folder without it is not part of the package)."""
+    out = {}
+    for file in sorted((folder / name).rglob("*.py")):
+        parts = file.relative_to(folder).parts
+        if any(p.startswith(".") or p == "__pycache__" for p in parts):
+            continue
+        if not all((folder.joinpath(*parts[:i]) / "__init__.py").is_file() for i in range(1, len(parts))):
+            continue
+        is_init = parts[-1] == "__init__.py"
+        dotted = ".".join(parts[:-1] if is_init else parts[:-1] + (file.stem,))
+        out[dotted] = _Source(str(file), b"", is_init)
+    return out
 
 
 def _combined_digest(source: bytes, siblings: dict) -> str:
     """The SHA-256 of a user's file, or with modules beside it that it imports, of its own
-    and theirs."""
+    and theirs (a package's ``__init__.py`` marked so)."""
     own = hashlib.sha256(source).hexdigest()
     if not siblings:
         return own
-    parts = [f"{own}\n"] + [f"{name}:{hashlib.sha256(data).hexdigest()}\n" for name, (_, data) in siblings.items()]
+    parts = [f"{own}\n"] + [f"{name}{'/' if src.package else ''}:{hashlib.sha256(src.data).hexdigest()}\n"
+                            for name, src in siblings.items()]
     return hashlib.sha256("".join(parts).encode()).hexdigest()
 
 
 class _HashedSiblings:
-    """A meta-path finder, while a user's file runs: its sibling modules are made from the
-    bytes that were hashed (not from a cached .pyc, nor from a file edited since)."""
+    """A meta-path finder: a user's sibling modules are made from the bytes that were
+    hashed (not from a cached .pyc, nor from a file edited since). First on the path while
+    the user's file runs; afterwards :data:`_LATER` serves them, last on the path, to an
+    import inside a method (the file's folder is no longer on ``sys.path`` then)."""
 
     def __init__(self, siblings: dict):
         self.siblings = siblings
@@ -466,8 +505,12 @@ class _HashedSiblings:
 
         if name not in self.siblings:
             return None
-        file, data = self.siblings[name]
-        return importlib.util.spec_from_loader(name, _BytesLoader(file, data), origin=file)
+        src = self.siblings[name]
+        return importlib.util.spec_from_loader(name, _BytesLoader(src.file, src.data), origin=src.file,
+                                               is_package=src.package)
+
+
+_LATER = _HashedSiblings({})  # every loaded filter's siblings, last on sys.meta_path: shadows no other module
 
 
 class _BytesLoader:

@@ -10,10 +10,10 @@ fig06_map_<filter>.png             top view: paths, true landmarks, estimates wi
                                    ellipses of their x-y covariance (Figs. 6, 10)
 fig07_position_error_<filter>.png  x, y, z errors with +-3-sigma bounds (Figs. 7, 11)
 fig08_attitude_error_<filter>.png  roll, pitch, yaw errors with +-3-sigma (Figs. 8, 12)
-fig09_landmark_cov_trace.png       trace of each landmark's covariance (Fig. 9): Estimates
-                                   hold final covariances only, so this is the final trace
-                                   against the time the landmark was first seen
-fig13_pose_sigma.png               per-step pose standard deviations (Fig. 13)
+fig09_landmark_cov_trace.png       the map's landmark covariance trace over time (Fig. 9),
+                                   and each landmark's final trace against its first sight
+fig13_pose_sigma.png               per-step global SD of horizontal position, height and
+                                   yaw (Fig. 13 shows the local submap's)
 fig14_features_in_state.png        cumulative features added and landmarks in the state
                                    (Fig. 14), every filter
 nees.png                           pose NEES with its 95 % chi-square bounds
@@ -247,23 +247,51 @@ def _fig_errors(Figure, est, pe, color, path: Path, *, attitude: bool) -> tuple[
 
 # -- Fig. 9 ----------------------------------------------------------------------------------
 
+def map_trace_over_time(run, est):
+    """``(times (F,), traces (F,))``: after each camera frame up to the filter's last step,
+    the sum of the traces of the landmark covariances in its map (m^2), each landmark at
+    its latest recorded estimate (the Estimates' ``seen_*``, as the recording draws the
+    map), the paper's Fig. 9; None for Estimates without that record."""
+    if not len(est.seen_frame) or not len(est.t):
+        return None
+    frames = np.asarray(run.cam_t, dtype=float)
+    frames = frames[frames <= est.t[-1] + 1e-9]
+    traces = np.trace(np.asarray(est.seen_cov), axis1=1, axis2=2)
+    latest, out, k = {}, np.zeros(len(frames)), 0
+    for f in range(len(frames)):
+        while k < len(est.seen_frame) and est.seen_frame[k] <= f:
+            latest[int(est.seen_landmark[k])] = traces[k]
+            k += 1
+        out[f] = sum(latest.values())
+    return frames, out
+
+
 def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
-    fig = Figure(figsize=(9.0, 5.5))
-    ax = fig.add_subplot()
+    fig = Figure(figsize=(9.0, 8.0))
+    ax_t, ax_f = fig.subplots(2, 1)
     first = landmark_first_seen(run)
     for i, e in enumerate(ests):
+        series = map_trace_over_time(run, e)
+        if series is not None:
+            ax_t.step(*series, where="post", label=e.filter_name, **filter_line(i))
         ids = np.asarray(e.landmark_ids, dtype=int)
-        if not len(ids):
-            continue
-        tr = np.trace(np.asarray(e.landmark_cov), axis1=1, axis2=2)
-        ax.scatter(first[ids], tr, alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)", **filter_points(i))
-    ax.set_yscale("log")
-    ax.set_xlabel("time the landmark was first seen (s)")
-    ax.set_ylabel("trace of final landmark covariance (m²)")
-    ax.grid(True, which="both", lw=0.3, alpha=0.6)
-    ax.set_title("Landmark uncertainty: final covariance trace vs first-seen time\n"
-                 "(Estimates hold final covariances only, not their history)", fontsize=11)
-    _legend(ax, loc="best")
+        if len(ids):
+            tr = np.trace(np.asarray(e.landmark_cov), axis1=1, axis2=2)
+            ax_f.scatter(first[ids], tr, alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)", **filter_points(i))
+    ax_t.set_xlabel("time (s)")
+    ax_t.set_ylabel("sum of landmark covariance traces (m²)")
+    ax_t.set_title("Trace of the landmarks' covariance in the map over time (Fig. 9): a new landmark raises it,\n"
+                   "seeing one again lowers it (each landmark as last read)", fontsize=10)
+    ax_f.set_yscale("log")
+    ax_f.set_xlabel("time the landmark was first seen (s)")
+    ax_f.set_ylabel("trace of final covariance (m²)")
+    ax_f.set_title("Each landmark's final covariance trace", fontsize=10)
+    for ax, what in ((ax_t, "no filter recorded its map per frame"), (ax_f, "no filter estimated landmarks")):
+        ax.grid(True, which="both", lw=0.3, alpha=0.6)
+        if ax.get_legend_handles_labels()[0]:
+            _legend(ax, loc="best")
+        else:  # an empty panel says why
+            ax.text(0.5, 0.5, what, transform=ax.transAxes, ha="center", va="center", color="0.4")
     fig.tight_layout()
     return _save(fig, path)
 
@@ -271,24 +299,23 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
 # -- Fig. 13 ----------------------------------------------------------------------------------
 
 def _fig_pose_sigma(Figure, ests, path: Path) -> tuple[Path, bytes]:
-    fig = Figure(figsize=(9.0, 6.5))
-    ax_p, ax_a = fig.subplots(2, 1, sharex=True)
-    styles = ("-", "--", ":")  # per axis; the filters differ in colour and width (filter_line)
+    """The paper's Fig. 13 shows the body-fixed filter's local-map SD of position and
+    azimuth; Estimates hold the global pose covariance, so this is that one's, of every
+    filter: horizontal position sqrt(var x + var y), height, and yaw."""
+    fig = Figure(figsize=(9.0, 8.0))
+    axes = fig.subplots(3, 1, sharex=True)
     for i, e in enumerate(ests):
         if not len(e.t):
             continue
-        sd = np.sqrt(np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None))
-        for j, (lab, ls) in enumerate(zip(("x", "y", "z"), styles)):
-            ax_p.plot(e.t, sd[:, j], label=f"{e.filter_name} σ {lab}", **{**filter_line(i), "ls": ls})
-        for j, (lab, ls) in enumerate(zip(("roll", "pitch", "yaw"), styles)):
-            ax_a.plot(e.t, np.degrees(sd[:, 3 + j]), label=f"{e.filter_name} σ {lab}", **{**filter_line(i), "ls": ls})
-    ax_p.set_ylabel("position σ (m)")
-    ax_a.set_ylabel("attitude σ (deg)")
-    ax_a.set_xlabel("time (s)")
-    for ax in (ax_p, ax_a):
+        var = np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None)
+        for ax, sd in zip(axes, (np.sqrt(var[:, 0] + var[:, 1]), np.sqrt(var[:, 2]), np.degrees(np.sqrt(var[:, 5])))):
+            ax.plot(e.t, sd, label=e.filter_name, **filter_line(i))
+    for ax, label in zip(axes, ("horizontal position σ (m)", "height σ (m)", "yaw (azimuth) σ (deg)")):
+        ax.set_ylabel(label)
         ax.grid(True, lw=0.3, alpha=0.6)
-        _legend(ax, loc="upper left", ncols=3)
-    fig.suptitle("Pose standard deviations per step", fontsize=12)
+        _legend(ax, loc="upper left")
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle("Pose standard deviations per step, global (the paper's Fig. 13: the local submap's)", fontsize=11)
     fig.tight_layout()
     return _save(fig, path)
 

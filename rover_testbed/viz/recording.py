@@ -24,9 +24,9 @@ Entity paths (S = static, T = on ``sim_time``)::
     world/<filter>/trajectory              S  LineStrips3D
     world/<filter>/rover                   T  Transform3D, estimated pose at every step
     world/<filter>/rover/{chassis,wheels}  S  lighter body
-    world/<filter>/pose_sigma3             T  Ellipsoids3D, 3-sigma position, camera frames
-    world/<filter>/landmarks               T  Points3D, camera frames (see below)
-    world/<filter>/landmarks/sigma3        T  Ellipsoids3D, 3-sigma, camera frames
+    world/<filter>/pose_sigma3             T  Ellipsoids3D, 3-sigma position, at every step
+    world/<filter>/landmarks               T  Points3D, camera frames and the last step (see below)
+    world/<filter>/landmarks/sigma3        T  Ellipsoids3D, 3-sigma, as the landmarks
     plots/position_error_m/{x,y,z}/<filter>            T  Scalars [error, +3 sigma, -3 sigma]
     plots/attitude_error_deg/{roll,pitch,yaw}/<filter> T  Scalars [error, +3 sigma, -3 sigma]
     plots/pose_nees/<filter>               T  Scalars [NEES, lower, upper bound]
@@ -34,9 +34,13 @@ Entity paths (S = static, T = on ``sim_time``)::
     plots/step_time_ms/<filter>            T  Scalars
 
 At each camera frame the recording shows every landmark seen by then at its latest
-estimate, from the Estimates' per-frame landmark record (``seen_*``), so the map fills in
-as the rover discovers it and its ellipsoids shrink as it is re-observed (Estimates
-without that record: each final estimate, from the frame it is first seen on).
+recorded estimate, from the Estimates' per-frame landmark record (``seen_*``: the
+landmarks read in that frame, and a submap filter's whole global map after a join), so
+the map fills in as the rover discovers it and its ellipsoids shrink as it is
+re-observed; a landmark not read meanwhile stays where it was last recorded, though
+EKF-SLAM's correlations move it with every update. At the last step the map is the
+filter's final one, the one that is scored (Estimates without the per-frame record: each
+final estimate, from the frame it is first seen on).
 :class:`LiveLogger` logs a filter's current estimates when it is given them.
 """
 
@@ -298,13 +302,15 @@ def check_filter_names(estimates) -> None:
 
 
 def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None = None,
-            camera_images: "bool | CameraImages" = False, truth_rate_hz: float = 5.0, image_height: int = 320) -> dict:
+            camera_images: "bool | CameraImages" = False, truth_rate_hz: float = 5.0, image_height: int = 320,
+            truth_series: bool = True) -> dict:
     """Log ``run`` and each of ``estimates`` (a list of :class:`Estimates`) to ``rec``.
 
     Time-indexed data goes in with ``send_columns`` (one call per entity). Returns counts
     of what was logged (for tests and benchmarks). ``camera_images``: True renders the
     mast camera at every camera frame (needs EGL; InputError if it is missing, before
     anything is logged), or the :class:`CameraImages` rendered already.
+    ``truth_series``: False where :func:`simulate_live` streamed the true pose already.
     """
     estimates = list(estimates)
     check_filter_names(estimates)
@@ -330,13 +336,15 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None
     _log_fov(rec, fov, range_limits)
 
     # true pose and mast at truth_rate_hz
-    idx = decimate_indices(run.truth_t, truth_rate_hz)
-    t = run.truth_t[idx]
-    rec.send_columns("world/truth/rover", _times(t),
-                     rr.Transform3D.columns(translation=run.truth_pos[idx], quaternion=_xyzw(run.truth_quat[idx])))
-    rec.send_columns("world/truth/rover/mast", _times(t),
-                     rr.Transform3D.columns(translation=np.tile(np.asarray(run.geometry.mast_offset, float), (len(idx), 1)),
-                                            quaternion=_mast_quats(run.truth_mast[idx])))
+    idx = decimate_indices(run.truth_t, truth_rate_hz) if truth_series else np.zeros(0, dtype=int)
+    if len(idx):
+        t = run.truth_t[idx]
+        rec.send_columns("world/truth/rover", _times(t),
+                         rr.Transform3D.columns(translation=run.truth_pos[idx], quaternion=_xyzw(run.truth_quat[idx])))
+        rec.send_columns("world/truth/rover/mast", _times(t),
+                         rr.Transform3D.columns(translation=np.tile(np.asarray(run.geometry.mast_offset, float),
+                                                                    (len(idx), 1)),
+                                                quaternion=_mast_quats(run.truth_mast[idx])))
     counts["truth_transforms"] = len(idx)
 
     # camera readings as rays from the true camera position
@@ -432,24 +440,34 @@ def _log_estimate(rec, run, est, color, first_seen) -> None:
     rec.send_columns(f"{base}/rover", _times(t),
                      rr.Transform3D.columns(translation=pose[:, :3], quaternion=_xyzw(euler_to_quat(pose[:, 3:6]))))
 
-    # position 3-sigma ellipsoid and the landmark map at camera frames
+    # the position 3-sigma ellipsoid with the body, at every step
+    cov = np.r_[est.pose_cov[:1], est.pose_cov] if lead else est.pose_cov
+    half, quat = covariance_ellipsoids(cov[:, :3, :3])
+    rec.send_columns(f"{base}/pose_sigma3", _times(t),
+                     rr.Ellipsoids3D.columns(centers=pose[:, :3], half_sizes=half, quaternions=quat))
+    rec.log(f"{base}/pose_sigma3", rr.Ellipsoids3D.from_fields(colors=[color], line_radii=[0.02],
+                                                                 fill_mode=rr.components.FillMode.MajorWireframe),
+            static=True)
+    # the landmark map at camera frames, and at the last step the filter's final map
     frames = np.asarray(run.cam_t, dtype=float)
     frames = frames[frames <= est.t[-1] + 1e-9]
     if len(frames):
-        k = np.clip(np.searchsorted(est.t, frames - 1e-9), 0, K - 1)
-        half, quat = covariance_ellipsoids(est.pose_cov[k, :3, :3])
-        rec.send_columns(f"{base}/pose_sigma3", _times(frames),
-                         rr.Ellipsoids3D.columns(centers=est.pose[k, :3], half_sizes=half, quaternions=quat))
-        rec.log(f"{base}/pose_sigma3", rr.Ellipsoids3D.from_fields(colors=[color], line_radii=[0.02],
-                                                                     fill_mode=rr.components.FillMode.MajorWireframe),
-                static=True)
         ids, pos, lhalf, lquat, rows, n = _map_at_frames(est, frames, first_seen)
-        if len(ids):
-            rec.send_columns(f"{base}/landmarks", _times(frames),
-                             rr.Points3D.columns(positions=pos[rows], labels=[str(j) for j in ids[rows]]).partition(n))
-            rec.send_columns(f"{base}/landmarks/sigma3", _times(frames),
-                             rr.Ellipsoids3D.columns(centers=pos[rows], half_sizes=lhalf[rows],
-                                                     quaternions=lquat[rows]).partition(n))
+        times, labels = frames, ids[rows]
+        pos, lhalf, lquat = pos[rows], lhalf[rows], lquat[rows]
+        final = np.asarray(est.landmark_ids, dtype=int)
+        if len(final):
+            if est.t[-1] <= frames[-1] + 1e-9:  # the last frame is the last step: its map is the final one
+                keep = len(rows) - n[-1]
+                pos, lhalf, lquat, labels, n, times = pos[:keep], lhalf[:keep], lquat[:keep], labels[:keep], n[:-1], times[:-1]
+            fhalf, fquat = covariance_ellipsoids(np.asarray(est.landmark_cov))
+            pos, lhalf, lquat = np.r_[pos, est.landmark_pos], np.r_[lhalf, fhalf], np.r_[lquat, fquat]
+            labels, n, times = np.r_[labels, final], np.r_[n, len(final)], np.r_[times, est.t[-1]]
+        if len(labels):
+            rec.send_columns(f"{base}/landmarks", _times(times),
+                             rr.Points3D.columns(positions=pos, labels=[str(j) for j in labels]).partition(n))
+            rec.send_columns(f"{base}/landmarks/sigma3", _times(times),
+                             rr.Ellipsoids3D.columns(centers=pos, half_sizes=lhalf, quaternions=lquat).partition(n))
             rec.log(f"{base}/landmarks", rr.Points3D.from_fields(radii=[0.15], colors=[color], show_labels=False),
                     static=True)
             rec.log(f"{base}/landmarks/sigma3",
