@@ -23,7 +23,10 @@ class EkfSettings:
     speed_sd: float = 0.05  # m/s, floor on the encoder-speed SD (wheel slip, see motion.py)
     slip_fraction: float = 0.1  # extra speed SD per unit |v| (slip grows with speed)
     process_pos_sd: float = 0.002  # m/sqrt(s), random-walk process noise on position
-    process_ang_sd: float = 1e-4  # rad/sqrt(s), random-walk process noise on attitude
+    # rad/sqrt(s), random-walk process noise on attitude: the gyro's own noise is the
+    # attitude's input noise already; 1e-4 had been the largest term of the attitude
+    # covariance (its NEES 1.2 of 3 over 20 worlds), 1e-5 leaves it consistent (README, Table 2)
+    process_ang_sd: float = 1e-5
     init_pos_sd: float = 1e-3  # m, SD of the (known) initial position
     init_ang_sd: float = 1e-4  # rad, SD of the (known) initial attitude
     gate_probability: float | None = 0.999  # chi-square gate on the NIS; None: no gate
