@@ -36,9 +36,14 @@ def code_files() -> list:
 
 @functools.cache
 def code_digest() -> str:
-    """SHA-256 (hex) over the paths and bytes of :func:`code_files`: equal in two
-    checkouts of one commit wherever they are, different after any edit to them. Read
-    once per process (what a process runs is what it imported first)."""
+    """:func:`read_code_digest`, read once per process (what a process runs is what it
+    imported first)."""
+    return read_code_digest()
+
+
+def read_code_digest() -> str:
+    """SHA-256 (hex) over the paths and bytes of :func:`code_files`, read now: equal in two
+    checkouts of one commit wherever they are, different after any edit to them."""
     digest = hashlib.sha256()
     for rel in code_files():
         digest.update(rel.as_posix().encode() + b"\0")

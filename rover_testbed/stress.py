@@ -42,7 +42,7 @@ from .atomic import atomic_path, check_writable, write_together
 from .errors import InputError, OutputError
 from .pool import in_workers
 from .progress import progress_bar
-from .provenance import code_digest, git_commit, numpy_version
+from .provenance import code_digest, git_commit, numpy_version, read_code_digest
 from .sim import mujoco_version
 from .table2 import FILTER_NAMES, format_number, mc_nees, run_seed
 from .terrain import heightmap_digest
@@ -193,7 +193,7 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
     raises stops it too, named with the case (with ``keep_going``, the case is ``failed``
     with its message instead), and so does a heightmap file whose SHA-256 is no longer
     ``heightmap_sha256`` (the plan's), or a checkout whose code is not ``code_sha256``'s
-    (edited since the run started: a worker reads its code when it starts)."""
+    (edited since the run started: its files are read again for every case)."""
     from .errors import UserFilterFailed
     from .slam import use_filter
 
@@ -203,7 +203,7 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
         raise InputError(f"terrain.heightmap '{scenario.terrain.heightmap}' changed since this stress test started "
                          f"(its plan holds SHA-256 {heightmap_sha256[:12]}...); put the old file back to finish it, "
                          "or use another folder")
-    if code_sha256 is not None and code_digest() != code_sha256:
+    if code_sha256 is not None and read_code_digest() != code_sha256:  # read now: models/ are read per case
         raise InputError("rover-testbed's code (its .py files, models/, terrains/) changed since this stress test "
                          "started; check out the code it was made with to finish it, or use another folder")
     world = seed if new_worlds else scenario.world_seed

@@ -26,7 +26,7 @@ def _tree(root):
 def digest_of(monkeypatch):
     def digest(root):
         monkeypatch.setattr(provenance, "REPO_ROOT", root)
-        return provenance.code_digest.__wrapped__()  # uncached: the process's own is cached
+        return provenance.read_code_digest()  # uncached: the process's own is cached
     return digest
 
 
@@ -62,7 +62,7 @@ def test_the_commit_is_none_outside_a_git_checkout(tmp_path, monkeypatch):
 
 
 def test_this_checkouts_hash_is_cached_and_matches_its_files():
-    assert provenance.code_digest() == provenance.code_digest.__wrapped__()
+    assert provenance.code_digest() == provenance.read_code_digest()
     names = {p.as_posix() for p in provenance.code_files()}
     assert {"rover_testbed/provenance.py", "models/rover.xml", "terrains/rough.toml"} <= names
     assert not any("__pycache__" in n for n in names)

@@ -117,30 +117,27 @@ def test_another_plan_in_the_folder_is_refused(whole, tmp_path, capsys):
     assert "scenario (duration_s 10.0 there, 11.0 here);" in err
 
 
-def test_a_node_with_another_mujoco_does_not_join_the_folder(whole, tmp_path, capsys, monkeypatch):
-    """The same seeds give other trajectories on another MuJoCo release: its cases are not mixed in."""
-    plan = json.loads((whole / "plan.json").read_text())
+@pytest.mark.parametrize("patched, key, name, why", [
+    ("mujoco_version", "mujoco", "MuJoCo", "another MuJoCo release simulates other trajectories"),
+    # numpy's Generator keeps its streams only within a release
+    ("numpy_version", "numpy", "numpy", "another numpy release may draw other noise"),
+])
+def test_a_node_with_another_release_does_not_join_the_folder(whole, capsys, monkeypatch, patched, key, name, why):
+    """The same seeds give other trajectories on another MuJoCo, other noise on another
+    numpy: its cases are not mixed in."""
     import mujoco
 
-    assert plan["mujoco"] == mujoco.__version__
-    monkeypatch.setattr(stress_mod, "mujoco_version", lambda: "2.0.0")
-    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
-    assert f'MuJoCo version (there: "{mujoco.__version__}", here: "2.0.0"); another MuJoCo release' in err
-    assert err.endswith(f"use another folder, or a venv with MuJoCo {mujoco.__version__}")
-
-
-def test_a_node_with_another_numpy_does_not_join_the_folder(whole, capsys, monkeypatch):
-    """numpy's Generator keeps its streams only within a release: another may draw other noise."""
     plan = json.loads((whole / "plan.json").read_text())
-    assert plan["numpy"] == np.__version__
-    monkeypatch.setattr(stress_mod, "numpy_version", lambda: "1.0.0")
+    assert (plan["mujoco"], plan["numpy"]) == (mujoco.__version__, np.__version__)
+    monkeypatch.setattr(stress_mod, patched, lambda: "1.0.0")
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
-    assert f'numpy version (there: "{np.__version__}", here: "1.0.0"); another numpy release may draw other noise' in err
-    assert err.endswith(f"use another folder, or a venv with numpy {np.__version__}")
-    monkeypatch.setattr(stress_mod, "mujoco_version", lambda: "2.0.0")
+    assert f'{name} version (there: "{plan[key]}", here: "1.0.0"); {why}' in err
+    assert err.endswith(f"use another folder, or a venv with {name} {plan[key]}")
+    other = "numpy_version" if patched == "mujoco_version" else "mujoco_version"
+    monkeypatch.setattr(stress_mod, other, lambda: "1.0.0")  # both: both said
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
     assert "another MuJoCo release simulates other trajectories and another numpy release may draw other noise" in err
-    assert err.endswith(f"a venv with MuJoCo {plan['mujoco']} and numpy {np.__version__}")
+    assert err.endswith(f"a venv with MuJoCo {plan['mujoco']} and numpy {plan['numpy']}")
 
 
 def test_a_checkout_with_other_code_does_not_join_the_folder(whole, tmp_path, capsys, monkeypatch):
@@ -165,7 +162,7 @@ def test_a_checkout_with_other_code_does_not_join_the_folder(whole, tmp_path, ca
     assert err.endswith("use another folder, or the options it was made with and rover-testbed's code as it was "
                         "(commit 0123456789ab)")
     with pytest.raises(InputError, match="rover-testbed's code .* changed since this stress test started"):
-        stress_mod.run_case(load_scenario("flat"), 1, ["ekf"], code_sha256=plan["code_sha256"])
+        stress_mod.run_case(load_scenario("flat"), 1, ["ekf"], code_sha256="0" * 64)  # the files now are not those
 
 
 def test_a_folder_of_a_version_that_did_not_record_mujoco_still_reports_and_is_not_extended(whole, tmp_path, capsys):
