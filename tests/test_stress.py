@@ -454,6 +454,26 @@ def test_the_same_heightmap_at_another_path_joins_the_folder(tmp_path, capsys):
     assert "scenario (duration_s 2.0 there, 3.0 here);" in err and "terrain.heightmap" not in err
 
 
+def test_a_plan_being_written_by_another_process_is_waited_for(whole, tmp_path):
+    """Where the file system has no hard links, a starting shard makes plan.json empty and
+    then writes it: one starting at that moment reads it once written, not as broken."""
+    import threading
+
+    folder = tmp_path / "racing"
+    folder.mkdir()
+    (folder / "plan.json").write_text("")
+    text = (whole / "plan.json").read_text()
+    writer = threading.Timer(0.3, lambda: (folder / "plan.json").write_text(text))
+    writer.start()
+    try:
+        assert stress_mod._read_plan_written(folder)["id"] == json.loads(text)["id"]
+    finally:
+        writer.join()
+    (folder / "plan.json").write_text("{not json")
+    with pytest.raises(InputError, match="not valid JSON"):  # one that stays broken is said so, after the wait
+        stress_mod._read_plan_written(folder, wait_s=0.2)
+
+
 def test_cases_without_a_plan_are_not_taken_over(whole, tmp_path, capsys):
     """A folder whose plan.json went (deleted, not copied): a run of other options must not
     write its own plan there, which would make every case another plan's."""
