@@ -523,6 +523,10 @@ def cmd_figures(args):
     written = write_figures(run, estimates, args.out)
     for path in written:
         print(f"wrote {path}")
+    for est in estimates:
+        if not len(est.t):  # it stopped before its first step: nothing over time to draw
+            print(f"no fig07 / fig08 for '{est.filter_name}': its Estimates have no steps"
+                  + (f" (it diverged: {est.message})" if est.diverged else ""))
     for path in remove_stale_figures(args.out, written):
         print(f"removed {path} (of a filter not in this call)")
 

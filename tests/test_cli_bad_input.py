@@ -541,6 +541,23 @@ def test_table2_with_a_filter_that_diverges_at_once(tmp_path, monkeypatch, name)
     assert "nan" not in (out / "table2.md").read_text()
 
 
+def test_figures_say_which_they_leave_out_for_estimates_without_steps(files, tmp_path, monkeypatch, capsys):
+    from rover_testbed.slam import FILTERS
+    from rover_testbed.slam.ekf_core import FilterDiverged
+
+    def boom(self, *args, **kwargs):
+        raise FilterDiverged("covariance not finite")
+
+    monkeypatch.setattr(FILTERS["ekf"], "predict", boom)
+    est = tmp_path / "gone.npz"
+    assert main(["slam", str(files["run"]), "--filter", "ekf", "--out", str(est), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["figures", str(files["run"]), str(est), "--out", str(tmp_path / "f")]) == 0
+    out = capsys.readouterr().out
+    assert "no fig07 / fig08 for 'ekf': its Estimates have no steps (it diverged: " in out
+    assert not list((tmp_path / "f").glob("fig07*"))
+
+
 def test_table2_says_which_scenario_and_starts_at_its_seed(tmp_path):
     p = tmp_path / "s.toml"
     p.write_text('name = "mine"\nseed = 7\nduration_s = 4.0\n[terrain]\npreset = "flat"\n')

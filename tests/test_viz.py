@@ -77,6 +77,25 @@ def free_port() -> int:
 
 # -- the recording ---------------------------------------------------------------------------
 
+def test_a_diverged_filter_is_said_so_and_the_nees_bounds_come_once(short, tmp_path):
+    import copy
+
+    run, est = short
+    gone = copy.deepcopy(est)
+    gone.filter_name, gone.diverged, gone.message = "gone", True, "pose covariance not finite"
+    data = read_rrd(record(run, [est, gone], tmp_path / "r.rrd"))
+    ((text,),), t = column(data, "/status", "TextLog:text")
+    assert text == f"gone diverged at {est.t[-1]:.1f} s and stopped there: pose covariance not finite"
+    assert t[0] == pytest.approx(est.t[-1])
+    from rover_testbed.metrics import nees_bounds
+
+    rows, t = column(data, "/plots/pose_nees/chi2_95", "Scalars:scalars")
+    np.testing.assert_allclose(rows, [nees_bounds(6)] * 2)
+    assert t.tolist() == pytest.approx([est.t[0], est.t[-1]])
+    rows, _ = column(data, "/plots/pose_nees/ekf", "Scalars:scalars")
+    assert all(len(r) == 1 for r in rows)  # the NEES alone: the bounds are the shared entity's
+
+
 def test_a_run_ending_between_frames_gets_the_final_map_at_its_last_step(tmp_path):
     run = simulate(scenario(duration_s=21.0))  # frames every 2 s up to 20 s, steps to 21 s
     est = run_filter(run, "ekf")

@@ -96,7 +96,7 @@ from .settings import MAX_SETTING, build_settings, check_period, make_settings
 
 NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
 # the recording's own entities under world/ (viz/recording.py): a filter's would overwrite them
-RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planned_path"})
+RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planned_path", "chi2_95"})
 
 
 @dataclasses.dataclass(frozen=True)

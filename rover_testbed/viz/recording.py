@@ -29,7 +29,9 @@ Entity paths (S = static, T = on ``sim_time``)::
     world/<filter>/landmarks/sigma3        T  Ellipsoids3D, 3-sigma, as the landmarks
     plots/position_error_m/{x,y,z}/<filter>            T  Scalars [error, +3 sigma, -3 sigma]
     plots/attitude_error_deg/{roll,pitch,yaw}/<filter> T  Scalars [error, +3 sigma, -3 sigma]
-    plots/pose_nees/<filter>               T  Scalars [NEES, lower, upper bound]
+    plots/pose_nees/<filter>               T  Scalars, the pose NEES
+    plots/pose_nees/chi2_95                T  Scalars [lower, upper 95 % bound], once for all filters
+    status                                 T  TextLog: a filter that diverged, when and why
     plots/state_size/<filter>              T  Scalars [landmarks_in_state, features_added]
     plots/step_time_ms/<filter>            T  Scalars
 
@@ -269,7 +271,8 @@ def make_blueprint(camera_images: bool = False) -> rrb.Blueprint:
     nees = rrb.TimeSeriesView(origin="plots/pose_nees", name="pose NEES (6 dof) and 95% bounds")
     state = rrb.TimeSeriesView(origin="plots/state_size", name="landmarks in state / features added")
     cost = rrb.TimeSeriesView(origin="plots/step_time_ms", name="wall time per step (ms)")
-    lower = [nees, state, cost]
+    status = rrb.TextLogView(origin=STATUS_ENTITY, name="filter status")
+    lower = [nees, state, cost, status]
     if camera_images:
         lower.insert(0, rrb.Spatial2DView(origin=IMAGE_ENTITY, name="mast camera"))
     view3d = rrb.Spatial3DView(origin="world", name="world (truth green, filters coloured)")
@@ -355,10 +358,46 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None
     for i, est in enumerate(estimates):
         _log_estimate(rec, run, est, filter_color(i), first_seen)
     counts["filters"] = len(estimates)
+    _log_nees_bounds(rec, estimates)
+    counts["diverged"] = _log_divergences(rec, estimates)
 
     if images is not None:
         counts["images"] = log_camera_images(rec, run, images=images)
     return counts
+
+
+NEES_BOUNDS_ENTITY = "plots/pose_nees/chi2_95"
+STATUS_ENTITY = "status"
+
+
+def _log_nees_bounds(rec, estimates) -> None:
+    """The pose NEES's chi-square 95 % bounds, once for every filter (they share them), as
+    two flat lines over the filters' time span."""
+    from ..metrics import nees_bounds
+
+    spans = [(e.t[0], e.t[-1]) for e in estimates if len(e.t)]
+    if not spans:
+        return
+    t = np.array([min(a for a, _ in spans), max(b for _, b in spans)])
+    lo, hi = nees_bounds(6)
+    rec.send_columns(NEES_BOUNDS_ENTITY, _times(t), rr.Scalars.columns(scalars=np.array([[lo, hi], [lo, hi]])))
+    rec.log(NEES_BOUNDS_ENTITY, rr.SeriesLines(colors=[(128, 128, 128), (128, 128, 128)], widths=[1.0, 1.0],
+                                                names=["lower 95% (χ²(6))", "upper 95% (χ²(6))"]), static=True)
+
+
+def _log_divergences(rec, estimates) -> int:
+    """A line in the recording's log (``status``) at the last step of each filter that
+    diverged, with its message, so that a frozen estimate is not taken for a still one;
+    returns how many."""
+    gone = [e for e in estimates if e.diverged]
+    for e in gone:
+        at = float(e.t[-1]) if len(e.t) else 0.0
+        rec.set_time(TIMELINE, duration=at)
+        rec.log(STATUS_ENTITY, rr.TextLog(f"{e.filter_name} diverged at {at:.1f} s and stopped there: {e.message}",
+                                          level=rr.TextLogLevel.ERROR))
+    if gone:
+        rec.reset_time()
+    return len(gone)
 
 
 def landmark_first_seen(run) -> np.ndarray:
@@ -493,11 +532,8 @@ def log_error_series(rec, run, est, color) -> None:
         rec.log(path, rr.SeriesLines(colors=[color, faded, faded], widths=[1.5, 1.0, 1.0],
                                      names=[f"{name}", f"{name} +3σ", f"{name} −3σ"]), static=True)
     nees = np.where(np.isfinite(pe.nees), pe.nees, np.nan)
-    lo, hi = pe.nees_bounds
-    rec.send_columns(f"plots/pose_nees/{name}", _times(t),
-                     rr.Scalars.columns(scalars=np.column_stack([nees, np.full(len(t), lo), np.full(len(t), hi)])))
-    rec.log(f"plots/pose_nees/{name}", rr.SeriesLines(colors=[color, faded, faded], widths=[1.5, 1.0, 1.0],
-                                                      names=[f"{name} NEES", f"{name} lower 95%", f"{name} upper 95%"]),
+    rec.send_columns(f"plots/pose_nees/{name}", _times(t), rr.Scalars.columns(scalars=nees))
+    rec.log(f"plots/pose_nees/{name}", rr.SeriesLines(colors=[color], widths=[1.5], names=[f"{name} NEES"]),
             static=True)
     rec.send_columns(f"plots/state_size/{name}", _times(t),
                      rr.Scalars.columns(scalars=np.column_stack([est.landmarks_in_state, est.features_added]).astype(float)))
