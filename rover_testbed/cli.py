@@ -660,8 +660,8 @@ def _note_missing_seeds(seeds, shown: int = 10) -> None:
     if gaps:
         more = f" and {len(gaps) - shown} more" if len(gaps) > shown else ""
         print(f"note: no case of seed{'s' if len(gaps) > 1 else ''} {', '.join(map(str, gaps[:shown]))}{more} "
-              f"(between {min(have)} and {max(have)}): a shard that did not finish? Rerun it with the options it was "
-              "given; the report is of the cases there are", file=sys.stderr)
+              f"(between {min(have)} and {max(have)}): a shard that did not finish, or seeds no run asked for? The "
+              "report is of the cases there are", file=sys.stderr)
 
 
 def _plural(n: int, word: str) -> str:

@@ -13,11 +13,13 @@ from concurrent.futures.process import BrokenProcessPool
 from .errors import WorkerDied
 
 
-def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str = "case", resumes: bool = False):
+def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str = "case", resumes: bool = False,
+               describe=None):
     """Yield ``func(w)`` for every ``w`` of ``work`` from ``jobs`` worker processes: in the
     order of ``work``, or as they finish (``ordered=False``). ``what`` names one piece of
     work in the message of a worker's death; ``resumes``: the caller keeps what finished,
-    so rerunning resumes (the message says so).
+    so rerunning resumes (the message says so); ``describe(w)``: names a piece of work, for
+    the message of a death with one worker, where the piece in hand is known.
 
     The workers ignore Ctrl-C (SIGINT reaches the whole process group): the parent alone
     handles it, and however the iteration ends (done, an error, Ctrl-C, SIGTERM, the
@@ -45,7 +47,9 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
             try:
                 result = future.result()
             except BrokenProcessPool:
-                raise WorkerDied(_death_message(workers, what, resumes, jobs)) from None
+                lost = [w for f, w in zip(futures, work) if not f.done() or f.exception() is not None]
+                in_hand = describe(lost[0]) if jobs == 1 and lost and describe is not None else None
+                raise WorkerDied(_death_message(workers, what, resumes, jobs, in_hand)) from None
             yield result
         finished = True
     finally:
@@ -69,7 +73,7 @@ def _processes_of(executor) -> list:
     return list((getattr(executor, "_processes", None) or {}).values())
 
 
-def _death_message(workers, what: str, resumes: bool, jobs: int = 2) -> str:
+def _death_message(workers, what: str, resumes: bool, jobs: int = 2, in_hand: str | None = None) -> str:
     # the executor's thread reaps the workers (and stops the rest by SIGTERM) and sets
     # their exit codes as it does: wait for those a moment, rather than racing it to reap
     deadline = time.monotonic() + 2.0
@@ -88,7 +92,8 @@ def _death_message(workers, what: str, resumes: bool, jobs: int = 2) -> str:
     kept = f"the {what}s finished so far are kept, so rerunning resumes; " if resumes else ""
     rerun = ("rerun the command" if jobs == 1 else  # one worker: its error, if it had one, would have come back
              f"rerun the command, with --jobs 1 to see the failing {what}'s own error")
-    return f"a worker process died{how} before every {what} was done; {kept}{rerun}"
+    during = f" on {in_hand}" if in_hand else f" before every {what} was done"
+    return f"a worker process died{how}{during}; {kept}{rerun}"
 
 
 def _ignore_interrupts(parent: int | None = None) -> None:

@@ -2,7 +2,7 @@
 
 The package version alone does not tell two checkouts apart (it changes with releases,
 not commits), so results that are meant to be combined across processes and machines
-(a stress test's cases) also record :func:`code_digest`, a hash of every file of the
+(a stress test's cases) also record :func:`code_digest`, a hash of the files of the
 checkout that can change a Run or a filter's estimates, and numpy's version: numpy's
 ``Generator`` keeps its random streams only within a release ("no compatibility
 guarantee" across feature releases, NEP 19), so another numpy may draw other noise from
@@ -18,8 +18,10 @@ import subprocess
 from .paths import REPO_ROOT
 
 # what a result is made of: the package's Python modules, the MJCF models and the terrain
-# presets (scenarios/ is not: a stress plan holds the scenario it runs, resolved)
+# presets (scenarios/ is not: a stress plan holds the scenario it runs, resolved; nor is
+# viz/, which draws results and makes none)
 CODE_PARTS = (("rover_testbed", "*.py"), ("models", "*"), ("terrains", "*"))
+NOT_CODE = ("rover_testbed/viz",)
 
 
 def code_files() -> list:
@@ -29,7 +31,8 @@ def code_files() -> list:
     for folder, pattern in CODE_PARTS:
         for path in (REPO_ROOT / folder).rglob(pattern):
             rel = path.relative_to(REPO_ROOT)
-            if path.is_file() and not any(p.startswith(".") or p == "__pycache__" for p in rel.parts):
+            if (path.is_file() and not any(p.startswith(".") or p == "__pycache__" for p in rel.parts)
+                    and not any(rel.as_posix().startswith(part + "/") for part in NOT_CODE)):
                 files.append(rel)
     return sorted(files, key=lambda p: p.as_posix())
 
@@ -42,12 +45,13 @@ def code_digest() -> str:
 
 
 def read_code_digest() -> str:
-    """SHA-256 (hex) over the paths and bytes of :func:`code_files`, read now: equal in two
-    checkouts of one commit wherever they are, different after any edit to them."""
+    """SHA-256 (hex) over the paths and bytes of :func:`code_files`, read now, with CRLF line
+    ends read as LF (a checkout with git's autocrlf): equal in two checkouts of one commit
+    wherever they are, different after any edit to them."""
     digest = hashlib.sha256()
     for rel in code_files():
         digest.update(rel.as_posix().encode() + b"\0")
-        digest.update(hashlib.sha256((REPO_ROOT / rel).read_bytes()).digest())
+        digest.update(hashlib.sha256((REPO_ROOT / rel).read_bytes().replace(b"\r\n", b"\n")).digest())
     return digest.hexdigest()
 
 

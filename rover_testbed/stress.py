@@ -90,7 +90,7 @@ _IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "version": "package version",
                    "mujoco": "MuJoCo version", "filter_sources": "your filters' code",
                    "heightmap_sha256": "the heightmap file's contents",
-                   "code_sha256": "rover-testbed's code (its .py files, models/, terrains/)",
+                   "code_sha256": "rover-testbed's code (its .py files but viz/, models/, terrains/)",
                    "numpy": "numpy version"}
 # identity keys that every new plan holds but folders of earlier versions lack
 _RECORDED_SINCE = ("mujoco", "code_sha256", "numpy")
@@ -154,9 +154,10 @@ def plan_id(plan: dict) -> str:
 
 
 def _identity(plan: dict) -> dict:
-    """What :func:`plan_id` hashes: the plan's identity keys, a heightmap's path left out."""
+    """What :func:`plan_id` hashes: the plan's identity keys, a heightmap's path left out
+    (by plans that hold the code's hash, made since; an older plan's id has the path in)."""
     identity = {k: plan[k] for k in _IDENTITY if k in plan or k not in _LATER_KEYS}
-    if "heightmap_sha256" in identity:
+    if "heightmap_sha256" in identity and "code_sha256" in identity:
         identity["scenario_toml"] = _without_heightmap_path(identity["scenario_toml"])
     return identity
 
@@ -204,8 +205,9 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
                          f"(its plan holds SHA-256 {heightmap_sha256[:12]}...); put the old file back to finish it, "
                          "or use another folder")
     if code_sha256 is not None and read_code_digest() != code_sha256:  # read now: models/ are read per case
-        raise InputError("rover-testbed's code (its .py files, models/, terrains/) changed since this stress test "
-                         "started; check out the code it was made with to finish it, or use another folder")
+        raise InputError("rover-testbed's code (its .py files but viz/, models/, terrains/) changed since this "
+                         "stress test started; check out the code it was made with to finish it, or use another "
+                         "folder")
     world = seed if new_worlds else scenario.world_seed
     case = {"seed": int(seed), "world_seed": int(world)}
     try:
@@ -276,6 +278,9 @@ def claim_folder(folder, plan: dict) -> None:
     theirs = _read_plan_written(folder)
     if theirs["id"] != plan["id"]:
         a, b = _identity(theirs), _identity(plan)
+        if isinstance(a["scenario_toml"], dict) or isinstance(b["scenario_toml"], dict):  # a heightmap: by contents
+            a["scenario_toml"], b["scenario_toml"] = (_without_heightmap_path(theirs["scenario_toml"]),
+                                                      _without_heightmap_path(plan["scenario_toml"]))
         keys = [k for k in _IDENTITY if (k in a) != (k in b) or a.get(k) != b.get(k)]
         differ = [_IDENTITY_WORDS[k] + (_what_differs(a[k], b[k], k) if k in a and k in b
                                         else f" (there: {_recorded(theirs, k)}, here: {_recorded(plan, k)})")
@@ -335,7 +340,7 @@ def _recorded(plan: dict, key: str) -> str:
     if key == "filter_sources":  # the filters, not their hashes
         return ", ".join(plan[key]) if key in plan else "none"
     if key in plan:
-        return json.dumps(plan[key])
+        return f"SHA-256 {plan[key][:12]}..." if key.endswith("_sha256") else json.dumps(plan[key])
     return "not recorded"
 
 
@@ -523,7 +528,8 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
         # a user's filter runs in a worker even with one job: code that ends its process
         # (os._exit, a crash in a C extension) is then a worker's death, said so, not a silent exit 0
         if (jobs > 1 and len(work) > 1) or (specs and work):
-            for case in in_workers(_run_case_unless_done, work, min(jobs, len(work)), ordered=False, resumes=True):
+            for case in in_workers(_run_case_unless_done, work, min(jobs, len(work)), ordered=False, resumes=True,
+                                   describe=lambda w: f"the case of seed {w[2]}"):
                 ran += _save_case(folder, case, plan, bar)
         else:
             for args in work:

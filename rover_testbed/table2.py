@@ -198,9 +198,13 @@ def to_markdown(table: dict) -> str:
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     out = ["# Table 2, side by side", "",
            f"Scenario `{table.get('scenario', 'paper')}`, {table.get('duration_s', 400.0):g} s, "
-           f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of sensor noise"
-           + (" and world" if table.get("new_worlds") else "") + f" ({table['seeds'][0]}..{table['seeds'][-1]}"
-           + ("; every noise is off, so every seed gives the same Run" if table.get("no_noise") else "") + "); "
+           f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of "
+           + {(False, False): "sensor noise", (False, True): "sensor noise and world", (True, False): "sensor noise",
+              (True, True): "the world"}[(bool(table.get("no_noise")), bool(table.get("new_worlds")))]
+           + f" ({table['seeds'][0]}..{table['seeds'][-1]}"
+           + ("; every noise is off, so every seed gives the same Run"
+              if table.get("no_noise") and not table.get("new_worlds") else
+              "; every noise is off" if table.get("no_noise") else "") + "); "
            "our cells are median / worst over the seeds. Times: "
            + (f"the best of {runs} interleaved runs per filter and seed. " if (runs := table.get("timing_runs", 1)) > 1
               else "one run per filter and seed. ")

@@ -5,6 +5,7 @@ import dataclasses
 import hashlib
 import json
 import re
+import sys
 import textwrap
 
 import numpy as np
@@ -357,16 +358,18 @@ def test_a_package_beside_it_is_part_of_its_code_and_runs_from_the_bytes_hashed(
     (folder / "mylib_pk" / "inner" / "__init__.py").write_text("")
     (folder / "mylib_pk" / "inner" / "gain.py").write_text("SCALE = 3.0\n")
     (folder / "mylib_pk" / "loose" / "notes.py").write_text("X = 1\n")
+    (folder / "mylib_pk" / "__init__.py").write_text("from .inner.gain import SCALE\nfrom .loose import notes\n")
     path = _filter_file(folder, GOOD.replace("import numpy as np", "import numpy as np\n    from mylib_pk import SCALE")
                         .replace("np.eye(6)", "SCALE * np.eye(6)"), "uses_pk.py")
     assert list(_siblings(path.read_bytes(), folder)) == ["mylib_pk", "mylib_pk.inner", "mylib_pk.inner.gain"]
     first = run_filter(short_run, f"{path}:Mine")
     assert first.pose_cov[0, 0, 0] == 3.0
+    assert sys.modules["mylib_pk.loose.notes"].X == 1  # the package's folder is its __path__: found as usual
     (folder / "mylib_pk" / "inner" / "gain.py").write_text("SCALE = 5.0\n")
     (folder / "mylib_pk" / "inner" / "__pycache__").mkdir(exist_ok=True)  # a stale cache is never read
     second = run_filter(short_run, f"{path}:Mine")
     assert second.pose_cov[0, 0, 0] == 5.0 and second.filter_source["sha256"] != first.filter_source["sha256"]
-    (folder / "mylib_pk" / "loose" / "notes.py").write_text("X = 2\n")  # not in the package: not its code
+    (folder / "mylib_pk" / "loose" / "notes.py").write_text("X = 2\n")  # a namespace folder: found, not hashed
     assert run_filter(short_run, f"{path}:Mine").filter_source == second.filter_source
 
 
@@ -897,7 +900,8 @@ def test_a_filter_that_ends_the_process_in_a_stress_case_is_a_failure_not_a_sile
     err = _fails(capsys, ["stress", "--seeds", "2", "--jobs", "1", "--filters", f"ekf,{path}:Mine", "--out",
                           str(tmp_path / "s"), "--duration", "10", "--quiet"],
                  match="a worker process died (one ended by itself, exit status 0, with work in hand")
-    assert err.endswith("the cases finished so far are kept, so rerunning resumes; rerun the command")
+    assert err.endswith("on the case of seed 0; the cases finished so far are kept, so rerunning resumes; "
+                        "rerun the command")
 
 
 def test_the_set_settings_message_is_unchanged_by_the_sources(tmp_path, capsys):

@@ -158,7 +158,7 @@ def test_a_checkout_with_other_code_does_not_join_the_folder(whole, tmp_path, ca
     assert stress_mod.read_plan(whole)["id"] == plan["id"]  # the commit is not in the identity
     monkeypatch.setattr(stress_mod, "code_digest", lambda: "f" * 64)
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), *SHORT], match="another plan")
-    assert f"rover-testbed's code (its .py files, models/, terrains/) (SHA-256 there {plan['code_sha256'][:12]}..., here ffffffffffff...)" in err
+    assert f"rover-testbed's code (its .py files but viz/, models/, terrains/) (SHA-256 there {plan['code_sha256'][:12]}..., here ffffffffffff...)" in err
     assert err.endswith("use another folder, or the options it was made with and rover-testbed's code as it was "
                         "(commit 0123456789ab)")
     with pytest.raises(InputError, match="rover-testbed's code .* changed since this stress test started"):
@@ -474,6 +474,32 @@ def test_a_plan_being_written_by_another_process_is_waited_for(whole, tmp_path):
         stress_mod._read_plan_written(folder, wait_s=0.2)
 
 
+def test_a_heightmap_plan_of_an_earlier_version_still_reports(tmp_path, capsys):
+    """Plans made before the code's hash was in them hashed the heightmap's path into their
+    id: their rule is kept for them, so such a folder still reports (and takes no new cases)."""
+    np.save(tmp_path / "h.npy", np.zeros((60, 60)))
+    (tmp_path / "s.toml").write_text('name = "hm"\nduration_s = 2.0\n[terrain]\nheightmap = "h.npy"\n'
+                                     '[landmarks]\ncount = 20\n')
+    folder = tmp_path / "st"
+    base = ["stress", "--scenario", str(tmp_path / "s.toml"), "--filters", "ekf", "--out", str(folder), "--quiet"]
+    assert main(base + ["--seeds", "1"]) == 0
+    plan = json.loads((folder / "plan.json").read_text())
+    for key in ("code_sha256", "numpy", "commit"):  # as 927c5fd wrote it, with its id rule
+        del plan[key]
+    plan["id"] = stress_mod._digest({k: plan[k] for k in stress_mod._IDENTITY
+                                     if k in plan or k not in stress_mod._LATER_KEYS})
+    plan["digest"] = stress_mod._digest({k: v for k, v in plan.items() if k != "digest"})
+    (folder / "plan.json").write_text(json.dumps(plan))
+    for path in (folder / "cases").glob("seed_*.json"):
+        path.write_text(json.dumps(dict(json.loads(path.read_text()), plan=plan["id"])))
+    assert stress_mod.read_plan(folder)["id"] == plan["id"]
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    capsys.readouterr()
+    err = _fails(capsys, base + ["--seeds", "2"], match="another plan")
+    assert "terrain.heightmap" not in err and "takes no new cases" in err
+    assert "here: SHA-256 " in err  # a hash it did not record: short
+
+
 def test_cases_without_a_plan_are_not_taken_over(whole, tmp_path, capsys):
     """A folder whose plan.json went (deleted, not copied): a run of other options must not
     write its own plan there, which would make every case another plan's."""
@@ -496,7 +522,8 @@ def test_report_only_names_the_seeds_missing_between_the_cases(whole, tmp_path, 
     (folder / "cases" / "seed_1.json").unlink()
     capsys.readouterr()
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
-    assert "note: no case of seed 1 (between 0 and 2): a shard that did not finish?" in capsys.readouterr().err
+    assert "note: no case of seed 1 (between 0 and 2): a shard that did not finish, or seeds no run asked for?" in (
+        capsys.readouterr().err)
 
 
 def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
@@ -535,7 +562,7 @@ def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
     assert main(base + ["--seeds", "2"]) == 2
     err = capsys.readouterr().err
     assert "the heightmap file's contents (there: not recorded" in err
-    assert "made before plans recorded rover-testbed's code (its .py files, models/, terrains/) and numpy version" in err
+    assert "made before plans recorded rover-testbed's code (its .py files but viz/, models/, terrains/) and numpy version" in err
     assert "takes no new cases" in err
     run_b = tmp_path / "b.npz"
     assert main(["simulate", "--scenario", str(scenario), "--out", str(run_b), "--quiet"]) == 0

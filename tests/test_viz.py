@@ -96,6 +96,18 @@ def test_a_diverged_filter_is_said_so_and_the_nees_bounds_come_once(short, tmp_p
     assert all(len(r) == 1 for r in rows)  # the NEES alone: the bounds are the shared entity's
 
 
+def test_fig9s_trace_is_the_maps_as_the_recording_draws_it(short):
+    from rover_testbed.viz.figures import map_trace_over_time
+
+    run, est = short
+    t, trace = map_trace_over_time(run, est)
+    np.testing.assert_allclose(t, run.cam_t)  # the last frame is the last step here: it takes the final map
+    first = est.seen_frame == 0
+    assert trace[0] == pytest.approx(np.trace(est.seen_cov[first], axis1=1, axis2=2).sum())
+    assert trace[-1] == pytest.approx(np.trace(est.landmark_cov, axis1=1, axis2=2).sum())
+    assert trace[1] > trace[0]  # landmarks added
+
+
 def test_a_run_ending_between_frames_gets_the_final_map_at_its_last_step(tmp_path):
     run = simulate(scenario(duration_s=21.0))  # frames every 2 s up to 20 s, steps to 21 s
     est = run_filter(run, "ekf")

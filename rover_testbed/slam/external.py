@@ -394,6 +394,7 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     sys.modules[key] = module  # before it runs: dataclasses look their module up
     try:
         exec(compile(source, str(path), "exec"), module.__dict__)
+        _import_the_rest(siblings)
     except BaseException as exc:
         del sys.modules[key]
         for name in siblings:  # half-run modules of a failed load are not kept
@@ -402,9 +403,6 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     finally:
         sys.path.remove(folder)
         sys.meta_path.remove(finder)
-    _LATER.siblings.update(siblings)
-    if siblings and _LATER not in sys.meta_path:
-        sys.meta_path.append(_LATER)
     module._rover_testbed_digest = digest  # read again once it or a module beside it changes
     return str(path), module, digest
 
@@ -491,11 +489,24 @@ def _combined_digest(source: bytes, siblings: dict) -> str:
     return hashlib.sha256("".join(parts).encode()).hexdigest()
 
 
+def _import_the_rest(siblings: dict) -> None:
+    """Import, from the bytes hashed, the top-level siblings the file did not import as it
+    ran (those it imports inside a method): later its folder is off ``sys.path``, and the
+    import would fail. One that fails here is left for that import to report."""
+    for name in siblings:
+        if "." not in name and name not in sys.modules:
+            try:
+                importlib.import_module(name)
+            except Exception:
+                for held in [n for n in sys.modules if n == name or n.startswith(name + ".")]:
+                    del sys.modules[held]
+
+
 class _HashedSiblings:
-    """A meta-path finder: a user's sibling modules are made from the bytes that were
-    hashed (not from a cached .pyc, nor from a file edited since). First on the path while
-    the user's file runs; afterwards :data:`_LATER` serves them, last on the path, to an
-    import inside a method (the file's folder is no longer on ``sys.path`` then)."""
+    """A meta-path finder, while a user's file runs: its sibling modules are made from the
+    bytes that were hashed (not from a cached .pyc, nor from a file edited since). A
+    package keeps its folder as its ``__path__``, so what is not hashed in it (a
+    compiled extension, a folder without ``__init__.py``, data files) is found as usual."""
 
     def __init__(self, siblings: dict):
         self.siblings = siblings
@@ -506,11 +517,11 @@ class _HashedSiblings:
         if name not in self.siblings:
             return None
         src = self.siblings[name]
-        return importlib.util.spec_from_loader(name, _BytesLoader(src.file, src.data), origin=src.file,
+        spec = importlib.util.spec_from_loader(name, _BytesLoader(src.file, src.data), origin=src.file,
                                                is_package=src.package)
-
-
-_LATER = _HashedSiblings({})  # every loaded filter's siblings, last on sys.meta_path: shadows no other module
+        if src.package:
+            spec.submodule_search_locations = [str(Path(src.file).parent)]
+        return spec
 
 
 class _BytesLoader:

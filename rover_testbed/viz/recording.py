@@ -433,6 +433,18 @@ def _log_readings(rec, run) -> int:
     return F
 
 
+def latest_records(est, n_frames: int):
+    """For camera frames 0 .. ``n_frames - 1``, ``{landmark id: index into est.seen_*}`` of
+    each landmark's latest record by the end of that frame (the dict is updated in place:
+    copy it to keep one)."""
+    latest, k = {}, 0
+    for f in range(n_frames):
+        while k < len(est.seen_frame) and est.seen_frame[k] <= f:
+            latest[int(est.seen_landmark[k])] = k
+            k += 1
+        yield latest
+
+
 def _map_at_frames(est, frames, first_seen):
     """A filter's landmark map at the first camera frames (times ``frames``), as rows into
     per-landmark arrays: ``(ids, pos, half_sizes, quaternions, rows, counts)``, frame f
@@ -442,11 +454,8 @@ def _map_at_frames(est, frames, first_seen):
     landmark id)."""
     if len(est.seen_frame):
         ids, pos, cov = est.seen_landmark, est.seen_pos, est.seen_cov
-        latest, rows, counts, k = {}, [], np.zeros(len(frames), dtype=np.int64), 0
-        for f in range(len(frames)):
-            while k < len(ids) and est.seen_frame[k] <= f:
-                latest[int(ids[k])] = k
-                k += 1
+        rows, counts = [], np.zeros(len(frames), dtype=np.int64)
+        for f, latest in enumerate(latest_records(est, len(frames))):
             rows.extend(latest.values())
             counts[f] = len(latest)
         rows = np.asarray(rows, dtype=np.int64)
