@@ -812,7 +812,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run nothing: rewrite the report from the cases in --out (after the shards are done)")
     p.add_argument("--keep-going", action="store_true",
                    help="a filter of yours (FILE.py:Class) that raises in a case fails that case, with its message, "
-                        "instead of stopping the run")
+                        "instead of stopping the run (with --jobs 1, also one that ends its worker process)")
     p.set_defaults(func=cmd_stress)
 
     p = sub.add_parser("scenarios", help="list the scenario and terrain presets")

@@ -25,7 +25,13 @@ class ViewerStalled(InputError):
 class WorkerDied(Exception):
     """A worker process ended without a result (killed by the out-of-memory killer, a
     crash in a library). Not bad input, so nothing names an input as its cause; the
-    command line prints it on one line and exits with status 2, as for bad input."""
+    command line prints it on one line and exits with status 2, as for bad input.
+    ``in_hand``: the piece of work it died on where that is known (one worker), else None;
+    ``how``: how it died, in words (may be empty)."""
+
+    def __init__(self, message: str, in_hand=None, how: str = ""):
+        super().__init__(message)
+        self.in_hand, self.how = in_hand, how
 
 
 class UserFilterFailed(Exception):

@@ -48,8 +48,10 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
                 result = future.result()
             except BrokenProcessPool:
                 lost = [w for f, w in zip(futures, work) if not f.done() or f.exception() is not None]
-                in_hand = describe(lost[0]) if jobs == 1 and lost and describe is not None else None
-                raise WorkerDied(_death_message(workers, what, resumes, jobs, in_hand)) from None
+                in_hand = lost[0] if jobs == 1 and lost else None  # one worker takes the work in order
+                named = describe(in_hand) if in_hand is not None and describe is not None else None
+                how = _how_it_died(workers)
+                raise WorkerDied(_death_message(how, what, resumes, jobs, named), in_hand, how.strip(" ()")) from None
             yield result
         finished = True
     finally:
@@ -73,7 +75,8 @@ def _processes_of(executor) -> list:
     return list((getattr(executor, "_processes", None) or {}).values())
 
 
-def _death_message(workers, what: str, resumes: bool, jobs: int = 2, in_hand: str | None = None) -> str:
+def _how_it_died(workers) -> str:
+    """`` (killed by SIGKILL: out of memory?)`` and the like, or ``""``."""
     # the executor's thread reaps the workers (and stops the rest by SIGTERM) and sets
     # their exit codes as it does: wait for those a moment, rather than racing it to reap
     deadline = time.monotonic() + 2.0
@@ -89,6 +92,10 @@ def _death_message(workers, what: str, resumes: bool, jobs: int = 2, in_hand: st
         how = f" (killed by {name}" + (": out of memory?" if codes[0] == -signal.SIGKILL else "") + ")"
     elif codes:
         how = f" (exit status {codes[0]})"
+    return how
+
+
+def _death_message(how: str, what: str, resumes: bool, jobs: int = 2, in_hand: str | None = None) -> str:
     kept = f"the {what}s finished so far are kept, so rerunning resumes; " if resumes else ""
     rerun = ("rerun the command" if jobs == 1 else  # one worker: its error, if it had one, would have come back
              f"rerun the command, with --jobs 1 to see the failing {what}'s own error")

@@ -39,7 +39,7 @@ import numpy as np
 
 from . import __version__
 from .atomic import atomic_path, check_writable, write_together
-from .errors import InputError, OutputError
+from .errors import InputError, OutputError, WorkerDied
 from .pool import in_workers
 from .progress import progress_bar
 from .provenance import code_digest, git_commit, numpy_version, read_code_digest
@@ -528,9 +528,7 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
         # a user's filter runs in a worker even with one job: code that ends its process
         # (os._exit, a crash in a C extension) is then a worker's death, said so, not a silent exit 0
         if (jobs > 1 and len(work) > 1) or (specs and work):
-            for case in in_workers(_run_case_unless_done, work, min(jobs, len(work)), ordered=False, resumes=True,
-                                   describe=lambda w: f"the case of seed {w[2]}"):
-                ran += _save_case(folder, case, plan, bar)
+            ran += _run_in_workers(folder, plan, work, jobs, bar, keep_going)
         else:
             for args in work:
                 ran += _save_case(folder, _run_case_unless_done(args), plan, bar)
@@ -543,6 +541,30 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     return {"report": report, "ran": ran, "already_done": len(mine) - len(todo), "shard": [k, n],
             "planned": len(seeds), "planned_done": planned_done,
             "folder_cases": len(list((Path(folder) / CASES).glob("seed_*.json")))}
+
+
+def _run_in_workers(folder, plan: dict, work: list, jobs: int, bar, keep_going: bool) -> int:
+    """Run ``work`` (``_run_case_unless_done``'s arguments) in ``jobs`` worker processes,
+    saving each case; returns the cases saved. With ``keep_going``, a worker that dies on a
+    case it is known to hold (one worker: the case in hand) fails that case (its file says
+    how it died, and deleting it retries it) and the rest go on in a new worker; otherwise,
+    and with more workers, WorkerDied stops the run."""
+    ran, left = 0, list(work)
+    while left:
+        try:
+            for case in in_workers(_run_case_unless_done, left, min(jobs, len(left)), ordered=False, resumes=True,
+                                   describe=lambda w: f"the case of seed {w[2]}"):
+                ran += _save_case(folder, case, plan, bar)
+            return ran
+        except WorkerDied as exc:
+            if not (keep_going and exc.in_hand is not None):
+                raise
+            path, scenario, seed = exc.in_hand[:3]
+            world = seed if plan["new_worlds"] else scenario.world_seed
+            ran += _save_case(folder, {"seed": int(seed), "world_seed": int(world),
+                                       "failed": f"its worker process died ({exc.how or 'without a word'})"}, plan, bar)
+            left = [w for w in left if w is not exc.in_hand and not Path(w[0]).is_file()]
+    return ran
 
 
 def _save_case(folder, case: dict | None, plan: dict, bar) -> int:

@@ -867,14 +867,20 @@ def test_stress_with_own_filter_records_its_source(tmp_path, capsys):
     assert not marker.exists()  # refused before any of the new code ran
 
 
-def test_a_filter_that_fails_in_a_stress_case_names_the_case(tmp_path, capsys):
-    marker = tmp_path / "first_case_ran"  # the cases run in seed order with one job: the second fails
-    path = _filter_file(tmp_path, GOOD.replace("def __init__(self, run, settings):\n            pass",
+def _second_case_fails(tmp_path, statement: str, name: str):
+    """A filter file whose __init__ runs ``statement`` from its second call on (the cases
+    run in seed order with one job: the second case's), marked by a file."""
+    marker = tmp_path / "first_case_ran"
+    return _filter_file(tmp_path, GOOD.replace("def __init__(self, run, settings):\n            pass",
                                                "def __init__(self, run, settings):\n"
                                                f"            if os.path.exists({str(marker)!r}):\n"
-                                               "                raise RuntimeError('only on one seed')\n"
+                                               f"                {statement}\n"
                                                f"            open({str(marker)!r}, 'w').close()")
-                        .replace("import numpy as np", "import os\n    import numpy as np"), "seedfail.py")
+                        .replace("import numpy as np", "import os\n    import numpy as np"), name)
+
+
+def test_a_filter_that_fails_in_a_stress_case_names_the_case(tmp_path, capsys):
+    path = _second_case_fails(tmp_path, "raise RuntimeError('only on one seed')", "seedfail.py")
     rc = main(["stress", "--seeds", "2", "--jobs", "1", "--filters", f"{path}:Mine", "--out", str(tmp_path / "s"),
                "--duration", "10", "--quiet"])
     err = capsys.readouterr().err
@@ -902,6 +908,19 @@ def test_a_filter_that_ends_the_process_in_a_stress_case_is_a_failure_not_a_sile
                  match="a worker process died (one ended by itself, exit status 0, with work in hand")
     assert err.endswith("on the case of seed 0; the cases finished so far are kept, so rerunning resumes; "
                         "rerun the command")
+
+
+def test_keep_going_fails_a_case_whose_worker_died_and_goes_on(tmp_path, capsys):
+    """With --keep-going (and one job, where the case in hand is known) a filter that ends
+    its process on one case fails that case, saying how, and the other cases run."""
+    path = _second_case_fails(tmp_path, "os._exit(0)", "ender2.py")
+    args = ["stress", "--seeds", "2", "--jobs", "1", "--filters", f"ekf,{path}:Mine", "--out", str(tmp_path / "s"),
+            "--duration", "10", "--quiet", "--keep-going"]
+    assert main(args) == 0
+    case = json.loads((tmp_path / "s" / "cases" / "seed_1.json").read_text())
+    assert case["failed"].startswith("its worker process died (one ended by itself, exit status 0")
+    assert "filters" in json.loads((tmp_path / "s" / "cases" / "seed_0.json").read_text())
+    assert "its worker process died" in (tmp_path / "s" / "stress.md").read_text()
 
 
 def test_the_set_settings_message_is_unchanged_by_the_sources(tmp_path, capsys):

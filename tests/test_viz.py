@@ -94,6 +94,9 @@ def test_a_diverged_filter_is_said_so_and_the_nees_bounds_come_once(short, tmp_p
     assert t.tolist() == pytest.approx([est.t[0], est.t[-1]])
     rows, _ = column(data, "/plots/pose_nees/ekf", "Scalars:scalars")
     assert all(len(r) == 1 for r in rows)  # the NEES alone: the bounds are the shared entity's
+    widths = [column(data, f"/plots/position_error_m/x/{n}", "SeriesLines:widths", "static")[0][0][0]
+              for n in ("ekf", "gone")]
+    assert widths[0] > widths[1]  # the first filter's line under the second's: coinciding curves both show
 
 
 def test_fig9s_trace_is_the_maps_as_the_recording_draws_it(short):

@@ -356,7 +356,7 @@ def log_run(rec: rr.RecordingStream, run, estimates=(), *, mesh_step: int | None
     # per-filter 3-D entities and plots
     first_seen = landmark_first_seen(run)
     for i, est in enumerate(estimates):
-        _log_estimate(rec, run, est, filter_color(i), first_seen)
+        _log_estimate(rec, run, est, filter_color(i), first_seen, series_width(i))
     counts["filters"] = len(estimates)
     _log_nees_bounds(rec, estimates)
     counts["diverged"] = _log_divergences(rec, estimates)
@@ -471,7 +471,7 @@ def _map_at_frames(est, frames, first_seen):
     return ids, np.asarray(pos), half, quat, rows, counts
 
 
-def _log_estimate(rec, run, est, color, first_seen) -> None:
+def _log_estimate(rec, run, est, color, first_seen, width: float = 1.5) -> None:
     name = est.filter_name
     base = f"world/{name}"
     K = len(est.t)
@@ -521,10 +521,16 @@ def _log_estimate(rec, run, est, color, first_seen) -> None:
             rec.log(f"{base}/landmarks/sigma3",
                     rr.Ellipsoids3D.from_fields(colors=[(*color, 200)], line_radii=[0.015],
                                                 fill_mode=rr.components.FillMode.MajorWireframe), static=True)
-    log_error_series(rec, run, est, color)
+    log_error_series(rec, run, est, color, width)
 
 
-def log_error_series(rec, run, est, color) -> None:
+def series_width(i: int) -> float:
+    """Line width of the ``i``-th filter's plots: wider under narrower, so that filters whose
+    curves coincide (the submap and body-fixed filters often do) both show, as in the figures."""
+    return 1.5 * (1.0 + 0.6 * max(0, 2 - i))
+
+
+def log_error_series(rec, run, est, color, width: float = 1.5) -> None:
     """Per-step error plots of one filter (see the module doc for the entities)."""
     name = est.filter_name
     t = est.t
@@ -538,15 +544,15 @@ def log_error_series(rec, run, est, color) -> None:
     for j, (group, axis) in enumerate([("position_error_m", a) for a in AXES] + [("attitude_error_deg", a) for a in ANGLES]):
         path = f"plots/{group}/{axis}/{name}"
         rec.send_columns(path, _times(t), rr.Scalars.columns(scalars=np.column_stack([err[:, j], s3[:, j], -s3[:, j]])))
-        rec.log(path, rr.SeriesLines(colors=[color, faded, faded], widths=[1.5, 1.0, 1.0],
+        rec.log(path, rr.SeriesLines(colors=[color, faded, faded], widths=[width, 1.0, 1.0],
                                      names=[f"{name}", f"{name} +3σ", f"{name} −3σ"]), static=True)
     nees = np.where(np.isfinite(pe.nees), pe.nees, np.nan)
     rec.send_columns(f"plots/pose_nees/{name}", _times(t), rr.Scalars.columns(scalars=nees))
-    rec.log(f"plots/pose_nees/{name}", rr.SeriesLines(colors=[color], widths=[1.5], names=[f"{name} NEES"]),
+    rec.log(f"plots/pose_nees/{name}", rr.SeriesLines(colors=[color], widths=[width], names=[f"{name} NEES"]),
             static=True)
     rec.send_columns(f"plots/state_size/{name}", _times(t),
                      rr.Scalars.columns(scalars=np.column_stack([est.landmarks_in_state, est.features_added]).astype(float)))
-    rec.log(f"plots/state_size/{name}", rr.SeriesLines(colors=[color, faded], widths=[1.5, 1.5],
+    rec.log(f"plots/state_size/{name}", rr.SeriesLines(colors=[color, faded], widths=[width, width],
                                                        names=[f"{name} landmarks in state", f"{name} features added"]),
             static=True)
     rec.send_columns(f"plots/step_time_ms/{name}", _times(t), rr.Scalars.columns(scalars=1e3 * np.asarray(est.step_wall_time)))
