@@ -205,6 +205,11 @@ def test_position_and_attitude_nees_are_reported_and_cases_from_before_them_stil
     assert set(row.strip("|").split("|")[1:]) == {" - / - / - "}, row
 
 
+def test_keep_going_without_a_filter_of_ones_own_says_it_changes_nothing(whole, capsys):
+    assert main(["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), "--keep-going", *SHORT]) == 0
+    assert "note: --keep-going changes nothing here: it is for filters of your own" in capsys.readouterr().err
+
+
 def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
     _fails(capsys, ["stress", "--new-worlds", "--world-seed", "3", "--out", str(tmp_path / "s"), *SHORT],
            match="--world-seed and --new-worlds")
