@@ -47,10 +47,20 @@ def write_together(files) -> None:
     """Write ``files``, pairs of (path, bytes), as one set: every temporary file is written
     before any is renamed into place (:func:`atomic_path`), so a failure while writing (a
     full disk, Ctrl-C) replaces none of them and the old set stays whole. (The renames
-    that follow take microseconds; a Ctrl-C between two of them would still mix the sets.)"""
-    with contextlib.ExitStack() as stack:
-        for path, data in files:
-            stack.enter_context(atomic_path(path, suffix=Path(path).suffix)).write_bytes(data)
+    that follow take microseconds; a Ctrl-C between two of them would still mix the sets.)
+    Folders made for them that stay empty after a failure are removed again."""
+    files = [(Path(path), data) for path, data in files]
+    made = sorted({f for path, _ in files for f in (path.parent, *path.parent.parents) if not f.exists()},
+                  key=lambda f: len(f.parts), reverse=True)  # deepest first
+    try:
+        with contextlib.ExitStack() as stack:
+            for path, data in files:
+                stack.enter_context(atomic_path(path, suffix=path.suffix)).write_bytes(data)
+    except BaseException:
+        for folder in made:
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only if empty
+        raise
 
 
 def check_writable(path, option: str, folder: bool = False) -> Path:

@@ -843,4 +843,4 @@ def test_a_full_disk_names_the_file_not_the_scenario(capsys, tmp_path, monkeypat
     out = tmp_path / "t2"
     err = _fails(capsys, ["table2", "--seeds", "1", "--duration", "2", "--quiet", "--out", str(out)], None,
                  f"rover-testbed: error: cannot write '{out / 'table2.json'}': No space left on device")
-    assert "scenario" not in err and not list(out.iterdir())
+    assert "scenario" not in err and not out.exists()  # nor the folder made for it

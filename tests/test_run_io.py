@@ -187,3 +187,31 @@ def test_an_unwritable_path_is_one_input_error(tmp_path):
             with atomic_path(path) as tmp:
                 tmp.write_bytes(b"never")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_set_of_files_that_fails_to_write_leaves_neither_them_nor_the_folders_made_for_them(tmp_path, monkeypatch):
+    """A full disk on the second file of a set (figures into a new --out): no file, and the
+    new folders it made are gone; a folder that was there stays."""
+    import contextlib
+
+    from rover_testbed import atomic
+
+    real, calls = atomic.atomic_path, []
+
+    @contextlib.contextmanager
+    def second_fails(path, suffix=""):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        with real(path, suffix) as tmp:
+            yield tmp
+
+    monkeypatch.setattr(atomic, "atomic_path", second_fails)
+    (tmp_path / "there").mkdir()
+    out = tmp_path / "there" / "new" / "deeper"
+    with pytest.raises(Exception, match="No space left on device"):  # as the writer says it (OutputError)
+        atomic.write_together([(out / "a.png", b"a"), (out / "b.png", b"b")])
+    assert not (tmp_path / "there" / "new").exists() and (tmp_path / "there").is_dir()
+    monkeypatch.setattr(atomic, "atomic_path", real)
+    atomic.write_together([(out / "a.png", b"a"), (out / "b.png", b"b")])
+    assert (out / "b.png").read_bytes() == b"b"
