@@ -86,7 +86,8 @@ def _how_it_died(workers) -> str:
     codes = sorted((w.exitcode for w in workers if w.exitcode not in (None, 0)), key=lambda c: c == -signal.SIGTERM)
     how = ""
     if (not codes or codes[0] == -signal.SIGTERM) and any(w.exitcode == 0 for w in workers):
-        how = " (one ended by itself, exit status 0, with work in hand: code that calls os._exit?)"
+        who = "it" if len(workers) == 1 else "one"
+        how = f" ({who} ended by itself, exit status 0, with work in hand: code that calls os._exit?)"
     elif codes and codes[0] < 0:
         name = signal.Signals(-codes[0]).name if -codes[0] in signal.valid_signals() else f"signal {-codes[0]}"
         how = f" (killed by {name}" + (": out of memory?" if codes[0] == -signal.SIGKILL else "") + ")"

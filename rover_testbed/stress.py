@@ -153,25 +153,34 @@ def plan_id(plan: dict) -> str:
     return _digest(_identity(plan))
 
 
-def _identity(plan: dict) -> dict:
+def _identity(plan: dict, path_in: bool | None = None) -> dict:
     """What :func:`plan_id` hashes: the plan's identity keys, a heightmap's path left out
-    (by plans that hold the code's hash, made since; an older plan's id has the path in)."""
+    (``path_in`` None: as plans that hold the code's hash do; earlier ones hashed it)."""
     identity = {k: plan[k] for k in _IDENTITY if k in plan or k not in _LATER_KEYS}
-    if "heightmap_sha256" in identity and "code_sha256" in identity:
+    path_in = "code_sha256" not in identity if path_in is None else path_in
+    if "heightmap_sha256" in identity and not path_in:
         identity["scenario_toml"] = _without_heightmap_path(identity["scenario_toml"])
     return identity
 
 
+def _known_id(plan: dict) -> bool:
+    """Whether the plan's ``id`` is its identity's by either rule (a heightmap's path in it
+    or not: some plans that hold the code's hash were made before the path left)."""
+    return plan["id"] in (plan_id(plan), _digest(_identity(plan, path_in=True)))
+
+
 def _without_heightmap_path(scenario_toml: str):
-    """A scenario's TOML text as a table without ``terrain.heightmap`` (the text itself if
-    it does not parse: then it cannot be a plan's)."""
+    """A scenario's TOML text as a table whose ``terrain.heightmap`` says only that there
+    is a file (its contents count by their SHA-256), or the text itself if it does not
+    parse (then it cannot be a plan's)."""
     import tomllib
 
     try:
         table = tomllib.loads(scenario_toml)
     except (tomllib.TOMLDecodeError, RecursionError):
         return scenario_toml
-    table.get("terrain", {}).pop("heightmap", None)
+    if table.get("terrain", {}).get("heightmap"):
+        table["terrain"]["heightmap"] = "(a file, by its SHA-256)"
     return json.loads(json.dumps(table, default=str))  # TOML dates as text: the digest is of JSON
 
 
@@ -287,6 +296,10 @@ def claim_folder(folder, plan: dict) -> None:
                   for k in keys]
         older = [k for k in keys if k not in theirs and k in _RECORDED_SINCE]
         releases = [k for k in ("mujoco", "numpy") if k in keys]
+        if not keys:  # the same plan, its id by an earlier rule (a heightmap's path in it)
+            raise InputError(f"'{folder}' holds a stress test made by an earlier version, whose plan ids were made "
+                             f"another way, so it takes no new cases (`rover-testbed stress --report-only --out "
+                             f"{folder}` still reports them); use another folder")
         if older:
             fix = (f"it was made before plans recorded {' and '.join(_IDENTITY_WORDS[k] for k in older)}, so it takes "
                    f"no new cases (`rover-testbed stress --report-only --out {folder}` still reports them); use "
@@ -417,7 +430,7 @@ def _plan_fault(plan) -> str | None:
         return "'filter_sources' is not a table of the plan's filters' class and sha256"
     if set(specs) != set(sources) or not all(isinstance(v, str) for v in specs.values()):
         return "'filter_specs' does not name a file or module for each of 'filter_sources'"
-    if plan["id"] != plan_id(plan) or plan["digest"] != _digest({k: v for k, v in plan.items() if k != "digest"}):
+    if not _known_id(plan) or plan["digest"] != _digest({k: v for k, v in plan.items() if k != "digest"}):
         return "edited: its id does not match its contents; restore it, or delete it and rerun with the options it was made with"
     return None
 
@@ -543,26 +556,36 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
             "folder_cases": len(list((Path(folder) / CASES).glob("seed_*.json")))}
 
 
+MAX_DEATHS_IN_A_ROW = 3  # --keep-going fails a case whose worker dies, but not every case of a run
+
+
 def _run_in_workers(folder, plan: dict, work: list, jobs: int, bar, keep_going: bool) -> int:
     """Run ``work`` (``_run_case_unless_done``'s arguments) in ``jobs`` worker processes,
     saving each case; returns the cases saved. With ``keep_going``, a worker that dies on a
     case it is known to hold (one worker: the case in hand) fails that case (its file says
     how it died, and deleting it retries it) and the rest go on in a new worker; otherwise,
     and with more workers, WorkerDied stops the run."""
-    ran, left = 0, list(work)
+    ran, left, deaths = 0, list(work), 0
     while left:
         try:
             for case in in_workers(_run_case_unless_done, left, min(jobs, len(left)), ordered=False, resumes=True,
                                    describe=lambda w: f"the case of seed {w[2]}"):
                 ran += _save_case(folder, case, plan, bar)
+                deaths = 0
             return ran
         except WorkerDied as exc:
-            if not (keep_going and exc.in_hand is not None):
+            deaths += 1
+            if not (keep_going and exc.in_hand is not None) or deaths >= MAX_DEATHS_IN_A_ROW:
+                if deaths >= MAX_DEATHS_IN_A_ROW:  # not the cases' doing, most likely: a memory limit, say
+                    raise WorkerDied(f"{exc} ({deaths} cases in a row lost their worker: a cause other than a case's "
+                                     "code? Their files say so: delete them to retry them)") from None
                 raise
             path, scenario, seed = exc.in_hand[:3]
             world = seed if plan["new_worlds"] else scenario.world_seed
-            ran += _save_case(folder, {"seed": int(seed), "world_seed": int(world),
-                                       "failed": f"its worker process died ({exc.how or 'without a word'})"}, plan, bar)
+            if not Path(path).is_file():  # another process may have finished it meanwhile: its result stays
+                ran += _save_case(folder, {"seed": int(seed), "world_seed": int(world),
+                                           "failed": f"its worker process died ({exc.how or 'without a word'})"},
+                                  plan, bar)
             left = [w for w in left if w is not exc.in_hand and not Path(w[0]).is_file()]
     return ran
 

@@ -905,7 +905,7 @@ def test_a_filter_that_ends_the_process_in_a_stress_case_is_a_failure_not_a_sile
                         .replace("import numpy as np", "import os\n    import numpy as np"), "ender.py")
     err = _fails(capsys, ["stress", "--seeds", "2", "--jobs", "1", "--filters", f"ekf,{path}:Mine", "--out",
                           str(tmp_path / "s"), "--duration", "10", "--quiet"],
-                 match="a worker process died (one ended by itself, exit status 0, with work in hand")
+                 match="a worker process died (it ended by itself, exit status 0, with work in hand")
     assert err.endswith("on the case of seed 0; the cases finished so far are kept, so rerunning resumes; "
                         "rerun the command")
 
@@ -918,9 +918,22 @@ def test_keep_going_fails_a_case_whose_worker_died_and_goes_on(tmp_path, capsys)
             "--duration", "10", "--quiet", "--keep-going"]
     assert main(args) == 0
     case = json.loads((tmp_path / "s" / "cases" / "seed_1.json").read_text())
-    assert case["failed"].startswith("its worker process died (one ended by itself, exit status 0")
+    assert case["failed"].startswith("its worker process died (it ended by itself, exit status 0")
     assert "filters" in json.loads((tmp_path / "s" / "cases" / "seed_0.json").read_text())
     assert "its worker process died" in (tmp_path / "s" / "stress.md").read_text()
+
+
+def test_keep_going_stops_when_case_after_case_loses_its_worker(tmp_path, capsys):
+    """Workers that die on every case are not the cases' doing (a memory limit, say): after
+    a few in a row the run stops, rather than failing every case."""
+    path = _filter_file(tmp_path, GOOD.replace("def __init__(self, run, settings):\n            pass",
+                                               "def __init__(self, run, settings):\n            os._exit(0)")
+                        .replace("import numpy as np", "import os\n    import numpy as np"), "always.py")
+    err = _fails(capsys, ["stress", "--seeds", "5", "--jobs", "1", "--filters", f"{path}:Mine", "--out",
+                          str(tmp_path / "s"), "--duration", "10", "--quiet", "--keep-going"],
+                 match="(3 cases in a row lost their worker: a cause other than a case's code?")
+    assert "on the case of seed 2;" in err
+    assert sorted(p.name for p in (tmp_path / "s" / "cases").iterdir()) == ["seed_0.json", "seed_1.json"]
 
 
 def test_the_set_settings_message_is_unchanged_by_the_sources(tmp_path, capsys):

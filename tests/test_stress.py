@@ -457,6 +457,12 @@ def test_the_same_heightmap_at_another_path_joins_the_folder(tmp_path, capsys):
     err = _fails(capsys, ["stress", "--scenario", str(tmp_path / "b" / "s.toml"), "--filters", "ekf", "--seeds", "3",
                           "--out", str(folder), "--quiet"], match="another plan")
     assert "scenario (duration_s 2.0 there, 3.0 here);" in err and "terrain.heightmap" not in err
+    # a preset's terrain against the heightmap's: the scenario differs, and says how
+    (tmp_path / "c.toml").write_text('name = "hm"\nduration_s = 2.0\n[terrain]\npreset = "flat"\n'
+                                     '[landmarks]\ncount = 30\n')
+    err = _fails(capsys, ["stress", "--scenario", str(tmp_path / "c.toml"), "--filters", "ekf", "--seeds", "1",
+                          "--out", str(folder), "--quiet"], match="another plan")
+    assert 'terrain.heightmap "(a file, by its SHA-256)" there, "" here' in err
 
 
 def test_a_plan_being_written_by_another_process_is_waited_for(whole, tmp_path):
@@ -479,6 +485,17 @@ def test_a_plan_being_written_by_another_process_is_waited_for(whole, tmp_path):
         stress_mod._read_plan_written(folder, wait_s=0.2)
 
 
+def _with_the_old_id_rule(folder, plan: dict) -> None:
+    """Write ``plan`` into ``folder`` with its id as 927c5fd made it (a heightmap's path in
+    it), and its cases as that plan's."""
+    plan["id"] = stress_mod._digest({k: plan[k] for k in stress_mod._IDENTITY
+                                     if k in plan or k not in stress_mod._LATER_KEYS})
+    plan["digest"] = stress_mod._digest({k: v for k, v in plan.items() if k != "digest"})
+    (folder / "plan.json").write_text(json.dumps(plan))
+    for path in (folder / "cases").glob("seed_*.json"):
+        path.write_text(json.dumps(dict(json.loads(path.read_text()), plan=plan["id"])))
+
+
 def test_a_heightmap_plan_of_an_earlier_version_still_reports(tmp_path, capsys):
     """Plans made before the code's hash was in them hashed the heightmap's path into their
     id: their rule is kept for them, so such a folder still reports (and takes no new cases)."""
@@ -491,18 +508,18 @@ def test_a_heightmap_plan_of_an_earlier_version_still_reports(tmp_path, capsys):
     plan = json.loads((folder / "plan.json").read_text())
     for key in ("code_sha256", "numpy", "commit"):  # as 927c5fd wrote it, with its id rule
         del plan[key]
-    plan["id"] = stress_mod._digest({k: plan[k] for k in stress_mod._IDENTITY
-                                     if k in plan or k not in stress_mod._LATER_KEYS})
-    plan["digest"] = stress_mod._digest({k: v for k, v in plan.items() if k != "digest"})
-    (folder / "plan.json").write_text(json.dumps(plan))
-    for path in (folder / "cases").glob("seed_*.json"):
-        path.write_text(json.dumps(dict(json.loads(path.read_text()), plan=plan["id"])))
+    _with_the_old_id_rule(folder, plan)
     assert stress_mod.read_plan(folder)["id"] == plan["id"]
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
     capsys.readouterr()
     err = _fails(capsys, base + ["--seeds", "2"], match="another plan")
     assert "terrain.heightmap" not in err and "takes no new cases" in err
     assert "here: SHA-256 " in err  # a hash it did not record: short
+    # one made between the two rules: the code's hash in it, its id with the heightmap's path
+    plan = json.loads((folder / "plan.json").read_text())
+    plan.update(code_sha256="0" * 64, numpy="0", commit=None)
+    _with_the_old_id_rule(folder, plan)
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
 
 
 def test_cases_without_a_plan_are_not_taken_over(whole, tmp_path, capsys):

@@ -394,7 +394,6 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     sys.modules[key] = module  # before it runs: dataclasses look their module up
     try:
         exec(compile(source, str(path), "exec"), module.__dict__)
-        _import_the_rest(siblings)
     except BaseException as exc:
         del sys.modules[key]
         for name in siblings:  # half-run modules of a failed load are not kept
@@ -403,6 +402,9 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     finally:
         sys.path.remove(folder)
         sys.meta_path.remove(finder)
+    _LATER.siblings.update(siblings)
+    if siblings and _LATER not in sys.meta_path:
+        sys.meta_path.append(_LATER)
     module._rover_testbed_digest = digest  # read again once it or a module beside it changes
     return str(path), module, digest
 
@@ -489,23 +491,13 @@ def _combined_digest(source: bytes, siblings: dict) -> str:
     return hashlib.sha256("".join(parts).encode()).hexdigest()
 
 
-def _import_the_rest(siblings: dict) -> None:
-    """Import, from the bytes hashed, the top-level siblings the file did not import as it
-    ran (those it imports inside a method): later its folder is off ``sys.path``, and the
-    import would fail. One that fails here is left for that import to report."""
-    for name in siblings:
-        if "." not in name and name not in sys.modules:
-            try:
-                importlib.import_module(name)
-            except Exception:
-                for held in [n for n in sys.modules if n == name or n.startswith(name + ".")]:
-                    del sys.modules[held]
-
-
 class _HashedSiblings:
-    """A meta-path finder, while a user's file runs: its sibling modules are made from the
-    bytes that were hashed (not from a cached .pyc, nor from a file edited since). A
-    package keeps its folder as its ``__path__``, so what is not hashed in it (a
+    """A meta-path finder: a user's sibling modules are made from the bytes that were
+    hashed (not from a cached .pyc, nor from a file edited since). First on the path while
+    the user's file runs; afterwards :data:`_LATER`, last on the path (so it shadows no
+    installed module), serves them to an import inside a method, when the file's folder is
+    no longer on ``sys.path``: the siblings of the filter loaded last, where two share a
+    name. A package keeps its folder as its ``__path__``, so what is not hashed in it (a
     compiled extension, a folder without ``__init__.py``, data files) is found as usual."""
 
     def __init__(self, siblings: dict):
@@ -522,6 +514,9 @@ class _HashedSiblings:
         if src.package:
             spec.submodule_search_locations = [str(Path(src.file).parent)]
         return spec
+
+
+_LATER = _HashedSiblings({})  # every loaded filter's siblings, for imports inside their methods
 
 
 class _BytesLoader:
