@@ -553,9 +553,13 @@ def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
         assert proc.returncode == 2 and time.monotonic() - t0 < 10, proc.stderr
         assert proc.stderr.strip().count("\n") == 0 and "GiB for the covariance" in proc.stderr
         for sig, code, line in ((signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")):
+            connected = len(held)
             p = subprocess.Popen(run + ["--duration", "300"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                  text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-            time.sleep(3.0)  # simulating, streaming to the viewer
+            deadline = time.monotonic() + 30  # until it streams to the viewer (not a fixed wait: a busy machine)
+            while len(held) == connected and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.5)  # simulating, streaming to the viewer
             p.send_signal(sig)
             t0 = time.monotonic()
             _, err = p.communicate(timeout=30)
