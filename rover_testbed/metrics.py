@@ -62,7 +62,15 @@ def nees_bounds(dof: int, runs: int = 1) -> tuple[float, float]:
 
 def _nees(err, cov) -> np.ndarray:
     """``e^T P^-1 e`` per step for errors (K, d) and covariances (K, d, d); ``nan`` where P
-    is not positive definite."""
+    is not positive definite. All steps in one batched factorisation; step by step only
+    when one of them has no Cholesky factor (a broken covariance)."""
+    try:
+        L = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        pass
+    else:
+        a = np.linalg.solve(L, err[..., None])[..., 0]
+        return np.einsum("kd,kd->k", a, a)
     out = np.full(len(err), np.nan)
     for k in range(len(err)):
         try:
@@ -128,7 +136,7 @@ def _mean(values):
     return _f(finite.mean()) if len(finite) else None
 
 
-def summarize(run, est) -> dict:
+def summarize(run, est, errors: PoseErrors | None = None) -> dict:
     """JSON-able scores of ``est`` on ``run``; no NaN (None where undefined, e.g. no steps).
 
     Keys: position_error_max_m [x, y, z], position_error_max_norm_m, position_rmse_m
@@ -143,12 +151,13 @@ def summarize(run, est) -> dict:
     (the largest filtered state, in landmarks), readings_used, rejected_readings,
     diverged, message, steps, duration_s, wall_time_s, step_time_ms_median, filter, and
     filter_source (a user's filter's file and its SHA-256, None for a built-in).
-    Raises InputError if ``est`` was not made from ``run``.
+    ``errors``: its :func:`pose_errors` where the caller has them already. Raises InputError
+    if ``est`` was not made from ``run``.
     """
     from .slam.estimates import check_matches_run
 
     check_matches_run(est, run, f"scoring: Estimates of '{est.filter_name}'")
-    pe = pose_errors(run, est)
+    pe = pose_errors(run, est) if errors is None else errors
     K = len(pe.t)
     pos, att = pe.error[:, :3], pe.error[:, 3:]
     norm = np.linalg.norm(pos, axis=1)

@@ -51,7 +51,7 @@ def in_workers(func, work: list, jobs: int, *, ordered: bool = True, what: str =
                 in_hand = lost[0] if jobs == 1 and lost else None  # one worker takes the work in order
                 named = describe(in_hand) if in_hand is not None and describe is not None else None
                 how = _how_it_died(workers)
-                raise WorkerDied(_death_message(how, what, resumes, jobs, named), in_hand, how.strip(" ()")) from None
+                raise WorkerDied(_death_message(how, what, resumes, jobs, named), in_hand, how) from None
             yield result
         finished = True
     finally:
@@ -76,7 +76,7 @@ def _processes_of(executor) -> list:
 
 
 def _how_it_died(workers) -> str:
-    """`` (killed by SIGKILL: out of memory?)`` and the like, or ``""``."""
+    """``killed by SIGKILL: out of memory?`` and the like, or ``""``."""
     # the executor's thread reaps the workers (and stops the rest by SIGTERM) and sets
     # their exit codes as it does: wait for those a moment, rather than racing it to reap
     deadline = time.monotonic() + 2.0
@@ -87,12 +87,12 @@ def _how_it_died(workers) -> str:
     how = ""
     if (not codes or codes[0] == -signal.SIGTERM) and any(w.exitcode == 0 for w in workers):
         who = "it" if len(workers) == 1 else "one"
-        how = f" ({who} ended by itself, exit status 0, with work in hand: code that calls os._exit?)"
+        how = f"{who} ended by itself, exit status 0, with work in hand: code that calls os._exit?"
     elif codes and codes[0] < 0:
         name = signal.Signals(-codes[0]).name if -codes[0] in signal.valid_signals() else f"signal {-codes[0]}"
-        how = f" (killed by {name}" + (": out of memory?" if codes[0] == -signal.SIGKILL else "") + ")"
+        how = f"killed by {name}" + (": out of memory?" if codes[0] == -signal.SIGKILL else "")
     elif codes:
-        how = f" (exit status {codes[0]})"
+        how = f"exit status {codes[0]}"
     return how
 
 
@@ -101,7 +101,7 @@ def _death_message(how: str, what: str, resumes: bool, jobs: int = 2, in_hand: s
     rerun = ("rerun the command" if jobs == 1 else  # one worker: its error, if it had one, would have come back
              f"rerun the command, with --jobs 1 to see the failing {what}'s own error")
     during = f" on {in_hand}" if in_hand else f" before every {what} was done"
-    return f"a worker process died{how}{during}; {kept}{rerun}"
+    return f"a worker process died{f' ({how})' if how else ''}{during}; {kept}{rerun}"
 
 
 def _ignore_interrupts(parent: int | None = None) -> None:

@@ -286,10 +286,7 @@ def claim_folder(folder, plan: dict) -> None:
             os.unlink(tmp)
     theirs = _read_plan_written(folder)
     if theirs["id"] != plan["id"]:
-        a, b = _identity(theirs), _identity(plan)
-        if isinstance(a["scenario_toml"], dict) or isinstance(b["scenario_toml"], dict):  # a heightmap: by contents
-            a["scenario_toml"], b["scenario_toml"] = (_without_heightmap_path(theirs["scenario_toml"]),
-                                                      _without_heightmap_path(plan["scenario_toml"]))
+        a, b = _identity(theirs, path_in=False), _identity(plan, path_in=False)  # a heightmap by its contents
         keys = [k for k in _IDENTITY if (k in a) != (k in b) or a.get(k) != b.get(k)]
         differ = [_IDENTITY_WORDS[k] + (_what_differs(a[k], b[k], k) if k in a and k in b
                                         else f" (there: {_recorded(theirs, k)}, here: {_recorded(plan, k)})")
@@ -574,17 +571,17 @@ def _run_in_workers(folder, plan: dict, work: list, jobs: int, bar, keep_going: 
                 deaths = 0
             return ran
         except WorkerDied as exc:
-            deaths += 1
-            if not (keep_going and exc.in_hand is not None) or deaths >= MAX_DEATHS_IN_A_ROW:
-                if deaths >= MAX_DEATHS_IN_A_ROW:  # not the cases' doing, most likely: a memory limit, say
-                    raise WorkerDied(f"{exc} ({deaths} cases in a row lost their worker: a cause other than a case's "
-                                     "code? Their files say so: delete them to retry them)") from None
+            if not (keep_going and exc.in_hand is not None):
                 raise
+            deaths += 1
+            if deaths >= MAX_DEATHS_IN_A_ROW:  # not the cases' doing, most likely: a memory limit, say
+                raise WorkerDied(f"{exc} ({deaths} cases in a row lost their worker: a cause other than a case's "
+                                 "code? Their files say so: delete them to retry them)") from None
             path, scenario, seed = exc.in_hand[:3]
             world = seed if plan["new_worlds"] else scenario.world_seed
             if not Path(path).is_file():  # another process may have finished it meanwhile: its result stays
                 ran += _save_case(folder, {"seed": int(seed), "world_seed": int(world),
-                                           "failed": f"its worker process died ({exc.how or 'without a word'})"},
+                                           "failed": f"its worker process died ({exc.how or 'saying nothing'})"},
                                   plan, bar)
             left = [w for w in left if w is not exc.in_hand and not Path(w[0]).is_file()]
     return ran

@@ -75,8 +75,8 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
            "filters": {}, "nees": {},
            "nees_position": {}, "nees_attitude": {}}
     for name in filters:
-        out["filters"][name] = summarize(run, best[name])
         pe = pose_errors(run, best[name])
+        out["filters"][name] = summarize(run, best[name], pe)
         out["nees"][name] = pe.nees.tolist()
         out["nees_position"][name] = pe.nees_position.tolist()
         out["nees_attitude"][name] = pe.nees_attitude.tolist()
@@ -194,17 +194,15 @@ def to_markdown(table: dict) -> str:
         ["position RMSE (m)", "-", "-"] + ours("position_rmse_m"),
         ["mean pose NEES per run (6 expected)", "-", "-"] + ours("nees_pose_mean"),
     ]
+    no_noise, new_worlds = bool(table.get("no_noise")), bool(table.get("new_worlds"))
+    seeded = ("the world" if no_noise else "sensor noise and world") if new_worlds else "sensor noise"
+    noise_off = ("; every noise is off" + ("" if new_worlds else ", so every seed gives the same Run")) if no_noise else ""
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     out = ["# Table 2, side by side", "",
            f"Scenario `{table.get('scenario', 'paper')}`, {table.get('duration_s', 400.0):g} s, "
-           f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of "
-           + {(False, False): "sensor noise", (False, True): "sensor noise and world", (True, False): "sensor noise",
-              (True, True): "the world"}[(bool(table.get("no_noise")), bool(table.get("new_worlds")))]
-           + f" ({table['seeds'][0]}..{table['seeds'][-1]}"
-           + ("; every noise is off, so every seed gives the same Run"
-              if table.get("no_noise") and not table.get("new_worlds") else
-              "; every noise is off" if table.get("no_noise") else "") + "); "
+           f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of {seeded}"
+           f" ({table['seeds'][0]}..{table['seeds'][-1]}{noise_off}); "
            "our cells are median / worst over the seeds. Times: "
            + (f"the best of {runs} interleaved runs per filter and seed. " if (runs := table.get("timing_runs", 1)) > 1
               else "one run per filter and seed. ")
@@ -224,7 +222,7 @@ def to_markdown(table: dict) -> str:
             "A run that stopped early (diverged) is left out. Cells: the mean over the steps, and the steps "
             "within the bounds.", "",
             ("Each seed is a world of its own (terrain, rocks, landmarks, and so the wheel slip): the runs are "
-             "independent, as the bounds assume." if table.get("new_worlds") else
+             "independent, as the bounds assume." if new_worlds else
              "The seeds vary the sensor noise only: every run drives the same trajectory over the same ground "
              "with the same wheel slip, the odometry's largest error, so the runs' errors are correlated and the "
              "bounds, which assume independent runs, are not a test here; the means are those of this one "

@@ -481,10 +481,11 @@ def test_the_recorded_map_is_the_filter_map_of_each_frame(short):
     run, est = short
     frames = np.asarray(run.cam_t)[: est.seen_frame.max() + 1]
     first_seen = vr.landmark_first_seen(run)
-    ids, pos, half, _, rows, counts = vr._map_at_frames(est, frames, first_seen)
+    ids, pos, cov, rows, counts = vr._map_at_frames(est, frames, first_seen)
+    half, _ = vr.covariance_ellipsoids(cov)
     empty = dict(seen_frame=est.seen_frame[:0], seen_landmark=est.seen_landmark[:0], seen_pos=est.seen_pos[:0],
                  seen_cov=est.seen_cov[:0])
-    f_ids, _, _, _, f_rows, f_counts = vr._map_at_frames(dataclasses.replace(est, **empty), frames, first_seen)
+    f_ids, _, _, f_rows, f_counts = vr._map_at_frames(dataclasses.replace(est, **empty), frames, first_seen)
     assert np.array_equal(counts, f_counts) and counts[-1] > 0
     starts = np.r_[0, np.cumsum(counts)[:-1]]
     for f in range(len(frames)):

@@ -32,7 +32,7 @@ import numpy as np
 from ..atomic import write_together
 from ..errors import InputError
 from ..metrics import pose_errors
-from .recording import landmark_first_seen, latest_records
+from .recording import landmark_first_seen, map_over_time
 
 _TRUTH = "#1a9e3a"
 _PLANNED = "#9a9a9a"
@@ -248,23 +248,15 @@ def _fig_errors(Figure, est, pe, color, path: Path, *, attitude: bool) -> tuple[
 # -- Fig. 9 ----------------------------------------------------------------------------------
 
 def map_trace_over_time(run, est):
-    """``(times, traces)``: after each camera frame up to the filter's last step, the sum of
-    the traces of the landmark covariances in its map (m^2), each landmark at its latest
-    recorded estimate (the Estimates' ``seen_*``), and at the last step the final map's, as
-    the recording draws the map: the paper's Fig. 9; None for Estimates without that record."""
+    """``(times, traces)``: the sum of the traces of the landmark covariances (m^2) in each
+    map the recording shows (:func:`~.recording.map_over_time`: after each camera frame,
+    each landmark at its latest recorded estimate; at the last step the final map), the
+    paper's Fig. 9; None for Estimates without the per-frame record."""
     if not len(est.seen_frame) or not len(est.t):
         return None
-    frames = np.asarray(run.cam_t, dtype=float)
-    frames = frames[frames <= est.t[-1] + 1e-9]
-    traces = np.trace(np.asarray(est.seen_cov), axis1=1, axis2=2)
-    out = np.array([traces[list(latest.values())].sum() for latest in latest_records(est, len(frames))])
-    if len(est.landmark_ids):
-        final = float(np.trace(np.asarray(est.landmark_cov), axis1=1, axis2=2).sum())
-        if len(frames) and est.t[-1] <= frames[-1] + 1e-9:  # the last frame is the last step
-            out[-1] = final
-        else:
-            frames, out = np.r_[frames, est.t[-1]], np.r_[out, final]
-    return frames, out
+    times, _, _, cov, rows, counts = map_over_time(run, est, landmark_first_seen(run))
+    traces = np.trace(cov, axis1=1, axis2=2)[rows]
+    return times, np.bincount(np.repeat(np.arange(len(times)), counts), weights=traces, minlength=len(times))
 
 
 def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:

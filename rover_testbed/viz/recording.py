@@ -433,29 +433,40 @@ def _log_readings(rec, run) -> int:
     return F
 
 
-def latest_records(est, n_frames: int):
-    """For camera frames 0 .. ``n_frames - 1``, ``{landmark id: index into est.seen_*}`` of
-    each landmark's latest record by the end of that frame (the dict is updated in place:
-    copy it to keep one)."""
-    latest, k = {}, 0
-    for f in range(n_frames):
-        while k < len(est.seen_frame) and est.seen_frame[k] <= f:
-            latest[int(est.seen_landmark[k])] = k
-            k += 1
-        yield latest
+def map_over_time(run, est, first_seen):
+    """The landmark map a filter's recording shows: ``(times (M,), ids, pos, cov, rows,
+    counts)``, map m (at ``times[m]``) being the ``counts[m]`` records ``rows`` after
+    ``sum(counts[:m])`` into the per-record ``ids`` (N,), ``pos`` (N, 3), ``cov`` (N, 3, 3).
+    At each camera frame up to the filter's last step, each landmark seen by then at its
+    latest estimate in the Estimates' per-frame record (without one: its final estimate,
+    from the frame it is first seen on; ``first_seen``: time per landmark id); at the last
+    step the final map, the one that is scored (in place of the last frame's, at the same
+    time)."""
+    frames = np.asarray(run.cam_t, dtype=float)
+    frames = frames[frames <= est.t[-1] + 1e-9] if len(est.t) else frames[:0]
+    ids, pos, cov, rows, counts = _map_at_frames(est, frames, first_seen)
+    times = frames
+    final = np.asarray(est.landmark_ids, dtype=int)
+    if len(final) and len(frames):
+        if est.t[-1] <= frames[-1] + 1e-9:  # the last frame is the last step: the final map is its map
+            rows, counts, times = rows[:len(rows) - counts[-1]], counts[:-1], times[:-1]
+        rows = np.r_[rows, len(ids) + np.arange(len(final))]
+        ids, pos = np.r_[ids, final], np.r_[pos, est.landmark_pos]
+        cov = np.r_[cov, np.asarray(est.landmark_cov, dtype=float).reshape(-1, 3, 3)]
+        counts, times = np.r_[counts, len(final)], np.r_[times, est.t[-1]]
+    return times, ids, pos, cov, rows, counts
 
 
 def _map_at_frames(est, frames, first_seen):
-    """A filter's landmark map at the first camera frames (times ``frames``), as rows into
-    per-landmark arrays: ``(ids, pos, half_sizes, quaternions, rows, counts)``, frame f
-    showing the ``counts[f]`` rows after ``sum(counts[:f])``. From the Estimates' per-frame
-    record when they have one (each landmark at its latest estimate by then); else each
-    final estimate from the frame the landmark is first seen on (``first_seen``: time per
-    landmark id)."""
+    """:func:`map_over_time`'s maps at the camera frames ``frames`` (times), before the
+    final map: ``(ids, pos, cov, rows, counts)``."""
     if len(est.seen_frame):
         ids, pos, cov = est.seen_landmark, est.seen_pos, est.seen_cov
-        rows, counts = [], np.zeros(len(frames), dtype=np.int64)
-        for f, latest in enumerate(latest_records(est, len(frames))):
+        latest, rows, counts, k = {}, [], np.zeros(len(frames), dtype=np.int64), 0
+        for f in range(len(frames)):
+            while k < len(ids) and est.seen_frame[k] <= f:
+                latest[int(ids[k])] = k
+                k += 1
             rows.extend(latest.values())
             counts[f] = len(latest)
         rows = np.asarray(rows, dtype=np.int64)
@@ -465,10 +476,8 @@ def _map_at_frames(est, frames, first_seen):
         ids, pos, cov = ids[order], np.asarray(est.landmark_pos)[order], np.asarray(est.landmark_cov)[order]
         counts = np.searchsorted(first_seen[ids], frames + 1e-9, side="right")  # landmarks seen by each frame
         rows = np.concatenate([np.arange(m) for m in counts]) if counts.sum() else np.zeros(0, dtype=np.int64)
-    if not len(ids):
-        return ids, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), rows, counts
-    half, quat = covariance_ellipsoids(np.asarray(cov))
-    return ids, np.asarray(pos), half, quat, rows, counts
+    return (np.asarray(ids, dtype=int), np.asarray(pos, dtype=float).reshape(-1, 3),
+            np.asarray(cov, dtype=float).reshape(-1, 3, 3), rows, counts)
 
 
 def _log_estimate(rec, run, est, color, first_seen, width: float = 1.5) -> None:
@@ -497,30 +506,19 @@ def _log_estimate(rec, run, est, color, first_seen, width: float = 1.5) -> None:
                                                                  fill_mode=rr.components.FillMode.MajorWireframe),
             static=True)
     # the landmark map at camera frames, and at the last step the filter's final map
-    frames = np.asarray(run.cam_t, dtype=float)
-    frames = frames[frames <= est.t[-1] + 1e-9]
-    if len(frames):
-        ids, pos, lhalf, lquat, rows, n = _map_at_frames(est, frames, first_seen)
-        times, labels = frames, ids[rows]
-        pos, lhalf, lquat = pos[rows], lhalf[rows], lquat[rows]
-        final = np.asarray(est.landmark_ids, dtype=int)
-        if len(final):
-            if est.t[-1] <= frames[-1] + 1e-9:  # the last frame is the last step: its map is the final one
-                keep = len(rows) - n[-1]
-                pos, lhalf, lquat, labels, n, times = pos[:keep], lhalf[:keep], lquat[:keep], labels[:keep], n[:-1], times[:-1]
-            fhalf, fquat = covariance_ellipsoids(np.asarray(est.landmark_cov))
-            pos, lhalf, lquat = np.r_[pos, est.landmark_pos], np.r_[lhalf, fhalf], np.r_[lquat, fquat]
-            labels, n, times = np.r_[labels, final], np.r_[n, len(final)], np.r_[times, est.t[-1]]
-        if len(labels):
-            rec.send_columns(f"{base}/landmarks", _times(times),
-                             rr.Points3D.columns(positions=pos, labels=[str(j) for j in labels]).partition(n))
-            rec.send_columns(f"{base}/landmarks/sigma3", _times(times),
-                             rr.Ellipsoids3D.columns(centers=pos, half_sizes=lhalf, quaternions=lquat).partition(n))
-            rec.log(f"{base}/landmarks", rr.Points3D.from_fields(radii=[0.15], colors=[color], show_labels=False),
-                    static=True)
-            rec.log(f"{base}/landmarks/sigma3",
-                    rr.Ellipsoids3D.from_fields(colors=[(*color, 200)], line_radii=[0.015],
-                                                fill_mode=rr.components.FillMode.MajorWireframe), static=True)
+    times, ids, pos, cov, rows, n = map_over_time(run, est, first_seen)
+    if len(rows):
+        half, quat = covariance_ellipsoids(cov)
+        rec.send_columns(f"{base}/landmarks", _times(times),
+                         rr.Points3D.columns(positions=pos[rows], labels=[str(j) for j in ids[rows]]).partition(n))
+        rec.send_columns(f"{base}/landmarks/sigma3", _times(times),
+                         rr.Ellipsoids3D.columns(centers=pos[rows], half_sizes=half[rows],
+                                                 quaternions=quat[rows]).partition(n))
+        rec.log(f"{base}/landmarks", rr.Points3D.from_fields(radii=[0.15], colors=[color], show_labels=False),
+                static=True)
+        rec.log(f"{base}/landmarks/sigma3",
+                rr.Ellipsoids3D.from_fields(colors=[(*color, 200)], line_radii=[0.015],
+                                            fill_mode=rr.components.FillMode.MajorWireframe), static=True)
     log_error_series(rec, run, est, color, width)
 
 
