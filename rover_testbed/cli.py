@@ -410,25 +410,31 @@ class _LiveView:
     then the filters' results once they are in."""
 
     def __init__(self, args, scenario):
-        from .viz import recording as viz
+        from .viz import viewer
 
-        viz.check_one_viewer(args.spawn, args.connect)
-        self.viz = viz
-        self.url = viz.spawn_viewer() if args.spawn else viz.viewer_url(args.connect)  # fail fast
+        viewer.check_one_viewer(args.spawn, args.connect)
+        self.url = viewer.spawn_viewer() if args.spawn else viewer.viewer_url(args.connect)  # fail fast
         self.scenario = scenario
 
     def simulate(self, quiet: bool):
-        self.rec = self.viz.new_recording()
-        self.viz.open_viewer_stream(self.rec, self.url, self.viz.make_blueprint())
+        from .viz.live import simulate_live
+        from .viz.recording import make_blueprint, new_recording
+        from .viz.viewer import open_viewer_stream
+
+        self.rec = new_recording()
+        open_viewer_stream(self.rec, self.url, make_blueprint())
         t0 = time.perf_counter()
-        run, _ = self.viz.simulate_live(self.rec, self.scenario, progress=not quiet)
+        run, _ = simulate_live(self.rec, self.scenario, progress=not quiet)
         return run, time.perf_counter() - t0
 
     def finish(self, run, estimates, saved=None):
         """The filters' results to the viewer, then close the stream; ``saved``: the .rrd
         already written, for the message if the viewer fails."""
-        self.viz.log_run(self.rec, run, estimates, truth_series=False)  # streamed as it was simulated
-        self.viz.flush_to_viewer(self.rec, self.url, saved)
+        from .viz.recording import log_run
+        from .viz.viewer import flush_to_viewer
+
+        log_run(self.rec, run, estimates, truth_series=False)  # streamed as it was simulated
+        flush_to_viewer(self.rec, self.url, saved)
 
 
 def _save_run(run, path) -> None:
@@ -984,8 +990,8 @@ def _leave(code: int, line: str, hard: bool = False) -> int:
 
 
 def _viewer_stream_open() -> bool:
-    recording = sys.modules.get("rover_testbed.viz.recording")  # not imported: no stream
-    return recording is not None and recording.viewer_stream_open()
+    viewer = sys.modules.get("rover_testbed.viz.viewer")  # not imported: no stream
+    return viewer is not None and viewer.viewer_stream_open()
 
 
 if __name__ == "__main__":

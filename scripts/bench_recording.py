@@ -24,6 +24,7 @@ from rover_testbed.config import load_scenario
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
 from rover_testbed.viz import recording as vr
+from rover_testbed.viz.live import simulate_live
 
 
 def best(fn, repeat):
@@ -74,7 +75,7 @@ def main(argv=None) -> None:
     def live():
         rec = vr.new_recording()
         rec.save(str(live_rrd))
-        vr.simulate_live(rec, s)
+        simulate_live(rec, s)
         rec.flush()
         rec.disconnect()
 

@@ -124,7 +124,7 @@ def test_line_of_sight_over_flat_ground():
 def test_the_drawn_terrain_is_as_fine_as_the_ground_needs():
     """The Rerun mesh decimates gentle ground and keeps rough ground fine enough that it
     stays within 6 cm of the physics' surface at 999 of 1000 grid points."""
-    from rover_testbed.viz.recording import TERRAIN_TOLERANCE_M, mesh_step_for
+    from rover_testbed.viz.scene import TERRAIN_TOLERANCE_M, mesh_step_for
 
     gentle, rough = generate("paper", 0, (0.0, 0.0)), generate("rough", 3, (0.0, 0.0))
     assert gentle.decimation_error(1) == 0.0

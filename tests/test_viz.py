@@ -21,7 +21,11 @@ from rover_testbed.errors import InputError
 from rover_testbed.geometry import quat_to_matrix
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
+from rover_testbed.viz import camera_images as vc
+from rover_testbed.viz import live as vl
 from rover_testbed.viz import recording as vr
+from rover_testbed.viz import scene as vs
+from rover_testbed.viz import viewer as vv
 from rover_testbed.viz import record, write_figures
 from test_cli import _fails
 
@@ -62,7 +66,7 @@ def column(data, entity, component, kind="temporal"):
             continue
         rows += b.column(component).to_pylist()
         if kind == "temporal":
-            times += b.column(vr.TIMELINE).cast("int64").to_pylist()
+            times += b.column(vs.TIMELINE).cast("int64").to_pylist()
     if kind == "temporal":
         rows = [r for _, r in sorted(zip(times, rows), key=lambda x: x[0])]
         times.sort()
@@ -205,12 +209,12 @@ def test_rays_end_at_the_landmarks_without_noise(tmp_path):
 
 def test_mast_quaternions_and_ellipsoids():
     mast = np.array([[0.3, -0.2], [-2.5, 0.7], [0.0, 0.0]])
-    for m, q in zip(mast, vr._mast_quats(mast)):
+    for m, q in zip(mast, vs.mast_quats(mast)):
         np.testing.assert_allclose(quat_to_matrix(np.r_[q[3], q[:3]]), mast_rotation(m), atol=1e-12)
     rng = np.random.default_rng(1)
     A = rng.standard_normal((5, 3, 3))
     cov = A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(3)
-    half, quat = vr.covariance_ellipsoids(cov)
+    half, quat = vs.covariance_ellipsoids(cov)
     for c, h, q in zip(cov, half, quat):
         Rm = quat_to_matrix(np.r_[q[3], q[:3]])
         np.testing.assert_allclose(Rm @ np.diag((h / 3) ** 2) @ Rm.T, c, atol=1e-10)
@@ -221,7 +225,7 @@ def test_live_logger_while_simulating(tmp_path):
     rec = vr.new_recording()
     out = tmp_path / "live.rrd"
     rec.save(str(out))
-    run, live = vr.simulate_live(rec, s)
+    run, live = vl.simulate_live(rec, s)
     for k, t in enumerate(run.cam_t):
         ids, z = run.frame_readings(k)
         i = int(np.searchsorted(run.truth_t, t))
@@ -268,12 +272,12 @@ def test_an_ipv6_viewer_url_keeps_its_brackets():
     with server:
         server.listen(1)
         port = server.getsockname()[1]
-        url = vr.viewer_url(f"rerun+http://[::1]:{port}/proxy")
+        url = vv.viewer_url(f"rerun+http://[::1]:{port}/proxy")
     assert url == f"rerun+http://[::1]:{port}/proxy"
     rr.GrpcSink(url)  # rerun takes it (without the brackets: "empty host")
     with pytest.raises(InputError, match="empty host; use rerun"):
-        vr.open_viewer_stream(vr.new_recording(), f"rerun+http://::1:{port}/proxy", None)
-    assert not vr.viewer_stream_open()
+        vv.open_viewer_stream(vr.new_recording(), f"rerun+http://::1:{port}/proxy", None)
+    assert not vv.viewer_stream_open()
 
 
 def test_spawn_without_display_or_binary_fails_fast(short, monkeypatch):
@@ -283,7 +287,7 @@ def test_spawn_without_display_or_binary_fails_fast(short, monkeypatch):
     t0 = time.monotonic()
     with pytest.raises(InputError, match="--spawn"):
         record(run, [], spawn=True, port=free_port())
-    monkeypatch.setattr(vr, "viewer_executable", lambda: None)
+    monkeypatch.setattr(vv, "viewer_executable", lambda: None)
     with pytest.raises(InputError, match="not on PATH"):
         record(run, [], spawn=True, port=free_port())
     assert time.monotonic() - t0 < 5.0
@@ -294,7 +298,7 @@ def test_a_live_stream_sends_the_true_pose_once(tmp_path):
     truth is not sent a second time with them."""
     rec = vr.new_recording()
     rec.save(str(tmp_path / "live.rrd"))
-    run, _ = vr.simulate_live(rec, scenario(duration_s=6.0))
+    run, _ = vl.simulate_live(rec, scenario(duration_s=6.0))
     counts = vr.log_run(rec, run, [run_filter(run, "ekf")], truth_series=False)
     rec.flush()
     rec.disconnect()
@@ -309,7 +313,7 @@ def test_an_empty_connect_url_is_refused(capsys):
 
 
 def test_connect_to_a_running_server(short, tmp_path):
-    exe = vr.viewer_executable()
+    exe = vv.viewer_executable()
     if exe is None:
         pytest.skip("no rerun binary")
     run, est = short
@@ -320,7 +324,7 @@ def test_connect_to_a_running_server(short, tmp_path):
                             stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 10
-        while vr._probe("127.0.0.1", port, 0.2) is not None:
+        while vv._probe("127.0.0.1", port, 0.2) is not None:
             if time.monotonic() > deadline or proc.poll() is not None:
                 pytest.skip("rerun --serve-grpc did not start")
             time.sleep(0.1)
@@ -330,9 +334,9 @@ def test_connect_to_a_running_server(short, tmp_path):
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(timeout=10)
         deadline = time.monotonic() + 10
-        while vr._probe("127.0.0.1", port, 0.2) is None and time.monotonic() < deadline:
+        while vv._probe("127.0.0.1", port, 0.2) is None and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert vr._probe("127.0.0.1", port, 0.2) is not None, "the server outlived the test"
+        assert vv._probe("127.0.0.1", port, 0.2) is not None, "the server outlived the test"
 
 
 def test_camera_images_or_a_clear_error(short, monkeypatch):
@@ -340,13 +344,13 @@ def test_camera_images_or_a_clear_error(short, monkeypatch):
     rec = vr.new_recording()
     rec.memory_recording()
     try:
-        renderer = vr.MastCameraRenderer(run, 72)
+        renderer = vc.MastCameraRenderer(run, 72)
     except InputError as exc:
         assert "EGL" in str(exc) and "\n" not in str(exc)
     else:  # the image spans the stereo camera's field of view (90 x 60 deg by default)
-        (fov_h, fov_v), _ = vr.camera_settings(run)
+        (fov_h, fov_v), _ = vc.camera_settings(run)
         assert renderer.fovy == fov_v and renderer.width == round(72 * np.tan(fov_h / 2) / np.tan(fov_v / 2))
-        assert vr.log_camera_images(rec, run, renderer=renderer) == len(run.cam_t)
+        assert vc.log_camera_images(rec, run, renderer=renderer) == len(run.cam_t)
     import mujoco
 
     def broken(*a, **k):
@@ -354,7 +358,7 @@ def test_camera_images_or_a_clear_error(short, monkeypatch):
 
     monkeypatch.setattr(mujoco, "Renderer", broken)
     with pytest.raises(InputError, match="EGL"):
-        vr.log_camera_images(rec, run)
+        vc.log_camera_images(rec, run)
 
 
 def test_the_camera_pinhole_is_in_the_images_pixels(tmp_path):
@@ -367,16 +371,16 @@ def test_the_camera_pinhole_is_in_the_images_pixels(tmp_path):
 
     buf = io.BytesIO()
     Image.fromarray(np.zeros((32, 48, 3), np.uint8)).save(buf, format="JPEG")
-    images = vr.CameraImages(math.radians(60.0), 48, 32, [buf.getvalue()] * 2)
+    images = vc.CameraImages(math.radians(60.0), 48, 32, [buf.getvalue()] * 2)
     rec = vr.new_recording()
     rec.save(tmp_path / "cam.rrd")
-    assert vr.log_camera_images(rec, dataclasses.make_dataclass("R", [("cam_t", object)])(np.array([0.0, 2.0])),
+    assert vc.log_camera_images(rec, dataclasses.make_dataclass("R", [("cam_t", object)])(np.array([0.0, 2.0])),
                                 images=images) == 2
     rec.flush()
     rec.disconnect()
     data = read_rrd(tmp_path / "cam.rrd")
-    (res,), _ = column(data, "/" + vr.IMAGE_ENTITY, "Pinhole:resolution", "static")
-    (K,), _ = column(data, "/" + vr.IMAGE_ENTITY, "Pinhole:image_from_camera", "static")
+    (res,), _ = column(data, "/" + vs.IMAGE_ENTITY, "Pinhole:resolution", "static")
+    (K,), _ = column(data, "/" + vs.IMAGE_ENTITY, "Pinhole:image_from_camera", "static")
     assert res == [[48.0, 32.0]]
     f = 16.0 / math.tan(math.radians(30.0))  # half the height over tan(half the vertical view)
     np.testing.assert_allclose(np.reshape(K, (3, 3)).T, [[f, 0, 24], [0, f, 16], [0, 0, 1]], rtol=1e-6)
@@ -482,7 +486,7 @@ def test_the_recorded_map_is_the_filter_map_of_each_frame(short):
     frames = np.asarray(run.cam_t)[: est.seen_frame.max() + 1]
     first_seen = vr.landmark_first_seen(run)
     ids, pos, cov, rows, counts = vr._map_at_frames(est, frames, first_seen)
-    half, _ = vr.covariance_ellipsoids(cov)
+    half, _ = vs.covariance_ellipsoids(cov)
     empty = dict(seen_frame=est.seen_frame[:0], seen_landmark=est.seen_landmark[:0], seen_pos=est.seen_pos[:0],
                  seen_cov=est.seen_cov[:0])
     f_ids, _, _, f_rows, f_counts = vr._map_at_frames(dataclasses.replace(est, **empty), frames, first_seen)
@@ -514,7 +518,7 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
     server.listen(5)
     held = []
     threading.Thread(target=lambda: [held.append(server.accept()) for _ in range(5)], daemon=True).start()
-    code = ("import sys; import rover_testbed.viz.recording as r; r.VIEWER_FLUSH_TIMEOUT_S = 1.0; "
+    code = ("import sys; import rover_testbed.viz.viewer as v; v.VIEWER_FLUSH_TIMEOUT_S = 1.0; "
             "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
     url = f"rerun+http://127.0.0.1:{server.getsockname()[1]}/proxy"
     try:
@@ -574,21 +578,21 @@ def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch)
     """A view wider than the offscreen buffer's default renders at its own width; one too
     wide for a pinhole image is refused with one line."""
     run, _ = short
-    monkeypatch.setattr(vr, "camera_settings", lambda run: ((np.radians(120), np.radians(60)), (0.5, 30.0)))
+    monkeypatch.setattr(vc, "camera_settings", lambda run: ((np.radians(120), np.radians(60)), (0.5, 30.0)))
     try:
-        r = vr.MastCameraRenderer(run, 320)
+        r = vc.MastCameraRenderer(run, 320)
     except InputError as exc:
         if "EGL" not in str(exc):
             raise
         pytest.skip("no EGL here")
     assert (r.width, r.height) == (960, 320) and r.render(float(run.cam_t[0])).shape == (320, 960, 3)
     r.close()
-    monkeypatch.setattr(vr, "camera_settings", lambda run: ((np.radians(200), np.radians(60)), (0.5, 30.0)))
+    monkeypatch.setattr(vc, "camera_settings", lambda run: ((np.radians(200), np.radians(60)), (0.5, 30.0)))
     with pytest.raises(InputError, match="below 170 deg"):
-        vr.MastCameraRenderer(run, 320)
+        vc.MastCameraRenderer(run, 320)
     # a very wide or very tall view keeps its shape within the size limits
     aspect = np.tan(np.radians(169) / 2) / np.tan(np.radians(30))
-    w, h = vr.image_size(320, aspect)
-    assert w == vr.MAX_IMAGE_SIDE and abs(w / h - aspect) < 0.01 * aspect
-    w, h = vr.image_size(320, 1 / aspect)
-    assert w == vr.MIN_IMAGE_SIDE and h <= vr.MAX_IMAGE_SIDE
+    w, h = vc.image_size(320, aspect)
+    assert w == vc.MAX_IMAGE_SIDE and abs(w / h - aspect) < 0.01 * aspect
+    w, h = vc.image_size(320, 1 / aspect)
+    assert w == vc.MIN_IMAGE_SIDE and h <= vc.MAX_IMAGE_SIDE
