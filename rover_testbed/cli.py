@@ -511,8 +511,13 @@ def cmd_view(args):
     if not (args.rrd or args.spawn or args.connect):
         raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
     run, estimates = _load_run_and_estimates(args)
-    record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
-           camera_images=args.camera_images, progress=True)  # a bar on a terminal only
+    try:  # the file is written before the viewer is streamed to: said even when the viewer stalls
+        record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
+               camera_images=args.camera_images, progress=True)  # a bar on a terminal only
+    except ViewerStalled:
+        if args.rrd:
+            print(f"wrote {args.rrd}")
+        raise
     if args.rrd:
         print(f"wrote {args.rrd}")
 

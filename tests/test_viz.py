@@ -532,6 +532,7 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
     # the flush may time out, or pass with the data in the socket and the close then wait
     assert len(lines) == 1 and ("streaming failed" in lines[0] or "does not answer" in lines[0])
     assert "saved to" in lines[0]
+    assert proc.stdout.splitlines()[-1] == f"wrote {tmp_path / 'v.rrd'}"  # as without a viewer
     assert (tmp_path / "v.rrd").stat().st_size > 100_000
     assert not list(tmp_path.glob(".v.rrd.*"))
 
