@@ -461,6 +461,10 @@ def test_a_full_disk_leaves_the_old_figure_set_whole(short, tmp_path, monkeypatc
     with pytest.raises(InputError, match="No space left"):
         write_figures(run, [est2], folder)
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == old
+    calls.clear()  # into a new folder: the folders made for the set go again
+    with pytest.raises(InputError, match="No space left"):
+        write_figures(run, [est2], tmp_path / "new" / "figs")
+    assert not (tmp_path / "new").exists()
 
 
 def test_figures_need_matplotlib(short, tmp_path, monkeypatch):
