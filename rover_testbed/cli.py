@@ -639,7 +639,7 @@ def cmd_stress(args):
             _check_out(Path(args.out) / name, "--out")
         report = write_report(args.out, need_cases=True)
         _print_stress(report)
-        _note_missing_seeds(report["seeds"])
+        _note_missing_seeds(args.out, report["seeds"])
         return report
     jobs = default_jobs() if args.jobs is None else args.jobs
     _check_seeds_and_jobs(args.seeds, jobs)
@@ -667,16 +667,34 @@ def cmd_stress(args):
     return result
 
 
-def _note_missing_seeds(seeds, shown: int = 10) -> None:
-    """A note on stderr naming the seeds between the first and the last case that have no
-    case file (a cluster job that did not finish), if any."""
+def _note_missing_seeds(folder, seeds, shown: int = 10) -> None:
+    """Notes on stderr naming the seeds without a case file: those a run took on (a shard
+    that did not finish, or still runs) and those between the cases that no run asked for."""
+    from .stress import asked_seeds
+
+    def listed(missing) -> str:
+        more = f" and {len(missing) - shown} more" if len(missing) > shown else ""
+        return f"seed{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing[:shown]))}{more}"
+
     have = set(seeds)
     gaps = [s for s in range(min(have), max(have) + 1) if s not in have] if have else []
-    if gaps:
-        more = f" and {len(gaps) - shown} more" if len(gaps) > shown else ""
-        print(f"note: no case of seed{'s' if len(gaps) > 1 else ''} {', '.join(map(str, gaps[:shown]))}{more} "
-              f"(between {min(have)} and {max(have)}): a shard that did not finish, or seeds no run asked for? The "
-              "report is of the cases there are", file=sys.stderr)
+    asked, unread = asked_seeds(folder)
+    if unread:
+        print(f"note: {', '.join(unread)} in {Path(folder) / 'asked'} {'is' if len(unread) == 1 else 'are'} not a "
+              "record of the seeds a run asked for; left out of the notes below", file=sys.stderr)
+    if asked is None:  # runs of an earlier version kept no record
+        if gaps:
+            print(f"note: no case of {listed(gaps)} (between {min(have)} and {max(have)}): a shard that did not "
+                  "finish, or seeds no run asked for? The report is of the cases there are", file=sys.stderr)
+        return
+    unfinished = sorted(asked - have)
+    if unfinished:
+        print(f"note: no case yet of {listed(unfinished)}, which a run took on: it did not finish, or still runs "
+              "(rerunning its command resumes it). The report is of the cases there are", file=sys.stderr)
+    never = [s for s in gaps if s not in asked]
+    if never:
+        print(f"note: no case of {listed(never)} (between {min(have)} and {max(have)}): no run asked for "
+              f"{'it' if len(never) == 1 else 'them'}", file=sys.stderr)
 
 
 def _plural(n: int, word: str) -> str:

@@ -14,11 +14,13 @@ case is simulated, filtered and scored on its own and saved as
 - extendable: a run with more seeds reuses the cases done.
 
 The folder's ``plan.json`` fixes what the cases are of (the scenario but its seeds, the
-filters and their settings, new worlds or not, the package and MuJoCo versions, and the
-source file of each filter of the user's, by its SHA-256) and every case
+filters and their settings, new worlds or not, the package, MuJoCo and numpy versions, the
+SHA-256 of the checkout's code and of each filter of the user's) and every case
 carries the plan's id: a run with another plan is refused, and a case of another plan
 is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
 matplotlib, ``stress.png``) is made from every case saved in the folder.
+``<folder>/asked/`` records which seeds each run's shard took on, so that a report can
+tell a shard that did not finish from seeds no run asked for.
 
 A case that fails (the rover leaves the map or the physics goes unstable on a rough world;
 the filters' covariance would not fit in memory) is saved as failed, with the message, and
@@ -49,6 +51,7 @@ from .terrain import heightmap_digest
 
 PLAN_FILE = "plan.json"
 CASES = "cases"
+ASKED = "asked"  # one record per run and shard: the seeds it took on
 REPORT = ("stress.json", "stress.md")
 FIGURE = "stress.png"
 REPORT_FILES = REPORT + (FIGURE,)  # every file a report may write
@@ -190,6 +193,44 @@ def _digest(obj) -> str:
 
 def case_path(folder, seed: int) -> Path:
     return Path(folder) / CASES / f"seed_{seed}.json"
+
+
+def _seed_ranges(seeds) -> list[list[int]]:
+    """``seeds`` as inclusive ``[first, last]`` runs: ``[0, 1, 2, 5]`` -> ``[[0, 2], [5, 5]]``."""
+    ranges: list[list[int]] = []
+    for seed in seeds:
+        if ranges and seed == ranges[-1][1] + 1:
+            ranges[-1][1] = seed
+        else:
+            ranges.append([seed, seed])
+    return ranges
+
+
+def record_asked(folder, seeds, shard: tuple[int, int]) -> None:
+    """Record in ``<folder>/asked/`` that a run takes on shard ``(k, n)`` of ``seeds`` (the
+    same record for the same request: a rerun or a resume adds none)."""
+    record = {"seeds": _seed_ranges(seeds), "shard": list(shard)}
+    with atomic_path(Path(folder) / ASKED / f"{_digest(record)}.json") as tmp:
+        tmp.write_text(json.dumps(record) + "\n", encoding="utf-8")
+
+
+def asked_seeds(folder) -> tuple[set[int] | None, list[str]]:
+    """``(the seeds some run of the folder took on, the records that could not be read)``;
+    ``None`` for a folder whose runs kept no records (an earlier version's)."""
+    records = sorted((Path(folder) / ASKED).glob("*.json"))
+    if not records:
+        return None, []
+    asked: set[int] = set()
+    unread = []
+    for path in records:
+        try:
+            record = _strict_json(path.read_text(encoding="utf-8"))
+            k, n = record["shard"]
+            seeds = [s for a, b in record["seeds"] for s in range(int(a), int(b) + 1)]
+            asked.update(seeds[int(k)::int(n)])
+        except (OSError, ValueError, TypeError, KeyError, RecursionError):
+            unread.append(path.name)
+    return asked, unread
 
 
 def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
@@ -527,6 +568,7 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     check_writable(cases, "the stress folder", folder=True)
     claim_folder(folder, plan)
     read_cases(folder, plan)  # a broken case stops the run now, not after the work
+    record_asked(folder, seeds, shard)
     mine = seeds[k::n]
     todo = [s for s in mine if not case_path(folder, s).is_file()]
     bar = progress_bar(progress, len(mine), "stress", "case", initial=len(mine) - len(todo), log_lines=True)

@@ -254,9 +254,9 @@ def test_report_only_without_cases_keeps_the_report_there(whole, tmp_path, capsy
     folder = tmp_path / "gone"
     shutil.copytree(whole, folder)
     shutil.rmtree(folder / "cases")
-    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
     _fails(capsys, ["stress", "--report-only", "--out", str(folder)], match="holds no case of this stress test")
-    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
 
 
 @pytest.mark.parametrize("name, text, why", [
@@ -537,12 +537,36 @@ def test_cases_without_a_plan_are_not_taken_over(whole, tmp_path, capsys):
     assert main(["stress", "--seeds", "3", "--new-worlds", "--out", str(folder), *SHORT]) == 0  # as it was
 
 
-def test_report_only_names_the_seeds_missing_between_the_cases(whole, tmp_path, capsys):
+def test_report_only_tells_an_unfinished_shard_from_seeds_no_run_asked_for(whole, tmp_path, capsys):
+    """Every run records the seeds its shard takes on: a seed taken on without a case is a
+    shard that did not finish; one between the cases that no run took on was never asked."""
     import shutil
 
     folder = shutil.copytree(whole, tmp_path / "copy")
+    assert len(list((folder / "asked").glob("*.json"))) == 1  # one run of seeds 0..2, whole
     (folder / "cases" / "seed_1.json").unlink()
+    moved = json.loads((folder / "cases" / "seed_2.json").read_text())
+    moved["seed"] = moved["world_seed"] = 5  # a case of seed 5, as if a run of --seed 5 had made it
+    (folder / "cases" / "seed_5.json").write_text(json.dumps(moved))
     capsys.readouterr()
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    err = capsys.readouterr().err
+    assert "note: no case yet of seed 1, which a run took on: it did not finish, or still runs" in err
+    assert "note: no case of seeds 3, 4 (between 0 and 5): no run asked for them" in err
+    assert "seed 2" not in err and "seed 5" not in err
+    # another shard of the same seeds: a record of its own; a rerun of it: none more
+    for _ in range(2):
+        assert main(["stress", "--seeds", "3", "--new-worlds", "--shard", "1/2", "--out", str(folder), *SHORT]) == 0
+        assert len(list((folder / "asked").glob("*.json"))) == 2
+    (folder / "asked" / "broken.json").write_text("{")
+    shutil.rmtree(folder / "cases")
+    (folder / "cases").mkdir()
+    shutil.copy(whole / "cases" / "seed_0.json", folder / "cases")
+    shutil.copy(whole / "cases" / "seed_2.json", folder / "cases")
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    err = capsys.readouterr().err
+    assert "broken.json in " in err and "not a record" in err and "no case yet of seed 1," in err
+    shutil.rmtree(folder / "asked")  # a folder of an earlier version: no records, the question as before
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
     assert "note: no case of seed 1 (between 0 and 2): a shard that did not finish, or seeds no run asked for?" in (
         capsys.readouterr().err)
