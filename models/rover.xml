@@ -97,6 +97,8 @@
 
   <sensor>
     <accelerometer name="accel" site="imu"/>
+    <!-- the simulation's gyro reads the chassis rate after each step (sim/simulate.py): this
+         sensor, MuJoCo's, holds the rate before it; it is here for viewers of the model -->
     <gyro name="gyro" site="imu"/>
     <jointpos name="enc_front_left" joint="wheel_front_left"/>
     <jointpos name="enc_rear_left" joint="wheel_rear_left"/>

@@ -142,8 +142,10 @@ def _print_sim_summary(run, wall):
     from .metrics import run_facts
 
     f = run_facts(run)
+    hidden = run.extra.get("readings_occluded")
+    hidden = f" (the terrain hid {hidden} more)" if isinstance(hidden, int) else ""  # not in older Runs
     print(f"simulated {run.duration:.1f} s, drove {f['distance_m']:.1f} m, {f['camera_frames']} camera frames, "
-          f"{f['readings']} readings, {f['landmarks_seen']}/{len(run.landmarks)} landmarks seen, "
+          f"{f['readings']} readings{hidden}, {f['landmarks_seen']}/{len(run.landmarks)} landmarks seen, "
           f"{run.duration / wall:.0f}x real time ({wall:.2f} s wall)")
 
 

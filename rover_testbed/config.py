@@ -233,7 +233,7 @@ MAX_DURATION_S = 86400.0  # a day of driving: about 8 min to simulate, a few GB 
 MAX_LANDMARKS = 100_000
 MAX_SEED = 2**63 - 1  # numpy's generators take any non-negative int; a Run stores it as int64
 MAX_GRAVITY_M_S2 = 100.0
-MAX_RANGE_M = 1e3  # a camera's range limit; the paper's sees to 30 m
+MAX_RANGE_M = 1e3  # a camera's range limit (the paper gives none; the default is 30 m)
 MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^2)
 MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 1e-3, 2.0  # the planned speed; the paper drives 0.31
 

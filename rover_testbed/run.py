@@ -39,8 +39,9 @@ standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0
 ``terrain_resolution`` (m), and ``extra``: ``physics_wall_s`` (s), ``mujoco_version``
 (the MuJoCo release that made the Run: another one gives other trajectories),
 ``numpy_version`` (its noise streams), ``code_sha256`` and ``commit`` (the checkout's code,
-:mod:`~.provenance`; commit only where git knows it) and, for a scenario with a heightmap
-file, ``heightmap_sha256``; Runs of earlier versions lack some of them.
+:mod:`~.provenance`; commit only where git knows it), ``readings_occluded`` (the readings
+in the camera's field of view and range that the terrain hid) and, for a scenario with a
+heightmap file, ``heightmap_sha256``; Runs of earlier versions lack some of them.
 """
 
 from __future__ import annotations

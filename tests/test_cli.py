@@ -36,10 +36,18 @@ def small_run(tmp_path_factory):
     return out
 
 
-def test_simulate_writes_a_run_and_prints_a_summary(small_run, capsys):
-    run = load_run(small_run)
+def test_simulate_writes_a_run_and_prints_a_summary(tmp_path, capsys):
+    out = tmp_path / "run.npz"
+    assert main(["simulate", "--duration", "6", "--quiet", "--out", str(out)]) == 0
+    run = load_run(out)
     assert run.duration == pytest.approx(6.0)
     assert len(run.cam_t) == 4  # t = 0, 2, 4, 6 s at 0.5 Hz
+    summary, wrote = capsys.readouterr().out.splitlines()
+    seen = len(np.unique(run.cam_landmark))
+    assert summary.startswith(f"simulated 6.0 s, drove {np.linalg.norm(np.diff(run.truth_pos, axis=0), axis=1).sum():.1f} m, "
+                              f"4 camera frames, {len(run.cam_z)} readings (the terrain hid "
+                              f"{run.extra['readings_occluded']} more), {seen}/200 landmarks seen, ")
+    assert wrote == f"wrote {out}"
 
 
 def test_scenarios_lists_presets(capsys):

@@ -35,8 +35,17 @@ def test_noise_free_readings_equal_the_camera_model_at_the_true_pose(quiet_run):
     np.testing.assert_allclose(run.mast_angles, mast, atol=1e-12)
 
 
-def test_noise_free_gyro_equals_the_body_angular_velocity(quiet_run):
+def test_noise_free_gyro_turns_the_true_attitude_tick_by_tick(quiet_run):
+    """A gyro reading stamped t is the mean body rate over the tick that ends at t: its
+    rotation over the tick is the true one (mj_step's own gyro, of the state before each
+    step, would be a physics step late: a residual of 1e-4 rad a tick on this terrain)."""
+    from scipy.spatial.transform import Rotation
+
     run = quiet_run
+    tick = run.imu_t[0] - run.truth_t[0]
+    attitude = Rotation.from_quat(run.truth_quat[:, [1, 2, 3, 0]])
+    turned = (attitude[:-1].inv() * attitude[1:]).as_rotvec()  # each tick's true rotation, chassis frame
+    assert np.abs(turned - run.imu_gyro * tick).max() < 1e-6
     np.testing.assert_allclose(run.imu_gyro, run.truth_omega[1:], atol=1e-9)
     assert np.abs(run.imu_gyro[:, 2]).max() > 0.01  # the rover does turn
     # encoders with zero noise are the true wheel angles
@@ -91,9 +100,10 @@ def test_landmark_behind_a_ridge_is_not_reported_one_in_plain_view_is():
     assert 0 not in ids
     assert 1 in ids
     assert 2 in ids
-    # from the ridge top both are visible
+    assert cam.occluded == 1  # counted for the Run (extra["readings_occluded"])
+    # from the ridge top both hidden ones are visible
     ids, _ = cam.true_readings(np.array([10.0, 0.0, 4.5]), np.eye(3))
-    assert set(ids) >= {0}
+    assert set(ids) >= {0, 2} and cam.occluded == 1
 
 
 def _rough_ground_for_rays():

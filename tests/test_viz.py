@@ -112,7 +112,9 @@ def test_fig9s_trace_is_the_maps_as_the_recording_draws_it(short):
     first = est.seen_frame == 0
     assert trace[0] == pytest.approx(np.trace(est.seen_cov[first], axis1=1, axis2=2).sum())
     assert trace[-1] == pytest.approx(np.trace(est.landmark_cov, axis1=1, axis2=2).sum())
-    assert trace[1] > trace[0]  # landmarks added
+    latest = {int(i): k for k, i in enumerate(est.seen_landmark) if est.seen_frame[k] <= 1}  # by frame 1
+    by_then = est.seen_cov[list(latest.values())]
+    assert len(latest) > first.sum() and trace[1] == pytest.approx(np.trace(by_then, axis1=1, axis2=2).sum())
 
 
 def test_a_run_ending_between_frames_gets_the_final_map_at_its_last_step(tmp_path):

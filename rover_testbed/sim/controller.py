@@ -54,8 +54,9 @@ class PathFollower:
         return np.array([left, left, right, right])
 
 
-def mast_schedule(cfg: MastConfig, t: float) -> np.ndarray:
-    """Mast set-point [pan, tilt] (rad): a triangle-wave pan sweep, fixed tilt."""
+def mast_schedule(cfg: MastConfig, t) -> np.ndarray:
+    """Mast set-point [pan, tilt] (rad) at time ``t`` (s): a triangle-wave pan sweep, fixed
+    tilt; for an array of times, one row each (n, 2)."""
     a = math.radians(cfg.pan_amplitude_deg)
-    pan = a * (2.0 / math.pi) * math.asin(math.sin(2.0 * math.pi * t / cfg.pan_period_s))
-    return np.array([pan, math.radians(cfg.tilt_deg)])
+    pan = a * (2.0 / math.pi) * np.arcsin(np.sin(2.0 * math.pi * np.asarray(t, dtype=float) / cfg.pan_period_s))
+    return np.stack([pan, np.full_like(pan, math.radians(cfg.tilt_deg))], axis=-1)

@@ -54,7 +54,6 @@ class ModelIds:
     mast_qpos: np.ndarray
     mast_act: np.ndarray
     accel_adr: int
-    gyro_adr: int
     terrain_geom: int
 
     @classmethod
@@ -77,7 +76,6 @@ class ModelIds:
             mast_qpos=np.array([m.jnt_qposadr[nid(J, j)] for j in ("mast_pan", "mast_tilt")]),
             mast_act=np.array([nid(A, j) for j in ("mast_pan", "mast_tilt")]),
             accel_adr=int(m.sensor_adr[nid(S, "accel")]),
-            gyro_adr=int(m.sensor_adr[nid(S, "gyro")]),
             terrain_geom=nid(mujoco.mjtObj.mjOBJ_GEOM, "terrain"),
         )
 

@@ -56,6 +56,7 @@ class StereoCamera:
     fov: tuple[float, float]  # full horizontal, vertical field of view (rad)
     range_limits: tuple[float, float]  # (m)
     sigma: np.ndarray  # [range (m), azimuth (rad), elevation (rad)]
+    occluded: int = 0  # readings in the field of view and range that the terrain hid, so far
 
     def true_readings(self, cam_pos: np.ndarray, cam_rot: np.ndarray):
         """Ids and noise-free readings of the visible landmarks, for a camera at ``cam_pos``
@@ -69,6 +70,7 @@ class StereoCamera:
         ids = np.flatnonzero(ok)
         if len(ids):
             visible = self.terrain.line_of_sight(cam_pos, self.landmarks[ids])
+            self.occluded += int(len(ids) - np.count_nonzero(visible))
             ids = ids[visible]
         return ids, z[ids]
 

@@ -29,6 +29,17 @@ from .sensors import NoiseStreams, StereoCamera, sensor_noise
 SETTLE_S = 2.0  # the rover settles on its wheels for this long before t = 0
 
 
+def imu_rotation(m: mujoco.MjModel, ids: ModelIds) -> np.ndarray:
+    """The rotation from the chassis frame into the IMU site's (3 x 3): the gyro reads the
+    chassis's angular velocity in the site's axes. ValueError unless the site is on the
+    chassis."""
+    if m.site_bodyid[ids.imu_site] != ids.chassis:
+        raise ValueError("models/rover.xml: the imu site must sit in body chassis")
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, m.site_quat[ids.imu_site])
+    return rot.reshape(3, 3).T
+
+
 @dataclass
 class World:
     """What a scenario builds before the physics runs."""
@@ -210,27 +221,32 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     wall0 = time.perf_counter()
     ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second
     accel_sl = slice(ids.accel_adr, ids.accel_adr + 3)
-    gyro_sl = slice(ids.gyro_adr, ids.gyro_adr + 3)
+    gyro_frame = imu_rotation(m, ids)  # body rates -> the IMU site's frame
+    substeps = dt * np.arange(1, steps + 1)
     try:
         for k in range(1, T):
             t_start = (k - 1) * tick
             yaw = math.atan2(d.xmat[ids.chassis][3], d.xmat[ids.chassis][0])
             v, w = follower.command(t_start, d.xpos[ids.chassis][:2], yaw)
             d.ctrl[ids.wheel_act] = follower.wheel_rates(v, w)
-            d.ctrl[ids.mast_act] = mast_schedule(s.mast, t_start + tick)
+            mast_set = mast_schedule(s.mast, t_start + substeps)  # a servo's set-point ramps, step by step
             acc = np.zeros(3)
-            gyr = np.zeros(3)
             om = np.zeros(3)
-            for _ in range(steps):
-                om += d.qvel[3:6]  # the state mj_step evaluates its sensors at
+            for i in range(steps):
+                d.ctrl[ids.mast_act] = mast_set[i]
                 mujoco.mj_step(m, d)
+                # mj_step evaluates its sensors before it integrates: the accelerometer's
+                # (v_after - v_before) / dt is this step's, but its gyro would be the rate
+                # before the step, while the attitude turns at the rate after it (semi-implicit
+                # Euler): the rates are read after the step instead, so that a tick's mean
+                # turns the attitude from t_start to t_start + tick
                 acc += d.sensordata[accel_sl]
-                gyr += d.sensordata[gyro_sl]
+                om += d.qvel[3:6]  # the free joint's angular velocity, in the chassis frame
             mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
             if _blew_up(d):
                 raise _unstable(f"physics went unstable at t = {k * tick:.2f} s", said)
             record(k, om / steps)
-            imu_gyro[k - 1] = gyr / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
+            imu_gyro[k - 1] = gyro_frame @ (om / steps) + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
             imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
             enc[k - 1] = truth["wheel"][k] + streams.encoders.standard_normal(4) * noise.encoder
             if k % ground_every == 0 or k == T - 1:
@@ -248,7 +264,7 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
 
     t = np.arange(T) * tick
     extra = {"physics_wall_s": wall, "mujoco_version": mujoco_version(), "numpy_version": numpy_version(),
-             "code_sha256": code_digest()}
+             "code_sha256": code_digest(), "readings_occluded": camera.occluded}
     commit = git_commit()
     if commit is not None:  # for people: which checkout made it
         extra["commit"] = commit
