@@ -37,7 +37,7 @@ def best(fn, repeat):
 
 
 def main(argv=None) -> None:
-    from rover_testbed.cli import _parse_filters
+    from rover_testbed.cli.options import parse_filters
     from rover_testbed.config import validate
 
     ap = Parser(doc=__doc__)
@@ -47,7 +47,7 @@ def main(argv=None) -> None:
     ap.add_argument("--repeat", type=positive_int, default=1, help="best of N timings")
     ap.add_argument("--camera-images", action="store_true", help="also render the mast camera (needs EGL)")
     args = ap.parse_args(argv)
-    args.filters = _parse_filters(args.filters)  # one line on a bad name, before any work
+    args.filters = parse_filters(args.filters)  # one line on a bad name, before any work
 
     s = load_scenario("paper")
     s.duration_s = args.duration

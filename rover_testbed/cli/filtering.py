@@ -1,0 +1,257 @@
+"""The commands that run filters and show their results: ``slam``, ``run``, ``view``,
+``figures``; the summary table and the JSON report."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from .. import __version__
+from ..errors import InputError, UserFilterFailed, ViewerStalled, one_line
+from .options import (check_connect, check_distinct, check_out, check_periods, load_scenario_args,
+                      naming_the_scenario, parse_filter_settings, parse_filters, scenario_inputs)
+from .simulation import print_sim_summary, simulate_timed
+
+
+def _run_filters(run, names, settings=None, progress=False):
+    """Run each filter on ``run`` (with a progress bar on a terminal if ``progress``);
+    returns {name: (Estimates, summary dict)}."""
+    from ..metrics import summarize
+    from ..slam import run_filter
+
+    results = {}
+    for name in names:
+        est = run_filter(run, name, (settings or {}).get(name), progress=progress)
+        results[name] = (est, summarize(run, est))
+        if est.diverged:
+            print(f"warning: {one_line(est.message)}", file=sys.stderr)
+    return results
+
+
+def _fmt(v, digits=3):
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (list, tuple)):
+        return "/".join(_fmt(x, digits) for x in v)
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+TABLE_ROWS = (
+    ("position_error_max_m", "max |pos error| x/y/z (m)"),
+    ("position_error_max_norm_m", "max pos error norm (m)"),
+    ("position_rmse_m", "position RMSE (m)"),
+    ("attitude_error_max_deg", "max |att error| r/p/y (deg)"),
+    ("nees_pose_mean", "mean pose NEES (dof 6)"),
+    ("nees_pose_in_bounds_fraction", "NEES in 95% bounds"),
+    ("nees_pose_undefined_steps", "steps without NEES (P not pos. def.)"),
+    ("features_in_state_cumulative", "features in state (cum.)"),
+    ("features_in_state_final", "landmarks in state (end)"),
+    ("rejected_readings", "gated readings"),
+    ("diverged", "diverged"),
+    ("wall_time_s", "wall time (s)"),
+    ("step_time_ms_median", "median step, most predict only (ms)"),
+)
+
+
+SPARSE_ROWS = {"nees_pose_undefined_steps"}  # shown only where some filter has one
+
+
+def _cell(summary: dict, key: str) -> str:
+    if key == "diverged" and summary.get("diverged"):  # its scores cover the steps before it stopped
+        span = summary.get("duration_s")
+        return f"yes: scored to {span:.1f} s" if isinstance(span, (int, float)) else "yes"
+    return _fmt(summary.get(key))
+
+
+def print_table(summaries: dict) -> None:
+    """A summary table: one row per metric, one column per filter."""
+    names = list(summaries)
+    rows = [(k, label) for k, label in TABLE_ROWS if k not in SPARSE_ROWS or any(summaries[n].get(k) for n in names)]
+    w0 = max(len(label) for _, label in rows)
+    cols = {n: [_cell(summaries[n], k) for k, _ in rows] for n in names}
+    widths = {n: max(len(n), *(len(c) for c in cols[n])) for n in names}
+    print("  ".join([" " * w0] + [n.rjust(widths[n]) for n in names]))
+    for i, (_, label) in enumerate(rows):
+        print("  ".join([label.ljust(w0)] + [cols[n][i].rjust(widths[n]) for n in names]))
+
+
+def _write_report(path, run, summaries):
+    import json
+
+    from ..atomic import atomic_path
+    from ..config import parse_scenario
+
+    scenario = parse_scenario(run.scenario_toml, "run", check=False)
+    report = {"scenario": scenario.name, "seed": run.seed, "world_seed": run.world_seed,
+              "version": __version__, "mujoco": run.extra.get("mujoco_version"), "filters": summaries}
+    with atomic_path(Path(path)) as tmp:
+        tmp.write_text(json.dumps(report, indent=2))
+    print(f"wrote {path}")
+
+
+def cmd_slam(args):
+    from ..run import load_run
+
+    names = parse_filters(args.filter, "--filter")
+    if args.out and len(names) != 1:
+        raise InputError("--out: give one --filter when writing an Estimates file")
+    settings = parse_filter_settings(args.set, names, "--filter")
+    check_out(args.out, "--out", ".npz")
+    check_out(args.report, "--report", ".json")
+    check_distinct([(args.run, "the Run")], [(args.out, "--out"), (args.report, "--report")])
+    run = load_run(args.run)
+    check_periods(names, settings, run.duration)
+    if args.report:  # the report names the Run's scenario: a text that does not parse fails now, not at the end
+        from ..config import parse_scenario
+
+        parse_scenario(run.scenario_toml, f"{args.run}: its scenario", check=False)
+    results = _run_filters(run, names, settings, progress=not args.quiet)
+    print_table({n: r[1] for n, r in results.items()})
+    if args.out:
+        results[names[0]][0].save(args.out)
+        print(f"wrote {args.out}")
+    if args.report:
+        _write_report(args.report, run, {n: r[1] for n, r in results.items()})
+
+
+class _LiveView:
+    """Streams a simulation to a Rerun viewer while it runs (``--spawn`` / ``--connect``),
+    then the filters' results once they are in."""
+
+    def __init__(self, args, scenario):
+        from ..viz import viewer
+
+        viewer.check_one_viewer(args.spawn, args.connect)
+        self.url = viewer.spawn_viewer() if args.spawn else viewer.viewer_url(args.connect)  # fail fast
+        self.scenario = scenario
+
+    def simulate(self, quiet: bool):
+        from ..viz.live import simulate_live
+        from ..viz.recording import make_blueprint, new_recording
+        from ..viz.viewer import open_viewer_stream
+
+        self.rec = new_recording()
+        open_viewer_stream(self.rec, self.url, make_blueprint())
+        t0 = time.perf_counter()
+        run, _ = simulate_live(self.rec, self.scenario, progress=not quiet)
+        return run, time.perf_counter() - t0
+
+    def finish(self, run, estimates, saved=None):
+        """The filters' results to the viewer, then close the stream; ``saved``: the .rrd
+        already written, for the message if the viewer fails."""
+        from ..viz.recording import log_run
+        from ..viz.viewer import flush_to_viewer
+
+        log_run(self.rec, run, estimates, truth_series=False)  # streamed as it was simulated
+        flush_to_viewer(self.rec, self.url, saved)
+
+
+def _save_run(run, path) -> None:
+    run.save(path)
+    print(f"wrote {path}")
+
+
+def cmd_run(args):
+    from ..slam.runner import check_memory
+
+    names = parse_filters(args.filters)
+    settings = parse_filter_settings(args.set, names)
+    s = load_scenario_args(args)
+    check_periods(names, settings, s.duration_s)  # the scenario's length is known: fail now
+    check_out(args.save_run, "--save-run", ".npz")
+    check_out(args.report, "--report", ".json")
+    check_out(args.rrd, "--rrd", ".rrd")
+    check_distinct(scenario_inputs(args, s), [(args.save_run, "--save-run"), (args.report, "--report"),
+                                                (args.rrd, "--rrd")])
+    check_connect(args.connect)
+    live = _LiveView(args, s) if (args.spawn or args.connect) else None
+    with naming_the_scenario(args):
+        run, wall = live.simulate(args.quiet) if live else simulate_timed(args, s)
+    print_sim_summary(run, wall)
+    check_periods(names, settings, run.duration)  # the Run's own length: ticks round the scenario's
+    for name in names:  # what could still stop the filters
+        check_memory(run, name)
+    # a new file now, so that a user's filter that raises does not lose the simulation; over an
+    # existing one only once the filters have run: a failing command replaces no file
+    early = bool(args.save_run) and not Path(args.save_run).exists()
+    if early:
+        _save_run(run, args.save_run)
+    try:
+        results = _run_filters(run, names, settings, progress=not args.quiet)
+    except UserFilterFailed as exc:
+        if early:
+            again = ["rover-testbed", "slam", args.save_run, "--filter", args.filters]
+            again += [tok for kv in args.set or () for tok in ("--set", kv)]
+            exc.message += f" (the Run is saved: `{shlex.join(again)}` runs the filters on it again)"
+        raise
+    if args.save_run and not early:
+        _save_run(run, args.save_run)
+    print_table({n: r[1] for n, r in results.items()})
+    if args.report:
+        _write_report(args.report, run, {n: r[1] for n, r in results.items()})
+    estimates = [r[0] for r in results.values()]
+    if args.rrd:  # every file before the viewer, which may fail or stall
+        from ..viz import record
+
+        record(run, estimates, rrd_path=args.rrd)
+        print(f"wrote {args.rrd}")
+    if live:
+        live.finish(run, estimates, saved=args.rrd)
+
+
+def _load_run_and_estimates(args):
+    from ..run import load_run
+    from ..slam import load_estimates
+
+    from ..slam.estimates import check_matches_run
+
+    run, estimates = load_run(args.run), [load_estimates(p) for p in args.estimates]
+    for path, est in zip(args.estimates, estimates):  # here too, where the message can name the file
+        check_matches_run(est, run, f"{path} (Estimates of '{est.filter_name}')")
+    return run, estimates
+
+
+def cmd_view(args):
+    from ..viz import record
+
+    check_out(args.rrd, "--rrd", ".rrd")
+    check_distinct([(p, "an input") for p in [args.run, *args.estimates]], [(args.rrd, "--rrd")])
+    check_connect(args.connect)
+    if not (args.rrd or args.spawn or args.connect):
+        raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
+    run, estimates = _load_run_and_estimates(args)
+    try:  # the file is written before the viewer is streamed to: said even when the viewer stalls
+        record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
+               camera_images=args.camera_images, progress=True)  # a bar on a terminal only
+    except ViewerStalled:
+        if args.rrd:
+            print(f"wrote {args.rrd}")
+        raise
+    if args.rrd:
+        print(f"wrote {args.rrd}")
+
+
+def cmd_figures(args):
+    from ..viz import write_figures
+    from ..viz.figures import remove_stale_figures
+
+    if not args.estimates:
+        raise InputError("figures: give the Run and at least one Estimates file (from `rover-testbed slam RUN "
+                         "--out EST.npz`); the figures compare estimates with the truth")
+    check_out(args.out, "--out", folder=True)
+    run, estimates = _load_run_and_estimates(args)
+    written = write_figures(run, estimates, args.out)
+    for path in written:
+        print(f"wrote {path}")
+    for est in estimates:
+        if not len(est.t):  # it stopped before its first step: nothing over time to draw
+            print(f"no fig07 / fig08 for '{est.filter_name}': its Estimates have no steps"
+                  + (f" (it diverged: {est.message})" if est.diverged else ""))
+    for path in remove_stale_figures(args.out, written):
+        print(f"removed {path} (of a filter not in this call)")
