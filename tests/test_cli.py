@@ -81,6 +81,15 @@ def test_terrain_export(tmp_path, ext):
 
         mesh = trimesh.load(out, force="mesh")
         assert len(mesh.faces) == 2 * 480 * 480
+        assert main(["terrain", "rough", "--out", str(tmp_path / "t.npy")]) == 0
+        H = np.load(tmp_path / "t.npy")  # the same ground as a grid: row i along y, column j along x
+        v = np.asarray(mesh.vertices, dtype=float)
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        res = (hi[0] - lo[0]) / (H.shape[1] - 1)
+        assert (hi[1] - lo[1]) / (H.shape[0] - 1) == pytest.approx(res)
+        i, j = np.rint((v[:, 1] - lo[1]) / res).astype(int), np.rint((v[:, 0] - lo[0]) / res).astype(int)
+        np.testing.assert_allclose(v[:, 2], H[i, j], atol=1e-4)  # each vertex at its grid point's height
+        assert len(np.unique(i * H.shape[1] + j)) == H.size
 
 
 def test_unknown_preset(capsys, tmp_path):

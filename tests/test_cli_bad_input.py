@@ -626,9 +626,15 @@ def test_the_period_is_checked_against_the_run_before_it_is_saved(capsys, tmp_pa
 
 def test_set_takes_numbers_as_people_write_them(files, tmp_path):
     rep = tmp_path / "r.json"
-    assert main(["slam", str(files["run"]), "--filter", "ekf", "--set", "ekf.period=.2", "--set", "ekf.speed_sd=+0.05",
-                 "--report", str(rep)]) == 0
+    from rover_testbed.slam import load_estimates
+
+    est = tmp_path / "e.npz"
+    assert main(["slam", str(files["run"]), "--filter", "ekf", "--set", "ekf.period=.4", "--set", "ekf.speed_sd=+0.07",
+                 "--report", str(rep), "--out", str(est)]) == 0
     assert not json.loads(rep.read_text())["filters"]["ekf"]["diverged"]
+    e = load_estimates(est)
+    assert e.settings["period"] == 0.4 and e.settings["speed_sd"] == 0.07
+    assert np.diff(e.t)[0] == pytest.approx(0.4)  # the filter did step at that period
 
 
 def test_a_filter_named_twice_is_run_once(files, tmp_path):

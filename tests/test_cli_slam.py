@@ -187,11 +187,16 @@ def test_viewer_flags_fail_fast_without_a_viewer(tmp_path, capsys, monkeypatch):
 
 
 def test_filter_settings_on_the_command_line(run_file, tmp_path, capsys):
-    rep = tmp_path / "r.json"
+    from rover_testbed.run import load_run
+
+    rep, est = tmp_path / "r.json", tmp_path / "e.npz"
     assert main(["slam", str(run_file), "--filter", "submap", "--set", "submap.submap_size=12",
-                 "--set", "submap.gate_probability=none", "--report", str(rep)]) == 0
+                 "--set", "submap.gate_probability=none", "--report", str(rep), "--out", str(est)]) == 0
+    settings = load_estimates(est).settings  # what the filter ran with
+    assert settings["submap_size"] == 12 and settings["gate_probability"] is None and settings["period"] == 0.2
     fields = json.loads(rep.read_text())["filters"]["submap"]
-    assert fields["features_in_state_max"] < 12 + 40
+    per_frame = np.bincount(load_run(run_file).cam_frame).max()  # a submap closes on the frame that fills it
+    assert fields["features_in_state_max"] <= 12 + per_frame
     _fails(capsys, ["slam", str(run_file), "--filter", "submap", "--set", "submap.submap_size=0"], None, "submap_size")
     _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "ekf.nope=1"], None, "nope")
     _fails(capsys, ["slam", str(run_file), "--filter", "ekf", "--set", "submap.submap_size=3"], None, "submap")

@@ -355,22 +355,29 @@ def test_sigterm_stops_the_run_with_one_line_and_no_workers_left(tmp_path):
     import time
 
     folder = tmp_path / "term"
-    cmd = [sys.executable, "-m", "rover_testbed.cli", "stress", "--seeds", "6", "--jobs", "2", "--out", str(folder)]
+    cmd = [sys.executable, "-m", "rover_testbed.cli", "stress", "--seeds", "50", "--duration", "20", "--jobs", "2",
+           "--out", str(folder)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    for _ in range(600):  # until the first case is saved: the run is then half way
-        if list(folder.glob("cases/seed_*.json")):
-            break
-        time.sleep(0.1)
+    deadline = time.monotonic() + 120
+    while not list(folder.glob("cases/seed_*.json")):  # until the first case is saved: the run is under way
+        assert proc.poll() is None, proc.communicate()[1].decode()
+        assert time.monotonic() < deadline, "no case saved in 120 s"
+        time.sleep(0.05)
     os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143 and err.decode() == ("rover-testbed: terminated; the cases finished so far are kept: "
                                                        "rerun the same command to resume\n")
-    time.sleep(0.5)
-    survivors = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True).stdout.split()
-    assert survivors == []  # the workers went with the parent
+
+    def survivors():
+        return subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True).stdout.split()
+
+    deadline = time.monotonic() + 10
+    while survivors() and time.monotonic() < deadline:  # the workers end on their parent's death
+        time.sleep(0.05)
+    assert survivors() == []  # the workers went with the parent
     assert not (folder / "stress.json").exists()
     done = len(list((folder / "cases").glob("seed_*.json")))
-    assert 1 <= done < 6 and not [p for p in (folder / "cases").iterdir() if p.name.startswith(".")]
+    assert 1 <= done < 50 and not [p for p in (folder / "cases").iterdir() if p.name.startswith(".")]
 
 
 def test_a_worker_that_dies_stops_the_run_with_one_line(tmp_path, capsys, monkeypatch):

@@ -127,7 +127,9 @@ def test_the_drawn_terrain_is_as_fine_as_the_ground_needs():
     from rover_testbed.viz.scene import TERRAIN_TOLERANCE_M, mesh_step_for
 
     gentle, rough = generate("paper", 0, (0.0, 0.0)), generate("rough", 3, (0.0, 0.0))
-    assert gentle.decimation_error(1) == 0.0
+    x = np.arange(41) * 0.25
+    plane = Heightmap(0.1 * x[None, :] + 0.05 * x[:, None], (0.0, 0.0), 0.25)  # interpolation is exact on it
+    assert plane.decimation_error(4, 100.0) < 1e-6 and rough.decimation_error(2, 99.9) > 1e-3
     assert mesh_step_for(gentle) == 4
     step = mesh_step_for(rough)
     assert step < 4 and rough.decimation_error(step, 99.9) <= TERRAIN_TOLERANCE_M

@@ -163,14 +163,28 @@ def test_recording_time_series_rows(short, recorded):
     assert len(rows) == K + 1  # the first estimate from t = 0 too: not at the world origin before it
     np.testing.assert_allclose(t, np.r_[0.0, est.t], atol=1e-9)
     np.testing.assert_allclose(np.reshape(rows[:2], (2, 3)), est.pose[[0, 0], :3])
-    for group, axes in (("position_error_m", "xyz"), ("attitude_error_deg", ("roll", "pitch", "yaw"))):
-        for a in axes:
-            rows, t = column(data, f"/plots/{group}/{a}/ekf", "Scalars:scalars")
-            assert len(rows) == K and all(len(r) == 3 for r in rows)
-            err, hi, lo = np.array(rows).T
-            assert np.all(hi >= 0) and np.allclose(lo, -hi)
+    # the plotted errors and 3-sigma bounds, against the truth at each step's tick
+    tick = run.truth_t[1] - run.truth_t[0]
+    at = np.rint(est.t / tick).astype(int)
+    truth = np.column_stack([run.truth_pos[at], run.truth_euler[at]])
+    want = est.pose - truth
+    want[:, 3:] = np.degrees((want[:, 3:] + np.pi) % (2 * np.pi) - np.pi)
+    sigma3 = 3 * np.sqrt(np.diagonal(est.pose_cov, axis1=1, axis2=2))
+    sigma3[:, 3:] = np.degrees(sigma3[:, 3:])
+    for j, (group, a) in enumerate([("position_error_m", a) for a in "xyz"]
+                                   + [("attitude_error_deg", a) for a in ("roll", "pitch", "yaw")]):
+        rows, t = column(data, f"/plots/{group}/{a}/ekf", "Scalars:scalars")
+        assert len(rows) == K and all(len(r) == 3 for r in rows)
+        err, hi, lo = np.array(rows).T
+        np.testing.assert_allclose(t, est.t, atol=1e-9)
+        np.testing.assert_allclose(err, want[:, j], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(hi, sigma3[:, j], rtol=1e-6)
+        np.testing.assert_allclose(lo, -hi)
     rows, _ = column(data, "/plots/pose_nees/ekf", "Scalars:scalars")
-    assert len(rows) == K
+    e = want.copy()
+    e[:, 3:] = np.radians(e[:, 3:])
+    nees = np.einsum("ki,ki->k", e, np.linalg.solve(est.pose_cov, e[..., None])[..., 0])
+    np.testing.assert_allclose(np.ravel(rows), nees, rtol=1e-6)
     rows, _ = column(data, "/plots/state_size/ekf", "Scalars:scalars")
     assert np.array(rows)[-1].tolist() == [est.landmarks_in_state[-1], est.features_added[-1]]
     rows, _ = column(data, "/plots/step_time_ms/ekf", "Scalars:scalars")
@@ -342,25 +356,29 @@ def test_connect_to_a_running_server(short, tmp_path):
 
 
 def test_camera_images_or_a_clear_error(short, monkeypatch):
+    import mujoco
+
     run, _ = short
     rec = vr.new_recording()
     rec.memory_recording()
-    try:
-        renderer = vc.MastCameraRenderer(run, 72)
-    except InputError as exc:
-        assert "EGL" in str(exc) and "\n" not in str(exc)
-    else:  # the image spans the stereo camera's field of view (90 x 60 deg by default)
-        (fov_h, fov_v), _ = vc.camera_settings(run)
-        assert renderer.fovy == fov_v and renderer.width == round(72 * np.tan(fov_h / 2) / np.tan(fov_v / 2))
-        assert vc.log_camera_images(rec, run, renderer=renderer) == len(run.cam_t)
-    import mujoco
 
     def broken(*a, **k):
         raise mujoco.FatalError("an OpenGL platform library has not been loaded")
 
-    monkeypatch.setattr(mujoco, "Renderer", broken)
-    with pytest.raises(InputError, match="EGL"):
-        vc.log_camera_images(rec, run)
+    with monkeypatch.context() as m:  # no EGL: one line, before anything is logged
+        m.setattr(mujoco, "Renderer", broken)
+        with pytest.raises(InputError, match="EGL") as exc:
+            vc.log_camera_images(rec, run)
+        assert "\n" not in str(exc.value)
+    try:
+        renderer = vc.MastCameraRenderer(run, 72)
+    except InputError as exc:
+        assert "EGL" in str(exc) and "\n" not in str(exc)
+        pytest.skip("no EGL on this machine: the images themselves are not checked")
+    # the image spans the stereo camera's field of view (90 x 60 deg by default)
+    (fov_h, fov_v), _ = vc.camera_settings(run)
+    assert renderer.fovy == fov_v and renderer.width == round(72 * np.tan(fov_h / 2) / np.tan(fov_v / 2))
+    assert vc.log_camera_images(rec, run, renderer=renderer) == len(run.cam_t)
 
 
 def test_the_camera_pinhole_is_in_the_images_pixels(tmp_path):
@@ -410,6 +428,41 @@ def test_write_figures(short, tmp_path):
         rgb = (px[..., 0].astype(np.uint32) << 16) | (px[..., 1].astype(np.uint32) << 8) | px[..., 2]
         assert len(np.unique(rgb)) > 50, f"{p.name} is nearly a single colour"
     assert not list((tmp_path / "figs").glob(".*")), "temporary files left behind"
+
+
+def test_the_figures_draw_the_estimates_data(short, tmp_path, monkeypatch):
+    """Figs. 7, 8 and 14 plot the filter's own numbers: each axis's error and 3-sigma lines
+    are the scored errors (metrics.pose_errors), the state-size steps the Estimates'."""
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    from rover_testbed.metrics import pose_errors
+    from rover_testbed.viz import figures
+
+    made = []
+
+    class Kept(Figure):  # the figures write_figures draws, kept to look into
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(figures, "_mpl", lambda: Kept)
+    run, est = short
+    paths = write_figures(run, [est], tmp_path / "figs")
+    drawn = {p.name: fig for p, fig in zip(paths, made)}
+    pe = pose_errors(run, est)
+    for name, cols, scale in (("fig07_position_error_ekf.png", range(3), 1.0),
+                              ("fig08_attitude_error_ekf.png", range(3, 6), np.degrees(1.0))):
+        for ax, j in zip(drawn[name].axes, cols):
+            upper, lower, error = ax.lines[:3]
+            np.testing.assert_allclose(error.get_xdata(), est.t)
+            np.testing.assert_allclose(error.get_ydata(), pe.error[:, j] * scale)
+            np.testing.assert_allclose(upper.get_ydata(), pe.sigma3[:, j] * scale)
+            np.testing.assert_allclose(lower.get_ydata(), -pe.sigma3[:, j] * scale)
+            assert np.ptp(error.get_ydata()) > 0  # not a flat line
+    added, in_state = drawn["fig14_features_in_state.png"].axes[0].lines[:2]
+    np.testing.assert_array_equal(added.get_ydata(), est.features_added)
+    np.testing.assert_array_equal(in_state.get_ydata(), est.landmarks_in_state)
 
 
 def test_coinciding_filters_both_show_and_a_folder_holds_one_set(short, tmp_path):
@@ -585,6 +638,15 @@ def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch)
     """A view wider than the offscreen buffer's default renders at its own width; one too
     wide for a pinhole image is refused with one line."""
     run, _ = short
+    monkeypatch.setattr(vc, "camera_settings", lambda run: ((np.radians(200), np.radians(60)), (0.5, 30.0)))
+    with pytest.raises(InputError, match="below 170 deg"):  # refused before any GL context is made
+        vc.MastCameraRenderer(run, 320)
+    # a very wide or very tall view keeps its shape within the size limits
+    aspect = np.tan(np.radians(169) / 2) / np.tan(np.radians(30))
+    w, h = vc.image_size(320, aspect)
+    assert w == vc.MAX_IMAGE_SIDE and abs(w / h - aspect) < 0.01 * aspect
+    w, h = vc.image_size(320, 1 / aspect)
+    assert w == vc.MIN_IMAGE_SIDE and h <= vc.MAX_IMAGE_SIDE
     monkeypatch.setattr(vc, "camera_settings", lambda run: ((np.radians(120), np.radians(60)), (0.5, 30.0)))
     try:
         r = vc.MastCameraRenderer(run, 320)
@@ -594,12 +656,3 @@ def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch)
         pytest.skip("no EGL here")
     assert (r.width, r.height) == (960, 320) and r.render(float(run.cam_t[0])).shape == (320, 960, 3)
     r.close()
-    monkeypatch.setattr(vc, "camera_settings", lambda run: ((np.radians(200), np.radians(60)), (0.5, 30.0)))
-    with pytest.raises(InputError, match="below 170 deg"):
-        vc.MastCameraRenderer(run, 320)
-    # a very wide or very tall view keeps its shape within the size limits
-    aspect = np.tan(np.radians(169) / 2) / np.tan(np.radians(30))
-    w, h = vc.image_size(320, aspect)
-    assert w == vc.MAX_IMAGE_SIDE and abs(w / h - aspect) < 0.01 * aspect
-    w, h = vc.image_size(320, 1 / aspect)
-    assert w == vc.MIN_IMAGE_SIDE and h <= vc.MAX_IMAGE_SIDE
