@@ -612,11 +612,13 @@ def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
                  "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
     run = [sys.executable, "-m", "rover_testbed.cli", "run", "--filters", "ekf", "--quiet", "--connect", url]
     try:
-        t0 = time.monotonic()
-        proc = subprocess.run([sys.executable, "-c", no_memory] + run[3:] + ["--duration", "3"],
-                              capture_output=True, text=True, timeout=60)
-        assert proc.returncode == 2 and time.monotonic() - t0 < 10, proc.stderr
-        assert proc.stderr.strip().count("\n") == 0 and "GiB for the covariance" in proc.stderr
+        proc = subprocess.Popen([sys.executable, "-c", no_memory] + run[3:] + ["--duration", "3"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().startswith("simulated 3.0 s")  # streamed: the error comes next
+        t0 = time.monotonic()  # from here, not from the start: imports take long on a busy machine
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2 and time.monotonic() - t0 < 5, err  # not the viewer's 15 s flush wait
+        assert err.strip().count("\n") == 0 and "GiB for the covariance" in err
         for sig, code, line in ((signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")):
             connected = len(held)
             p = subprocess.Popen(run + ["--duration", "300"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
