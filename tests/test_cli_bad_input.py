@@ -666,15 +666,18 @@ def test_benchmark_scripts_refuse_bad_arguments_in_one_line():
     from pathlib import Path
 
     scripts = Path(__file__).resolve().parent.parent / "scripts"
+    procs = []
     for args in (["bench_filters.py", "paper", "--seeds", "0"], ["bench_filters.py", "paper", "--plot", "x.png"],
                  ["bench_arithmetic.py", "--sizes", "x"], ["bench_arithmetic.py", "--landmarks", "-1"],
                  ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"],
                  ["bench_recording.py", "--filters", "ekf,nope"],
                  ["bench_filters.py", "growth", "--plot", "growth.txt"]):
-        done = subprocess.run([sys.executable, str(scripts / args[0]), *args[1:]], capture_output=True, text=True,
-                              timeout=120)
-        assert done.returncode == 2, (args, done.stderr)
-        assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr, (args, done.stderr)
+        procs.append((args, subprocess.Popen([sys.executable, str(scripts / args[0]), *args[1:]], text=True,
+                                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)))  # side by side
+    for args, proc in procs:
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2, (args, err)
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
 
 
 def test_a_terrain_override_still_reports_a_misspelt_parameter(capsys, tmp_path):
