@@ -217,7 +217,7 @@ def record_asked(folder, seeds, shard: tuple[int, int]) -> None:
 def asked_seeds(folder) -> tuple[set[int] | None, list[str]]:
     """``(the seeds some run of the folder took on, the records that could not be read)``;
     ``None`` for a folder whose runs kept no records (an earlier version's)."""
-    records = sorted((Path(folder) / ASKED).glob("*.json"))
+    records = sorted((Path(folder) / ASKED).glob("[!.]*.json"))  # not a writer's temporary .name.json.XXXX.json
     if not records:
         return None, []
     asked: set[int] = set()

@@ -52,6 +52,32 @@ def test_noise_free_gyro_turns_the_true_attitude_tick_by_tick(quiet_run):
     np.testing.assert_allclose(run.enc_angles, run.truth_wheel_angles[1:], atol=1e-12)
 
 
+def test_noise_free_accelerometer_changes_the_true_velocity_tick_by_tick(quiet_run):
+    """A tick's mean specific force, turned into G at mid-tick, plus gravity, is the true
+    velocity change over the tick (MuJoCo's own accelerometer, the acceleration before the
+    implicit integrator's damping, is off by up to 0.1 m/s^2 a tick here, 50x the noise)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    run = quiet_run
+    tick = run.imu_t[0] - run.truth_t[0]
+    mid = Slerp(run.truth_t, Rotation.from_quat(run.truth_quat[:, [1, 2, 3, 0]]))(run.truth_t[:-1] + tick / 2)
+    gravity = np.array([0.0, 0.0, -9.81])
+    residual = mid.apply(run.imu_accel) + gravity - np.diff(run.truth_vel, axis=0) / tick
+    assert np.abs(residual).max() < 5e-3  # the turn within a tick, about 1e-3 here
+    assert np.abs(run.imu_accel[:, 2]).mean() == pytest.approx(9.81, abs=0.05)  # gravity's reaction, up
+
+
+def test_the_imu_site_must_be_where_the_readings_assume():
+    from rover_testbed.sim.simulate import check_imu_site
+
+    m = build_model(generate("flat", 0, (0.0, 0.0)))
+    ids = ModelIds.of(m)
+    check_imu_site(m, ids)
+    m.site_quat[ids.imu_site] = [np.cos(0.1), np.sin(0.1), 0.0, 0.0]  # turned about x: readings in other axes
+    with pytest.raises(ValueError, match="imu site"):
+        check_imu_site(m, ids)
+
+
 def test_reading_noise_has_the_configured_spread(paper_run):
     run = paper_run
     idx = _truth_index(run, run.cam_t)
@@ -101,7 +127,7 @@ def test_landmark_behind_a_ridge_is_not_reported_one_in_plain_view_is():
     assert 1 in ids
     assert 2 in ids
     assert cam.occluded == 1  # counted for the Run (extra["readings_occluded"])
-    # from the ridge top both hidden ones are visible
+    # from the ridge top the hidden one is visible too
     ids, _ = cam.true_readings(np.array([10.0, 0.0, 4.5]), np.eye(3))
     assert set(ids) >= {0, 2} and cam.occluded == 1
 

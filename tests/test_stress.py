@@ -566,6 +566,7 @@ def test_report_only_tells_an_unfinished_shard_from_seeds_no_run_asked_for(whole
         assert main(["stress", "--seeds", "3", "--new-worlds", "--shard", "1/2", "--out", str(folder), *SHORT]) == 0
         assert len(list((folder / "asked").glob("*.json"))) == 2
     (folder / "asked" / "broken.json").write_text("{")
+    (folder / "asked" / ".0123abcd.json.x1y2z3.json").write_text("")  # a writer's temporary file: not a record
     shutil.rmtree(folder / "cases")
     (folder / "cases").mkdir()
     shutil.copy(whole / "cases" / "seed_0.json", folder / "cases")
@@ -573,6 +574,7 @@ def test_report_only_tells_an_unfinished_shard_from_seeds_no_run_asked_for(whole
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
     err = capsys.readouterr().err
     assert "broken.json in " in err and "not a record" in err and "no case yet of seed 1," in err
+    assert ".0123abcd" not in err
     shutil.rmtree(folder / "asked")  # a folder of an earlier version: no records, the question as before
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
     assert "note: no case of seed 1 (between 0 and 2): a shard that did not finish, or seeds no run asked for?" in (

@@ -29,15 +29,14 @@ from .sensors import NoiseStreams, StereoCamera, sensor_noise
 SETTLE_S = 2.0  # the rover settles on its wheels for this long before t = 0
 
 
-def imu_rotation(m: mujoco.MjModel, ids: ModelIds) -> np.ndarray:
-    """The rotation from the chassis frame into the IMU site's (3 x 3): the gyro reads the
-    chassis's angular velocity in the site's axes. ValueError unless the site is on the
-    chassis."""
-    if m.site_bodyid[ids.imu_site] != ids.chassis:
-        raise ValueError("models/rover.xml: the imu site must sit in body chassis")
-    rot = np.empty(9)
-    mujoco.mju_quat2Mat(rot, m.site_quat[ids.imu_site])
-    return rot.reshape(3, 3).T
+def check_imu_site(m: mujoco.MjModel, ids: ModelIds) -> None:
+    """ValueError unless the IMU site sits at the chassis origin, unrotated: the gyro is then
+    the free joint's angular velocity (chassis frame) and the accelerometer the chassis
+    origin's specific force in the chassis axes, as the simulation reads them."""
+    if (m.site_bodyid[ids.imu_site] != ids.chassis or np.any(m.site_pos[ids.imu_site])
+            or not np.allclose(m.site_quat[ids.imu_site], [1.0, 0.0, 0.0, 0.0])):
+        raise ValueError("models/rover.xml: the imu site must sit in body chassis, at its origin and unrotated, "
+                         "as the simulation's IMU readings assume")
 
 
 @dataclass
@@ -220,8 +219,9 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     bar = progress_bar(progress, n_ticks, f"simulate {s.name}", "tick")
     wall0 = time.perf_counter()
     ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second
-    accel_sl = slice(ids.accel_adr, ids.accel_adr + 3)
-    gyro_frame = imu_rotation(m, ids)  # body rates -> the IMU site's frame
+    check_imu_site(m, ids)
+    gravity = np.array(m.opt.gravity)
+    R_before = np.empty(9)  # the chassis axes at the start of a physics step (row-major)
     substeps = dt * np.arange(1, steps + 1)
     try:
         for k in range(1, T):
@@ -234,19 +234,23 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
             om = np.zeros(3)
             for i in range(steps):
                 d.ctrl[ids.mast_act] = mast_set[i]
+                v_before = d.qvel[0:3].copy()
+                mujoco.mju_quat2Mat(R_before, d.qpos[3:7])  # of the state (d.xmat lags it by the step)
                 mujoco.mj_step(m, d)
-                # mj_step evaluates its sensors before it integrates: the accelerometer's
-                # (v_after - v_before) / dt is this step's, but its gyro would be the rate
-                # before the step, while the attitude turns at the rate after it (semi-implicit
-                # Euler): the rates are read after the step instead, so that a tick's mean
-                # turns the attitude from t_start to t_start + tick
-                acc += d.sensordata[accel_sl]
+                # mj_step evaluates its sensors before it integrates: its gyro would be the
+                # rate before the step, while the attitude turns at the rate after it
+                # (semi-implicit Euler), and its accelerometer the acceleration before the
+                # implicit integrator's damping, not the velocity change the step makes. So
+                # both are read from the step itself: the rate after it, and the specific
+                # force (v_after - v_before) / dt - g in the chassis frame the step started
+                # in; a tick's means turn the attitude and change the velocity as the truth does
+                acc += ((d.qvel[0:3] - v_before) / dt - gravity) @ R_before.reshape(3, 3)
                 om += d.qvel[3:6]  # the free joint's angular velocity, in the chassis frame
             mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
             if _blew_up(d):
                 raise _unstable(f"physics went unstable at t = {k * tick:.2f} s", said)
             record(k, om / steps)
-            imu_gyro[k - 1] = gyro_frame @ (om / steps) + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
+            imu_gyro[k - 1] = om / steps + gyro_bias + streams.imu.standard_normal(3) * noise.gyro
             imu_accel[k - 1] = acc / steps + accel_bias + streams.imu.standard_normal(3) * noise.accel
             enc[k - 1] = truth["wheel"][k] + streams.encoders.standard_normal(4) * noise.encoder
             if k % ground_every == 0 or k == T - 1:
