@@ -97,6 +97,9 @@ class CameraConfig:
     range_min_m: float = 0.5
     range_max_m: float = 30.0
     range_noise_m: float = 1.0  # Table 1
+    # 0: range_noise_m at any range (Table 1); d > 0: range_noise_m x (range / d)^2, as a
+    # stereo pair's disparity noise makes it (a departure from the paper, off by default)
+    range_noise_ref_m: float = 0.0
     azimuth_noise_deg: float = 4.0  # Table 1
     elevation_noise_deg: float = 4.0  # departure: the paper has no elevation
 
@@ -307,6 +310,7 @@ def validate(s: Scenario) -> Scenario:
     nonneg("mast_sensor.noise_deg", s.mast_sensor.noise_deg)
     c = s.camera
     nonneg("camera.range_noise_m", c.range_noise_m)
+    within("camera.range_noise_ref_m", c.range_noise_ref_m, 0.0, MAX_RANGE_M, " m")
     nonneg("camera.azimuth_noise_deg", c.azimuth_noise_deg)
     nonneg("camera.elevation_noise_deg", c.elevation_noise_deg)
     _check_numbers("camera.fov_deg", c.fov_deg, n=2)

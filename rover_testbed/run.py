@@ -35,7 +35,8 @@ terrain_heights        (R, C)      terrain height grid (m); row i at y0 + i*res,
 ``meta`` (JSON) holds ``format_version``, ``package_version``, ``seed``, ``world_seed``,
 ``scenario_toml`` (the resolved scenario as TOML text), ``geometry`` (r_w, B, wheelbase,
 mast offset d, stick length L_a, as read from the compiled MJCF), ``noise`` (the sensor
-standard deviations the run was made with, SI units), ``terrain_origin`` [x0, y0] (m) and
+standard deviations the run was made with, SI units; ``range_ref`` the distance at which a
+range SD that grows as the range squared is ``range``, 0 if it does not grow), ``terrain_origin`` [x0, y0] (m) and
 ``terrain_resolution`` (m), and ``extra``: ``physics_wall_s`` (s), ``mujoco_version``
 (the MuJoCo release that made the Run: another one gives other trajectories),
 ``numpy_version`` (its noise streams), ``code_sha256`` and ``commit`` (the checkout's code,
@@ -120,6 +121,7 @@ class SensorNoise:
     range: float
     azimuth: float
     elevation: float
+    range_ref: float = 0.0  # m; 0: the range SD is ``range`` at any range; d > 0: range x (r / d)^2 (stereo)
 
 
 @dataclass

@@ -177,6 +177,42 @@ def test_block_update_equals_dense_reference(noisy):
     assert np.allclose(flt.P, P_ref, rtol=0, atol=1e-12)
 
 
+def test_a_range_noise_that_grows_with_the_range_is_taken_at_the_predicted_range(noisy):
+    """With a stereo pair's range noise (``ReadingNoise.range_ref``) each reading has its own
+    R: the stacked update equals the dense one with those R's, and a frame's update takes
+    them at the landmarks' predicted ranges, not the read ones (which would weight readings
+    that came out short the most)."""
+    from scipy.linalg import block_diag
+
+    noise = core.ReadingNoise(np.diag([1.0, 0.07, 0.07]) ** 2, range_ref=10.0, floor=0.01)
+    np.testing.assert_array_equal(core.ReadingNoise(noise.R).at([5.0, 30.0]), noise.R)  # range_ref 0: one R
+    R = noise.at([5.0, 20.0, 0.1])
+    np.testing.assert_allclose(np.sqrt(R[:, 0, 0]), [0.25, 4.0, 0.01])  # (r / 10)^2, floored
+    assert np.all(R[:, 1:, 1:] == noise.R[1:, 1:])
+    flt, frame = filter_at(noisy, 30.0)
+    core.begin_frame(flt.buf, frame.mast, flt.mast_var)
+    old = [i for i, lid in enumerate(frame.ids) if int(lid) in flt.slots]
+    x0, P0 = flt.x.copy(), flt.P.copy()  # the pending motion applied
+    before = copy.deepcopy(flt.buf)
+    js = np.array([flt.slots[int(frame.ids[i])] for i in old])
+    zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x0[:6], x0[js[:, None] + np.arange(3)], x0[6:8],
+                                                              flt.geom)
+    r = frame.z[old] - zh
+    r[:, 1:] = wrap_angle(r[:, 1:])
+    H = np.zeros((3 * len(old), len(x0)))
+    for k, j in enumerate(js):
+        H[3 * k : 3 * k + 3, :6], H[3 * k : 3 * k + 3, 6:8], H[3 * k : 3 * k + 3, j : j + 3] = H_pose[k], H_mast[k], H_lm[k]
+    Rs = noise.at(zh[:, 0])
+    x_ref, P_ref = dense_update(x0, P0, H, r.ravel(), block_diag(*Rs))
+    ok, _ = core.update_stacked(flt.buf, core.SENSOR, js, np.concatenate([H_pose, H_mast], axis=2), H_lm, r, Rs)
+    assert ok.all() and np.allclose(flt.x, x_ref, rtol=0, atol=1e-12) and np.allclose(flt.P, P_ref, rtol=0, atol=1e-12)
+    ids, z = frame.ids[old], frame.z[old]  # the frame's re-read landmarks through observe: the same update
+    core.observe(before, dict(flt.slots), ids, z, noise, flt.geom, None)
+    np.testing.assert_allclose(before.x, x_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(before.P, P_ref, rtol=0, atol=1e-12)
+    assert not np.allclose(noise.at(z[:, 0]), Rs)  # at the read ranges it would have differed
+
+
 def test_block_predict_and_augment_equal_dense_reference(noisy):
     flt, frame = filter_at(noisy, 20.0)
     n, x0, P0 = flt.buf.n, flt.x.copy(), flt.P.copy()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rover_testbed import camera_model
+from rover_testbed.config import load_scenario
 from rover_testbed.geometry import wrap_angle
 from rover_testbed.sim.model import ModelIds, build_model
 from rover_testbed.sim.sensors import StereoCamera
@@ -95,6 +96,27 @@ def test_reading_noise_has_the_configured_spread(paper_run):
     assert mast_err.std() == pytest.approx(math.radians(4.0), rel=0.15)
     gyro_err = run.imu_gyro - run.truth_omega[1:]
     assert gyro_err.std() == pytest.approx(math.radians(0.02), rel=0.1)
+
+
+def test_a_stereo_pairs_range_noise_grows_as_the_range_squared():
+    """With ``camera.range_noise_ref_m`` = d the range SD is range_noise_m x (r / d)^2; the
+    angles' noise is unchanged, and so are the noise draws (the same seed, scaled)."""
+    from rover_testbed.sim.simulate import simulate
+
+    s = load_scenario("paper")
+    s.duration_s = 60.0
+    plain = simulate(s)
+    s.camera.range_noise_ref_m = 10.0
+    run = simulate(s)
+    np.testing.assert_array_equal(run.cam_landmark, plain.cam_landmark)  # the same readings, other range noise
+    idx = _truth_index(run, run.cam_t)[run.cam_frame]
+    zh = np.array([camera_model.h(run.truth_pose[i], run.landmarks[j], run.truth_mast[i], run.geometry.mast)
+                   for i, j in zip(idx, run.cam_landmark)])
+    scale = (zh[:, 0] / 10.0) ** 2
+    np.testing.assert_allclose((run.cam_z[:, 0] - zh[:, 0]) / scale, plain.cam_z[:, 0] - zh[:, 0], atol=1e-9)
+    assert np.std((run.cam_z[:, 0] - zh[:, 0]) / scale) == pytest.approx(1.0, rel=0.1)
+    np.testing.assert_array_equal(run.cam_z[:, 1:], plain.cam_z[:, 1:])
+    assert run.noise.range_ref == 10.0 and plain.noise.range_ref == 0.0
 
 
 def test_readings_respect_field_of_view_and_range(paper_run):

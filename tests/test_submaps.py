@@ -515,3 +515,19 @@ def test_a_local_landmark_read_out_carries_the_base_uncertainty():
     want = base_part + C @ cov_B @ C.T
     assert np.abs(cov[:k] - want).max() < 1e-12 * np.abs(want).max()
     assert np.abs(base_part).max() > 1e-3 * np.abs(want).max()
+
+
+@pytest.mark.parametrize("name", ["ekf", "bodyfixed"])
+def test_a_stereo_pairs_range_noise_keeps_the_filters_consistent(name):
+    """With a range SD that grows as the range squared (9 m at 30 m here), the filters take
+    each reading's R at its landmark's predicted range: consistent (taken at the read range,
+    the body-fixed filter's position NEES was 8.5 and its error 1 m over these 120 s)."""
+    from conftest import scenario
+    from rover_testbed.metrics import summarize
+    from rover_testbed.sim.simulate import simulate
+
+    run = simulate(scenario(duration_s=120.0, camera__range_noise_ref_m=10.0))
+    assert run.noise.range_ref == 10.0
+    scores = summarize(run, run_filter(run, name))
+    assert scores["nees_position_mean"] < 4.0 and scores["nees_attitude_mean"] < 4.0
+    assert scores["position_error_max_norm_m"] < 0.5

@@ -26,6 +26,7 @@ def sensor_noise(s: Scenario) -> SensorNoise:
         gyro=d(s.imu.gyro_noise_deg_s), accel=s.imu.accel_noise_m_s2, encoder=d(s.encoders.noise_deg),
         mast=d(s.mast_sensor.noise_deg), range=s.camera.range_noise_m,
         azimuth=d(s.camera.azimuth_noise_deg), elevation=d(s.camera.elevation_noise_deg),
+        range_ref=s.camera.range_noise_ref_m,
     )
 
 
@@ -56,6 +57,7 @@ class StereoCamera:
     fov: tuple[float, float]  # full horizontal, vertical field of view (rad)
     range_limits: tuple[float, float]  # (m)
     sigma: np.ndarray  # [range (m), azimuth (rad), elevation (rad)]
+    range_ref: float = 0.0  # m; > 0: the range SD is sigma[0] x (range / range_ref)^2, a stereo pair's
     occluded: int = 0  # readings in the field of view and range that the terrain hid, so far
 
     def true_readings(self, cam_pos: np.ndarray, cam_rot: np.ndarray):
@@ -79,6 +81,9 @@ class StereoCamera:
         generator (:meth:`NoiseStreams.camera_frame`); it draws a noise vector for every
         landmark in the world, and landmark i takes row i, whether or not it is seen."""
         ids, z = self.true_readings(cam_pos, cam_rot)
-        z = z + rng.standard_normal((len(self.landmarks), 3))[ids] * self.sigma
+        sd = np.tile(np.asarray(self.sigma, dtype=float), (len(z), 1))
+        if self.range_ref > 0:  # departure (an option): the paper's range noise is the same at any range
+            sd[:, 0] *= (z[:, 0] / self.range_ref) ** 2
+        z = z + rng.standard_normal((len(self.landmarks), 3))[ids] * sd
         z[:, 1:] = wrap_angle(z[:, 1:])
         return ids, z

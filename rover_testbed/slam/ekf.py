@@ -67,14 +67,16 @@ class EkfSlam(AnchoredPoses):
     Settings = EkfSettings
 
     def __init__(self, pose0, pose_cov0, geom: MastGeometry, motion_noise: MotionNoise,
-                 R, mast_var: float, gate: float | None = None, prepared: PreparedMotion | None = None):
+                 R, mast_var: float, gate: float | None = None, prepared: PreparedMotion | None = None,
+                 range_ref: float = 0.0):
         x0 = np.concatenate([np.asarray(pose0, dtype=float), np.zeros(2)])
         P0 = np.zeros((8, 8))
         P0[core.ROVER, core.ROVER] = pose_cov0
         self.buf = core.StateBuffer(x0, P0)
         self.geom = geom
         self.motion_noise = motion_noise
-        self.R = np.asarray(R, dtype=float)
+        self.R = np.asarray(R, dtype=float)  # the range's variance at range_ref m, if that is not 0
+        self.range_ref = float(range_ref)  # 0: the range SD the same at any range (core.ReadingNoise)
         self.mast_var = float(mast_var)
         self.gate = gate
         self.slots: dict[int, int] = {}  # landmark id -> index of its x in the state
@@ -93,7 +95,7 @@ class EkfSlam(AnchoredPoses):
                      _pick(s.elevation_sd, nz.elevation, ANGLE_SD_FLOOR)]) ** 2
         gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
         return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), R,
-                   _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
+                   _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate, range_ref=nz.range_ref)
 
     # -- state views: the pending motion applied first; the caller may write to them ------
     @property
@@ -176,7 +178,8 @@ class EkfSlam(AnchoredPoses):
         z (m, 3). Returns the frame's counts."""
         self._apply_motion()
         self._rover_changes += 1
-        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, self.R, self.mast_var, self.geom,
+        R = core.ReadingNoise(self.R, self.range_ref, RANGE_SD_FLOOR)
+        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, R, self.mast_var, self.geom,
                                    self.gate)
         self.buf.x[5] = wrap_angle(self.buf.x[5])
         return stats

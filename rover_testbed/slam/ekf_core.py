@@ -151,7 +151,8 @@ def predict_block(buf: StateBuffer, r: slice, x_r, F, Q) -> None:
 
 def augment(buf: StateBuffer, idx, m, G_s, G_z, R) -> slice:
     """Eqs. (29)-(31): append landmarks ``m`` (q, 3) (or one, (3,)) = g(z_i, x_s) of the
-    state entries ``idx``, with ``G_s`` (q, 3, len(idx)) and ``G_z`` (q, 3, 3) (or one each).
+    state entries ``idx``, with ``G_s`` (q, 3, len(idx)) and ``G_z`` (q, 3, 3) (or one each);
+    the readings' noise ``R`` (3, 3), or one per reading (q, 3, 3).
 
     With ``G`` the stacked ``G_s``: ``P_mx = G P_sx``, ``P_mm = G P_ss G^T +
     blockdiag(G_z R G_z^T)``, the landmarks correlated with each other through the
@@ -239,6 +240,29 @@ class ReadingCounts:
         self.rejected += other.rejected
 
 
+@dataclass(frozen=True)
+class ReadingNoise:
+    """A camera reading's noise: ``R`` (3 x 3: range, azimuth and elevation variances) and
+    ``range_ref`` (m): 0, the range SD the same at any range (Table 1); d > 0, that of ``R``
+    at d, growing as (range / d)^2 (a stereo pair's; a departure from the paper), at least
+    ``floor`` (m)."""
+
+    R: np.ndarray
+    range_ref: float = 0.0
+    floor: float = 0.0
+
+    def at(self, ranges) -> np.ndarray:
+        """The covariances of readings at ``ranges`` (M,) m: ``R`` (3, 3) for all if the
+        range noise does not grow, else one (M, 3, 3) each."""
+        R = np.asarray(self.R, dtype=float)
+        if self.range_ref <= 0:
+            return R
+        ranges = np.asarray(ranges, dtype=float).reshape(-1)
+        out = np.repeat(R[None], len(ranges), axis=0)
+        out[:, 0, 0] = np.maximum(math.sqrt(R[0, 0]) * (ranges / self.range_ref) ** 2, self.floor) ** 2
+        return out
+
+
 def observe_frame(buf: StateBuffer, slots: dict, counts: ReadingCounts, mast, ids, z, R, mast_var: float,
                   geom: camera_model.MastGeometry, gate: float | None) -> FrameStats:
     """One camera frame on a SLAM state, the same for every filter: the mast reading into
@@ -272,7 +296,7 @@ def _nis3(S, r) -> np.ndarray:
 def update_stacked(buf: StateBuffer, sensor, slots_j, H_sensor, H_lm, r, R, gate: float | None = None):
     """Eqs. (32)-(37) for m readings at once: reading i sees the ``sensor`` entries and
     the landmark at ``slots_j[i]``; ``H_sensor`` (m, 3, len(sensor)), ``H_lm`` (m, 3, 3),
-    residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each.
+    residuals ``r`` (m, 3), independent noise ``R`` (3, 3) each, or one per reading (m, 3, 3).
 
     The EKF update with the block-sparse ``H`` of the whole frame, then
     :func:`correct`, so one rank-3m correction ``P -= V V^T`` replaces m rank-3 ones: the
@@ -323,10 +347,14 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     augmented from its first reading and updated with the others. ``slots`` maps landmark
     id -> first state index. ``sensor`` (8,) holds the state indices of the pose the
     landmarks are seen from (6) and of the mast angles (2): the rover pose in G for
-    EKF-SLAM, the motion increment for the body-fixed filter.
+    EKF-SLAM, the motion increment for the body-fixed filter. ``R``: the readings' noise,
+    (3, 3) or a :class:`ReadingNoise` (one whose range noise grows with the range takes it
+    at the predicted range of a landmark in the state, and at the read one of a new
+    landmark: the read range would weight the readings that came out short the most).
     """
     sensor = np.asarray(sensor)
     z = np.asarray(z, dtype=float)
+    R = R if isinstance(R, ReadingNoise) else ReadingNoise(np.asarray(R, dtype=float))
     stats = FrameStats()
     _update_known(buf, slots, ids, z, [i for i in range(len(ids)) if int(ids[i]) in slots], R, geom, gate, sensor,
                   stats)
@@ -340,7 +368,7 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
         # augmenting leaves the pose and mast entries as they are: one Jacobian pass for all
         x = buf.x
         m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(z[new], x[sensor[:6]], x[sensor[6:]], geom)
-        start = augment(buf, sensor, m, np.concatenate([G_pose, G_mast], axis=2), G_z, R).start
+        start = augment(buf, sensor, m, np.concatenate([G_pose, G_mast], axis=2), G_z, R.at(z[new, 0])).start
         for j, i in enumerate(new):
             slots[int(ids[i])] = start + 3 * j
         stats.added = len(new)
@@ -349,7 +377,8 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     return stats
 
 
-def _update_known(buf: StateBuffer, slots: dict, ids, z, which: list, R, geom, gate, sensor, stats: FrameStats):
+def _update_known(buf: StateBuffer, slots: dict, ids, z, which: list, R: "ReadingNoise", geom, gate, sensor,
+                  stats: FrameStats):
     """The stacked, gated update (:func:`update_stacked`) with readings ``which`` of landmarks
     already in the state; their counts are added to ``stats``."""
     if not which:
@@ -360,7 +389,7 @@ def _update_known(buf: StateBuffer, slots: dict, ids, z, which: list, R, geom, g
     zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x[sensor[:6]], x[lm_idx], x[sensor[6:]], geom)
     r = z[which] - zh
     r[:, 1:] = wrap_angle(r[:, 1:])  # azimuth, elevation residuals
-    ok, _ = update_stacked(buf, sensor, js, np.concatenate([H_pose, H_mast], axis=2), H_lm, r, R, gate)
+    ok, _ = update_stacked(buf, sensor, js, np.concatenate([H_pose, H_mast], axis=2), H_lm, r, R.at(zh[:, 0]), gate)
     stats.updated += int(np.sum(ok))
     stats.rejected += len(ok) - int(np.sum(ok))
 

@@ -33,7 +33,8 @@ class SensorLog:
     Z-Y-X Euler): the known start, where the built-in filters begin; ``duration`` (s);
     ``geometry`` (wheel radius, track, wheelbase, mast offset and stick length, m);
     ``noise``: the SDs the readings were made with (gyro rad/s, accel m/s^2, encoder rad,
-    mast rad, range m, azimuth and elevation rad); ``gravity`` (m/s^2, the scenario's);
+    mast rad, range m, azimuth and elevation rad; ``range_ref`` m: 0, the range SD is
+    ``range`` at any range; d > 0, it is ``range`` x (r / d)^2); ``gravity`` (m/s^2, the scenario's);
     ``n_landmarks``: landmark ids are 0 to n_landmarks - 1. Then the whole log of the
     readings, under their names in the Run: ``imu_t`` (K,), ``imu_gyro`` (K, 3) rad/s
     and ``imu_accel`` (K, 3) m/s^2 (specific force) in the rover frame, each the mean
