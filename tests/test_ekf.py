@@ -213,6 +213,30 @@ def test_a_range_noise_that_grows_with_the_range_is_taken_at_the_predicted_range
     assert not np.allclose(noise.at(z[:, 0]), Rs)  # at the read ranges it would have differed
 
 
+def test_a_new_landmarks_range_is_its_posterior_given_the_reading():
+    """With a range noise that grows with the range, a new landmark starts at the mean and
+    variance of its range given the reading (the true range within the camera's limits, a
+    prior density growing as the range): checked against a brute-force posterior on a fine
+    grid in range; with a range noise the same at any range, the reading and R as they are."""
+    R = np.diag([1.0, 0.07, 0.07]) ** 2
+    ranges, R_new = core.ReadingNoise(R, 0.0).new_landmarks(np.array([5.0, 40.0]))
+    np.testing.assert_array_equal(ranges, [5.0, 40.0])
+    assert R_new is R or np.array_equal(R_new, R)
+    noise = core.ReadingNoise(R, range_ref=10.0, floor=0.01, limits=(0.5, 30.0))
+    read = np.array([2.0, 12.0, 21.0, 29.0, 34.0])
+    mean, R_new = noise.new_landmarks(read)
+    r = np.linspace(0.5, 30.0, 200_001)  # the reference: dense in range itself
+    sd = np.maximum(0.01, (r / 10.0) ** 2)
+    for k, z in enumerate(read):
+        w = r * np.exp(-0.5 * ((z - r) / sd) ** 2) / sd
+        w /= w.sum()
+        m = np.sum(w * r)
+        assert mean[k] == pytest.approx(m, abs=5e-3)
+        assert np.sqrt(R_new[k, 0, 0]) == pytest.approx(np.sqrt(np.sum(w * (r - m) ** 2)), rel=2e-2, abs=5e-3)
+        np.testing.assert_array_equal(R_new[k, 1:, 1:], R[1:, 1:])
+    assert mean[-1] < 30.0 and mean[2] > 21.0  # within the limits; a reading is likelier short of a far one
+
+
 def test_block_predict_and_augment_equal_dense_reference(noisy):
     flt, frame = filter_at(noisy, 20.0)
     n, x0, P0 = flt.buf.n, flt.x.copy(), flt.P.copy()

@@ -517,17 +517,24 @@ def test_a_local_landmark_read_out_carries_the_base_uncertainty():
     assert np.abs(base_part).max() > 1e-3 * np.abs(want).max()
 
 
-@pytest.mark.parametrize("name", ["ekf", "bodyfixed"])
-def test_a_stereo_pairs_range_noise_keeps_the_filters_consistent(name):
-    """With a range SD that grows as the range squared (9 m at 30 m here), the filters take
-    each reading's R at its landmark's predicted range: consistent (taken at the read range,
-    the body-fixed filter's position NEES was 8.5 and its error 1 m over these 120 s)."""
+@pytest.fixture(scope="module")
+def stereo_run():
+    """The paper circle with a stereo pair's range noise: 1 m at 10 m, 9 m at 30 m."""
     from conftest import scenario
-    from rover_testbed.metrics import summarize
     from rover_testbed.sim.simulate import simulate
 
-    run = simulate(scenario(duration_s=120.0, camera__range_noise_ref_m=10.0))
-    assert run.noise.range_ref == 10.0
-    scores = summarize(run, run_filter(run, name))
+    return simulate(scenario(camera__range_noise_ref_m=10.0))
+
+
+@pytest.mark.parametrize("name", ["ekf", "submap"])
+def test_a_stereo_pairs_range_noise_keeps_the_filters_consistent(stereo_run, name):
+    """With a range SD that grows as the range squared the filters take a re-read reading's
+    R at its landmark's predicted range and start a new landmark at its range's posterior:
+    consistent (at the read ranges, the submap filter's position NEES was 40 and its error
+    1.2 m over this run; the body-fixed filter's shares its local maps and joins)."""
+    from rover_testbed.metrics import summarize
+
+    assert stereo_run.noise.range_ref == 10.0
+    scores = summarize(stereo_run, run_filter(stereo_run, name))
     assert scores["nees_position_mean"] < 4.0 and scores["nees_attitude_mean"] < 4.0
     assert scores["position_error_max_norm_m"] < 0.5

@@ -108,7 +108,7 @@ class BodyFixedSlam(JoiningFilter):
         t = self._template
         self._anchor_moved()  # the update moves ^R X_B (and compounding below, again)
         self._load_motion()
-        R = core.ReadingNoise(t.R, t.range_ref, RANGE_SD_FLOOR)
+        R = core.ReadingNoise(t.R, t.range_ref, RANGE_SD_FLOOR, t.range_limits)
         stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, R, t.mast_var, t.geom, t.gate)
         self._compound(after_update=True)  # the frame's new landmarks sit in the old frame
         self._join_if_full()

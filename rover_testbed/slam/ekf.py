@@ -23,9 +23,12 @@ correlation between the frame's readings kept).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..camera_model import MastGeometry
+from ..config import parse_scenario
 from ..geometry import compose, wrap_angle
 from . import ekf_core as core
 from .motion import MotionNoise
@@ -68,7 +71,7 @@ class EkfSlam(AnchoredPoses):
 
     def __init__(self, pose0, pose_cov0, geom: MastGeometry, motion_noise: MotionNoise,
                  R, mast_var: float, gate: float | None = None, prepared: PreparedMotion | None = None,
-                 range_ref: float = 0.0):
+                 range_ref: float = 0.0, range_limits: tuple = (0.0, math.inf)):
         x0 = np.concatenate([np.asarray(pose0, dtype=float), np.zeros(2)])
         P0 = np.zeros((8, 8))
         P0[core.ROVER, core.ROVER] = pose_cov0
@@ -77,6 +80,7 @@ class EkfSlam(AnchoredPoses):
         self.motion_noise = motion_noise
         self.R = np.asarray(R, dtype=float)  # the range's variance at range_ref m, if that is not 0
         self.range_ref = float(range_ref)  # 0: the range SD the same at any range (core.ReadingNoise)
+        self.range_limits = tuple(float(v) for v in range_limits)  # the camera's (m), for new landmarks
         self.mast_var = float(mast_var)
         self.gate = gate
         self.slots: dict[int, int] = {}  # landmark id -> index of its x in the state
@@ -94,8 +98,12 @@ class EkfSlam(AnchoredPoses):
         R = np.diag([_pick(s.range_sd, nz.range, RANGE_SD_FLOOR), _pick(s.azimuth_sd, nz.azimuth, ANGLE_SD_FLOOR),
                      _pick(s.elevation_sd, nz.elevation, ANGLE_SD_FLOOR)]) ** 2
         gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
+        limits = (0.0, math.inf)
+        if nz.range_ref > 0:  # a new landmark's range is estimated within the camera's limits
+            cam = parse_scenario(run.scenario_toml, "run", check=False).camera
+            limits = (cam.range_min_m, cam.range_max_m)
         return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), R,
-                   _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate, range_ref=nz.range_ref)
+                   _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate, range_ref=nz.range_ref, range_limits=limits)
 
     # -- state views: the pending motion applied first; the caller may write to them ------
     @property
@@ -178,7 +186,7 @@ class EkfSlam(AnchoredPoses):
         z (m, 3). Returns the frame's counts."""
         self._apply_motion()
         self._rover_changes += 1
-        R = core.ReadingNoise(self.R, self.range_ref, RANGE_SD_FLOOR)
+        R = core.ReadingNoise(self.R, self.range_ref, RANGE_SD_FLOOR, self.range_limits)
         stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, R, self.mast_var, self.geom,
                                    self.gate)
         self.buf.x[5] = wrap_angle(self.buf.x[5])

@@ -245,11 +245,13 @@ class ReadingNoise:
     """A camera reading's noise: ``R`` (3 x 3: range, azimuth and elevation variances) and
     ``range_ref`` (m): 0, the range SD the same at any range (Table 1); d > 0, that of ``R``
     at d, growing as (range / d)^2 (a stereo pair's; a departure from the paper), at least
-    ``floor`` (m)."""
+    ``floor`` (m); ``limits`` (m): the camera's range limits, which bound the true range of
+    any reading (a new landmark's range is estimated within them, :meth:`new_landmarks`)."""
 
     R: np.ndarray
     range_ref: float = 0.0
     floor: float = 0.0
+    limits: tuple = (0.0, math.inf)
 
     def at(self, ranges) -> np.ndarray:
         """The covariances of readings at ``ranges`` (M,) m: ``R`` (3, 3) for all if the
@@ -261,6 +263,41 @@ class ReadingNoise:
         out = np.repeat(R[None], len(ranges), axis=0)
         out[:, 0, 0] = np.maximum(math.sqrt(R[0, 0]) * (ranges / self.range_ref) ** 2, self.floor) ** 2
         return out
+
+    def new_landmarks(self, z_range):
+        """``(ranges (q,), R)``: the ranges and reading covariances to initialise new landmarks
+        read at ``z_range`` (q,) m with. A range noise the same at any range: the read ranges
+        and ``R``. One that grows with the range: the read range's SD would be too small
+        for a reading that came out short (and its error the larger), so the range is the
+        mean and variance of its posterior given the reading, the true range within
+        ``limits`` with a prior density growing as the range (landmarks spread over the
+        ground): one quadrature per reading, on a grid in inverse range, where the noise is
+        about the same at any range (a disparity's)."""
+        if self.range_ref <= 0:
+            return z_range, self.R
+        z_range = np.asarray(z_range, dtype=float).reshape(-1)
+        a = math.sqrt(self.R[0, 0]) / self.range_ref ** 2  # range SD a r^2; about a in 1 / r
+        s_min, s_max = 1.0 / self.limits[1], 1.0 / max(self.limits[0], 1e-3)  # inverse range
+        # a fine grid 10 SDs either side of the reading and a geometric one over the whole span
+        # (a reading that came out short may be of a far landmark), trapezoidal weights
+        s0 = 1.0 / np.clip(z_range, 1.0 / s_max, 1.0 / s_min)
+        u = np.linspace(-1.0, 1.0, 401)
+        fine = np.clip(s0[:, None] + 10.0 * a * u[None], s_min, s_max)
+        coarse = np.broadcast_to(np.geomspace(s_min, s_max, 1201), (len(z_range), 1201))
+        grid = np.sort(np.concatenate([fine, coarse], axis=1), axis=1)
+        step = np.diff(grid, axis=1)
+        width = 0.5 * (np.pad(step, ((0, 0), (1, 0))) + np.pad(step, ((0, 0), (0, 1))))
+        r = 1.0 / grid
+        sd = np.maximum(a * r * r, self.floor)
+        # density in s: prior r dr = r^3 ds, times the reading's likelihood
+        logw = 3.0 * np.log(r) - np.log(sd) - 0.5 * ((z_range[:, None] - r) / sd) ** 2
+        w = np.exp(logw - logw.max(axis=1, keepdims=True)) * width
+        w /= w.sum(axis=1, keepdims=True)
+        mean = np.sum(w * r, axis=1)
+        var = np.maximum(np.sum(w * (r - mean[:, None]) ** 2, axis=1), self.floor ** 2)
+        R = np.repeat(np.asarray(self.R, dtype=float)[None], len(z_range), axis=0)
+        R[:, 0, 0] = var
+        return mean, R
 
 
 def observe_frame(buf: StateBuffer, slots: dict, counts: ReadingCounts, mast, ids, z, R, mast_var: float,
@@ -349,8 +386,9 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     landmarks are seen from (6) and of the mast angles (2): the rover pose in G for
     EKF-SLAM, the motion increment for the body-fixed filter. ``R``: the readings' noise,
     (3, 3) or a :class:`ReadingNoise` (one whose range noise grows with the range takes it
-    at the predicted range of a landmark in the state, and at the read one of a new
-    landmark: the read range would weight the readings that came out short the most).
+    at the predicted range of a landmark in the state, and initialises a new landmark at its
+    range's posterior mean and variance, :meth:`ReadingNoise.new_landmarks`: the read range
+    would weight the readings that came out short the most).
     """
     sensor = np.asarray(sensor)
     z = np.asarray(z, dtype=float)
@@ -367,8 +405,12 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
     if new:
         # augmenting leaves the pose and mast entries as they are: one Jacobian pass for all
         x = buf.x
-        m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(z[new], x[sensor[:6]], x[sensor[6:]], geom)
-        start = augment(buf, sensor, m, np.concatenate([G_pose, G_mast], axis=2), G_z, R.at(z[new, 0])).start
+        z_new = z[new]
+        ranges, R_new = R.new_landmarks(z_new[:, 0])
+        if R.range_ref > 0:  # the range estimated, not read (a range noise that grows with it)
+            z_new[:, 0] = ranges
+        m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(z_new, x[sensor[:6]], x[sensor[6:]], geom)
+        start = augment(buf, sensor, m, np.concatenate([G_pose, G_mast], axis=2), G_z, R_new).start
         for j, i in enumerate(new):
             slots[int(ids[i])] = start + 3 * j
         stats.added = len(new)

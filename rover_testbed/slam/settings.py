@@ -33,7 +33,7 @@ class EkfSettings:
     gyro_sd: float | None = None  # rad/s per reading
     encoder_sd: float | None = None  # rad per encoder angle reading
     mast_sd: float | None = None  # rad on each of pan and tilt
-    range_sd: float | None = None  # m
+    range_sd: float | None = None  # m; with a range noise that grows with the range (noise.range_ref), the SD there
     azimuth_sd: float | None = None  # rad
     elevation_sd: float | None = None  # rad
 
