@@ -573,6 +573,7 @@ def test_a_filter_gets_the_readings_and_their_times_not_the_truth(short_run, tmp
     assert log.start_time == short_run.truth_t[0] and log.duration == short_run.duration
     assert log.noise == short_run.noise and log.geometry == short_run.geometry
     assert log.gravity == 9.81 and log.n_landmarks == len(short_run.landmarks)
+    assert log.camera_fov == pytest.approx((np.radians(90.0), np.radians(60.0))) and log.camera_range == (0.5, 30.0)
     expected = [("update", ev.t, len(ev.ids)) if isinstance(ev, FrameEvent) else ("predict", ev.t, ev.step.t_end -
                 ev.step.t_start) for ev in filter_events(short_run, 0.2)]
     assert [c[:2] for c in probe.calls] == [e[:2] for e in expected]  # the times exactly, in order

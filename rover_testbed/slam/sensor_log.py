@@ -35,6 +35,8 @@ class SensorLog:
     ``noise``: the SDs the readings were made with (gyro rad/s, accel m/s^2, encoder rad,
     mast rad, range m, azimuth and elevation rad; ``range_ref`` m: 0, the range SD is
     ``range`` at any range; d > 0, it is ``range`` x (r / d)^2); ``gravity`` (m/s^2, the scenario's);
+    ``camera_fov`` (horizontal, vertical, rad: |azimuth| and |elevation| within half of each) and
+    ``camera_range`` (min, max, m): the limits every reading's true value was within;
     ``n_landmarks``: landmark ids are 0 to n_landmarks - 1. Then the whole log of the
     readings, under their names in the Run: ``imu_t`` (K,), ``imu_gyro`` (K, 3) rad/s
     and ``imu_accel`` (K, 3) m/s^2 (specific force) in the rover frame, each the mean
@@ -54,6 +56,8 @@ class SensorLog:
     noise: SensorNoise
     gravity: float
     n_landmarks: int
+    camera_fov: tuple  # (horizontal, vertical) rad
+    camera_range: tuple  # (min, max) m
     readings: dict  # name in READINGS -> its array: each is an attribute too (log.imu_accel)
     prior_map: np.ndarray | None = None  # (n_landmarks, 3) m in G, row = landmark id: a surveyed map
     prior_map_sd: float | None = None  # m per axis, its error's SD (None: no map)
@@ -64,7 +68,8 @@ class SensorLog:
             return readings[name]
         hint = "; for the known start, use run.start_pose and run.start_time" if name.startswith("truth") else ""
         raise AttributeError(f"a filter's Run has no '{name}' (it has the readings {', '.join(READINGS)}, "
-                             f"start_time, start_pose, duration, geometry, noise, gravity and n_landmarks; no truth){hint}")
+                             f"start_time, start_pose, duration, geometry, noise, gravity, n_landmarks, camera_fov and "
+                             f"camera_range; no truth){hint}")
 
     def __dir__(self):
         return [*super().__dir__(), *READINGS]
@@ -86,7 +91,8 @@ class SensorLog:
 
         start = run.start_pose
         start.flags.writeable = False
-        gravity = parse_scenario(run.scenario_toml, "run", check=False).gravity_m_s2
+        scenario = parse_scenario(run.scenario_toml, "run", check=False)
+        gravity, cam = scenario.gravity_m_s2, scenario.camera
         prior = None
         if prior_map_sd is not None:
             rng = np.random.default_rng([run.seed, run.world_seed, PRIOR_MAP_STREAM])
@@ -94,6 +100,8 @@ class SensorLog:
             prior = frozen(run.landmarks + abs(prior_map_sd) * rng.standard_normal(np.shape(run.landmarks)))
         return cls(prior_map=prior, prior_map_sd=prior_map_sd, start_time=run.start_time, start_pose=start, duration=float(run.duration),
                    geometry=run.geometry, noise=run.noise, gravity=float(gravity), n_landmarks=len(run.landmarks),
+                   camera_fov=tuple(float(np.radians(v)) for v in cam.fov_deg),
+                   camera_range=(float(cam.range_min_m), float(cam.range_max_m)),
                    readings={name: frozen(getattr(run, name)) for name in READINGS})
 
     def frame_readings(self, k: int):
