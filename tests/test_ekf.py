@@ -235,6 +235,10 @@ def test_a_new_landmarks_range_is_its_posterior_given_the_reading():
         assert np.sqrt(R_new[k, 0, 0]) == pytest.approx(np.sqrt(np.sum(w * (r - m) ** 2)), rel=2e-2, abs=5e-3)
         np.testing.assert_array_equal(R_new[k, 1:, 1:], R[1:, 1:])
     assert mean[-1] < 30.0 and mean[2] > 21.0  # within the limits; a reading is likelier short of a far one
+    unbounded = core.ReadingNoise(R, range_ref=10.0, floor=0.01)  # no range limit: the reading as it is
+    mean, R_new = unbounded.new_landmarks(read)
+    np.testing.assert_array_equal(mean, read)
+    np.testing.assert_array_equal(R_new, unbounded.at(read))
 
 
 def test_block_predict_and_augment_equal_dense_reference(noisy):

@@ -272,11 +272,14 @@ class ReadingNoise:
         mean and variance of its posterior given the reading, the true range within
         ``limits`` with a prior density growing as the range (landmarks spread over the
         ground): one quadrature per reading, on a grid in inverse range, where the noise is
-        about the same at any range (a disparity's)."""
+        about the same at any range (a disparity's). Without a finite upper limit: the read
+        range and its SD."""
         if self.range_ref <= 0:
             return z_range, self.R
         z_range = np.asarray(z_range, dtype=float).reshape(-1)
         a = math.sqrt(self.R[0, 0]) / self.range_ref ** 2  # range SD a r^2; about a in 1 / r
+        if not math.isfinite(self.limits[1]):  # no range limit, no prior to weigh a reading with
+            return z_range, self.at(z_range)
         s_min, s_max = 1.0 / self.limits[1], 1.0 / max(self.limits[0], 1e-3)  # inverse range
         # a fine grid 10 SDs either side of the reading and a geometric one over the whole span
         # (a reading that came out short may be of a far landmark), trapezoidal weights
