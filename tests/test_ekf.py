@@ -154,14 +154,16 @@ def dense_update(x, P, H, r, R):
     return x + W @ r, IKH @ P @ IKH.T + W @ R @ W.T
 
 
-def test_block_update_equals_dense_reference(noisy):
-    """A frame's stacked block-sparse update (real residuals, several landmarks) equals the
-    textbook update with the full Jacobian."""
-    flt, frame = filter_at(noisy, 30.0)
+def frame_update_at(run, t_stop):
+    """The re-read landmarks of the first frame after ``t_stop`` on the EKF of :func:`filter_at`,
+    its mast reading in: ``(flt, frame, old, js, r, H_sensor, H_lm, H, zh)``, ``old`` the
+    frame's readings of landmarks in the state, at ``js``; residuals ``r``; the Jacobian's
+    blocks and the full ``H`` of the textbook update; the predicted readings ``zh``. The
+    filter's pending motion is applied (``flt.x``)."""
+    flt, frame = filter_at(run, t_stop)
     core.begin_frame(flt.buf, frame.mast, flt.mast_var)
     old = [i for i, lid in enumerate(frame.ids) if int(lid) in flt.slots]
-    assert len(old) >= 2
-    x0, P0 = flt.x.copy(), flt.P.copy()
+    x0 = flt.x
     js = np.array([flt.slots[int(frame.ids[i])] for i in old])
     zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x0[:6], x0[js[:, None] + np.arange(3)], x0[6:8],
                                                               flt.geom)
@@ -170,8 +172,16 @@ def test_block_update_equals_dense_reference(noisy):
     H = np.zeros((3 * len(old), len(x0)))
     for k, j in enumerate(js):
         H[3 * k : 3 * k + 3, :6], H[3 * k : 3 * k + 3, 6:8], H[3 * k : 3 * k + 3, j : j + 3] = H_pose[k], H_mast[k], H_lm[k]
-    x_ref, P_ref = dense_update(x0, P0, H, r.ravel(), np.kron(np.eye(len(old)), flt.R))
-    ok, _ = core.update_stacked(flt.buf, core.SENSOR, js, np.concatenate([H_pose, H_mast], axis=2), H_lm, r, flt.R)
+    return flt, frame, old, js, r, np.concatenate([H_pose, H_mast], axis=2), H_lm, H, zh
+
+
+def test_block_update_equals_dense_reference(noisy):
+    """A frame's stacked block-sparse update (real residuals, several landmarks) equals the
+    textbook update with the full Jacobian."""
+    flt, _, old, js, r, H_s, H_lm, H, _ = frame_update_at(noisy, 30.0)
+    assert len(old) >= 2
+    x_ref, P_ref = dense_update(flt.x, flt.P, H, r.ravel(), np.kron(np.eye(len(old)), flt.R))
+    ok, _ = core.update_stacked(flt.buf, core.SENSOR, js, H_s, H_lm, r, flt.R)
     assert ok.all()
     assert np.allclose(flt.x, x_ref, rtol=0, atol=1e-12)
     assert np.allclose(flt.P, P_ref, rtol=0, atol=1e-12)
@@ -189,22 +199,11 @@ def test_a_range_noise_that_grows_with_the_range_is_taken_at_the_predicted_range
     R = noise.at([5.0, 20.0, 0.1])
     np.testing.assert_allclose(np.sqrt(R[:, 0, 0]), [0.25, 4.0, 0.01])  # (r / 10)^2, floored
     assert np.all(R[:, 1:, 1:] == noise.R[1:, 1:])
-    flt, frame = filter_at(noisy, 30.0)
-    core.begin_frame(flt.buf, frame.mast, flt.mast_var)
-    old = [i for i, lid in enumerate(frame.ids) if int(lid) in flt.slots]
-    x0, P0 = flt.x.copy(), flt.P.copy()  # the pending motion applied
+    flt, frame, old, js, r, H_s, H_lm, H, zh = frame_update_at(noisy, 30.0)
     before = copy.deepcopy(flt.buf)
-    js = np.array([flt.slots[int(frame.ids[i])] for i in old])
-    zh, H_pose, H_lm, H_mast = camera_model.h_jacobians_batch(x0[:6], x0[js[:, None] + np.arange(3)], x0[6:8],
-                                                              flt.geom)
-    r = frame.z[old] - zh
-    r[:, 1:] = wrap_angle(r[:, 1:])
-    H = np.zeros((3 * len(old), len(x0)))
-    for k, j in enumerate(js):
-        H[3 * k : 3 * k + 3, :6], H[3 * k : 3 * k + 3, 6:8], H[3 * k : 3 * k + 3, j : j + 3] = H_pose[k], H_mast[k], H_lm[k]
     Rs = noise.at(zh[:, 0])
-    x_ref, P_ref = dense_update(x0, P0, H, r.ravel(), block_diag(*Rs))
-    ok, _ = core.update_stacked(flt.buf, core.SENSOR, js, np.concatenate([H_pose, H_mast], axis=2), H_lm, r, Rs)
+    x_ref, P_ref = dense_update(flt.x, flt.P, H, r.ravel(), block_diag(*Rs))
+    ok, _ = core.update_stacked(flt.buf, core.SENSOR, js, H_s, H_lm, r, Rs)
     assert ok.all() and np.allclose(flt.x, x_ref, rtol=0, atol=1e-12) and np.allclose(flt.P, P_ref, rtol=0, atol=1e-12)
     ids, z = frame.ids[old], frame.z[old]  # the frame's re-read landmarks through observe: the same update
     core.observe(before, dict(flt.slots), ids, z, noise, flt.geom, None)
