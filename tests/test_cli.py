@@ -101,6 +101,7 @@ def test_unknown_preset(capsys, tmp_path):
 @pytest.mark.parametrize("body, field", [
     ("[camera]\nrange_noise_m = -1.0\n", "camera.range_noise_m"),  # a negative noise
     ("[camera]\nrange_noise_ref_m = -10.0\n", "camera.range_noise_ref_m"),  # a stereo range noise's distance
+    ("[camera]\nrange_noise_ref_m = 1e-9\n", "camera.range_noise_ref_m"),  # a range SD of 1e20 m at 10 m
     ("[imu]\nrate_hz = 0\n", "imu.rate_hz"),  # a rate of zero
     ("[camera]\nrate_hz = 0.0\n", "camera.rate_hz"),
     ("[camera]\nrange_nosie_m = 1.0\n", "range_nosie_m"),  # a typo
