@@ -310,7 +310,7 @@ def validate(s: Scenario) -> Scenario:
     nonneg("mast_sensor.noise_deg", s.mast_sensor.noise_deg)
     c = s.camera
     nonneg("camera.range_noise_m", c.range_noise_m)
-    if c.range_noise_ref_m != 0:  # 0: off; a distance short of 0.1 m would make every range noise
+    if c.range_noise_ref_m != 0:  # 0: off; below 0.1 m every range noise would be enormous
         within("camera.range_noise_ref_m (0 for a range noise the same at any range)", c.range_noise_ref_m, 0.1,
                MAX_RANGE_M, " m")
     nonneg("camera.azimuth_noise_deg", c.azimuth_noise_deg)
