@@ -53,7 +53,7 @@ def test_simulate_writes_a_run_and_prints_a_summary(tmp_path, capsys):
 def test_scenarios_lists_presets(capsys):
     assert main(["scenarios"]) == 0
     out = capsys.readouterr().out
-    for name in ("paper", "rough", "craters", "flat", "slope", "figure8", "traverse"):
+    for name in ("paper", "rough", "craters", "flat", "slope", "stereo", "figure8", "traverse"):
         assert name in out
     assert "(default)" in out
 

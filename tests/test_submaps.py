@@ -523,7 +523,7 @@ def stereo_run():
     from conftest import scenario
     from rover_testbed.sim.simulate import simulate
 
-    return simulate(scenario(camera__range_noise_ref_m=10.0))
+    return simulate(scenario("stereo"))
 
 
 @pytest.mark.parametrize("name", ["ekf", "submap"])
