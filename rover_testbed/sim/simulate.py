@@ -15,7 +15,7 @@ import numpy as np
 from .. import __version__
 from ..config import Scenario, validate
 from ..errors import InputError
-from ..geometry import euler_to_quat, matrix_to_euler
+from ..geometry import euler_to_quat, matrix_to_euler, quat_to_matrix
 from ..progress import progress_bar
 from ..provenance import code_digest, git_commit, numpy_version
 from ..run import Run
@@ -222,7 +222,7 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second
     check_imu_site(m, ids)
     gravity = np.array(m.opt.gravity)
-    R_before = np.empty(9)  # the chassis axes at the start of a physics step (row-major)
+    vel, quat = np.empty((steps + 1, 3)), np.empty((steps, 4))  # a tick's velocities (G) and attitudes
     substeps = dt * np.arange(1, steps + 1)
     try:
         for k in range(1, T):
@@ -231,12 +231,11 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
             v, w = follower.command(t_start, d.xpos[ids.chassis][:2], yaw)
             d.ctrl[ids.wheel_act] = follower.wheel_rates(v, w)
             mast_set = mast_schedule(s.mast, t_start + substeps)  # a servo's set-point ramps, step by step
-            acc = np.zeros(3)
             om = np.zeros(3)
+            vel[0] = d.qvel[0:3]
             for i in range(steps):
                 d.ctrl[ids.mast_act] = mast_set[i]
-                v_before = d.qvel[0:3].copy()
-                mujoco.mju_quat2Mat(R_before, d.qpos[3:7])  # of the state (d.xmat lags it by the step)
+                quat[i] = d.qpos[3:7]  # the attitude the step starts from (d.xmat lags it by the step)
                 mujoco.mj_step(m, d)
                 # mj_step evaluates its sensors before it integrates: its gyro would be the
                 # rate before the step, while the attitude turns at the rate after it
@@ -245,8 +244,10 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
                 # both are read from the step itself: the rate after it, and the specific
                 # force (v_after - v_before) / dt - g in the chassis frame the step started
                 # in; a tick's means turn the attitude and change the velocity as the truth does
-                acc += ((d.qvel[0:3] - v_before) / dt - gravity) @ R_before.reshape(3, 3)
+                vel[i + 1] = d.qvel[0:3]
                 om += d.qvel[3:6]  # the free joint's angular velocity, in the chassis frame
+            force = np.diff(vel, axis=0) / dt - gravity  # (steps, 3) in G
+            acc = np.einsum("nji,nj->i", quat_to_matrix(quat), force)  # each in its step's chassis axes, summed
             mujoco.mj_kinematics(m, d)  # frames of the integrated state, for truth and camera
             if _blew_up(d):
                 raise _unstable(f"physics went unstable at t = {k * tick:.2f} s", said)
