@@ -106,9 +106,13 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
               reproduce: str | None = None) -> dict:
     """What a stress test's cases are of, JSON-able, with its ``id`` (a hash of what
     identifies it: the MuJoCo version too, so that cluster nodes with another MuJoCo do not
-    mix their cases in). ``reproduce``: a command that redoes one case once `` --seed N`` (and
+    mix their cases in); the filters in one order whatever the order given. ``reproduce``: a command that redoes one case once `` --seed N`` (and
     with new worlds `` --world-seed N``) is appended; None: the report gives none."""
     base = dataclasses.replace(scenario, seed=0, world_seed=0 if new_worlds else scenario.world_seed)
+    # one order for the same filters, so that --filters bodyfixed,ekf joins --filters ekf,bodyfixed
+    # (a case runs each filter alone on its Run): the built-in ones as listed, then the user's by name
+    rank = {name: i for i, name in enumerate(FILTER_NAMES)}
+    filters = sorted(filters, key=lambda name: (rank.get(name, len(rank)), name))
     plan = {
         "scenario": scenario.name,
         "duration_s": scenario.duration_s,

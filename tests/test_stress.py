@@ -642,3 +642,14 @@ def test_a_worker_that_ends_itself_is_said_so(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(stress_mod, "run_case", exits_on_seed_1)
     args = ["stress", "--seeds", "3", "--jobs", "2", "--out", str(tmp_path / "ends"), *SHORT]
     _fails(capsys, args, match="a worker process died (one ended by itself, exit status 0, with work in hand")
+
+
+def test_the_same_filters_in_another_order_are_the_same_stress_test(tmp_path, capsys):
+    """--filters submap,ekf resumes a folder made with --filters ekf,submap: a case runs each
+    filter alone on its Run, so the order changes no result; the plan keeps one order."""
+    folder = tmp_path / "order"
+    assert main(["stress", "--seeds", "1", "--filters", "submap,ekf", "--out", str(folder), *SHORT]) == 0
+    assert json.loads((folder / "plan.json").read_text())["filters"] == ["ekf", "submap"]
+    capsys.readouterr()
+    assert main(["stress", "--seeds", "1", "--filters", "ekf,submap", "--out", str(folder), *SHORT]) == 0
+    assert "ran 0 cases, 1 already done" in capsys.readouterr().out
