@@ -30,6 +30,7 @@ from scipy.stats import chi2
 from rover_testbed.camera_model import h_jacobians_batch
 from rover_testbed.errors import InputError
 from rover_testbed.geometry import wrap_angle
+from rover_testbed.slam.ekf_core import ReadingNoise
 from rover_testbed.slam.settings import ANGLE_SD_FLOOR, RANGE_SD_FLOOR
 
 
@@ -60,8 +61,10 @@ class MapLocalisation(DeadReckoning):
         self.map, self.map_var = run.prior_map, run.prior_map_sd**2
         self.geom = run.geometry.mast
         nz = run.noise  # at least the built-in filters' floors: a noise-free Run keeps S invertible
-        self.R_z = np.diag([max(nz.range, RANGE_SD_FLOOR), max(nz.azimuth, ANGLE_SD_FLOOR),
-                            max(nz.elevation, ANGLE_SD_FLOOR)]) ** 2
+        R_z = np.diag([max(nz.range, RANGE_SD_FLOOR), max(nz.azimuth, ANGLE_SD_FLOOR),
+                       max(nz.elevation, ANGLE_SD_FLOOR)]) ** 2
+        # a stereo range noise (nz.range_ref > 0) grows with the range: taken at the predicted one
+        self.reading_noise = ReadingNoise(R_z, nz.range_ref, RANGE_SD_FLOOR)
         self.R_mast = max(nz.mast, ANGLE_SD_FLOOR) ** 2 * np.eye(2)
         self.gate = chi2.ppf(settings.gate_probability, 3)  # on each reading's NIS, as the built-in filters
         self.rejected = 0
@@ -73,7 +76,9 @@ class MapLocalisation(DeadReckoning):
         H = H_pose.reshape(3 * k, 6)
         H_mast = H_mast.reshape(3 * k, 2)
         H_map = block_diag(*H_m)
-        R = np.kron(np.eye(k), self.R_z) + H_mast @ self.R_mast @ H_mast.T + self.map_var * H_map @ H_map.T
+        R_z = self.reading_noise.at(z_hat[:, 0])  # (3, 3) for all, or one (k, 3, 3) each
+        R_z = np.kron(np.eye(k), R_z) if R_z.ndim == 2 else block_diag(*R_z)
+        R = R_z + H_mast @ self.R_mast @ H_mast.T + self.map_var * H_map @ H_map.T
         r = z - z_hat
         r[:, 1:] = wrap_angle(r[:, 1:])
         return r.ravel(), H, R, H @ self.P @ H.T + R
