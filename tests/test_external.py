@@ -167,6 +167,17 @@ def test_a_wrapped_ekf_gives_ekf_slams_estimates(short_run, tmp_path):
     assert own.rejected_readings == ekf.rejected_readings
 
 
+def test_a_wrapped_ekf_on_a_stereo_run_takes_the_camera_limits_from_its_sensor_log(tmp_path):
+    """A stereo range noise needs the camera's range limits for new landmarks: a user's filter
+    that builds EKF-SLAM from its SensorLog (no scenario text) gets them from it."""
+    from conftest import scenario
+    from rover_testbed.sim.simulate import simulate
+
+    run = simulate(scenario("stereo", duration_s=20.0))
+    own = run_filter(run, f"{_filter_file(tmp_path, WRAPPED_EKF)}:WrappedEkf")
+    np.testing.assert_allclose(own.pose, run_filter(run, "ekf").pose, rtol=0, atol=1e-9)
+
+
 def test_own_filter_on_the_command_line(run_file, tmp_path, capsys):
     """`slam` and `run` take FILE.py:Class beside the built-in names; `--set` uses its name;
     the Estimates it writes view, export and plot like the others'."""

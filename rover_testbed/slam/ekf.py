@@ -100,8 +100,10 @@ class EkfSlam(AnchoredPoses):
         gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
         limits = (0.0, math.inf)
         if nz.range_ref > 0:  # a new landmark's range is estimated within the camera's limits
-            cam = parse_scenario(run.scenario_toml, "run", check=False).camera
-            limits = (cam.range_min_m, cam.range_max_m)
+            limits = getattr(run, "camera_range", None)  # a user's filter's SensorLog has them
+            if limits is None:  # a Run: from its scenario
+                cam = parse_scenario(run.scenario_toml, "run", check=False).camera
+                limits = (cam.range_min_m, cam.range_max_m)
         return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), R,
                    _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate, range_ref=nz.range_ref, range_limits=limits)
 

@@ -285,7 +285,8 @@ class ReadingNoise:
         # (a reading that came out short may be of a far landmark), trapezoidal weights
         s0 = 1.0 / np.clip(z_range, 1.0 / s_max, 1.0 / s_min)
         u = np.linspace(-1.0, 1.0, 401)
-        fine = np.clip(s0[:, None] + 10.0 * a * u[None], s_min, s_max)
+        half = 10.0 * np.maximum(a, self.floor * s0**2)  # 10 SDs of the reading in inverse range
+        fine = np.clip(s0[:, None] + half[:, None] * u[None], s_min, s_max)
         coarse = np.broadcast_to(np.geomspace(s_min, s_max, 1201), (len(z_range), 1201))
         grid = np.sort(np.concatenate([fine, coarse], axis=1), axis=1)
         step = np.diff(grid, axis=1)
