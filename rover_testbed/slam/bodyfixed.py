@@ -47,7 +47,6 @@ from ..geometry import compose_gaussian, compose_points, inverse, inverse_compos
 from . import ekf_core as core
 from .pending_motion import PendingMotion
 from .readout import stack_parts
-from .settings import RANGE_SD_FLOOR
 from .submap import JoiningFilter
 
 INC = core.ROVER  # the increment sits where EKF-SLAM keeps the rover pose: h sees from it
@@ -108,8 +107,8 @@ class BodyFixedSlam(JoiningFilter):
         t = self._template
         self._anchor_moved()  # the update moves ^R X_B (and compounding below, again)
         self._load_motion()
-        R = core.ReadingNoise(t.R, t.range_ref, RANGE_SD_FLOOR, t.range_limits)
-        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, R, t.mast_var, t.geom, t.gate)
+        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, t.reading_noise, t.mast_var, t.geom,
+                                   t.gate)
         self._compound(after_update=True)  # the frame's new landmarks sit in the old frame
         self._join_if_full()
         return stats

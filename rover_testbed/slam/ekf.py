@@ -70,17 +70,16 @@ class EkfSlam(AnchoredPoses):
     Settings = EkfSettings
 
     def __init__(self, pose0, pose_cov0, geom: MastGeometry, motion_noise: MotionNoise,
-                 R, mast_var: float, gate: float | None = None, prepared: PreparedMotion | None = None,
-                 range_ref: float = 0.0, range_limits: tuple = (0.0, math.inf)):
+                 R, mast_var: float, gate: float | None = None, prepared: PreparedMotion | None = None):
         x0 = np.concatenate([np.asarray(pose0, dtype=float), np.zeros(2)])
         P0 = np.zeros((8, 8))
         P0[core.ROVER, core.ROVER] = pose_cov0
         self.buf = core.StateBuffer(x0, P0)
         self.geom = geom
         self.motion_noise = motion_noise
-        self.R = np.asarray(R, dtype=float)  # the range's variance at range_ref m, if that is not 0
-        self.range_ref = float(range_ref)  # 0: the range SD the same at any range (core.ReadingNoise)
-        self.range_limits = tuple(float(v) for v in range_limits)  # the camera's (m), for new landmarks
+        # the readings' noise: R (3 x 3), or a core.ReadingNoise (a range noise that grows with the range)
+        self.reading_noise = R if isinstance(R, core.ReadingNoise) else core.ReadingNoise(np.asarray(R, dtype=float))
+        self.R = self.reading_noise.R  # the range's variance at range_ref m if that is not 0
         self.mast_var = float(mast_var)
         self.gate = gate
         self.slots: dict[int, int] = {}  # landmark id -> index of its x in the state
@@ -104,8 +103,9 @@ class EkfSlam(AnchoredPoses):
             if limits is None:  # a Run: from its scenario
                 cam = parse_scenario(run.scenario_toml, "run", check=False).camera
                 limits = (cam.range_min_m, cam.range_max_m)
-        return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), R,
-                   _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate, range_ref=nz.range_ref, range_limits=limits)
+        noise = core.ReadingNoise(R, nz.range_ref, RANGE_SD_FLOOR, tuple(float(v) for v in limits))
+        return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), noise,
+                   _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
 
     # -- state views: the pending motion applied first; the caller may write to them ------
     @property
@@ -188,8 +188,7 @@ class EkfSlam(AnchoredPoses):
         z (m, 3). Returns the frame's counts."""
         self._apply_motion()
         self._rover_changes += 1
-        R = core.ReadingNoise(self.R, self.range_ref, RANGE_SD_FLOOR, self.range_limits)
-        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, R, self.mast_var, self.geom,
-                                   self.gate)
+        stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, self.reading_noise, self.mast_var,
+                                   self.geom, self.gate)
         self.buf.x[5] = wrap_angle(self.buf.x[5])
         return stats

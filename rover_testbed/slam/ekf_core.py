@@ -274,12 +274,10 @@ class ReadingNoise:
         ground): one quadrature per reading, on a grid in inverse range, where the noise is
         about the same at any range (a disparity's). Without a finite upper limit: the read
         range and its SD."""
-        if self.range_ref <= 0:
-            return z_range, self.R
+        if self.range_ref <= 0 or not math.isfinite(self.limits[1]):  # without a limit, no prior to weigh it with
+            return z_range, self.at(z_range)
         z_range = np.asarray(z_range, dtype=float).reshape(-1)
         a = math.sqrt(self.R[0, 0]) / self.range_ref ** 2  # range SD a r^2; about a in 1 / r
-        if not math.isfinite(self.limits[1]):  # no range limit, no prior to weigh a reading with
-            return z_range, self.at(z_range)
         s_min, s_max = 1.0 / self.limits[1], 1.0 / max(self.limits[0], 1e-3)  # inverse range
         # a fine grid 10 SDs either side of the reading and a geometric one over the whole span
         # (a reading that came out short may be of a far landmark), trapezoidal weights
@@ -410,9 +408,7 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
         # augmenting leaves the pose and mast entries as they are: one Jacobian pass for all
         x = buf.x
         z_new = z[new]
-        ranges, R_new = R.new_landmarks(z_new[:, 0])
-        if R.range_ref > 0:  # the range estimated, not read (a range noise that grows with it)
-            z_new[:, 0] = ranges
+        z_new[:, 0], R_new = R.new_landmarks(z_new[:, 0])  # with a range noise that grows: estimated, not read
         m, G_z, G_pose, G_mast = camera_model.g_jacobians_batch(z_new, x[sensor[:6]], x[sensor[6:]], geom)
         start = augment(buf, sensor, m, np.concatenate([G_pose, G_mast], axis=2), G_z, R_new).start
         for j, i in enumerate(new):

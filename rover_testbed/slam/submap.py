@@ -225,9 +225,8 @@ class SubmapSlam(JoiningFilter):
 
     def _reset_local(self) -> None:
         t = self._template
-        self.local = EkfSlam(np.zeros(6), np.zeros((6, 6)), t.geom, t.motion_noise, t.R, t.mast_var, t.gate,
-                             prepared=self._prepared, range_ref=t.range_ref,
-                             range_limits=t.range_limits)
+        self.local = EkfSlam(np.zeros(6), np.zeros((6, 6)), t.geom, t.motion_noise, t.reading_noise, t.mast_var,
+                             t.gate, prepared=self._prepared)
 
     # the anchor is X_B ⊕ x_R^S, the local rover block as the local EKF last changed it;
     # b is the local EKF's pending motion
