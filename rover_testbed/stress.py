@@ -46,7 +46,7 @@ from .pool import in_workers
 from .progress import progress_bar
 from .provenance import code_digest, git_commit, numpy_version, read_code_digest
 from .sim import mujoco_version
-from .table2 import FILTER_NAMES, format_number, mc_nees, run_seed
+from .table2 import FILTER_NAMES, format_number, mc_nees, run_seed, world_seed_of
 from .terrain import heightmap_digest
 
 PLAN_FILE = "plan.json"
@@ -106,8 +106,9 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
               reproduce: str | None = None) -> dict:
     """What a stress test's cases are of, JSON-able, with its ``id`` (a hash of what
     identifies it: the MuJoCo version too, so that cluster nodes with another MuJoCo do not
-    mix their cases in); the filters in one order whatever the order given. ``reproduce``: a command that redoes one case once `` --seed N`` (and
-    with new worlds `` --world-seed N``) is appended; None: the report gives none."""
+    mix their cases in); the filters in one order whatever the order given. ``reproduce``:
+    a command that redoes one case once `` --seed N`` (and with new worlds
+    `` --world-seed N``) is appended; None: the report gives none."""
     base = dataclasses.replace(scenario, seed=0, world_seed=0 if new_worlds else scenario.world_seed)
     # one order for the same filters, so that --filters bodyfixed,ekf joins --filters ekf,bodyfixed
     # (a case runs each filter alone on its Run): the built-in ones as listed, then the user's by name
@@ -262,7 +263,7 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
         raise InputError("rover-testbed's code (its .py files but viz/, models/, terrains/) changed since this "
                          "stress test started; check out the code it was made with to finish it, or use another "
                          "folder")
-    world = seed if new_worlds else scenario.world_seed
+    world = world_seed_of(seed, scenario.world_seed, new_worlds)
     case = {"seed": int(seed), "world_seed": int(world)}
     try:
         result = run_seed(dataclasses.replace(scenario, world_seed=world), seed, filters, settings)
@@ -508,7 +509,7 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
         return f"a case of another plan ({case.get('plan')!r}, this plan is {plan['id']!r})"
     if case.get("seed") != seed or not an_int(case.get("seed")):
         return "its seed is not the one of its name"
-    if case.get("world_seed") != (seed if plan["new_worlds"] else plan["world_seed"]) or not an_int(case["world_seed"]):
+    if case.get("world_seed") != world_seed_of(seed, plan["world_seed"], plan["new_worlds"]) or not an_int(case["world_seed"]):
         return "its world seed is not the plan's"
     if "failed" in case:
         return None if isinstance(case["failed"], str) else "'failed' is not a message"
@@ -624,8 +625,8 @@ def _run_in_workers(folder, plan: dict, work: list, jobs: int, bar, keep_going: 
                 raise WorkerDied(f"{exc} ({deaths} cases in a row lost their worker: a cause other than a case's "
                                  "code? Their files say so: delete them to retry them)") from None
             path, scenario, seed = exc.in_hand[:3]
-            world = seed if plan["new_worlds"] else scenario.world_seed
             if not Path(path).is_file():  # another process may have finished it meanwhile: its result stays
+                world = world_seed_of(seed, scenario.world_seed, plan["new_worlds"])
                 ran += _save_case(folder, {"seed": int(seed), "world_seed": int(world),
                                            "failed": f"its worker process died ({exc.how or 'saying nothing'})"},
                                   plan, bar)

@@ -34,6 +34,14 @@ PAPER = {
     "time_ratio_bodyfixed_over_ekf": 41.0 / 69.0,
     "landmarks": 200,
 }
+
+
+def world_seed_of(seed: int, world_seed: int | None, new_worlds: bool) -> int:
+    """The world seed of the run of noise seed ``seed``: ``seed`` itself with ``new_worlds``
+    (a world per seed, as table2 and stress make them), else the scenario's ``world_seed``."""
+    return seed if new_worlds else world_seed
+
+
 # fields summarised as median / worst; "worst" is the max except where lower is worse
 _FIELDS = ("position_error_max_m", "position_error_max_norm_m", "position_rmse_m", "attitude_error_max_deg",
            "nees_pose_mean", "nees_pose_in_bounds_fraction", "features_in_state_cumulative",
@@ -256,7 +264,7 @@ def table2(scenario, seeds: int, out_dir, jobs: int = 1, progress: bool = True, 
     seed_list = range(first_seed, first_seed + seeds)
 
     def scenario_of(seed):
-        return dataclasses.replace(scenario, world_seed=seed) if new_worlds else scenario
+        return dataclasses.replace(scenario, world_seed=world_seed_of(seed, scenario.world_seed, new_worlds))
     out_dir = Path(out_dir)
     bar = progress_bar(progress, seeds, "table2", "seed", log_lines=True)
     results = []
