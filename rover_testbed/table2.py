@@ -80,14 +80,12 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
             if name not in best or est.wall_time < best[name].wall_time:
                 best[name] = est
     out = {"seed": seed, "world_seed": run.world_seed, "mujoco": run.extra.get("mujoco_version"), "run": run_facts(run),
-           "filters": {}, "nees": {},
-           "nees_position": {}, "nees_attitude": {}}
+           "filters": {}, **{series: {} for _, series, _ in _MC_SERIES}}
     for name in filters:
         pe = pose_errors(run, best[name])
         out["filters"][name] = summarize(run, best[name], pe)
-        out["nees"][name] = pe.nees.tolist()
-        out["nees_position"][name] = pe.nees_position.tolist()
-        out["nees_attitude"][name] = pe.nees_attitude.tolist()
+        for _, series, _ in _MC_SERIES:  # the per-step NEES series, under PoseErrors' names
+            out[series][name] = getattr(pe, series).tolist()
     return out
 
 
