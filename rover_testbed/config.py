@@ -103,6 +103,16 @@ class CameraConfig:
     azimuth_noise_deg: float = 4.0  # Table 1
     elevation_noise_deg: float = 4.0  # departure: the paper has no elevation
 
+    @property
+    def fov_rad(self) -> tuple[float, float]:
+        """The full (horizontal, vertical) field of view (rad): a reading is within half of each."""
+        return math.radians(self.fov_deg[0]), math.radians(self.fov_deg[1])
+
+    @property
+    def range_limits(self) -> tuple[float, float]:
+        """(min, max) range of a reading (m)."""
+        return float(self.range_min_m), float(self.range_max_m)
+
 
 @dataclass
 class Scenario:

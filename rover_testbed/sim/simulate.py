@@ -172,9 +172,8 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     follower = PathFollower(world.path, geom)
     noise = sensor_noise(s)
     streams = NoiseStreams(s.seed)
-    camera = StereoCamera(world.landmarks, world.terrain, (math.radians(s.camera.fov_deg[0]), math.radians(s.camera.fov_deg[1])),
-                          (s.camera.range_min_m, s.camera.range_max_m), np.array([noise.range, noise.azimuth, noise.elevation]),
-                          noise.range_ref)
+    camera = StereoCamera(world.landmarks, world.terrain, s.camera.fov_rad, s.camera.range_limits,
+                          np.array([noise.range, noise.azimuth, noise.elevation]), noise.range_ref)
     gyro_bias = np.radians(s.imu.gyro_bias_deg_s)
     accel_bias = np.asarray(s.imu.accel_bias_m_s2, dtype=float)
 

@@ -101,9 +101,8 @@ class EkfSlam(AnchoredPoses):
         if nz.range_ref > 0:  # a new landmark's range is estimated within the camera's limits
             limits = getattr(run, "camera_range", None)  # a user's filter's SensorLog has them
             if limits is None:  # a Run: from its scenario
-                cam = parse_scenario(run.scenario_toml, "run", check=False).camera
-                limits = (cam.range_min_m, cam.range_max_m)
-        noise = core.ReadingNoise(R, nz.range_ref, RANGE_SD_FLOOR, tuple(float(v) for v in limits))
+                limits = parse_scenario(run.scenario_toml, "run", check=False).camera.range_limits
+        noise = core.ReadingNoise(R, nz.range_ref, RANGE_SD_FLOOR, tuple(limits))
         return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), noise,
                    _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
 

@@ -100,8 +100,7 @@ class SensorLog:
             prior = frozen(run.landmarks + abs(prior_map_sd) * rng.standard_normal(np.shape(run.landmarks)))
         return cls(prior_map=prior, prior_map_sd=prior_map_sd, start_time=run.start_time, start_pose=start, duration=float(run.duration),
                    geometry=run.geometry, noise=run.noise, gravity=float(gravity), n_landmarks=len(run.landmarks),
-                   camera_fov=tuple(float(np.radians(v)) for v in cam.fov_deg),
-                   camera_range=(float(cam.range_min_m), float(cam.range_max_m)),
+                   camera_fov=cam.fov_rad, camera_range=cam.range_limits,
                    readings={name: frozen(getattr(run, name)) for name in READINGS})
 
     def frame_readings(self, k: int):

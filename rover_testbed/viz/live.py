@@ -46,8 +46,7 @@ class LiveLogger:
     @classmethod
     def for_scenario(cls, rec, scenario, geometry, **kw) -> "LiveLogger":
         c = scenario.camera
-        return cls(rec, geometry, fov=(math.radians(c.fov_deg[0]), math.radians(c.fov_deg[1])),
-                   range_limits=(c.range_min_m, c.range_max_m), **kw)
+        return cls(rec, geometry, fov=c.fov_rad, range_limits=c.range_limits, **kw)
 
     def log_scene(self, heightmap=None, landmarks=None, path=None, mesh_step: int | None = None) -> None:
         rec = self.rec

@@ -5,7 +5,6 @@ covariance ellipsoids, camera positions)."""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import rerun as rr
@@ -101,7 +100,7 @@ def camera_settings(run):
         cam = parse_scenario(run.scenario_toml, "run scenario", check=False).camera
     except InputError:
         cam = CameraConfig()
-    return (math.radians(cam.fov_deg[0]), math.radians(cam.fov_deg[1])), (cam.range_min_m, cam.range_max_m)
+    return cam.fov_rad, cam.range_limits
 
 
 def camera_positions(pose, mast, geometry) -> np.ndarray:
