@@ -5,7 +5,6 @@ covariance ellipsoids, camera positions)."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import rerun as rr
 from scipy.spatial.transform import Rotation
