@@ -20,7 +20,8 @@ carries the plan's id: a run with another plan is refused, and a case of another
 is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
 matplotlib, ``stress.png``) is made from every case saved in the folder.
 ``<folder>/asked/`` records which seeds each run's shard took on, so that a report can
-tell a shard that did not finish from seeds no run asked for.
+tell a shard that did not finish from one that never started (its request's other shards
+have records) and from seeds no run asked for.
 
 A case that fails (the rover leaves the map or the physics goes unstable on a rough world;
 the filters' covariance would not fit in memory) is saved as failed, with the message, and
@@ -219,23 +220,46 @@ def record_asked(folder, seeds, shard: tuple[int, int]) -> None:
         tmp.write_text(json.dumps(record) + "\n", encoding="utf-8")
 
 
-def asked_seeds(folder) -> tuple[set[int] | None, list[str]]:
-    """``(the seeds some run of the folder took on, the records that could not be read)``;
-    ``None`` for a folder whose runs kept no records (an earlier version's)."""
+@dataclasses.dataclass(frozen=True)
+class AskedSeeds:
+    """What ``<folder>/asked/`` says: ``seeds``, those some run of the folder took on
+    (``None`` for a folder whose runs kept no records, an earlier version's); ``unread``,
+    the records that could not be read; ``unstarted``, ``((k, n), seed ranges, its seeds)``
+    for each shard k of n of a request whose other shards have a record and it none (no
+    run of it started)."""
+
+    seeds: set[int] | None
+    unread: list[str]
+    unstarted: list[tuple[tuple[int, int], list[list[int]], list[int]]]
+
+
+def asked_seeds(folder) -> AskedSeeds:
+    """Read the records of ``<folder>/asked/`` (see :class:`AskedSeeds`)."""
     records = sorted((Path(folder) / ASKED).glob("[!.]*.json"))  # not a writer's temporary .name.json.XXXX.json
     if not records:
-        return None, []
+        return AskedSeeds(None, [], [])
     asked: set[int] = set()
     unread = []
+    shards_of: dict[tuple, set[int]] = {}  # (seed ranges, n) -> the k with a record
     for path in records:
         try:
             record = _strict_json(path.read_text(encoding="utf-8"))
-            k, n = record["shard"]
-            seeds = [s for a, b in record["seeds"] for s in range(int(a), int(b) + 1)]
-            asked.update(seeds[int(k)::int(n)])
+            k, n = (int(v) for v in record["shard"])
+            ranges = tuple((int(a), int(b)) for a, b in record["seeds"])
+            if not 0 <= k < n:
+                raise ValueError(f"shard {k}/{n}")
         except (OSError, ValueError, TypeError, KeyError, RecursionError):
             unread.append(path.name)
-    return asked, unread
+            continue
+        seeds = [s for a, b in ranges for s in range(a, b + 1)]
+        asked.update(seeds[k::n])
+        shards_of.setdefault((ranges, n), set()).add(k)
+    unstarted = []
+    for (ranges, n), started in sorted(shards_of.items()):
+        seeds = [s for a, b in ranges for s in range(a, b + 1)]
+        unstarted += [((k, n), [list(r) for r in ranges], seeds[k::n]) for k in range(n)
+                      if k not in started and seeds[k::n]]
+    return AskedSeeds(asked, unread, unstarted)
 
 
 def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,

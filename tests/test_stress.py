@@ -581,6 +581,32 @@ def test_report_only_tells_an_unfinished_shard_from_seeds_no_run_asked_for(whole
         capsys.readouterr().err)
 
 
+def test_report_only_names_a_shard_that_never_started(whole, tmp_path, capsys):
+    """Shards 0/3 and 1/3 of seeds 0..2 ran, 2/3 never did: its seed is named with the
+    shard that owns it, not as a seed no run asked for."""
+    import shutil
+
+    folder = shutil.copytree(whole, tmp_path / "copy")
+    shutil.rmtree(folder / "asked")
+    (folder / "cases" / "seed_2.json").unlink()
+    for k in (0, 1):  # their cases are there already: each run only records its shard
+        assert main(["stress", "--seeds", "3", "--new-worlds", "--shard", f"{k}/3", "--out", str(folder), *SHORT]) == 0
+    moved = json.loads((folder / "cases" / "seed_1.json").read_text())
+    moved["seed"] = moved["world_seed"] = 4  # a case beyond the gap, as if a run of --seed 4 had made it
+    (folder / "cases" / "seed_4.json").write_text(json.dumps(moved))
+    capsys.readouterr()
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    err = capsys.readouterr().err
+    assert ("note: no case of seed 2: shard 2/3 of --seed 0 --seeds 3, which other shards of it recorded, has no "
+            "record of its own: no run of it started") in err
+    assert "no case of seed 3 (between 0 and 4): no run asked for it" in err  # 2 is not among these
+    assert "no case yet" not in err
+    assert main(["stress", "--seeds", "3", "--new-worlds", "--shard", "2/3", "--out", str(folder), *SHORT]) == 0
+    capsys.readouterr()
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    assert "shard 2/3" not in capsys.readouterr().err
+
+
 def test_an_edited_heightmap_is_another_plan_and_another_run(tmp_path, capsys):
     """A scenario names its heightmap by path: the file's SHA-256 is in the stress plan's
     identity and in the Run's fingerprint, so an edited file neither mixes its cases in

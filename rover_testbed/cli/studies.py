@@ -117,7 +117,8 @@ def cmd_stress(args):
 
 def _note_missing_seeds(folder, seeds, shown: int = 10) -> None:
     """Notes on stderr naming the seeds without a case file: those a run took on (a shard
-    that did not finish, or still runs) and those between the cases that no run asked for."""
+    that did not finish, or still runs), those of a shard that no run of started while
+    other shards of its request did, and those between the cases that no run asked for."""
     from ..stress import asked_seeds
 
     def listed(missing) -> str:
@@ -126,20 +127,31 @@ def _note_missing_seeds(folder, seeds, shown: int = 10) -> None:
 
     have = set(seeds)
     gaps = [s for s in range(min(have), max(have) + 1) if s not in have] if have else []
-    asked, unread = asked_seeds(folder)
-    if unread:
-        print(f"note: {', '.join(unread)} in {Path(folder) / 'asked'} {'is' if len(unread) == 1 else 'are'} not a "
-              "record of the seeds a run asked for; left out of the notes below", file=sys.stderr)
-    if asked is None:  # runs of an earlier version kept no record
+    asked = asked_seeds(folder)
+    if asked.unread:
+        print(f"note: {', '.join(asked.unread)} in {Path(folder) / 'asked'} "
+              f"{'is' if len(asked.unread) == 1 else 'are'} not a record of the seeds a run asked for; left out of "
+              "the notes below", file=sys.stderr)
+    if asked.seeds is None:  # runs of an earlier version kept no record
         if gaps:
             print(f"note: no case of {listed(gaps)} (between {min(have)} and {max(have)}): a shard that did not "
                   "finish, or seeds no run asked for? The report is of the cases there are", file=sys.stderr)
         return
-    unfinished = sorted(asked - have)
+    unfinished = sorted(asked.seeds - have)
     if unfinished:
         print(f"note: no case yet of {listed(unfinished)}, which a run took on: it did not finish, or still runs "
               "(rerunning its command resumes it). The report is of the cases there are", file=sys.stderr)
-    never = [s for s in gaps if s not in asked]
+    unstarted = set()
+    for (k, n), ranges, shard_seeds in asked.unstarted:
+        missing = [s for s in shard_seeds if s not in have and s not in asked.seeds]
+        if missing:
+            unstarted.update(missing)
+            request = " ".join(f"--seed {a} --seeds {b - a + 1}" for a, b in ranges) if len(ranges) == 1 else (
+                "seeds " + ", ".join(f"{a}-{b}" for a, b in ranges))
+            print(f"note: no case of {listed(missing)}: shard {k}/{n} of {request}, which other shards of it "
+                  f"recorded, has no record of its own: no run of it started (run it with --shard {k}/{n} and "
+                  "the other shards' options)", file=sys.stderr)
+    never = [s for s in gaps if s not in asked.seeds and s not in unstarted]
     if never:
         print(f"note: no case of {listed(never)} (between {min(have)} and {max(have)}): no run asked for "
               f"{'it' if len(never) == 1 else 'them'}", file=sys.stderr)
