@@ -15,7 +15,8 @@ case is simulated, filtered and scored on its own and saved as
 
 The folder's ``plan.json`` fixes what the cases are of (the scenario but its seeds, the
 filters and their settings, new worlds or not, the package, MuJoCo and numpy versions, the
-SHA-256 of the checkout's code and of each filter of the user's) and every case
+SHA-256 of the checkout's code and of each filter of the user's, and the versions of the
+installed packages those import) and every case
 carries the plan's id: a run with another plan is refused, and a case of another plan
 is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
 matplotlib, ``stress.png``) is made from every case saved in the folder.
@@ -77,25 +78,27 @@ RUN_ROWS = (("distance_m", "distance driven (m)", 1.0),
             ("landmarks_seen", "landmarks seen", 1.0))
 _DEFINED_FACTS = ("distance_m", "roll_max_deg", "pitch_max_deg", "landmarks_seen")  # never null (odometry_excess is, at 0 m)
 _IDENTITY = ("scenario_toml", "filters", "settings", "new_worlds", "version", "mujoco", "filter_sources",
-             "heightmap_sha256", "code_sha256", "numpy")
+             "heightmap_sha256", "code_sha256", "numpy", "filter_packages")
 # not in the identity: where a user's filter was found (another node's checkout may be
 # elsewhere), and the git commit (for people: the code's hash tells checkouts apart)
 _PLAN_TYPES = {"scenario": (str,), "duration_s": (int, float), "world_seed": (int, type(None)),
                "scenario_toml": (str,), "filters": (list,), "settings": (dict,), "new_worlds": (bool,),
                "version": (str,), "mujoco": (str,), "reproduce": (str, type(None)), "id": (str,), "digest": (str,),
                "filter_sources": (dict,), "filter_specs": (dict,), "heightmap_sha256": (str,),
-               "code_sha256": (str,), "numpy": (str,), "commit": (str, type(None))}
+               "code_sha256": (str,), "numpy": (str,), "commit": (str, type(None)), "filter_packages": (dict,)}
 # recorded since the plan has held it; a folder of an earlier version lacks it (its report
-# still reads); "filter_sources" and "filter_specs" are there only with a filter of the
-# user's (FILE.py:Class), "heightmap_sha256" only for a scenario with a heightmap file
-_LATER_KEYS = ("mujoco", "filter_sources", "filter_specs", "heightmap_sha256", "code_sha256", "numpy", "commit")
+# still reads); "filter_sources", "filter_specs" and "filter_packages" are there only with a
+# filter of the user's (FILE.py:Class), "heightmap_sha256" only for a scenario with a heightmap file
+_LATER_KEYS = ("mujoco", "filter_sources", "filter_specs", "heightmap_sha256", "code_sha256", "numpy", "commit",
+               "filter_packages")
 _IDENTITY_WORDS = {"scenario_toml": "scenario",
                    "filters": "filters", "settings": "--set settings", "new_worlds": "--new-worlds",
                    "version": "package version",
                    "mujoco": "MuJoCo version", "filter_sources": "your filters' code",
                    "heightmap_sha256": "the heightmap file's contents",
                    "code_sha256": "rover-testbed's code (its .py files but viz/, models/, terrains/)",
-                   "numpy": "numpy version"}
+                   "numpy": "numpy version",
+                   "filter_packages": "the versions of the packages your filters import"}
 # identity keys that every new plan holds but folders of earlier versions lack
 _RECORDED_SINCE = ("mujoco", "code_sha256", "numpy")
 _RELEASE_WORDS = {"mujoco": ("MuJoCo", "another MuJoCo release simulates other trajectories"),
@@ -133,26 +136,28 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
     digest = heightmap_digest(scenario.terrain.heightmap)
     if digest is not None:  # the scenario text names the file only: an edited one must not mix in
         plan["heightmap_sha256"] = digest
-    sources, specs = filter_sources(filters)
+    sources, specs, packages = filter_sources(filters)
     if sources:  # only then: a plan of the built-in filters keeps the id it had before
-        plan["filter_sources"], plan["filter_specs"] = sources, specs
+        plan["filter_sources"], plan["filter_specs"], plan["filter_packages"] = sources, specs, packages
     plan["id"] = plan_id(plan)
     plan["digest"] = _digest({k: v for k, v in plan.items() if k != "digest"})
     return plan
 
 
-def filter_sources(filters) -> tuple[dict, dict]:
+def filter_sources(filters) -> tuple[dict, dict, dict]:
     """For the user's ``filters`` (registered from ``FILE.py:Class``): ``{name: {"class",
-    "sha256"}}``, its class and its source file's hash, and ``{name: spec}``, where it was
-    loaded from. The plan's identity holds the first, so that an edited filter does not mix
-    its cases with the old one's while the same code elsewhere (another node's checkout)
-    joins; the spec tells a worker where to load it from. The hash covers the modules beside
-    the file that it uses (slam/external.py), not packages or modules elsewhere."""
+    "sha256"}}``, its class and its source file's hash; ``{name: spec}``, where it was
+    loaded from; and ``{name: {distribution: version}}``, the installed packages its code
+    imports. The plan's identity holds the first and the last, so that an edited filter, or
+    one on another scipy, does not mix its cases with the old one's while the same code
+    elsewhere (another node's checkout) joins; the spec tells a worker where to load it
+    from. The hash covers the modules beside the file that it uses (slam/external.py), not
+    packages or modules elsewhere: those count by their versions."""
     from .slam.external import registered_class
 
     adapters = {n: registered_class(n) for n in filters if registered_class(n) is not None}
     return ({n: {"class": a.user_class.__name__, "sha256": a.sha256} for n, a in adapters.items()},
-            {n: a.spec for n, a in adapters.items()})
+            {n: a.spec for n, a in adapters.items()}, {n: dict(a.packages) for n, a in adapters.items()})
 
 
 def plan_id(plan: dict) -> str:
@@ -430,6 +435,12 @@ def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
     if key == "filter_sources":  # which of the user's filters differ, not their hashes
         changed = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
         return f" (changed: {', '.join(changed)})"
+    if key == "filter_packages":  # the packages whose versions differ, of all filters
+        there = {d: v for versions in theirs.values() for d, v in versions.items()}
+        here = {d: v for versions in ours.values() for d, v in versions.items()}
+        changed = [f"{d} {there.get(d, 'absent')} there, {here.get(d, 'absent')} here"
+                   for d in sorted(set(there) | set(here)) if there.get(d) != here.get(d)]
+        return f" ({'; '.join(changed[:shown]) or 'the same versions, for other filters'})"
     if key in ("heightmap_sha256", "code_sha256"):
         return f" (SHA-256 there {theirs[:12]}..., here {ours[:12]}...)"
     if key != "scenario_toml" and not (isinstance(theirs, str) and isinstance(ours, str) and "\n" in theirs + ours):
@@ -497,6 +508,10 @@ def _plan_fault(plan) -> str | None:
         return "'filter_sources' is not a table of the plan's filters' class and sha256"
     if set(specs) != set(sources) or not all(isinstance(v, str) for v in specs.values()):
         return "'filter_specs' does not name a file or module for each of 'filter_sources'"
+    packages = plan.get("filter_packages", {})
+    if not set(packages) <= set(sources) or not all(isinstance(v, dict) and all(
+            isinstance(d, str) and isinstance(version, str) for d, version in v.items()) for v in packages.values()):
+        return "'filter_packages' is not a table of package versions for the plan's filters of yours"
     if not _known_id(plan) or plan["digest"] != _digest({k: v for k, v in plan.items() if k != "digest"}):
         return "edited: its id does not match its contents; restore it, or delete it and rerun with the options it was made with"
     return None

@@ -188,7 +188,10 @@ def test_own_filter_on_the_command_line(run_file, tmp_path, capsys):
     report = json.loads(rep.read_text())
     assert set(report["filters"]) == {"ekf", "deadreckoning"}
     digest = hashlib.sha256((REPO_ROOT / "examples" / "dead_reckoning.py").read_bytes()).hexdigest()
-    source = {"spec": DEAD_RECKONING, "sha256": digest}  # which code made the scores
+    from importlib.metadata import version
+
+    # which code made the scores, and the installed packages it imports (numpy only)
+    source = {"spec": DEAD_RECKONING, "sha256": digest, "packages": {"numpy": version("numpy")}}
     assert report["filters"]["deadreckoning"]["filter_source"] == source
     assert report["filters"]["ekf"]["filter_source"] is None
     loose = tmp_path / "loose.npz"
@@ -877,6 +880,42 @@ def test_stress_with_own_filter_records_its_source(tmp_path, capsys):
         run_case(s, 0, ["deadreckoning"], {}, False, [(f"{src.resolve()}:DeadReckoning", plan["filter_sources"][
             "deadreckoning"]["sha256"])])
     assert not marker.exists()  # refused before any of the new code ran
+
+
+def test_the_packages_a_filter_imports_are_the_installed_ones_it_names():
+    """Its imports' distributions and versions: not the standard library, rover_testbed,
+    the modules beside it, nor a name no installed distribution provides."""
+    from importlib.metadata import version
+
+    from rover_testbed.slam.external import imported_packages
+
+    source = b"import os, json\nimport numpy as np\nfrom scipy.linalg import cho_factor\nimport helper\n" \
+             b"from rover_testbed.geometry import compose\nimport not_a_package_anywhere\nfrom . import rel\n"
+    assert imported_packages([source], local={"helper"}) == {"numpy": version("numpy"), "scipy": version("scipy")}
+    assert imported_packages([b"import helper\n", b"import scipy.linalg\n"]) == {"scipy": version("scipy")}
+    assert imported_packages([b"def broken(:\n"]) == {}
+
+
+def test_a_stress_plan_holds_the_versions_of_the_packages_its_filters_import(tmp_path, capsys, monkeypatch):
+    """A node with another scipy would run a filter that imports it on other code: its
+    cases are another plan's, and the refusal names the package."""
+    from importlib.metadata import version
+
+    from rover_testbed.slam.external import registered_class
+
+    src = tmp_path / "drs.py"
+    src.write_text((REPO_ROOT / "examples" / "dead_reckoning.py").read_text() + "\nimport json\nimport scipy.linalg\n")
+    folder = tmp_path / "stress"
+    argv = ["stress", "--seeds", "1", "--filters", f"{src}:DeadReckoning", "--out", str(folder), "--duration", "5",
+            "--quiet"]
+    assert main(argv) == 0
+    plan = json.loads((folder / "plan.json").read_text())
+    ours = {"numpy": version("numpy"), "scipy": version("scipy")}
+    assert plan["filter_packages"] == {"deadreckoning": ours}
+    report = json.loads((folder / "stress.json").read_text())
+    assert report["plan"]["filter_packages"] == plan["filter_packages"]
+    monkeypatch.setattr(registered_class("deadreckoning"), "packages", {**ours, "scipy": "0.0.1"})
+    _fails(capsys, argv, match=f"packages your filters import (scipy {ours['scipy']} there, 0.0.1 here)")
 
 
 def _second_case_fails(tmp_path, statement: str, name: str):

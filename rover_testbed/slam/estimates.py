@@ -41,7 +41,9 @@ Meta: ``filter_name``, ``settings`` (the filter's settings as a dict), ``diverge
 ``message``, ``rejected_readings`` (gate rejections), ``run_seed``, ``run_world_seed`` and
 ``run_fingerprint`` (of the Run it was made from), ``package_version``, and for a user's
 filter ``filter_source``: ``{"spec": its absolute FILE.py:Class or module:Class, "sha256":
-of the file its class is in}`` (which version of the code made it; None for a built-in).
+of the file its class is in, "packages": {distribution: version} of the installed packages
+its code imports}`` (which version of the code made it; None for a built-in; Estimates
+written before "packages" was recorded lack it).
 A diverged result holds the steps before the failure.
 """
 
@@ -176,8 +178,7 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
         if not isinstance(meta["diverged"], bool):
             raise ValueError(f"diverged = {meta['diverged']!r}")
         source = meta.get("filter_source")
-        if source is not None and not (isinstance(source, dict) and all(
-                isinstance(source.get(k), str) for k in ("spec", "sha256"))):
+        if source is not None and not _is_filter_source(source):
             raise ValueError(f"filter_source = {source!r}")
         fingerprint = meta.get("run_fingerprint")
         if fingerprint is not None and not isinstance(fingerprint, str):
@@ -216,3 +217,11 @@ def check_matches_run(est: Estimates, run, where) -> None:
     if len(frames) and (frames.min() < 0 or frames.max() >= len(run.cam_t) or np.any(np.diff(frames) < 0)):
         raise InputError(f"{where}: its per-frame landmark record names camera frames the Run does not have "
                          f"(0..{len(run.cam_t) - 1}, in order); {remedy}")
+
+
+def _is_filter_source(source) -> bool:
+    """``{"spec": str, "sha256": str[, "packages": {str: str}]}``."""
+    packages = source.get("packages", {}) if isinstance(source, dict) else None
+    return (isinstance(source, dict) and all(isinstance(source.get(k), str) for k in ("spec", "sha256"))
+            and isinstance(packages, dict) and all(isinstance(k, str) and isinstance(v, str)
+                                                   for k, v in packages.items()))

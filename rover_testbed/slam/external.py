@@ -64,7 +64,8 @@ the Run does not have), with the line alone. A file's folder goes first on ``sys
 while it loads, as for a script, so it can import modules beside it (by their bare names:
 a name the process already holds from another file is that one); those it imports are
 hashed with it (its ``sha256``, in Estimates and stress plans) and run from the bytes
-hashed, read again at every load. The Run it gets
+hashed, read again at every load; the installed packages they import are recorded by
+version (``packages``, :func:`imported_packages`). The Run it gets
 has no truth in it, and its arrays are read-only, as are the readings its methods get
 (copies). ``examples/dead_reckoning.py`` in the checkout is a complete one.
 """
@@ -73,6 +74,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import hashlib
 import importlib
 import numbers
@@ -294,7 +296,8 @@ def _register_class(user_cls: type, resolved: str, builtin_names, spec: str, dig
         _REGISTERED[name] = type(f"External_{name}", (ExternalFilter,), {
             "name": name, "Settings": settings_cls, "user_class": user_cls, "spec": resolved, "timed": frozenset(timed),
             "on_class": frozenset(m for m in COUNTERS if _on_class(user_cls, m)),
-            "sha256": _module_digest_of(sys.modules.get(user_cls.__module__)) if digest is None else digest})
+            "sha256": _module_digest_of(sys.modules.get(user_cls.__module__)) if digest is None else digest,
+            "packages": _packages_of(sys.modules.get(user_cls.__module__))})
     return name
 
 
@@ -347,6 +350,19 @@ def registered_spec(name: str) -> str | None:
     registered from, or None for one that was not."""
     adapter = _REGISTERED.get(name)
     return None if adapter is None else adapter.spec
+
+
+def _packages_of(module) -> dict:
+    """:func:`imported_packages` of a user's module: found when a file was loaded, else
+    (a module by name) from its source file ({} without one)."""
+    known = getattr(module, "_rover_testbed_packages", None)
+    if known is not None:
+        return known
+    path = getattr(module, "__file__", None)
+    try:
+        return imported_packages([Path(path).read_bytes()]) if path else {}
+    except OSError:
+        return {}
 
 
 def _module_digest_of(module) -> str:
@@ -406,6 +422,7 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     if siblings and _LATER not in sys.meta_path:
         sys.meta_path.append(_LATER)
     module._rover_testbed_digest = digest  # read again once it or a module beside it changes
+    module._rover_testbed_packages = imported_packages([source, *(src.data for src in siblings.values())], siblings)
     return str(path), module, digest
 
 
@@ -426,40 +443,27 @@ def _siblings(source: bytes, folder: Path) -> dict:
     whatever the process has imported. A name the process already holds from another file
     (a standard module of the same name) is what the file gets, so not one of them; nor is
     rover_testbed itself (a filter in the checkout's root)."""
-    import ast
-
     found: dict = {}
     todo = [source]
     while todo:
-        try:
-            tree = ast.parse(todo.pop())
-        except (SyntaxError, ValueError):  # running it says what is wrong
-            continue
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                names = [alias.name.partition(".")[0] for alias in node.names]
-            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
-                names = [node.module.partition(".")[0]]
-            else:
+        for name in sorted(_import_names(todo.pop())):  # a source that does not parse: running it says why
+            if name in found or name == __name__.partition(".")[0]:
                 continue
-            for name in names:
-                if name in found or name == __name__.partition(".")[0]:
+            package = folder / name / "__init__.py"
+            file = package if package.is_file() else folder / f"{name}.py"  # a package first, as Python does
+            held = getattr(sys.modules.get(name), "__file__", None)
+            if not file.is_file() or (held is not None and Path(held).resolve() != file.resolve()):
+                continue
+            if name in sys.modules and held is None:  # a built-in module of that name
+                continue
+            modules = _package_modules(folder, name) if file is package else {name: _Source(str(file), b"")}
+            for dotted, src in modules.items():
+                try:
+                    data = Path(src.file).read_bytes()
+                except OSError:
                     continue
-                package = folder / name / "__init__.py"
-                file = package if package.is_file() else folder / f"{name}.py"  # a package first, as Python does
-                held = getattr(sys.modules.get(name), "__file__", None)
-                if not file.is_file() or (held is not None and Path(held).resolve() != file.resolve()):
-                    continue
-                if name in sys.modules and held is None:  # a built-in module of that name
-                    continue
-                modules = _package_modules(folder, name) if file is package else {name: _Source(str(file), b"")}
-                for dotted, src in modules.items():
-                    try:
-                        data = Path(src.file).read_bytes()
-                    except OSError:
-                        continue
-                    found[dotted] = src._replace(data=data)
-                    todo.append(data)
+                found[dotted] = src._replace(data=data)
+                todo.append(data)
     return dict(sorted(found.items()))
 
 
@@ -489,6 +493,51 @@ def _combined_digest(source: bytes, siblings: dict) -> str:
     parts = [f"{own}\n"] + [f"{name}{'/' if src.package else ''}:{hashlib.sha256(src.data).hexdigest()}\n"
                             for name, src in siblings.items()]
     return hashlib.sha256("".join(parts).encode()).hexdigest()
+
+
+def _import_names(source: bytes) -> set[str]:
+    """The top-level names a source's ``import`` statements name (not relative ones)."""
+    import ast
+
+    try:
+        tree = ast.parse(source)
+    except (SyntaxError, ValueError):
+        return set()
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.partition(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            names.add(node.module.partition(".")[0])
+    return names
+
+
+@functools.lru_cache(maxsize=1)
+def _distributions_of() -> dict:
+    """Top-level import name -> the installed distributions that provide it."""
+    from importlib import metadata
+
+    return metadata.packages_distributions()
+
+
+def imported_packages(sources, local=()) -> dict:
+    """``{distribution: version}`` of the installed packages that the ``sources`` (bytes)
+    import: the standard library, rover_testbed and the ``local`` module names (the
+    modules beside a user's file, hashed with it) left out, and names no installed
+    distribution provides (a module found on ``sys.path`` only) too. What a user's filter
+    runs on beyond its own code: numpy, scipy, ..."""
+    from importlib import metadata
+
+    names = set().union(*(_import_names(src) for src in sources)) if sources else set()
+    names -= set(sys.stdlib_module_names) | {__name__.partition(".")[0]} | {n.partition(".")[0] for n in local}
+    out = {}
+    for name in names:
+        for dist in _distributions_of().get(name, ()):
+            try:
+                out[dist] = metadata.version(dist)
+            except metadata.PackageNotFoundError:
+                continue
+    return dict(sorted(out.items()))
 
 
 class _HashedSiblings:
@@ -585,6 +634,7 @@ class ExternalFilter:
     user_class: type = object
     spec = ""  # where it was loaded from: a file's absolute path or a module, then :Class
     sha256 = "unknown"  # of the file its class was loaded from
+    packages: dict = {}  # {distribution: version} of what its code imports (imported_packages); not mutated
     timed: frozenset = frozenset()  # of TIMED: the user's methods that take the time t
     on_class: frozenset = frozenset()  # of COUNTERS: those its class defines (an instance may set them too)
     takes_time = True  # the runner passes t= to predict and update_frame (runner.py)

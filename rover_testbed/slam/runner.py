@@ -183,7 +183,8 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         settings=dataclasses.asdict(s), diverged=diverged, message=message,
         rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
         run_fingerprint=run.fingerprint,
-        filter_source={"spec": cls.spec, "sha256": cls.sha256} if issubclass(cls, ExternalFilter) else None,
+        filter_source={"spec": cls.spec, "sha256": cls.sha256, "packages": dict(cls.packages)}
+        if issubclass(cls, ExternalFilter) else None,
     )
 
 
