@@ -17,8 +17,8 @@ The folder's ``plan.json`` fixes what the cases are of (the scenario but its see
 filters and their settings, new worlds or not, the package, MuJoCo and numpy versions, the
 SHA-256 of the checkout's code and of each filter of the user's, and the versions of the
 installed packages those import) and every case
-carries the plan's id: a run with another plan is refused, and a case of another plan
-is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
+carries the plan's id and a hash of its contents: a run with another plan is refused,
+and a case of another plan, or one edited, is refused rather than mixed in. The report (``stress.md``, ``stress.json`` and, with
 matplotlib, ``stress.png``) is made from every case saved in the folder.
 ``<folder>/asked/`` records which seeds each run's shard took on, so that a report can
 tell a shard that did not finish from one that never started (its request's other shards
@@ -551,7 +551,7 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
     if case.get("world_seed") != world_seed_of(seed, plan["world_seed"], plan["new_worlds"]) or not an_int(case["world_seed"]):
         return "its world seed is not the plan's"
     if "failed" in case:
-        return None if isinstance(case["failed"], str) else "'failed' is not a message"
+        return _digest_fault(case) if isinstance(case["failed"], str) else "'failed' is not a message"
     names = plan["filters"]
     facts = case.get("run")
     if not isinstance(facts, dict) or not all(f in facts and _number(facts[f]) for f, _, _ in RUN_ROWS):
@@ -566,6 +566,18 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
         why = _scores_fault(case["filters"][n], case["nees"][n])
         if why:
             return f"{n}: {why}"
+    return _digest_fault(case)
+
+
+def _case_digest(case: dict) -> str:
+    """The hash of a case's contents (its ``digest`` left out)."""
+    return _digest({k: v for k, v in case.items() if k != "digest"})
+
+
+def _digest_fault(case: dict) -> str | None:
+    """Why a case's ``digest`` shows it edited, or None (a case of an earlier version has none)."""
+    if "digest" in case and case["digest"] != _case_digest(case):
+        return "edited: its digest does not match its contents"
     return None
 
 
@@ -680,6 +692,7 @@ def _save_case(folder, case: dict | None, plan: dict, bar) -> int:
     if case is None:
         return 0
     case["plan"] = plan["id"]
+    case["digest"] = _case_digest(case)
     with atomic_path(case_path(folder, case["seed"])) as tmp:
         tmp.write_text(json.dumps(case, allow_nan=False))
     return 1

@@ -18,10 +18,11 @@ TIMES = ("wall_time_s", "step_time_ms_median")  # the only scores that differ be
 
 
 def _cases(folder):
-    """The folder's cases, the wall times taken out."""
+    """The folder's cases, the wall times (and the digest, a hash with them) taken out."""
     cases = {}
     for path in sorted((folder / "cases").glob("seed_*.json")):
         case = json.loads(path.read_text())
+        case.pop("digest")
         for scores in case.get("filters", {}).values():
             for key in TIMES:
                 scores.pop(key)
@@ -178,6 +179,7 @@ def test_a_folder_of_a_version_that_did_not_record_mujoco_still_reports_and_is_n
     for path in (old / "cases").glob("seed_*.json"):
         case = json.loads(path.read_text())
         case["plan"] = plan["id"]
+        del case["digest"]  # an earlier version's case has none
         path.write_text(json.dumps(case))
     assert main(["stress", "--report-only", "--out", str(old)]) == 0
     assert "MuJoCo not recorded" in (old / "stress.md").read_text()
@@ -198,6 +200,7 @@ def test_position_and_attitude_nees_are_reported_and_cases_from_before_them_stil
         case = json.loads(path.read_text())
         for scores in case["filters"].values():
             del scores["nees_position_mean"], scores["nees_attitude_mean"]
+        del case["digest"]  # an earlier version's case has none
         path.write_text(json.dumps(case))
     assert main(["stress", "--report-only", "--out", str(old)]) == 0
     row = next(line for line in (old / "stress.md").read_text().splitlines()
@@ -276,6 +279,8 @@ def test_report_only_without_cases_keeps_the_report_there(whole, tmp_path, capsy
     ("seed_1.json", "half a reading", "ekf: 'rejected_readings' is not a count"),
     ("seed_1.json", "negative steps", "ekf: 'steps' is not a count"),
     ("seed_1.json", "no distance", "its run's facts distance_m, roll_max_deg, pitch_max_deg, landmarks_seen are not"),
+    ("seed_1.json", "better score", "edited: its digest does not match its contents"),  # a valid case, changed
+    ("seed_1.json", "failed", "edited: its digest does not match its contents"),
     ("seed_x.json", "{}", "not named seed_<seed>.json"),
     ("seed_5.json", "folder", "cannot be read"),
 ])
@@ -308,6 +313,11 @@ def test_a_file_in_cases_that_is_not_a_case_of_the_plan_is_refused(whole, tmp_pa
         text = json.dumps(case)
     elif text == "no distance":
         text = json.dumps({**case, "run": {**case["run"], "distance_m": None}})
+    elif text == "better score":
+        case["filters"]["bodyfixed"]["position_error_max_norm_m"] /= 2
+        text = json.dumps(case)
+    elif text == "failed":
+        text = json.dumps({k: case[k] for k in ("seed", "world_seed", "plan", "digest")} | {"failed": "it failed"})
     if text == "folder":
         (folder / "cases" / name).mkdir()
     else:
@@ -500,7 +510,9 @@ def _with_the_old_id_rule(folder, plan: dict) -> None:
     plan["digest"] = stress_mod._digest({k: v for k, v in plan.items() if k != "digest"})
     (folder / "plan.json").write_text(json.dumps(plan))
     for path in (folder / "cases").glob("seed_*.json"):
-        path.write_text(json.dumps(dict(json.loads(path.read_text()), plan=plan["id"])))
+        case = dict(json.loads(path.read_text()), plan=plan["id"])
+        case.pop("digest", None)  # that version's cases had none
+        path.write_text(json.dumps(case))
 
 
 def test_a_heightmap_plan_of_an_earlier_version_still_reports(tmp_path, capsys):
@@ -554,6 +566,7 @@ def test_report_only_tells_an_unfinished_shard_from_seeds_no_run_asked_for(whole
     (folder / "cases" / "seed_1.json").unlink()
     moved = json.loads((folder / "cases" / "seed_2.json").read_text())
     moved["seed"] = moved["world_seed"] = 5  # a case of seed 5, as if a run of --seed 5 had made it
+    moved["digest"] = stress_mod._case_digest(moved)
     (folder / "cases" / "seed_5.json").write_text(json.dumps(moved))
     capsys.readouterr()
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
@@ -593,6 +606,7 @@ def test_report_only_names_a_shard_that_never_started(whole, tmp_path, capsys):
         assert main(["stress", "--seeds", "3", "--new-worlds", "--shard", f"{k}/3", "--out", str(folder), *SHORT]) == 0
     moved = json.loads((folder / "cases" / "seed_1.json").read_text())
     moved["seed"] = moved["world_seed"] = 4  # a case beyond the gap, as if a run of --seed 4 had made it
+    moved["digest"] = stress_mod._case_digest(moved)
     (folder / "cases" / "seed_4.json").write_text(json.dumps(moved))
     capsys.readouterr()
     assert main(["stress", "--report-only", "--out", str(folder)]) == 0
