@@ -739,20 +739,30 @@ def make_report(plan: dict, cases: list[dict]) -> dict:
         entry["position_error_max_m_median"] = np.median(axes, axis=0).tolist() if axes else [None] * 3
         entry["diverged_runs"] = int(sum(bool(r.get("diverged")) for r in rows))
         entry["mc_nees"] = mc_nees([c["nees"][name] for c in done], [bool(r.get("diverged")) for r in rows])
-        # a diverged case ranks first: its error covers only the steps before it stopped
-        ranked = sorted((c for c in done if _score(c["filters"][name], "position_error_max_norm_m") is not None),
-                        key=lambda c: (not c["filters"][name].get("diverged"),
-                                       -c["filters"][name]["position_error_max_norm_m"]))
-        entry["worst_cases"] = [{"seed": c["seed"], "world_seed": c["world_seed"],
-                                 "position_error_max_norm_m": c["filters"][name]["position_error_max_norm_m"],
-                                 "nees_pose_mean": c["filters"][name].get("nees_pose_mean"),
-                                 "diverged": bool(c["filters"][name].get("diverged")),
-                                 "message": c["filters"][name].get("message", ""),
-                                 "reproduce": reproduce_command(plan, c)} for c in ranked[:WORST_CASES]]
+        entry["worst_cases"] = _worst_cases(plan, done, name)
         report["filters"][name] = entry
     report["per_case"] = [{k: c[k] for k in ("seed", "world_seed", "run", "filters", "failed") if k in c}
                           for c in cases]
     return report
+
+
+def _worst_cases(plan: dict, done: list[dict], name: str) -> list[dict]:
+    """Filter ``name``'s ``WORST_CASES`` worst completed cases: the diverged ones first (its
+    error covers only the steps before it stopped; one that stopped at its first step has
+    none, and ranks first), then by max position error."""
+    def rank(c):
+        scores = c["filters"][name]
+        err = scores["position_error_max_norm_m"]
+        return not scores.get("diverged"), -np.inf if err is None else -err
+
+    ranked = sorted((c for c in done if c["filters"][name].get("diverged")
+                     or c["filters"][name]["position_error_max_norm_m"] is not None), key=rank)
+    return [{"seed": c["seed"], "world_seed": c["world_seed"],
+             "position_error_max_norm_m": c["filters"][name]["position_error_max_norm_m"],
+             "nees_pose_mean": c["filters"][name].get("nees_pose_mean"),
+             "diverged": bool(c["filters"][name].get("diverged")),
+             "message": c["filters"][name].get("message", ""),
+             "reproduce": reproduce_command(plan, c)} for c in ranked[:WORST_CASES]]
 
 
 def reproduce_command(plan: dict, case: dict) -> str | None:

@@ -53,6 +53,18 @@ def test_shards_give_the_same_cases_as_one_run(whole, tmp_path, capsys):
     assert len(worlds) == 3  # other ground in every case: other distances driven
 
 
+def test_a_filter_that_diverged_at_its_first_step_ranks_first_among_the_worst(whole):
+    """Its case has no position error (no step scored) but is the worst there is: listed
+    first, with "-" for the error, not left out of the worst cases."""
+    plan = json.loads((whole / "plan.json").read_text())
+    cases = [json.loads(p.read_text()) for p in sorted((whole / "cases").glob("seed_*.json"))]
+    cases[1]["filters"]["ekf"].update(diverged=True, message="bad numbers", position_error_max_norm_m=None)
+    worst = stress_mod.make_report(plan, cases)["filters"]["ekf"]["worst_cases"]
+    assert [w["seed"] for w in worst][:1] == [1] and len(worst) == 3
+    assert worst[0]["position_error_max_norm_m"] is None and worst[0]["diverged"]
+    assert "| ekf | 1 | 1 | - |" in stress_mod.to_markdown(stress_mod.make_report(plan, cases))
+
+
 def test_report_spreads_and_worst_cases_redo_the_case(whole, tmp_path):
     report = json.loads((whole / "stress.json").read_text())
     cases = [json.loads((whole / "cases" / f"seed_{s}.json").read_text()) for s in range(3)]
