@@ -23,7 +23,7 @@ from pathlib import Path
 
 from .errors import InputError, is_finite_number, plain_number
 from .paths import data_dir, physics_rate_hz
-from .terrain import PARAM_RANGES
+from .terrain import PARAM_RANGES, check_param
 
 
 
@@ -382,10 +382,16 @@ def validate(s: Scenario) -> Scenario:
     if t.height_range_m and not t.height_range_m[0] <= t.height_range_m[1]:
         raise InputError(f"terrain.height_range_m: {t.height_range_m} must be [lo, hi] with lo <= hi, in m")
     _check_heightmap_keys(t)
+    for key, value in t.params.items():  # here, before anything writes them (generate() checks them again)
+        if key in PARAM_RANGES:
+            check_param(f"terrain.params.{key}", value, *PARAM_RANGES[key])
     try:  # a Run stores the scenario as UTF-8 TOML: it must write and read back (no dates, no odd types)
         tomllib.loads(s.to_toml().encode("utf-8").decode("utf-8"))
     except (TypeError, UnicodeError, tomllib.TOMLDecodeError) as exc:
         raise InputError(f"scenario: cannot be stored with a Run ({exc}); use numbers, strings and lists") from None
+    except RecursionError:
+        raise InputError("scenario: cannot be stored with a Run (a value nested too deeply); use numbers, strings "
+                         "and lists") from None
     return s
 
 

@@ -63,6 +63,16 @@ def safe_str(exc: BaseException) -> str:
         return f"(a {type(exc).__name__} that cannot be printed)"
 
 
+def short_repr(value, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a value nested too deeply to print:
+    said so), for an error line that quotes what it got."""
+    try:
+        text = repr(value)
+    except (RecursionError, Exception):
+        return f"(a {type(value).__name__} nested too deeply to print)"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def is_finite_number(value) -> bool:
     """A finite real number (Python's or numpy's), not a bool."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, is_finite_number
+from .errors import InputError, is_finite_number, short_repr
 from .paths import data_dir
 
 
@@ -272,15 +272,15 @@ def _parameters(generator: str) -> tuple[str, ...]:
     return gen.__code__.co_varnames[3: gen.__code__.co_argcount]
 
 
-def _check_param(where: str, value, kind: str, lo: float, hi: float) -> None:
+def check_param(where: str, value, kind: str, lo: float, hi: float) -> None:
     if kind == "num":
         if not (is_finite_number(value) and lo <= value <= hi):
-            raise InputError(f"{where}: expected a number within {lo:g} to {hi:g}, got {value!r}")
+            raise InputError(f"{where}: expected a number within {lo:g} to {hi:g}, got {short_repr(value)}")
         return
     if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(is_finite_number(v) for v in value)
             and all(lo <= v <= hi for v in value) and (kind == "size" or value[0] <= value[1])):
         shape = "[sx, sy]" if kind == "size" else "[smallest, largest]"
-        raise InputError(f"{where}: expected {shape} with values within {lo:g} to {hi:g}, got {value!r}")
+        raise InputError(f"{where}: expected {shape} with values within {lo:g} to {hi:g}, got {short_repr(value)}")
 
 
 def load_preset_spec(name: str) -> dict:
@@ -308,7 +308,7 @@ def load_preset_spec(name: str) -> dict:
             raise InputError(f"{path}: '{key}' is not a setting of the '{generator}' generator; "
                              f"known ones are {', '.join(sorted(known))}")
         if key in PARAM_RANGES:
-            _check_param(f"{path}: {key}", value, *PARAM_RANGES[key])
+            check_param(f"{path}: {key}", value, *PARAM_RANGES[key])
     return spec
 
 
@@ -330,7 +330,7 @@ def generate(preset: str, world_seed: int, center, params: dict | None = None) -
         if key not in GRID_KEYS and key not in _parameters(spec["generator"]):
             raise InputError(f"terrain.params.{key}: not a parameter of the '{spec['generator']}' generator")
         if key in PARAM_RANGES:
-            _check_param(f"terrain.params.{key}", value, *PARAM_RANGES[key])
+            check_param(f"terrain.params.{key}", value, *PARAM_RANGES[key])
         (spec if key in GRID_KEYS else kwargs)[key] = value
     gen = GENERATORS[spec["generator"]]
     size = tuple(float(v) for v in spec["size_m"])

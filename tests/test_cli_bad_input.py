@@ -239,6 +239,14 @@ def test_inputs_nested_too_deeply_are_one_line(capsys, files, tmp_path):
     _fails(capsys, ["slam", str(bad)], None, "the 'meta' entry is not valid JSON")
     _fails(capsys, ["slam", str(files["run"]), "--set", f"ekf.speed_sd={deep}"], None,
            "--set ekf.speed_sd=...: the value is nested too deeply")
+    for depth in (40, 600):  # one that JSON reads but a copy of the settings would overflow on
+        _fails(capsys, ["slam", str(files["run"]), "--set", f"ekf.speed_sd={'[' * depth + ']' * depth}"], None,
+               "--set ekf.speed_sd=...: the value is nested too deeply")
+    scenario.write_text(f"[terrain]\npreset = \"rough\"\n[terrain.params]\nrock_radius_m = {'[' * 400 + ']' * 400}\n")
+    for argv in (["simulate", "--scenario", str(scenario), "--out", str(tmp_path / "r.npz")],
+                 ["terrain", "paper", "--scenario", str(scenario), "--out", str(tmp_path / "t.npy")]):
+        err = _fails(capsys, argv, None, "terrain.params.rock_radius_m: expected [smallest, largest]")
+        assert len(err) < 300
     folder = tmp_path / "st"
     assert main(["stress", "--seeds", "1", "--duration", "3", "--filters", "ekf", "--out", str(folder), "--quiet"]) == 0
     (folder / "cases" / "seed_0.json").write_text(deep)

@@ -131,6 +131,20 @@ def parse_filters(text: str, option: str = "--filters") -> list[str]:
     return list(given)  # a filter named twice runs once
 
 
+MAX_SET_NESTING = 32  # lists within lists in a --set value: far more than a setting needs
+
+
+def _nesting(value) -> int:
+    """How deeply lists and objects nest in a JSON value (0 for a number), without recursion."""
+    deepest, todo = 0, [(value, 0)]
+    while todo:
+        v, depth = todo.pop()
+        if isinstance(v, (list, dict)):
+            deepest = max(deepest, depth + 1)
+            todo += [(x, depth + 1) for x in (v.values() if isinstance(v, dict) else v)]
+    return deepest
+
+
 def parse_filter_settings(items, names, option: str = "--filters") -> dict:
     """``--set FILTER.KEY=VALUE`` options -> {filter: {key: value}}: values are numbers in
     SI units, or ``none`` for the settings that take it (a reading SD: the Run's own; the
@@ -148,6 +162,8 @@ def parse_filter_settings(items, names, option: str = "--filters") -> dict:
             raise InputError(f"--set {item}: filter '{flt}' is not among {option} ({', '.join(names)})")
         try:
             value = None if text.strip().lower() == "none" else json.loads(text)
+            if _nesting(value) > MAX_SET_NESTING:  # deep enough to overflow what copies or prints it
+                raise RecursionError
         except RecursionError:
             raise InputError(f"--set {key}=...: the value is nested too deeply; give a number, a string or a "
                              "short list") from None
