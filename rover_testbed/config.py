@@ -21,8 +21,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError, is_finite_number, plain_number
-from .paths import data_dir, physics_rate_hz
+from .errors import InputError, is_finite_number, not_a_file, plain_number
+from .paths import data_dir, physics_rate_hz, resolved
 from .terrain import PARAM_RANGES, check_param
 
 
@@ -455,12 +455,14 @@ def load_scenario(name_or_file: str) -> Scenario:
         if path.is_dir():
             raise InputError(f"--scenario: '{path}' is a folder, not a scenario file")
         if not path.is_file():
-            raise InputError(f"--scenario: no such file '{path}'")
+            odd = not_a_file(path)
+            raise InputError(f"--scenario: '{path}' is {odd}; give a scenario file" if odd else
+                             f"--scenario: no such file '{path}'")
     try:
         text = path.read_text(encoding="utf-8")  # TOML is UTF-8, whatever the locale
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read scenario ({exc})") from None
     scenario = parse_scenario(text, str(path))
     if scenario.terrain.heightmap and not Path(scenario.terrain.heightmap).is_absolute():
-        scenario.terrain.heightmap = str((path.parent / scenario.terrain.heightmap).resolve())
+        scenario.terrain.heightmap = str(resolved(path.parent / scenario.terrain.heightmap))
     return scenario

@@ -73,6 +73,18 @@ def short_repr(value, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def not_a_file(path) -> str | None:
+    """Why ``path``, which is not a regular file nor a folder, cannot be read as one, when
+    that is not simply that nothing is there (None): a link that leads nowhere, or a pipe."""
+    import os
+
+    if os.path.islink(path) and not os.path.exists(path):
+        return "a symbolic link that leads to no file (broken, or a loop of links)"
+    if os.path.exists(path):
+        return "not a regular file (a pipe, socket or device)"
+    return None
+
+
 def is_finite_number(value) -> bool:
     """A finite real number (Python's or numpy's), not a bool."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path
-from .errors import InputError
+from .errors import InputError, not_a_file
 
 ESTIMATES_KIND = "rover_testbed.estimates"  # the meta "kind" of an Estimates file (slam/estimates.py)
 
@@ -64,7 +64,8 @@ def read_npz(path, what: str, remake: str, required=(), version: int | None = No
     if path.is_dir():
         raise InputError(f"{path}: is a folder, not {a_what} file; {remake}")
     if not path.is_file():
-        raise InputError(f"{path}: no such {what} file; {remake}")
+        odd = not_a_file(path)
+        raise InputError(f"{path}: {odd + ', not ' + a_what if odd else 'no such ' + what} file; {remake}")
     try:
         with open(path, "rb") as fh:
             magic = fh.read(4)

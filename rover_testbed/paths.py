@@ -7,12 +7,22 @@ a missing folder is an InputError that says so, not a traceback later on.
 from __future__ import annotations
 
 import functools
+import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from .errors import InputError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def resolved(path) -> Path:
+    """``path`` absolute, links followed; a loop of links (which Path.resolve raises on) is
+    the link itself: what reading it fails on (and says so), and what a write replaces."""
+    try:
+        return Path(path).resolve()
+    except (RuntimeError, OSError):
+        return Path(os.path.abspath(path))
 
 
 def data_dir(name: str) -> Path:

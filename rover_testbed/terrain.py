@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, is_finite_number, short_repr
+from .errors import InputError, is_finite_number, not_a_file, short_repr
 from .paths import data_dir
 
 
@@ -379,7 +379,7 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
     if path.is_dir():
         raise InputError(f"{where}: is a folder, not a heightmap file")
     if not path.is_file():
-        raise InputError(f"{where}: no such file")
+        raise InputError(f"{where}: {not_a_file(path) or 'no such file'}")
     if path.suffix.lower() == ".npy":
         with open(path, "rb") as fh:
             if fh.read(6) != b"\x93NUMPY":  # numpy would try it as a pickle, and say so

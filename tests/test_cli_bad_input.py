@@ -221,6 +221,31 @@ def test_crafted_runs_are_refused(capsys, files, tmp_path):
         _fails(capsys, ["slam", str(bad)], None, match)
 
 
+def test_a_loop_of_links_or_a_pipe_is_one_line(capsys, files, tmp_path):
+    """A loop of symbolic links as an input says so (Path.resolve raises on one); as an
+    output it is written over, as any link is; a pipe is not a scenario file."""
+    import os
+
+    (tmp_path / "a.npz").symlink_to(tmp_path / "b.npz")
+    (tmp_path / "b.npz").symlink_to(tmp_path / "a.npz")
+    loop = "a symbolic link that leads to no file (broken, or a loop of links)"
+    _fails(capsys, ["slam", str(tmp_path / "a.npz")], None, f"a.npz: {loop}, not a Run file")
+    _fails(capsys, ["view", str(files["run"]), str(tmp_path / "a.npz"), "--rrd", str(tmp_path / "v.rrd")], None,
+           f"a.npz: {loop}, not an Estimates file")
+    (tmp_path / "s.toml").symlink_to(tmp_path / "t.toml")
+    (tmp_path / "t.toml").symlink_to(tmp_path / "s.toml")
+    _fails(capsys, ["simulate", "--scenario", str(tmp_path / "s.toml")], None, f"s.toml' is {loop}")
+    scenario = tmp_path / "hm.toml"
+    scenario.write_text(f'[terrain]\nheightmap = "{tmp_path / "a.npz"}"\n')
+    _fails(capsys, ["simulate", "--scenario", str(scenario)], None, f"a.npz': {loop}")
+    os.mkfifo(tmp_path / "p.toml")
+    _fails(capsys, ["simulate", "--scenario", str(tmp_path / "p.toml")], None, "not a regular file (a pipe")
+    (tmp_path / "r.json").symlink_to(tmp_path / "q.json")
+    (tmp_path / "q.json").symlink_to(tmp_path / "r.json")
+    assert main(["slam", str(files["run"]), "--report", str(tmp_path / "r.json"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["filters"]["ekf"]["steps"] > 0
+
+
 def test_inputs_nested_too_deeply_are_one_line(capsys, files, tmp_path):
     """Thousands of nested brackets overflow Python's parsers (a RecursionError): a
     scenario file, a Run's meta entry, a --set value and a stress test's case file."""

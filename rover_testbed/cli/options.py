@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..atomic import check_writable
 from ..errors import InputError, OutputError
+from ..paths import resolved
 
 
 def use_terrain_preset(s, preset: str) -> None:
@@ -87,11 +88,11 @@ def check_out(path, option: str, suffix: str | tuple | None = None, folder: bool
 def check_distinct(inputs, outputs) -> None:
     """Fail if an output path names an input or another output (it would destroy it).
     ``inputs``, ``outputs``: (path or None, option) pairs."""
-    seen = {Path(path).resolve(): what for path, what in inputs if path is not None}
+    seen = {resolved(path): what for path, what in inputs if path is not None}
     for path, option in outputs:
         if path is None:
             continue
-        key = Path(path).resolve()
+        key = resolved(path)
         if key in seen:
             raise InputError(f"{option}: '{path}' is also {seen[key]}; give another file name")
         seen[key] = option
