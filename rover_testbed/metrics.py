@@ -48,7 +48,7 @@ class PoseErrors:
         """(K, 6) ``e_i^2 / P_ii`` per axis (1 expected of a consistent filter; nan where
         the variance is not positive)."""
         var = (self.sigma3 / 3.0) ** 2
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a variance near 0: inf, as it is
             return np.where(var > 0, self.error**2 / np.where(var > 0, var, 1.0), np.nan)
 
 

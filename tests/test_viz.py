@@ -236,6 +236,15 @@ def test_mast_quaternions_and_ellipsoids():
         np.testing.assert_allclose(Rm @ np.diag((h / 3) ** 2) @ Rm.T, c, atol=1e-10)
 
 
+def test_ellipsoids_of_covariances_near_the_float_range_are_finite():
+    """A user's filter may give a finite covariance whose symmetrised sum overflows: the
+    axes still come out, their half-sizes capped at MAX_HALF_SIZE_M."""
+    half, quat = vs.covariance_ellipsoids(np.stack([np.full((3, 3), 1e308), 1e308 * np.eye(3), 1e-320 * np.eye(3)]))
+    assert np.all(np.isfinite(half)) and np.all(np.isfinite(quat))
+    assert half[0].max() == half[1].min() == vs.MAX_HALF_SIZE_M  # (the sum overflowed: eigh raised)
+    np.testing.assert_allclose(half[2], 3 * np.sqrt(1e-320), rtol=1e-3)  # subnormal, not lost
+
+
 def test_live_logger_while_simulating(tmp_path):
     s = scenario(duration_s=4.0)
     rec = vr.new_recording()

@@ -300,8 +300,9 @@ def _fig_pose_sigma(Figure, ests, path: Path) -> tuple[Path, bytes]:
     for i, e in enumerate(ests):
         if not len(e.t):
             continue
-        var = np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None)
-        for ax, sd in zip(axes, (np.sqrt(var[:, 0] + var[:, 1]), np.sqrt(var[:, 2]), np.degrees(np.sqrt(var[:, 5])))):
+        sd_axis = np.sqrt(np.clip(np.diagonal(e.pose_cov, axis1=1, axis2=2), 0, None))
+        horizontal = np.hypot(sd_axis[:, 0], sd_axis[:, 1])  # sqrt(var x + var y), without overflow near 1e308
+        for ax, sd in zip(axes, (horizontal, sd_axis[:, 2], np.degrees(sd_axis[:, 5]))):
             ax.plot(e.t, sd, label=e.filter_name, **filter_line(i))
     for ax, label in zip(axes, ("horizontal position σ (m)", "height σ (m)", "yaw (azimuth) σ (deg)")):
         ax.set_ylabel(label)

@@ -66,18 +66,27 @@ def decimate_indices(t, rate_hz: float) -> np.ndarray:
     return idx
 
 
+MAX_HALF_SIZE_M = 1e7  # an ellipsoid's half-size drawn at most (the coordinates' own limit)
+
+
 def covariance_ellipsoids(cov, n_sigma: float = 3.0):
     """Half-sizes (n, 3) and rotations as quaternions [x, y, z, w] (n, 4) of the
     ``n_sigma`` ellipsoids of covariances ``cov`` (n, 3, 3): eigen-decomposition, axes
-    scaled by ``n_sigma * sqrt(eigenvalue)``; negative eigenvalues (round-off) are clipped."""
+    scaled by ``n_sigma * sqrt(eigenvalue)``; negative eigenvalues (round-off) are clipped.
+    Each covariance is scaled to its largest entry first, so that a finite one near the
+    float range (a user's filter's) does not overflow; half-sizes are drawn at most
+    ``MAX_HALF_SIZE_M``."""
     cov = np.asarray(cov, dtype=float).reshape(-1, 3, 3)
     if len(cov) == 0:
         return np.zeros((0, 3)), np.zeros((0, 4))
-    vals, vecs = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+    scale = np.abs(cov).max(axis=(1, 2))
+    scale = np.where(scale > 0, scale, 1.0)
+    unit = cov / scale[:, None, None]
+    vals, vecs = np.linalg.eigh(0.5 * (unit + np.swapaxes(unit, 1, 2)))
     flip = np.linalg.det(vecs) < 0
     vecs[flip, :, 0] *= -1.0
-    half = n_sigma * np.sqrt(np.clip(vals, 0.0, None))
-    return half, Rotation.from_matrix(vecs).as_quat()
+    half = n_sigma * np.sqrt(np.clip(vals, 0.0, None)) * np.sqrt(scale)[:, None]
+    return np.minimum(half, MAX_HALF_SIZE_M), Rotation.from_matrix(vecs).as_quat()
 
 
 def terrain_colors(z) -> np.ndarray:
