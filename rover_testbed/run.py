@@ -54,9 +54,9 @@ import numpy as np
 
 from .camera_model import MastGeometry
 from .errors import InputError, is_finite_number
-from .config import MAX_DURATION_S, MAX_SEED
+from .config import MAX_DURATION_S, MAX_NOISE, MAX_SEED
 from .npzfile import ESTIMATES_KIND, read_npz, validate_arrays, write_npz
-from .terrain import MAX_HEIGHT_M
+from .terrain import MAX_CELLS, MAX_HEIGHT_M
 
 FORMAT_VERSION = 1
 WHEELS = ("front_left", "rear_left", "front_right", "rear_right")
@@ -122,6 +122,9 @@ class SensorNoise:
     azimuth: float
     elevation: float
     range_ref: float = 0.0  # m; 0: the range SD is ``range`` at any range; d > 0: range x (r / d)^2 (stereo)
+
+
+MAX_ROVER_M = 1e3  # no rover dimension is larger (m): a bound for a Run file's geometry
 
 
 @dataclass
@@ -242,7 +245,11 @@ def _check_consistency(data: dict, where: str) -> None:
         if len(t) and (t[0] < t0 - 1e-6 or t[-1] > t1 + 1e-6):
             raise InputError(f"{where}: '{name}' spans {t[0]:.6g} to {t[-1]:.6g} s, outside the truth's {t0:.6g} to "
                              f"{t1:.6g} s; the file is corrupt, {_REMAKE}")
-    if np.max(np.abs(data["terrain_heights"])) > MAX_HEIGHT_M:  # the schema checked its shape
+    rows, cols = data["terrain_heights"].shape  # 2-D: the schema checked it
+    if min(rows, cols) < 3 or (rows - 1) * (cols - 1) > MAX_CELLS:
+        raise InputError(f"{where}: 'terrain_heights' holds {rows} x {cols} heights, not a terrain's grid (at least "
+                         f"3 x 3 heights, at most {MAX_CELLS} cells); the file is corrupt, {_REMAKE}")
+    if np.max(np.abs(data["terrain_heights"])) > MAX_HEIGHT_M:
         raise InputError(f"{where}: 'terrain_heights' holds heights beyond +-{MAX_HEIGHT_M:g} m; the file is corrupt, "
                          f"{_REMAKE}")
     norm = np.linalg.norm(data["truth_quat"], axis=1)
@@ -272,6 +279,13 @@ def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run
         numbers += list(geometry.mast_offset) + [getattr(noise, f.name) for f in fields(SensorNoise)]
         if len(geometry.mast_offset) != 3 or not all(is_finite_number(v) for v in numbers):
             raise ValueError("geometry and noise must hold finite numbers (mast_offset: 3 of them)")
+        sizes = [getattr(geometry, f.name) for f in fields(RoverGeometry) if f.name != "mast_offset"]
+        if not (all(0 < v <= MAX_ROVER_M for v in sizes) and all(abs(v) <= MAX_ROVER_M for v in geometry.mast_offset)):
+            raise ValueError(f"the rover's sizes must be within 0 to {MAX_ROVER_M:g} m (its wheels, track, "
+                             "wheelbase and stick larger than 0)")
+        levels = {f.name: getattr(noise, f.name) for f in fields(SensorNoise)}
+        if not all(0 <= v <= MAX_NOISE for v in levels.values()):
+            raise ValueError(f"noise levels must be within 0 to {MAX_NOISE:g} (SI), not {levels}")
         seeds = meta["seed"], meta["world_seed"]
         if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_SEED for v in seeds):
             raise ValueError(f"seed and world_seed must be integers within 0 to 2^63 - 1, not {seeds}")

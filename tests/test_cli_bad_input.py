@@ -215,6 +215,12 @@ def test_crafted_runs_are_refused(capsys, files, tmp_path):
         ({"mast_t": run.mast_t[::-1].copy()}, "'mast_t' does not increase"),
         ({"terrain_heights": np.zeros((2, 1))}, "field 'terrain_heights' has shape (2, 1), expected a 2-D grid"),
         ({"terrain_heights": np.full_like(run.terrain_heights, 1e20)}, "heights beyond +-10000 m"),
+        ({"terrain_heights": np.zeros((2, 2))}, "'terrain_heights' holds 2 x 2 heights, not a terrain's grid (at least 3 x 3"),
+        ({"terrain_heights": np.zeros((3, 2_000_100))}, "'terrain_heights' holds 3 x 2000100 heights"),
+        ({"meta": {"noise": dict(run.meta()["noise"], gyro=1e200)}}, "noise levels must be within 0 to 1000"),
+        ({"meta": {"noise": dict(run.meta()["noise"], range=-1.0)}}, "noise levels must be within 0 to 1000"),
+        ({"meta": {"geometry": dict(run.meta()["geometry"], wheel_radius=-0.2)}}, "the rover's sizes must be within"),
+        ({"meta": {"geometry": dict(run.meta()["geometry"], mast_offset=[0, 0, 1e5])}}, "the rover's sizes must be"),
     ]
     for i, (changes, match) in enumerate(cases):
         bad = _rewrite_run(files["run"], tmp_path / f"bad{i}.npz", **changes)
