@@ -252,6 +252,14 @@ def test_a_loop_of_links_or_a_pipe_is_one_line(capsys, files, tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["filters"]["ekf"]["steps"] > 0
 
 
+def test_a_file_path_that_ends_in_a_slash_is_refused(capsys, files, tmp_path):
+    """Path("t.tum/") is t.tum: the file would be written while the slash said a folder."""
+    for argv in (["export", str(files["run"]), "--truth", "--out", f"{tmp_path / 't.tum'}/"],
+                 ["simulate", "--duration", "1", "--out", f"{tmp_path / 'q.npz'}/"]):
+        _fails(capsys, argv, None, "ends in a slash, which names a folder; give a file path")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_inputs_nested_too_deeply_are_one_line(capsys, files, tmp_path):
     """Thousands of nested brackets overflow Python's parsers (a RecursionError): a
     scenario file, a Run's meta entry, a --set value and a stress test's case file."""

@@ -4,6 +4,7 @@ checks that run before any work, and the checks of seed and job counts."""
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 
 from ..atomic import check_writable
@@ -79,6 +80,8 @@ def check_out(path, option: str, suffix: str | tuple | None = None, folder: bool
         return
     if not str(path).strip():  # Path("") would be the working folder
         raise InputError(f"{option}: the path is empty; give a {'folder' if folder else 'file'} name")
+    if not folder and str(path).endswith(("/", os.sep)):  # Path() drops the slash: it would write the file
+        raise InputError(f"{option}: '{path}' ends in a slash, which names a folder; give a file path")
     suffixes = (suffix,) if isinstance(suffix, str) else suffix
     if suffixes and Path(path).suffix not in suffixes:
         raise InputError(f"{option}: '{path}' must end in {' or '.join(suffixes)}")
