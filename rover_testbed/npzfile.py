@@ -78,6 +78,9 @@ def read_npz(path, what: str, remake: str, required=(), version: int | None = No
             data = {k: npz[k] for k in npz.files}
     except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError) as exc:  # zlib: a damaged byte
         raise InputError(f"{path}: not a readable {what} file ({type(exc).__name__}: {exc}); it may be truncated, {remake}") from None
+    except MemoryError:  # an array's header claims more than there is
+        raise InputError(f"{path}: an array in it claims more memory than this machine has: a corrupt {what} "
+                         f"file, or one too large to read here; {remake}") from None
     if "meta" not in data:
         raise InputError(f"{path}: no 'meta' entry; this is not {a_what} file")
     try:

@@ -48,7 +48,7 @@ from .pool import in_workers
 from .progress import progress_bar
 from .provenance import code_digest, git_commit, numpy_version, read_code_digest
 from .sim import mujoco_version
-from .table2 import FILTER_NAMES, format_number, mc_nees, run_seed, world_seed_of
+from .table2 import FILTER_NAMES, code_span, format_number, mc_nees, run_seed, world_seed_of
 from .terrain import heightmap_digest
 
 PLAN_FILE = "plan.json"
@@ -792,7 +792,7 @@ def to_markdown(report: dict) -> str:
     names = list(scores)
     worlds = ("each case in its own world (terrain, rocks and landmarks seeded by the case's seed)"
               if plan["new_worlds"] else f"all in the scenario's world (world seed {plan['world_seed']})")
-    out = [f"# Stress test: `{plan['scenario']}`, {plan['duration_s']:g} s, {report['cases']} cases", "",
+    out = [f"# Stress test: {code_span(plan['scenario'])}, {plan['duration_s']:g} s, {report['cases']} cases", "",
            f"{report['cases']} cases ({_seed_span(report['seeds'])}), {worlds}; {report['completed']} completed, "
            f"{len(report['failed'])} failed. Cells: median / 90th percentile / worst over the completed cases (a "
            "diverged run's scores cover its steps before it stopped; it ranks first among the worst cases). "

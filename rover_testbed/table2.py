@@ -16,6 +16,7 @@ independent.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,16 @@ def format_number(v, digits: int = 3) -> str:
     return f"{v:.0f}" if abs(float(f"{v:.{digits}g}")) >= 10**digits else f"{v:.{digits}g}"
 
 
+def code_span(text) -> str:
+    """``text`` (a scenario's name, free text) as one Markdown code span on one line: line
+    breaks and other control characters as spaces, and fenced by more backticks than it
+    holds in a row, so that it cannot end the span or start a heading."""
+    flat = "".join(" " if ord(c) < 32 or ord(c) == 127 else c for c in str(text))
+    longest = max((len(run) for run in re.findall("`+", flat)), default=0)
+    pad = " " if longest else ""  # a span that starts or ends in a backtick needs the space
+    return f"{'`' * (longest + 1)}{pad}{flat}{pad}{'`' * (longest + 1)}"
+
+
 def to_markdown(table: dict) -> str:
     """Table 2 as Markdown: the paper's two columns and our three (median / worst)."""
     F = table["filters"]
@@ -206,7 +217,7 @@ def to_markdown(table: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     out = ["# Table 2, side by side", "",
-           f"Scenario `{table.get('scenario', 'paper')}`, {table.get('duration_s', 400.0):g} s, "
+           f"Scenario {code_span(table.get('scenario', 'paper'))}, {table.get('duration_s', 400.0):g} s, "
            f"{len(table['seeds'])} seed{'' if len(table['seeds']) == 1 else 's'} of {seeded}"
            f" ({table['seeds'][0]}..{table['seeds'][-1]}{noise_off}); "
            "our cells are median / worst over the seeds. Times: "

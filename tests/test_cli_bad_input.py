@@ -252,6 +252,28 @@ def test_a_loop_of_links_or_a_pipe_is_one_line(capsys, files, tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["filters"]["ekf"]["steps"] > 0
 
 
+def test_an_array_header_claiming_terabytes_is_a_corrupt_file(capsys, tmp_path):
+    """Not "out of memory; reduce --duration": the file claims what it does not hold."""
+    import io
+    import zipfile
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10**12,)})
+    meta = io.BytesIO()
+    np.save(meta, np.array(json.dumps({"kind": "estimates"})))
+    bomb = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(bomb, "w") as z:
+        z.writestr("meta.npy", meta.getvalue())
+        z.writestr("t.npy", header.getvalue() + bytes(64))
+    for argv in (["export", str(bomb), "--out", str(tmp_path / "x.tum")], ["slam", str(bomb)]):
+        _fails(capsys, argv, None, "bomb.npz: an array in it claims more memory than this machine has: a corrupt")
+
+
+def test_a_setting_given_twice_with_two_values_is_refused(capsys, files):
+    _fails(capsys, ["slam", str(files["run"]), "--set", "ekf.period=0.001", "--set", "ekf.period=0.2"], None,
+           "--set ekf.period: given twice, as 0.001 and 0.2; give it once")
+
+
 def test_a_file_path_that_ends_in_a_slash_is_refused(capsys, files, tmp_path):
     """Path("t.tum/") is t.tum: the file would be written while the slash said a folder."""
     for argv in (["export", str(files["run"]), "--truth", "--out", f"{tmp_path / 't.tum'}/"],

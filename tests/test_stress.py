@@ -65,6 +65,25 @@ def test_a_filter_that_diverged_at_its_first_step_ranks_first_among_the_worst(wh
     assert "| ekf | 1 | 1 | - |" in stress_mod.to_markdown(stress_mod.make_report(plan, cases))
 
 
+def test_a_file_where_the_stress_folder_keeps_a_folder_is_refused_before_the_plan(tmp_path, capsys):
+    folder = tmp_path / "st"
+    for name in ("asked", "cases"):
+        folder.mkdir(exist_ok=True)
+        (folder / name).write_text("not a folder")
+        _fails(capsys, ["stress", "--seeds", "1", "--out", str(folder), *SHORT], match=f"'{folder / name}' is a file")
+        assert sorted(p.name for p in folder.iterdir()) == [name]  # no plan.json written
+        (folder / name).unlink()
+
+
+def test_a_scenario_name_cannot_break_the_markdown():
+    """A scenario's name is free text: in stress.md and table2.md it is one code span on one line."""
+    from rover_testbed.table2 import code_span
+
+    assert code_span("rough") == "`rough`"
+    assert code_span("evil | name `x` \n## injected") == "`` evil | name `x`  ## injected ``"
+    assert code_span("a``b") == "``` a``b ```" and "\n" not in code_span("x\r\ny")
+
+
 def test_report_spreads_and_worst_cases_redo_the_case(whole, tmp_path):
     report = json.loads((whole / "stress.json").read_text())
     cases = [json.loads((whole / "cases" / f"seed_{s}.json").read_text()) for s in range(3)]

@@ -177,7 +177,10 @@ def parse_filter_settings(items, names, option: str = "--filters") -> dict:
             except ValueError:
                 raise InputError(f"--set {item}: '{text}' is not a value: give a number, true or false, none, or a "
                                  f"string in JSON quotes ('\"{text}\"')") from None
-        out.setdefault(flt, {})[name] = value
+        given = out.setdefault(flt, {})
+        if name in given and given[name] != value:
+            raise InputError(f"--set {key}: given twice, as {given[name]!r} and {value!r}; give it once")
+        given[name] = value
     from ..slam import filter_class
     from ..slam.settings import make_settings
 
