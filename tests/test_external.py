@@ -167,6 +167,18 @@ def test_a_wrapped_ekf_gives_ekf_slams_estimates(short_run, tmp_path):
     assert own.rejected_readings == ekf.rejected_readings
 
 
+def test_a_wrapper_passing_its_steps_to_the_wrapped_prepare_is_told_why_not(short_run, tmp_path):
+    """prepare(steps) gets StepInputs, without the frames the built-in filters' prepare
+    needs: passing them on raised nothing and prepared nothing."""
+    from rover_testbed.errors import UserFilterFailed
+
+    path = _filter_file(tmp_path, WRAPPED_EKF.replace(
+        "        def pose_estimate(self):", "        def prepare(self, steps):\n            self.ekf.prepare(steps)\n\n"
+        "        def pose_estimate(self):"))
+    with pytest.raises(UserFilterFailed, match="prepare.. takes the filter events .* not StepInput"):
+        run_filter(short_run, f"{path}:WrappedEkf")
+
+
 def test_a_wrapped_ekf_on_a_stereo_run_takes_the_camera_limits_from_its_sensor_log(tmp_path):
     """A stereo range noise needs the camera's range limits for new landmarks: a user's filter
     that builds EKF-SLAM from its SensorLog (no scenario text) gets them from it."""

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..geometry import compose_gaussian
 from .ekf_core import FilterDiverged
-from .events import PredictEvent
+from .events import FrameEvent, PredictEvent
 from .motion import IncrementsAhead, MotionNoise, increment_of
 
 
@@ -37,8 +37,12 @@ class PreparedMotion:
                 steps.append(ev.step)
                 pos.append(p)
                 p += 1
-            else:  # a camera frame: the map is used, the increment restarts
+            elif isinstance(ev, FrameEvent):  # a camera frame: the map is used, the increment restarts
                 p = 0
+            else:  # a wrapper passing on its own prepare(steps): those say nothing of the frames
+                raise TypeError(f"prepare() takes the filter events (slam.events.PredictEvent and FrameEvent), not "
+                                f"{type(ev).__name__}; a filter's prepare(steps) gets no frames: let the wrapped "
+                                "filter compute its motion step by step instead")
         self.ahead = IncrementsAhead(steps, noise)
         self.pos = pos
         inc, cov = self.ahead.inc.copy(), self.ahead.Q.copy()
