@@ -22,6 +22,12 @@ class ViewerStalled(InputError):
     (``os._exit``); every file is written before anything is streamed."""
 
 
+class NoResult(Exception):
+    """A command that ran to its end has no result to give: a stress test none of whose
+    cases completed (every one failed). The command line says so in one line, after the
+    report, and exits with status 1, so that a script sees it."""
+
+
 class WorkerDied(Exception):
     """A worker process ended without a result (killed by the out-of-memory killer, a
     crash in a library). Not bad input, so nothing names an input as its cause; the

@@ -700,15 +700,18 @@ def test_set_takes_numbers_as_people_write_them(files, tmp_path):
     est = tmp_path / "e.npz"
     assert main(["slam", str(files["run"]), "--filter", "ekf", "--set", "ekf.period=.4", "--set", "ekf.speed_sd=+0.07",
                  "--report", str(rep), "--out", str(est)]) == 0
-    assert not json.loads(rep.read_text())["filters"]["ekf"]["diverged"]
+    scores = json.loads(rep.read_text())["filters"]["ekf"]
+    assert not scores["diverged"]
     e = load_estimates(est)
     assert e.settings["period"] == 0.4 and e.settings["speed_sd"] == 0.07
+    assert scores["settings"] == json.loads(json.dumps(e.settings))  # the report says which settings made it
     assert np.diff(e.t)[0] == pytest.approx(0.4)  # the filter did step at that period
 
 
-def test_a_filter_named_twice_is_run_once(files, tmp_path):
+def test_a_filter_named_twice_is_run_once(files, tmp_path, capsys):
     out = tmp_path / "e.npz"
-    assert main(["slam", str(files["run"]), "--filter", "ekf,ekf", "--out", str(out)]) == 0
+    assert main(["slam", str(files["run"]), "--filter", "ekf,ekf", "--out", str(out), "--quiet"]) == 0
+    assert "note: --filter names ekf more than once; each filter runs once" in capsys.readouterr().err
 
 
 def test_a_terrain_override_keeps_the_parameters_its_preset_takes(tmp_path):

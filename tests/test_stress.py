@@ -495,10 +495,13 @@ def test_the_same_heightmap_at_another_path_joins_the_folder(tmp_path, capsys):
         (tmp_path / node / "s.toml").write_text('name = "hm"\nduration_s = 2.0\n[terrain]\nheightmap = "h.npy"\n'
                                                 '[landmarks]\ncount = 30\n')
     folder = tmp_path / "st"
-    for k, node in enumerate("ab"):
-        assert main(["stress", "--scenario", str(tmp_path / node / "s.toml"), "--filters", "ekf", "--seeds", "2",
-                     "--shard", f"{k}/2", "--out", str(folder), "--quiet"]) == 0
+    for k, node in enumerate("ab"):  # the cases fail (the path leaves this small map): that is their result
+        rc = main(["stress", "--scenario", str(tmp_path / node / "s.toml"), "--filters", "ekf", "--seeds", "2",
+                   "--shard", f"{k}/2", "--out", str(folder), "--quiet"])
+        assert rc == (1 if k else 0)  # the last writes the report: no case completed, exit status 1
     assert sorted(p.name for p in (folder / "cases").iterdir()) == ["seed_0.json", "seed_1.json"]
+    assert "error: no case of the stress test completed: all 2 failed (" in capsys.readouterr().err
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 1
     capsys.readouterr()
     (tmp_path / "b" / "s.toml").write_text('name = "hm"\nduration_s = 3.0\n[terrain]\nheightmap = "h.npy"\n'
                                            '[landmarks]\ncount = 30\n')
@@ -550,8 +553,8 @@ def test_a_heightmap_plan_of_an_earlier_version_still_reports(tmp_path, capsys):
     """Plans made before the code's hash was in them hashed the heightmap's path into their
     id: their rule is kept for them, so such a folder still reports (and takes no new cases)."""
     np.save(tmp_path / "h.npy", np.zeros((60, 60)))
-    (tmp_path / "s.toml").write_text('name = "hm"\nduration_s = 2.0\n[terrain]\nheightmap = "h.npy"\n'
-                                     '[landmarks]\ncount = 20\n')
+    (tmp_path / "s.toml").write_text('name = "hm"\nduration_s = 2.0\n[path]\nradius_m = 4.0\n[terrain]\n'
+                                     'heightmap = "h.npy"\n[landmarks]\ncount = 20\n')  # a circle on the small map
     folder = tmp_path / "st"
     base = ["stress", "--scenario", str(tmp_path / "s.toml"), "--filters", "ekf", "--out", str(folder), "--quiet"]
     assert main(base + ["--seeds", "1"]) == 0

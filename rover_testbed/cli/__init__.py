@@ -13,7 +13,7 @@ import shlex
 import sys
 
 from .. import __version__
-from ..errors import InputError, UserFilterFailed, ViewerStalled, WorkerDied, one_line
+from ..errors import InputError, NoResult, UserFilterFailed, ViewerStalled, WorkerDied, one_line
 from .filtering import cmd_figures, cmd_run, cmd_slam, cmd_view
 from .simulation import cmd_export, cmd_scenarios, cmd_simulate, cmd_terrain
 from .studies import cmd_stress, cmd_table2
@@ -228,6 +228,8 @@ def _main(argv) -> int:
         return _leave(2, f"error: {exc}", hard=True)
     except (InputError, WorkerDied) as exc:
         return _leave(2, f"error: {exc}")
+    except NoResult as exc:
+        return _leave(1, f"error: {exc}")
     except UserFilterFailed as exc:  # a bug in the user's filter: its traceback, then the line
         print(exc.trace, end="", file=sys.stderr)
         return _leave(2, f"error: {exc}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from pathlib import Path
 
 from ..atomic import check_writable
@@ -122,17 +123,22 @@ def parse_filters(text: str, option: str = "--filters") -> list[str]:
     if "" in names:  # a name typed over, or a stray comma
         raise InputError(f"{option}: an empty filter name in '{text}'; {CHOOSE} (comma-separated)")
     given: dict[str, tuple[str, str]] = {}  # name -> (as typed, the class it is)
+    counts: dict[str, int] = {}
     for n in names:
         try:
             name = use_filter(n)
         except InputError as exc:
             raise InputError(f"{option}: {exc}") from None
         which = registered_spec(name) or name
+        counts[name] = counts.get(name, 0) + 1
         first, known = given.setdefault(name, (n, which))
         if known != which:
             raise InputError(f"{option}: '{first}' and '{n}' are both filters named '{name}'; name one class "
                              "one way (FILE.py:Class or module:Class), or set one class's 'name' to another")
-    return list(given)  # a filter named twice runs once
+    twice = sorted(name for name in given if counts[name] > 1)
+    if twice:  # a filter named twice runs once
+        print(f"note: {option} names {', '.join(twice)} more than once; each filter runs once", file=sys.stderr)
+    return list(given)
 
 
 MAX_SET_NESTING = 32  # lists within lists in a --set value: far more than a setting needs

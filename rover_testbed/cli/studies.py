@@ -6,7 +6,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from ..errors import InputError
+from ..errors import InputError, NoResult
 from .options import (MAX_TIMING_RUNS, check_out, check_periods, check_seeds_and_jobs, load_scenario_args,
                       naming_the_scenario, parse_filter_settings, parse_filters, seed_list)
 
@@ -88,6 +88,7 @@ def cmd_stress(args):
         report = write_report(args.out, need_cases=True)
         _print_stress(report)
         _note_missing_seeds(args.out, report["seeds"])
+        _refuse_no_result(report, args.out)
         return report
     jobs = default_jobs() if args.jobs is None else args.jobs
     check_seeds_and_jobs(args.seeds, jobs)
@@ -114,7 +115,15 @@ def cmd_stress(args):
     result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet,
                     keep_going=args.keep_going)
     _print_stress(result["report"], result, args.out)
+    _refuse_no_result(result["report"], args.out)
     return result
+
+
+def _refuse_no_result(report, folder) -> None:
+    """NoResult (exit status 1) for a report none of whose cases completed."""
+    if report is not None and report["cases"] and not report["completed"]:
+        raise NoResult(f"no case of the stress test completed: all {report['cases']} failed ("
+                       f"{Path(folder) / 'stress.md'} lists why)")
 
 
 def _note_missing_seeds(folder, seeds, shown: int = 10) -> None:
