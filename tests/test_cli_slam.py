@@ -308,3 +308,21 @@ def test_table2_with_a_worker_that_dies_says_so_in_one_line(tmp_path, capsys, mo
                  match="rover-testbed: error: a worker process died (killed by SIGKILL")
     assert "before every seed was done" in err and "resumes" not in err
     assert not out.exists()
+
+
+def test_a_label_compares_one_filter_under_two_settings(tmp_path, capsys):
+    """figures and view refuse two Estimates of one name: --label names one of them."""
+    run, loose, plain, rep = (tmp_path / n for n in ("r.npz", "loose.npz", "plain.npz", "r.json"))
+    assert main(["simulate", "--duration", "6", "--landmarks", "50", "--out", str(run), "--quiet"]) == 0
+    assert main(["slam", str(run), "--out", str(plain), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["slam", str(run), "--label", "ekf-loose", "--set", "ekf.speed_sd=0.2", "--out", str(loose),
+                 "--report", str(rep), "--quiet"]) == 0
+    assert "ekf-loose" in capsys.readouterr().out.splitlines()[0]
+    report = json.loads(rep.read_text())["filters"]
+    assert list(report) == ["ekf-loose"] and report["ekf-loose"]["settings"]["speed_sd"] == 0.2
+    assert load_estimates(loose).filter_name == "ekf-loose"
+    assert main(["view", str(run), str(plain), str(loose), "--rrd", str(tmp_path / "v.rrd")]) == 0
+    for label, why in (("submap", "another filter's name"), ("a b", "a letter, then"), ("truth", "part of the recording")):
+        _fails(capsys, ["slam", str(run), "--label", label], None, why)
+    _fails(capsys, ["slam", str(run), "--filter", "ekf,submap", "--label", "x"], None, "give one --filter")

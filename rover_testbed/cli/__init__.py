@@ -90,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", default="ekf", help="filter name, or several comma-separated (default: ekf)")
     p.add_argument("--out", help="Estimates file to write (.npz)")
     p.add_argument("--report", help="JSON report to write")
+    p.add_argument("--label", help="name the one filter's Estimates (and its column and report entry) so: to compare "
+                                   "one filter under two settings in figures and view")
     _add_set_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_slam)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shlex
 import sys
 import time
@@ -15,16 +16,19 @@ from .options import (check_connect, check_distinct, check_out, check_periods, l
 from .simulation import print_sim_summary, simulate_timed
 
 
-def _run_filters(run, names, settings=None, progress=False):
+def _run_filters(run, names, settings=None, progress=False, label=None):
     """Run each filter on ``run`` (with a progress bar on a terminal if ``progress``);
-    returns {name: (Estimates, summary dict)}."""
+    returns {name: (Estimates, summary dict)}. ``label``: the one filter's Estimates named
+    so instead (``slam --label``)."""
     from ..metrics import summarize
     from ..slam import run_filter
 
     results = {}
     for name in names:
         est = run_filter(run, name, (settings or {}).get(name), progress=progress)
-        results[name] = (est, summarize(run, est))
+        if label is not None:
+            est = dataclasses.replace(est, filter_name=label)
+        results[label or name] = (est, summarize(run, est))
         if est.diverged:
             print(f"warning: {one_line(est.message)}", file=sys.stderr)
     return results
@@ -101,6 +105,7 @@ def cmd_slam(args):
     names = parse_filters(args.filter, "--filter")
     if args.out and len(names) != 1:
         raise InputError("--out: give one --filter when writing an Estimates file")
+    _check_label(args.label, names)
     settings = parse_filter_settings(args.set, names, "--filter")
     check_out(args.out, "--out", ".npz")
     check_out(args.report, "--report", ".json")
@@ -111,13 +116,33 @@ def cmd_slam(args):
         from ..config import parse_scenario
 
         parse_scenario(run.scenario_toml, f"{args.run}: its scenario", check=False)
-    results = _run_filters(run, names, settings, progress=not args.quiet)
+    results = _run_filters(run, names, settings, progress=not args.quiet, label=args.label)
     print_table({n: r[1] for n, r in results.items()})
     if args.out:
-        results[names[0]][0].save(args.out)
+        next(iter(results.values()))[0].save(args.out)
         print(f"wrote {args.out}")
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
+
+
+def _check_label(label, names) -> None:
+    """InputError unless ``label`` (None: not given) can name the one filter's Estimates:
+    a filter name's form, and no other filter's name."""
+    if label is None:
+        return
+    from ..slam import filter_class
+    from ..slam.external import NAME_PATTERN, RESERVED_NAMES
+
+    if len(names) != 1:
+        raise InputError("--label: names one filter's Estimates; give one --filter")
+    if not NAME_PATTERN.fullmatch(label):
+        raise InputError(f"--label {label!r}: a letter, then up to 39 letters, digits, '_' or '-'")
+    if label in RESERVED_NAMES:
+        raise InputError(f"--label {label}: names part of the recording ({', '.join(sorted(RESERVED_NAMES))}); "
+                         "choose another")
+    if label != names[0] and filter_class(label) is not None:
+        raise InputError(f"--label {label}: that is another filter's name; choose one of your own, e.g. "
+                         f"{names[0]}-{label}")
 
 
 class _LiveView:
