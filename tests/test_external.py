@@ -302,6 +302,17 @@ def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):
     _fails(capsys, ["slam", str(run_file), "--filter", f"{path}:{cls}", "--report", str(rep)], rep, match=match)
 
 
+def test_settings_not_frozen_say_so(run_file, tmp_path, capsys):
+    """Python refuses the class itself (at import), with its own words: the line adds ours."""
+    body = GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("frozen=True, kw_only=True", "kw_only=True")
+                        .replace("gain: float", "gain: float = 1.0"))
+    path = _filter_file(tmp_path, body, "unfrozen.py")
+    assert main(["slam", str(run_file), "--filter", f"{path}:Mine"]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "cannot inherit non-frozen dataclass from a frozen one; FilterSettings is frozen: decorate your " \
+           "Settings with @dataclasses.dataclass(frozen=True)" in last
+
+
 def test_bad_spec_and_module(capsys, run_file, tmp_path):
     (tmp_path / "mine.txt").write_text(GOOD)
     for spec, match in (("nosuchpackage.filters:Mine", "no module nosuchpackage"), ("x.py:", "expected FILE.py:Class"),

@@ -595,7 +595,10 @@ def _import_module(spec: str, target: str):
 def _import_failed(spec: str, exc: BaseException):
     if isinstance(exc, KeyboardInterrupt):  # Ctrl-C while it imports
         raise exc
-    raise UserFilterFailed(f"filter '{spec}': importing it raised {type(exc).__name__}: {safe_str(exc)}",
+    hint = ""
+    if isinstance(exc, TypeError) and "non-frozen dataclass from a frozen one" in safe_str(exc):
+        hint = "; FilterSettings is frozen: decorate your Settings with @dataclasses.dataclass(frozen=True)"
+    raise UserFilterFailed(f"filter '{spec}': importing it raised {type(exc).__name__}: {safe_str(exc)}{hint}",
                            _user_trace(exc)) from None
 
 
