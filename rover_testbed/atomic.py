@@ -69,6 +69,9 @@ def check_writable(path, option: str, folder: bool = False) -> Path:
     it cannot write. Probes the nearest existing folder by creating a temporary file there
     (permission bits alone do not tell, e.g. for root or on a read-only mount)."""
     path = Path(path)
+    if folder and path.is_symlink() and not path.exists():  # a file's is written over, as any link is
+        raise InputError(f"{option}: '{path}' is a symbolic link that leads nowhere (broken, or a loop of links); "
+                         "give a folder path")
     if folder and path.exists() and not path.is_dir():
         raise InputError(f"{option}: '{path}' is a file, not a folder; give a folder path")
     if not folder and path.is_dir():

@@ -70,12 +70,12 @@ def safe_str(exc: BaseException) -> str:
 
 
 def short_repr(value, limit: int = 60) -> str:
-    """``repr(value)`` cut to ``limit`` characters (a value nested too deeply to print:
-    said so), for an error line that quotes what it got."""
+    """``repr(value)`` cut to ``limit`` characters (a value that cannot be printed, one
+    nested too deeply for one: said so), for an error line that quotes what it got."""
     try:
         text = repr(value)
-    except (RecursionError, Exception):
-        return f"(a {type(value).__name__} nested too deeply to print)"
+    except Exception:  # RecursionError too
+        return f"(a {type(value).__name__} that cannot be printed)"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 

@@ -245,10 +245,10 @@ def _check_consistency(data: dict, where: str) -> None:
         if len(t) and (t[0] < t0 - 1e-6 or t[-1] > t1 + 1e-6):
             raise InputError(f"{where}: '{name}' spans {t[0]:.6g} to {t[-1]:.6g} s, outside the truth's {t0:.6g} to "
                              f"{t1:.6g} s; the file is corrupt, {_REMAKE}")
-    rows, cols = data["terrain_heights"].shape  # 2-D: the schema checked it
-    if min(rows, cols) < 3 or (rows - 1) * (cols - 1) > MAX_CELLS:
-        raise InputError(f"{where}: 'terrain_heights' holds {rows} x {cols} heights, not a terrain's grid (at least "
-                         f"3 x 3 heights, at most {MAX_CELLS} cells); the file is corrupt, {_REMAKE}")
+    rows, cols = data["terrain_heights"].shape  # at least 2 x 2: the schema checked it
+    if (rows - 1) * (cols - 1) > MAX_CELLS:
+        raise InputError(f"{where}: 'terrain_heights' holds {rows} x {cols} heights, more than a terrain's "
+                         f"{MAX_CELLS} cells; the file is corrupt, {_REMAKE}")
     if np.max(np.abs(data["terrain_heights"])) > MAX_HEIGHT_M:
         raise InputError(f"{where}: 'terrain_heights' holds heights beyond +-{MAX_HEIGHT_M:g} m; the file is corrupt, "
                          f"{_REMAKE}")

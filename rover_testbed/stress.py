@@ -246,6 +246,7 @@ def asked_seeds(folder) -> AskedSeeds:
     asked: set[int] = set()
     unread = []
     shards_of: dict[tuple, set[int]] = {}  # (seed ranges, n) -> the k with a record
+    seeds_of: dict[tuple, list[int]] = {}  # seed ranges -> the seeds
     for path in records:
         try:
             record = _strict_json(path.read_text(encoding="utf-8"))
@@ -256,12 +257,12 @@ def asked_seeds(folder) -> AskedSeeds:
         except (OSError, ValueError, TypeError, KeyError, RecursionError):
             unread.append(path.name)
             continue
-        seeds = [s for a, b in ranges for s in range(a, b + 1)]
+        seeds = seeds_of.setdefault(ranges, [s for a, b in ranges for s in range(a, b + 1)])
         asked.update(seeds[k::n])
         shards_of.setdefault((ranges, n), set()).add(k)
     unstarted = []
     for (ranges, n), started in sorted(shards_of.items()):
-        seeds = [s for a, b in ranges for s in range(a, b + 1)]
+        seeds = seeds_of[ranges]
         unstarted += [((k, n), [list(r) for r in ranges], seeds[k::n]) for k in range(n)
                       if k not in started and seeds[k::n]]
     return AskedSeeds(asked, unread, unstarted)
@@ -390,6 +391,12 @@ def claim_folder(folder, plan: dict) -> None:
             if "code_sha256" in keys:
                 fix += (" and rover-testbed's code as it was" + (f" (commit {theirs['commit']})" if theirs.get("commit")
                                                                 else ""))
+            there, here = _package_versions(theirs), _package_versions(plan)
+            wanted = [f"{d} {v}" for d, v in sorted(there.items()) if here.get(d) != v]
+            if wanted:
+                fix += " and a venv with " + ", ".join(wanted)
+            if keys == ["filter_packages"]:  # nothing an option changes: the packages only
+                fix = fix.replace("use another folder, or the options it was made with and ", "use another folder, or ")
         raise InputError(f"'{folder}' holds a stress test of another plan: {'; '.join(differ)}; {fix}")
 
 
@@ -429,6 +436,11 @@ def _recorded(plan: dict, key: str) -> str:
     return "not recorded"
 
 
+def _package_versions(plan: dict) -> dict:
+    """``{distribution: version}`` that a plan's filters of the user's import (all of them)."""
+    return {d: v for versions in plan.get("filter_packages", {}).values() for d, v in versions.items()}
+
+
 def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
     """`` (there: ..., here: ...)`` for two plan values; for two scenarios, the settings
     that differ (up to ``shown``), e.g. ``duration_s 30.0 there, 31.0 here``."""
@@ -436,8 +448,7 @@ def _what_differs(theirs, ours, key: str = "", shown: int = 3) -> str:
         changed = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
         return f" (changed: {', '.join(changed)})"
     if key == "filter_packages":  # the packages whose versions differ, of all filters
-        there = {d: v for versions in theirs.values() for d, v in versions.items()}
-        here = {d: v for versions in ours.values() for d, v in versions.items()}
+        there, here = _package_versions({key: theirs}), _package_versions({key: ours})
         changed = [f"{d} {there.get(d, 'absent')} there, {here.get(d, 'absent')} here"
                    for d in sorted(set(there) | set(here)) if there.get(d) != here.get(d)]
         return f" ({'; '.join(changed[:shown]) or 'the same versions, for other filters'})"
@@ -570,8 +581,9 @@ def _case_fault(case, seed: int, plan: dict) -> str | None:
 
 
 def _case_digest(case: dict) -> str:
-    """The hash of a case's contents (its ``digest`` left out)."""
-    return _digest({k: v for k, v in case.items() if k != "digest"})
+    """The hash of a case's contents (its ``digest`` left out) as JSON reads them back: a
+    user's setting may be a table with keys that are not strings, which JSON makes strings."""
+    return _digest(json.loads(json.dumps({k: v for k, v in case.items() if k != "digest"}, allow_nan=False)))
 
 
 def _digest_fault(case: dict) -> str | None:
@@ -823,7 +835,7 @@ def to_markdown(report: dict) -> str:
                 "|---|---|---|---|---|---|---|"]
         for n in names:
             for w in scores[n]["worst_cases"]:
-                command = f"`{w['reproduce']}`" if w["reproduce"] else "-"
+                command = code_span(w["reproduce"], table_cell=True) if w["reproduce"] else "-"
                 out.append(f"| {n} | {w['seed']} | {w['world_seed']} | {format_number(w['position_error_max_norm_m'])} | "
                            f"{format_number(w['nees_pose_mean'])} | {'yes' if w['diverged'] else 'no'} | {command} |")
     else:

@@ -108,9 +108,12 @@ class Heightmap:
     def decimation_error(self, step: int, percentile: float = 100.0) -> float:
         """Height difference (m) between this surface and the one through every
         ``step``-th grid point (what ``to_trimesh(step)`` draws), at the grid points: the
-        largest, or the given percentile of them."""
+        largest, or the given percentile of them; inf for a step that leaves fewer than 2
+        points on an axis (no surface)."""
         if step <= 1:
             return 0.0
+        if min(self.heights.shape) <= step:
+            return float("inf")
         coarse = Heightmap(self.heights[::step, ::step], self.origin, self.resolution * step)
         r, c = coarse.heights.shape
         H = self.heights[: (r - 1) * step + 1, : (c - 1) * step + 1]  # the part the coarse grid covers

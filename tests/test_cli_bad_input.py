@@ -215,8 +215,7 @@ def test_crafted_runs_are_refused(capsys, files, tmp_path):
         ({"mast_t": run.mast_t[::-1].copy()}, "'mast_t' does not increase"),
         ({"terrain_heights": np.zeros((2, 1))}, "field 'terrain_heights' has shape (2, 1), expected a 2-D grid"),
         ({"terrain_heights": np.full_like(run.terrain_heights, 1e20)}, "heights beyond +-10000 m"),
-        ({"terrain_heights": np.zeros((2, 2))}, "'terrain_heights' holds 2 x 2 heights, not a terrain's grid (at least 3 x 3"),
-        ({"terrain_heights": np.zeros((3, 2_000_100))}, "'terrain_heights' holds 3 x 2000100 heights"),
+        ({"terrain_heights": np.zeros((3, 2_000_100))}, "'terrain_heights' holds 3 x 2000100 heights, more than"),
         ({"meta": {"noise": dict(run.meta()["noise"], gyro=1e200)}}, "noise levels must be within 0 to 1000"),
         ({"meta": {"noise": dict(run.meta()["noise"], range=-1.0)}}, "noise levels must be within 0 to 1000"),
         ({"meta": {"geometry": dict(run.meta()["geometry"], wheel_radius=-0.2)}}, "the rover's sizes must be within"),
@@ -246,6 +245,13 @@ def test_a_loop_of_links_or_a_pipe_is_one_line(capsys, files, tmp_path):
     _fails(capsys, ["simulate", "--scenario", str(scenario)], None, f"a.npz': {loop}")
     os.mkfifo(tmp_path / "p.toml")
     _fails(capsys, ["simulate", "--scenario", str(tmp_path / "p.toml")], None, "not a regular file (a pipe")
+    (tmp_path / "l1.py").symlink_to(tmp_path / "l2.py")
+    (tmp_path / "l2.py").symlink_to(tmp_path / "l1.py")
+    _fails(capsys, ["slam", str(files["run"]), "--filter", f"{tmp_path / 'l1.py'}:X"], None, f"l1.py is {loop}")
+    (tmp_path / "d1").symlink_to(tmp_path / "d2")
+    (tmp_path / "d2").symlink_to(tmp_path / "d1")
+    _fails(capsys, ["stress", "--seeds", "1", "--out", str(tmp_path / "d1")], None,
+           "d1' is a symbolic link that leads nowhere (broken, or a loop of links); give a folder path")
     (tmp_path / "r.json").symlink_to(tmp_path / "q.json")
     (tmp_path / "q.json").symlink_to(tmp_path / "r.json")
     assert main(["slam", str(files["run"]), "--report", str(tmp_path / "r.json"), "--quiet"]) == 0
@@ -272,6 +278,8 @@ def test_an_array_header_claiming_terabytes_is_a_corrupt_file(capsys, tmp_path):
 def test_a_setting_given_twice_with_two_values_is_refused(capsys, files):
     _fails(capsys, ["slam", str(files["run"]), "--set", "ekf.period=0.001", "--set", "ekf.period=0.2"], None,
            "--set ekf.period: given twice, as 0.001 and 0.2; give it once")
+    _fails(capsys, ["slam", str(files["run"]), "--filter", "submap", "--set", "submap.submap_size=true", "--set",
+                    "submap.submap_size=1"], None, "--set submap.submap_size: given twice, as True and 1")  # True == 1
 
 
 def test_a_file_path_that_ends_in_a_slash_is_refused(capsys, files, tmp_path):

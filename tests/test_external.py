@@ -938,7 +938,8 @@ def test_a_stress_plan_holds_the_versions_of_the_packages_its_filters_import(tmp
     report = json.loads((folder / "stress.json").read_text())
     assert report["plan"]["filter_packages"] == plan["filter_packages"]
     monkeypatch.setattr(registered_class("deadreckoning"), "packages", {**ours, "scipy": "0.0.1"})
-    _fails(capsys, argv, match=f"packages your filters import (scipy {ours['scipy']} there, 0.0.1 here)")
+    err = _fails(capsys, argv, match=f"packages your filters import (scipy {ours['scipy']} there, 0.0.1 here)")
+    assert err.endswith(f"; use another folder, or a venv with scipy {ours['scipy']}")  # no option changes it
 
 
 def _second_case_fails(tmp_path, statement: str, name: str):

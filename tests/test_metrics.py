@@ -52,6 +52,18 @@ def test_pose_errors_on_hand_case(run):
     assert pe.nees_bounds[0] < 9.0 < pe.nees_bounds[1]
 
 
+def test_a_variance_near_zero_is_an_infinite_normalised_error_without_a_warning(run):
+    import warnings
+
+    t = np.array([0.2, 0.4, 0.625, 1.0])
+    est = hand_estimates(run, t)
+    est.pose_cov[:, 0, 0] = 1e-320  # subnormal: e^2 / var overflows
+    pe = pose_errors(run, est)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.all(np.isinf(pe.normalized_sq_error[:, 0]))
+
+
 def test_position_and_attitude_nees_tell_apart_what_the_pose_nees_averages(run):
     """DELTA / SIG = [1, -2, 1 | 1, -1, 1]: position NEES 6, attitude 3, pose 9, and per
     axis the squares; a correlated block is scored with its off-diagonal terms. Then a

@@ -65,23 +65,62 @@ def test_a_filter_that_diverged_at_its_first_step_ranks_first_among_the_worst(wh
     assert "| ekf | 1 | 1 | - |" in stress_mod.to_markdown(stress_mod.make_report(plan, cases))
 
 
-def test_a_file_where_the_stress_folder_keeps_a_folder_is_refused_before_the_plan(tmp_path, capsys):
+def test_a_file_where_the_stress_folder_keeps_its_records_is_refused_before_the_plan(tmp_path, capsys):
     folder = tmp_path / "st"
-    for name in ("asked", "cases"):
-        folder.mkdir(exist_ok=True)
-        (folder / name).write_text("not a folder")
-        _fails(capsys, ["stress", "--seeds", "1", "--out", str(folder), *SHORT], match=f"'{folder / name}' is a file")
-        assert sorted(p.name for p in folder.iterdir()) == [name]  # no plan.json written
-        (folder / name).unlink()
+    folder.mkdir()
+    (folder / "asked").write_text("not a folder")
+    _fails(capsys, ["stress", "--seeds", "1", "--out", str(folder), *SHORT], match=f"'{folder / 'asked'}' is a file")
+    assert sorted(p.name for p in folder.iterdir()) == ["asked"]  # no plan.json written
 
 
-def test_a_scenario_name_cannot_break_the_markdown():
-    """A scenario's name is free text: in stress.md and table2.md it is one code span on one line."""
+def test_a_case_whose_settings_have_keys_json_makes_strings_keeps_its_digest(tmp_path, capsys):
+    """A user's setting may be a table keyed by numbers (mixed with strings, too): the case's
+    hash is of what JSON reads back, so the case is not refused as edited (nor fails to hash)."""
+    from rover_testbed.paths import REPO_ROOT
+
+    (tmp_path / "dk.py").write_text(f"""import dataclasses
+import sys
+sys.path.insert(0, {str(REPO_ROOT / 'examples')!r})
+from dead_reckoning import DeadReckoning, DeadReckoningSettings
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyedSettings(DeadReckoningSettings):
+    weights: dict = dataclasses.field(default_factory=lambda: {{10: 1.0, 2: 2.0, "a": 3.0}})
+
+
+class DK(DeadReckoning):
+    name = "dk"
+    Settings = KeyedSettings
+""")
+    folder = tmp_path / "st"
+    argv = ["stress", "--seeds", "1", "--filters", f"{tmp_path / 'dk.py'}:DK", "--out", str(folder), *SHORT]
+    assert main(argv) == 0
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    case = json.loads((folder / "cases" / "seed_0.json").read_text())
+    assert case["filters"]["dk"]["settings"]["weights"] == {"10": 1.0, "2": 2.0, "a": 3.0}
+
+
+def test_a_scenario_name_cannot_break_the_markdown(tmp_path):
+    """A scenario's name is free text, and its file's path goes into the worst cases'
+    commands: in stress.md and table2.md each is one code span on one line, and a "|" in a
+    table cell is escaped."""
     from rover_testbed.table2 import code_span
 
     assert code_span("rough") == "`rough`"
     assert code_span("evil | name `x` \n## injected") == "`` evil | name `x`  ## injected ``"
     assert code_span("a``b") == "``` a``b ```" and "\n" not in code_span("x\r\ny")
+    assert code_span("a|b", table_cell=True) == "`a\\|b`"
+    scenario = tmp_path / "s|x.toml"
+    scenario.write_text('name = "evil | name `x`\\n## injected"\nduration_s = 4.0\n[landmarks]\ncount = 30\n')
+    assert main(["stress", "--scenario", str(scenario), "--seeds", "1", "--filters", "ekf", "--out",
+                 str(tmp_path / "st"), "--quiet"]) == 0
+    md = (tmp_path / "st" / "stress.md").read_text().splitlines()
+    assert md[0] == "# Stress test: `` evil | name `x` ## injected ``, 4 s, 1 cases"
+    row = next(line for line in md if line.startswith("| ekf | 0 |"))
+    assert "s\\|x.toml" in row and row.count(" | ") == 6  # the cell's "|" escaped: seven cells
+    assert main(["table2", "--scenario", str(scenario), "--seeds", "1", "--out", str(tmp_path / "t2")]) == 0
+    assert "Scenario `` evil | name `x` ## injected ``, 4 s" in (tmp_path / "t2" / "table2.md").read_text()
 
 
 def test_report_spreads_and_worst_cases_redo_the_case(whole, tmp_path):

@@ -245,6 +245,23 @@ def test_ellipsoids_of_covariances_near_the_float_range_are_finite():
     np.testing.assert_allclose(half[2], 3 * np.sqrt(1e-320), rtol=1e-3)  # subnormal, not lost
 
 
+def test_a_run_on_a_heightmap_of_one_cell_records(tmp_path):
+    """The smallest heightmap a scenario takes (2 x 2 heights) simulates, loads and is
+    drawn: no mesh step coarser than the grid is tried (one indexed past its edge)."""
+    from rover_testbed.cli import main
+    from rover_testbed.terrain import Heightmap
+
+    one = Heightmap(np.zeros((2, 2)), (0.0, 0.0), 40.0)
+    assert one.decimation_error(2) == np.inf and vs.mesh_step_for(one) == 1
+    np.save(tmp_path / "h2.npy", np.zeros((2, 2)))
+    (tmp_path / "h2.toml").write_text('name = "h2"\nduration_s = 4.0\n[path]\nradius_m = 3.0\n[terrain]\n'
+                                      'heightmap = "h2.npy"\nresolution_m = 40.0\n[landmarks]\ncount = 20\n')
+    run, est, rrd = tmp_path / "r.npz", tmp_path / "e.npz", tmp_path / "v.rrd"
+    assert main(["simulate", "--scenario", str(tmp_path / "h2.toml"), "--out", str(run), "--quiet"]) == 0
+    assert main(["slam", str(run), "--out", str(est), "--quiet"]) == 0
+    assert main(["view", str(run), str(est), "--rrd", str(rrd)]) == 0 and rrd.stat().st_size > 0
+
+
 def test_live_logger_while_simulating(tmp_path):
     s = scenario(duration_s=4.0)
     rec = vr.new_recording()
@@ -437,6 +454,23 @@ def test_write_figures(short, tmp_path):
         rgb = (px[..., 0].astype(np.uint32) << 16) | (px[..., 1].astype(np.uint32) << 8) | px[..., 2]
         assert len(np.unique(rgb)) > 50, f"{p.name} is nearly a single colour"
     assert not list((tmp_path / "figs").glob(".*")), "temporary files left behind"
+
+
+def test_a_covariance_near_the_float_range_plots_its_sigma_without_overflow(short, tmp_path):
+    """sqrt(var x + var y) overflowed (a numpy warning on stderr) for variances near 1e308."""
+    pytest.importorskip("matplotlib")
+    import warnings
+
+    from matplotlib.figure import Figure
+
+    from rover_testbed.viz import figures
+
+    _, est = short
+    huge = dataclasses.replace(est, pose_cov=np.broadcast_to(1e308 * np.eye(6), est.pose_cov.shape).copy())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, png = figures._fig_pose_sigma(Figure, [huge], tmp_path / "sigma.png")
+    assert png.startswith(b"\x89PNG")
 
 
 def test_the_figures_draw_the_estimates_data(short, tmp_path, monkeypatch):

@@ -131,18 +131,14 @@ def _check_label(label, names) -> None:
     if label is None:
         return
     from ..slam import filter_class
-    from ..slam.external import NAME_PATTERN, RESERVED_NAMES
+    from ..slam.external import name_fault
 
     if len(names) != 1:
         raise InputError("--label: names one filter's Estimates; give one --filter")
-    if not NAME_PATTERN.fullmatch(label):
-        raise InputError(f"--label {label!r}: a letter, then up to 39 letters, digits, '_' or '-'")
-    if label in RESERVED_NAMES:
-        raise InputError(f"--label {label}: names part of the recording ({', '.join(sorted(RESERVED_NAMES))}); "
-                         "choose another")
-    if label != names[0] and filter_class(label) is not None:
-        raise InputError(f"--label {label}: that is another filter's name; choose one of your own, e.g. "
-                         f"{names[0]}-{label}")
+    fault = name_fault(label) or (None if label == names[0] or filter_class(label) is None else
+                                  "is another filter's name")
+    if fault:
+        raise InputError(f"--label {label!r}: {fault}; choose another, e.g. {names[0]}-2")
 
 
 class _LiveView:

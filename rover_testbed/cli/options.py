@@ -184,7 +184,7 @@ def parse_filter_settings(items, names, option: str = "--filters") -> dict:
                 raise InputError(f"--set {item}: '{text}' is not a value: give a number, true or false, none, or a "
                                  f"string in JSON quotes ('\"{text}\"')") from None
         given = out.setdefault(flt, {})
-        if name in given and given[name] != value:
+        if name in given and json.dumps(given[name]) != json.dumps(value):  # true is not 1
             raise InputError(f"--set {key}: given twice, as {given[name]!r} and {value!r}; give it once")
         given[name] = value
     from ..slam import filter_class

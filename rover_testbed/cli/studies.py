@@ -75,7 +75,7 @@ def _reproduce_prefix(args, names, settings_items) -> str:
 def cmd_stress(args):
     from ..pool import default_jobs
     from ..slam.external import registered_spec
-    from ..stress import ASKED, CASES, PLAN_FILE, REPORT_FILES, make_plan, stress, write_report
+    from ..stress import ASKED, PLAN_FILE, REPORT_FILES, make_plan, stress, write_report
 
     check_out(args.out, "--out", folder=True)
     if args.report_only:
@@ -102,8 +102,7 @@ def cmd_stress(args):
     seeds = seed_list(s.seed, args.seeds)
     for name in (PLAN_FILE, *REPORT_FILES):
         check_out(Path(args.out) / name, "--out")
-    for name in (ASKED, CASES):  # the folders it writes into, before the plan is written
-        check_out(Path(args.out) / name, "--out", folder=True)
+    check_out(Path(args.out) / ASKED, "--out", folder=True)  # before the plan is written (stress() checks cases/)
     if args.no_noise and not args.new_worlds:
         print("note: --no-noise in one world makes every case the same run; add --new-worlds for other ground",
               file=sys.stderr)

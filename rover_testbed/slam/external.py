@@ -89,7 +89,8 @@ from typing import Mapping, NamedTuple
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed, is_finite_number, safe_str
+from ..errors import InputError, UserFilterFailed, is_finite_number, not_a_file, safe_str
+from ..paths import resolved
 from .ekf_core import FilterDiverged, FrameStats
 from .events import PredictEvent
 from .motion import StepInput
@@ -251,6 +252,19 @@ def _check_unchanged(spec: str, where: str, digest: str, sha256: str | None) -> 
                                "the old code back to finish it, or use another folder")
 
 
+def name_fault(name, taken=()) -> str | None:
+    """Why ``name`` cannot name a filter's Estimates (a filter's own, or ``slam --label``):
+    its form, a name in ``taken`` (the built-in filters'), or one the recording uses; None
+    if it can."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        return "must be a letter, then up to 39 letters, digits, '_' or '-'"
+    if name in taken:
+        return "is a built-in filter's"
+    if name in RESERVED_NAMES:
+        return f"names part of the recording ({', '.join(sorted(RESERVED_NAMES))})"
+    return None
+
+
 def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | None = None,
                    digest: str | None = None) -> str:
     """Check ``user_cls`` and register it as a filter under its name (returned);
@@ -280,15 +294,9 @@ def _register_class(user_cls: type, resolved: str, builtin_names, spec: str, dig
             _check_signature(spec, user_cls, method, args)
     name = getattr(user_cls, "name", None)
     name = cls_name.lower() if name is None else name
-    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
-        raise InputError(f"filter '{spec}': its name {name!r} must be a letter, then up to 39 letters, digits, "
-                         "'_' or '-'; set the class's 'name'")
-    if name in builtin_names:
-        raise InputError(f"filter '{spec}': its name '{name}' is a built-in filter's; set the class's 'name' to "
-                         "another")
-    if name in RESERVED_NAMES:
-        raise InputError(f"filter '{spec}': its name '{name}' names part of the recording "
-                         f"({', '.join(sorted(RESERVED_NAMES))}); set the class's 'name' to another")
+    fault = name_fault(name, builtin_names)
+    if fault:
+        raise InputError(f"filter '{spec}': its name {name!r} {fault}; set the class's 'name' to another")
     settings_cls = getattr(user_cls, "Settings", FilterSettings)
     _check_settings(spec, cls_name, settings_cls)
     known = _REGISTERED.get(name)
@@ -383,11 +391,13 @@ def _import_target(spec: str, target: str, sha256: str | None = None):
     hashed with it and run from their hashed bytes too, read again at every load."""
     if not (target.endswith(".py") or "/" in target or "\\" in target):
         return target, _import_module(spec, target), None
-    path = Path(target).expanduser().resolve()
+    path = resolved(Path(target).expanduser())
     if path.is_dir():
         raise InputError(f"filter '{spec}': {target} is a folder; give FILE.py:Class with the path to your filter")
     if not path.is_file():
-        raise InputError(f"filter '{spec}': no file {target}; give FILE.py:Class with the path to your filter")
+        odd = not_a_file(path)
+        raise InputError(f"filter '{spec}': {f'{target} is {odd}' if odd else f'no file {target}'}; give FILE.py:Class "
+                         "with the path to your filter")
     if path.suffix != ".py":
         raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class")
     source = path.read_bytes()
@@ -534,9 +544,10 @@ def imported_packages(sources, local=()) -> dict:
     for name in names:
         for dist in _distributions_of().get(name, ()):
             try:
-                out[dist] = metadata.version(dist)
+                version = metadata.version(dist)
             except metadata.PackageNotFoundError:
                 continue
+            out[dist] = version if isinstance(version, str) else "unknown"  # metadata without a Version
     return dict(sorted(out.items()))
 
 
