@@ -245,6 +245,7 @@ MIN_DURATION_S = 1.0  # a few filter periods and a camera frame's worth of readi
 MAX_DURATION_S = 86400.0  # a day of driving: about 8 min to simulate, a few GB at most
 MAX_LANDMARKS = 100_000
 MAX_SEED = 2**63 - 1  # numpy's generators take any non-negative int; a Run stores it as int64
+MAX_SEEDS = 10_000  # seeds in one table2 or stress request: a few seconds each on the paper scenario
 MAX_GRAVITY_M_S2 = 100.0
 MAX_RANGE_M = 1e3  # a camera's range limit (the paper gives none; the default is 30 m)
 MAX_NOISE = 1e3  # any noise level or bias, in its own unit (m, deg, deg/s, m/s^2)

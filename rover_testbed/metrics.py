@@ -150,8 +150,9 @@ def summarize(run, est, errors: PoseErrors | None = None) -> dict:
     features_in_state_cumulative, features_in_state_final, features_in_state_max
     (the largest filtered state, in landmarks), readings_used, rejected_readings,
     diverged, message, steps, duration_s, wall_time_s, step_time_ms_median, filter,
-    filter_source (a user's filter's file and its SHA-256, None for a built-in) and settings
-    (the filter's, as it ran).
+    filter_source (a user's filter's file and its SHA-256, None for a built-in), settings
+    (the filter's, as it ran) and label_of (the filter's own name where ``filter`` is a
+    ``slam --label``, else None).
     ``errors``: its :func:`pose_errors` where the caller has them already. Raises InputError
     if ``est`` was not made from ``run``.
     """
@@ -196,4 +197,5 @@ def summarize(run, est, errors: PoseErrors | None = None) -> dict:
         "step_time_ms_median": _f(1e3 * np.median(est.step_wall_time)) if K else None,
         "filter_source": est.filter_source,
         "settings": dict(est.settings),  # what --set changed among them: two reports tell apart
+        "label_of": est.label_of,  # the filter a --label names
     }

@@ -43,6 +43,7 @@ import numpy as np
 
 from . import __version__
 from .atomic import atomic_path, check_writable, write_together
+from .config import MAX_SEED, MAX_SEEDS
 from .errors import InputError, OutputError, WorkerDied
 from .pool import in_workers
 from .progress import progress_bar
@@ -251,9 +252,12 @@ def asked_seeds(folder) -> AskedSeeds:
         try:
             record = _strict_json(path.read_text(encoding="utf-8"))
             k, n = (int(v) for v in record["shard"])
-            ranges = tuple((int(a), int(b)) for a, b in record["seeds"])
+            ranges = tuple((a, b) for a, b in record["seeds"])
             if not 0 <= k < n:
                 raise ValueError(f"shard {k}/{n}")
+            if not ranges or not all(type(a) is int and type(b) is int and 0 <= a <= b <= MAX_SEED
+                                     for a, b in ranges) or sum(b - a + 1 for a, b in ranges) > MAX_SEEDS:
+                raise ValueError("seeds: not the ranges a run writes")
         except (OSError, ValueError, TypeError, KeyError, RecursionError):
             unread.append(path.name)
             continue

@@ -321,8 +321,11 @@ def test_a_label_compares_one_filter_under_two_settings(tmp_path, capsys):
     assert "ekf-loose" in capsys.readouterr().out.splitlines()[0]
     report = json.loads(rep.read_text())["filters"]
     assert list(report) == ["ekf-loose"] and report["ekf-loose"]["settings"]["speed_sd"] == 0.2
-    assert load_estimates(loose).filter_name == "ekf-loose"
+    assert report["ekf-loose"]["label_of"] == "ekf"  # which filter ran
+    assert load_estimates(loose).filter_name == "ekf-loose" and load_estimates(loose).label_of == "ekf"
+    assert load_estimates(plain).label_of is None
     assert main(["view", str(run), str(plain), str(loose), "--rrd", str(tmp_path / "v.rrd")]) == 0
-    for label, why in (("submap", "another filter's name"), ("a b", "a letter, then"), ("truth", "part of the recording")):
+    for label, why in (("submap", "another filter's name"), ("BodyFixed", "another filter's name"),
+                       ("a b", "a letter, then"), ("truth", "part of the recording")):
         _fails(capsys, ["slam", str(run), "--label", label], None, why)
     _fails(capsys, ["slam", str(run), "--filter", "ekf,submap", "--label", "x"], None, "give one --filter")

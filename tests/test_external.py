@@ -274,7 +274,19 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("pass\n\n        def pose", "return 99\n\n        def pose"), "Mine", "update() returned 99"),
     (GOOD.replace("class Mine:", "class Mine:\n        n_landmarks = 2**70"), "Mine", "its n_landmarks is 1180591620717411303424"),
     (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT), "Mine", "Settings' defaults: filter settings S:"),
-    (GOOD.replace("class Mine:", SETTINGS_ARRAY), "Mine", "holds a value that is not a finite number, a string"),
+    (GOOD.replace("class Mine:", SETTINGS_ARRAY), "Mine", "holds a value JSON cannot store as it is"),
+    (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "gain: int = 10**5000")), "Mine",
+     "(a dict that cannot be printed) holds a value JSON cannot store"),  # its repr raises
+    (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace(
+        "gain: float", "gain: dict = dataclasses.field(default_factory=lambda: {1: 'a', '1': 'b'})")), "Mine",
+     "holds a value JSON cannot store as it is"),  # two keys that JSON makes one
+    (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "gain: str = '\\ud800'")), "Mine",
+     "holds a value JSON cannot store as it is"),  # a lone surrogate: not UTF-8
+    (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "gain: dict = dataclasses.field("
+                                                             "default_factory=lambda: functools.reduce(lambda a, _: "
+                                                             "{'a': a}, range(5000), 1))")
+                  .replace("import dataclasses", "import dataclasses\n    import functools")), "Mine",
+     "holds a value JSON cannot store as it is"),  # too deep to copy
     (GOOD.replace("def update(self, mast, ids, z):", "def update(self, mast):"), "Mine",
      "Mine.update(self, mast) must take (self, mast, ids, z)"),
     (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
@@ -293,7 +305,8 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
      "Mine.prepare(self) must take (self, steps)"),
     (GOOD.replace("class Mine:", "class Mine:\n        prepare = 3\n"), "Mine", "Mine.prepare is not a method"),
 ], ids=["no-file", "no-class", "no-method", "builtin-name", "bad-name", "bad-settings", "bad-pose", "bad-count",
-        "huge-count", "settings-no-default", "settings-array", "bad-signature", "landmark-id", "complex-pose",
+        "huge-count", "settings-no-default", "settings-array", "settings-huge-int", "settings-colliding-keys",
+        "settings-lone-surrogate", "settings-too-deep", "bad-signature", "landmark-id", "complex-pose",
         "reserved-name", "asymmetric-cov", "settings-undecorated", "period-unchecked-by-its-validate",
         "prepare-signature", "prepare-not-a-method"])
 def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):
@@ -311,6 +324,11 @@ def test_settings_not_frozen_say_so(run_file, tmp_path, capsys):
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert "cannot inherit non-frozen dataclass from a frozen one; FilterSettings is frozen: decorate your " \
            "Settings with @dataclasses.dataclass(frozen=True)" in last
+    (tmp_path / "helper.py").write_text("X = 1\n")
+    path = _filter_file(tmp_path, GOOD.replace("class Mine:", "from . import helper\n\n    class Mine:"), "rel.py")
+    assert main(["slam", str(run_file), "--filter", f"{path}:Mine"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(
+        "a filter file is loaded as a script is: import a module beside it by its name (import helper)")
 
 
 def test_bad_spec_and_module(capsys, run_file, tmp_path):

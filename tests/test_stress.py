@@ -667,6 +667,21 @@ def test_report_only_tells_an_unfinished_shard_from_seeds_no_run_asked_for(whole
         capsys.readouterr().err)
 
 
+@pytest.mark.parametrize("seeds", [[[0, 10**12]], [[5, 0]], [[0, 5.5]], [[0, True]], [], [[-3, 5]]])
+def test_a_record_of_asked_seeds_no_run_writes_is_not_read(whole, tmp_path, capsys, seeds):
+    """A hand-written record: a trillion seeds (which would fill the memory), a range
+    reversed, of fractions, booleans, none, negative: noted as not a record, not used."""
+    import shutil
+
+    folder = shutil.copytree(whole, tmp_path / "copy")
+    (folder / "asked" / "zz.json").write_text(json.dumps({"seeds": seeds, "shard": [0, 3]}))
+    capsys.readouterr()
+    assert main(["stress", "--report-only", "--out", str(folder)]) == 0
+    err = capsys.readouterr().err
+    assert "zz.json in " in err and "is not a record of the seeds a run asked for" in err
+    assert "shard 1/3" not in err and "shard 2/3" not in err
+
+
 def test_report_only_names_a_shard_that_never_started(whole, tmp_path, capsys):
     """Shards 0/3 and 1/3 of seeds 0..2 ran, 2/3 never did: its seed is named with the
     shard that owns it, not as a seed no run asked for."""

@@ -26,8 +26,8 @@ def _run_filters(run, names, settings=None, progress=False, label=None):
     results = {}
     for name in names:
         est = run_filter(run, name, (settings or {}).get(name), progress=progress)
-        if label is not None:
-            est = dataclasses.replace(est, filter_name=label)
+        if label is not None and label != est.filter_name:
+            est = dataclasses.replace(est, filter_name=label, label_of=est.filter_name)
         results[label or name] = (est, summarize(run, est))
         if est.diverged:
             print(f"warning: {one_line(est.message)}", file=sys.stderr)
@@ -130,13 +130,14 @@ def _check_label(label, names) -> None:
     a filter name's form, and no other filter's name."""
     if label is None:
         return
-    from ..slam import filter_class
+    from ..slam import FILTERS, filter_class
     from ..slam.external import name_fault
 
     if len(names) != 1:
         raise InputError("--label: names one filter's Estimates; give one --filter")
-    fault = name_fault(label) or (None if label == names[0] or filter_class(label) is None else
-                                  "is another filter's name")
+    others = {n.lower() for n in FILTERS} - {names[0].lower()}  # Submap is submap on some file systems
+    fault = name_fault(label) or (None if label == names[0] or (filter_class(label) is None and label.lower()
+                                                                 not in others) else "is another filter's name")
     if fault:
         raise InputError(f"--label {label!r}: {fault}; choose another, e.g. {names[0]}-2")
 

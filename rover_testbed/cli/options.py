@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from ..atomic import check_writable
+from ..config import MAX_SEEDS
 from ..errors import InputError, OutputError
 from ..paths import resolved
 
@@ -208,9 +209,6 @@ def check_periods(names, settings, duration: float) -> None:
         period = make_settings(filter_class(name).Settings, settings.get(name)).period
         if period > duration:
             raise InputError(f"--set {name}: {period_too_long(period, duration)}")
-
-
-MAX_SEEDS = 10_000  # a few seconds each on the paper scenario: the Monte Carlo of a long day
 
 
 MAX_JOBS = 256  # worker processes, one machine's worth

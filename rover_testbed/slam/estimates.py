@@ -39,7 +39,8 @@ is the instantaneous state size, the other curve one may want for Fig. 14.
 
 Meta: ``filter_name``, ``settings`` (the filter's settings as a dict), ``diverged`` with
 ``message``, ``rejected_readings`` (gate rejections), ``run_seed``, ``run_world_seed`` and
-``run_fingerprint`` (of the Run it was made from), ``package_version``, and for a user's
+``run_fingerprint`` (of the Run it was made from), ``package_version``, ``label_of`` (the
+filter's own name where ``filter_name`` is a ``slam --label``, else None), and for a user's
 filter ``filter_source``: ``{"spec": its absolute FILE.py:Class or module:Class, "sha256":
 of the file its class is in, "packages": {distribution: version} of the installed packages
 its code imports}`` (which version of the code made it; None for a built-in; Estimates
@@ -108,6 +109,7 @@ class Estimates:
     run_fingerprint: str | None = None
     package_version: str = __version__
     filter_source: dict | None = None
+    label_of: str | None = None  # the filter's own name, where filter_name is a label (slam --label)
     seen_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     seen_landmark: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     seen_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -131,7 +133,8 @@ class Estimates:
                 "settings": self.settings, "diverged": bool(self.diverged), "message": self.message,
                 "rejected_readings": int(self.rejected_readings), "run_seed": self.run_seed,
                 "run_world_seed": self.run_world_seed, "run_fingerprint": self.run_fingerprint,
-                "package_version": self.package_version, "filter_source": self.filter_source}
+                "package_version": self.package_version, "filter_source": self.filter_source,
+                "label_of": self.label_of}
 
     def save(self, path) -> Path:
         """Write to ``path`` (.npz) atomically; returns the path."""
@@ -180,6 +183,9 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
         source = meta.get("filter_source")
         if source is not None and not _is_filter_source(source):
             raise ValueError(f"filter_source = {source!r}")
+        label_of = meta.get("label_of")
+        if label_of is not None and not isinstance(label_of, str):
+            raise ValueError(f"label_of = {label_of!r}")
         fingerprint = meta.get("run_fingerprint")
         if fingerprint is not None and not isinstance(fingerprint, str):
             raise ValueError(f"run_fingerprint = {fingerprint!r}")
@@ -187,7 +193,7 @@ def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instea
             filter_name=str(meta["filter_name"]), settings=dict(meta["settings"]), diverged=bool(meta["diverged"]),
             message=str(meta["message"]), rejected_readings=int(meta["rejected_readings"]),
             run_seed=seed("run_seed"), run_world_seed=seed("run_world_seed"), run_fingerprint=fingerprint,
-            package_version=str(meta.get("package_version", "")), filter_source=source,
+            package_version=str(meta.get("package_version", "")), filter_source=source, label_of=label_of,
             **{k: data[k] for k in schema},
         )
     except (TypeError, ValueError) as exc:

@@ -89,7 +89,7 @@ from typing import Mapping, NamedTuple
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed, is_finite_number, not_a_file, safe_str
+from ..errors import InputError, UserFilterFailed, is_finite_number, not_a_file, safe_str, short_repr
 from ..paths import resolved
 from .ekf_core import FilterDiverged, FrameStats
 from .events import PredictEvent
@@ -137,13 +137,33 @@ class FilterSettings:
             raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {safe_str(exc)}",
                                    _user_trace(exc)) from None
         FilterSettings.validate(out)
-        values = dataclasses.asdict(out)  # what the Estimates record (runner.py)
+        values = out  # what the message shows, as a table once it is one
         try:
-            json.dumps(values, allow_nan=False)
-        except (TypeError, ValueError):
-            raise InputError(f"filter settings {cls.__name__}: {values} holds a value that is not a finite number, "
-                             "a string, a bool or None") from None
+            values = dataclasses.asdict(out)  # what the Estimates record (runner.py)
+            # as UTF-8 text (a lone surrogate is not), read back with as many keys (1 and "1" are one)
+            text = json.dumps(values, allow_nan=False, ensure_ascii=False)
+            text.encode("utf-8")
+            same = _key_count(json.loads(text)) == _key_count(values)
+        except (TypeError, ValueError, RecursionError):  # UnicodeEncodeError is a ValueError
+            same = False
+        if not same:
+            raise InputError(f"filter settings {cls.__name__}: {short_repr(values, 300)} holds a value JSON cannot "
+                             "store as it is (not a finite number, a valid string, a bool or None; lists and tables "
+                             "of them, nested a few deep, with string keys that stay distinct)") from None
         return out
+
+
+def _key_count(value) -> int:
+    """The keys of all the tables in a JSON-like value, counted without recursion."""
+    count, todo = 0, [value]
+    while todo:
+        v = todo.pop()
+        if isinstance(v, dict):
+            count += len(v)
+            todo += list(v.values())
+        elif isinstance(v, (list, tuple)):
+            todo += list(v)
+    return count
 
 
 _TAKES = {bool: "true or false", int: "an integer", float: "a number", str: 'a string (in JSON quotes: \'"text"\')',
@@ -609,6 +629,8 @@ def _import_failed(spec: str, exc: BaseException):
     hint = ""
     if isinstance(exc, TypeError) and "non-frozen dataclass from a frozen one" in safe_str(exc):
         hint = "; FilterSettings is frozen: decorate your Settings with @dataclasses.dataclass(frozen=True)"
+    elif isinstance(exc, ImportError) and "attempted relative import" in safe_str(exc):
+        hint = "; a filter file is loaded as a script is: import a module beside it by its name (import helper)"
     raise UserFilterFailed(f"filter '{spec}': importing it raised {type(exc).__name__}: {safe_str(exc)}{hint}",
                            _user_trace(exc)) from None
 
