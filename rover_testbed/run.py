@@ -47,6 +47,7 @@ heightmap file, ``heightmap_sha256``; Runs of earlier versions lack some of them
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -184,6 +185,25 @@ class Run:
     @property
     def duration(self) -> float:
         return float(self.truth_t[-1])
+
+    @functools.cached_property
+    def scenario(self):
+        """The :class:`~.config.Scenario` the Run was made from, parsed from its text
+        (InputError if that does not parse)."""
+        from .config import parse_scenario
+
+        return parse_scenario(self.scenario_toml, "run", check=False)
+
+    @property
+    def camera_fov(self) -> tuple[float, float]:
+        """The camera's full (horizontal, vertical) field of view (rad), as a filter's
+        :class:`~.slam.sensor_log.SensorLog` has it."""
+        return self.scenario.camera.fov_rad
+
+    @property
+    def camera_range(self) -> tuple[float, float]:
+        """The camera's (min, max) range (m), as a filter's SensorLog has it."""
+        return self.scenario.camera.range_limits
 
     @property
     def fingerprint(self) -> str:

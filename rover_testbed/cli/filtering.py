@@ -89,10 +89,8 @@ def _write_report(path, run, summaries):
     import json
 
     from ..atomic import atomic_path
-    from ..config import parse_scenario
 
-    scenario = parse_scenario(run.scenario_toml, "run", check=False)
-    report = {"scenario": scenario.name, "seed": run.seed, "world_seed": run.world_seed,
+    report = {"scenario": run.scenario.name, "seed": run.seed, "world_seed": run.world_seed,
               "version": __version__, "mujoco": run.extra.get("mujoco_version"), "filters": summaries}
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(report, indent=2))

@@ -28,7 +28,6 @@ import math
 import numpy as np
 
 from ..camera_model import MastGeometry
-from ..config import parse_scenario
 from ..geometry import compose, wrap_angle
 from . import ekf_core as core
 from .motion import MotionNoise
@@ -79,7 +78,6 @@ class EkfSlam(AnchoredPoses):
         self.motion_noise = motion_noise
         # the readings' noise: R (3 x 3), or a core.ReadingNoise (a range noise that grows with the range)
         self.reading_noise = R if isinstance(R, core.ReadingNoise) else core.ReadingNoise(np.asarray(R, dtype=float))
-        self.R = self.reading_noise.R  # the range's variance at range_ref m if that is not 0
         self.mast_var = float(mast_var)
         self.gate = gate
         self.slots: dict[int, int] = {}  # landmark id -> index of its x in the state
@@ -97,14 +95,14 @@ class EkfSlam(AnchoredPoses):
         R = np.diag([_pick(s.range_sd, nz.range, RANGE_SD_FLOOR), _pick(s.azimuth_sd, nz.azimuth, ANGLE_SD_FLOOR),
                      _pick(s.elevation_sd, nz.elevation, ANGLE_SD_FLOOR)]) ** 2
         gate = None if s.gate_probability is None else core.chi2_quantile(s.gate_probability, 3)
-        limits = (0.0, math.inf)
-        if nz.range_ref > 0:  # a new landmark's range is estimated within the camera's limits
-            limits = getattr(run, "camera_range", None)  # a user's filter's SensorLog has them
-            if limits is None:  # a Run: from its scenario
-                limits = parse_scenario(run.scenario_toml, "run", check=False).camera.range_limits
+        # a new landmark's range is estimated within the camera's limits (a Run's, or a SensorLog's)
+        limits = run.camera_range if nz.range_ref > 0 else (0.0, math.inf)
         noise = core.ReadingNoise(R, nz.range_ref, RANGE_SD_FLOOR, tuple(limits))
         return cls(run.start_pose, initial_covariance(s), run.geometry.mast, motion_noise(run, s), noise,
                    _pick(s.mast_sd, nz.mast, ANGLE_SD_FLOOR) ** 2, gate)
+
+    R = property(lambda self: self.reading_noise.R,
+                 doc="The readings' covariance (3, 3); the range's variance at range_ref m if that is not 0.")
 
     # -- state views: the pending motion applied first; the caller may write to them ------
     @property

@@ -525,21 +525,23 @@ def _combined_digest(source: bytes, siblings: dict) -> str:
     return hashlib.sha256("".join(parts).encode()).hexdigest()
 
 
-def _import_names(source: bytes) -> set[str]:
-    """The top-level names a source's ``import`` statements name (not relative ones)."""
+@functools.lru_cache(maxsize=64)
+def _import_names(source: bytes) -> frozenset[str]:
+    """The top-level names a source's ``import`` statements name (not relative ones);
+    cached, as a load reads them for the siblings and again for the packages."""
     import ast
 
     try:
         tree = ast.parse(source)
     except (SyntaxError, ValueError):
-        return set()
+        return frozenset()
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names.update(alias.name.partition(".")[0] for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
             names.add(node.module.partition(".")[0])
-    return names
+    return frozenset(names)
 
 
 @functools.lru_cache(maxsize=1)

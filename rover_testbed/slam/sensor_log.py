@@ -82,7 +82,6 @@ class SensorLog:
         axis, drawn from the Run's seeds (the same for the same Run, another for another
         noise seed, so a Monte Carlo over seeds varies the map's error too). Not a paper
         model: for localisation filters on a known map, which the paper's SLAM has not."""
-        from ..config import parse_scenario
 
         def frozen(a):  # a copy (a view's base would be the Run's own array), read-only
             out = np.array(a)
@@ -91,8 +90,7 @@ class SensorLog:
 
         start = run.start_pose
         start.flags.writeable = False
-        scenario = parse_scenario(run.scenario_toml, "run", check=False)
-        gravity, cam = scenario.gravity_m_s2, scenario.camera
+        gravity = run.scenario.gravity_m_s2
         prior = None
         if prior_map_sd is not None:
             rng = np.random.default_rng([run.seed, run.world_seed, PRIOR_MAP_STREAM])
@@ -100,7 +98,7 @@ class SensorLog:
             prior = frozen(run.landmarks + abs(prior_map_sd) * rng.standard_normal(np.shape(run.landmarks)))
         return cls(prior_map=prior, prior_map_sd=prior_map_sd, start_time=run.start_time, start_pose=start, duration=float(run.duration),
                    geometry=run.geometry, noise=run.noise, gravity=float(gravity), n_landmarks=len(run.landmarks),
-                   camera_fov=cam.fov_rad, camera_range=cam.range_limits,
+                   camera_fov=run.camera_fov, camera_range=run.camera_range,
                    readings={name: frozen(getattr(run, name)) for name in READINGS})
 
     def frame_readings(self, k: int):

@@ -102,13 +102,12 @@ def terrain_colors(z) -> np.ndarray:
 def camera_settings(run):
     """``(fov (h, v) rad, (range_min, range_max) m)`` of the Run's camera, from its
     scenario; the defaults of ``CameraConfig`` if the scenario text does not parse."""
-    from ..config import CameraConfig, parse_scenario
+    from ..config import CameraConfig
 
     try:
-        cam = parse_scenario(run.scenario_toml, "run scenario", check=False).camera
+        return run.camera_fov, run.camera_range
     except InputError:
-        cam = CameraConfig()
-    return cam.fov_rad, cam.range_limits
+        return CameraConfig().fov_rad, CameraConfig().range_limits
 
 
 def camera_positions(pose, mast, geometry) -> np.ndarray:
