@@ -92,10 +92,12 @@ def kernel_flops(name: str, args, kwargs=None) -> int:
     raise KeyError(name)
 
 
-def count(run, name: str, settings=None):
+def count(run, name: str, settings=None, kernels=None):
     """``(flops, seconds, calls)`` per kernel of one run of filter ``name`` (exclusive
     times), up to the final read-out, which runs after the timed part of a run, and the
-    ``(s, k)`` of each join (:func:`join_shares`)."""
+    ``(s, k)`` of each join (:func:`join_shares`). ``kernels``: the (owner, name) pairs to
+    instrument, ``KERNELS`` and the read-out by default (a variant filter adds its own
+    read-out, named as ``READ_OUT``'s)."""
     flops: dict[str, int] = {}
     calls: dict[str, int] = {}
     shares: list[tuple[int, int]] = []
@@ -110,7 +112,7 @@ def count(run, name: str, settings=None):
             if kernel == "join":
                 shares.append(join_shares(args))
 
-    with instrumented(KERNELS + [READ_OUT], exclusive=True, before=add) as (spent, _calls):
+    with instrumented(KERNELS + [READ_OUT] if kernels is None else kernels, exclusive=True, before=add) as (spent, _):
         run_filter(run, name, settings)
     return flops, dict(at_read_out or spent), calls, shares
 

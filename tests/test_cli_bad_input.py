@@ -751,7 +751,7 @@ def test_benchmark_scripts_refuse_bad_arguments_in_one_line():
                  ["bench_arithmetic.py", "--sizes", "x"], ["bench_arithmetic.py", "--landmarks", "-1"],
                  ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"],
                  ["bench_recording.py", "--filters", "ekf,nope"],
-                 ["bench_filters.py", "growth", "--plot", "growth.txt"]):
+                 ["bench_filters.py", "growth", "--plot", "growth.txt"], ["bench_join_order.py", "--seeds", "0"]):
         procs.append((args, subprocess.Popen([sys.executable, str(scripts / args[0]), *args[1:]], text=True,
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)))  # side by side
     for args, proc in procs:
