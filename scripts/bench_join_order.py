@@ -107,7 +107,7 @@ class TreeJoinBodyFixed(BodyFixedSlam):
         self.glob = saved.copy(room=3 * (sum(m.n_landmarks for m, _ in self._pending) + self.n_landmarks))
         try:
             for m, _ in self._pending:
-                merge(self.glob, m.copy())
+                merge(self.glob, m)  # reads m, leaves it as it was
             return super().landmark_estimates()
         finally:
             self.glob = saved
