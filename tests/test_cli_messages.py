@@ -269,3 +269,32 @@ def test_version_names_the_mujoco_release(capsys):
         main(["--version"])
     assert done.value.code in (0, None)
     assert capsys.readouterr().out == f"rover-testbed {__version__} (MuJoCo {mujoco.__version__})\n"
+
+
+def test_a_ctrl_c_that_lands_in_a_del_is_not_lost(monkeypatch, capsys):
+    """Python drops an exception raised in ``__del__`` (rerun-sdk's streams have one) with a
+    traceback: the command line keeps a Ctrl-C that lands there and ends with its line once
+    the command returns; other faults there are passed on as before."""
+    import rover_testbed.cli as cli
+
+    class Freed:
+        def __init__(self, exc):
+            self.exc = exc
+
+        def __del__(self):
+            raise self.exc
+
+    passed_on = []
+    monkeypatch.setattr(sys, "unraisablehook", passed_on.append)  # main() wraps the hook it finds
+
+    def command(args):
+        Freed(ValueError("a real fault"))  # freed at once
+        Freed(KeyboardInterrupt())
+
+    monkeypatch.setattr(cli, "cmd_scenarios", command)
+    assert main(["scenarios"]) == 130
+    assert capsys.readouterr().err == "rover-testbed: interrupted\n"
+    assert [type(u.exc_value) for u in passed_on] == [ValueError]
+    assert sys.unraisablehook == passed_on.append  # restored
+    monkeypatch.setattr(cli, "cmd_scenarios", lambda args: Freed(ValueError("again")))
+    assert main(["scenarios"]) == 0  # the interrupt is not kept for the next command

@@ -289,7 +289,8 @@ def test_a_world_seed_with_new_worlds_is_refused(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
-@pytest.mark.parametrize("shard", ["2/2", "1", "a/b", "-1/3", "0/0", " 0/2", "+0/+2", "1_0/20", "\u0660/\u0662"])
+@pytest.mark.parametrize("shard", ["2/2", "1", "a/b", "-1/3", "0/0", " 0/2", "+0/+2", "1_0/20", "\u0660/\u0662",
+                                   "0/" + "9" * 5000])  # past int()'s 4300-digit limit
 def test_bad_shard(tmp_path, capsys, shard):
     _fails(capsys, ["stress", f"--shard={shard}", "--out", str(tmp_path / "s"), *SHORT], match="must be K/N")
     assert not (tmp_path / "s").exists()

@@ -345,8 +345,10 @@ def test_a_live_stream_sends_the_true_pose_once(tmp_path):
     rec.flush()
     rec.disconnect()
     assert counts["truth_transforms"] == 0
-    _, t = column(read_rrd(tmp_path / "live.rrd"), "/world/truth/rover", "Transform3D:translation")
+    rows, t = column(read_rrd(tmp_path / "live.rrd"), "/world/truth/rover", "Transform3D:translation")
     assert len(t) > 20 and len(np.unique(t)) == len(t)
+    # from t = 0 where the rover starts, not at the origin until the first tick
+    assert t[0] == 0.0 and np.allclose(rows[0], run.truth_pos[0], atol=1e-6)
 
 
 def test_an_empty_connect_url_is_refused(capsys):
@@ -637,6 +639,49 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
     assert proc.stdout.splitlines()[-1] == f"wrote {tmp_path / 'v.rrd'}"  # as without a viewer
     assert (tmp_path / "v.rrd").stat().st_size > 100_000
     assert not list(tmp_path.glob(".v.rrd.*"))
+
+
+def test_view_says_the_file_is_written_before_it_streams(short, tmp_path):
+    """Ctrl-C while `view` waits on a viewer: the .rrd file it wrote first was said."""
+    import sys
+    import threading
+
+    run, _ = short
+    run.save(tmp_path / "run.npz")
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(5)
+    threading.Thread(target=lambda: [server.accept() for _ in range(5)], daemon=True).start()
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "rover_testbed.cli", "view", str(tmp_path / "run.npz"),
+                                 "--connect", str(server.getsockname()[1]), "--rrd", str(tmp_path / "v.rrd")],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        assert proc.stdout.readline() == f"wrote {tmp_path / 'v.rrd'}\n"  # a bare port: this machine's
+        proc.send_signal(signal.SIGINT)  # streaming to a viewer that never reads (15 s before it gives up)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        server.close()
+    assert proc.returncode == 130 and err.strip() == "rover-testbed: interrupted", err
+    assert (tmp_path / "v.rrd").stat().st_size > 100_000
+
+
+def test_a_viewer_url_names_a_port_and_an_endpoint_rerun_takes():
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    with server:
+        server.listen(16)  # probed once per URL, never accepted
+        port = server.getsockname()[1]
+        for given, want in ((f"127.0.0.1:{port}/", "/proxy"), (f"http://127.0.0.1:{port}", "/proxy"),
+                            (f"rerun+http://127.0.0.1:{port}/relay/", "/relay"), (str(port), "/proxy")):
+            url = vv.viewer_url(given)
+            assert url == f"rerun+http://127.0.0.1:{port}{want}", given
+            rr.GrpcSink(url)  # rerun takes it
+        for given, match in ((f"127.0.0.1:{port}/bogus", "ends in /proxy or /relay, not '/bogus'"),
+                             (f"127.0.0.1:{port}/proxy?x=1", "not '/proxy\\?x=1'"),
+                             ("127.0.0.1:0", "port 0 names no viewer")):
+            with pytest.raises(InputError, match=match):
+                vv.viewer_url(given)
 
 
 def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):

@@ -179,6 +179,28 @@ def _terminated(signum, frame):
     raise Terminated
 
 
+_lost_interrupts: list = []  # Ctrl-C / SIGTERM that landed in a __del__, raised when the command returns
+
+
+def _unraisable(previous):
+    """A ``sys.unraisablehook`` for the command line. Python drops an exception raised in a
+    ``__del__`` with a traceback on stderr: a Ctrl-C or SIGTERM that lands in one (rerun-sdk's
+    streams have one) would be lost, so it is kept and raised once the command returns
+    (raising it from here, or signalling it again, would land in this hook again); and a
+    stream whose construction the interrupt cut short fails in its ``__del__`` (it has no
+    ``inner``), which says nothing the interrupt's line does not."""
+
+    def hook(unraisable) -> None:
+        exc = unraisable.exc_value
+        if isinstance(exc, KeyboardInterrupt):
+            _lost_interrupts.append(exc)
+        elif not (isinstance(exc, AttributeError) and getattr(unraisable.object, "__qualname__", "") ==
+                  "RecordingStream.__del__" and getattr(unraisable.object, "__module__", "").startswith("rerun")):
+            previous(unraisable)
+
+    return hook
+
+
 def main(argv=None) -> int:
     import os
     import signal
@@ -190,10 +212,12 @@ def main(argv=None) -> int:
         previous = signal.signal(signal.SIGTERM, _terminated)
     except ValueError:  # not the main thread: signals are the host program's business
         return _main(argv)
+    previous_hook, sys.unraisablehook = sys.unraisablehook, _unraisable(sys.unraisablehook)
     try:
         return _main(argv)
     finally:
         signal.signal(signal.SIGTERM, previous)
+        sys.unraisablehook = previous_hook
 
 
 def _attach_dash_values(argv: list) -> list:
@@ -224,7 +248,10 @@ def _main(argv) -> int:
         args.argv = argv  # as typed: which options were given
         if args.command is None:
             parser.error(f"give a command: {', '.join(parser.commands)}")
+        _lost_interrupts.clear()
         args.func(args)
+        if _lost_interrupts:
+            raise _lost_interrupts[0]
     # each handler leaves from inside its except block: see _leave
     except ViewerStalled as exc:  # rerun's gRPC client would wait for the viewer without end
         return _leave(2, f"error: {exc}", hard=True)

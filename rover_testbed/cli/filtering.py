@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from .. import __version__
-from ..errors import InputError, UserFilterFailed, ViewerStalled, one_line
+from ..errors import InputError, UserFilterFailed, one_line
 from .options import (check_connect, check_distinct, check_out, check_periods, load_scenario_args,
                       naming_the_scenario, parse_filter_settings, parse_filters, scenario_inputs)
 from .simulation import print_sim_summary, simulate_timed
@@ -246,15 +246,11 @@ def cmd_view(args):
     if not (args.rrd or args.spawn or args.connect):
         raise InputError("view: give --rrd FILE.rrd, --spawn or --connect URL")
     run, estimates = _load_run_and_estimates(args)
-    try:  # the file is written before the viewer is streamed to: said even when the viewer stalls
-        record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
-               camera_images=args.camera_images, progress=True)  # a bar on a terminal only
-    except ViewerStalled:
-        if args.rrd:
-            print(f"wrote {args.rrd}")
-        raise
-    if args.rrd:
-        print(f"wrote {args.rrd}")
+    # the file is written before the viewer is streamed to: said then, even if the viewer
+    # stalls or the streaming is interrupted
+    record(run, estimates, rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect,
+           camera_images=args.camera_images, progress=True,  # a bar on a terminal only
+           on_saved=lambda _: print(f"wrote {args.rrd}", flush=True))
 
 
 def cmd_figures(args):

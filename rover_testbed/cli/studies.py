@@ -40,7 +40,7 @@ def _parse_shard(text: str, seeds: int) -> tuple[int, int]:
     """``--shard K/N`` -> (K, N), 0 <= K < N <= ``seeds``."""
     import re
 
-    match = re.fullmatch(r"(\d+)/(\d+)", text, re.ASCII)
+    match = re.fullmatch(r"(\d{1,20})/(\d{1,20})", text, re.ASCII)  # bounded: int() refuses 4300 digits
     k, n = (int(match.group(1)), int(match.group(2))) if match else (None, None)
     if match is None or not 0 <= k < n <= MAX_SHARDS:
         raise InputError(f"--shard: '{text}' must be K/N with 0 <= K < N <= --seeds, e.g. 0/4 for the first "

@@ -145,7 +145,8 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     and mast commands from the true pose; the IMU reports the mean of its sensors over the
     tick (single-step accelerometer readings carry contact spikes); the encoders report the
     wheel angles. Every camera tick the camera reports its visible landmarks and the mast
-    sensor its angles. ``on_tick(k, data)`` is called after each tick if given. ``world``:
+    sensor its angles. ``on_tick(k, data)`` is called after each tick ``k`` if given,
+    and once before the first with ``k = 0`` (the initial state). ``world``:
     the scenario's :func:`build_world`, if the caller has built it already. Raises
     InputError for a scenario that does not validate.
     """
@@ -216,6 +217,8 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
 
     record(0, d.qvel[3:6])
     camera_frame(0)
+    if on_tick is not None:
+        on_tick(0, d)  # the initial state: a live view draws the rover where it starts
     bar = progress_bar(progress, n_ticks, f"simulate {s.name}", "tick")
     wall0 = time.perf_counter()
     ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second

@@ -378,7 +378,7 @@ def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
 
 def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: str | None = None, *,
            mesh_step: int | None = None, camera_images: bool = False, port: int = DEFAULT_PORT,
-           progress: bool = False) -> Path | None:
+           progress: bool = False, on_saved=None) -> Path | None:
     """Log ``run`` and ``estimates`` to an ``.rrd`` file (written atomically), a spawned
     viewer and/or a running viewer at ``connect_url``; returns the file's path (or None).
 
@@ -388,7 +388,9 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     :class:`~..errors.ViewerStalled` after ``VIEWER_FLUSH_TIMEOUT_S`` (its stream left
     open: rerun-sdk would wait for it on close and at exit, so a program should end
     without Python's shutdown, as the command line does with ``os._exit``). ``progress``:
-    a bar over the camera images being rendered, on a terminal.
+    a bar over the camera images being rendered, on a terminal. ``on_saved(path)``: called
+    once the file is written, before any viewer is streamed to (so a caller can say so even
+    when the streaming is interrupted).
     """
     if rrd_path is None and not spawn and connect_url is None:
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
@@ -420,9 +422,14 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
         except RuntimeError as exc:
             raise InputError(f"{rrd_path}: encoding the recording failed ({first_line(exc)})") from None
         rec.disconnect()
+        # freed here, before the file is said to be written: a Ctrl-C that lands in a
+        # stream's __del__ is lost (Python ignores exceptions there), so none may run after
+        del rec, stream
         with atomic_path(rrd_path, suffix=".rrd") as tmp:
             tmp.write_bytes(data)
         saved = Path(rrd_path)
+        if on_saved is not None:
+            on_saved(saved)
     if url is not None:
         rec = new_recording()
         open_viewer_stream(rec, url, blueprint)

@@ -22,6 +22,7 @@ from ..errors import InputError, ViewerStalled
 
 DEFAULT_PORT = 9876
 VIEWER_FLUSH_TIMEOUT_S = 15.0  # longest wait for a viewer to take the data
+VIEWER_PATHS = ("/proxy", "/relay")  # a viewer's gRPC endpoint: /relay from rerun-sdk 0.47, /proxy before (and still)
 
 def _probe(host: str, port: int, timeout: float) -> OSError | None:
     try:
@@ -32,26 +33,37 @@ def _probe(host: str, port: int, timeout: float) -> OSError | None:
 
 
 def viewer_url(connect_url: str, timeout: float = 1.0) -> str:
-    """Check that a Rerun viewer listens at ``connect_url`` (``rerun+http://host:port/proxy``,
-    or ``host:port``); returns the gRPC URL. InputError (one line) if none answers within
+    """Check that a Rerun viewer listens at ``connect_url`` (``rerun+http://host:port/proxy``
+    or ``/relay``, ``host:port``, or a port on this machine); returns the gRPC URL.
+    InputError (one line) if the URL names no viewer's endpoint or none answers within
     ``timeout`` s."""
     url = connect_url.strip()
+    if url.isascii() and url.isdigit():  # a bare port, as `rerun --connect` takes it
+        url = f"127.0.0.1:{url}"
     if "://" not in url:
         url = f"rerun+http://{url}"
     try:
         u = urlparse(url)
-        host, port = u.hostname, u.port or DEFAULT_PORT
+        host, port = u.hostname, DEFAULT_PORT if u.port is None else u.port
     except ValueError as exc:
         raise InputError(f"--connect {connect_url}: not a viewer URL ({exc}); use rerun+http://HOST:PORT/proxy") from None
     if u.scheme not in ("rerun+http", "rerun+https", "rerun", "http", "https") or not host:
         raise InputError(f"--connect {connect_url}: not a viewer URL; use rerun+http://HOST:PORT/proxy")
+    if port == 0:
+        raise InputError(f"--connect {connect_url}: port 0 names no viewer; use the viewer's port (default "
+                         f"{DEFAULT_PORT})")
+    path = u.path.rstrip("/") or "/proxy"
+    if path not in VIEWER_PATHS or u.query or u.fragment:  # rerun itself would refuse it only once streaming
+        tail = url.split("://", 1)[1][len(u.netloc):]  # what follows HOST:PORT, as given
+        raise InputError(f"--connect {connect_url}: a viewer's URL ends in /proxy or /relay, not '{tail}'; "
+                         "use rerun+http://HOST:PORT/proxy")
     err = _probe(host, port, timeout)
     if err is not None:
         raise InputError(f"--connect {connect_url}: no Rerun viewer answers at {host}:{port} ({err.strerror or err}); "
-                         "start one with `rerun`, or save a recording with --rrd FILE")
+                         "start one with `rerun`, or run without --connect (saving a recording with --rrd FILE)")
     scheme = "rerun+https" if u.scheme in ("rerun+https", "https") else "rerun+http"
     netloc = f"[{host}]" if ":" in host else host  # an IPv6 address
-    return f"{scheme}://{netloc}:{port}{u.path or '/proxy'}"
+    return f"{scheme}://{netloc}:{port}{path}"
 
 
 def viewer_executable() -> str | None:
@@ -75,24 +87,25 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout: float = 10.0) -> str:
     exe = viewer_executable()
     if exe is None:
         raise InputError("--spawn: the Rerun viewer `rerun` is not on PATH; `pip install rerun-sdk` provides it, "
-                         "or save a recording with --rrd FILE")
+                         "or run without --spawn (saving a recording with --rrd FILE)")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise InputError("--spawn: no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY are unset); "
-                         "save a recording with --rrd FILE and open it elsewhere, or --connect to a running viewer")
+                         "run without --spawn (saving a recording with --rrd FILE to open elsewhere), or --connect to a running "
+                         "viewer")
     proc = subprocess.Popen([exe, "--port", str(port)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True, env={**os.environ, "RERUN_APP_ONLY": "true"})
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise InputError(f"--spawn: the Rerun viewer exited at once (status {proc.returncode}); "
-                             "save a recording with --rrd FILE instead")
+                             "run without --spawn (saving a recording with --rrd FILE)")
         if _probe("127.0.0.1", port, 0.3) is None:
             return url
         time.sleep(0.2)
     with contextlib.suppress(ProcessLookupError):  # gone meanwhile
         os.killpg(proc.pid, signal.SIGTERM)  # its session: `rerun` may be a script that started the binary
     raise InputError(f"--spawn: the Rerun viewer did not listen on port {port} within {timeout:.0f} s; "
-                     "save a recording with --rrd FILE instead")
+                     "run without --spawn (saving a recording with --rrd FILE)")
 
 
 # the recordings with a viewer's gRPC sink not yet closed, held here: freeing one waits for its viewer
