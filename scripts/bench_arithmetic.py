@@ -92,12 +92,12 @@ def kernel_flops(name: str, args, kwargs=None) -> int:
     raise KeyError(name)
 
 
-def count(run, name: str, settings=None, kernels=None):
+def count(run, name: str, settings=None, kernels=None, through_read_out: bool = False):
     """``(flops, seconds, calls)`` per kernel of one run of filter ``name`` (exclusive
-    times), up to the final read-out, which runs after the timed part of a run, and the
-    ``(s, k)`` of each join (:func:`join_shares`). ``kernels``: the (owner, name) pairs to
-    instrument, ``KERNELS`` and the read-out by default (a variant filter adds its own
-    read-out, named as ``READ_OUT``'s)."""
+    times), up to the final read-out, which runs after the timed part of a run (through it
+    with ``through_read_out``), and the ``(s, k)`` of each join (:func:`join_shares`).
+    ``kernels``: the (owner, name) pairs to instrument, ``KERNELS`` and the read-out by
+    default (a variant filter adds its own read-out, named as ``READ_OUT``'s)."""
     flops: dict[str, int] = {}
     calls: dict[str, int] = {}
     shares: list[tuple[int, int]] = []
@@ -105,7 +105,8 @@ def count(run, name: str, settings=None, kernels=None):
 
     def add(kernel, args, kwargs):
         if kernel == READ_OUT[1]:
-            at_read_out.update(spent)
+            if not through_read_out:
+                at_read_out.update(spent)
         elif not at_read_out:
             flops[kernel] = flops.get(kernel, 0) + kernel_flops(kernel, args, kwargs)
             calls[kernel] = calls.get(kernel, 0) + 1

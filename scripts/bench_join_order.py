@@ -16,6 +16,10 @@ pose (the maps are independent); the final map folds the pending maps in. The sa
 join (:meth:`rover_testbed.slam.joining.GlobalMap.join`) does every merge. A benchmark
 variant, not a filter: its per-frame landmark record is left empty.
 
+The final read-out runs after a run's timed part; it joins the last submap (both orders)
+and folds the pending maps in (divide and conquer), so its joins are counted and its time
+added to every filter's wall time here.
+
 Reports counts, ratios and errors; never asserts on time. Run it on a quiet machine.
 """
 
@@ -25,8 +29,9 @@ import dataclasses
 
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
-from bench_arithmetic import KERNELS, READ_OUT, best_wall, count
+from bench_arithmetic import KERNELS, READ_OUT, count
 from bench_common import Parser, positive_int, run_main
+from bench_filters import instrumented
 
 from rover_testbed.config import load_scenario
 from rover_testbed.geometry import compose_gaussian
@@ -116,6 +121,19 @@ class TreeJoinBodyFixed(BodyFixedSlam):
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
 
 
+def wall_with_read_out(run, name: str, repeat: int) -> float:
+    """The fastest of ``repeat`` runs of filter ``name``: its wall time and its final
+    read-out's (s)."""
+    cls = FILTERS[name]
+    owner = next(c for c in cls.__mro__ if "landmark_estimates" in vars(c))  # the outermost read-out only
+    best = np.inf
+    for _ in range(repeat):
+        with instrumented([(owner, "landmark_estimates")]) as (spent, _):
+            wall = run_filter(run, name).wall_time
+        best = min(best, wall + spent["landmark_estimates"])
+    return best
+
+
 def main(argv=None):
     ap = Parser(doc=__doc__)
     ap.add_argument("--seeds", type=positive_int, default=5)
@@ -124,7 +142,8 @@ def main(argv=None):
     FILTERS[TREE] = TreeJoinBodyFixed  # for this process only: run_filter finds it by name
     kernels = KERNELS + [READ_OUT, (TreeJoinBodyFixed, "landmark_estimates")]
     names = ("ekf", "bodyfixed", TREE)
-    print(f"== join order, paper scenario ({args.seeds} seeds; wall time the fastest of {args.repeat}) ==")
+    print(f"== join order, paper scenario ({args.seeds} seeds; wall time the fastest of {args.repeat}; joins and "
+          "wall times include the final read-out) ==")
     print("| seed | filter | joins | join Mflop | total Mflop | flop ratio | wall s | wall ratio | ratio without "
           "the joins | max triaxial position error m | final landmark RMSE m |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -135,9 +154,10 @@ def main(argv=None):
         run_filter(run, "ekf")  # warm-up
         out = {}
         for n in names:
-            flops, spent, calls, _ = count(run, n, kernels=kernels)  # the joins' own time, instrumented
+            flops, spent, calls, _ = count(run, n, kernels=kernels, through_read_out=True)  # joins' own time too
             score = summarize(run, run_filter(run, n))
-            out[n] = (sum(flops.values()), flops.get("join", 0), calls.get("join", 0), best_wall(run, n, repeat=args.repeat),
+            out[n] = (sum(flops.values()), flops.get("join", 0), calls.get("join", 0),
+                      wall_with_read_out(run, n, args.repeat),
                       spent.get("join", 0.0), max(score["position_error_max_m"]), score["landmark_error_rmse_m"])
         ekf_flops, ekf_wall = out["ekf"][0], out["ekf"][3]
         for n in names:

@@ -28,10 +28,15 @@ def test_divide_and_conquer_gives_the_sequential_final_map_with_less_join_arithm
     assert np.abs(tree.landmark_pos - seq.landmark_pos).max() < 0.01  # m: the same fusions, other linearisation points
     sd_seq, sd_tree = (np.sqrt(np.trace(e.landmark_cov, axis1=1, axis2=2)) for e in (seq, tree))
     assert np.abs(sd_tree / sd_seq - 1).max() < 0.01
-    # before folding, the pending maps' overlaps are not fused: the pose is no better known
+    # before folding, the pending maps' overlaps are not fused: the pose is no better known,
+    # but it is the same pose (the pending maps' bases composed in), within the errors
     assert np.trace(tree.pose_cov[-1][:3, :3]) >= np.trace(seq.pose_cov[-1][:3, :3])
+    assert np.abs(tree.pose[:, :3] - seq.pose[:, :3]).max() < 0.5  # m; 0.19-0.25 over seeds 0-4
+    assert np.abs(tree.pose[:, 3:] - seq.pose[:, 3:]).max() < np.radians(0.5)
 
+    # the joins counted through the final read-out, where the pending maps fold in
     kernels = KERNELS + [READ_OUT, (bench_join_order.TreeJoinBodyFixed, "landmark_estimates")]
-    flops_seq, _, _, _ = count(paper_run, "bodyfixed", kernels=kernels)
-    flops_tree, _, _, _ = count(paper_run, tree_filter, kernels=kernels)
-    assert flops_tree["join"] < 0.8 * flops_seq["join"]
+    flops_seq, _, calls_seq, _ = count(paper_run, "bodyfixed", kernels=kernels, through_read_out=True)
+    flops_tree, _, calls_tree, _ = count(paper_run, tree_filter, kernels=kernels, through_read_out=True)
+    assert calls_tree["join"] == calls_seq["join"]  # as many merges, fewer of them into the big map
+    assert flops_tree["join"] < 0.9 * flops_seq["join"]  # 0.80 on seed 0

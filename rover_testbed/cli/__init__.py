@@ -186,7 +186,8 @@ def _unraisable(previous):
     """A ``sys.unraisablehook`` for the command line. Python drops an exception raised in a
     ``__del__`` with a traceback on stderr: a Ctrl-C or SIGTERM that lands in one (rerun-sdk's
     streams have one) would be lost, so it is kept and raised once the command returns
-    (raising it from here, or signalling it again, would land in this hook again); and a
+    (raising it from here, or signalling it again, would land in this hook again; a long
+    command runs to its end first, where a second Ctrl-C stops it at once); and a
     stream whose construction the interrupt cut short fails in its ``__del__`` (it has no
     ``inner``), which says nothing the interrupt's line does not."""
 
@@ -194,8 +195,11 @@ def _unraisable(previous):
         exc = unraisable.exc_value
         if isinstance(exc, KeyboardInterrupt):
             _lost_interrupts.append(exc)
-        elif not (isinstance(exc, AttributeError) and getattr(unraisable.object, "__qualname__", "") ==
-                  "RecordingStream.__del__" and getattr(unraisable.object, "__module__", "").startswith("rerun")):
+            return
+        cut_short = (isinstance(exc, AttributeError) and exc.name == "inner"
+                     and getattr(unraisable.object, "__qualname__", "") == "RecordingStream.__del__"
+                     and getattr(unraisable.object, "__module__", "").startswith("rerun"))
+        if not cut_short:
             previous(unraisable)
 
     return hook
