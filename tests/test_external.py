@@ -120,6 +120,9 @@ def test_map_localisation_uses_the_prior_map(run_file, capsys):
 
 
 WRAPPED_EKF = """
+    from dataclasses import dataclass
+
+    from rover_testbed.slam.external import FilterSettings
     from rover_testbed.slam.ekf import EkfSlam
     from rover_testbed.slam.settings import EkfSettings
 
@@ -128,8 +131,12 @@ WRAPPED_EKF = """
         "EKF-SLAM behind the plugin interface: its landmarks and counts go through it too."
         name = "wrapped"
 
+        @dataclass(frozen=True)
+        class Settings(EkfSettings, FilterSettings):
+            pass
+
         def __init__(self, run, settings):
-            self.ekf = EkfSlam.from_run(run, EkfSettings(period=settings.period))
+            self.ekf = EkfSlam.from_run(run, settings)  # --set wrapped.speed_sd=... reaches it
 
         def predict(self, dt, v, omega, spans):
             self.ekf.predict(dt, v, omega, spans)
@@ -165,6 +172,11 @@ def test_a_wrapped_ekf_gives_ekf_slams_estimates(short_run, tmp_path):
     np.testing.assert_allclose(own.seen_pos, ekf.seen_pos, atol=1e-9)
     np.testing.assert_allclose(own.landmark_cov, ekf.landmark_cov, rtol=1e-7, atol=1e-15)
     assert own.rejected_readings == ekf.rejected_readings
+    # its settings are EKF-SLAM's: a changed one reaches the wrapped filter, as it does ekf
+    loose = run_filter(short_run, f"{path}:WrappedEkf", {"speed_sd": 1.0})
+    assert loose.settings["speed_sd"] == 1.0
+    np.testing.assert_allclose(loose.pose, run_filter(short_run, "ekf", {"speed_sd": 1.0}).pose, rtol=0, atol=1e-9)
+    assert np.abs(loose.pose - ekf.pose).max() > 1e-3
 
 
 def test_a_wrapper_passing_its_steps_to_the_wrapped_prepare_is_told_why_not(short_run, tmp_path):
@@ -292,6 +304,8 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
                                  "            return [-1], np.zeros((1, 3)), np.eye(3)[None]\n"), "Mine",
      "landmarks() gave id -1; the Run's landmarks are 0 to 199"),
+    (GOOD.replace("class Mine:", "class Mine:\n        rejected = -3"), "Mine",
+     "its rejected is -3; it must be a count (an int, 0 to 2**62) (in the final read-out, after t = 30.000 s)"),
     (GOOD.replace("return np.zeros(6), np.eye(6)", "return np.zeros(6) * 1j, np.eye(6)"), "Mine", "real numbers"),
     (GOOD.replace("class Mine:", "class Mine:\n        name = 'truth'"), "Mine", "its name 'truth' names part of the "
      "recording"),
@@ -306,7 +320,7 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("class Mine:", "class Mine:\n        prepare = 3\n"), "Mine", "Mine.prepare is not a method"),
 ], ids=["no-file", "no-class", "no-method", "builtin-name", "bad-name", "bad-settings", "bad-pose", "bad-count",
         "huge-count", "settings-no-default", "settings-array", "settings-huge-int", "settings-colliding-keys",
-        "settings-lone-surrogate", "settings-too-deep", "bad-signature", "landmark-id", "complex-pose",
+        "settings-lone-surrogate", "settings-too-deep", "bad-signature", "landmark-id", "bad-rejected", "complex-pose",
         "reserved-name", "asymmetric-cov", "settings-undecorated", "period-unchecked-by-its-validate",
         "prepare-signature", "prepare-not-a-method"])
 def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):

@@ -160,11 +160,16 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         spent = clock() - tick
         rows["wall"] = [w + spent / len(rows["wall"]) for w in rows["wall"]]
     try:
-        ids, pos, cov = flt.landmark_estimates()
-    except FilterDiverged as exc:  # the final read-out (a submap filter's last join) can fail too
-        ids, pos, cov = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
-        if not diverged:
-            diverged, message = True, f"{name} diverged in the final landmark read-out: {exc}"
+        try:
+            ids, pos, cov = flt.landmark_estimates()
+        except FilterDiverged as exc:  # the final read-out (a submap filter's last join) can fail too
+            ids, pos, cov = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
+            if not diverged:
+                diverged, message = True, f"{name} diverged in the final landmark read-out: {exc}"
+        rejected = int(flt.rejected)
+    except UserFilterFailed as exc:  # when, for its author, as for the steps
+        exc.message = f"{exc.message} (in the final read-out, after t = {t_now:.3f} s)"
+        raise
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov))) or (len(pos) and np.abs(pos).max() > MAX_ESTIMATE):
         ids, pos, cov = ids[:0], np.zeros((0, 3)), np.zeros((0, 3, 3))  # what an Estimates file may not hold
     K = len(rows["t"])
@@ -181,7 +186,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         seen_frame=_stacked(seen["frame"], (), np.int64), seen_landmark=_stacked(seen["ids"], (), np.int64),
         seen_pos=_stacked(seen["pos"], (3,), float), seen_cov=_stacked(seen["cov"], (3, 3), float),
         settings=dataclasses.asdict(s), diverged=diverged, message=message,
-        rejected_readings=int(flt.rejected), run_seed=int(run.seed), run_world_seed=int(run.world_seed),
+        rejected_readings=rejected, run_seed=int(run.seed), run_world_seed=int(run.world_seed),
         run_fingerprint=run.fingerprint,
         filter_source={"spec": cls.spec, "sha256": cls.sha256, "packages": dict(cls.packages)}
         if issubclass(cls, ExternalFilter) else None,

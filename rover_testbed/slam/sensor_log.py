@@ -68,8 +68,9 @@ class SensorLog:
             return readings[name]
         hint = "; for the known start, use run.start_pose and run.start_time" if name.startswith("truth") else ""
         raise AttributeError(f"a filter's Run has no '{name}' (it has the readings {', '.join(READINGS)}, "
-                             f"start_time, start_pose, duration, geometry, noise, gravity, n_landmarks, camera_fov and "
-                             f"camera_range; no truth){hint}")
+                             f"as attributes and in readings, frame_readings(), start_time, start_pose, duration, "
+                             f"geometry, noise, gravity, n_landmarks, camera_fov, camera_range, prior_map and "
+                             f"prior_map_sd; no truth){hint}")
 
     def __dir__(self):
         return [*super().__dir__(), *READINGS]
