@@ -43,12 +43,14 @@ def world_seed_of(seed: int, world_seed: int | None, new_worlds: bool) -> int:
     return seed if new_worlds else world_seed
 
 
-# fields summarised as median / worst; "worst" is the max except where lower is worse
+# fields summarised as median / worst; "worst" is the max except where _WORST says otherwise
 _FIELDS = ("position_error_max_m", "position_error_max_norm_m", "position_rmse_m", "attitude_error_max_deg",
            "nees_pose_mean", "nees_pose_in_bounds_fraction", "features_in_state_cumulative",
            "features_in_state_final", "features_in_state_max", "rejected_readings", "wall_time_s",
            "step_time_ms_median")
-_LOWER_IS_WORSE = {"nees_pose_in_bounds_fraction"}
+# "min": lower is worse; a number: the value expected, the worst the farthest from it on a log
+# scale (a mean pose NEES of 3 is as far from 6 as one of 12: too cautious, or too sure)
+_WORST = {"nees_pose_in_bounds_fraction": "min", "nees_pose_mean": 6.0}
 _TIMES = {"wall_time_s", "step_time_ms_median"}  # of full runs only: a diverged run's are of its steps so far
 # Monte Carlo consistency: (entry key, run_seed's per-step series, degrees of freedom)
 _MC_SERIES = (("mc_nees", "nees", 6), ("mc_nees_position", "nees_position", 3), ("mc_nees_attitude", "nees_attitude", 3))
@@ -90,11 +92,12 @@ def run_seed(scenario, seed: int, filters=FILTER_NAMES, settings=None, timing_ru
     return out
 
 
-def _stat(values, worst_is_max=True):
+def _stat(values, worst="max"):
     """Median and worst of the seeds' values that are defined (a filter with no steps has
-    None, or a list of None per axis); None when none is. For per-axis values (x, y, z):
-    median and worst over the seeds of each seed's largest axis (the paper's "max triaxial"
-    error), and under ``per_axis`` those of each axis."""
+    None, or a list of None per axis); None when none is. ``worst``: "max", "min", or the
+    value expected (the worst is the farthest from it by ratio). For per-axis values (x, y,
+    z): median and worst over the seeds of each seed's largest axis (the paper's "max
+    triaxial" error), and under ``per_axis`` those of each axis."""
     per_axis = any(isinstance(v, list) for v in values)
     vals = [v for v in values if v is not None and not (isinstance(v, list) and None in v)]
     if not vals:
@@ -105,7 +108,14 @@ def _stat(values, worst_is_max=True):
         per_seed = arr.max(axis=1)  # (a median per axis, then the max, would mix axes of different seeds)
         return {"median": float(np.median(per_seed)), "worst": float(per_seed.max()),
                 "per_axis": {"median": np.median(arr, axis=0).tolist(), "worst": arr.max(axis=0).tolist()}}
-    return {"median": float(np.median(arr)), "worst": float(arr.max() if worst_is_max else arr.min())}
+    if worst == "max":
+        far = arr.max()
+    elif worst == "min":
+        far = arr.min()
+    else:
+        with np.errstate(divide="ignore"):  # a mean of 0 is infinitely far
+            far = arr[np.argmax(np.abs(np.log(arr / worst)))]
+    return {"median": float(np.median(arr)), "worst": float(far)}
 
 
 def mc_nees(series, stopped, dof: int = 6) -> dict | None:
@@ -137,7 +147,7 @@ def aggregate(results: list[dict], filters=FILTER_NAMES) -> dict:
     for name in filters:
         rows = [r["filters"][name] for r in results]
         full = [row for row in rows if not row.get("diverged")]
-        entry = {f: _stat([row.get(f) for row in (full if f in _TIMES else rows)], f not in _LOWER_IS_WORSE)
+        entry = {f: _stat([row.get(f) for row in (full if f in _TIMES else rows)], _WORST.get(f, "max"))
                  for f in _FIELDS}
         entry.update({paper: entry[ours] for paper, ours in _PAPER_NAMES.items()})
         entry["complexity"] = complexity(name, entry["features_in_state_max"]["worst"],
@@ -212,7 +222,7 @@ def to_markdown(table: dict) -> str:
         ["max triaxial angle error (deg)", "≤ 0.5", "≤ 0.5"] + ours("attitude_error_max_deg"),
         ["time cost (s)", "69", "41"] + ours("wall_time_s"),
         ["position RMSE (m)", "-", "-"] + ours("position_rmse_m"),
-        ["mean pose NEES per run (6 expected)", "-", "-"] + ours("nees_pose_mean"),
+        ["mean pose NEES per run (6 expected; worst: farthest from 6)", "-", "-"] + ours("nees_pose_mean"),
     ]
     no_noise, new_worlds = bool(table.get("no_noise")), bool(table.get("new_worlds"))
     seeded = ("the world" if no_noise else "sensor noise and world") if new_worlds else "sensor noise"

@@ -223,10 +223,12 @@ def test_mc_nees_leaves_out_a_run_that_stopped_early():
 
 def _hand_results():
     """Three seeds' hand-made scores of two filters: body-fixed's worst axis is x (1, 3, 2 m),
-    its in-bounds fraction 0.9, 0.5, 0.7, its time 1, 3, 2 s against EKF-SLAM's 4 s."""
+    its in-bounds fraction 0.9, 0.5, 0.7, its mean NEES 5, 2.5, 10, its time 1, 3, 2 s against
+    EKF-SLAM's 4 s."""
     out = []
-    for seed, (err, frac, t_bf) in enumerate([(1.0, 0.9, 1.0), (3.0, 0.5, 3.0), (2.0, 0.7, 2.0)]):
+    for seed, (err, frac, t_bf, nees) in enumerate([(1.0, 0.9, 1.0, 5.0), (3.0, 0.5, 3.0, 2.5), (2.0, 0.7, 2.0, 10.0)]):
         bf = {"position_error_max_norm_m": err, "nees_pose_in_bounds_fraction": frac, "wall_time_s": t_bf,
+              "nees_pose_mean": nees,
               "position_error_max_m": [err, 0.1, 0.1], "attitude_error_max_deg": [0.3, 0.2, 0.1],
               "features_in_state_max": 10}
         ekf = dict(bf, wall_time_s=4.0, position_error_max_m=[9.0, 9.0, 9.0], attitude_error_max_deg=[8.0, 8.0, 8.0])
@@ -244,6 +246,7 @@ def test_table2_aggregates_median_and_worst_and_puts_them_in_their_rows():
     bf = table["filters"]["bodyfixed"]
     assert bf["position_error_max_norm_m"] == {"median": 2.0, "worst": 3.0}
     assert bf["nees_pose_in_bounds_fraction"] == {"median": 0.7, "worst": 0.5}  # lower is worse
+    assert bf["nees_pose_mean"] == {"median": 5.0, "worst": 2.5}  # farthest from 6: 2.4x below it, 10 is 1.7x above
     assert table["time_ratio_bodyfixed_over_ekf"] == {"median": 0.5, "worst": 0.75, "runs": 3}
     assert bf["time_s"] == bf["wall_time_s"] == {"median": 2.0, "worst": 3.0}  # the paper's name too
     assert bf["features_in_state"] == bf["features_in_state_cumulative"]

@@ -508,6 +508,13 @@ def test_the_figures_draw_the_estimates_data(short, tmp_path, monkeypatch):
     added, in_state = drawn["fig14_features_in_state.png"].axes[0].lines[:2]
     np.testing.assert_array_equal(added.get_ydata(), est.features_added)
     np.testing.assert_array_equal(in_state.get_ydata(), est.landmarks_in_state)
+    # Fig. 5: the truth drawn over the estimates and thinner, or their lines would hide it
+    lines = drawn["fig05_trajectory_3d.png"].axes[0].lines
+    truth = [ln for ln in lines if ln.get_label() == "truth"]
+    estimates = [ln for ln in lines if ln.get_label() == est.filter_name]
+    assert len(truth) == 1 and len(estimates) == 1
+    np.testing.assert_allclose(truth[0].get_data_3d()[0], run.truth_pos[:, 0])
+    assert truth[0].get_zorder() > estimates[0].get_zorder() and truth[0].get_linewidth() < estimates[0].get_linewidth()
 
 
 def test_coinciding_filters_both_show_and_a_folder_holds_one_set(short, tmp_path):

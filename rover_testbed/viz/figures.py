@@ -165,12 +165,13 @@ def _fig_trajectory_3d(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
     ax.plot_surface(X, Y, sub, cmap=cm.gist_earth, vmin=sub.min() - 0.6 * (np.ptp(sub) + 1e-9), vmax=sub.max() + 0.3 * np.ptp(sub),
                     linewidth=0, antialiased=True, alpha=0.9, rcount=sub.shape[0], ccount=sub.shape[1], zorder=1)
     lift = 0.05
-    ax.plot(run.truth_pos[:, 0], run.truth_pos[:, 1], run.truth_pos[:, 2] + lift, color=_TRUTH, lw=2.2, label="truth",
-            zorder=10)
     for i, e in enumerate(ests):
         if len(e.t):
             ax.plot(e.pose[:, 0], e.pose[:, 1], e.pose[:, 2] + lift, label=e.filter_name,
-                    **{**filter_line(i, 1.3), "zorder": 11 + i})
+                    **{**filter_line(i, 1.3), "zorder": 10 + i})
+    # the truth over the filters and thinner than any: at this scale their lines cover it otherwise
+    ax.plot(run.truth_pos[:, 0], run.truth_pos[:, 1], run.truth_pos[:, 2] + lift, color=_TRUTH, lw=1.0, label="truth",
+            zorder=10 + len(ests))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
