@@ -29,9 +29,8 @@ import dataclasses
 
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
-from bench_arithmetic import KERNELS, READ_OUT, count
+from bench_arithmetic import KERNELS, READ_OUT, best_wall, count
 from bench_common import Parser, positive_int, run_main
-from bench_filters import instrumented
 
 from rover_testbed.config import load_scenario
 from rover_testbed.geometry import compose_gaussian
@@ -121,19 +120,6 @@ class TreeJoinBodyFixed(BodyFixedSlam):
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
 
 
-def wall_with_read_out(run, name: str, repeat: int) -> float:
-    """The fastest of ``repeat`` runs of filter ``name``: its wall time and its final
-    read-out's (s)."""
-    cls = FILTERS[name]
-    owner = next(c for c in cls.__mro__ if "landmark_estimates" in vars(c))  # the outermost read-out only
-    best = np.inf
-    for _ in range(repeat):
-        with instrumented([(owner, "landmark_estimates")]) as (spent, _):
-            wall = run_filter(run, name).wall_time
-        best = min(best, wall + spent["landmark_estimates"])
-    return best
-
-
 def main(argv=None):
     ap = Parser(doc=__doc__)
     ap.add_argument("--seeds", type=positive_int, default=5)
@@ -157,7 +143,7 @@ def main(argv=None):
             flops, spent, calls, _ = count(run, n, kernels=kernels, through_read_out=True)  # joins' own time too
             score = summarize(run, run_filter(run, n))
             out[n] = (sum(flops.values()), flops.get("join", 0), calls.get("join", 0),
-                      wall_with_read_out(run, n, args.repeat),
+                      best_wall(run, n, repeat=args.repeat, with_read_out=True),
                       spent.get("join", 0.0), max(score["position_error_max_m"]), score["landmark_error_rmse_m"])
         ekf_flops, ekf_wall = out["ekf"][0], out["ekf"][3]
         for n in names:

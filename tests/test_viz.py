@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import signal
@@ -77,6 +78,23 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def viewer_that_never_reads():
+    """A listener on this machine that accepts connections (up to 5, kept in ``held``) and
+    never reads from them: a stalled viewer. Yields ``(port, held)``."""
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(5)
+    held: list = []
+    threading.Thread(target=lambda: [held.append(server.accept()) for _ in range(5)], daemon=True).start()
+    try:
+        yield server.getsockname()[1], held
+    finally:
+        server.close()
 
 
 # -- the recording ---------------------------------------------------------------------------
@@ -619,25 +637,15 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
     """A listener that accepts and never reads: the command gives up after the flush timeout
     with one line and exit 2 (rerun's gRPC client would otherwise wait without end), and the
     .rrd file asked for is written whole first."""
-    import sys
-    import threading
-
     run, _ = short
     run.save(tmp_path / "run.npz")
-    server = socket.socket()
-    server.bind(("127.0.0.1", 0))
-    server.listen(5)
-    held = []
-    threading.Thread(target=lambda: [held.append(server.accept()) for _ in range(5)], daemon=True).start()
     code = ("import sys; import rover_testbed.viz.viewer as v; v.VIEWER_FLUSH_TIMEOUT_S = 1.0; "
             "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
-    url = f"rerun+http://127.0.0.1:{server.getsockname()[1]}/proxy"
-    try:
+    with viewer_that_never_reads() as (port, _):
         t0 = time.monotonic()
-        proc = subprocess.run([sys.executable, "-c", code, "view", str(tmp_path / "run.npz"), "--connect", url,
-                               "--rrd", str(tmp_path / "v.rrd")], capture_output=True, text=True, timeout=60)
-    finally:
-        server.close()
+        proc = subprocess.run([sys.executable, "-c", code, "view", str(tmp_path / "run.npz"), "--connect",
+                               f"rerun+http://127.0.0.1:{port}/proxy", "--rrd", str(tmp_path / "v.rrd")],
+                              capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and time.monotonic() - t0 < 30
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("rover-testbed:")]
     # the flush may time out, or pass with the data in the socket and the close then wait
@@ -650,25 +658,16 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
 
 def test_view_says_the_file_is_written_before_it_streams(short, tmp_path):
     """Ctrl-C while `view` waits on a viewer: the .rrd file it wrote first was said."""
-    import sys
-    import threading
-
     run, _ = short
     run.save(tmp_path / "run.npz")
-    server = socket.socket()
-    server.bind(("127.0.0.1", 0))
-    server.listen(5)
-    threading.Thread(target=lambda: [server.accept() for _ in range(5)], daemon=True).start()
-    try:
+    with viewer_that_never_reads() as (port, _):
         proc = subprocess.Popen([sys.executable, "-m", "rover_testbed.cli", "view", str(tmp_path / "run.npz"),
-                                 "--connect", str(server.getsockname()[1]), "--rrd", str(tmp_path / "v.rrd")],
+                                 "--connect", str(port), "--rrd", str(tmp_path / "v.rrd")],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         assert proc.stdout.readline() == f"wrote {tmp_path / 'v.rrd'}\n"  # a bare port: this machine's
         proc.send_signal(signal.SIGINT)  # streaming to a viewer that never reads (15 s before it gives up)
         _, err = proc.communicate(timeout=30)
-    finally:
-        server.close()
     assert proc.returncode == 130 and err.strip() == "rover-testbed: interrupted", err
     assert (tmp_path / "v.rrd").stat().st_size > 100_000
 
@@ -694,19 +693,12 @@ def test_a_viewer_url_names_a_port_and_an_endpoint_rerun_takes():
 def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
     """With a viewer's stream open, rerun-sdk would wait for the viewer when the stream is
     freed: an error, Ctrl-C or SIGTERM must still end the command with its one line."""
-    import threading
-
-    server = socket.socket()
-    server.bind(("127.0.0.1", 0))
-    server.listen(5)
-    held = []
-    threading.Thread(target=lambda: [held.append(server.accept()) for _ in range(5)], daemon=True).start()
-    url = f"127.0.0.1:{server.getsockname()[1]}"
     no_memory = ("import os, sys; real = os.sysconf; "
                  "os.sysconf = lambda n: 10 if n == 'SC_PHYS_PAGES' else real(n); "
                  "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
-    run = [sys.executable, "-m", "rover_testbed.cli", "run", "--filters", "ekf", "--quiet", "--connect", url]
-    try:
+    run = [sys.executable, "-m", "rover_testbed.cli", "run", "--filters", "ekf", "--quiet", "--connect"]
+    with viewer_that_never_reads() as (port, held):
+        run.append(f"127.0.0.1:{port}")
         proc = subprocess.Popen([sys.executable, "-c", no_memory] + run[3:] + ["--duration", "3"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert proc.stdout.readline().startswith("simulated 3.0 s")  # streamed: the error comes next
@@ -727,8 +719,6 @@ def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
             _, err = p.communicate(timeout=30)
             assert p.returncode == code and time.monotonic() - t0 < 5, err
             assert err.strip() == f"rover-testbed: {line}"
-    finally:
-        server.close()
 
 
 def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch):

@@ -65,9 +65,10 @@ while it loads, as for a script, so it can import modules beside it (by their ba
 a name the process already holds from another file is that one); those it imports are
 hashed with it (its ``sha256``, in Estimates and stress plans) and run from the bytes
 hashed, read again at every load; the installed packages they import are recorded by
-version (``packages``, :func:`imported_packages`). The Run it gets
-has no truth in it, and its arrays are read-only; the readings its methods get are copies
-of their own (a filter may change them: the next filter gets the Run's). ``examples/dead_reckoning.py`` in the checkout is a complete one.
+version (``packages``, :func:`imported_packages`). The Run it gets has no truth in it,
+and its arrays are read-only; the readings its methods get are copies of their own (a
+filter may change them: the next filter gets the Run's). ``examples/dead_reckoning.py``
+in the checkout is a complete one.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from ..errors import InputError, ViewerStalled
 
 DEFAULT_PORT = 9876
 VIEWER_FLUSH_TIMEOUT_S = 15.0  # longest wait for a viewer to take the data
+_NO_SPAWN = "run without --spawn (saving a recording with --rrd FILE)"  # the way out when no viewer starts
 VIEWER_PATHS = ("/proxy", "/relay")  # a viewer's gRPC endpoint: /relay from rerun-sdk 0.47, /proxy before (and still)
 
 def _probe(host: str, port: int, timeout: float) -> OSError | None:
@@ -87,7 +88,7 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout: float = 10.0) -> str:
     exe = viewer_executable()
     if exe is None:
         raise InputError("--spawn: the Rerun viewer `rerun` is not on PATH; `pip install rerun-sdk` provides it, "
-                         "or run without --spawn (saving a recording with --rrd FILE)")
+                         f"or {_NO_SPAWN}")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise InputError("--spawn: no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY are unset); "
                          "run without --spawn (saving a recording with --rrd FILE to open elsewhere), or --connect to a running "
@@ -98,14 +99,14 @@ def spawn_viewer(port: int = DEFAULT_PORT, timeout: float = 10.0) -> str:
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise InputError(f"--spawn: the Rerun viewer exited at once (status {proc.returncode}); "
-                             "run without --spawn (saving a recording with --rrd FILE)")
+                             f"{_NO_SPAWN}")
         if _probe("127.0.0.1", port, 0.3) is None:
             return url
         time.sleep(0.2)
     with contextlib.suppress(ProcessLookupError):  # gone meanwhile
         os.killpg(proc.pid, signal.SIGTERM)  # its session: `rerun` may be a script that started the binary
     raise InputError(f"--spawn: the Rerun viewer did not listen on port {port} within {timeout:.0f} s; "
-                     "run without --spawn (saving a recording with --rrd FILE)")
+                     f"{_NO_SPAWN}")
 
 
 # the recordings with a viewer's gRPC sink not yet closed, held here: freeing one waits for its viewer
