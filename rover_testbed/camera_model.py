@@ -43,13 +43,17 @@ class MastGeometry:
 
 
 def mast_rotation(mast) -> np.ndarray:
-    """``C_H^R C_C^H``: camera-frame axes in the body frame, for ``mast = [pan, tilt]`` (rad)."""
+    """``C_H^R C_C^H`` of Eqs. (9)-(10) (as the mast joints' active rotations, tilt about y:
+    see the module's departures): camera-frame axes in the body frame, for
+    ``mast = [pan, tilt]`` (rad)."""
     return rot_z(mast[0]) @ rot_y(mast[1])
 
 
 def point_to_reading(q) -> np.ndarray:
     """``[range, azimuth, elevation]`` of point(s) ``q`` (..., 3) relative to the optical
-    centre, in camera-frame axes."""
+    centre, in camera-frame axes: the range of Eq. (7) (its last term the z difference,
+    NOTES.md), the azimuth ``arctan(q_y / q_x)`` of Eq. (28) (quadrant-correct) and the
+    elevation (a departure, see the module docstring)."""
     q = np.asarray(q, dtype=float)
     horiz = np.hypot(q[..., 0], q[..., 1])
     return np.stack(
@@ -59,7 +63,8 @@ def point_to_reading(q) -> np.ndarray:
 
 
 def reading_to_point(z) -> np.ndarray:
-    """Inverse of :func:`point_to_reading`: point(s) relative to the optical centre."""
+    """Inverse of :func:`point_to_reading`: point(s) relative to the optical centre, i.e.
+    ``m_C`` of Eqs. (8), (27) with elevation, less the optical centre ``[0, 0, L_a]``."""
     z = np.asarray(z, dtype=float)
     l, psi, e = z[..., 0], z[..., 1], z[..., 2]
     return np.stack([l * np.cos(e) * np.cos(psi), l * np.cos(e) * np.sin(psi), l * np.sin(e)], axis=-1)

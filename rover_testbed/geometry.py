@@ -205,7 +205,8 @@ def inverse_compose(a, b, jacobians: bool = False):
 
     ``p_c = C_a^T (p_b - p_a)``, ``C_c = C_a^T C_b``: :func:`compose` of :func:`inverse`
     in one pass. With ``jacobians=True`` returns ``(c, J_a, J_b)`` (6, 6); shapes as in
-    :func:`compose`.
+    :func:`compose`. The body-fixed compounding of Eqs. (70), (74) as the robocentric
+    scheme needs it (``a`` the motion increment; see :mod:`.slam.bodyfixed`).
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if a.shape != b.shape:
@@ -231,7 +232,8 @@ def inverse_compose(a, b, jacobians: bool = False):
 def compose_gaussian(a, cov_a, b, cov_b):
     """``a ⊕ b`` of two uncorrelated uncertain poses: stacks (k, 6) with covariances
     (k, 6, 6) -> ``(c (k, 6), cov_c (k, 6, 6))``, ``cov_c = J_a cov_a J_a^T + J_b cov_b J_b^T``
-    (first order), exactly symmetric."""
+    (first order; the form of Eqs. (54), (72) with a block-diagonal input covariance),
+    exactly symmetric."""
     c, J_a, J_b = compose(a, b, jacobians=True)
     cov = J_a @ cov_a @ np.swapaxes(J_a, -1, -2) + J_b @ cov_b @ np.swapaxes(J_b, -1, -2)
     return c, 0.5 * (cov + np.swapaxes(cov, -1, -2))
@@ -269,7 +271,8 @@ def skews(V) -> np.ndarray:
 
 def compose_points(a, P):
     """Batched :func:`compose_point` with Jacobians: points ``P`` (k, 3) in frame ``a`` ->
-    ``(Q (k, 3), J_a (k, 3, 6), J_p (3, 3))``; ``J_p = C_a`` is shared by all points."""
+    ``(Q (k, 3), J_a (k, 3, 6), J_p (3, 3))``; ``J_p = C_a`` is shared by all points. With
+    ``a`` a submap's base, the landmark rows of Eqs. (52)-(53) and their Jacobian (55)."""
     a, P = np.asarray(a, dtype=float), np.asarray(P, dtype=float).reshape(-1, 3)
     Ca, E = euler_to_matrix(a[3:]), euler_rate_matrix_inverse(a[3:])
     J_a = np.empty((len(P), 3, 6))
@@ -280,7 +283,9 @@ def compose_points(a, P):
 
 def inverse_compose_points(a, Q):
     """Batched :func:`inverse_compose_point` with Jacobians: parent-frame points ``Q``
-    (k, 3) -> ``(P (k, 3), J_a (k, 3, 6), J_q (3, 3))``; ``J_q = C_a^T`` for all points."""
+    (k, 3) -> ``(P (k, 3), J_a (k, 3, 6), J_q (3, 3))``; ``J_q = C_a^T`` for all points. With
+    ``a`` the motion increment, Eq. (71)'s compounding of the landmarks (as corrected in
+    :mod:`.slam.bodyfixed`) and the Jacobian of Eqs. (73)-(74)."""
     a, Q = np.asarray(a, dtype=float), np.asarray(Q, dtype=float).reshape(-1, 3)
     Ca, E = euler_to_matrix(a[3:]), euler_rate_matrix_inverse(a[3:])
     P = (Q - a[:3]) @ Ca  # rows C_a^T (q - p_a)
