@@ -538,3 +538,48 @@ def test_a_stereo_pairs_range_noise_keeps_the_filters_consistent(stereo_run, nam
     scores = summarize(stereo_run, run_filter(stereo_run, name))
     assert scores["nees_position_mean"] < 4.0 and scores["nees_attitude_mean"] < 4.0
     assert scores["position_error_max_norm_m"] < 0.5
+
+
+def test_bodyfixed_compounding_is_the_dense_jacobian_product(noisy):
+    """Eqs. (70)-(74) after a frame's update (the increment correlated with the map): the
+    moved mean is ``⊖x ⊕ ^R X`` of every element and the moved covariance ``J P J^T`` with
+    J the finite-difference Jacobian of that map w.r.t. [increment, ^R X_B, ^R m], the
+    increment's and mast's rows then zero. Checks the O(n^2) block arithmetic of
+    ``_compound`` against the textbook product."""
+    from fdiff import numeric_jacobian
+
+    from rover_testbed.geometry import inverse_compose, inverse_compose_point
+    from rover_testbed.slam.bodyfixed import FIRST_LANDMARK
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10_000})
+    before = []
+    compound = flt._compound
+
+    def spy(after_update=False):
+        before.append((flt.buf.x.copy(), flt.buf.P.copy()))
+        compound(after_update)
+
+    flt._compound = spy
+    for ev in filter_events(noisy, 0.2):
+        if ev.t > 12.5:
+            break
+        (flt.update_frame(ev.mast, ev.ids, ev.z) if isinstance(ev, FrameEvent)
+         else flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans))
+    x0, P0 = before[-1]
+    k = (len(x0) - FIRST_LANDMARK) // 3
+    assert k >= 5 and np.abs(P0[FIRST_LANDMARK:, :6]).max() > 0  # landmarks correlated with the increment
+
+    def moved(y):  # y = [increment, ^R X_B, ^R m_1..m_k]
+        inc = y[:6]
+        return np.concatenate([inverse_compose(inc, y[6:12])]
+                              + [inverse_compose_point(inc, y[12 + 3 * i: 15 + 3 * i]) for i in range(k)])
+
+    keep = np.r_[0:6, 8:len(x0)]  # the mast angles are not moved (and leave the state)
+    y0 = x0[keep]
+    J = numeric_jacobian(moved, y0, eps=1e-6, angle_rows=[3, 4, 5])
+    want = J @ P0[np.ix_(keep, keep)] @ J.T
+    np.testing.assert_allclose(flt.buf.x[8:], moved(y0), atol=1e-12)
+    got = flt.buf.P[8:, 8:]
+    assert np.abs(got - want).max() < 1e-7 * np.abs(want).max()
+    assert np.abs(flt.buf.P[:8]).max() == 0 and np.abs(flt.buf.P[:, :8]).max() == 0
