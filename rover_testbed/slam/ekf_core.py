@@ -378,11 +378,14 @@ def observe(buf: StateBuffer, slots: dict, ids, z, R, geom: camera_model.MastGeo
             gate: float | None, sensor=SENSOR) -> FrameStats:
     """Process one frame's readings (after :func:`begin_frame`) with known association.
 
-    Re-observed ids are gated one by one (NIS against the prior, chi-square ``gate``) and
-    the accepted ones update the state together (:func:`update_stacked`; the frame's mast
-    angles sit in the state, so the readings' remaining noise is independent and the
+    Re-observed ids are gated one by one (NIS against the prior, chi-square ``gate``; a
+    departure: the paper gates nothing, and ``gate=None`` runs without) and the accepted
+    ones update the state together (:func:`update_stacked`; the frame's mast angles sit
+    in the state, so the readings' remaining noise is independent and the
     stacked update is the exact EKF update of the whole frame). New ids are then augmented
-    from the updated pose (Eqs. (29)-(31)); a new id read more than once in the frame is
+    from the updated pose (Eqs. (29)-(31); the paper augments (Sec. 3.2) before it updates
+    (Sec. 3.3): the same estimate for linear models, and here the new landmarks start from
+    the better linearisation point); a new id read more than once in the frame is
     augmented from its first reading and updated with the others. ``slots`` maps landmark
     id -> first state index. ``sensor`` (8,) holds the state indices of the pose the
     landmarks are seen from (6) and of the mast angles (2): the rover pose in G for
