@@ -134,3 +134,22 @@ def test_the_drawn_terrain_is_as_fine_as_the_ground_needs():
     step = mesh_step_for(rough)
     assert step < 4 and rough.decimation_error(step, 99.9) <= TERRAIN_TOLERANCE_M
     assert rough.decimation_error(step + 1, 99.9) > TERRAIN_TOLERANCE_M
+
+
+@pytest.mark.parametrize("rise", [2e-7, 1e-3, 0.0])
+def test_nearly_level_ground_is_the_ground_mujoco_collides_with(rise):
+    """MuJoCo stretches heightfield data to a maximum of 1: ground within a micrometre of
+    level (a 1e-7 deg incline, a DEM's rounding) must stay that, not become a 1 m rise."""
+    H = np.zeros((41, 41))
+    H[20, 20] = rise
+    hm = Heightmap(H, (-5.0, -5.0), 0.25)
+    m = build_model(hm)
+    d = mujoco.MjData(m)
+    d.qpos[0:3] = [0, 0, 500]
+    mujoco.mj_forward(m, d)
+    ids = ModelIds.of(m)
+    m.geom_group[ids.terrain_geom] = 5
+    group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
+    for x, y in [(0.0, 0.0), (0.1, 0.05), (2.0, -3.0)]:
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), group, 1, -1, np.zeros(1, np.int32))
+        assert 50.0 - dist == pytest.approx(float(hm.height_at(x, y)), abs=1e-9)

@@ -26,7 +26,10 @@ def build_model(hm: Heightmap, gravity: float = 9.81, rocks=None) -> mujoco.MjMo
     spec.option.gravity = [0.0, 0.0, -gravity]
     Z = hm.heights
     lo, hi = float(Z.min()), float(Z.max())
-    span = hi - lo if hi - lo > 1e-6 else 1.0
+    # MuJoCo rescales a heightfield's data by their maximum whatever it is, so data that
+    # do not reach 1 would be stretched to it: only level ground (all zeros) takes a
+    # placeholder scale. (A cut-off of 1e-6 m had made ground 2e-7 m from level a 1 m rise.)
+    span = hi - lo if hi > lo else 1.0
     hf = spec.hfield("terrain")
     hf.nrow, hf.ncol = Z.shape
     sx, sy = hm.size
