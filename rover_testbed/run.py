@@ -37,7 +37,7 @@ terrain_heights        (R, C)      terrain height grid (m); row i at y0 + i*res,
 mast offset d, stick length L_a, as read from the compiled MJCF), ``noise`` (the sensor
 standard deviations the run was made with, SI units; ``range_ref`` the distance at which a
 range SD that grows as the range squared is ``range``, 0 if it does not grow), ``terrain_origin`` [x0, y0] (m) and
-``terrain_resolution`` (m), and ``extra``: ``physics_wall_s`` (s), ``mujoco_version``
+``terrain_resolution`` (m), and ``extra``: ``mujoco_version``
 (the MuJoCo release that made the Run: another one gives other trajectories),
 ``numpy_version`` (its noise streams), ``code_sha256`` and ``commit`` (the checkout's code,
 :mod:`~.provenance`; commit only where git knows it), ``readings_occluded`` (the readings

@@ -30,6 +30,9 @@ def test_same_seed_gives_the_same_run_bit_for_bit(short_runs, tmp_path):
     ra, rb = load_run(pa), load_run(pb)
     for name in ra.arrays():
         assert ra.arrays()[name].tobytes() == rb.arrays()[name].tobytes()
+    # the files themselves, byte for byte (a wall time in extra had told them apart)
+    assert ra.meta() == rb.meta()
+    assert pa.read_bytes() == pb.read_bytes()
 
 
 def test_another_seed_gives_other_noise_on_the_same_world(short_runs):

@@ -6,7 +6,6 @@ import contextlib
 import math
 import re
 import sys
-import time
 from dataclasses import dataclass
 
 import mujoco
@@ -220,7 +219,6 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     if on_tick is not None:
         on_tick(0, d)  # the initial state: a live view draws the rover where it starts
     bar = progress_bar(progress, n_ticks, f"simulate {s.name}", "tick")
-    wall0 = time.perf_counter()
     ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second
     check_imu_site(m, ids)
     gravity = np.array(m.opt.gravity)
@@ -268,10 +266,10 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
     finally:  # closed before any error is printed, so the error gets its own line
         if bar is not None:
             bar.close()
-    wall = time.perf_counter() - wall0
 
     t = np.arange(T) * tick
-    extra = {"physics_wall_s": wall, "mujoco_version": mujoco_version(), "numpy_version": numpy_version(),
+    # no wall time here: the same seeds give the same file, byte for byte (the CLI prints it)
+    extra = {"mujoco_version": mujoco_version(), "numpy_version": numpy_version(),
              "code_sha256": code_digest(), "readings_occluded": camera.occluded}
     commit = git_commit()
     if commit is not None:  # for people: which checkout made it
