@@ -348,6 +348,7 @@ def validate(s: Scenario) -> Scenario:
         if not MIN_PATH_SPEED_M_S <= speed <= MAX_PATH_SPEED_M_S:
             raise InputError(f"path.lap_time_s: {p.lap_time_s} s for radius {p.radius_m} m means {speed:.3g} m/s; "
                              f"the rover drives {MIN_PATH_SPEED_M_S:g} to {MAX_PATH_SPEED_M_S:g} m/s")
+    _check_path_keys(p)
     if p.kind == "waypoints":
         if len(p.waypoints_m) < 2:
             raise InputError("path.waypoints_m: a waypoint path needs at least 2 points [[x, y], ...]")
@@ -394,6 +395,19 @@ def validate(s: Scenario) -> Scenario:
         raise InputError("scenario: cannot be stored with a Run (a value nested too deeply); use numbers, strings "
                          "and lists") from None
     return s
+
+
+PATH_KEYS = {"radius_m": ("circle", "figure8"), "lap_time_s": ("circle", "figure8"),
+             "waypoints_m": ("waypoints",), "speed_m_s": ("waypoints",)}  # key: the path kinds that use it
+
+
+def _check_path_keys(p: PathConfig) -> None:
+    """Refuse a [path] key the chosen path kind would ignore (:data:`PATH_KEYS`)."""
+    default = PathConfig()
+    for name, used_by in PATH_KEYS.items():
+        if getattr(p, name) != getattr(default, name) and p.kind not in used_by:
+            raise InputError(f"path.{name}: applies to a {' or '.join(used_by)} path only and has no effect on "
+                             f"path.kind = '{p.kind}'; remove it")
 
 
 HEIGHTMAP_KEYS = {"size_m": ".png", "height_range_m": ".png", "resolution_m": ".npy"}  # key: the file it describes

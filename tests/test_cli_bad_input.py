@@ -337,7 +337,7 @@ def test_the_rover_leaving_the_ground_stops_the_simulation():
     _check_on_ground(hm, np.array([5.0, 5.0, 0.4]), 1.0)  # on the ground: fine
     with pytest.raises(InputError, match="from the ground"):
         _check_on_ground(hm, np.array([5.0, 5.0, -2.5e25]), 1.0)
-    with pytest.raises(InputError, match="left the terrain"):
+    with pytest.raises(InputError, match="left the terrain .* off its planned path.*terrain's slopes"):
         _check_on_ground(hm, np.array([50.0, 5.0, 0.4]), 1.0)
 
 
@@ -571,6 +571,18 @@ def test_a_terrain_override_drops_the_heightmaps_keys_too(tmp_path):
 def test_distances_and_times_out_of_range(capsys, tmp_path, body, match):
     err = _simulate_fails(capsys, tmp_path, body, match)
     assert "noise" not in err and "sensor" not in err  # the hint fits the value
+
+
+@pytest.mark.parametrize("body, match", [
+    ("[path]\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\n", "path.waypoints_m: applies to a waypoints path only"),
+    ("[path]\nspeed_m_s = 0.5\n", "path.speed_m_s: applies to a waypoints path only"),
+    ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nradius_m = 5.0\n',
+     "path.radius_m: applies to a circle or figure8 path only and has no effect on path.kind = 'waypoints'"),
+    ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nlap_time_s = 100.0\n',
+     "path.lap_time_s: applies to a circle or figure8 path only"),
+])
+def test_a_path_key_the_path_kind_ignores_is_refused(capsys, tmp_path, body, match):
+    _simulate_fails(capsys, tmp_path, body, match)
 
 
 def test_a_failing_simulation_prints_one_line_even_with_the_progress_bar(capsys, tmp_path):

@@ -103,8 +103,9 @@ def _check_on_ground(terrain, pos, t: float) -> None:
     """Raise InputError if the rover has left the map or the ground (the physics blew up:
     a step too large for the gravity, or a slope it slid off)."""
     if not terrain.contains(pos[None, :2])[0]:
-        raise InputError(f"the rover left the terrain at t = {t:.1f} s (x, y = {pos[0]:.1f}, {pos[1]:.1f} m); "
-                         "enlarge the terrain or shorten the path")
+        # the planned path keeps 3 m from the edge (check_path_in_map): the rover went off course
+        raise InputError(f"the rover left the terrain at t = {t:.1f} s (x, y = {pos[0]:.1f}, {pos[1]:.1f} m), off "
+                         f"its planned path, which stays on the map: it slid or was thrown; {UNSTABLE_HINT}")
     gap = float(pos[2] - terrain.height_at(pos[0], pos[1]))
     if abs(gap) > MAX_GROUND_GAP_M:
         raise InputError(f"physics went unstable at t = {t:.1f} s: the rover is {gap:.3g} m from the ground; "
