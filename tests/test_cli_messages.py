@@ -230,6 +230,32 @@ def test_a_mujoco_that_cannot_be_imported_gets_one_line_with_its_repair(tmp_path
         assert done.stderr.rstrip().endswith(pinned) or f"{pinned} " in done.stderr, done.stderr
 
 
+@pytest.mark.parametrize("fake, said", [
+    (None, "which cannot be imported"),  # pip still lists the release
+    ("raise ImportError(\"The 'mujoco' package is installed, but its core bindings ('mujoco-core') are missing.\")",
+     "which cannot be imported"),
+])
+def test_version_says_when_mujoco_does_not_import(tmp_path, fake, said):
+    """A MuJoCo 3 upgraded in place to 4 is still listed by pip as 4.x: --version, where a
+    user looks first, says that it does not import, with the line that repairs it, and
+    fails as every command then does (it had printed the release as if it worked)."""
+    import subprocess
+    import sys
+
+    if fake is None:
+        code = "import sys; sys.modules['mujoco'] = None"
+    else:
+        (tmp_path / "mujoco").mkdir()
+        (tmp_path / "mujoco" / "__init__.py").write_text(fake + "\n")
+        code = f"import sys; sys.path.insert(0, {str(tmp_path)!r})"
+    code += "; from rover_testbed.cli import main; sys.exit(main(['--version']))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert done.stdout.startswith("rover-testbed ") and said in done.stdout and done.stdout.count("\n") == 1
+    assert done.stderr.count("\n") == 1 and done.stderr.startswith("rover-testbed: error: MuJoCo ")
+    assert f"{sys.executable} -m pip install" in done.stderr
+
+
 def test_an_import_error_that_is_not_mujocos_keeps_its_traceback(monkeypatch, tmp_path):
     """Only a MuJoCo that does not import gets the one line: a bug of ours (whatever its
     message or its path says) keeps its traceback."""

@@ -61,17 +61,26 @@ def _add_viewer_args(p):
 
 class _VersionAction(argparse.Action):
     """``--version``: this package's version and the MuJoCo release its physics runs on
-    (looked up only when asked: --help works without MuJoCo)."""
+    (looked up only when asked: --help works without MuJoCo). A MuJoCo that pip lists but
+    that does not import (a MuJoCo 3 upgraded in place to 4) is named as such, with the
+    line and exit status any command gives for it, not as if it worked."""
 
     def __call__(self, parser, namespace, values, option_string=None):
         from importlib import metadata
 
         try:
-            physics = f"MuJoCo {metadata.version('mujoco')}"
+            release = metadata.version("mujoco")
         except metadata.PackageNotFoundError:
-            physics = "MuJoCo not installed"
+            release = None
+        fault = _mujoco_import_fault()
+        if fault is None:
+            import mujoco
+
+            print(f"rover-testbed {__version__} (MuJoCo {getattr(mujoco, '__version__', release)})")
+            parser.exit()
+        physics = f"MuJoCo {release}, which cannot be imported" if release else "MuJoCo not installed"
         print(f"rover-testbed {__version__} ({physics})")
-        parser.exit()
+        parser.exit(2, f"rover-testbed: error: {fault}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
