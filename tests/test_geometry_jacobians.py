@@ -117,3 +117,19 @@ def test_so3_exp_matches_scipy_at_the_angles_of_one_step():
     for phi in (np.array([0.03, -0.05, 0.06]), np.array([1e-4, 2e-4, -1e-4])):
         R, _ = G.so3_exp_and_right_jacobian(phi)
         assert np.abs(R - Rotation.from_rotvec(phi).as_matrix()).max() < 1e-14  # a few ulp; a series is 1e-7 off
+
+
+def test_euler_to_quat_is_the_rotation_of_euler_to_matrix():
+    """The quaternions of TUM exports and of the recording's rover poses: the same rotation
+    as ``C_R^G`` (checked against scipy's intrinsic Z-Y-X), on tilted attitudes, where a
+    wrong sign in a roll-pitch term shows (the simulator's yaw-only start does not)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(11)
+    E = np.array([random_pose(rng)[3:] for _ in range(20)])
+    q = G.euler_to_quat(E)  # [w, x, y, z]
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(G.quat_to_matrix(q), G.euler_to_matrix(E), atol=1e-12)
+    want = Rotation.from_euler("ZYX", E[:, ::-1]).as_quat()  # [x, y, z, w]
+    want = np.column_stack([want[:, 3], want[:, :3]]) * np.sign(want[:, 3:] * q[:, :1])  # q and -q: one rotation
+    np.testing.assert_allclose(q, want, atol=1e-12)
