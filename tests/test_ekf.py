@@ -322,6 +322,30 @@ def test_chi2_quantile_matches_scipy():
             assert np.isclose(core.chi2_quantile(p, dof), chi2.ppf(p, dof), rtol=1e-9)
 
 
+def test_health_check_refuses_a_negative_variance_or_a_non_finite_state():
+    """A variance below zero beyond round-off (relative to the largest) or a NaN / inf in the
+    state or on the diagonal stops the filter; round-off below zero does not. ``full=False``
+    looks at the rover block only."""
+    def buf_with(i, value, where="P"):
+        buf = core.StateBuffer(np.zeros(11), np.diag(np.full(11, 4.0)))
+        if where == "P":
+            buf.P[i, i] = value
+        else:
+            buf.x[i] = value
+        return buf
+
+    core.check_health(buf_with(9, -1e-12), "test")  # -1e-12 of a largest variance 4: round-off
+    for value, match in ((-1e-6, "negative variance"), (-4.0, "negative variance"), (np.nan, "non-finite"),
+                         (np.inf, "non-finite")):
+        with pytest.raises(core.FilterDiverged, match=match):
+            core.check_health(buf_with(9, value), "test")
+        with pytest.raises(core.FilterDiverged, match=match):
+            core.check_health(buf_with(2, value), "test", full=False)
+        core.check_health(buf_with(9, value), "test", full=False)  # a landmark's: not looked at
+    with pytest.raises(core.FilterDiverged, match="non-finite state or covariance after test"):
+        core.check_health(buf_with(10, np.nan, where="x"), "test")
+
+
 def test_update_raises_on_non_positive_definite_innovation():
     for gate in (None, 16.0):  # by the Cholesky factor of S, or by the gate's per-reading factors
         buf = core.StateBuffer(np.zeros(11), np.eye(11) * 1e-6)
