@@ -346,6 +346,28 @@ def test_health_check_refuses_a_negative_variance_or_a_non_finite_state():
         core.check_health(buf_with(10, np.nan, where="x"), "test")
 
 
+def test_an_azimuth_residual_across_plus_minus_pi_is_wrapped():
+    """A camera that sees behind it (a field of view wider than 180 deg): a landmark
+    predicted at azimuth pi - 0.005 and read at -pi + 0.005 is 0.01 rad off, not 2 pi. The
+    update equals that of the same reading written as pi + 0.005, and the gate takes it."""
+    geom = camera_model.MastGeometry((0.35, 0.0, 0.125), 1.0)
+    centre = np.array(geom.offset) + [0.0, 0.0, geom.stick_length]
+    landmark = centre + 5.0 * np.array([np.cos(np.pi - 0.005), np.sin(np.pi - 0.005), 0.0])
+    R = np.diag([0.1, 0.01, 0.01]) ** 2
+
+    def update(azimuth):
+        buf = core.StateBuffer(np.r_[np.zeros(8), landmark], np.diag(np.r_[np.full(6, 1e-4), 1e-4, 1e-4, 0.01, 0.01, 0.01]))
+        stats = core.observe(buf, {0: 8}, [0], np.array([[5.0, azimuth, 0.0]]), R, geom, core.chi2_quantile(0.999, 3))
+        return buf, stats
+
+    across, stats = update(-np.pi + 0.005)
+    same, _ = update(np.pi + 0.005)
+    assert (stats.updated, stats.rejected) == (1, 0)
+    np.testing.assert_allclose(across.x, same.x, atol=1e-12)
+    np.testing.assert_allclose(across.P, same.P, atol=1e-15)
+    assert np.abs(across.x[8:] - landmark).max() < 0.1  # a small correction, not one of 2 pi
+
+
 def test_update_raises_on_non_positive_definite_innovation():
     for gate in (None, 16.0):  # by the Cholesky factor of S, or by the gate's per-reading factors
         buf = core.StateBuffer(np.zeros(11), np.eye(11) * 1e-6)
