@@ -76,9 +76,13 @@ def test_position_and_attitude_nees_tell_apart_what_the_pose_nees_averages(run):
     est = hand_estimates(run, t)
     est.pose_cov[:, 0, 1] = est.pose_cov[:, 1, 0] = 0.5 * SIG[0] * SIG[1]  # x and y correlated
     est.pose_cov[:, 0, 3] = est.pose_cov[:, 3, 0] = 0.3 * SIG[0] * SIG[3]  # and x with roll
+    est.pose_cov[:, 3, 4] = est.pose_cov[:, 4, 3] = -0.6 * SIG[3] * SIG[4]  # and roll with pitch
     pe = pose_errors(run, est)
     e, P = DELTA[:3], est.pose_cov[0, :3, :3]
     assert np.allclose(pe.nees_position, e @ np.linalg.solve(P, e))
+    e, P = DELTA[3:], est.pose_cov[0, 3:, 3:]
+    assert np.allclose(pe.nees_attitude, e @ np.linalg.solve(P, e))
+    assert not np.allclose(pe.nees_attitude, 3.0)  # the correlation counts
     assert np.allclose(pe.nees, DELTA @ np.linalg.solve(est.pose_cov[0], DELTA))
     tilted = np.r_[np.abs(DELTA[:3]) / np.sqrt(2.0), 100.0 * np.abs(DELTA[3:])]  # 2 per position axis, ~0 else
     s = summarize(run, hand_estimates(run, t, sig=tilted))
