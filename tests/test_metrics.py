@@ -123,6 +123,10 @@ def test_steps_without_a_nees_are_counted_and_not_within_the_bounds(run):
     est.pose_cov[:, 0, 0] = -1.0  # none has a NEES: no mean, and none of the steps within the bounds
     s = summarize(run, est)
     assert s["nees_pose_mean"] is None and s["nees_pose_in_bounds_fraction"] == 0.0
+    est = hand_estimates(run, t)
+    est.pose_cov[7:, 5, 5] = -1.0  # 3 steps: a negative yaw variance; their position NEES is still defined
+    s = summarize(run, est)
+    assert s["nees_pose_undefined_steps"] == 3 and np.isclose(s["nees_position_mean"], 6.0)
 
 
 def test_summarize_without_steps_has_no_nan(run):
