@@ -129,6 +129,18 @@ def test_steps_without_a_nees_are_counted_and_not_within_the_bounds(run):
     assert s["nees_pose_undefined_steps"] == 3 and np.isclose(s["nees_position_mean"], 6.0)
 
 
+def test_a_nees_below_the_lower_bound_is_not_within_the_bounds(run):
+    """A covariance 10 times too wide (in SD) has a pose NEES of 9 / 100, below the lower
+    bound (1.24 for 6 dof): too cautious is outside the bounds as too sure is."""
+    t = 0.2 * np.arange(1, 11)
+    est = hand_estimates(run, t)
+    est.pose_cov[:4] *= 100.0  # 4 of 10 steps
+    s = summarize(run, est)
+    lo, hi = s["nees_pose_bounds"]
+    assert 0.09 < lo < 9.0 < hi
+    assert s["nees_pose_in_bounds_fraction"] == 0.6
+
+
 def test_summarize_without_steps_has_no_nan(run):
     est = hand_estimates(run, np.zeros(0))
     est.diverged, est.message = True, "ekf diverged at t = 0.000 s: test"
