@@ -188,3 +188,23 @@ def test_nees_bounds_are_the_two_sided_95_percent_interval(run):
 
     pe = pose_errors(run, hand_estimates(run, np.array([0.2])))
     assert pe.nees_bounds == pytest.approx(tuple(chi2.ppf([0.025, 0.975], 6)))
+
+
+def test_run_facts_on_a_run_of_known_motion():
+    """The synthetic loop drives 0.5 m/s by its encoders and slips 20 %: the truth covers
+    0.4 m/s x 20 s; the encoders count from their first tick (0.05 s), 0.5 m/s x 19.95 s.
+    Roll and pitch are the largest magnitudes (the pitch's is a negative one here)."""
+    from rover_testbed.metrics import run_facts
+
+    r = make_run(duration=20.0, add_noise=False, slip=0.2)
+    facts = run_facts(r)
+    assert facts["distance_m"] == pytest.approx(0.4 * 20.0, rel=1e-6)
+    assert facts["odometry_distance_m"] == pytest.approx(0.5 * 19.95, rel=1e-9)
+    assert facts["odometry_excess"] == pytest.approx(0.5 * 19.95 / (0.4 * 20.0) - 1.0, rel=1e-6)
+    roll, pitch = np.abs(r.truth_euler[:, 0]), np.abs(r.truth_euler[:, 1])
+    assert r.truth_euler[np.argmax(pitch), 1] < 0  # the case an unsigned max would miss
+    assert facts["roll_max_deg"] == pytest.approx(np.degrees(roll.max()))
+    assert facts["pitch_max_deg"] == pytest.approx(np.degrees(pitch.max()))
+    assert (facts["camera_frames"], facts["readings"]) == (len(r.cam_t), len(r.cam_z)) and len(r.cam_t) == 11  # 0..20 s
+    assert facts["landmarks_seen"] == len(set(r.cam_landmark.tolist())) < facts["readings"]  # each once
+    json.dumps(facts, allow_nan=False)
