@@ -221,6 +221,21 @@ def test_mc_nees_leaves_out_a_run_that_stopped_early():
     assert mc_nees([np.full(20, 1e6)], [True]) is None
 
 
+def test_mc_nees_counts_the_steps_within_both_bounds_and_skips_steps_without_a_nees():
+    """Two runs, five steps; per-step means 1 (below chi2(12)/2's 2.20), 6 (within), 6,
+    50 (above 11.67) and one step a run has no NEES for (nan): left out of the mean and
+    the steps, 2 of the 4 others within the bounds."""
+    from rover_testbed.table2 import mc_nees
+
+    a = np.array([0.5, 5.0, 7.0, 40.0, np.nan])
+    b = np.array([1.5, 7.0, 5.0, 60.0, 6.0])
+    mc = mc_nees([a, b], [False, False])
+    assert (mc["runs"], mc["steps"], mc["dof"]) == (2, 4, 6)
+    assert 1.0 < mc["bounds"][0] < 6.0 < mc["bounds"][1] < 50.0
+    assert mc["mean"] == pytest.approx((1.0 + 6.0 + 6.0 + 50.0) / 4)
+    assert mc["in_bounds_fraction"] == 0.5
+
+
 def _hand_results():
     """Three seeds' hand-made scores of two filters: body-fixed's worst axis is x (1, 3, 2 m),
     its in-bounds fraction 0.9, 0.5, 0.7, its mean NEES 5, 2.5, 10, its time 1, 3, 2 s against
