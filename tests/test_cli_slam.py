@@ -247,6 +247,7 @@ def _hand_results():
               "position_error_max_m": [err, 0.1, 0.1], "attitude_error_max_deg": [0.3, 0.2, 0.1],
               "features_in_state_max": 10}
         ekf = dict(bf, wall_time_s=4.0, position_error_max_m=[9.0, 9.0, 9.0], attitude_error_max_deg=[8.0, 8.0, 8.0])
+        bf["landmarks_estimated"] = (120, 150, 90)[seed]  # the complexity row names the largest final map
         out.append({"seed": seed, "filters": {"bodyfixed": bf, "ekf": ekf},
                     "nees": {"bodyfixed": [6.0, 6.0], "ekf": [6.0, 6.0]}})
     return out
@@ -265,7 +266,7 @@ def test_table2_aggregates_median_and_worst_and_puts_them_in_their_rows():
     assert table["time_ratio_bodyfixed_over_ekf"] == {"median": 0.5, "worst": 0.75, "runs": 3}
     assert bf["time_s"] == bf["wall_time_s"] == {"median": 2.0, "worst": 3.0}  # the paper's name too
     assert bf["features_in_state"] == bf["features_in_state_cumulative"]
-    assert bf["complexity"].startswith("O(n^2) per update, n <= 10 landmarks; a join O(N^2 s)")
+    assert bf["complexity"] == "O(n^2) per update, n <= 10 landmarks; a join O(N^2 s), N <= 150, s landmarks shared"
     assert bf["mc_nees"]["bounds"] == pytest.approx(list(chi2.ppf([0.025, 0.975], 18) / 3))
     rows = {line.split(" | ")[0]: line.split(" | ")[3:] for line in to_markdown(table).splitlines()}
     assert rows["| max triaxial position error (m)"] == ["9 / 9", "2 / 3 |"]  # the ekf, bodyfixed columns
