@@ -220,6 +220,11 @@ def test_crafted_runs_are_refused(capsys, files, tmp_path):
         ({"meta": {"noise": dict(run.meta()["noise"], range=-1.0)}}, "noise levels must be within 0 to 1000"),
         ({"meta": {"geometry": dict(run.meta()["geometry"], wheel_radius=-0.2)}}, "the rover's sizes must be within"),
         ({"meta": {"geometry": dict(run.meta()["geometry"], mast_offset=[0, 0, 1e5])}}, "the rover's sizes must be"),
+        # at the edges: an id one past the last, a time repeated, a quaternion 1e-4 off unit
+        ({"cam_landmark": np.r_[run.cam_landmark[:-1], len(run.landmarks)]}, "'cam_landmark' refers to landmarks"),
+        ({"cam_frame": np.r_[run.cam_frame[:-1], len(run.cam_t)]}, "'cam_frame' refers to camera frames"),
+        ({"imu_t": np.r_[run.imu_t[:5], run.imu_t[4:-1]]}, "'imu_t' does not increase"),
+        ({"truth_quat": run.truth_quat * (1.0 + 1e-4)}, "'truth_quat' row 0 has norm 1.0001, not 1"),
     ]
     for i, (changes, match) in enumerate(cases):
         bad = _rewrite_run(files["run"], tmp_path / f"bad{i}.npz", **changes)
