@@ -57,6 +57,12 @@ def test_save_load_round_trip(short_runs, tmp_path):
         np.testing.assert_array_equal(getattr(r, name), arr.astype(getattr(r, name).dtype))
     assert r.geometry == a.geometry and r.noise == a.noise
     assert r.scenario_toml == a.scenario_toml and r.seed == a.seed
+    for name in ("world_seed", "package_version", "format_version", "terrain_origin", "terrain_resolution", "extra"):
+        assert getattr(r, name) == getattr(a, name), name
+    assert r.package_version and r.extra["mujoco_version"]  # there to compare
+    c = short_runs[2]  # seed 7 in world 0: the two seeds kept apart
+    rc = load_run(c.save(tmp_path / "seed7.npz"))
+    assert (rc.seed, rc.world_seed) == (c.seed, c.world_seed) == (7, 0)
     from rover_testbed.config import parse_scenario
 
     assert parse_scenario(r.scenario_toml, "run") == scenario(duration_s=20.0)
