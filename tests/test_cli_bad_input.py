@@ -137,6 +137,12 @@ def test_numbers_out_of_range(capsys, tmp_path, argv, match):
     ('[terrain]\nheightmap = "h.png"\nsize_m = [9.0, 9.0]\nheight_range_m = [0.0, 1.0]\nresolution_m = 0.5\n',
      "resolution_m: applies to a .npy heightmap only"),
     ("[camera]\nrange_max_m = 5000.0\n", "camera.range_max_m"),
+    # just past a limit, and a boolean where a number goes (TOML's true is not 1)
+    ("[path]\nheading_deg = 361.0\n", "path.heading_deg: must be within [-360, 360], got 361.0"),
+    ("[camera]\nfov_deg = [90.0, 180.0]\n", "camera.fov_deg: [90.0, 180.0] must be within (0, 360) x (0, 180)"),
+    ("[encoders]\nrate_hz = 10.0\n", "encoders.rate_hz: must equal imu.rate_hz (20.0)"),
+    ("gravity_m_s2 = true\n", "gravity_m_s2: expected a number, got True"),
+    ("[imu]\nrate_hz = false\n", "imu.rate_hz: expected a number, got False"),
 ])
 def test_scenario_values_out_of_range(capsys, tmp_path, body, match):
     _simulate_fails(capsys, tmp_path, body, match)
