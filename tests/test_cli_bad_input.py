@@ -808,6 +808,10 @@ def test_a_scenario_is_stored_as_toml_that_reads_back():
     s.terrain.params = {"my key": 1.5}
     assert tomllib.loads(s.to_toml())["terrain"]["params"] == {"my key": 1.5}
     s.terrain.params = {}
+    from rover_testbed.config import parse_scenario
+
+    s.path.radius_m, s.camera.fov_deg = 20.0 + 1.0 / 3.0, [0.1 + 0.2, 60.0]  # 17 significant digits
+    assert parse_scenario(s.to_toml(), "run") == s  # every float back to the bit: a Run remakes its world from it
     s.seed, s.landmarks.count, s.imu.rate_hz = np.int64(3), np.int64(10), np.float32(20.0)
     assert tomllib.loads(validate(s).to_toml())["seed"] == 3
     import datetime
