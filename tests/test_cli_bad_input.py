@@ -495,6 +495,30 @@ def test_without_noise_is_a_copy():
     assert (s.terrain.preset, s.landmarks.count) == ("paper", 200)
 
 
+def test_without_noise_zeroes_every_noise_and_bias_and_nothing_else():
+    """Every setting named for a noise or a bias, whatever table it is in (one added later
+    too), is 0 after without_noise(); the rest is as it was."""
+    import dataclasses
+
+    from rover_testbed.config import load_scenario
+
+    s = load_scenario("paper")
+    s.imu.gyro_bias_deg_s, s.imu.accel_bias_m_s2, s.encoders.noise_deg = [0.1, -0.2, 0.3], [0.01, 0.0, -0.02], 0.5
+    s.camera.range_noise_ref_m = 10.0  # the distance a stereo noise is given at: not a noise level
+    quiet, zeroed = s.without_noise(), []
+    for table in dataclasses.fields(s):
+        if not dataclasses.is_dataclass(getattr(s, table.name)):
+            continue
+        for f in dataclasses.fields(getattr(s, table.name)):
+            before, after = getattr(getattr(s, table.name), f.name), getattr(getattr(quiet, table.name), f.name)
+            if ("noise" in f.name or "bias" in f.name) and f.name != "range_noise_ref_m":
+                assert np.all(np.asarray(after) == 0), f"{table.name}.{f.name}"
+                zeroed.append(f.name)
+            else:
+                assert after == before, f"{table.name}.{f.name}"
+    assert len(zeroed) == 9  # gyro, accel and their biases, encoders, mast, range, azimuth, elevation
+
+
 def _rewrite_estimates(src, dst, meta=None, **arrays):
     from rover_testbed.slam import load_estimates
 
