@@ -782,3 +782,14 @@ def test_the_same_filters_in_another_order_are_the_same_stress_test(tmp_path, ca
     capsys.readouterr()
     assert main(["stress", "--seeds", "1", "--filters", "ekf,submap", "--out", str(folder), *SHORT]) == 0
     assert "ran 0 cases, 1 already done" in capsys.readouterr().out
+
+
+def test_a_case_whose_file_appeared_meanwhile_is_not_run_again(tmp_path):
+    """Two processes on one folder: the worker's last look before it runs a case finds the
+    other's file and runs nothing (a scenario of None would fail if it ran)."""
+    done = tmp_path / "seed_3.json"
+    done.write_text("{}")
+    assert stress_mod._run_case_unless_done((done, None, 3)) is None
+    with pytest.raises(AttributeError):  # the file absent: it does run the case
+        stress_mod._run_case_unless_done((tmp_path / "seed_4.json", None, 4))
+
