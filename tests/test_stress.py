@@ -793,3 +793,14 @@ def test_a_case_whose_file_appeared_meanwhile_is_not_run_again(tmp_path):
     with pytest.raises(AttributeError):  # the file absent: it does run the case
         stress_mod._run_case_unless_done((tmp_path / "seed_4.json", None, 4))
 
+
+def test_the_record_of_asked_seeds_keeps_seeds_with_gaps(tmp_path):
+    """Seeds given through the Python API need not be one range: 0-2, 5, 9-10 are recorded
+    as those ranges and read back as those seeds, each shard its own share."""
+    seeds = [0, 1, 2, 5, 9, 10]
+    stress_mod.record_asked(tmp_path, seeds, (1, 2))
+    (record,) = (tmp_path / "asked").glob("*.json")
+    assert json.loads(record.read_text())["seeds"] == [[0, 2], [5, 5], [9, 10]]
+    asked = stress_mod.asked_seeds(tmp_path)
+    assert asked.seeds == {1, 5, 10} and asked.unread == []
+    assert asked.unstarted == [((0, 2), [[0, 2], [5, 5], [9, 10]], [0, 2, 9])]
