@@ -151,11 +151,11 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
     assert handler == signal.SIG_IGN
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the parent hears it
     assert pid in {c.pid for c in multiprocessing.active_children()}
-    import time
-
-    start = time.monotonic()
+    workers = set(multiprocessing.active_children()) - others
+    assert len(workers) == 2
     results.close()  # the caller stops early (an error, Ctrl-C): the workers go at once
-    assert time.monotonic() - start < 5.0  # not the 30 s the running tasks would take
+    # stopped by SIGTERM in their 30 s tasks: workers left to finish them would exit with 0
+    assert sorted(w.exitcode for w in workers) == [-signal.SIGTERM] * 2
     assert signal.getsignal(signal.SIGINT) is before  # the parent's own, as it was (ignored in a background job)
     assert set(multiprocessing.active_children()) <= others  # stopped and reaped
 
