@@ -179,10 +179,19 @@ def test_run_records_and_view_and_figures(tmp_path, capsys):
 
 
 def test_viewer_flags_fail_fast_without_a_viewer(tmp_path, capsys, monkeypatch):
+    """On ports where nothing listens: --spawn first looks for a viewer on its port (9876,
+    where the user's own viewer may be open: the run would stream to it, and to a listener
+    that does not read, wait), so the test gives it a free one."""
+    from test_viz import free_port
+
+    from rover_testbed.viz import viewer
+
+    monkeypatch.setattr(viewer.spawn_viewer, "__defaults__", (free_port(), *viewer.spawn_viewer.__defaults__[1:]))
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     _fails(capsys, ["run", "--duration", "2", "--spawn", "--rrd", str(tmp_path / "r.rrd")], tmp_path / "r.rrd", "--spawn")
-    _fails(capsys, ["run", "--duration", "2", "--connect", "rerun+http://127.0.0.1:9/proxy"], None, "--connect")
+    _fails(capsys, ["run", "--duration", "2", "--connect", f"rerun+http://127.0.0.1:{free_port()}/proxy"], None,
+           "--connect")
     _fails(capsys, ["run", "--duration", "2", "--rrd", str(tmp_path / "r.txt")], None, "--rrd")
 
 
