@@ -199,15 +199,9 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
     assert not left
 
 
-@pytest.mark.parametrize("fake, said", [
-    (None, "MuJoCo is not installed in this environment; install rover-testbed's dependencies: "),
-    # what MuJoCo 4 says after a MuJoCo 3 was upgraded in place (pip install -U mujoco)
-    ("raise ImportError(\"The 'mujoco' package is installed, but its core bindings ('mujoco-core') are missing. "
-     "Repair your environment with:\\n  pip install --force-reinstall --no-deps mujoco mujoco-core\")",
-     "MuJoCo cannot be imported (The 'mujoco' package is installed, but its core bindings ('mujoco-core') are "
-     "missing); repair this environment with "),
-])
-def test_a_mujoco_that_cannot_be_imported_gets_one_line_with_its_repair(tmp_path, fake, said):
+def _main_with_fake_mujoco(tmp_path, fake, argv):
+    """``main(argv)`` in a fresh Python, in ``tmp_path``, where ``import mujoco`` fails: no
+    MuJoCo at all (``fake`` None) or a package whose ``__init__`` runs ``fake``."""
     import subprocess
     import sys
 
@@ -217,8 +211,22 @@ def test_a_mujoco_that_cannot_be_imported_gets_one_line_with_its_repair(tmp_path
         (tmp_path / "mujoco").mkdir()
         (tmp_path / "mujoco" / "__init__.py").write_text(fake + "\n")
         code = f"import sys; sys.path.insert(0, {str(tmp_path)!r})"
-    code += "; from rover_testbed.cli import main; sys.exit(main(['simulate', '--quiet', '--out', 'r.npz']))"
-    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    code += f"; from rover_testbed.cli import main; sys.exit(main({argv!r}))"
+    return subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("fake, said", [
+    (None, "MuJoCo is not installed in this environment; install rover-testbed's dependencies: "),
+    # what MuJoCo 4 says after a MuJoCo 3 was upgraded in place (pip install -U mujoco)
+    ("raise ImportError(\"The 'mujoco' package is installed, but its core bindings ('mujoco-core') are missing. "
+     "Repair your environment with:\\n  pip install --force-reinstall --no-deps mujoco mujoco-core\")",
+     "MuJoCo cannot be imported (The 'mujoco' package is installed, but its core bindings ('mujoco-core') are "
+     "missing); repair this environment with "),
+])
+def test_a_mujoco_that_cannot_be_imported_gets_one_line_with_its_repair(tmp_path, fake, said):
+    import sys
+
+    done = _main_with_fake_mujoco(tmp_path, fake, ["simulate", "--quiet", "--out", "r.npz"])
     assert done.returncode == 2 and done.stdout == ""
     assert done.stderr.count("\n") == 1 and done.stderr.startswith(f"rover-testbed: error: {said}"), done.stderr
     assert f"{sys.executable} -m pip install" in done.stderr and not (tmp_path / "r.npz").exists()
@@ -239,17 +247,9 @@ def test_version_says_when_mujoco_does_not_import(tmp_path, fake, said):
     """A MuJoCo 3 upgraded in place to 4 is still listed by pip as 4.x: --version, where a
     user looks first, says that it does not import, with the line that repairs it, and
     fails as every command then does (it had printed the release as if it worked)."""
-    import subprocess
     import sys
 
-    if fake is None:
-        code = "import sys; sys.modules['mujoco'] = None"
-    else:
-        (tmp_path / "mujoco").mkdir()
-        (tmp_path / "mujoco" / "__init__.py").write_text(fake + "\n")
-        code = f"import sys; sys.path.insert(0, {str(tmp_path)!r})"
-    code += "; from rover_testbed.cli import main; sys.exit(main(['--version']))"
-    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    done = _main_with_fake_mujoco(tmp_path, fake, ["--version"])
     assert done.returncode == 2, (done.stdout, done.stderr)
     assert done.stdout.startswith("rover-testbed ") and said in done.stdout and done.stdout.count("\n") == 1
     assert done.stderr.count("\n") == 1 and done.stderr.startswith("rover-testbed: error: MuJoCo ")

@@ -28,23 +28,32 @@ def test_preset_character():
     assert craters.min() < -0.3 and craters.max() > 0.2  # bowls and rims
 
 
-def test_heightfield_in_mujoco_matches_the_grid():
-    """Rows run along y, data are normalised and scaled by size[2], offset by geom z."""
-    hm = generate("rough", 4, (30.0, -10.0))
+def mujoco_ground(hm):
+    """``(x, y) -> z``: the height (m) of the ground MuJoCo collides with, by a ray down
+    onto the terrain geom alone (the rover lifted out of the way)."""
     m = build_model(hm)
     d = mujoco.MjData(m)
     d.qpos[0:3] = [0, 0, 500]
     mujoco.mj_forward(m, d)
-    ids = ModelIds.of(m)
-    m.geom_group[ids.terrain_geom] = 5
+    m.geom_group[ModelIds.of(m).terrain_geom] = 5
     group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
+
+    def height(x, y):
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), group, 1, -1, np.zeros(1, np.int32))
+        return 50.0 - dist
+
+    return height
+
+
+def test_heightfield_in_mujoco_matches_the_grid():
+    """Rows run along y, data are normalised and scaled by size[2], offset by geom z."""
+    hm = generate("rough", 4, (30.0, -10.0))
+    ground = mujoco_ground(hm)
     rng = np.random.default_rng(1)
-    gid = np.zeros(1, np.int32)
     for i, j in zip(rng.integers(1, 479, 50), rng.integers(1, 479, 50)):
         x = hm.origin[0] + j * hm.resolution
         y = hm.origin[1] + i * hm.resolution
-        dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), group, 1, -1, gid)
-        assert 50.0 - dist == pytest.approx(hm.heights[i, j], abs=2e-4)
+        assert ground(x, y) == pytest.approx(hm.heights[i, j], abs=2e-4)
 
 
 def test_npy_heightmap(tmp_path):
@@ -143,13 +152,6 @@ def test_nearly_level_ground_is_the_ground_mujoco_collides_with(rise):
     H = np.zeros((41, 41))
     H[20, 20] = rise
     hm = Heightmap(H, (-5.0, -5.0), 0.25)
-    m = build_model(hm)
-    d = mujoco.MjData(m)
-    d.qpos[0:3] = [0, 0, 500]
-    mujoco.mj_forward(m, d)
-    ids = ModelIds.of(m)
-    m.geom_group[ids.terrain_geom] = 5
-    group = np.array([0, 0, 0, 0, 0, 1], np.uint8)
+    ground = mujoco_ground(hm)
     for x, y in [(0.0, 0.0), (0.1, 0.05), (2.0, -3.0)]:
-        dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), group, 1, -1, np.zeros(1, np.int32))
-        assert 50.0 - dist == pytest.approx(float(hm.height_at(x, y)), abs=1e-9)
+        assert ground(x, y) == pytest.approx(float(hm.height_at(x, y)), abs=1e-9)
