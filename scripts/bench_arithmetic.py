@@ -9,7 +9,9 @@ as the code runs it (a multiply-add is 2 flops; ``V @ V.T`` is the symmetric ran
 product numpy hands to BLAS syrk, ``n (n + 1) k``); what is O(1) or O(k) in the readings
 (camera Jacobians, pose compositions) is left out, so each filter's count is a lower
 bound on its work. The gain multiplies H by its blocks (the sensor columns and one 3 x 3
-block per reading), as the code does. At the same flop rate, wall times would be in the
+block per reading), as the code does. Before each join the body-fixed filter carries its
+local map into the submap's base frame (``_local_map``: two block passes over its
+covariance, O(m^2)); the submap filter's local map is already in that frame. At the same flop rate, wall times would be in the
 ratio of the counts: for body-fixed / EKF to go below its flop ratio, the body-fixed filter would have
 to run its arithmetic faster per flop than EKF-SLAM does. The per-kernel rates (exclusive
 time) are a check on the counts: none may exceed the machine's peak, printed first.
@@ -31,7 +33,8 @@ from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import bodyfixed, ekf_core, joining, run_filter, submap
 
 KERNELS = [(ekf_core, "predict_block"), (ekf_core, "update_stacked"), (ekf_core, "correct"),
-           (ekf_core, "augment"), (bodyfixed.BodyFixedSlam, "_compound"), (joining.GlobalMap, "join")]
+           (ekf_core, "augment"), (bodyfixed.BodyFixedSlam, "_compound"), (bodyfixed.BodyFixedSlam, "_local_map"),
+           (joining.GlobalMap, "join")]
 # (a join calls correct through its own import, not patched: its correction stays in the join)
 # the final read-out joins the last submap into a copy of the map, after the timed run
 READ_OUT = (submap.JoiningFilter, "landmark_estimates")
@@ -80,6 +83,12 @@ def kernel_flops(name: str, args, kwargs=None) -> int:
         n, k = flt.buf.n - 8, len(flt.slots)
         return (_block_diag_rows(k, 6) + 2 * n * 36 + _block_diag_rows(k, n) + 2 * 9 * n * n // 3 + 2 * 36 * n
                 + 2 * n * 6 * n + n * n)
+    if name == "_local_map":  # A P_mm A^T by A's blocks, twice: J_inv, a 3 x 3 per landmark and the
+        # (3k, 6) block under J_inv (its product and its addition), on (6 + 3k) columns
+        flt = args[0]
+        k = len(flt.slots)
+        mv = 6 + 3 * k
+        return 2 * (_block_diag_rows(k, mv) + 2 * 3 * k * 6 * mv + 3 * k * mv)
     if name == "join":  # transform the submap (Eqs. 50-55), then the constraint filter (Eqs. 56-62)
         N = args[0].buf.n
         s, k = join_shares(args)
