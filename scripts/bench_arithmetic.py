@@ -127,21 +127,10 @@ def count(run, name: str, settings=None, kernels=None, through_read_out: bool = 
     return flops, dict(at_read_out or spent), calls, shares
 
 
-def best_wall(run, name: str, settings=None, repeat: int = 3, with_read_out: bool = False) -> float:
-    """The fastest of ``repeat`` runs of filter ``name`` (s); ``with_read_out``: with its
-    final landmark read-out's time, which a run's wall time leaves out."""
-    if not with_read_out:
-        return min(run_filter(run, name, settings).wall_time for _ in range(repeat))
-    from rover_testbed.slam import FILTERS
-
-    # the outermost read-out only: a variant's may call its parent's
-    owner = next(c for c in FILTERS[name].__mro__ if "landmark_estimates" in vars(c))
-    best = np.inf
-    for _ in range(repeat):
-        with instrumented([(owner, "landmark_estimates")]) as (spent, _):
-            wall = run_filter(run, name, settings).wall_time
-        best = min(best, wall + spent["landmark_estimates"])
-    return best
+def best_wall(run, name: str, settings=None, repeat: int = 3) -> float:
+    """The fastest of ``repeat`` runs of filter ``name`` (s), without its final landmark
+    read-out, which a run's wall time leaves out."""
+    return min(run_filter(run, name, settings).wall_time for _ in range(repeat))
 
 
 def peak_rate() -> float:

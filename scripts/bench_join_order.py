@@ -29,8 +29,9 @@ import dataclasses
 
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
-from bench_arithmetic import KERNELS, READ_OUT, best_wall, count
+from bench_arithmetic import KERNELS, READ_OUT, count
 from bench_common import Parser, positive_int, run_main
+from bench_filters import instrumented
 
 from rover_testbed.config import load_scenario
 from rover_testbed.geometry import compose_gaussian
@@ -120,6 +121,20 @@ class TreeJoinBodyFixed(BodyFixedSlam):
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))
 
 
+def best_wall_and_joins(run, name: str, repeat: int) -> tuple[float, float]:
+    """``(wall, joins)`` of the fastest of ``repeat`` runs of filter ``name`` (s): its wall
+    time with its final read-out's, and the time that same run spent in joins (the
+    read-out's too), so that ``wall - joins`` is one run's time without them."""
+    # the outermost read-out only: a variant's may call its parent's
+    owner = next(c for c in FILTERS[name].__mro__ if "landmark_estimates" in vars(c))
+    best = (np.inf, 0.0)
+    for _ in range(repeat):
+        with instrumented([(owner, "landmark_estimates"), (GlobalMap, "join")]) as (spent, _):
+            wall = run_filter(run, name).wall_time + spent.get("landmark_estimates", 0.0)
+        best = min(best, (wall, spent.get("join", 0.0)))
+    return best
+
+
 def main(argv=None):
     ap = Parser(doc=__doc__)
     ap.add_argument("--seeds", type=positive_int, default=5)
@@ -140,11 +155,11 @@ def main(argv=None):
         run_filter(run, "ekf")  # warm-up
         out = {}
         for n in names:
-            flops, spent, calls, _ = count(run, n, kernels=kernels, through_read_out=True)  # joins' own time too
+            flops, _, calls, _ = count(run, n, kernels=kernels, through_read_out=True)
             score = summarize(run, run_filter(run, n))
-            out[n] = (sum(flops.values()), flops.get("join", 0), calls.get("join", 0),
-                      best_wall(run, n, repeat=args.repeat, with_read_out=True),
-                      spent.get("join", 0.0), max(score["position_error_max_m"]), score["landmark_error_rmse_m"])
+            wall, join_s = best_wall_and_joins(run, n, args.repeat)  # the joins' time from the same run
+            out[n] = (sum(flops.values()), flops.get("join", 0), calls.get("join", 0), wall, join_s,
+                      max(score["position_error_max_m"]), score["landmark_error_rmse_m"])
         ekf_flops, ekf_wall = out["ekf"][0], out["ekf"][3]
         for n in names:
             total, joins_f, joins, wall, join_s, err, lm = out[n]

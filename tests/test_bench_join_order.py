@@ -40,3 +40,27 @@ def test_divide_and_conquer_gives_the_sequential_final_map_with_less_join_arithm
     flops_tree, _, calls_tree, _ = count(paper_run, tree_filter, kernels=kernels, through_read_out=True)
     assert calls_tree["join"] == calls_seq["join"]  # as many merges, fewer of them into the big map
     assert flops_tree["join"] < 0.9 * flops_seq["join"]  # 0.80 on seed 0
+
+
+def test_the_join_time_taken_off_is_that_of_the_run_whose_wall_time_is_kept(quiet_run, monkeypatch):
+    """The ratio without the joins takes off the joins' time of the fastest run, not another's."""
+    import time
+
+    from rover_testbed.slam.joining import GlobalMap
+
+    runs, join = [0], GlobalMap.join
+    real_run_filter = bench_join_order.run_filter
+
+    def counted(*args, **kwargs):
+        runs[0] += 1
+        return real_run_filter(*args, **kwargs)
+
+    def slow_in_the_first_run(self, *args):
+        if runs[0] == 1:
+            time.sleep(0.3)  # that run is the slower by far: its joins must not be taken off the other
+        return join(self, *args)
+
+    monkeypatch.setattr(bench_join_order, "run_filter", counted)
+    monkeypatch.setattr(GlobalMap, "join", slow_in_the_first_run)
+    wall, joins = bench_join_order.best_wall_and_joins(quiet_run, "bodyfixed", repeat=2)
+    assert runs[0] == 2 and 0 < joins < 0.3 and joins < wall
