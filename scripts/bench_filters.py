@@ -110,18 +110,21 @@ def _timed_joins():
 
 def _run_logging_joins(run, name, settings, log):
     """``run_filter`` with the time each camera frame spent in joins logged: returns the
-    Estimates and the per-step wall time without the joins (s)."""
+    Estimates, the per-step wall time without the joins (s) and the joins of the run (the
+    entries of ``log`` made in its camera frames). The final read-out's join, after the
+    timed part of the run, is in ``log`` but not among the run's joins."""
     from rover_testbed import slam
     from rover_testbed.slam.events import frame_events
 
     cls = slam.FILTERS[name]
-    per_frame = []
+    per_frame, in_run = [], []
 
     class Logged(cls):
         def update_frame(self, *args):
             n0 = len(log)
             out = super().update_frame(*args)
             per_frame.append(sum(d for _, d, _ in log[n0:]))
+            in_run.extend(log[n0:])
             return out
 
     slam.FILTERS[name] = Logged
@@ -133,7 +136,7 @@ def _run_logging_joins(run, name, settings, log):
     for frame, spent in zip(frame_events(run), per_frame):  # the frames in the order they ran
         if spent:
             local[min(int(np.searchsorted(est.t, frame.t - 1e-9)), len(local) - 1)] -= spent
-    return est, local
+    return est, local, in_run
 
 
 def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed_size=54, plot=None, repeat=1,
@@ -142,8 +145,9 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
 
     The map grows twice: over a run (landmarks accumulate), and with the density. Columns:
     mean per-step cost in the first and the last quarter of the run, all in and without
-    the joins ("local": the filtering the submap size bounds), and the joins apart, with
-    the global map's size at the last one. Each submap filter runs with the default size
+    the joins ("local": the filtering the submap size bounds), and the joins of the run
+    apart, with the global map's size at the last one, and then the final read-out's join
+    (the last submap joined into a copy of the map, after the timed run: in no other column). Each submap filter runs with the default size
     rule (three camera frames' worth of readings, so it grows with the density) and with
     the paper scenario's default size ``fixed_size`` at every density; a frame's readings
     can overshoot the threshold, so the local map is bounded by the size plus one frame.
@@ -155,8 +159,8 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
     print(f"== per-step cost as the map grows ({scenario} scenario; ms per 0.2 s step, first / last quarter of the "
           f"run; fastest of {repeat}) ==")
     print("| landmarks | run | filter | submap size | filtered state max (lm) | all in | local (no joins) | "
-          "joins | ms per join, mean (last, global lm after it) | total s | vs ekf |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "joins in the run | ms per join, mean (last, global lm after it) | read-out join ms | total s | vs ekf |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     with _timed_joins() as log:
         curves = []  # (panel title, label, t, all-in step cost, local step cost) for the figure
         for count, duration in zip(counts, durations):
@@ -171,10 +175,11 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
                 best = None
                 for _ in range(repeat):  # keep the least disturbed run (the estimates are the same)
                     log.clear()
-                    est, local = _run_logging_joins(run, name, {} if size is None else {"submap_size": size}, log)
+                    est, local, in_run = _run_logging_joins(run, name, {} if size is None else {"submap_size": size},
+                                                            log)
                     if best is None or est.wall_time < best[0].wall_time:
-                        best = est, local, list(log)
-                est, local, joins_log = best
+                        best = est, local, in_run, log[len(in_run):]
+                est, local, joins_log, read_out = best
                 first, last = est.t <= 0.25 * duration, est.t > 0.75 * duration
 
                 def ms(x, sel):
@@ -185,6 +190,7 @@ def bench_growth(counts=(200, 800, 2000), durations=(400.0, 400.0, 100.0), fixed
                              f"({1e3 * joins_log[-1][1]:.1f}, {joins_log[-1][2]})")
                 else:
                     joins = "- | -"
+                joins += f" | {1e3 * sum(d for _, d, _ in read_out):.1f}" if read_out else " | -"
                 size_txt = "-" if name == "ekf" else (f"{size}" if size else "default")
                 ekf_total = est.wall_time if name == "ekf" else ekf_total
                 print(f"| {count} | {duration:.0f} s | {name} | {size_txt} | {est.landmarks_in_state.max()} | "
@@ -336,7 +342,8 @@ def bench_breakdown(seed: int = 0):
     """Where each filter's time goes on the paper scenario: total and mean time per call
     of its steps (increments ahead, prediction, camera frame, the pending motion applied,
     compounding, join, the shared frame update),
-    timed by wrapping those methods for one run of each filter."""
+    timed by wrapping those methods for one run of each filter, up to its final read-out
+    (which runs after the run's timed part: a submap filter's last join is left out)."""
     print("== paper scenario: where the time goes (one run per filter, times per call) ==")
     from rover_testbed.slam import bodyfixed, ekf, ekf_core, joining, submap
 
@@ -349,13 +356,24 @@ def bench_breakdown(seed: int = 0):
                       (bodyfixed.BodyFixedSlam, "update_frame"), (ekf_core, "observe"),
                       (bodyfixed.BodyFixedSlam, "_compound"), (joining.GlobalMap, "join")],
     }
+    from rover_testbed.slam import FILTERS
+
     run = simulate(dataclasses.replace(load_scenario("paper"), seed=seed))
     for name, funcs in targets.items():
-        with instrumented(funcs) as (spent, calls):
+        read_out = next(c for c in FILTERS[name].__mro__ if "landmark_estimates" in vars(c))
+        at_read_out = {}  # spent and calls as the final read-out begins
+
+        def before(kernel, args, kwargs):
+            if kernel == "landmark_estimates" and not at_read_out:
+                at_read_out.update(spent=dict(spent), calls=dict(calls))
+
+        with instrumented(funcs + [(read_out, "landmark_estimates")], before=before) as (spent, calls):
             run_filter(run, name)  # warm-up
             spent.clear()
             calls.clear()
+            at_read_out.clear()
             total = run_filter(run, name).wall_time
+        spent, calls = at_read_out["spent"], at_read_out["calls"]
         parts = ", ".join(f"{k} {1e3 * spent[k]:.0f} ms ({calls[k]} x {1e6 * spent[k] / calls[k]:.1f} us)"
                           for k in spent)
         print(f"{name:9s} {total:.3f} s: {parts}")
