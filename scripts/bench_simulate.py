@@ -36,6 +36,9 @@ def physics_only(s, seconds):
 
 
 def occlusion_costs(s, frames=50):
+    """Per ``frames`` eye points on the path: numpy's cost per frame (s), mj_ray's per ray
+    (s), their agreement (fraction) and the landmarks in range per frame; None for mj_ray's
+    cost and the agreement when no landmark is in range (nothing to compare)."""
     world = build_world(s)
     m = build_model(world.terrain, s.gravity_m_s2)
     d = mujoco.MjData(m)
@@ -64,6 +67,8 @@ def occlusion_costs(s, frames=50):
         t_ray += time.perf_counter() - t0
         agree += int(np.sum(ours == np.array(theirs)))
         total += len(L)
+    if not total:
+        return t_np / frames, None, None, 0.0
     return t_np / frames, t_ray / total, agree / total, total / frames
 
 
@@ -85,6 +90,9 @@ def main(argv=None):
           f"min {min(rtf):.0f}x, max {max(rtf):.0f}x)")
     print(f"physics alone:                            {phys:.0f}x real time")
     print(f"occlusion, numpy segment sampling:        {per_frame * 1e3:.2f} ms per frame (landmarks within range, {n_mean:.0f} on average)")
+    if per_ray is None:
+        print("occlusion, mujoco.mj_ray:                 not timed: no landmark within the camera's range")
+        return
     print(f"occlusion, mujoco.mj_ray:                 {per_ray * 1e3:.3f} ms per ray "
           f"({per_ray * n_mean * 1e3:.1f} ms per frame, {per_ray * n_mean / per_frame:.2f} of numpy's cost); "
           f"agreement {100 * agree:.2f}%")
