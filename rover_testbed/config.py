@@ -336,6 +336,7 @@ def validate(s: Scenario) -> Scenario:
     p = s.path
     if p.kind not in ("circle", "figure8", "waypoints"):
         raise InputError(f"path.kind: unknown path '{p.kind}'; use circle, figure8 or waypoints")
+    _check_path_keys(p)  # before the ranges: a key that has no effect is to be removed, not corrected
     _check_numbers("path.start_m", p.start_m, n=2)
     if not abs(p.heading_deg) <= 360:
         raise InputError(f"path.heading_deg: must be within [-360, 360], got {p.heading_deg}")
@@ -348,7 +349,6 @@ def validate(s: Scenario) -> Scenario:
         if not MIN_PATH_SPEED_M_S <= speed <= MAX_PATH_SPEED_M_S:
             raise InputError(f"path.lap_time_s: {p.lap_time_s} s for radius {p.radius_m} m means {speed:.3g} m/s; "
                              f"the rover drives {MIN_PATH_SPEED_M_S:g} to {MAX_PATH_SPEED_M_S:g} m/s")
-    _check_path_keys(p)
     if p.kind == "waypoints":
         if len(p.waypoints_m) < 2:
             raise InputError("path.waypoints_m: a waypoint path needs at least 2 points [[x, y], ...]")
@@ -405,9 +405,18 @@ def _check_path_keys(p: PathConfig) -> None:
     """Refuse a [path] key the chosen path kind would ignore (:data:`PATH_KEYS`)."""
     default = PathConfig()
     for name, used_by in PATH_KEYS.items():
-        if getattr(p, name) != getattr(default, name) and p.kind not in used_by:
+        if p.kind not in used_by and not _is_default(getattr(p, name), getattr(default, name)):
             raise InputError(f"path.{name}: applies to a {' or '.join(used_by)} path only and has no effect on "
                              f"path.kind = '{p.kind}'; remove it")
+
+
+def _is_default(value, default) -> bool:
+    """Whether ``value`` equals ``default``; a value that does not compare (a numpy array
+    from the Python API) is not the default."""
+    try:
+        return bool(value == default)
+    except (TypeError, ValueError):
+        return False
 
 
 HEIGHTMAP_KEYS = {"size_m": ".png", "height_range_m": ".png", "resolution_m": ".npy"}  # key: the file it describes

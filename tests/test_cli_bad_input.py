@@ -615,9 +615,28 @@ def test_distances_and_times_out_of_range(capsys, tmp_path, body, match):
      "path.radius_m: applies to a circle or figure8 path only and has no effect on path.kind = 'waypoints'"),
     ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nlap_time_s = 100.0\n',
      "path.lap_time_s: applies to a circle or figure8 path only"),
+    # out of its range too: told to remove it, not to bring it into a range that changes nothing
+    ('[path]\nkind = "waypoints"\nwaypoints_m = [[100.0, 20.0], [110.0, 20.0]]\nradius_m = 0.5\n',
+     "path.radius_m: applies to a circle or figure8 path only"),
+    ("[path]\nspeed_m_s = 5.0\n", "path.speed_m_s: applies to a waypoints path only"),
 ])
 def test_a_path_key_the_path_kind_ignores_is_refused(capsys, tmp_path, body, match):
     _simulate_fails(capsys, tmp_path, body, match)
+
+
+def test_a_path_key_given_as_an_array_gets_its_one_line():
+    """From Python, waypoints as a numpy array: the one line of a bad value (as before the
+    check of ignored keys), not numpy's error of comparing it with the default []."""
+    from rover_testbed.config import load_scenario, validate
+
+    s = load_scenario("traverse")
+    s.path.waypoints_m = np.array([[0.0, 0.0], [600.0, 0.0]])
+    with pytest.raises(InputError, match=r"path.waypoints_m\[0\]: expected \[x, y\]"):
+        validate(s)
+    s = load_scenario("paper")
+    s.path.waypoints_m = np.array([[0.0, 0.0], [600.0, 0.0]])
+    with pytest.raises(InputError, match="path.waypoints_m: applies to a waypoints path only"):
+        validate(s)
 
 
 def test_a_failing_simulation_prints_one_line_even_with_the_progress_bar(capsys, tmp_path):
