@@ -253,10 +253,13 @@ MIN_PATH_SPEED_M_S, MAX_PATH_SPEED_M_S = 1e-3, 2.0  # the planned speed; the pap
 
 
 def _plain_numbers(obj) -> None:
-    """Turn numpy numbers in the (nested) dataclass ``obj`` into Python's, in place: a Run
-    stores the scenario's values as JSON and TOML, which know only Python's."""
+    """Turn numpy numbers and arrays (and tuples) in the (nested) dataclass ``obj`` into
+    Python's numbers and lists, in place: a Run stores the scenario's values as JSON and
+    TOML, which know only Python's."""
     def plain(v):
-        if isinstance(v, list):
+        if getattr(v, "ndim", 0) >= 1 and hasattr(v, "tolist"):  # a numpy array: [x, y], [[x, y], ...]
+            v = v.tolist()
+        if isinstance(v, (list, tuple)):
             return [plain(x) for x in v]
         if isinstance(v, dict):
             return {k: plain(x) for k, x in v.items()}

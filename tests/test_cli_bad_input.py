@@ -624,15 +624,20 @@ def test_a_path_key_the_path_kind_ignores_is_refused(capsys, tmp_path, body, mat
     _simulate_fails(capsys, tmp_path, body, match)
 
 
-def test_a_path_key_given_as_an_array_gets_its_one_line():
-    """From Python, waypoints as a numpy array: the one line of a bad value (as before the
-    check of ignored keys), not numpy's error of comparing it with the default []."""
+def test_numpy_arrays_in_a_scenario_are_taken_as_lists():
+    """From Python, points as numpy arrays or tuples: validated and stored as the lists
+    TOML gives (they had met a truth test or a comparison with the default [] and raised
+    numpy's ValueError), and refused in one line where a list would be."""
     from rover_testbed.config import load_scenario, validate
 
+    want = load_scenario("traverse")
     s = load_scenario("traverse")
     s.path.waypoints_m = np.array([[0.0, 0.0], [600.0, 0.0]])
-    with pytest.raises(InputError, match=r"path.waypoints_m\[0\]: expected \[x, y\]"):
-        validate(s)
+    s.path.start_m = (0.0, 0.0)
+    s.terrain.center_m = np.array([300.0, 0.0])
+    want.terrain.center_m = [300.0, 0.0]
+    assert validate(s).to_toml() == validate(want).to_toml()
+    assert type(s.path.waypoints_m[1][0]) is float and type(s.terrain.center_m) is list
     s = load_scenario("paper")
     s.path.waypoints_m = np.array([[0.0, 0.0], [600.0, 0.0]])
     with pytest.raises(InputError, match="path.waypoints_m: applies to a waypoints path only"):
