@@ -69,6 +69,22 @@ def test_export_truth_tum(small_run, tmp_path):
     np.testing.assert_allclose(rows[:, 7], run.truth_quat[:, 0], atol=1e-8)  # qw last
 
 
+def test_tum_rows_hold_the_attitude_itself_in_x_y_z_w_order(tmp_path):
+    """Not its inverse, nor the axes shuffled: a yaw of +a about z is qz = +sin(a/2) (TUM's
+    ``qx qy qz qw``, from the wxyz quaternions of a Run and of an Estimates' Euler angles)."""
+    from rover_testbed.export import write_tum
+    from rover_testbed.geometry import euler_to_quat
+
+    euler = np.array([[0.3, 0.0, 0.0], [0.0, 0.4, 0.0], [0.0, 0.0, 0.5], [0.2, -0.3, 1.1]])
+    q = euler_to_quat(euler)
+    pos = np.arange(12.0).reshape(4, 3)
+    rows = np.loadtxt(write_tum(tmp_path / "t.tum", np.arange(4.0), pos, q))
+    np.testing.assert_allclose(rows[:, 0], np.arange(4.0))
+    np.testing.assert_allclose(rows[:, 1:4], pos)
+    np.testing.assert_allclose(rows[:, 4:], q[:, [1, 2, 3, 0]], atol=1e-9)
+    np.testing.assert_allclose(rows[:3, 4:7], np.diag(np.sin([0.15, 0.2, 0.25])), atol=1e-9)
+
+
 @pytest.mark.parametrize("ext", ["obj", "ply", "glb", "npy"])
 def test_terrain_export(tmp_path, ext):
     out = tmp_path / f"t.{ext}"
