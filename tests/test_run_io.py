@@ -224,3 +224,22 @@ def test_a_set_of_files_that_fails_to_write_leaves_neither_them_nor_the_folders_
     monkeypatch.setattr(atomic, "atomic_path", real)
     atomic.write_together([(out / "a.png", b"a"), (out / "b.png", b"b")])
     assert (out / "b.png").read_bytes() == b"b"
+
+
+def test_an_atomic_write_gets_the_mode_a_plain_open_would_not_mkstemps_owner_only(tmp_path):
+    """mkstemp makes 0600 files; a result written through atomic_path must be readable as
+    one written by open() is (0666 less the umask), so a shared results folder stays usable."""
+    import os
+    import stat
+
+    from rover_testbed.atomic import atomic_path
+
+    old = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "r.json") as tmp:
+            tmp.write_text("{}")
+        (tmp_path / "plain.json").write_text("{}")
+    finally:
+        os.umask(old)
+    mode = stat.S_IMODE((tmp_path / "r.json").stat().st_mode)
+    assert mode == stat.S_IMODE((tmp_path / "plain.json").stat().st_mode) == 0o644
