@@ -208,6 +208,9 @@ def test_crafted_runs_are_refused(capsys, files, tmp_path):
         ({"cam_landmark": run.cam_landmark - 10_000}, "cam_landmark"),
         ({"imu_t": run.imu_t[::-1].copy()}, "imu_t"),
         ({"terrain_heights": np.full_like(run.terrain_heights, np.inf)}, "terrain_heights"),
+        # one NaN: the height bound cannot see it (NaN > 10000 is false), the finiteness check must
+        ({"terrain_heights": np.where(np.arange(run.terrain_heights.size).reshape(run.terrain_heights.shape) == 7,
+                                      np.nan, run.terrain_heights)}, "field 'terrain_heights' holds non-finite values"),
         ({"meta": {"seed": "x"}}, "malformed"),
         ({"meta": {"seed": 1.5}}, "seed and world_seed must be integers"),
         ({"meta": {"world_seed": True}}, "seed and world_seed must be integers"),
