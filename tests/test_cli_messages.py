@@ -160,6 +160,22 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
     assert set(multiprocessing.active_children()) <= others  # stopped and reaped
 
 
+def _slow_first(i):
+    import time
+
+    time.sleep(0.6 if i == 0 else 0.0)  # the first piece of work finishes last
+    return i
+
+
+def test_ordered_work_comes_back_in_the_order_given_and_unordered_as_it_finishes():
+    """table2 relies on ordered results (its per-seed rows are in seed order whatever the
+    workers' speeds); a stress test's cases take them as they come."""
+    from rover_testbed.pool import in_workers
+
+    assert list(in_workers(_slow_first, [0, 1, 2, 3], 2)) == [0, 1, 2, 3]
+    assert list(in_workers(_slow_first, [0, 1, 2, 3], 2, ordered=False))[-1] == 0
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG) is Linux's")
 def test_workers_end_when_their_parent_is_killed(tmp_path):
     """A parent killed by SIGKILL (kill -9, the out-of-memory killer) cannot stop its
