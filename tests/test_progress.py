@@ -52,3 +52,15 @@ def test_lines_only_where_stderr_is_not_a_terminal_and_only_when_asked(monkeypat
     bar = progress_bar(True, 5, "stress", "case", initial=2, log_lines=True)
     assert not isinstance(bar, LogLines) and bar.n == 2  # tqdm counts the rate from there
     bar.close()
+
+
+def test_hours_are_carried_out_of_the_minutes_and_a_finished_run_has_no_time_left():
+    clock, out = Clock(), io.StringIO()
+    bar = LogLines(4, "table2", "seed", clock=clock, stream=out)
+    clock.t += 3600 + 15 * 60 + 7  # 1 h 15 min 7 s for the first seed
+    bar.update()
+    assert out.getvalue() == "table2: 1/4 seeds (25 %), 1:15:07 elapsed, about 3:45:21 left\n"
+    clock.t += 3 * 4507
+    bar.update(3)
+    bar.close()
+    assert out.getvalue().splitlines()[-1] == "table2: 4/4 seeds (100 %), 5:00:28 elapsed"
