@@ -539,7 +539,8 @@ def test_crafted_estimates_are_refused(capsys, files, tmp_path):
              ({"meta": {"filter_name": "a\x00b"}}, "its filter name 'a\\x00b' is not a filter's"),
              ({"meta": {"filter_name": "x" * 300}}, "is not a filter's"),
              ({"pose": np.full((len(t), 6), 1e300)}, "'pose' holds values beyond 1e+08"),
-             ({"t": t[::-1].copy()}, "do not increase")]
+             ({"t": t[::-1].copy()}, "do not increase"),
+             ({"t": np.r_[t[:3], t[2:-1]]}, "do not increase")]  # a time repeated is no step
     for i, (changes, match) in enumerate(cases):
         bad = _rewrite_estimates(files["est"], tmp_path / f"bad{i}.npz", **changes)
         _fails(capsys, ["export", str(bad), "--out", str(tmp_path / "x.tum")], None, match)
@@ -572,6 +573,22 @@ def test_the_mismatch_message_names_the_bad_landmark(capsys, files, tmp_path):
     ids[0] = -1
     bad = _rewrite_estimates(files["est"], tmp_path / "e2.npz", landmark_ids=ids)
     _fails(capsys, ["figures", str(files["run"]), str(bad), "--out", str(tmp_path / "f")], None, "landmark -1")
+
+
+def test_estimates_that_index_past_the_run_are_refused_at_the_edges(capsys, files, tmp_path):
+    """A landmark id one past the Run's last, a per-frame record whose frames go back: the
+    figures and the recording index the Run with them, so they must stop first."""
+    from rover_testbed.slam import load_estimates
+
+    est, n = load_estimates(files["est"]), len(load_run(files["run"]).landmarks)
+    assert len(est.seen_frame) > 1 and est.seen_frame[-1] > est.seen_frame[0]
+    ids = est.landmark_ids.copy()
+    ids[-1] = n
+    cases = [({"landmark_ids": ids}, f"estimates landmark {n}, but the Run has landmarks 0..{n - 1}"),
+             ({"seen_frame": est.seen_frame[::-1].copy()}, "names camera frames the Run does not have")]
+    for i, (changes, match) in enumerate(cases):
+        bad = _rewrite_estimates(files["est"], tmp_path / f"edge{i}.npz", **changes)
+        _fails(capsys, ["figures", str(files["run"]), str(bad), "--out", str(tmp_path / "f")], None, match)
 
 
 def test_a_terrain_override_drops_the_other_presets_parameters(tmp_path):
