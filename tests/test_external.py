@@ -634,6 +634,7 @@ def test_a_filter_gets_the_readings_and_their_times_not_the_truth(short_run, tmp
                  "cam_frame", "cam_landmark", "cam_z"):
         np.testing.assert_array_equal(getattr(log, name), getattr(short_run, name), err_msg=name)
     np.testing.assert_array_equal(log.start_pose, short_run.truth_pose[0])
+    assert not any(a.flags.writeable for a in (log.start_pose, *log.readings.values()))  # every array read-only
     log.imu_gyro.flags.writeable = True  # a copy of its own: what it writes there reaches no Run
     log.imu_gyro[:] = 99.0
     assert not np.any(short_run.imu_gyro == 99.0)
