@@ -140,6 +140,10 @@ def test_noise_free_submap_filters_reproduce_the_truth(quiet, name):
     err = pose_errors(quiet, est)
     assert np.abs(err.error).max() < 1e-6
     assert est.landmarks_in_state.max() < 8 + 10  # bounded by the submap size (plus one frame)
+    # per step, not a running maximum: a step whose frame joins a full submap counts it at its
+    # full size, and the next step's count starts again from the new, smaller submap
+    assert est.landmarks_in_state.max() >= 8
+    assert np.any(np.diff(est.landmarks_in_state) < 0)
     ids, pos, _ = est.landmark_ids, est.landmark_pos, est.landmark_cov
     np.testing.assert_allclose(pos, quiet.landmarks[ids], atol=1e-6)
     assert len(np.unique(ids)) == len(ids) == len(np.unique(quiet.cam_landmark))
