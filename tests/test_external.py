@@ -304,6 +304,12 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
                                  "            return [-1], np.zeros((1, 3)), np.eye(3)[None]\n"), "Mine",
      "landmarks() gave id -1; the Run's landmarks are 0 to 199"),
+    (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
+                                 "            return [200], np.zeros((1, 3)), np.eye(3)[None]\n"), "Mine",
+     "landmarks() gave id 200; the Run's landmarks are 0 to 199"),  # one past the last
+    (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
+                                 "            return [4, 4], np.zeros((2, 3)), np.stack([np.eye(3)] * 2)\n"), "Mine",
+     "landmarks() must return distinct integer ids"),
     (GOOD.replace("class Mine:", "class Mine:\n        rejected = -3"), "Mine",
      "its rejected is -3; it must be a count (an int, 0 to 2**62) (in the final read-out, after t = 30.000 s)"),
     (GOOD.replace("return np.zeros(6), np.eye(6)", "return np.zeros(6) * 1j, np.eye(6)"), "Mine", "real numbers"),
@@ -320,7 +326,8 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("class Mine:", "class Mine:\n        prepare = 3\n"), "Mine", "Mine.prepare is not a method"),
 ], ids=["no-file", "no-class", "no-method", "builtin-name", "bad-name", "bad-settings", "bad-pose", "bad-count",
         "huge-count", "settings-no-default", "settings-array", "settings-huge-int", "settings-colliding-keys",
-        "settings-lone-surrogate", "settings-too-deep", "bad-signature", "landmark-id", "bad-rejected", "complex-pose",
+        "settings-lone-surrogate", "settings-too-deep", "bad-signature", "landmark-id", "landmark-id-past-the-last",
+        "landmark-ids-repeated", "bad-rejected", "complex-pose",
         "reserved-name", "asymmetric-cov", "settings-undecorated", "period-unchecked-by-its-validate",
         "prepare-signature", "prepare-not-a-method"])
 def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):
