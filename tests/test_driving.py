@@ -1,6 +1,7 @@
 """Driving: the path follower, and attitude that comes from wheel contact."""
 
 import numpy as np
+import pytest
 
 from rover_testbed.sim.simulate import simulate
 
@@ -87,3 +88,19 @@ def test_a_physics_blowup_is_an_error_not_a_reset(capfd):
         simulate(scenario("traverse", duration_s=5.0), on_tick=kick)
     assert capfd.readouterr().out == ""  # MuJoCo's own print went into the error
     assert mujoco.get_mju_user_warning() is None  # its handler restored
+
+
+def test_the_follower_starts_from_rest_at_its_acceleration_limit():
+    """Speed ramps at max_accel from t = 0, however far behind the reference point the rover
+    is; later the along-path feedback may go up to 2.5 x the path speed."""
+    from rover_testbed.run import RoverGeometry
+    from rover_testbed.sim.controller import PathFollower
+    from rover_testbed.sim.paths import Path2D
+
+    path = Path2D(np.array([[0.0, 0.0], [100.0, 0.0]]), speed=0.5, loop=False)
+    follower = PathFollower(path, RoverGeometry(0.2, 0.8, 1.0, (0.0, 0.0, 0.5), 0.3))
+    for t in (0.0, 0.1, 0.5, 1.0):
+        v, w = follower.command(t, np.array([-2.0, 0.0]), 0.0)  # 2 m behind: the feedback asks for more
+        assert v == pytest.approx(follower.max_accel * t) and w == 0.0
+    v, _ = follower.command(20.0, np.array([0.0, 0.0]), 0.0)  # 10 m behind, long after the start
+    assert v == pytest.approx(2.5 * path.speed)
