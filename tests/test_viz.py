@@ -523,6 +523,12 @@ def test_the_figures_draw_the_estimates_data(short, tmp_path, monkeypatch):
             np.testing.assert_allclose(upper.get_ydata(), pe.sigma3[:, j] * scale)
             np.testing.assert_allclose(lower.get_ydata(), -pe.sigma3[:, j] * scale)
             assert np.ptp(error.get_ydata()) > 0  # not a flat line
+    # Fig. 13: horizontal position, height and yaw SDs, each from its own diagonal entries
+    sd = np.sqrt(np.diagonal(est.pose_cov, axis1=1, axis2=2))
+    for ax, want in zip(drawn["fig13_pose_sigma.png"].axes,
+                        (np.hypot(sd[:, 0], sd[:, 1]), sd[:, 2], np.degrees(sd[:, 5]))):
+        np.testing.assert_allclose(ax.lines[0].get_xdata(), est.t)
+        np.testing.assert_allclose(ax.lines[0].get_ydata(), want)
     added, in_state = drawn["fig14_features_in_state.png"].axes[0].lines[:2]
     np.testing.assert_array_equal(added.get_ydata(), est.features_added)
     np.testing.assert_array_equal(in_state.get_ydata(), est.landmarks_in_state)
