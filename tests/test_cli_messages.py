@@ -160,20 +160,33 @@ def test_workers_ignore_ctrl_c_and_the_parent_does_not():
     assert set(multiprocessing.active_children()) <= others  # stopped and reaped
 
 
-def _slow_first(i):
+def _last_first(folder, i):
+    """Work ``i``; the first piece finishes last: it waits until the others have left their
+    marks in ``folder`` (30 s at most), so the order does not hang on the clock."""
     import time
 
-    time.sleep(0.6 if i == 0 else 0.0)  # the first piece of work finishes last
+    if i == 0:
+        deadline = time.monotonic() + 30
+        while len(list(folder.iterdir())) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    else:
+        (folder / str(i)).touch()
     return i
 
 
-def test_ordered_work_comes_back_in_the_order_given_and_unordered_as_it_finishes():
+def test_ordered_work_comes_back_in_the_order_given_and_unordered_as_it_finishes(tmp_path):
     """table2 relies on ordered results (its per-seed rows are in seed order whatever the
     workers' speeds); a stress test's cases take them as they come."""
+    import functools
+
     from rover_testbed.pool import in_workers
 
-    assert list(in_workers(_slow_first, [0, 1, 2, 3], 2)) == [0, 1, 2, 3]
-    assert list(in_workers(_slow_first, [0, 1, 2, 3], 2, ordered=False))[-1] == 0
+    for name, ordered, want_last in (("ordered", True, 3), ("unordered", False, 0)):
+        folder = tmp_path / name
+        folder.mkdir()
+        got = list(in_workers(functools.partial(_last_first, folder), [0, 1, 2, 3], 2, ordered=ordered))
+        assert got[-1] == want_last and sorted(got) == [0, 1, 2, 3]
+        assert not ordered or got == [0, 1, 2, 3]
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG) is Linux's")
