@@ -408,18 +408,9 @@ def _check_path_keys(p: PathConfig) -> None:
     """Refuse a [path] key the chosen path kind would ignore (:data:`PATH_KEYS`)."""
     default = PathConfig()
     for name, used_by in PATH_KEYS.items():
-        if p.kind not in used_by and not _is_default(getattr(p, name), getattr(default, name)):
+        if p.kind not in used_by and getattr(p, name) != getattr(default, name):
             raise InputError(f"path.{name}: applies to a {' or '.join(used_by)} path only and has no effect on "
                              f"path.kind = '{p.kind}'; remove it")
-
-
-def _is_default(value, default) -> bool:
-    """Whether ``value`` equals ``default``; a value that does not compare (a numpy array
-    from the Python API) is not the default."""
-    try:
-        return bool(value == default)
-    except (TypeError, ValueError):
-        return False
 
 
 HEIGHTMAP_KEYS = {"size_m": ".png", "height_range_m": ".png", "resolution_m": ".npy"}  # key: the file it describes

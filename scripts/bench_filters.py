@@ -306,6 +306,14 @@ def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
                   f"NEES {np.median(nees):.1f} (median of {seeds} seeds)")
 
 
+def read_out_of(name: str) -> tuple[type, str]:
+    """``(class, "landmark_estimates")``: the final landmark read-out filter ``name`` runs,
+    for :func:`instrumented`; the outermost one only (a variant's may call its parent's)."""
+    from rover_testbed.slam import FILTERS
+
+    return next(c for c in FILTERS[name].__mro__ if "landmark_estimates" in vars(c)), "landmark_estimates"
+
+
 @contextlib.contextmanager
 def instrumented(funcs, exclusive: bool = False, before=None):
     """While active, every call of the functions ``funcs`` ((owner, attribute name) pairs)
@@ -356,18 +364,15 @@ def bench_breakdown(seed: int = 0):
                       (bodyfixed.BodyFixedSlam, "update_frame"), (ekf_core, "observe"),
                       (bodyfixed.BodyFixedSlam, "_compound"), (joining.GlobalMap, "join")],
     }
-    from rover_testbed.slam import FILTERS
-
     run = simulate(dataclasses.replace(load_scenario("paper"), seed=seed))
     for name, funcs in targets.items():
-        read_out = next(c for c in FILTERS[name].__mro__ if "landmark_estimates" in vars(c))
         at_read_out = {}  # spent and calls as the final read-out begins
 
         def before(kernel, args, kwargs):
             if kernel == "landmark_estimates" and not at_read_out:
                 at_read_out.update(spent=dict(spent), calls=dict(calls))
 
-        with instrumented(funcs + [(read_out, "landmark_estimates")], before=before) as (spent, calls):
+        with instrumented(funcs + [read_out_of(name)], before=before) as (spent, calls):
             run_filter(run, name)  # warm-up
             spent.clear()
             calls.clear()

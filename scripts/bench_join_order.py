@@ -31,7 +31,7 @@ import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
 import numpy as np
 from bench_arithmetic import KERNELS, READ_OUT, count
 from bench_common import Parser, positive_int, run_main
-from bench_filters import instrumented
+from bench_filters import instrumented, read_out_of
 
 from rover_testbed.config import load_scenario
 from rover_testbed.geometry import compose_gaussian
@@ -125,11 +125,9 @@ def best_wall_and_joins(run, name: str, repeat: int) -> tuple[float, float]:
     """``(wall, joins)`` of the fastest of ``repeat`` runs of filter ``name`` (s): its wall
     time with its final read-out's, and the time that same run spent in joins (the
     read-out's too), so that ``wall - joins`` is one run's time without them."""
-    # the outermost read-out only: a variant's may call its parent's
-    owner = next(c for c in FILTERS[name].__mro__ if "landmark_estimates" in vars(c))
     best = (np.inf, 0.0)
     for _ in range(repeat):
-        with instrumented([(owner, "landmark_estimates"), (GlobalMap, "join")]) as (spent, _):
+        with instrumented([read_out_of(name), (GlobalMap, "join")]) as (spent, _):
             wall = run_filter(run, name).wall_time + spent.get("landmark_estimates", 0.0)
         best = min(best, (wall, spent.get("join", 0.0)))
     return best
