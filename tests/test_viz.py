@@ -97,6 +97,17 @@ def viewer_that_never_reads():
         server.close()
 
 
+def ends_within(proc: subprocess.Popen, seconds: float):
+    """``(stdout, stderr)`` of ``proc`` once it ends; if it has not ended after ``seconds``
+    (a hang, e.g. waiting on a stalled viewer) it is killed and the test fails."""
+    try:
+        return proc.communicate(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"the command did not end within {seconds} s: {proc.args[3:]}")
+
+
 # -- the recording ---------------------------------------------------------------------------
 
 def test_a_diverged_filter_is_said_so_and_the_nees_bounds_come_once(short, tmp_path):
@@ -313,14 +324,36 @@ def test_live_logger_while_simulating(tmp_path):
 
 # -- viewers: fail fast, never hang ------------------------------------------------------------
 
-def test_connect_to_unreachable_viewer_fails_fast(short):
+def bounded_viewer_calls(monkeypatch):
+    """What can wait on a viewer, watched: the probes' timeouts (s) are recorded, and
+    opening a stream to a viewer or starting one fails the test. Returns the timeouts."""
+    probes: list = []
+    real_probe = vv._probe
+
+    def probe(host, port, timeout):
+        probes.append(timeout)
+        return real_probe(host, port, timeout)
+
+    def never(*args, **kwargs):
+        raise AssertionError("a viewer's stream was opened or a viewer started")
+
+    monkeypatch.setattr(vv, "_probe", probe)
+    monkeypatch.setattr(vv.rr, "GrpcSink", never)
+    monkeypatch.setattr(vv.subprocess, "Popen", never)
+    return probes
+
+
+def test_connect_to_unreachable_viewer_fails_fast(short, monkeypatch):
+    """Refused before any stream opens (which could wait on the viewer), after one probe
+    of at most a second; a URL that names no viewer without any probe."""
     run, est = short
-    t0 = time.monotonic()
+    probes = bounded_viewer_calls(monkeypatch)
     with pytest.raises(InputError, match="no Rerun viewer answers"):
         record(run, [est], connect_url=f"rerun+http://127.0.0.1:{free_port()}/proxy")
+    assert len(probes) == 1 and 0 < probes[0] <= 1.0
     with pytest.raises(InputError, match="not a viewer URL"):
         record(run, [est], connect_url="ftp://somewhere")
-    assert time.monotonic() - t0 < 5.0
+    assert len(probes) == 1
 
 
 def test_an_ipv6_viewer_url_keeps_its_brackets():
@@ -344,13 +377,14 @@ def test_spawn_without_display_or_binary_fails_fast(short, monkeypatch):
     run, _ = short
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    t0 = time.monotonic()
-    with pytest.raises(InputError, match="--spawn"):
+    probes = bounded_viewer_calls(monkeypatch)  # refused before a viewer starts
+    monkeypatch.setattr(vv, "viewer_executable", lambda: "/usr/bin/rerun")
+    with pytest.raises(InputError, match="--spawn: no display"):
         record(run, [], spawn=True, port=free_port())
     monkeypatch.setattr(vv, "viewer_executable", lambda: None)
     with pytest.raises(InputError, match="not on PATH"):
         record(run, [], spawn=True, port=free_port())
-    assert time.monotonic() - t0 < 5.0
+    assert len(probes) == 2 and max(probes) <= 1.0  # whether one already listens on the port
 
 
 def test_a_live_stream_sends_the_true_pose_once(tmp_path):
@@ -648,16 +682,16 @@ def test_a_viewer_that_takes_the_connection_but_not_the_data(short, tmp_path):
     code = ("import sys; import rover_testbed.viz.viewer as v; v.VIEWER_FLUSH_TIMEOUT_S = 1.0; "
             "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
     with viewer_that_never_reads() as (port, _):
-        t0 = time.monotonic()
-        proc = subprocess.run([sys.executable, "-c", code, "view", str(tmp_path / "run.npz"), "--connect",
-                               f"rerun+http://127.0.0.1:{port}/proxy", "--rrd", str(tmp_path / "v.rrd")],
-                              capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and time.monotonic() - t0 < 30
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("rover-testbed:")]
+        proc = subprocess.Popen([sys.executable, "-c", code, "view", str(tmp_path / "run.npz"), "--connect",
+                                 f"rerun+http://127.0.0.1:{port}/proxy", "--rrd", str(tmp_path / "v.rrd")],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        out, err = ends_within(proc, 60)  # not the flush timeout's wait without end
+    assert proc.returncode == 2
+    lines = [ln for ln in err.splitlines() if ln.startswith("rover-testbed:")]
     # the flush may time out, or pass with the data in the socket and the close then wait
     assert len(lines) == 1 and ("streaming failed" in lines[0] or "does not answer" in lines[0])
     assert "saved to" in lines[0]
-    assert proc.stdout.splitlines()[-1] == f"wrote {tmp_path / 'v.rrd'}"  # as without a viewer
+    assert out.splitlines()[-1] == f"wrote {tmp_path / 'v.rrd'}"  # as without a viewer
     assert (tmp_path / "v.rrd").stat().st_size > 100_000
     assert not list(tmp_path.glob(".v.rrd.*"))
 
@@ -699,18 +733,20 @@ def test_a_viewer_url_names_a_port_and_an_endpoint_rerun_takes():
 def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
     """With a viewer's stream open, rerun-sdk would wait for the viewer when the stream is
     freed: an error, Ctrl-C or SIGTERM must still end the command with its one line."""
-    no_memory = ("import os, sys; real = os.sysconf; "
-                 "os.sysconf = lambda n: 10 if n == 'SC_PHYS_PAGES' else real(n); "
-                 "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))")
-    run = [sys.executable, "-m", "rover_testbed.cli", "run", "--filters", "ekf", "--quiet", "--connect"]
+    # the viewer's flush wait made far longer than the test waits: waiting on the viewer
+    # at all fails the test (ends_within), however busy the machine
+    patient = "import rover_testbed.viz.viewer as v; v.VIEWER_FLUSH_TIMEOUT_S = 1e4; "
+    cli = "from rover_testbed.cli import main; sys.exit(main(sys.argv[1:]))"
+    no_memory = ("import os, sys; real = os.sysconf; os.sysconf = lambda n: 10 if n == 'SC_PHYS_PAGES' else real(n); "
+                 + patient + cli)
+    run = [sys.executable, "-c", "import sys; " + patient + cli, "run", "--filters", "ekf", "--quiet", "--connect"]
     with viewer_that_never_reads() as (port, held):
         run.append(f"127.0.0.1:{port}")
         proc = subprocess.Popen([sys.executable, "-c", no_memory] + run[3:] + ["--duration", "3"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert proc.stdout.readline().startswith("simulated 3.0 s")  # streamed: the error comes next
-        t0 = time.monotonic()  # from here, not from the start: imports take long on a busy machine
-        _, err = proc.communicate(timeout=60)
-        assert proc.returncode == 2 and time.monotonic() - t0 < 5, err  # not the viewer's 15 s flush wait
+        _, err = ends_within(proc, 60)
+        assert proc.returncode == 2, err
         assert err.strip().count("\n") == 0 and "GiB for the covariance" in err
         for sig, code, line in ((signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")):
             connected = len(held)
@@ -721,9 +757,8 @@ def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
                 time.sleep(0.05)
             time.sleep(0.5)  # simulating, streaming to the viewer
             p.send_signal(sig)
-            t0 = time.monotonic()
-            _, err = p.communicate(timeout=30)
-            assert p.returncode == code and time.monotonic() - t0 < 5, err
+            _, err = ends_within(p, 60)
+            assert p.returncode == code, err
             assert err.strip() == f"rover-testbed: {line}"
 
 
