@@ -3,8 +3,11 @@ files of the wrong kind named as such, scenario errors that name their file, str
 lists and counts, the terrain export seeded as the scenario, filter progress bars, and
 table2's workers deaf to Ctrl-C."""
 
+import errno
+import io
 import os
 import signal
+import subprocess
 import sys
 
 import numpy as np
@@ -363,3 +366,47 @@ def test_a_ctrl_c_that_lands_in_a_del_is_not_lost(monkeypatch, capsys):
     assert sys.unraisablehook == passed_on.append  # restored
     monkeypatch.setattr(cli, "cmd_scenarios", lambda args: Freed(ValueError("again")))
     assert main(["scenarios"]) == 0  # the interrupt is not kept for the next command
+
+
+class _FailingStdout(io.StringIO):
+    """A stdout whose writes fail with ``error`` after the first ``good`` characters."""
+
+    def __init__(self, error: OSError, good: int = 0):
+        super().__init__()
+        self.error, self.good = error, good
+
+    def write(self, text):
+        if self.tell() + len(text) > self.good:
+            raise self.error
+        return super().write(text)
+
+
+@pytest.mark.parametrize("error, code", [(BrokenPipeError(errno.EPIPE, "Broken pipe"), 0),
+                                         (OSError(errno.ENOSPC, "No space left on device"), 2)])
+def test_output_that_cannot_be_written_does_not_stop_the_files(files, tmp_path, monkeypatch, capsys, error, code):
+    """`slam ... | head -1`, or a full device on stdout: every file asked for is still
+    written. A reader that went away is its own business (the command's exit status); another
+    write failure is one line on stderr and exit 2."""
+    outs = [tmp_path / "e.npz", tmp_path / "r.json"]
+    monkeypatch.setattr(sys, "stdout", _FailingStdout(error, good=10))
+    rc = main(["slam", str(files["run"]), "--quiet", "--out", str(outs[0]), "--report", str(outs[1])])
+    err = capsys.readouterr().err.strip()
+    assert rc == code and all(p.is_file() and p.stat().st_size > 100 for p in outs)
+    if code == 0:
+        assert err == ""
+    else:
+        assert err == ("rover-testbed: error: could not write to standard output (No space left on device); "
+                       "the files asked for were written")
+
+
+def test_a_reader_that_leaves_at_once(files, tmp_path):
+    """A real pipe closed before the command writes: no traceback and no "Exception
+    ignored" at exit, the files written, exit status 0."""
+    outs = [tmp_path / "e.npz", tmp_path / "r.json"]
+    proc = subprocess.Popen([sys.executable, "-m", "rover_testbed.cli", "slam", str(files["run"]), "--quiet",
+                             "--out", str(outs[0]), "--report", str(outs[1])],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()  # the reader gone
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 0 and err == ""
+    assert all(p.is_file() and p.stat().st_size > 100 for p in outs)

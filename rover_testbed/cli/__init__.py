@@ -247,7 +247,59 @@ def _resumes(args) -> str:
     return ""
 
 
+class _GuardedStdout:
+    """``sys.stdout`` for the length of a command: a failed write (the reader gone, as with
+    ``| head``; a full device) does not stop the command, which still writes the files it
+    was asked for; the rest of the output goes to ``os.devnull`` and ``lost`` holds the
+    error. Everything else is the real stream's."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.lost: OSError | None = None
+
+    def _lose(self, exc: OSError) -> None:
+        import os
+
+        self.lost = exc
+        with contextlib.suppress(AttributeError, ValueError, OSError):  # a stream without a file (a test's)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self.inner.fileno())  # what it still buffers goes there
+
+    def write(self, text: str) -> int:
+        if self.lost is None:
+            try:
+                return self.inner.write(text)
+            except OSError as exc:
+                self._lose(exc)
+        return len(text)
+
+    def flush(self) -> None:
+        if self.lost is None:
+            try:
+                self.inner.flush()
+            except OSError as exc:
+                self._lose(exc)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
 def _main(argv) -> int:
+    """Run a command with :class:`_GuardedStdout`: a reader that went away is its business
+    (the exit status is the command's own); another failure to write the output is said on
+    stderr, after the command, with exit status 2."""
+    out = sys.stdout = _GuardedStdout(sys.stdout)
+    try:
+        code = _command(argv)
+        out.flush()
+    finally:
+        sys.stdout = out.inner
+    if out.lost is not None and not isinstance(out.lost, BrokenPipeError) and code == 0:
+        return _leave(2, f"error: could not write to standard output ({out.lost.strerror or out.lost}); "
+                         "the files asked for were written")
+    return code
+
+
+def _command(argv) -> int:
     args = None
     try:
         parser = build_parser()
@@ -270,11 +322,6 @@ def _main(argv) -> int:
     except UserFilterFailed as exc:  # a bug in the user's filter: its traceback, then the line
         print(exc.trace, end="", file=sys.stderr)
         return _leave(2, f"error: {exc}")
-    except BrokenPipeError:  # the reader of our output went away (`| head`): not an error of ours
-        import os
-
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return _leave(1, "")
     except OSError as exc:  # a file the checks up front could not foresee (a full disk, a vanished folder)
         where = f"'{exc.filename}': " if exc.filename else ""
         return _leave(2, f"error: {where}{exc.strerror or exc}")
