@@ -10,10 +10,12 @@ import pytest
 
 from rover_testbed import terrain
 from rover_testbed.cli import main
+from rover_testbed.config import validate
 from rover_testbed.errors import InputError
 from rover_testbed.npzfile import write_npz
 from rover_testbed.run import load_run
 
+from conftest import scenario
 from test_cli import _fails, _scenario_file
 
 
@@ -96,11 +98,33 @@ def _simulate_fails(capsys, tmp_path, body, match):
     (["--duration", "inf"], "error: --duration: "),
     (["--duration", "1e9"], "error: --duration: "),
     (["--landmarks", "99999999999999"], "error: --landmarks: must be within 0 to 100000"),
+    # the simulation steps whole 50 ms ticks: a duration between two is refused, not rounded unsaid
+    (["--duration", "1.13"], "error: --duration: 1.13 s is not a whole number of IMU ticks (0.05 s at 20 Hz); "
+                             "use 1.1 or 1.15"),
 ])
 def test_numbers_out_of_range(capsys, tmp_path, argv, match):
     """Named by the option typed, not the scenario field it sets."""
     out = tmp_path / "r.npz"
     _fails(capsys, ["simulate", "--quiet", "--out", str(out)] + argv, out, match)
+
+
+def test_a_duration_of_whole_ticks_is_taken_as_given(capsys, tmp_path):
+    """At the scenario's IMU rate: 1.37 s is 137 ticks at 100 Hz, not a whole number at
+    20 Hz; 1.15 s is 23 at 20 Hz, and the summary says the duration simulated."""
+    s = scenario(duration_s=1.37)
+    with pytest.raises(InputError, match="use 1.35 or 1.4"):
+        validate(s)
+    s.imu.rate_hz = s.encoders.rate_hz = 100.0
+    s.camera.rate_hz = 1.0
+    validate(s)  # no error
+    out = tmp_path / "r.npz"
+    assert main(["simulate", "--duration", "1.15", "--quiet", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.startswith("simulated 1.15 s, ")
+    assert load_run(out).imu_t[-1] == pytest.approx(1.15)
+    bad = tmp_path / "d.toml"
+    bad.write_text("duration_s = 2.01\n")
+    _fails(capsys, ["simulate", "--scenario", str(bad), "--out", str(out)], out,
+           "d.toml: duration_s: 2.01 s is not a whole number of IMU ticks (0.05 s at 20 Hz); use 2 or 2.05")
 
 
 @pytest.mark.parametrize("body, match", [
@@ -432,7 +456,9 @@ def test_a_scenario_name_with_a_newline_survives_the_report(tmp_path):
 
 
 def test_terrain_and_table2_check_their_seeds(capsys, tmp_path):
-    _fails(capsys, ["terrain", "flat", "--out", str(tmp_path / "t.npy"), "--world-seed", "-1"], None, "world_seed")
+    out = tmp_path / "t.npy"  # named by the option typed, as simulate names it
+    assert _fails(capsys, ["terrain", "flat", "--out", str(out), "--world-seed", "-1"], out) == \
+        "rover-testbed: error: --world-seed: must be within 0 to 2^63 - 1, got -1"
     _fails(capsys, ["table2", "--seeds", "2", "--seed", str(2**63 - 1), "--out", str(tmp_path / "t")], None, "2^63")
 
 
@@ -788,7 +814,7 @@ def test_outputs_may_not_overwrite_the_scenario_or_its_heightmap(capsys, tmp_pat
 
 def test_the_period_is_checked_against_the_run_before_it_is_saved(capsys, tmp_path):
     keep = tmp_path / "keep.npz"
-    _fails(capsys, ["run", "--duration", "1.02", "--set", "ekf.period=1.01", "--filters", "ekf", "--quiet",
+    _fails(capsys, ["run", "--duration", "1", "--set", "ekf.period=1.01", "--filters", "ekf", "--quiet",
                     "--save-run", str(keep)], keep, "period")
 
 
@@ -826,7 +852,7 @@ def test_a_saved_run_loads_whatever_the_current_ranges(files, tmp_path):
     from rover_testbed.config import load_scenario
 
     s = load_scenario("paper")
-    s.duration_s = 0.5  # below today's 1 s minimum: a Run saved by an earlier version
+    s.duration_s = 0.52  # below today's 1 s minimum, between two ticks: a Run saved by an earlier version
     old = _rewrite_run(files["run"], tmp_path / "old.npz", meta={"scenario_toml": s.to_toml()})
     assert load_run(old).seed == 0
 

@@ -594,6 +594,10 @@ def test_coinciding_filters_both_show_and_a_folder_holds_one_set(short, tmp_path
             rgb = np.array([int(FILTER_COLORS[i][k:k + 2], 16) for k in (1, 3, 5)])
             assert (np.abs(px - rgb).sum(axis=2) < 40).sum() > 100, (name, i)  # both colours drawn, not hidden
     (out / "notes.png").write_bytes(b"mine")
+    # a user's files with a figure's name: not written here, so they stay
+    (out / "fig07_position_error_notes.png").write_bytes(b"mine")
+    with Image.open(out / "fig07_position_error_twin.png") as im:  # a PNG of another program's
+        im.save(out / "fig08_attitude_error_sketch.png")
     from rover_testbed.viz.figures import remove_stale_figures
 
     written = write_figures(run, [est], out)
@@ -601,6 +605,8 @@ def test_coinciding_filters_both_show_and_a_folder_holds_one_set(short, tmp_path
     assert [p.name for p in remove_stale_figures(out, written)] == [
         "fig06_map_twin.png", "fig07_position_error_twin.png", "fig08_attitude_error_twin.png"]
     assert not list(out.glob("*twin*")) and (out / "notes.png").read_bytes() == b"mine"
+    assert (out / "fig07_position_error_notes.png").read_bytes() == b"mine"
+    assert (out / "fig08_attitude_error_sketch.png").is_file()
 
 
 def test_a_full_disk_leaves_the_old_figure_set_whole(short, tmp_path, monkeypatch):

@@ -30,7 +30,7 @@ def use_terrain_preset(s, preset: str) -> None:
 
 
 def load_scenario_args(args):
-    from ..config import load_scenario, validate
+    from ..config import load_scenario
 
     s = load_scenario(args.scenario)
     if getattr(args, "terrain", None) is not None:
@@ -45,6 +45,14 @@ def load_scenario_args(args):
         s.landmarks.count = args.landmarks
     if getattr(args, "no_noise", False):
         s = s.without_noise()
+    return validated(s, args)
+
+
+def validated(s, args):
+    """``s`` validated, where a scenario option (``args``) made it wrong: that option named
+    as typed (``--duration: ...``)."""
+    from ..config import validate
+
     try:
         return validate(s)
     except InputError as exc:  # the scenario file was valid: an option made it wrong, named as typed

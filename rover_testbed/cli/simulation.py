@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from .options import (check_distinct, check_out, load_scenario_args, naming_the_scenario, scenario_inputs,
-                      use_terrain_preset)
+                      use_terrain_preset, validated)
 
 
 def simulate_timed(args, s):
@@ -25,7 +25,7 @@ def print_sim_summary(run, wall):
     f = run_facts(run)
     hidden = run.extra.get("readings_occluded")
     hidden = f" (the terrain hid {hidden} more)" if isinstance(hidden, int) else ""  # not in older Runs
-    print(f"simulated {run.duration:.1f} s, drove {f['distance_m']:.1f} m, {f['camera_frames']} camera frames, "
+    print(f"simulated {round(run.duration, 6)!r} s, drove {f['distance_m']:.1f} m, {f['camera_frames']} camera frames, "
           f"{f['readings']} readings{hidden}, {f['landmarks_seen']}/{len(run.landmarks)} landmarks seen, "
           f"{run.duration / wall:.0f}x real time ({wall:.2f} s wall)")
 
@@ -94,8 +94,9 @@ def cmd_terrain(args):
     use_terrain_preset(s, args.preset)
     if args.world_seed is not None:
         s.world_seed = args.world_seed
+        validated(s, args)  # a --world-seed out of range named as typed
     with naming_the_scenario(args):
-        world = build_world(s)  # validates s (the --world-seed too)
+        world = build_world(s)
     export_terrain(world.terrain, out)
     hm = world.terrain
     print(f"wrote {out}: {hm.shape[1]} x {hm.shape[0]} grid at {hm.resolution} m, "

@@ -74,7 +74,7 @@ def _save(fig, path: Path):
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
+    fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": WRITER})  # ours: remove_stale_figures
     return path, buf.getvalue()
 
 
@@ -90,6 +90,7 @@ def _check(estimates_list) -> list:
 
 
 PER_FILTER = ("fig06_map_*.png", "fig07_position_error_*.png", "fig08_attitude_error_*.png")
+WRITER = "rover-testbed figures"  # the PNG's Software text: a figure of ours
 
 
 def write_figures(run, estimates_list, out_dir) -> list[Path]:
@@ -126,12 +127,25 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
 def remove_stale_figures(out_dir, written) -> list[Path]:
     """Remove the per-filter figures in ``out_dir`` that are not among ``written`` (an
     earlier call's, of filters not in this one), so the folder holds one set; returns
-    them."""
+    them. Only figures this module wrote go (their PNG says so): a file of the user's with
+    a figure's name, or one written by a version before that mark, stays."""
     keep = {Path(p) for p in written}
-    stale = sorted(p for pattern in PER_FILTER for p in Path(out_dir).glob(pattern) if p not in keep and p.is_file())
+    stale = sorted(p for pattern in PER_FILTER for p in Path(out_dir).glob(pattern)
+                   if p not in keep and p.is_file() and _written_here(p))
     for p in stale:
         p.unlink()
     return stale
+
+
+def _written_here(path: Path) -> bool:
+    """Whether ``path`` is a PNG that :func:`write_figures` wrote (its Software text)."""
+    from PIL import Image, UnidentifiedImageError  # matplotlib's own dependency
+
+    try:
+        with Image.open(path) as im:
+            return im.format == "PNG" and im.info.get("Software") == WRITER
+    except (OSError, UnidentifiedImageError, ValueError):  # not an image, or unreadable: not ours
+        return False
 
 
 def _subtitle(run) -> str:
