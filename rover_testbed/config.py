@@ -117,7 +117,7 @@ class CameraConfig:
 @dataclass
 class Scenario:
     name: str = "paper"
-    description: str = "The paper's experiment: one 400 s circle on gentle terrain, 200 landmarks."
+    description: str = ""  # a preset says what it is; a file of yours that does not, nothing
     seed: int = 0
     world_seed: int = 0
     duration_s: float = 400.0
@@ -436,16 +436,19 @@ def _check_heightmap_keys(t: TerrainConfig) -> None:
                              f"remove it{own}")
 
 
-def parse_scenario(text: str, where: str, check: bool = True) -> Scenario:
+def parse_scenario(text: str, where: str, check: bool = True, name: str | None = None) -> Scenario:
     """Scenario from TOML text; ``where`` names the source in error messages. ``check``:
     also :func:`validate` the ranges (off to read back a saved Run's scenario, which was
-    valid when it was made: the ranges may have changed since)."""
+    valid when it was made: the ranges may have changed since). ``name``: the scenario's
+    name where the text gives none (else the default's, "paper")."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{where}: not valid TOML ({exc})") from None
     except RecursionError:  # thousands of nested brackets
         raise InputError(f"{where}: not a scenario (its values are nested too deeply to read)") from None
+    if name is not None and isinstance(data, dict):
+        data.setdefault("name", name)
     try:
         scenario = _build(Scenario, data, "")
     except InputError as exc:
@@ -485,7 +488,7 @@ def load_scenario(name_or_file: str) -> Scenario:
         text = path.read_text(encoding="utf-8")  # TOML is UTF-8, whatever the locale
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read scenario ({exc})") from None
-    scenario = parse_scenario(text, str(path))
+    scenario = parse_scenario(text, str(path), name=path.stem)  # a file that names none: by its file's name
     if scenario.terrain.heightmap and not Path(scenario.terrain.heightmap).is_absolute():
         scenario.terrain.heightmap = str(resolved(path.parent / scenario.terrain.heightmap))
     return scenario

@@ -58,6 +58,22 @@ def test_scenarios_lists_presets(capsys):
     assert "(default)" in out
 
 
+def test_a_scenario_file_that_names_nothing_is_not_the_papers(tmp_path):
+    """Without ``name`` and ``description`` a file is named by its file name and describes
+    nothing (it had taken the paper preset's name and words); one that names itself keeps
+    its name."""
+    from rover_testbed.config import load_scenario
+
+    plain = tmp_path / "mine.toml"
+    plain.write_text("duration_s = 200.0\n[landmarks]\ncount = 300\n")
+    s = load_scenario(plain)
+    assert (s.name, s.description) == ("mine", "")
+    assert load_scenario("paper").description.startswith("The paper's experiment")
+    named = tmp_path / "other.toml"
+    named.write_text('name = "hill"\ndescription = "a hill"\n')
+    assert (load_scenario(named).name, load_scenario(named).description) == ("hill", "a hill")
+
+
 def test_export_truth_tum(small_run, tmp_path):
     out = tmp_path / "truth.tum"
     assert main(["export", str(small_run), "--truth", "--format", "tum", "--out", str(out)]) == 0
