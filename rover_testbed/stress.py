@@ -107,6 +107,14 @@ _RELEASE_WORDS = {"mujoco": ("MuJoCo", "another MuJoCo release simulates other t
 _CASE_NAME = re.compile(r"seed_(0|[1-9][0-9]*)\.json")  # one name per seed: no leading zeros
 
 
+def filter_order(filters) -> list[str]:
+    """One order for the same filters, so that ``--filters bodyfixed,ekf`` joins ``--filters
+    ekf,bodyfixed`` (a case runs each filter alone on its Run) and says so in the same
+    words: the built-in ones as listed, then the user's by name."""
+    rank = {name: i for i, name in enumerate(FILTER_NAMES)}
+    return sorted(filters, key=lambda name: (rank.get(name, len(rank)), name))
+
+
 def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = False,
               reproduce: str | None = None) -> dict:
     """What a stress test's cases are of, JSON-able, with its ``id`` (a hash of what
@@ -115,10 +123,7 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
     a command that redoes one case once `` --seed N`` (and with new worlds
     `` --world-seed N``) is appended; None: the report gives none."""
     base = dataclasses.replace(scenario, seed=0, world_seed=0 if new_worlds else scenario.world_seed)
-    # one order for the same filters, so that --filters bodyfixed,ekf joins --filters ekf,bodyfixed
-    # (a case runs each filter alone on its Run): the built-in ones as listed, then the user's by name
-    rank = {name: i for i, name in enumerate(FILTER_NAMES)}
-    filters = sorted(filters, key=lambda name: (rank.get(name, len(rank)), name))
+    filters = filter_order(filters)
     plan = {
         "scenario": scenario.name,
         "duration_s": scenario.duration_s,
@@ -878,4 +883,4 @@ def write_report(folder, plan: dict | None = None, need_cases: bool = False) -> 
 
 
 __all__ = ["make_plan", "plan_id", "run_case", "stress", "write_report", "make_report", "to_markdown", "read_cases",
-           "read_plan", "claim_folder", "case_path", "spread", "extent", "reproduce_command"]
+           "read_plan", "claim_folder", "filter_order", "case_path", "spread", "extent", "reproduce_command"]

@@ -778,10 +778,13 @@ def test_the_same_filters_in_another_order_are_the_same_stress_test(tmp_path, ca
     filter alone on its Run, so the order changes no result; the plan keeps one order."""
     folder = tmp_path / "order"
     assert main(["stress", "--seeds", "1", "--filters", "submap,ekf", "--out", str(folder), *SHORT]) == 0
-    assert json.loads((folder / "plan.json").read_text())["filters"] == ["ekf", "submap"]
+    plan = json.loads((folder / "plan.json").read_text())
+    assert plan["filters"] == ["ekf", "submap"] and "--filters ekf,submap" in plan["reproduce"]  # said alike
+    report = (folder / "stress.json").read_bytes()
     capsys.readouterr()
     assert main(["stress", "--seeds", "1", "--filters", "ekf,submap", "--out", str(folder), *SHORT]) == 0
     assert "ran 0 cases, 1 already done" in capsys.readouterr().out
+    assert json.loads((folder / "plan.json").read_text()) == plan and (folder / "stress.json").read_bytes() == report
 
 
 def test_a_case_whose_file_appeared_meanwhile_is_not_run_again(tmp_path):

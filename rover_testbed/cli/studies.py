@@ -75,7 +75,7 @@ def _reproduce_prefix(args, names, settings_items) -> str:
 def cmd_stress(args):
     from ..pool import default_jobs
     from ..slam.external import registered_spec
-    from ..stress import ASKED, PLAN_FILE, REPORT_FILES, make_plan, stress, write_report
+    from ..stress import ASKED, PLAN_FILE, REPORT_FILES, filter_order, make_plan, stress, write_report
 
     check_out(args.out, "--out", folder=True)
     if args.report_only:
@@ -109,7 +109,7 @@ def cmd_stress(args):
     if args.keep_going and not any(registered_spec(n) for n in names):
         print("note: --keep-going changes nothing here: it is for filters of your own (FILE.py:Class); a built-in "
               "filter's failure in a case is that case's result already", file=sys.stderr)
-    plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, names, args.set))
+    plan = make_plan(s, names, settings, args.new_worlds, _reproduce_prefix(args, filter_order(names), args.set))
     # a case that fails to simulate is a result, reported: the errors that stop this are the folder's, named by it
     result = stress(s, plan, seeds, args.out, jobs=jobs, shard=shard, progress=not args.quiet,
                     keep_going=args.keep_going)
