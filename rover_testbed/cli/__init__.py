@@ -262,7 +262,12 @@ class _GuardedStdout:
 
         self.lost = exc
         with contextlib.suppress(AttributeError, ValueError, OSError):  # a stream without a file (a test's)
-            os.dup2(os.open(os.devnull, os.O_WRONLY), self.inner.fileno())  # what it still buffers goes there
+            target = self.inner.fileno()
+            null = os.open(os.devnull, os.O_WRONLY)
+            try:
+                os.dup2(null, target)  # what the stream still buffers goes there, at exit too
+            finally:
+                os.close(null)
 
     def write(self, text: str) -> int:
         if self.lost is None:
