@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from rover_testbed import stress as stress_mod
+from rover_testbed import stress_report
 from rover_testbed.cli import main
 from rover_testbed.config import load_scenario
 from rover_testbed.errors import InputError
+from rover_testbed.table2 import format_number
 
 from test_cli import _fails
 
@@ -264,7 +266,7 @@ def test_position_and_attitude_nees_are_reported_and_cases_from_before_them_stil
     row = next(line for line in md.splitlines() if line.startswith("| mean position NEES of a run (3 expected)"))
     cases = [json.loads(p.read_text()) for p in (whole / "cases").glob("seed_*.json")]
     median = np.median([c["filters"]["ekf"]["nees_position_mean"] for c in cases])
-    assert row.split(" | ")[1].startswith(stress_mod.format_number(median) + " / "), row
+    assert row.split(" | ")[1].startswith(format_number(median) + " / "), row
     old = shutil.copytree(whole, tmp_path / "old")
     for path in (old / "cases").glob("seed_*.json"):
         case = json.loads(path.read_text())
@@ -494,18 +496,16 @@ def test_a_folder_that_cannot_take_cases_is_refused_before_any_work(tmp_path, ca
 
 
 def test_report_numbers_have_no_exponent_where_a_reader_would_not_expect_one():
-    from rover_testbed.table2 import format_number
-
     assert [format_number(v) for v in (3811.4, 999.7, -999.7, 12.345, 0.05123, None)] == \
         ["3811", "1000", "-1000", "12.3", "0.0512", "-"]
     assert format_number(10150.0, 4) == "10150" and format_number(1121, 4) == "1121"  # Table 2's counts
 
 
 def test_spreads_and_the_worst_axis():
-    assert stress_mod.spread(list(range(1, 12))) == {"median": 6.0, "p90": 10.0, "worst": 11.0}
-    assert stress_mod.spread([None, 2.0]) == {"median": 2.0, "p90": 2.0, "worst": 2.0}
-    assert stress_mod.extent([3.0, 1.0, 2.0]) == {"min": 1.0, "median": 2.0, "max": 3.0}
-    assert stress_mod._score({"attitude_error_max_deg": [0.1, 0.5, 0.2]}, "attitude_error_max_deg") == 0.5
+    assert stress_report.spread(list(range(1, 12))) == {"median": 6.0, "p90": 10.0, "worst": 11.0}
+    assert stress_report.spread([None, 2.0]) == {"median": 2.0, "p90": 2.0, "worst": 2.0}
+    assert stress_report.extent([3.0, 1.0, 2.0]) == {"min": 1.0, "median": 2.0, "max": 3.0}
+    assert stress_report._score({"attitude_error_max_deg": [0.1, 0.5, 0.2]}, "attitude_error_max_deg") == 0.5
 
 
 def test_the_figure_counts_a_diverged_run_as_beyond_every_value():
