@@ -425,7 +425,7 @@ def test_a_package_beside_it_is_part_of_its_code_and_runs_from_the_bytes_hashed(
     """``from mylib.gain import SCALE`` with ``mylib/`` beside the file: every module of the
     package is hashed (an edit deep in it changes the filter's hash and is run), relative
     imports inside it work, and a folder without ``__init__.py`` is not part of it."""
-    from rover_testbed.slam.external import _siblings
+    from rover_testbed.slam.user_code import _siblings
 
     folder = tmp_path / "pk"
     (folder / "mylib_pk" / "inner").mkdir(parents=True)
@@ -471,7 +471,7 @@ def test_a_module_two_filters_share_is_read_fresh_and_hashed_alike(short_run, tm
     each load runs the module's bytes as they are now (an edit between the two loads is
     seen by the second, and by the first when next named), and each filter's hash is the
     same whichever was loaded first."""
-    from rover_testbed.slam.external import _siblings
+    from rover_testbed.slam.user_code import _siblings
 
     folder = tmp_path / "shared"
     folder.mkdir()
@@ -950,7 +950,7 @@ def test_the_packages_a_filter_imports_are_the_installed_ones_it_names():
     the modules beside it, nor a name no installed distribution provides."""
     from importlib.metadata import version
 
-    from rover_testbed.slam.external import imported_packages
+    from rover_testbed.slam.user_code import imported_packages
 
     source = b"import os, json\nimport numpy as np\nfrom scipy.linalg import cho_factor\nimport helper\n" \
              b"from rover_testbed.geometry import compose\nimport not_a_package_anywhere\nfrom . import rel\n"

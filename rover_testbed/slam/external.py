@@ -65,7 +65,7 @@ while it loads, as for a script, so it can import modules beside it (by their ba
 a name the process already holds from another file is that one); those it imports are
 hashed with it (its ``sha256``, in Estimates and stress plans) and run from the bytes
 hashed, read again at every load; the installed packages they import are recorded by
-version (``packages``, :func:`imported_packages`). The Run it gets has no truth in it,
+version (``packages``, :func:`.user_code.imported_packages`). The Run it gets has no truth in it,
 and its arrays are read-only; the readings its methods get are copies of their own (a
 filter may change them: the next filter gets the Run's). ``examples/dead_reckoning.py``
 in the checkout is a complete one.
@@ -74,152 +74,24 @@ in the checkout is a complete one.
 from __future__ import annotations
 
 import copy
-import dataclasses
-import functools
-import hashlib
-import importlib
-import numbers
-import os
 import re
 import sys
 import time
-import traceback
-import types
-from pathlib import Path
-from typing import Mapping, NamedTuple
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed, is_finite_number, not_a_file, safe_str, short_repr
-from ..paths import resolved
+from ..errors import InputError, UserFilterFailed, safe_str
 from .ekf_core import FilterDiverged, FrameStats
 from .events import PredictEvent
 from .motion import StepInput
 from .sensor_log import SensorLog
-from .settings import MAX_SETTING, build_settings, check_period, make_settings
+from .settings import make_settings
+from .user_code import check_unchanged, import_target, module_digest_of, packages_of, user_trace
+from .user_settings import FilterSettings
 
 NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
 # the recording's own entities under world/ (viz/recording.py): a filter's would overwrite them
 RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planned_path", "chi2_95"})
-
-
-@dataclasses.dataclass(frozen=True)
-class FilterSettings:
-    """The settings every filter has; subclass it (a frozen dataclass) to add your own and
-    extend :meth:`validate` (raise :class:`~rover_testbed.errors.InputError`). These fields
-    are checked whether or not your ``validate`` calls this one."""
-
-    period: float = 0.2  # s, filter period (Table 1): a pose is scored at the end of each
-    # m: a surveyed landmark map for a localisation filter (run.prior_map, the true map with
-    # this SD of error per axis, its own for each noise seed); None: no map (SLAM)
-    prior_map_sd: float | None = None
-
-    def validate(self) -> None:
-        check_period(self.period)
-        sd = self.prior_map_sd
-        if sd is not None and not (is_finite_number(sd) and 0.0 <= sd <= MAX_SETTING):
-            raise InputError(f"filter setting 'prior_map_sd' = {sd!r}: must be within 0 to {MAX_SETTING:g} m, or none "
-                             "for no prior map")
-
-    @classmethod
-    def guarded_settings(cls, settings) -> "FilterSettings":
-        """:func:`~.settings.make_settings` for a user's Settings: what its own code raises,
-        but InputError and Ctrl-C, becomes UserFilterFailed with its traceback; the period is
-        checked; values JSON cannot hold (what Estimates and reports store) are refused."""
-        import json
-
-        if isinstance(settings, Mapping):  # --set values: of the fields' types, before its own code sees them
-            settings = _typed_values(cls, settings)
-        try:
-            out = build_settings(cls, settings)
-        except (InputError, KeyboardInterrupt):
-            raise
-        except BaseException as exc:
-            raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {safe_str(exc)}",
-                                   _user_trace(exc)) from None
-        FilterSettings.validate(out)
-        values = out  # what the message shows, as a table once it is one
-        try:
-            values = dataclasses.asdict(out)  # what the Estimates record (runner.py)
-            # as UTF-8 text (a lone surrogate is not), read back with as many keys (1 and "1" are one)
-            text = json.dumps(values, allow_nan=False, ensure_ascii=False)
-            text.encode("utf-8")
-            same = _key_count(json.loads(text)) == _key_count(values)
-        except (TypeError, ValueError, RecursionError):  # UnicodeEncodeError is a ValueError
-            same = False
-        if not same:
-            raise InputError(f"filter settings {cls.__name__}: {short_repr(values, 300)} holds a value JSON cannot "
-                             "store as it is (not a finite number, a valid string, a bool or None; lists and tables "
-                             "of them, nested a few deep, with string keys that stay distinct)") from None
-        return out
-
-
-def _key_count(value) -> int:
-    """The keys of all the tables in a JSON-like value, counted without recursion."""
-    count, todo = 0, [value]
-    while todo:
-        v = todo.pop()
-        if isinstance(v, dict):
-            count += len(v)
-            todo += list(v.values())
-        elif isinstance(v, (list, tuple)):
-            todo += list(v)
-    return count
-
-
-_TAKES = {bool: "true or false", int: "an integer", float: "a number", str: 'a string (in JSON quotes: \'"text"\')',
-          tuple: "a list (JSON: [1, 2])"}
-
-
-def _field_kinds(cls) -> dict:
-    """Field name -> ``(kind, optional)`` for the Settings fields annotated as one of the
-    plain kinds of ``_TAKES`` (``tuple[...]`` too), or that, or None; others are unchecked."""
-    import types
-    import typing
-
-    try:
-        hints = typing.get_type_hints(cls)
-    except Exception:  # an annotation that does not resolve: nothing to check against
-        return {}
-    out = {}
-    for f in dataclasses.fields(cls):
-        hint = hints.get(f.name)
-        args = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
-        kinds = [typing.get_origin(a) or a for a in args if a is not type(None)]
-        if len(kinds) == 1 and kinds[0] in _TAKES:
-            out[f.name] = (kinds[0], len(kinds) < len(args))
-    return out
-
-
-_BASE_FIELDS = frozenset(f.name for f in dataclasses.fields(FilterSettings))  # ours: their types are not the user's
-
-
-def _typed_values(cls, values: Mapping) -> dict:
-    """``values`` for fields of Settings ``cls``, each of its field's annotated type (a bool
-    for a bool, an integer for an int, a number for a float, a string for a str, a list
-    for a tuple, made a tuple); none only where the annotation allows None. Fields of other
-    annotations, and unknown names (:func:`~.settings.build_settings` refuses them), pass."""
-    out = dict(values)
-    kinds = _field_kinds(cls)
-    for key, value in values.items():
-        if key not in kinds:
-            continue
-        kind, optional = kinds[key]
-        if value is None:
-            if not optional:
-                fix = "" if key in _BASE_FIELDS else f", or annotate it '{kind.__name__} | None'"
-                raise InputError(f"filter setting '{key}' = none: {cls.__name__}.{key} is not optional; give "
-                                 f"{_TAKES[kind]}{fix}")
-            continue
-        if kind is tuple and isinstance(value, list):
-            out[key] = value = tuple(value)
-        if kind in (int, float):  # numpy's numbers too (from Python), never a bool
-            ok = isinstance(value, numbers.Integral if kind is int else numbers.Real) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, kind)
-        if not ok:
-            raise InputError(f"filter setting '{key}' = {value!r}: {cls.__name__}.{key} takes {_TAKES[kind]}")
-    return out
 
 
 def is_spec(text: str) -> bool:
@@ -255,22 +127,14 @@ def register_filter(spec, builtin_names=(), sha256: str | None = None) -> str:
     target, _, cls_name = spec.rpartition(":")
     if not target or not cls_name.isidentifier():
         raise InputError(f"filter '{spec}': expected FILE.py:Class or package.module:Class")
-    resolved, module, digest = _import_target(spec, target, sha256)
+    resolved, module, digest = import_target(spec, target, sha256)
     user_cls = getattr(module, cls_name, None)
     if not isinstance(user_cls, type):
         raise InputError(f"filter '{spec}': {target} has no class '{cls_name}'")
     if digest is None:  # a module's class: the file it is defined in (a package may import it from another)
-        digest = _module_digest_of(sys.modules.get(user_cls.__module__))
-        _check_unchanged(spec, target, digest, sha256)
+        digest = module_digest_of(sys.modules.get(user_cls.__module__))
+        check_unchanged(spec, target, digest, sha256)
     return register_class(user_cls, f"{resolved}:{cls_name}", builtin_names, spec, digest)
-
-
-def _check_unchanged(spec: str, where: str, digest: str, sha256: str | None) -> None:
-    """UserFilterFailed if ``sha256`` is given and is not ``digest``."""
-    if sha256 is not None and digest != sha256:
-        raise UserFilterFailed(f"filter '{spec}': {where} changed since this stress test started (its plan "
-                               f"holds the code of SHA-256 {sha256[:12]}..., the file now {digest[:12]}...); put "
-                               "the old code back to finish it, or use another folder")
 
 
 def name_fault(name, taken=()) -> str | None:
@@ -298,7 +162,7 @@ def register_class(user_cls: type, resolved: str, builtin_names=(), spec: str | 
         raise
     except Exception as exc:
         raise UserFilterFailed(f"filter '{spec or resolved}': looking at its class raised {type(exc).__name__}: "
-                               f"{safe_str(exc)}", _user_trace(exc)) from None
+                               f"{safe_str(exc)}", user_trace(exc)) from None
 
 
 def _register_class(user_cls: type, resolved: str, builtin_names, spec: str, digest: str | None) -> str:
@@ -325,8 +189,8 @@ def _register_class(user_cls: type, resolved: str, builtin_names, spec: str, dig
         _REGISTERED[name] = type(f"External_{name}", (ExternalFilter,), {
             "name": name, "Settings": settings_cls, "user_class": user_cls, "spec": resolved, "timed": frozenset(timed),
             "on_class": frozenset(m for m in COUNTERS if _on_class(user_cls, m)),
-            "sha256": _module_digest_of(sys.modules.get(user_cls.__module__)) if digest is None else digest,
-            "packages": _packages_of(sys.modules.get(user_cls.__module__))})
+            "sha256": module_digest_of(sys.modules.get(user_cls.__module__)) if digest is None else digest,
+            "packages": packages_of(sys.modules.get(user_cls.__module__))})
     return name
 
 
@@ -381,283 +245,6 @@ def registered_spec(name: str) -> str | None:
     return None if adapter is None else adapter.spec
 
 
-def _packages_of(module) -> dict:
-    """:func:`imported_packages` of a user's module: found when a file was loaded, else
-    (a module by name) from its source file ({} without one)."""
-    known = getattr(module, "_rover_testbed_packages", None)
-    if known is not None:
-        return known
-    path = getattr(module, "__file__", None)
-    try:
-        return imported_packages([Path(path).read_bytes()]) if path else {}
-    except OSError:
-        return {}
-
-
-def _module_digest_of(module) -> str:
-    """SHA-256 of a module's source file ("unknown" without one)."""
-    path = getattr(module, "__file__", None)
-    try:
-        return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else "unknown"
-    except OSError:
-        return "unknown"
-
-
-def _import_target(spec: str, target: str, sha256: str | None = None):
-    """``(what identifies it, module, its source's SHA-256)`` for a spec's file path or
-    module name (None for a module: the caller hashes its class's file). A file is run from
-    the bytes that were hashed, once they are known to be ``sha256`` if that is given,
-    with its folder first on ``sys.path`` while it runs (as Python does for a script) so
-    that it can import the modules beside it; those it imports (:func:`_siblings`) are
-    hashed with it and run from their hashed bytes too, read again at every load."""
-    if not (target.endswith(".py") or "/" in target or "\\" in target):
-        return target, _import_module(spec, target), None
-    path = resolved(Path(target).expanduser())
-    if path.is_dir():
-        raise InputError(f"filter '{spec}': {target} is a folder; give FILE.py:Class with the path to your filter")
-    if not path.is_file():
-        odd = not_a_file(path)
-        raise InputError(f"filter '{spec}': {f'{target} is {odd}' if odd else f'no file {target}'}; give FILE.py:Class "
-                         "with the path to your filter")
-    if path.suffix != ".py":
-        raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class")
-    source = path.read_bytes()
-    siblings = _siblings(source, path.parent)  # {name: _Source}, found before any of it runs
-    digest = _combined_digest(source, siblings)
-    where = str(path) + (f" (or a module beside it that it imports: {', '.join(siblings)})" if siblings else "")
-    _check_unchanged(spec, where, digest, sha256)  # before any of it runs
-    key = f"rover_testbed_user_{hashlib.sha256(str(path).encode()).hexdigest()[:12]}"
-    known = sys.modules.get(key)
-    if known is not None and getattr(known, "_rover_testbed_digest", None) == digest:
-        return str(path), known, digest
-    module = types.ModuleType(key)
-    module.__file__ = str(path)
-    folder = str(path.parent)
-    for name in siblings:  # loaded again, from the bytes just hashed
-        sys.modules.pop(name, None)
-    finder = _HashedSiblings(siblings)
-    sys.meta_path.insert(0, finder)
-    sys.path.insert(0, folder)  # taken off again: the rest of the process imports as before
-    sys.modules[key] = module  # before it runs: dataclasses look their module up
-    try:
-        exec(compile(source, str(path), "exec"), module.__dict__)
-    except BaseException as exc:
-        del sys.modules[key]
-        for name in siblings:  # half-run modules of a failed load are not kept
-            sys.modules.pop(name, None)
-        _import_failed(spec, exc)
-    finally:
-        sys.path.remove(folder)
-        sys.meta_path.remove(finder)
-    _LATER.siblings.update(siblings)
-    if siblings and _LATER not in sys.meta_path:
-        sys.meta_path.append(_LATER)
-    module._rover_testbed_digest = digest  # read again once it or a module beside it changes
-    module._rover_testbed_packages = imported_packages([source, *(src.data for src in siblings.values())], siblings)
-    return str(path), module, digest
-
-
-class _Source(NamedTuple):
-    """A module beside a user's file: its path, its bytes, and whether it is a package's
-    ``__init__.py``."""
-
-    file: str
-    data: bytes
-    package: bool = False
-
-
-def _siblings(source: bytes, folder: Path) -> dict:
-    """``{name: _Source}`` of the modules beside a user's file that it imports: the names
-    of its ``import`` statements (anywhere in it, plain names, not relative ones) that are
-    packages (a folder with an ``__init__.py``: every module in it, by its dotted name) or
-    ``.py`` files in its folder, and theirs in turn; found in the sources, so the same
-    whatever the process has imported. A name the process already holds from another file
-    (a standard module of the same name) is what the file gets, so not one of them; nor is
-    rover_testbed itself (a filter in the checkout's root)."""
-    found: dict = {}
-    todo = [source]
-    while todo:
-        for name in sorted(_import_names(todo.pop())):  # a source that does not parse: running it says why
-            if name in found or name == __name__.partition(".")[0]:
-                continue
-            package = folder / name / "__init__.py"
-            file = package if package.is_file() else folder / f"{name}.py"  # a package first, as Python does
-            held = getattr(sys.modules.get(name), "__file__", None)
-            if not file.is_file() or (held is not None and Path(held).resolve() != file.resolve()):
-                continue
-            if name in sys.modules and held is None:  # a built-in module of that name
-                continue
-            modules = _package_modules(folder, name) if file is package else {name: _Source(str(file), b"")}
-            for dotted, src in modules.items():
-                try:
-                    data = Path(src.file).read_bytes()
-                except OSError:
-                    continue
-                found[dotted] = src._replace(data=data)
-                todo.append(data)
-    return dict(sorted(found.items()))
-
-
-def _package_modules(folder: Path, name: str) -> dict:
-    """``{dotted name: _Source}`` (bytes not read yet) of package ``name`` in ``folder``:
-    its ``__init__.py`` files (packages) and the other ``.py`` files of folders that have
-    one (a folder without it is not part of the package)."""
-    out = {}
-    for file in sorted((folder / name).rglob("*.py")):
-        parts = file.relative_to(folder).parts
-        if any(p.startswith(".") or p == "__pycache__" for p in parts):
-            continue
-        if not all((folder.joinpath(*parts[:i]) / "__init__.py").is_file() for i in range(1, len(parts))):
-            continue
-        is_init = parts[-1] == "__init__.py"
-        dotted = ".".join(parts[:-1] if is_init else parts[:-1] + (file.stem,))
-        out[dotted] = _Source(str(file), b"", is_init)
-    return out
-
-
-def _combined_digest(source: bytes, siblings: dict) -> str:
-    """The SHA-256 of a user's file, or with modules beside it that it imports, of its own
-    and theirs (a package's ``__init__.py`` marked so)."""
-    own = hashlib.sha256(source).hexdigest()
-    if not siblings:
-        return own
-    parts = [f"{own}\n"] + [f"{name}{'/' if src.package else ''}:{hashlib.sha256(src.data).hexdigest()}\n"
-                            for name, src in siblings.items()]
-    return hashlib.sha256("".join(parts).encode()).hexdigest()
-
-
-@functools.lru_cache(maxsize=64)
-def _import_names(source: bytes) -> frozenset[str]:
-    """The top-level names a source's ``import`` statements name (not relative ones);
-    cached, as a load reads them for the siblings and again for the packages."""
-    import ast
-
-    try:
-        tree = ast.parse(source)
-    except (SyntaxError, ValueError):
-        return frozenset()
-    names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name.partition(".")[0] for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
-            names.add(node.module.partition(".")[0])
-    return frozenset(names)
-
-
-@functools.lru_cache(maxsize=1)
-def _distributions_of() -> dict:
-    """Top-level import name -> the installed distributions that provide it."""
-    from importlib import metadata
-
-    return metadata.packages_distributions()
-
-
-def imported_packages(sources, local=()) -> dict:
-    """``{distribution: version}`` of the installed packages that the ``sources`` (bytes)
-    import: the standard library, rover_testbed and the ``local`` module names (the
-    modules beside a user's file, hashed with it) left out, and names no installed
-    distribution provides (a module found on ``sys.path`` only) too. What a user's filter
-    runs on beyond its own code: numpy, scipy, ..."""
-    from importlib import metadata
-
-    names = set().union(*(_import_names(src) for src in sources)) if sources else set()
-    names -= set(sys.stdlib_module_names) | {__name__.partition(".")[0]} | {n.partition(".")[0] for n in local}
-    out = {}
-    for name in names:
-        for dist in _distributions_of().get(name, ()):
-            try:
-                version = metadata.version(dist)
-            except metadata.PackageNotFoundError:
-                continue
-            out[dist] = version if isinstance(version, str) else "unknown"  # metadata without a Version
-    return dict(sorted(out.items()))
-
-
-class _HashedSiblings:
-    """A meta-path finder: a user's sibling modules are made from the bytes that were
-    hashed (not from a cached .pyc, nor from a file edited since). First on the path while
-    the user's file runs; afterwards :data:`_LATER`, last on the path (so it shadows no
-    installed module), serves them to an import inside a method, when the file's folder is
-    no longer on ``sys.path``: the siblings of the filter loaded last, where two share a
-    name. A package keeps its folder as its ``__path__``, so what is not hashed in it (a
-    compiled extension, a folder without ``__init__.py``, data files) is found as usual."""
-
-    def __init__(self, siblings: dict):
-        self.siblings = siblings
-
-    def find_spec(self, name, path=None, target=None):
-        import importlib.util
-
-        if name not in self.siblings:
-            return None
-        src = self.siblings[name]
-        spec = importlib.util.spec_from_loader(name, _BytesLoader(src.file, src.data), origin=src.file,
-                                               is_package=src.package)
-        if src.package:
-            spec.submodule_search_locations = [str(Path(src.file).parent)]
-        return spec
-
-
-_LATER = _HashedSiblings({})  # every loaded filter's siblings, for imports inside their methods
-
-
-class _BytesLoader:
-    def __init__(self, file: str, data: bytes):
-        self.file, self.data = file, data
-
-    def create_module(self, spec):
-        return None
-
-    def exec_module(self, module):
-        module.__file__ = self.file
-        exec(compile(self.data, self.file, "exec"), module.__dict__)
-
-
-def _import_module(spec: str, target: str):
-    try:
-        return importlib.import_module(target)
-    except ModuleNotFoundError as exc:
-        if exc.name and (exc.name == target or target.startswith(exc.name + ".")):
-            raise InputError(f"filter '{spec}': no module {exc.name}; give FILE.py:Class, or install or add to "
-                             "PYTHONPATH the package it is in") from None
-        _import_failed(spec, exc)
-    except BaseException as exc:
-        _import_failed(spec, exc)
-
-
-def _import_failed(spec: str, exc: BaseException):
-    if isinstance(exc, KeyboardInterrupt):  # Ctrl-C while it imports
-        raise exc
-    hint = ""
-    if isinstance(exc, TypeError) and "non-frozen dataclass from a frozen one" in safe_str(exc):
-        hint = "; FilterSettings is frozen: decorate your Settings with @dataclasses.dataclass(frozen=True)"
-    elif isinstance(exc, ImportError) and "attempted relative import" in safe_str(exc):
-        hint = "; a filter file is loaded as a script is: import a module beside it by its name (import helper)"
-    raise UserFilterFailed(f"filter '{spec}': importing it raised {type(exc).__name__}: {safe_str(exc)}{hint}",
-                           _user_trace(exc)) from None
-
-
-_IMPORTLIB = str(Path(importlib.__file__).parent)
-
-
-def _user_trace(exc: BaseException) -> str:
-    """The traceback of ``exc`` from the first frame that is not ours or the import
-    machinery's: the user's code."""
-    tb = exc.__traceback__
-    while tb is not None and _not_theirs(tb.tb_frame.f_code.co_filename):
-        tb = tb.tb_next  # None when no frame is theirs (a syntax error: the exception says where)
-    return "".join(traceback.format_exception(type(exc), exc, tb))
-
-
-_PACKAGE = os.path.join(str(Path(__file__).resolve().parents[1]), "")  # rover_testbed/, with its separator
-
-
-def _not_theirs(filename: str) -> bool:
-    """A frame of ours, of the import machinery or of generated code (a dataclass's __init__)."""
-    return filename.startswith((_PACKAGE, "<frozen", "<string>", _IMPORTLIB))
-
-
 class ExternalFilter:
     """The runner's filter interface (:mod:`.runner`) over a user's class (``user_class``).
 
@@ -698,7 +285,7 @@ class ExternalFilter:
     def _divergence_outside_steps(cls, what: str, exc: FilterDiverged) -> UserFilterFailed:
         """FilterDiverged raised where no step can end as diverged (construction, a count)."""
         return UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.{what} raised FilterDiverged: "
-                                f"{safe_str(exc)}", _user_trace(exc))
+                                f"{safe_str(exc)}", user_trace(exc))
 
     @classmethod
     def _guarded(cls, method, what: str, *args):
@@ -710,7 +297,7 @@ class ExternalFilter:
             raise
         except BaseException as exc:
             raise UserFilterFailed(f"filter '{cls.name}': {cls.user_class.__name__}.{what} raised "
-                                   f"{type(exc).__name__}: {safe_str(exc)}", _user_trace(exc)) from None
+                                   f"{type(exc).__name__}: {safe_str(exc)}", user_trace(exc)) from None
 
     def _call(self, method, what: str, *args):
         """:meth:`_guarded`, its time added to ``own_time``: a step's time is the time the
@@ -893,3 +480,7 @@ def _described(out) -> str:
 def _real(a: np.ndarray) -> bool:
     """Real numbers (ints, floats, bools as numbers), not complex, strings or objects."""
     return a.dtype.kind in "iufb"
+
+
+__all__ = ["FilterSettings", "ExternalFilter", "register_filter", "register_class", "registered_class",
+           "registered_spec", "name_fault", "is_spec", "NAME_PATTERN", "RESERVED_NAMES", "MAX_POSE"]
