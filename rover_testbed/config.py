@@ -436,6 +436,14 @@ def _check_heightmap_keys(t: TerrainConfig) -> None:
                              f"remove it{own}")
 
 
+def seeded_world(heightmap: bool) -> str:
+    """What a world seed seeds, for the reports of a study with a world per seed: a
+    scenario on a ``heightmap`` file keeps that ground in every world."""
+    if heightmap:
+        return "landmarks (the ground is the heightmap file's in every world)"
+    return "terrain, rocks and landmarks"
+
+
 def parse_scenario(text: str, where: str, check: bool = True, name: str | None = None) -> Scenario:
     """Scenario from TOML text; ``where`` names the source in error messages. ``check``:
     also :func:`validate` the ranges (off to read back a saved Run's scenario, which was

@@ -103,3 +103,35 @@ def plain_number(value):
     if isinstance(value, numbers.Real) and not isinstance(value, (bool, int, float)):
         return float(value)
     return value
+
+
+def expect_path(path, what: str, suffix: str | None = None):
+    """``path`` as a :class:`~pathlib.Path`, for the Python API's file arguments:
+    InputError unless it is a str or os.PathLike (and, with ``suffix``, ends in it, as the
+    command line asks)."""
+    import os
+    from pathlib import Path
+
+    if not isinstance(path, (str, os.PathLike)) or not str(os.fspath(path)).strip():
+        raise InputError(f"{what}: expected a path (a str or pathlib.Path), got {short_repr(path)}")
+    out = Path(path)
+    if suffix is not None and out.suffix != suffix:
+        raise InputError(f"{what}: '{path}' must end in {suffix}")
+    return out
+
+
+def expect_instance(value, cls: type, what: str, hint: str):
+    """``value``, for the Python API's arguments: InputError unless it is a ``cls``; the
+    message says what was given and ``hint``, how to get a ``cls``."""
+    if not isinstance(value, cls):
+        import os
+
+        plain = isinstance(value, (str, bytes, int, float, os.PathLike)) or value is None  # worth quoting
+        raise InputError(f"{what}: expected {_a(cls.__name__)} ({hint}), "
+                         f"got {short_repr(value) if plain else _a(type(value).__name__)}")
+    return value
+
+
+def _a(noun: str) -> str:
+    """``noun`` with its indefinite article: "a Run", "an Estimates"."""
+    return f"{'an' if noun[:1].lower() in 'aeiou' else 'a'} {noun}"

@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera_model import MastGeometry
-from .errors import InputError, is_finite_number
+from .errors import InputError, expect_path, is_finite_number
 from .config import MAX_DURATION_S, MAX_NOISE, MAX_SEED
 from .npzfile import ESTIMATES_KIND, read_npz, validate_arrays, write_npz
 from .terrain import MAX_CELLS, MAX_HEIGHT_M
@@ -242,6 +242,7 @@ class Run:
 
     def save(self, path) -> Path:
         """Write the Run to ``path`` (.npz) atomically; returns the path."""
+        path = expect_path(path, "Run.save", ".npz")
         validate_arrays(_SCHEMA, self.arrays(), str(path), _REMAKE)
         return write_npz(path, self.meta(), self.arrays())
 
@@ -288,6 +289,7 @@ def _check_consistency(data: dict, where: str) -> None:
 def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run:
     """Load and validate a Run; any problem raises InputError with one clear line.
     ``estimates_hint``: what to do with an Estimates file given instead, for the message."""
+    path = expect_path(path, "load_run")
     meta, data = read_npz(path, "Run", _REMAKE, _META_KEYS, FORMAT_VERSION,
                           other_kinds={ESTIMATES_KIND: f"an Estimates file, not a Run; {estimates_hint}"})
     validate_arrays(_SCHEMA, data, str(path), _REMAKE)

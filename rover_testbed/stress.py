@@ -621,7 +621,8 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
 
     ``seeds``: an iterable of ints, the cases; ``shard``: ``(k, n)``, this run takes the
     seeds at positions k, k + n, ... Returns ``{"report": the report or None, "ran",
-    "already_done", "shard", "planned", "planned_done", "folder_cases"}``."""
+    "failed" (of those it ran), "already_done", "shard", "planned", "planned_done",
+    "folder_cases"}``."""
     seeds, (k, n) = list(seeds), shard
     cases = Path(folder) / CASES
     if cases.is_symlink() and not cases.exists():
@@ -651,9 +652,18 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     planned_done = sum(case_path(folder, s).is_file() for s in seeds)
     # the folder's plan, not this process's: the report is the same whichever shard writes it
     report = write_report(folder) if n == 1 or planned_done == len(seeds) else None
-    return {"report": report, "ran": ran, "already_done": len(mine) - len(todo), "shard": [k, n],
+    failed = sum(_failed_case(case_path(folder, s)) for s in todo)
+    return {"report": report, "ran": ran, "failed": failed, "already_done": len(mine) - len(todo), "shard": [k, n],
             "planned": len(seeds), "planned_done": planned_done,
             "folder_cases": len(list((Path(folder) / CASES).glob("seed_*.json")))}
+
+
+def _failed_case(path: Path) -> bool:
+    """Whether the case saved at ``path`` is a failed one (False where none is saved)."""
+    try:
+        return "failed" in json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
 
 
 MAX_DEATHS_IN_A_ROW = 3  # --keep-going fails a case whose worker dies, but not every case of a run

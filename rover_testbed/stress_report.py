@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import __version__
+from .config import seeded_world
 from .table2 import code_span, format_number, mc_nees
 
 WORST_CASES = 3  # listed per filter in the report
@@ -121,7 +122,7 @@ def to_markdown(report: dict) -> str:
     """The report as Markdown: the runs, the filters' spreads, consistency, worst cases."""
     plan, scores = report["plan"], report["filters"]
     names = list(scores)
-    worlds = ("each case in its own world (terrain, rocks and landmarks seeded by the case's seed)"
+    worlds = (f"each case in its own world ({seeded_world('heightmap_sha256' in plan)} seeded by the case's seed)"
               if plan["new_worlds"] else f"all in the scenario's world (world seed {plan['world_seed']})")
     out = [f"# Stress test: {code_span(plan['scenario'])}, {plan['duration_s']:g} s, {report['cases']} cases", "",
            f"{report['cases']} cases ({_seed_span(report['seeds'])}), {worlds}; {report['completed']} completed, "

@@ -375,7 +375,7 @@ def _check_cells(where: str, shape) -> None:
 
 def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()) -> Heightmap:
     """A user heightmap: ``.npy`` of heights in m (rows along y) at ``resolution_m``, or a
-    16-bit ``.png`` with its metric ``size_m = [sx, sy]`` and ``height_range_m = [lo, hi]``
+    16-bit greyscale ``.png`` (8-bit: 256 levels) with its metric ``size_m = [sx, sy]`` and ``height_range_m = [lo, hi]``
     (PNG row 0 is the map's far y edge, so rows are flipped)."""
     path = Path(path)
     where = f"terrain.heightmap '{path}'"
@@ -418,7 +418,7 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
                 warnings.simplefilter("ignore", Image.DecompressionBombWarning)
                 with Image.open(path) as im:
                     if im.mode not in ("I;16", "I;16B", "I", "L"):
-                        raise InputError(f"{where}: PNG mode {im.mode}; use a 16-bit greyscale PNG")
+                        raise InputError(f"{where}: PNG mode {im.mode}; use a 16-bit (or 8-bit) greyscale PNG")
                     _check_cells(where, im.size[::-1])
                     raw = np.array(im)
         except Image.DecompressionBombError:  # its header declares far more pixels than a terrain may have

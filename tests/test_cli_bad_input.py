@@ -758,7 +758,7 @@ def test_table2_says_which_scenario_and_starts_at_its_seed(tmp_path):
     out = tmp_path / "t2"
     assert main(["table2", "--scenario", str(p), "--seeds", "1", "--quiet", "--out", str(out)]) == 0
     assert json.loads((out / "table2.json").read_text())["seeds"] == [7]
-    assert "Scenario `mine`, 4 s, 1 seed of" in (out / "table2.md").read_text()
+    assert "Scenario `mine`, 4 s, one seed of sensor noise (seed 7); " in (out / "table2.md").read_text()
 
 
 def test_the_api_refuses_estimates_of_another_run(files, tmp_path):

@@ -100,6 +100,19 @@ def test_terrain_export_uses_the_scenarios_world_seed(tmp_path, capsys):
         "`simulate` drives on the 'rough' preset (or on this one with --terrain craters)")
 
 
+def test_terrain_without_a_preset_exports_the_scenarios_own_ground(tmp_path, capsys):
+    """A heightmap scenario's ground, as simulate drives on it: the Run's heights."""
+    np.save(tmp_path / "h.npy", 0.3 * np.add.outer(np.sin(np.linspace(0, 6, 220)), np.cos(np.linspace(0, 5, 230))))
+    p = _scenario_file(tmp_path, '[terrain]\nheightmap = "h.npy"\nresolution_m = 0.25\n')
+    run, heights = tmp_path / "r.npz", tmp_path / "t.npy"
+    assert main(["simulate", "--scenario", str(p), "--duration", "2", "--quiet", "--out", str(run)]) == 0
+    assert main(["terrain", "--scenario", str(p), "--out", str(heights)]) == 0
+    np.testing.assert_allclose(np.load(heights), load_run(run).terrain_heights, atol=1e-5)
+    assert "note:" not in capsys.readouterr().out
+    _fails(capsys, ["terrain", "--scenario", str(p), "--out", str(tmp_path / "h.npy")], None,
+           "is also the scenario's terrain file")
+
+
 def test_run_says_it_wrote_the_run(tmp_path, capsys):
     saved = tmp_path / "r.npz"
     assert main(["run", "--duration", "3", "--filters", "ekf", "--quiet", "--save-run", str(saved)]) == 0

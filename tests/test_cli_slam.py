@@ -295,6 +295,32 @@ def test_a_diverged_run_is_left_out_of_the_times_and_the_ratio():
     assert "Diverged runs (bodyfixed: 1)" in to_markdown(table)
 
 
+def test_new_worlds_on_a_heightmap_say_the_ground_stays():
+    """A world per seed changes a heightmap scenario's landmarks only: table2 and stress
+    say so rather than claim other terrain."""
+    from rover_testbed.stress_report import make_report, to_markdown as stress_markdown
+    from rover_testbed.table2 import aggregate, to_markdown
+
+    table = dict(aggregate(_hand_results(), filters=("ekf", "bodyfixed")), new_worlds=True)
+    assert "world of its own (terrain, rocks and landmarks, and so the wheel slip)" in to_markdown(table)
+    table["heightmap"] = True
+    assert "world of its own (landmarks (the ground is the heightmap file's in every world), and so" in to_markdown(table)
+    plan = {"scenario": "hm", "duration_s": 2.0, "world_seed": None, "new_worlds": True, "filters": [],
+            "reproduce": None}
+    assert "(terrain, rocks and landmarks seeded by" in stress_markdown(make_report(plan, []))
+    plan["heightmap_sha256"] = "0" * 64
+    assert "the ground is the heightmap file's in every world" in stress_markdown(make_report(plan, []))
+
+
+
+def test_one_seed_is_said_as_one():
+    from rover_testbed.table2 import aggregate, to_markdown
+
+    one = _hand_results()[:1]
+    table = aggregate(one, filters=("ekf", "bodyfixed"))
+    assert f"one seed of sensor noise (seed {one[0]['seed']}); our cells" in to_markdown(table)
+
+
 def test_timing_runs_keep_each_filters_fastest_run(monkeypatch):
     """With three timing runs taking 3, 1 and 2 s, the table's time is the 1 s run's."""
     import dataclasses

@@ -539,6 +539,8 @@ def test_the_same_heightmap_at_another_path_joins_the_folder(tmp_path, capsys):
         rc = main(["stress", "--scenario", str(tmp_path / node / "s.toml"), "--filters", "ekf", "--seeds", "2",
                    "--shard", f"{k}/2", "--out", str(folder), "--quiet"])
         assert rc == (1 if k else 0)  # the last writes the report: no case completed, exit status 1
+        if k == 0:  # what this run did says its case failed
+            assert "ran 1 case (1 failed: the report's Failed cases), 0 already done" in capsys.readouterr().out
     assert sorted(p.name for p in (folder / "cases").iterdir()) == ["seed_0.json", "seed_1.json"]
     assert "error: no case of the stress test completed: all 2 failed (" in capsys.readouterr().err
     assert main(["stress", "--report-only", "--out", str(folder)]) == 1

@@ -74,6 +74,10 @@ def test_png_heightmap_rows_are_flipped_and_16_bit(tmp_path):
     assert hm.heights[-1, 0] == pytest.approx(65.535)
     assert hm.heights[0, 0] == pytest.approx(0.0)
     assert hm.heights[2, 2] == pytest.approx(0.001)
+    # an 8-bit PNG (as the README says) spans the range in its 256 levels
+    Image.fromarray((img // 257).astype(np.uint8)).save(tmp_path / "h8.png")
+    hm8 = load_heightmap(tmp_path / "h8.png", (0, 0), size_m=(8.0, 8.0), height_range_m=(0.0, 2.55))
+    assert hm8.heights[-1, 0] == pytest.approx(2.55) and hm8.heights[0, 0] == 0.0 and hm8.heights[2, 2] == 0.0
 
 
 def test_a_heightmap_too_big_or_too_fine_is_refused_before_it_is_read(tmp_path, monkeypatch):

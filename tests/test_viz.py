@@ -768,6 +768,20 @@ def test_an_error_or_ctrl_c_with_a_stalled_viewer_ends_at_once(tmp_path):
             assert err.strip() == f"rover-testbed: {line}"
 
 
+def test_camera_images_under_another_gl_backend_say_which(short, tmp_path):
+    """MUJOCO_GL=osmesa: EGL is refused in one line that names the platform set (MuJoCo's
+    own message leaves it as an unfilled '{!r}'), and nothing is written."""
+    run, _ = short
+    run.save(tmp_path / "run.npz")
+    proc = subprocess.run([sys.executable, "-m", "rover_testbed.cli", "view", str(tmp_path / "run.npz"), "--rrd",
+                           str(tmp_path / "v.rrd"), "--camera-images"], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"})
+    err = proc.stderr.strip()
+    assert proc.returncode == 2 and "\n" not in err and err.startswith("rover-testbed: error: mast camera images need")
+    assert "{!r}" not in err and ("'osmesa'" in err or "PYOPENGL_PLATFORM" not in err), err
+    assert not (tmp_path / "v.rrd").exists()
+
+
 def test_camera_images_of_a_wide_or_impossible_field_of_view(short, monkeypatch):
     """A view wider than the offscreen buffer's default renders at its own width; one too
     wide for a pinhole image is refused with one line."""

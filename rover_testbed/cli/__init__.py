@@ -129,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timing-runs", type=int, default=1,
                    help="time each filter as the best of this many interleaved runs (default: 1)")
     p.add_argument("--new-worlds", action="store_true",
-                   help="a world per seed (terrain, rocks, landmarks: the wheel slip differs too), so that the runs "
+                   help="a world per seed (terrain, rocks, landmarks; a heightmap file's ground stays: the wheel slip differs "
+                        "too), so that the runs "
                         "are independent, as the Monte Carlo NEES bounds assume (default: the scenario's one world)")
     p.add_argument("--out", default="table2", help="output folder for table2.md and table2.json (default: table2)")
     p.set_defaults(func=cmd_table2)
@@ -140,7 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=20, help="number of cases: seeds S..S+N-1, S from --seed or the "
                                                          "scenario (default: 20)")
     p.add_argument("--new-worlds", action="store_true",
-                   help="a world (terrain, rocks, landmarks) per case, seeded by its seed; else the scenario's world")
+                   help="a world (terrain, rocks, landmarks; a heightmap file's ground stays) per case, seeded by its seed; "
+                        "else the scenario's world")
     p.add_argument("--filters", default="ekf,submap,bodyfixed", help="comma-separated filter names (default: all three)")
     _add_set_arg(p)
     p.add_argument("--jobs", type=int, help="worker processes (default: the cores, at most 4)")
@@ -165,8 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="file to write")
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("terrain", help="export a terrain preset as a mesh or height grid")
-    p.add_argument("preset", help="terrain preset name")
+    p = sub.add_parser("terrain", help="export a terrain preset, or a scenario's ground, as a mesh or height grid")
+    p.add_argument("preset", nargs="?", help="terrain preset name (default: the scenario's own ground, its "
+                                             "heightmap file's too)")
     p.add_argument("--out", required=True, help="FILE.obj, .ply, .glb or .npy")
     p.add_argument("--scenario", default="paper", help="scenario that places the map (default: paper)")
     p.add_argument("--world-seed", type=int, help="terrain seed (default: the scenario's)")

@@ -90,8 +90,9 @@ def cmd_terrain(args):
     check_distinct(scenario_inputs(args, s), [(out, "--out")])
     own = f"its heightmap {s.terrain.heightmap}" if s.terrain.heightmap else f"the '{s.terrain.preset}' preset"
     given = any(a == "--scenario" or a.startswith("--scenario=") for a in getattr(args, "argv", ()))
-    other = given and (bool(s.terrain.heightmap) or s.terrain.preset != args.preset)
-    use_terrain_preset(s, args.preset)
+    other = given and args.preset is not None and (bool(s.terrain.heightmap) or s.terrain.preset != args.preset)
+    if args.preset is not None:
+        use_terrain_preset(s, args.preset)
     if args.world_seed is not None:
         s.world_seed = args.world_seed
         validated(s, args)  # a --world-seed out of range named as typed

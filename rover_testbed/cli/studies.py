@@ -179,7 +179,8 @@ def _print_stress(report, run=None, folder=None) -> None:
         print(to_markdown(report))
     if run is not None:
         k, n = run["shard"]
-        line = f"ran {_plural(run['ran'], 'case')}, {run['already_done']} already done"
+        failed = f" ({run['failed']} failed: the report's Failed cases)" if run.get("failed") else ""
+        line = f"ran {_plural(run['ran'], 'case')}{failed}, {run['already_done']} already done"
         line += f" (shard {k}/{n}, counted from 0)" if n > 1 else ""
         missing = run["planned"] - run["planned_done"]
         if missing:

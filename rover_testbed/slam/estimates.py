@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..errors import InputError
+from ..errors import InputError, expect_instance, expect_path
 from ..export import write_tum
 from ..geometry import euler_to_quat
 from ..npzfile import ESTIMATES_KIND, check_meta, read_npz, validate_arrays, write_npz
@@ -138,6 +138,7 @@ class Estimates:
 
     def save(self, path) -> Path:
         """Write to ``path`` (.npz) atomically; returns the path."""
+        path = expect_path(path, "Estimates.save", ".npz")
         validate_arrays(_SCHEMA, self.arrays(), str(path), _REMAKE)
         return write_npz(path, self.meta(), self.arrays())
 
@@ -146,9 +147,29 @@ class Estimates:
         return write_tum(path, self.t, self.pose[:, :3], euler_to_quat(self.pose[:, 3:6]).reshape(-1, 4))
 
 
+def expect_run_and_estimates(run, estimates, what: str, one: bool = False):
+    """For the Python API: ``run`` a Run and ``estimates`` an Estimates (``one``) or a list
+    of them (a single one given for a list is refused: ``[est]``); returns the estimates
+    (a list, unless ``one``). InputError, naming ``what``, otherwise."""
+    from ..run import Run
+
+    expect_instance(run, Run, f"{what}: run", "load_run(path), or simulate(scenario)")
+    hint = "load_estimates(path), or run_filter(run, name)"
+    if one:
+        return expect_instance(estimates, Estimates, f"{what}: estimates", hint)
+    if isinstance(estimates, (Estimates, str, bytes)) or not hasattr(estimates, "__iter__"):
+        raise InputError(f"{what}: estimates must be a list of Estimates (one: [est]; {hint}), got "
+                         f"{type(estimates).__name__}")
+    out = list(estimates)
+    for i, e in enumerate(out):
+        expect_instance(e, Estimates, f"{what}: estimates[{i}]", hint)
+    return out
+
+
 def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instead") -> Estimates:
     """Load and validate an Estimates file; any problem raises InputError (one line).
     ``run_hint``: what to do with a Run given instead, for the message."""
+    path = expect_path(path, "load_estimates")
     meta, data = read_npz(path, "Estimates", _REMAKE)
     if meta.get("kind") != ESTIMATES_KIND:
         raise InputError(f"{path}: not an Estimates file (is it a Run? {run_hint})")

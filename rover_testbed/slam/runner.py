@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed, one_line, safe_str
+from ..errors import InputError, UserFilterFailed, expect_instance, one_line, safe_str
 from ..progress import progress_bar
 from .ekf_core import FilterDiverged
 from .estimates import MAX_ESTIMATE, Estimates
@@ -80,6 +80,9 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
     refreshes, is in the steps' wall times)."""
     from . import filter_class, use_filter
 
+    from ..run import Run
+
+    expect_instance(run, Run, "run_filter: run", "load_run(path), or simulate(scenario)")
     if not isinstance(name, (str, type)):
         raise InputError(f"unknown filter {name!r}: a filter is a built-in's name, FILE.py:Class or a class")
     name = use_filter(name)

@@ -122,6 +122,8 @@ def _egl_renderer(model, height: int, width: int):
         raise
     except Exception as exc:  # noqa: BLE001  (ImportError, RuntimeError, mujoco.FatalError, EGL errors)
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        # mujoco.egl's refusal of another PYOPENGL_PLATFORM leaves its format unfilled ("set to {!r}")
+        msg = msg.replace("{!r}", repr(os.environ.get("PYOPENGL_PLATFORM")))
         raise InputError(f"{hint} ({type(exc).__name__}: {msg})") from None
     return renderer
 

@@ -56,7 +56,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ..camera_model import g as camera_g
-from ..errors import InputError
+from ..errors import InputError, expect_path
 from ..geometry import euler_to_quat
 from ..metrics import pose_errors, truth_at
 from .camera_images import CameraImages, MastCameraRenderer, log_camera_images, render_camera_images
@@ -395,9 +395,10 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     if rrd_path is None and not spawn and connect_url is None:
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
     check_one_viewer(spawn, connect_url)
-    from ..slam.estimates import check_matches_run
+    from ..slam.estimates import check_matches_run, expect_run_and_estimates
 
-    estimates = list(estimates)
+    estimates = expect_run_and_estimates(run, estimates, "record")
+    rrd_path = None if rrd_path is None else expect_path(rrd_path, "record: rrd_path", ".rrd")
     for e in estimates:
         check_matches_run(e, run, f"recording: Estimates of '{e.filter_name}'")
     check_filter_names(estimates)  # before any stream opens (rerun warns of a stream dropped unread)
