@@ -49,3 +49,17 @@ def test_a_wrong_argument_is_said_in_one_line(run_est, tmp_path, call, message):
     text = str(caught.value)
     assert text.startswith(message) and "\n" not in text, text
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_events_of_another_period_than_the_settings_are_refused(run_est):
+    """The Estimates record the settings' period: events made for another would score
+    poses at other times than it says."""
+    from rover_testbed.slam.events import filter_events
+
+    run, est = run_est
+    same = run_filter(run, "ekf", {"period": 0.4}, events=filter_events(run, 0.4))
+    assert same.settings["period"] == 0.4 and len(same.t) == len(est.t) // 2
+    for settings_period, events_period in ((0.4, 0.2), (0.2, 0.4)):
+        with pytest.raises(InputError, match=f"end {events_period:g} s apart .* the settings' period is "
+                                             f"{settings_period:g} s"):
+            run_filter(run, "ekf", {"period": settings_period}, events=filter_events(run, events_period))

@@ -70,6 +70,9 @@ def check_memory(run, name: str) -> None:
                          f"({MEMORY_FRACTION:.0%} of this machine's {total / 2**30:.0f} GiB); use fewer landmarks")
 
 
+PERIOD_TOL = 1e-6  # s: a filter step's length against the period (the grid's times are sums of floats)
+
+
 @np.errstate(all="ignore")  # a Run's extreme values overflow in places: the filters' checks say so, once
 def run_filter(run, name: str = "ekf", settings=None, events=None, progress: bool = False) -> Estimates:
     """Run filter ``name`` (a built-in's name, a user's ``FILE.py:Class``, or that class:
@@ -93,7 +96,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
     rows: dict[str, list] = {k: [] for k in ("t", "pose", "pose_cov", "n_lm", "added", "used", "wall")}
     seen: dict[str, list] = {k: [] for k in ("frame", "ids", "pos", "cov")}  # after each frame
     diverged, message = False, ""
-    t_now = run.start_time
+    t_now = grid_t = run.start_time  # grid_t: where the last filter step ended
     pending = None  # time of a finished step, recorded once its frames are in
     # a user's filter is timed in its own methods (own_time), the testbed's checks of it left out
     clock = (lambda: flt.own_time) if hasattr(flt, "own_time") else time.perf_counter
@@ -146,7 +149,11 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
             else:
                 flt.predict(step.dt, step.v, step.omega, step.spans)
             if ev.record:
-                pending = ev.t
+                if abs(ev.t - grid_t - s.period) > PERIOD_TOL:  # events of another period than the settings'
+                    raise InputError(f"run_filter: the events' filter steps end {ev.t - grid_t:.6g} s apart (at t = "
+                                     f"{ev.t:.6g} s) but the settings' period is {s.period:g} s; make the events "
+                                     "with filter_events(run, period) of the settings' period")
+                pending = grid_t = ev.t
         if pending is not None:
             t_now = pending
             record(pending)
