@@ -146,7 +146,7 @@ def peak_rate() -> float:
 
 def main(argv=None):
     ap = Parser(doc=__doc__)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the paper scenario's Run (default: 0)")
     ap.add_argument("--sizes", type=positive_ints, default="30,54,80,120,180",
                     help="submap sizes for the body-fixed sweep, comma-separated")
     ap.add_argument("--landmarks", type=int, help="landmarks in the paper scenario (default: its 200)")

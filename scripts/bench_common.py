@@ -5,9 +5,11 @@ the package's own CLI does."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from rover_testbed.errors import InputError
+from rover_testbed.cli.guarded_stdout import GuardedStdout
+from rover_testbed.errors import InputError, UserFilterFailed, one_line
 
 
 class Parser(argparse.ArgumentParser):
@@ -44,13 +46,32 @@ def positive_ints(text: str) -> list[int]:
 
 
 def run_main(main, argv=None) -> None:
-    """Run ``main(argv)``; bad input (InputError, an unwritable file) exits 2 with one line."""
+    """Run ``main(argv)`` as the package's command line runs a command: bad input
+    (InputError, an unwritable file) exits 2 with one line, a user's filter that fails with
+    its traceback and one line (exit 2), Ctrl-C with one line (exit 130); a reader of the
+    output that leaves early (``| head``) stops nothing, and is no error."""
+    prog = os.path.basename(sys.argv[0])  # as argparse names it in its errors
+    out = sys.stdout = GuardedStdout(sys.stdout)
     try:
         main(argv)
+        out.flush()
     except InputError as exc:
-        print(f"{sys.argv[0]}: error: {exc}", file=sys.stderr)
-        sys.exit(2)
+        _leave(prog, 2, str(exc))
+    except UserFilterFailed as exc:  # a bug in the user's filter: its traceback, then the line
+        print(exc.trace, end="", file=sys.stderr)
+        _leave(prog, 2, str(exc))
     except OSError as exc:
         where = f"'{exc.filename}': " if exc.filename else ""
-        print(f"{sys.argv[0]}: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        sys.exit(2)
+        _leave(prog, 2, f"{where}{exc.strerror or exc}")
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        sys.stdout = out.inner
+    if out.lost is not None and not isinstance(out.lost, BrokenPipeError):
+        _leave(prog, 2, f"could not write to standard output ({out.lost.strerror or out.lost})")
+
+
+def _leave(prog: str, code: int, line: str) -> None:
+    print(f"{prog}: error: {one_line(line)}", file=sys.stderr)
+    sys.exit(code)

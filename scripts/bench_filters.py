@@ -23,6 +23,7 @@ import numpy as np
 from bench_common import Parser, positive_int, run_main
 
 from rover_testbed.atomic import atomic_path, check_writable
+from rover_testbed.paths import extra_install_hint
 from rover_testbed.config import load_scenario
 from rover_testbed.metrics import summarize
 from rover_testbed.sim.simulate import simulate
@@ -50,8 +51,9 @@ def bench_paper(seeds: int, repeat: int = 3):
         steps = len(run_filter(run, "ekf").t)
         print(f"seed {seed}: " + ", ".join(f"{n} {t:.3f} s ({1e3 * t / steps:.3f} ms/step)" for n, t in best.items())
               + f"; bodyfixed/ekf {best['bodyfixed'] / best['ekf']:.2f}, submap/ekf {best['submap'] / best['ekf']:.2f}")
+    paper = {"ekf": " (paper: 69 s)", "bodyfixed": " (paper: 41 s)"}  # Table 2; the paper times no submap filter alone
     for n in names:
-        print(f"{n:9s} median {np.median([r[n] for r in rows]):.3f} s (paper: EKF 69 s, body-fixed 41 s)")
+        print(f"{n:9s} median {np.median([r[n] for r in rows]):.3f} s{paper.get(n, '')}")
     ratios = [r["bodyfixed"] / r["ekf"] for r in rows]
     print(f"bodyfixed/ekf median {np.median(ratios):.2f}, range {min(ratios):.2f}-{max(ratios):.2f} (paper 0.59)")
 
@@ -409,30 +411,42 @@ def main(argv=None):
     ap = Parser(doc=__doc__)
     ap.add_argument("what", nargs="?", default="all",
                     choices=["all", "paper", "breakdown", "update", "growth", "explore", "submap"])
-    ap.add_argument("--seeds", type=positive_int, default=3)
-    ap.add_argument("--repeat", type=positive_int, default=3,
-                    help="runs per filter and seed in 'paper', per case in 'growth' and 'explore' (the fastest kept)")
+    ap.add_argument("--seeds", type=positive_int,
+                    help="noise seeds in 'paper' and 'submap' (default: 3)")
+    ap.add_argument("--repeat", type=positive_int,
+                    help="runs per filter and seed in 'paper', per case in 'growth' and 'explore', the fastest kept "
+                         "(default: 3)")
     ap.add_argument("--plot", metavar="PNG", help="'growth' or 'explore': also write a figure of the per-step costs")
     args = ap.parse_args(argv)
+    if args.seeds is not None and args.what not in ("all", "paper", "submap"):
+        ap.error(f"--seeds: only 'paper' and 'submap' run several seeds, not '{args.what}'")
+    if args.repeat is not None and args.what in ("breakdown", "update", "submap"):
+        ap.error(f"--repeat: only 'paper', 'growth' and 'explore' repeat their runs, not '{args.what}'")
+    seeds = 3 if args.seeds is None else args.seeds
+    repeat = 3 if args.repeat is None else args.repeat
     if args.plot is not None:
         if args.what not in ("growth", "explore"):
             ap.error("--plot draws the 'growth' or the 'explore' figure; use it with one of them")
         if not args.plot.lower().endswith(".png"):
             ap.error(f"--plot: '{args.plot}' must end in .png")
         check_writable(args.plot, "--plot")
+        try:  # before the work, not after it
+            import matplotlib  # noqa: F401
+        except ImportError:
+            ap.error(f"--plot needs matplotlib: {extra_install_hint('figures')}")
     if args.what in ("all", "paper"):
-        bench_paper(args.seeds, args.repeat)
+        bench_paper(seeds, repeat)
     if args.what in ("all", "breakdown"):
         bench_breakdown()
     if args.what in ("all", "update"):
         bench_update()
     if args.what in ("all", "growth"):
-        bench_growth(plot=args.plot, repeat=args.repeat)
+        bench_growth(plot=args.plot, repeat=repeat)
     if args.what in ("all", "explore"):
-        bench_explore(plot=args.plot, repeat=args.repeat)
+        bench_explore(plot=args.plot, repeat=repeat)
     if args.what in ("all", "submap"):
         bench_sightings()
-        bench_submap(seeds=args.seeds)
+        bench_submap(seeds=seeds)
 
 
 if __name__ == "__main__":

@@ -134,7 +134,7 @@ def best_wall_and_joins(run, name: str, repeat: int) -> tuple[float, float]:
 
 def main(argv=None):
     ap = Parser(doc=__doc__)
-    ap.add_argument("--seeds", type=positive_int, default=5)
+    ap.add_argument("--seeds", type=positive_int, default=5, help="noise seeds 0..N-1 of the paper scenario (default: 5)")
     ap.add_argument("--repeat", type=positive_int, default=3, help="runs of each filter; the fastest is kept")
     args = ap.parse_args(argv)
     FILTERS[TREE] = TreeJoinBodyFixed  # for this process only: run_filter finds it by name

@@ -14,6 +14,7 @@ and prints the ratios and the size of the ``.rrd``. Reports, never asserts.
 
 from __future__ import annotations
 
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -24,6 +25,7 @@ from rover_testbed.config import load_scenario
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
 from rover_testbed.viz import recording as vr
+from rover_testbed.viz.camera_images import check_egl
 from rover_testbed.viz.live import simulate_live
 
 
@@ -52,7 +54,17 @@ def main(argv=None) -> None:
     s = load_scenario("paper")
     s.duration_s = args.duration
     validate(s)  # before any work
+    if args.camera_images:
+        check_egl()  # no EGL: said before any work
     tmp = Path(tempfile.mkdtemp(prefix="bench_recording."))
+    try:
+        _bench(args, s, tmp)
+    except BaseException:  # the files of a benchmark that did not finish are not kept
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _bench(args, s, tmp: Path) -> None:
 
     def baseline():
         run = simulate(s)

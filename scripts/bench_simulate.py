@@ -1,7 +1,7 @@
 """Benchmark: real-time factor of `simulate` on the paper scenario, against the physics
 alone, and the cost of terrain occlusion (numpy segment sampling vs mujoco.mj_ray).
 
-    .venv/bin/python scripts/bench_simulate.py [--repeat 3]
+    .venv/bin/python scripts/bench_simulate.py [--repeat 3] [--scenario paper]
 
 Reports ratios and per-call costs, never asserts on wall time.
 """
@@ -74,8 +74,8 @@ def occlusion_costs(s, frames=50):
 
 def main(argv=None):
     ap = Parser(doc=__doc__)
-    ap.add_argument("--repeat", type=positive_int, default=3)
-    ap.add_argument("--scenario", default="paper")
+    ap.add_argument("--repeat", type=positive_int, default=3, help="timings of each, the fastest kept (default: 3)")
+    ap.add_argument("--scenario", default="paper", help="preset name or scenario .toml (default: paper)")
     args = ap.parse_args(argv)
     s = load_scenario(args.scenario)
     rtf = []

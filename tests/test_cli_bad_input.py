@@ -868,13 +868,69 @@ def test_benchmark_scripts_refuse_bad_arguments_in_one_line():
                  ["bench_arithmetic.py", "--sizes", "x"], ["bench_arithmetic.py", "--landmarks", "-1"],
                  ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"],
                  ["bench_recording.py", "--filters", "ekf,nope"],
-                 ["bench_filters.py", "growth", "--plot", "growth.txt"], ["bench_join_order.py", "--seeds", "0"]):
+                 ["bench_filters.py", "growth", "--plot", "growth.txt"], ["bench_join_order.py", "--seeds", "0"],
+                 ["bench_filters.py", "update", "--seeds", "2"], ["bench_filters.py", "breakdown", "--repeat", "2"]):
         procs.append((args, subprocess.Popen([sys.executable, str(scripts / args[0]), *args[1:]], text=True,
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)))  # side by side
     for args, proc in procs:
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 2, (args, err)
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
+
+
+def test_a_benchmark_needing_matplotlib_or_egl_says_so_before_its_work(tmp_path):
+    """Without matplotlib, --plot is refused at once (not after minutes of runs); without
+    EGL, bench_recording --camera-images too, and it leaves no folder behind."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    scripts = Path(__file__).resolve().parent.parent / "scripts"
+    no_mpl = ("import sys; sys.modules['matplotlib'] = None; sys.path.insert(0, sys.argv[1]); "
+              "import bench_filters as b; sys.argv = ['bench_filters.py'] + sys.argv[2:]; b.run_main(b.main)")
+    proc = subprocess.run([sys.executable, "-c", no_mpl, str(scripts), "explore", "--plot", str(tmp_path / "e.png")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stdout == "", proc.stdout  # nothing run
+    assert proc.stderr.startswith("bench_filters.py: error: --plot needs matplotlib: ") and "[figures]" in proc.stderr
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "TMPDIR": str(tmp_path)}
+    proc = subprocess.run([sys.executable, str(scripts / "bench_recording.py"), "--camera-images"], capture_output=True,
+                          text=True, timeout=60, env=env)
+    assert proc.returncode == 2 and proc.stdout == "" and "EGL" in proc.stderr and len(proc.stderr.splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_scripts_end_as_the_command_line_does(monkeypatch, capsys):
+    """A user's filter that fails: its trace and one line, exit 2; Ctrl-C: one line, exit
+    130; a reader that left: no error."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rover_testbed.errors import UserFilterFailed
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    monkeypatch.setattr(sys, "argv", ["scripts/bench_x.py"])
+    from bench_common import run_main
+
+    def failing(argv):
+        raise UserFilterFailed("filter 'bad': predict() raised ValueError: boom", "Traceback: theirs\n")
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    for main, code, err in ((failing, 2, "Traceback: theirs\nbench_x.py: error: filter 'bad': predict() raised "
+                                         "ValueError: boom\n"),
+                            (interrupted, 130, "bench_x.py: interrupted\n")):
+        with pytest.raises(SystemExit) as caught:
+            run_main(main)
+        assert caught.value.code == code and capsys.readouterr().err == err
+    script = Path(__file__).resolve().parent.parent / "scripts" / "bench_filters.py"
+    proc = subprocess.Popen([sys.executable, str(script), "update"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    proc.stdout.close()  # `| head` that has read its fill
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 0 and err == ""
 
 
 def test_a_terrain_override_still_reports_a_misspelt_parameter(capsys, tmp_path):

@@ -423,3 +423,14 @@ def test_a_reader_that_leaves_at_once(files, tmp_path):
     err = proc.stderr.read()
     assert proc.wait(timeout=120) == 0 and err == ""
     assert all(p.is_file() and p.stat().st_size > 100 for p in outs)
+
+
+def test_a_mujoco_gl_that_mujoco_refuses_is_one_line(tmp_path):
+    """MuJoCo's import raises on an unknown MUJOCO_GL: every command says so in one line."""
+    out = tmp_path / "r.npz"
+    proc = subprocess.run([sys.executable, "-m", "rover_testbed.cli", "simulate", "--duration", "2", "--quiet",
+                           "--out", str(out)], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "MUJOCO_GL": "bogus"})
+    assert proc.returncode == 2 and not out.exists()
+    assert proc.stderr.strip() == ("rover-testbed: error: MUJOCO_GL='bogus' is not a value MuJoCo takes (egl or "
+                                   "osmesa for headless rendering, glfw for a window); set one of them or unset it")

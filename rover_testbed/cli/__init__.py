@@ -15,6 +15,7 @@ import sys
 from .. import __version__
 from ..errors import InputError, NoResult, UserFilterFailed, ViewerStalled, WorkerDied, one_line
 from .filtering import cmd_figures, cmd_run, cmd_slam, cmd_view
+from .guarded_stdout import GuardedStdout
 from .simulation import cmd_export, cmd_scenarios, cmd_simulate, cmd_terrain
 from .studies import cmd_stress, cmd_table2
 
@@ -250,52 +251,11 @@ def _resumes(args) -> str:
     return ""
 
 
-class _GuardedStdout:
-    """``sys.stdout`` for the length of a command: a failed write (the reader gone, as with
-    ``| head``; a full device) does not stop the command, which still writes the files it
-    was asked for; the rest of the output goes to ``os.devnull`` and ``lost`` holds the
-    error. Everything else is the real stream's."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.lost: OSError | None = None
-
-    def _lose(self, exc: OSError) -> None:
-        import os
-
-        self.lost = exc
-        with contextlib.suppress(AttributeError, ValueError, OSError):  # a stream without a file (a test's)
-            target = self.inner.fileno()
-            null = os.open(os.devnull, os.O_WRONLY)
-            try:
-                os.dup2(null, target)  # what the stream still buffers goes there, at exit too
-            finally:
-                os.close(null)
-
-    def write(self, text: str) -> int:
-        if self.lost is None:
-            try:
-                return self.inner.write(text)
-            except OSError as exc:
-                self._lose(exc)
-        return len(text)
-
-    def flush(self) -> None:
-        if self.lost is None:
-            try:
-                self.inner.flush()
-            except OSError as exc:
-                self._lose(exc)
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-
 def _main(argv) -> int:
-    """Run a command with :class:`_GuardedStdout`: a reader that went away is its business
+    """Run a command with :class:`GuardedStdout`: a reader that went away is its business
     (the exit status is the command's own); another failure to write the output is said on
     stderr, after the command, with exit status 2."""
-    out = sys.stdout = _GuardedStdout(sys.stdout)
+    out = sys.stdout = GuardedStdout(sys.stdout)
     try:
         code = _command(argv)
         out.flush()
@@ -342,6 +302,11 @@ def _command(argv) -> int:
     except BaseException as exc:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
         if isinstance(exc, ImportError) and (fault := _mujoco_import_fault()) is not None:
             return _leave(2, f"error: {fault}")  # MuJoCo itself does not import: not a bug of ours
+        if isinstance(exc, RuntimeError) and str(exc).startswith(_BAD_MUJOCO_GL):  # MuJoCo's import refuses it
+            import os
+
+            return _leave(2, f"error: MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} is not a value MuJoCo takes "
+                             "(egl or osmesa for headless rendering, glfw for a window); set one of them or unset it")
         if not _viewer_stream_open():
             raise
         import traceback
@@ -349,6 +314,9 @@ def _command(argv) -> int:
         traceback.print_exc()
         return _leave(1, "", hard=True)
     return 0
+
+
+_BAD_MUJOCO_GL = "invalid value for environment variable MUJOCO_GL"  # mujoco's RuntimeError when it is imported
 
 
 def _mujoco_import_fault() -> str | None:

@@ -95,6 +95,14 @@ class MastCameraRenderer:
             self.renderer = None
 
 
+def check_egl() -> None:
+    """InputError (one line, as :class:`MastCameraRenderer` says it) unless a headless EGL
+    renderer can be made here: for a caller that wants to know before its work."""
+    import mujoco
+
+    _egl_renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
+
+
 def _egl_renderer(model, height: int, width: int):
     """A ``mujoco.Renderer`` on an EGL context. MuJoCo picks its GL backend from
     ``MUJOCO_GL`` when it is first imported; if that was not ``egl``, the EGL context class
