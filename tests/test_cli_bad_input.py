@@ -919,11 +919,11 @@ def test_the_scripts_end_as_the_command_line_does(monkeypatch, capsys):
     def interrupted(argv):
         raise KeyboardInterrupt
 
-    for main, code, err in ((failing, 2, "Traceback: theirs\nbench_x.py: error: filter 'bad': predict() raised "
+    for body, code, err in ((failing, 2, "Traceback: theirs\nbench_x.py: error: filter 'bad': predict() raised "
                                          "ValueError: boom\n"),
                             (interrupted, 130, "bench_x.py: interrupted\n")):
         with pytest.raises(SystemExit) as caught:
-            run_main(main)
+            run_main(body)
         assert caught.value.code == code and capsys.readouterr().err == err
     script = Path(__file__).resolve().parent.parent / "scripts" / "bench_filters.py"
     proc = subprocess.Popen([sys.executable, str(script), "update"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
