@@ -23,7 +23,7 @@ from rover_testbed.errors import InputError, is_finite_number
 from rover_testbed.geometry import compose_gaussian, wrap_angle
 from rover_testbed.slam.ekf import initial_covariance, motion_noise
 from rover_testbed.slam.external import FilterSettings
-from rover_testbed.slam.motion import increment_of, motion_increments
+from rover_testbed.slam.motion import IncrementsAhead, increment_of
 from rover_testbed.slam.settings import MAX_SETTING, EkfSettings
 
 
@@ -53,19 +53,17 @@ class DeadReckoning:
         self.noise = motion_noise(run, ekf)  # the Run's gyro and encoder SDs
         self.x = np.array(run.start_pose)  # the known start, as the built-in filters'
         self.P = initial_covariance(ekf)
-        self.ahead, self.next = None, 0  # the steps' increments, if prepared
+        self.ahead = None  # the steps' increments, if prepared
 
     def prepare(self, steps):
         """Every step's increment and its covariance, in one pass (the inputs of the steps
         ``predict`` will get, in its order)."""
-        self.ahead, self.next = (motion_increments(steps, self.noise), [st.dt for st in steps]), 0
+        self.ahead = IncrementsAhead(steps, self.noise)
 
     def predict(self, dt, v, omega, spans=None):
-        j = self.next
-        if self.ahead is not None and j < len(self.ahead[1]) and np.array_equal(dt, self.ahead[1][j]):
-            self.next += 1  # the step prepared for this call
-            (inc, Q), _ = self.ahead
-            dx, Q_dx = inc[j : j + 1], Q[j : j + 1]
+        j = None if self.ahead is None else self.ahead.take(dt, v, omega, spans)  # the step prepared for this call?
+        if j is not None:
+            dx, Q_dx = self.ahead.inc[j : j + 1], self.ahead.Q[j : j + 1]
         else:  # an online source, or other steps: computed now
             dx, Q_dx = increment_of(dt, v, omega, self.noise, spans)
         x, P = compose_gaussian(self.x[None], self.P[None], dx, Q_dx)

@@ -171,7 +171,7 @@ def test_bodyfixed_global_pose_is_the_composition_of_its_parts(noisy):
             want_cov = J_B @ flt.glob.base_cov @ J_B.T + J_R @ flt.buf.P[BASE, BASE] @ J_R.T
             assert np.linalg.norm(cov - want_cov) <= 1e-6 * np.linalg.norm(want_cov)
             # landmarks in the rover frame, carried to G, sit where the joined map puts them
-            ids, m_R = flt.landmarks_in_rover_frame()
+            ids, m_R = flt.landmarks_in_rover_frame()  # after a frame: nothing pending, the map itself
             if ids:
                 m_G = np.array([compose_point(pose, m) for m in m_R])
                 assert np.abs(m_G - noisy.landmarks[ids]).max() < 0.3
@@ -299,6 +299,56 @@ def test_bodyfixed_covariance_stays_exactly_symmetric(noisy):
         assert np.array_equal(flt.glob.P, flt.glob.P.T)
 
 
+def test_reading_the_rover_frame_map_leaves_the_filter_as_it_was(noisy):
+    """Between frames (motion pending) the landmarks in the rover frame are read from a
+    copy: the run's estimates are bit-identical with and without such reads."""
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    def run(read: bool):
+        flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
+        events = list(filter_events(noisy, 0.2))
+        flt.prepare(events)
+        seen = []
+        for i, ev in enumerate(events):
+            if isinstance(ev, FrameEvent):
+                flt.update_frame(ev.mast, ev.ids, ev.z)
+            else:
+                flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
+                if read and i % 7 == 3:
+                    seen.append(flt.landmarks_in_rover_frame())
+        return flt, seen
+
+    plain, _ = run(False)
+    read, seen = run(True)
+    assert sum(len(ids) for ids, _ in seen) > 20
+    np.testing.assert_array_equal(plain.pose_estimate()[0], read.pose_estimate()[0])
+    np.testing.assert_array_equal(plain.buf.P, read.buf.P)
+    assert read._prepared.ahead.next == len(read._prepared.ahead.steps)  # never left the prepared path
+
+
+def test_copied_inputs_still_take_the_prepared_steps(noisy):
+    """The increments computed ahead are found by the step's inputs: the same arrays, or
+    copies of equal values (a deep-copied event list), but not other inputs of the same
+    sub-step lengths."""
+    import copy
+
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    events = list(filter_events(noisy, 0.2))
+    flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
+    flt.prepare(events)
+    for ev in copy.deepcopy(events):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
+    ahead = flt._prepared.ahead
+    assert ahead.next == len(ahead.steps)
+    step = events[1].step
+    ahead.next = 1
+    assert ahead.take(step.dt.copy(), step.v + 0.1, step.omega, step.spans) is None and ahead.next == 1
+
+
 def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
     """Moving the map into the rover frame between frames (a mid-segment read of the
     landmarks) takes the filter off the increments prepared ahead; it composes them step
@@ -317,14 +367,14 @@ def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
             else:
                 flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
                 if interrupt and i % 7 == 3:
-                    flt.landmarks_in_rover_frame()  # compounds mid-segment
+                    flt._compound()  # mid-segment, as a read-out of the live map would
                 if isinstance(ev, PredictEvent) and ev.record:
                     poses.append(flt.pose_estimate())
         return flt, poses
 
     plain, p_plain = run(False)
     cut, p_cut = run(True)
-    assert plain._prepared.ahead.next == cut._prepared.ahead.next == len(plain._prepared.ahead.dt)
+    assert plain._prepared.ahead.next == cut._prepared.ahead.next == len(plain._prepared.ahead.steps)
     for (a, Pa), (b, Pb) in zip(p_plain, p_cut):
         assert np.abs(a - b).max() < 1e-4
         assert np.linalg.norm(Pa - Pb) < 1e-3 * np.linalg.norm(Pa)

@@ -208,7 +208,11 @@ class BodyFixedSlam(JoiningFilter):
         return m_B, J @ P[rows[:, :, None], rows[:, None, :]] @ np.swapaxes(J, 1, 2)
 
     def landmarks_in_rover_frame(self):
-        """``(ids, ^R m (k, 3))``: the local landmarks in the current rover frame."""
-        self._compound()
-        ids = sorted(self.slots)
-        return ids, np.array([self.buf.x[self.slots[i] : self.slots[i] + 3] for i in ids]).reshape(-1, 3)
+        """``(ids, ^R m (k, 3))``: the local landmarks in the current rover frame. Does not
+        change the filter: with motion pending, a copy of the local map is moved into the
+        rover frame (moving the live one between frames would change later estimates at
+        second order, as :meth:`landmark_estimates` notes)."""
+        src = self if self.motion.empty else self._copy_local()
+        src._compound()
+        ids = sorted(src.slots)
+        return ids, np.array([src.buf.x[src.slots[i] : src.slots[i] + 3] for i in ids]).reshape(-1, 3)

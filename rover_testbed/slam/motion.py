@@ -228,20 +228,26 @@ def motion_increments(steps, noise: MotionNoise):
 class IncrementsAhead:
     """The motion increments of a Run's steps (:func:`motion_increments`),
     computed ahead in one pass because they do not depend on any filter's state, and
-    handed out in order: :meth:`take` finds the next step by the identity of its inputs,
-    so a filter fed other inputs (an online source) falls back to computing its own."""
+    handed out in order: :meth:`take` checks that a step is the next one prepared, so a
+    filter fed other inputs (an online source) computes its own."""
 
     def __init__(self, steps, noise: MotionNoise):
-        self.dt = [st.dt for st in steps]
+        self.steps = [(st.dt, st.v, st.omega, st.spans) for st in steps]
         self.inc, self.Q = motion_increments(steps, noise)
         self.next = 0
 
-    def take(self, dt):
-        """Index of the next prepared step if its sub-steps are ``dt`` (the same array), else None."""
-        if self.next < len(self.dt) and self.dt[self.next] is dt:
-            self.next += 1
-            return self.next - 1
-        return None
+    def take(self, dt, v, omega, spans=None):
+        """Index of the next prepared step if it is the step of these inputs (the same
+        arrays, as the runner passes them; or copies of them, equal in every value, as a
+        filter of the user's gets them), else None."""
+        if self.next >= len(self.steps):
+            return None
+        want = self.steps[self.next]
+        if want[0] is not dt and not all(a is None and b is None or a is not None and b is not None and
+                                         np.array_equal(a, b) for a, b in zip(want, (dt, v, omega, spans))):
+            return None
+        self.next += 1
+        return self.next - 1
 
 
 def increment_of(dt, v, omega, noise: MotionNoise, spans=None):

@@ -75,7 +75,7 @@ class PendingMotion:
         None, :class:`~.motion.StepInput`) onto the pending motion. Raises FilterDiverged
         on a non-finite increment."""
         prep = self.prepared
-        j = prep.ahead.take(dt) if prep is not None else None
+        j = prep.ahead.take(dt, v, omega, spans) if prep is not None else None
         # the prepared value holds while the motion follows the prepared path: empty at the
         # first step of a segment, then holding the previous prepared step's accumulation
         if j is not None and ((prep.pos[j] == 0 and self.empty) or (prep.pos[j] > 0 and self.step == j - 1)):
