@@ -17,12 +17,6 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def rot_x(a: float) -> np.ndarray:
-    """Active rotation by ``a`` rad about x."""
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
 def rot_y(a: float) -> np.ndarray:
     """Active rotation by ``a`` rad about y."""
     c, s = np.cos(a), np.sin(a)

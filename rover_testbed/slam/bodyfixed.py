@@ -50,7 +50,6 @@ from .readout import stack_parts
 from .submap import JoiningFilter
 
 INC = core.ROVER  # the increment sits where EKF-SLAM keeps the rover pose: h sees from it
-MAST = core.MAST
 BASE = slice(8, 14)
 FIRST_LANDMARK = 14
 MOVING = slice(8, None)  # what compounding moves: the base pose and the landmarks

@@ -36,13 +36,11 @@ from .readout import AnchoredPoses, stack_parts
 from .settings import ANGLE_SD_FLOOR, RANGE_SD_FLOOR, EkfSettings, make_settings
 
 
-# Departure (no paper equation covers noise-free readings): a channel of a Run with zero
-# noise (--no-noise, or a scenario that sets one to 0) is taken at the floors of
-# settings.py, far below the paper's 1 m and 4 deg; settings below them are refused there.
-
-
 def _pick(value, default, floor: float = 0.0):
-    """A setting, or the Run's own SD when it is None (then at least ``floor``)."""
+    """A setting, or the Run's own SD when it is None (then at least ``floor``). Departure
+    (no paper equation covers noise-free readings): a channel of a Run with zero noise
+    (--no-noise, or a scenario that sets one to 0) is taken at the floors of settings.py,
+    far below the paper's 1 m and 4 deg; settings below them are refused there."""
     return max(default, floor) if value is None else value
 
 

@@ -1,8 +1,10 @@
 """EKF-SLAM maths on a block-structured state, shared by the standard, submap and
 body-fixed filters (Sec. 3; Sec. 4 applies the same maths to a local block).
 
-Layout of a :class:`StateBuffer` used for SLAM: rover pose at ``0:6``, the two mast angles
-at ``6:8`` (a per-frame temporary, see :func:`begin_frame`), then 3-D landmarks. Every
+Layout of a :class:`StateBuffer` used for SLAM: the pose the landmarks are seen from at
+``0:6`` (EKF-SLAM's rover pose; the body-fixed filter's motion increment, whose base pose
+then sits at ``8:14``, before its landmarks), the two mast angles at ``6:8`` (a per-frame
+temporary, see :func:`begin_frame`), then 3-D landmarks. Every
 function here touches only the blocks it needs, so a prediction costs O(n), an
 augmentation O(n) and an update O(n^2) in the state size n; nothing forms a dense n x n
 Jacobian product (that would be O(n^3)).
@@ -22,7 +24,6 @@ from ..geometry import wrap_angle
 ROVER = slice(0, 6)
 MAST = slice(6, 8)
 SENSOR = np.arange(8)  # rover pose + mast angles: what h and g depend on besides the landmark
-FIRST_LANDMARK = 8
 
 
 class FilterDiverged(RuntimeError):

@@ -17,7 +17,7 @@ Departures from the paper:
   reading (four 0.05 s sub-steps in a 0.2 s period) and chain the sub-step Jacobians:
   ``F = F_n ... F_1`` and ``G = [F_n..F_2 G_1, ..., G_n]`` (one input block per sub-step).
 * The attitude rows integrate the rotation, ``C <- C Exp(dt omega)``, not the Euler
-  angles: the same to first order, and frame-independent (see :func:`substep`).
+  angles: the same to first order, and frame-independent (see :func:`predict_poses`).
 * Q_IMU (Eq. (24)) holds an accelerometer SD; our velocity comes from the encoders, so its
   slot holds the speed SD of :func:`speed_sd` instead.
 * The filters predict by composing each step's increment (Eq. (12) from the zero pose,

@@ -18,8 +18,8 @@ import numpy as np
 
 from ..run import RoverGeometry, SensorNoise
 
-# the Run's reading streams a filter gets, by their names in the Run (run.py documents each)
 PRIOR_MAP_STREAM = 0x6D6170  # "map": the prior map's own random stream, apart from the sensors'
+# the Run's reading streams a filter gets, by their names in the Run (run.py documents each)
 READINGS = ("imu_t", "imu_gyro", "imu_accel", "enc_t", "enc_angles", "mast_t", "mast_angles",
             "cam_t", "cam_frame", "cam_landmark", "cam_z")
 

@@ -98,10 +98,10 @@ def grown_submap_size(per_frame: float, global_landmarks: int) -> int:
     return max(frames_rule, math.ceil(GROWTH * math.sqrt(max(per_frame, 0.0) * max(global_landmarks, 0))))
 
 
-def local_block(P, slots: dict, pose_idx, *, order=None):
-    """Ids, state indices and the joint covariance ``[pose, m_1..m_k]`` of a local map
-    whose landmarks start at ``slots[id]`` and whose pose sits at ``pose_idx`` (6,)."""
-    ids = sorted(slots) if order is None else order
+def local_block(P, slots: dict, pose_idx):
+    """Ids (sorted), state indices and the joint covariance ``[pose, m_1..m_k]`` of a local
+    map whose landmarks start at ``slots[id]`` and whose pose sits at ``pose_idx`` (6,)."""
+    ids = sorted(slots)
     idx = np.concatenate([np.asarray(pose_idx)] + [np.arange(slots[i], slots[i] + 3) for i in ids])
     return ids, idx, P[np.ix_(idx, idx)]
 
@@ -184,10 +184,6 @@ class JoiningFilter(AnchoredPoses):
     def n_landmarks(self) -> int:
         """Landmarks in the filtered (local) state."""
         return len(self._local_slots())
-
-    @property
-    def n_submaps(self) -> int:
-        return self.glob.joins + 1
 
     def _total(self, key: str) -> int:
         return getattr(self._done, key) + getattr(self._local_counts(), key)
