@@ -1,7 +1,9 @@
 """A small kinematic ``Run`` for filter tests (not the physics simulator).
 
-The truth is the filter's own discrete motion model (Eq. (12)) stepped at the 20 Hz
-readings, so a noise-free run is matched exactly by a correct filter. The rover drives a
+The truth is Eq. (12) stepped at the 20 Hz readings, in the filters' discretisation
+(``p += dt C [v, 0, 0]``, then ``C <- C Exp(dt omega)``) but written here apart from their
+code (scipy's rotations), so a noise-free run is matched to round-off by a correct filter
+and a wrong motion model (``slam/motion.py``) shows. The rover drives a
 circle (a loop closes after ``2 pi radius / speed`` s) with small roll/pitch oscillations;
 readings come from ``camera_model.h`` with FOV and range gating.
 """
@@ -12,12 +14,29 @@ import numpy as np
 
 from rover_testbed import camera_model, geometry
 from rover_testbed.run import Run, RoverGeometry, SensorNoise
-from rover_testbed.slam.motion import substep
+from scipy.spatial.transform import Rotation
 
 GEOMETRY = RoverGeometry(wheel_radius=0.2, track_width=0.9, wheelbase=0.8,
                          mast_offset=(0.35, 0.0, 0.125), stick_length=1.0)
 NOISE = SensorNoise(gyro=np.radians(0.05), accel=2e-3, encoder=1e-3, mast=np.radians(1.0),
                     range=0.05, azimuth=np.radians(0.5), elevation=np.radians(0.5))
+
+
+def _integrate(pose0, dt: float, v, omega) -> np.ndarray:
+    """Poses (n + 1, 6) [x, y, z, roll, pitch, yaw] from ``pose0`` over n ticks of ``dt`` s
+    at speeds ``v`` (n,) m/s along the body x axis and body rates ``omega`` (n, 3) rad/s:
+    each tick moves by ``dt v`` along the body x axis of its start, then turns by
+    ``Exp(dt omega)`` in the body frame (Z-Y-X Euler angles, yaw wrapped)."""
+    p, att = np.array(pose0[:3], dtype=float), Rotation.from_euler("ZYX", pose0[5:2:-1])
+    out = [np.array(pose0, dtype=float)]
+    for vi, wi in zip(v, omega):
+        p = p + dt * vi * att.as_matrix()[:, 0]
+        att = att * Rotation.from_rotvec(dt * np.asarray(wi))
+        yaw, pitch, roll = att.as_euler("ZYX")
+        out.append(np.r_[p, roll, pitch, yaw])
+    poses = np.array(out)
+    poses[:, 5] = geometry.wrap_angle(poses[:, 5])
+    return poses
 
 
 def make_run(duration=60.0, n_landmarks=40, radius=4.0, speed=0.5, add_noise=True, seed=0,
@@ -37,13 +56,7 @@ def make_run(duration=60.0, n_landmarks=40, radius=4.0, speed=0.5, add_noise=Tru
     omega = np.column_stack([0.05 * np.sin(2 * np.pi * imu_t / 7.0), 0.04 * np.cos(2 * np.pi * imu_t / 5.0),
                              np.full(n, wz)])
     v_enc = np.full(n, speed)
-    pose = np.array([2.0, 1.0, 0.3, 0.0, 0.02, 0.3])
-    poses = [pose]
-    for i in range(n):
-        pose, _, _ = substep(pose, dt, (1.0 - slip) * v_enc[i], omega[i])
-        poses.append(pose)
-    poses = np.array(poses)
-    poses[:, 5] = geometry.wrap_angle(poses[:, 5])
+    poses = _integrate(np.array([2.0, 1.0, 0.3, 0.0, 0.02, 0.3]), dt, (1.0 - slip) * v_enc, omega)
 
     # encoders: skid-steer split of Eq. (1); the mean of the four is v / r_w
     r_w, B = GEOMETRY.wheel_radius, GEOMETRY.track_width
