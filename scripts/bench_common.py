@@ -17,6 +17,7 @@ class Parser(argparse.ArgumentParser):
     ``doc``: a script's module docstring, whose first paragraph becomes the description."""
 
     def __init__(self, *args, doc: str | None = None, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)  # whole option names, as the CLI takes them
         if doc is not None:
             kwargs.setdefault("description", " ".join(doc.split("\n\n")[0].split()))
         super().__init__(*args, **kwargs)
@@ -63,6 +64,8 @@ def run_main(main, argv=None) -> None:
     except OSError as exc:
         where = f"'{exc.filename}': " if exc.filename else ""
         _leave(prog, 2, f"{where}{exc.strerror or exc}")
+    except MemoryError:
+        _leave(prog, 2, "out of memory; use smaller sizes, fewer landmarks or a shorter run")
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         sys.exit(130)
