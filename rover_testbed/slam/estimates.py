@@ -50,6 +50,7 @@ A diverged result holds the steps before the failure.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,7 +61,6 @@ from ..errors import InputError, expect_instance, expect_path
 from ..export import write_tum
 from ..geometry import euler_to_quat
 from ..npzfile import ESTIMATES_KIND, check_meta, read_npz, validate_arrays, write_npz
-from .external import MAX_POSE, NAME_PATTERN
 
 FORMAT_VERSION = 2  # 2: the per-frame landmark record (seen_*); version 1 files load without it
 # field -> (dtype kind, trailing shape, length group)
@@ -81,6 +81,11 @@ _SCHEMA = {
     "seen_cov": ("f", (3, 3), "S"),
 }
 _REMAKE = "make a new one with `rover-testbed slam RUN --out FILE`"
+# a filter's name, as Estimates, reports and recordings use it (a user's filter, slam --label)
+NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
+# the recording's own entities under world/ (viz/recording.py): a filter's would overwrite them
+RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planned_path", "chi2_95"})
+MAX_POSE = 1e7  # m or rad: a pose beyond this has diverged (the scenarios' coordinates stay within it)
 MAX_ESTIMATE = 10 * MAX_POSE  # m or rad: beyond it, a filter had diverged before it could have written them
 _META = ("format_version", "kind", "filter_name", "settings", "diverged", "message", "rejected_readings")
 

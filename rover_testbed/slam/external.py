@@ -74,7 +74,6 @@ in the checkout is a complete one.
 from __future__ import annotations
 
 import copy
-import re
 import sys
 import time
 
@@ -82,6 +81,7 @@ import numpy as np
 
 from ..errors import InputError, UserFilterFailed, safe_str
 from .ekf_core import FilterDiverged, FrameStats
+from .estimates import MAX_POSE, NAME_PATTERN, RESERVED_NAMES
 from .events import PredictEvent
 from .motion import StepInput
 from .sensor_log import SensorLog
@@ -89,9 +89,6 @@ from .settings import make_settings
 from .user_code import check_unchanged, import_target, module_digest_of, packages_of, user_trace
 from .user_settings import FilterSettings
 
-NAME_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,39}")
-# the recording's own entities under world/ (viz/recording.py): a filter's would overwrite them
-RESERVED_NAMES = frozenset({"truth", "landmarks", "readings", "terrain", "planned_path", "chi2_95"})
 
 
 def is_spec(text: str) -> bool:
@@ -107,7 +104,6 @@ def is_spec(text: str) -> bool:
 _REGISTERED: dict[str, type] = {}
 MAX_COUNT = 2**62  # a count beyond this is a bug (int64 must hold it)
 SYMMETRY_TOL = 1e-6  # relative: far above round-off, far below a covariance computed wrong
-MAX_POSE = 1e7  # m or rad: a pose beyond this has diverged (the scenarios' coordinates stay within it)
 # the methods a filter needs, and the arguments each takes after self
 SIGNATURES = {"__init__": ("run", "settings"), "predict": ("dt", "v", "omega", "spans"),
               "update": ("mast", "ids", "z"), "pose_estimate": ()}

@@ -102,7 +102,7 @@ def check_filter_names(estimates) -> None:
     names = [e.filter_name for e in estimates]
     if len(set(names)) != len(names):
         raise InputError(f"estimates: filter names {names} repeat; each filter may appear once in a recording")
-    from ..slam.external import RESERVED_NAMES
+    from ..slam.estimates import RESERVED_NAMES
 
     for n in names:
         if not n or "/" in n:
