@@ -184,21 +184,19 @@ class LiveLogger:
         """A callable for ``simulate(..., on_tick=hook)``: reads the chassis pose and mast
         angles from MuJoCo's ``data`` after tick ``k`` (at ``k * tick_s`` s) and calls
         :meth:`on_tick`; call :meth:`flush` after ``simulate`` returns."""
-        import mujoco
+        from ..sim.model import ModelIds
 
         state: dict = {}
 
         def hook(k: int, d) -> None:
-            if "chassis" not in state:
-                m = d.model
-                state["chassis"] = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "chassis")
-                state["mast"] = [int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)])
-                                 for j in ("mast_pan", "mast_tilt")]
+            if "ids" not in state:
+                state["ids"] = ModelIds.of(d.model)  # the simulator's own look-up
             t = k * tick_s
             if not self._new_truth_bucket(t):
                 return
-            b = state["chassis"]
-            self.on_tick(t, np.array(d.xpos[b]), d.qpos[state["mast"]], truth_quat=np.array(d.xquat[b]))
+            ids = state["ids"]
+            self.on_tick(t, np.array(d.xpos[ids.chassis]), d.qpos[ids.mast_qpos],
+                         truth_quat=np.array(d.xquat[ids.chassis]))
 
         return hook
 
