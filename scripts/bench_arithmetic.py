@@ -30,14 +30,14 @@ from bench_filters import instrumented
 
 from rover_testbed.config import load_scenario, validate
 from rover_testbed.sim.simulate import simulate
-from rover_testbed.slam import bodyfixed, ekf_core, joining, run_filter, submap
+from rover_testbed.slam import bodyfixed, ekf_core, joining, joining_filter, run_filter
 
 KERNELS = [(ekf_core, "predict_block"), (ekf_core, "update_stacked"), (ekf_core, "correct"),
            (ekf_core, "augment"), (bodyfixed.BodyFixedSlam, "_compound"), (bodyfixed.BodyFixedSlam, "_local_map"),
            (joining.GlobalMap, "join")]
 # (a join calls correct through its own import, not patched: its correction stays in the join)
 # the final read-out joins the last submap into a copy of the map, after the timed run
-READ_OUT = (submap.JoiningFilter, "landmark_estimates")
+READ_OUT = (joining_filter.JoiningFilter, "landmark_estimates")
 NAMES = ("ekf", "submap", "bodyfixed")
 
 

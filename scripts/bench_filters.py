@@ -292,7 +292,7 @@ def _plot_growth(curves, path, window=50):
 def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
     """Total cost and accuracy against the submap size threshold (Paz and Neira, 2006)."""
     print("== submap size threshold: cost and accuracy (paper scenario) ==")
-    from rover_testbed.slam.submap import default_submap_size
+    from rover_testbed.slam.submap_size import default_submap_size
 
     base = load_scenario("paper")
     runs = [simulate(dataclasses.replace(base, seed=seed)) for seed in range(seeds)]
@@ -312,10 +312,10 @@ def bench_submap(sizes=(15, 30, 50, 80, 120, 200), seeds=3):
 
 
 def bench_sightings(frames=(1, 3, 5, 10, 20, 40, 80)):
-    """The law behind the default size's growth (:func:`rover_testbed.slam.submap.grown_submap_size`):
+    """The law behind the default size's growth (:func:`rover_testbed.slam.submap_size.grown_submap_size`):
     the distinct landmarks read over F consecutive camera frames against ``r sqrt(F)``, for
     r readings a frame (median over the Run's frames), on the paper circle and the traverse."""
-    from rover_testbed.slam.submap import readings_per_frame
+    from rover_testbed.slam.submap_size import readings_per_frame
 
     print("== distinct landmarks read over F consecutive frames (median over the run), against r sqrt(F) ==")
     for scenario in ("paper", "traverse"):

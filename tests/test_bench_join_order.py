@@ -71,12 +71,12 @@ def test_divide_and_conquer_takes_the_default_size_rule_of_the_whole_map(tree_fi
     global map and the pending maps together), as the sequential filter's does with its
     global map, so both orders go through the same thresholds (GROWTH raised: a short
     run's map is small)."""
-    from rover_testbed.slam import submap
+    from rover_testbed.slam import submap_size
     from rover_testbed.slam.events import filter_events
     from synthetic import feed, make_run
 
     run = make_run(add_noise=True, seed=3, duration=60.0)  # 5 joins, some while a map is pending
-    monkeypatch.setattr(submap, "GROWTH", 2.0)
+    monkeypatch.setattr(submap_size, "GROWTH", 2.0)
     sizes = {}
     for name in ("bodyfixed", tree_filter):
         flt, seen = FILTERS[name].from_run(run), []

@@ -480,7 +480,7 @@ def test_a_covariance_too_big_for_the_machine_is_refused_up_front(files, monkeyp
 def test_a_failing_final_read_out_marks_the_filter_diverged(files, monkeypatch):
     from rover_testbed.slam import run_filter
     from rover_testbed.slam.ekf_core import FilterDiverged
-    from rover_testbed.slam.submap import JoiningFilter
+    from rover_testbed.slam.joining_filter import JoiningFilter
 
     def fail(self):
         raise FilterDiverged("join produced non-finite values")

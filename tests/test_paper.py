@@ -13,7 +13,7 @@ from rover_testbed.config import load_scenario
 from rover_testbed.metrics import summarize
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
-from rover_testbed.slam.submap import default_submap_size
+from rover_testbed.slam.submap_size import default_submap_size
 
 from conftest import LONG
 

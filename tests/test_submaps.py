@@ -633,7 +633,7 @@ def test_bodyfixed_compounding_is_the_dense_jacobian_product(noisy):
 
 
 def test_the_default_submap_size_grows_as_the_square_root_of_readings_times_global_map():
-    from rover_testbed.slam.submap import GROWTH, MIN_SUBMAP_SIZE, grown_submap_size
+    from rover_testbed.slam.submap_size import GROWTH, MIN_SUBMAP_SIZE, grown_submap_size
 
     # the frames rule (its floor, 3 frames of r readings) up to N = 9 r / GROWTH^2 landmarks
     assert grown_submap_size(18.0, 0) == 54
@@ -651,7 +651,8 @@ def test_each_submap_takes_the_default_rule_for_the_global_map_it_starts_with(lo
     """With the default setting a submap's threshold is set when it starts, from the global
     map then (GROWTH raised here so that a short run's small map reaches the growth); a
     number set stays every submap's threshold."""
-    from rover_testbed.slam import FILTERS, submap
+    from rover_testbed.slam import FILTERS
+    from rover_testbed.slam import submap_size as submap
     from rover_testbed.slam.events import filter_events
 
     monkeypatch.setattr(submap, "GROWTH", 3.0)
@@ -672,9 +673,10 @@ def test_each_submap_takes_the_default_rule_for_the_global_map_it_starts_with(lo
 def test_on_the_paper_scenario_every_submap_keeps_the_frames_rule(paper_run):
     """GROWTH leaves the paper scenario's default (its measured best) as it was: every
     submap's threshold is 3 frames' worth of readings."""
-    from rover_testbed.slam import submap
+    from rover_testbed.slam import submap_size as size
+    from rover_testbed.slam.submap import SubmapSlam
 
-    flt = submap.SubmapSlam.from_run(paper_run)
-    floor, r = submap.default_submap_size(paper_run), submap.readings_per_frame(paper_run)
+    flt = SubmapSlam.from_run(paper_run)
+    floor, r = size.default_submap_size(paper_run), size.readings_per_frame(paper_run)
     assert flt.submap_size == floor
-    assert submap.grown_submap_size(r, len(np.unique(paper_run.cam_landmark))) == floor
+    assert size.grown_submap_size(r, len(np.unique(paper_run.cam_landmark))) == floor

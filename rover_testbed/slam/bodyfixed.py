@@ -47,7 +47,7 @@ from ..geometry import compose_gaussian, compose_points, inverse, inverse_compos
 from . import ekf_core as core
 from .pending_motion import PendingMotion
 from .readout import stack_parts
-from .submap import JoiningFilter
+from .joining_filter import JoiningFilter
 
 INC = core.ROVER  # the increment sits where EKF-SLAM keeps the rover pose: h sees from it
 BASE = slice(8, 14)
