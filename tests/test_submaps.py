@@ -299,27 +299,31 @@ def test_bodyfixed_covariance_stays_exactly_symmetric(noisy):
         assert np.array_equal(flt.glob.P, flt.glob.P.T)
 
 
+def _prepared_bodyfixed(run, after_predict=None):
+    """A body-fixed filter (submaps of 10) through ``run``'s events, its motion prepared
+    ahead; ``after_predict(flt, i, event)`` is called after each prediction."""
+    from rover_testbed.slam.events import FrameEvent, filter_events
+
+    flt = BodyFixedSlam.from_run(run, {"submap_size": 10})
+    events = list(filter_events(run, 0.2))
+    flt.prepare(events)
+    for i, ev in enumerate(events):
+        if isinstance(ev, FrameEvent):
+            flt.update_frame(ev.mast, ev.ids, ev.z)
+        else:
+            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
+            if after_predict is not None:
+                after_predict(flt, i, ev)
+    return flt
+
+
 def test_reading_the_rover_frame_map_leaves_the_filter_as_it_was(noisy):
     """Between frames (motion pending) the landmarks in the rover frame are read from a
     copy: the run's estimates are bit-identical with and without such reads."""
-    from rover_testbed.slam.events import FrameEvent, filter_events
-
-    def run(read: bool):
-        flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
-        events = list(filter_events(noisy, 0.2))
-        flt.prepare(events)
-        seen = []
-        for i, ev in enumerate(events):
-            if isinstance(ev, FrameEvent):
-                flt.update_frame(ev.mast, ev.ids, ev.z)
-            else:
-                flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
-                if read and i % 7 == 3:
-                    seen.append(flt.landmarks_in_rover_frame())
-        return flt, seen
-
-    plain, _ = run(False)
-    read, seen = run(True)
+    seen = []
+    plain = _prepared_bodyfixed(noisy)
+    read = _prepared_bodyfixed(noisy, lambda flt, i, ev: seen.append(flt.landmarks_in_rover_frame()) if i % 7 == 3
+                               else None)
     assert sum(len(ids) for ids, _ in seen) > 20
     np.testing.assert_array_equal(plain.pose_estimate()[0], read.pose_estimate()[0])
     np.testing.assert_array_equal(plain.buf.P, read.buf.P)
@@ -354,23 +358,17 @@ def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):
     landmarks) takes the filter off the increments prepared ahead; it composes them step
     by step instead. The estimate is the same to first order: the next update linearises
     in another frame, so they differ at second order (measured: 1e-6 m, 2e-5 relative)."""
-    from rover_testbed.slam.events import FrameEvent, PredictEvent, filter_events
 
     def run(interrupt: bool):
-        flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
-        events = list(filter_events(noisy, 0.2))
-        flt.prepare(events)
         poses = []
-        for i, ev in enumerate(events):
-            if isinstance(ev, FrameEvent):
-                flt.update_frame(ev.mast, ev.ids, ev.z)
-            else:
-                flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
-                if interrupt and i % 7 == 3:
-                    flt._compound()  # mid-segment, as a read-out of the live map would
-                if isinstance(ev, PredictEvent) and ev.record:
-                    poses.append(flt.pose_estimate())
-        return flt, poses
+
+        def after(flt, i, ev):
+            if interrupt and i % 7 == 3:
+                flt._compound()  # mid-segment, as a read-out of the live map would
+            if ev.record:
+                poses.append(flt.pose_estimate())
+
+        return _prepared_bodyfixed(noisy, after), poses
 
     plain, p_plain = run(False)
     cut, p_cut = run(True)
