@@ -31,6 +31,10 @@ class FilterDiverged(RuntimeError):
     positive definite). The message says what and where."""
 
 
+CAPACITY_GROWTH = 2  # a StateBuffer's room grows by this factor in each dimension when full
+SCRATCH_ROOM = 1.44  # a work array holds this many times n^2 entries: room for n to grow 1.2x
+
+
 class StateBuffer:
     """State mean ``x`` and covariance ``P`` with room to grow (amortised O(n) appends)."""
 
@@ -38,7 +42,7 @@ class StateBuffer:
         """``capacity``: entries before the first reallocation; by default twice the
         state's size (at least 64)."""
         n = len(x0)
-        cap = max(64, 2 * n) if capacity is None else max(capacity, n)
+        cap = max(64, CAPACITY_GROWTH * n) if capacity is None else max(capacity, n)
         self._x = np.zeros(cap)
         self._P = np.zeros((cap, cap))
         self.n = n
@@ -60,7 +64,7 @@ class StateBuffer:
         """Append ``k`` zero entries; returns their slice."""
         need = self.n + k
         if need > len(self._x):
-            cap = max(need, 2 * len(self._x))
+            cap = max(need, CAPACITY_GROWTH * len(self._x))
             x, P = np.zeros(cap), np.zeros((cap, cap))
             x[: self.n] = self.x
             P[: self.n, : self.n] = self.P
@@ -97,7 +101,7 @@ class StateBuffer:
         work = self._scratch[slot]
         if work is None or len(work) < need:
             self._scratch[slot] = None  # let the old one go first
-            work = self._scratch[slot] = np.empty(int(1.44 * need) + 1)  # room for n to grow 1.2x
+            work = self._scratch[slot] = np.empty(int(SCRATCH_ROOM * need) + 1)
         return work[:need].reshape(m, m)
 
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError, UserFilterFailed, expect_instance, one_line, safe_str
 from ..progress import progress_bar
-from .ekf_core import FilterDiverged
+from .ekf_core import CAPACITY_GROWTH, SCRATCH_ROOM, FilterDiverged
 from .estimates import MAX_ESTIMATE, Estimates
 from .events import FrameEvent, filter_events
 from .external import ExternalFilter
@@ -48,10 +48,11 @@ def check_memory(run, name: str) -> None:
     """Raise InputError if the covariance over every landmark the Run sees cannot fit in
     memory: EKF-SLAM's state and the submap filters' global map hold all of them (a user's
     filter is not checked). Counted:
-    8-byte n x n entries, 6.5 times over: EKF-SLAM's buffer with room to grow 2x in each
-    dimension (4), the old one while it grows (1) and the work array of an update's
-    product (1.44); a submap filter's global map (4), the copy its final read-out joins the
-    last submap into (1) and that join's product (1)."""
+    8-byte n x n entries, the most of: EKF-SLAM's buffer with room to grow
+    ``CAPACITY_GROWTH`` (2) times in each dimension (4), the old one while it grows (1) and
+    the work array of an update's product (``SCRATCH_ROOM``, 1.44), 6.44 in all; a submap
+    filter's global map (4), the copy its final read-out joins the last submap into (1)
+    and that join's product (1), 6."""
     import os
 
     from . import FILTERS
@@ -59,7 +60,8 @@ def check_memory(run, name: str) -> None:
     if name not in FILTERS:  # a user's filter: its memory is its own
         return
     n_seen = len(np.unique(run.cam_landmark))
-    need = 8.0 * (8 + 3 * n_seen) ** 2 * 6.5
+    copies = max(CAPACITY_GROWTH**2 + 1 + SCRATCH_ROOM, CAPACITY_GROWTH**2 + 2)
+    need = 8.0 * (8 + 3 * n_seen) ** 2 * copies
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):  # not on this platform: no check
