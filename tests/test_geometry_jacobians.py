@@ -133,3 +133,19 @@ def test_euler_to_quat_is_the_rotation_of_euler_to_matrix():
     want = Rotation.from_euler("ZYX", E[:, ::-1]).as_quat()  # [x, y, z, w]
     want = np.column_stack([want[:, 3], want[:, :3]]) * np.sign(want[:, 3:] * q[:, :1])  # q and -q: one rotation
     np.testing.assert_allclose(q, want, atol=1e-12)
+
+
+def test_batched_point_transforms_and_their_jacobians():
+    """Many points at once: the values of the definitions, and finite-difference Jacobians."""
+    rng = np.random.default_rng(0)
+    a = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
+    P = rng.normal(size=(5, 3))
+    C = G.euler_to_matrix(a[3:])
+    for fn, value in ((G.compose_points, lambda aa, p: aa[:3] + G.euler_to_matrix(aa[3:]) @ p),
+                      (G.inverse_compose_points, lambda aa, p: G.euler_to_matrix(aa[3:]).T @ (p - aa[:3]))):
+        out, J_a, J_p = fn(a, P)
+        np.testing.assert_allclose(J_p, C if fn is G.compose_points else C.T, atol=1e-15)
+        for i in range(len(P)):
+            np.testing.assert_allclose(out[i], value(a, P[i]), atol=1e-12)
+            np.testing.assert_allclose(J_a[i], numeric_jacobian(lambda x: value(x, P[i]), a), atol=1e-7)
+            np.testing.assert_allclose(J_p, numeric_jacobian(lambda x: value(a, x), P[i]), atol=1e-7)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rover_testbed.geometry import compose, compose_point, compose_points, inverse, inverse_compose_points
+from rover_testbed.geometry import compose, compose_point, compose_points, inverse
 from rover_testbed.metrics import pose_errors
 from rover_testbed.slam import run_filter
 from rover_testbed.slam.bodyfixed import BASE, BodyFixedSlam
@@ -247,26 +247,6 @@ def test_submap_without_joins_matches_ekf(noisy):
     assert rel.max() < 1e-4
     rel = np.linalg.norm(sub.pose_cov[1:] - ekf.pose_cov[1:], axis=(1, 2)) / np.linalg.norm(ekf.pose_cov[1:], axis=(1, 2))
     assert rel.max() < 1e-4
-
-
-def test_batched_point_transforms_and_their_jacobians():
-    """Many points at once: the values of the definitions, and finite-difference Jacobians."""
-    from fdiff import numeric_jacobian
-
-    from rover_testbed.geometry import euler_to_matrix
-
-    rng = np.random.default_rng(0)
-    a = np.r_[rng.normal(size=3), rng.uniform(-0.5, 0.5, 3)]
-    P = rng.normal(size=(5, 3))
-    C = euler_to_matrix(a[3:])
-    for fn, value in ((compose_points, lambda aa, p: aa[:3] + euler_to_matrix(aa[3:]) @ p),
-                      (inverse_compose_points, lambda aa, p: euler_to_matrix(aa[3:]).T @ (p - aa[:3]))):
-        out, J_a, J_p = fn(a, P)
-        np.testing.assert_allclose(J_p, C if fn is compose_points else C.T, atol=1e-15)
-        for i in range(len(P)):
-            np.testing.assert_allclose(out[i], value(a, P[i]), atol=1e-12)
-            np.testing.assert_allclose(J_a[i], numeric_jacobian(lambda x: value(x, P[i]), a), atol=1e-7)
-            np.testing.assert_allclose(J_p, numeric_jacobian(lambda x: value(a, x), P[i]), atol=1e-7)
 
 
 def test_submap_size_setting_is_validated(noisy):
