@@ -95,7 +95,7 @@ def test_the_follower_starts_from_rest_at_its_acceleration_limit():
     is; later the along-path feedback may go up to 2.5 x the path speed."""
     from rover_testbed.run import RoverGeometry
     from rover_testbed.sim.controller import PathFollower
-    from rover_testbed.sim.paths import Path2D
+    from rover_testbed.sim.planned_path import Path2D
 
     path = Path2D(np.array([[0.0, 0.0], [100.0, 0.0]]), speed=0.5, loop=False)
     follower = PathFollower(path, RoverGeometry(0.2, 0.8, 1.0, (0.0, 0.0, 0.5), 0.3))

@@ -11,7 +11,7 @@ import numpy as np
 from ..config import MastConfig
 from ..geometry import wrap_angle
 from ..run import RoverGeometry
-from .paths import Path2D
+from .planned_path import Path2D
 
 
 @dataclass

@@ -22,7 +22,7 @@ from ..terrain import Heightmap, generate, heightmap_digest, load_heightmap, pla
 from . import mujoco_version
 from .controller import PathFollower, mast_schedule
 from .model import ModelIds, build_model, rover_geometry
-from .paths import Path2D, build_path, check_path_in_map
+from .planned_path import Path2D, build_path, check_path_in_map
 from .sensors import NoiseStreams, StereoCamera, sensor_noise
 
 SETTLE_S = 2.0  # the rover settles on its wheels for this long before t = 0
