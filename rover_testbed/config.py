@@ -312,10 +312,10 @@ def validate(s: Scenario) -> Scenario:
     if abs(physics / s.imu.rate_hz - round(physics / s.imu.rate_hz)) > 1e-9:
         raise InputError(f"imu.rate_hz: {s.imu.rate_hz} Hz must divide the {physics:g} Hz physics rate (e.g. 10, 20, 50)")
     ticks = s.duration_s * s.imu.rate_hz
-    if abs(ticks - round(ticks)) > 1e-6 * ticks:  # the simulation would round it to a tick, unsaid
+    if abs(ticks - round(ticks)) > 1e-6:  # in ticks: the simulation would round it to one, unsaid
         raise InputError(f"duration_s: {s.duration_s} s is not a whole number of IMU ticks ({1 / s.imu.rate_hz:g} s at "
-                         f"{s.imu.rate_hz:g} Hz); use {math.floor(ticks) / s.imu.rate_hz:g} or "
-                         f"{math.ceil(ticks) / s.imu.rate_hz:g}")
+                         f"{s.imu.rate_hz:g} Hz); use {math.floor(ticks) / s.imu.rate_hz:.12g} or "
+                         f"{math.ceil(ticks) / s.imu.rate_hz:.12g}")
     if s.encoders.rate_hz != s.imu.rate_hz:
         raise InputError(f"encoders.rate_hz: must equal imu.rate_hz ({s.imu.rate_hz}); both are sampled on the IMU tick")
     ratio = s.imu.rate_hz / s.camera.rate_hz

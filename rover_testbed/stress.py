@@ -141,7 +141,7 @@ def filter_sources(filters) -> tuple[dict, dict, dict]:
     imports. The plan's identity holds the first and the last, so that an edited filter, or
     one on another scipy, does not mix its cases with the old one's while the same code
     elsewhere (another node's checkout) joins; the spec tells a worker where to load it
-    from. The hash covers the modules beside the file that it uses (slam/external.py), not
+    from. The hash covers the modules beside the file that it uses (slam/user_code.py), not
     packages or modules elsewhere: those count by their versions."""
     from .slam.external import registered_class
 

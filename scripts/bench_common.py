@@ -52,6 +52,8 @@ def run_main(main, argv=None) -> None:
     its traceback and one line (exit 2), Ctrl-C with one line (exit 130); a reader of the
     output that leaves early (``| head``) stops nothing, and is no error."""
     prog = os.path.basename(sys.argv[0])  # as argparse names it in its errors
+    if sys.stdout is None:  # no stdout at all (closed at start): print() writes nothing
+        sys.stdout = open(os.devnull, "w")
     out = sys.stdout = GuardedStdout(sys.stdout)
     try:
         main(argv)
@@ -70,9 +72,10 @@ def run_main(main, argv=None) -> None:
         print(f"{prog}: interrupted", file=sys.stderr)
         sys.exit(130)
     finally:
+        out.flush()
         sys.stdout = out.inner
     if out.lost is not None and not isinstance(out.lost, BrokenPipeError):
-        _leave(prog, 2, f"could not write to standard output ({out.lost.strerror or out.lost})")
+        _leave(prog, 2, f"could not write to standard output ({getattr(out.lost, 'strerror', None) or out.lost})")
 
 
 def _leave(prog: str, code: int, line: str) -> None:

@@ -101,6 +101,8 @@ def _simulate_fails(capsys, tmp_path, body, match):
     # the simulation steps whole 50 ms ticks: a duration between two is refused, not rounded unsaid
     (["--duration", "1.13"], "error: --duration: 1.13 s is not a whole number of IMU ticks (0.05 s at 20 Hz); "
                              "use 1.1 or 1.15"),
+    (["--duration", "999.9999"], "error: --duration: 999.9999 s is not a whole number of IMU ticks (0.05 s at "
+                                 "20 Hz); use 999.95 or 1000"),  # long: the tolerance is in ticks, not relative
 ])
 def test_numbers_out_of_range(capsys, tmp_path, argv, match):
     """Named by the option typed, not the scenario field it sets."""

@@ -434,3 +434,13 @@ def test_a_mujoco_gl_that_mujoco_refuses_is_one_line(tmp_path):
     assert proc.returncode == 2 and not out.exists()
     assert proc.stderr.strip() == ("rover-testbed: error: MUJOCO_GL='bogus' is not a value MuJoCo takes (egl or "
                                    "osmesa for headless rendering, glfw for a window); set one of them or unset it")
+
+
+def test_a_command_without_any_stdout_still_runs(tmp_path):
+    """File descriptor 1 closed at start (Python then has no sys.stdout): the command does
+    its work and says nothing, as print() does then."""
+    out = tmp_path / "t.npy"
+    proc = subprocess.run([sys.executable, "-m", "rover_testbed.cli", "terrain", "flat", "--out", str(out)],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=120,
+                          preexec_fn=lambda: os.close(1))
+    assert proc.returncode == 0 and proc.stderr == "" and out.is_file()

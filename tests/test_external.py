@@ -62,10 +62,18 @@ def test_dead_reckoning_is_ekf_slam_without_the_camera(short_run):
     assert np.all(np.diff(np.trace(dr.pose_cov[:, :3, :3], axis1=1, axis2=2)) > 0)  # odometry only grows
 
 
-def test_dead_reckoning_prepared_ahead_is_dead_reckoning_step_by_step(short_run):
-    """Its prepare() computes every step's increment in one pass; fed the events one by
-    one (an online source: nothing prepared) it computes each as it comes: the same poses."""
+def test_dead_reckoning_prepared_ahead_is_dead_reckoning_step_by_step(short_run, monkeypatch):
+    """Its prepare() computes every step's increment in one pass, and every predict takes
+    its step from there (the inputs it gets are copies); fed the events one by one (an
+    online source: nothing prepared) it computes each as it comes: the same poses."""
+    from rover_testbed.slam import motion
+    from rover_testbed.slam.events import PredictEvent
+
+    taken, real_take = [], motion.IncrementsAhead.take
+    monkeypatch.setattr(motion.IncrementsAhead, "take", lambda self, *a: taken.append(real_take(self, *a)) or taken[-1])
     ahead = run_filter(short_run, DEAD_RECKONING)
+    steps = sum(isinstance(ev, PredictEvent) for ev in filter_events(short_run, 0.2))
+    assert taken == list(range(steps))  # each prepared step, in order, none missed
     online = run_filter(short_run, DEAD_RECKONING, events=iter(list(filter_events(short_run, 0.2))))
     np.testing.assert_allclose(ahead.pose, online.pose, rtol=0, atol=1e-12)
     np.testing.assert_allclose(ahead.pose_cov, online.pose_cov, rtol=1e-12, atol=1e-18)

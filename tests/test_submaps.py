@@ -328,9 +328,11 @@ def test_copied_inputs_still_take_the_prepared_steps(noisy):
             flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
     ahead = flt._prepared.ahead
     assert ahead.next == len(ahead.steps)
-    step = events[1].step
+    step = [ev.step for ev in events if not isinstance(ev, FrameEvent)][1]  # the second prepared step
     ahead.next = 1
     assert ahead.take(step.dt.copy(), step.v + 0.1, step.omega, step.spans) is None and ahead.next == 1
+    assert ahead.take(step.dt, step.v + 0.1, step.omega, step.spans) is None and ahead.next == 1  # dt itself too
+    assert ahead.take(step.dt, step.v, step.omega, step.spans) == 1
 
 
 def test_bodyfixed_leaves_the_prepared_path_cleanly(noisy):

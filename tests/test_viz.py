@@ -778,7 +778,7 @@ def test_camera_images_under_another_gl_backend_say_which(short, tmp_path):
                           env={**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"})
     err = proc.stderr.strip()
     assert proc.returncode == 2 and "\n" not in err and err.startswith("rover-testbed: error: mast camera images need")
-    assert "{!r}" not in err and ("'osmesa'" in err or "PYOPENGL_PLATFORM" not in err), err
+    assert "{!r}" not in err and "PYOPENGL_PLATFORM environment variable is set to 'osmesa'" in err, err
     assert not (tmp_path / "v.rrd").exists()
 
 

@@ -255,15 +255,17 @@ def _main(argv) -> int:
     """Run a command with :class:`GuardedStdout`: a reader that went away is its business
     (the exit status is the command's own); another failure to write the output is said on
     stderr, after the command, with exit status 2."""
+    if sys.stdout is None:  # no stdout at all (closed at start): print() writes nothing
+        return _command(argv)
     out = sys.stdout = GuardedStdout(sys.stdout)
     try:
         code = _command(argv)
-        out.flush()
     finally:
+        out.flush()  # guarded: a reader gone is not said at exit either
         sys.stdout = out.inner
     if out.lost is not None and not isinstance(out.lost, BrokenPipeError) and code == 0:
-        return _leave(2, f"error: could not write to standard output ({out.lost.strerror or out.lost}); "
-                         "the files asked for were written")
+        why = getattr(out.lost, "strerror", None) or out.lost
+        return _leave(2, f"error: could not write to standard output ({why}); the files asked for were written")
     return code
 
 

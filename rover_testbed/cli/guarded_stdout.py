@@ -15,9 +15,9 @@ class GuardedStdout:
 
     def __init__(self, inner):
         self.inner = inner
-        self.lost: OSError | None = None
+        self.lost: Exception | None = None
 
-    def _lose(self, exc: OSError) -> None:
+    def _lose(self, exc: Exception) -> None:
         self.lost = exc
         with contextlib.suppress(AttributeError, ValueError, OSError):  # a stream without a file (a test's)
             target = self.inner.fileno()
@@ -31,15 +31,19 @@ class GuardedStdout:
         if self.lost is None:
             try:
                 return self.inner.write(text)
-            except OSError as exc:
+            except (OSError, ValueError) as exc:  # ValueError: a stream closed meanwhile
                 self._lose(exc)
         return len(text)
+
+    def writelines(self, lines) -> None:
+        for line in lines:
+            self.write(line)
 
     def flush(self) -> None:
         if self.lost is None:
             try:
                 self.inner.flush()
-            except OSError as exc:
+            except (OSError, ValueError) as exc:
                 self._lose(exc)
 
     def __getattr__(self, name):

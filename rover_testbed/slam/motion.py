@@ -242,9 +242,11 @@ class IncrementsAhead:
         filter of the user's gets them), else None."""
         if self.next >= len(self.steps):
             return None
-        want = self.steps[self.next]
-        if want[0] is not dt and not all(a is None and b is None or a is not None and b is not None and
-                                         np.array_equal(a, b) for a, b in zip(want, (dt, v, omega, spans))):
+        want, given = self.steps[self.next], (dt, v, omega, spans)
+        same = all(a is b for a, b in zip(want, given)) or all(
+            (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+            for a, b in zip(want, given))
+        if not same:
             return None
         self.next += 1
         return self.next - 1

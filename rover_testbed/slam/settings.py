@@ -82,7 +82,7 @@ def check_period(period) -> None:
 def make_settings(cls, settings=None):
     """``settings`` as an instance of dataclass ``cls``: None (defaults), an instance, or a
     mapping of field names (unknown names raise InputError). Validated. A class with a
-    ``guarded_settings`` class method (a user's Settings, :mod:`.external`) is built by it."""
+    ``guarded_settings`` class method (a user's Settings, :mod:`.user_settings`) is built by it."""
     settings = {} if settings is None else settings
     guarded = getattr(cls, "guarded_settings", None)
     return guarded(settings) if guarded is not None else build_settings(cls, settings)
