@@ -437,7 +437,7 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
             raise InputError(f"{where}: size_m {list(size_m)} gives unequal x and y spacing for a {Z.shape[1]} x {Z.shape[0]} image; use square cells")
         res = res_x
     else:
-        raise InputError(f"{where}: unknown heightmap format '{path.suffix}'; use .npy (metres) or a 16-bit .png")
+        raise InputError(f"{where}: unknown heightmap format '{path.suffix}'; use .npy (metres) or a 16-bit (or 8-bit) greyscale .png")
     _, lo, hi = PARAM_RANGES["resolution_m"]
     if not lo <= res <= hi:
         raise InputError(f"{where}: its grid spacing is {res:.3g} m; it must be within {lo:g} to {hi:g} m "
