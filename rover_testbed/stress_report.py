@@ -9,7 +9,8 @@ import numpy as np
 
 from . import __version__
 from .config import seeded_world
-from .table2 import code_span, format_number, mc_nees
+from .formatting import code_span, format_number
+from .table2 import mc_nees
 
 WORST_CASES = 3  # listed per filter in the report
 # the filters' scores summarised over the cases as median / 90th percentile / worst (largest)

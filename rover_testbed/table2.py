@@ -16,13 +16,13 @@ independent.
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
 from . import __version__
 from .atomic import write_together
 from .config import seeded_world
+from .formatting import code_span, format_number
 from .metrics import nees_bounds  # here, not when the table is made: an interrupt may land in a late import
 from .pool import in_workers
 from .progress import progress_bar
@@ -177,27 +177,6 @@ def complexity(name: str, n, N: int) -> str:
     submap filters, a join's global map of up to ``N`` landmarks (the final map's)."""
     per_update = f"O(n^2) per update, n <= {'?' if n is None else int(n)} landmarks"
     return per_update if name == "ekf" else f"{per_update}; a join O(N^2 s), N <= {N}, s landmarks shared"
-
-
-def format_number(v, digits: int = 3) -> str:
-    """``v`` to ``digits`` significant digits, but no exponent for large values (10150 landmark
-    insertions, not 1.015e+04); None as "-"."""
-    if v is None:
-        return "-"
-    return f"{v:.0f}" if abs(float(f"{v:.{digits}g}")) >= 10**digits else f"{v:.{digits}g}"
-
-
-def code_span(text, table_cell: bool = False) -> str:
-    """``text`` (a scenario's name, free text) as one Markdown code span on one line: line
-    breaks and other control characters as spaces, and fenced by more backticks than it
-    holds in a row, so that it cannot end the span or start a heading; in a table cell,
-    ``|`` escaped, which would end the cell even inside the span."""
-    flat = "".join(" " if ord(c) < 32 or ord(c) == 127 else c for c in str(text))
-    if table_cell:
-        flat = flat.replace("|", "\\|")
-    longest = max((len(run) for run in re.findall("`+", flat)), default=0)
-    pad = " " if longest else ""  # a span that starts or ends in a backtick needs the space
-    return f"{'`' * (longest + 1)}{pad}{flat}{pad}{'`' * (longest + 1)}"
 
 
 def to_markdown(table: dict) -> str:

@@ -11,7 +11,7 @@ from rover_testbed import stress_report
 from rover_testbed.cli import main
 from rover_testbed.config import load_scenario
 from rover_testbed.errors import InputError
-from rover_testbed.table2 import format_number
+from rover_testbed.formatting import format_number
 
 from test_cli import _fails
 
@@ -107,7 +107,7 @@ def test_a_scenario_name_cannot_break_the_markdown(tmp_path):
     """A scenario's name is free text, and its file's path goes into the worst cases'
     commands: in stress.md and table2.md each is one code span on one line, and a "|" in a
     table cell is escaped."""
-    from rover_testbed.table2 import code_span
+    from rover_testbed.formatting import code_span
 
     assert code_span("rough") == "`rough`"
     assert code_span("evil | name `x` \n## injected") == "`` evil | name `x`  ## injected ``"
@@ -499,6 +499,10 @@ def test_report_numbers_have_no_exponent_where_a_reader_would_not_expect_one():
     assert [format_number(v) for v in (3811.4, 999.7, -999.7, 12.345, 0.05123, None)] == \
         ["3811", "1000", "-1000", "12.3", "0.0512", "-"]
     assert format_number(10150.0, 4) == "10150" and format_number(1121, 4) == "1121"  # Table 2's counts
+    from rover_testbed.cli.filtering import _fmt  # the run table's cells, alike
+
+    assert [_fmt(v) for v in (12345.6, 0.0512345, [1.5, 2000.4], None, True)] == ["12346", "0.0512", "1.5/2000", "-",
+                                                                                  "yes"]
 
 
 def test_spreads_and_the_worst_axis():

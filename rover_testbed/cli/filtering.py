@@ -11,6 +11,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import InputError, UserFilterFailed, one_line
+from ..formatting import format_number
 from .options import (check_connect, check_distinct, check_out, check_periods, load_scenario_args,
                       naming_the_scenario, parse_filter_settings, parse_filters, scenario_inputs)
 from .simulation import print_sim_summary, simulate_timed
@@ -42,7 +43,7 @@ def _fmt(v, digits=3):
     if isinstance(v, (list, tuple)):
         return "/".join(_fmt(x, digits) for x in v)
     if isinstance(v, float):
-        return f"{v:.{digits}g}"
+        return format_number(v, digits)  # as the reports write it: no exponent for large values
     return str(v)
 
 
