@@ -32,6 +32,7 @@ from .ekf_core import CAPACITY_GROWTH, SCRATCH_ROOM, FilterDiverged
 from .estimates import MAX_ESTIMATE, Estimates
 from .events import FrameEvent, filter_events
 from .external import ExternalFilter
+from .registry import FILTERS, filter_class, use_filter
 from .settings import make_settings
 
 
@@ -54,8 +55,6 @@ def check_memory(run, name: str) -> None:
     filter's global map (4), the copy its final read-out joins the last submap into (1)
     and that join's product (1), 6."""
     import os
-
-    from . import FILTERS
 
     if name not in FILTERS:  # a user's filter: its memory is its own
         return
@@ -83,8 +82,6 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
     ``diverged=True`` and the reason in ``message``. ``progress``: a bar over the events
     on a terminal, moved at each camera frame (its cost, about 0.4 us a frame between
     refreshes, is in the steps' wall times)."""
-    from . import filter_class, use_filter
-
     from ..run import Run
 
     expect_instance(run, Run, "run_filter: run", "load_run(path), or simulate(scenario)")
