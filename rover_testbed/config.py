@@ -455,7 +455,7 @@ def parse_scenario(text: str, where: str, check: bool = True, name: str | None =
         raise InputError(f"{where}: not valid TOML ({exc})") from None
     except RecursionError:  # thousands of nested brackets
         raise InputError(f"{where}: not a scenario (its values are nested too deeply to read)") from None
-    if name is not None and isinstance(data, dict):
+    if name is not None:
         data.setdefault("name", name)
     try:
         scenario = _build(Scenario, data, "")

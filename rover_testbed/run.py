@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera_model import MastGeometry
-from .errors import InputError, expect_path, is_finite_number
+from .errors import InputError, expect_instance, expect_path, is_finite_number
 from .config import MAX_DURATION_S, MAX_NOISE, MAX_SEED
 from .npzfile import ESTIMATES_KIND, read_npz, validate_arrays, write_npz
 from .terrain import MAX_CELLS, MAX_HEIGHT_M
@@ -284,6 +284,12 @@ def _check_consistency(data: dict, where: str) -> None:
         ids = data[name]
         if len(ids) and (ids.min() < 0 or ids.max() >= limit):
             raise InputError(f"{where}: '{name}' refers to {of} outside 0..{limit - 1}; the file is corrupt, {_REMAKE}")
+
+
+def expect_run(run, what: str) -> "Run":
+    """``run``, for the Python API's arguments: InputError (naming ``what``) unless it is a
+    Run."""
+    return expect_instance(run, Run, what, "load_run(path), or simulate(scenario)")
 
 
 def load_run(path, estimates_hint: str = "give the Run it was made from") -> Run:

@@ -637,52 +637,43 @@ def stress(scenario, plan: dict, seeds, folder, jobs: int = 1, shard: tuple[int,
     specs = [(plan["filter_specs"][n], v["sha256"]) for n, v in plan.get("filter_sources", {}).items()]
     work = [(case_path(folder, s), scenario, s, plan["filters"], plan["settings"], plan["new_worlds"], specs,
              plan.get("heightmap_sha256"), keep_going, plan.get("code_sha256")) for s in todo]
-    ran = 0
+    tally = {"ran": 0, "failed": 0}  # of the cases this run saved
     try:
         # a user's filter runs in a worker even with one job: code that ends its process
         # (os._exit, a crash in a C extension) is then a worker's death, said so, not a silent exit 0
         if (jobs > 1 and len(work) > 1) or (specs and work):
-            ran += _run_in_workers(folder, plan, work, jobs, bar, keep_going)
+            _run_in_workers(folder, plan, work, jobs, bar, keep_going, tally)
         else:
             for args in work:
-                ran += _save_case(folder, _run_case_unless_done(args), plan, bar)
+                _save_case(folder, _run_case_unless_done(args), plan, bar, tally)
     finally:  # closed before any error is printed, so the error gets its own line
         if bar is not None:
             bar.close()
     planned_done = sum(case_path(folder, s).is_file() for s in seeds)
     # the folder's plan, not this process's: the report is the same whichever shard writes it
     report = write_report(folder) if n == 1 or planned_done == len(seeds) else None
-    failed = sum(_failed_case(case_path(folder, s)) for s in todo)
-    return {"report": report, "ran": ran, "failed": failed, "already_done": len(mine) - len(todo), "shard": [k, n],
+    return {"report": report, "ran": tally["ran"], "failed": tally["failed"], "already_done": len(mine) - len(todo), "shard": [k, n],
             "planned": len(seeds), "planned_done": planned_done,
             "folder_cases": len(list((Path(folder) / CASES).glob("seed_*.json")))}
-
-
-def _failed_case(path: Path) -> bool:
-    """Whether the case saved at ``path`` is a failed one (False where none is saved)."""
-    try:
-        return "failed" in json.loads(path.read_text())
-    except (OSError, ValueError):
-        return False
 
 
 MAX_DEATHS_IN_A_ROW = 3  # --keep-going fails a case whose worker dies, but not every case of a run
 
 
-def _run_in_workers(folder, plan: dict, work: list, jobs: int, bar, keep_going: bool) -> int:
+def _run_in_workers(folder, plan: dict, work: list, jobs: int, bar, keep_going: bool, tally: dict) -> None:
     """Run ``work`` (``_run_case_unless_done``'s arguments) in ``jobs`` worker processes,
-    saving each case; returns the cases saved. With ``keep_going``, a worker that dies on a
+    saving each case (counted in ``tally``, :func:`_save_case`). With ``keep_going``, a worker that dies on a
     case it is known to hold (one worker: the case in hand) fails that case (its file says
     how it died, and deleting it retries it) and the rest go on in a new worker; otherwise,
     and with more workers, WorkerDied stops the run."""
-    ran, left, deaths = 0, list(work), 0
+    left, deaths = list(work), 0
     while left:
         try:
             for case in in_workers(_run_case_unless_done, left, min(jobs, len(left)), ordered=False, resumes=True,
                                    describe=lambda w: f"the case of seed {w[2]}"):
-                ran += _save_case(folder, case, plan, bar)
+                _save_case(folder, case, plan, bar, tally)
                 deaths = 0
-            return ran
+            return
         except WorkerDied as exc:
             if not (keep_going and exc.in_hand is not None):
                 raise
@@ -693,24 +684,25 @@ def _run_in_workers(folder, plan: dict, work: list, jobs: int, bar, keep_going: 
             path, scenario, seed = exc.in_hand[:3]
             if not Path(path).is_file():  # another process may have finished it meanwhile: its result stays
                 world = world_seed_of(seed, scenario.world_seed, plan["new_worlds"])
-                ran += _save_case(folder, {"seed": int(seed), "world_seed": int(world),
-                                           "failed": f"its worker process died ({exc.how or 'saying nothing'})"},
-                                  plan, bar)
+                _save_case(folder, {"seed": int(seed), "world_seed": int(world),
+                                    "failed": f"its worker process died ({exc.how or 'saying nothing'})"},
+                           plan, bar, tally)
             left = [w for w in left if w is not exc.in_hand and not Path(w[0]).is_file()]
-    return ran
 
 
-def _save_case(folder, case: dict | None, plan: dict, bar) -> int:
-    """Save ``case`` (None: another process did); returns the cases saved (0 or 1)."""
+def _save_case(folder, case: dict | None, plan: dict, bar, tally: dict) -> None:
+    """Save ``case`` (None: another process did) and count it in ``tally`` (``ran``, and
+    ``failed`` for a failed one)."""
     if bar is not None:
         bar.update(1)
     if case is None:
-        return 0
+        return
     case["plan"] = plan["id"]
     case["digest"] = _case_digest(case)
     with atomic_path(case_path(folder, case["seed"])) as tmp:
         tmp.write_text(json.dumps(case, allow_nan=False))
-    return 1
+    tally["ran"] += 1
+    tally["failed"] += "failed" in case
 
 
 def write_report(folder, plan: dict | None = None, need_cases: bool = False) -> dict:

@@ -8,7 +8,7 @@ import argparse
 import os
 import sys
 
-from rover_testbed.cli.guarded_stdout import GuardedStdout
+from rover_testbed.cli.guarded_stdout import guarded_stdout
 from rover_testbed.errors import InputError, UserFilterFailed, one_line
 
 
@@ -52,12 +52,16 @@ def run_main(main, argv=None) -> None:
     its traceback and one line (exit 2), Ctrl-C with one line (exit 130); a reader of the
     output that leaves early (``| head``) stops nothing, and is no error."""
     prog = os.path.basename(sys.argv[0])  # as argparse names it in its errors
-    if sys.stdout is None:  # no stdout at all (closed at start): print() writes nothing
-        sys.stdout = open(os.devnull, "w")
-    out = sys.stdout = GuardedStdout(sys.stdout)
+    with guarded_stdout() as out:
+        _run_as_the_cli(main, argv, prog)
+    why = out.failure() if out is not None else None
+    if why is not None:
+        _leave(prog, 2, why)
+
+
+def _run_as_the_cli(main, argv, prog: str) -> None:
     try:
         main(argv)
-        out.flush()
     except InputError as exc:
         _leave(prog, 2, str(exc))
     except UserFilterFailed as exc:  # a bug in the user's filter: its traceback, then the line
@@ -71,11 +75,6 @@ def run_main(main, argv=None) -> None:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         sys.exit(130)
-    finally:
-        out.flush()
-        sys.stdout = out.inner
-    if out.lost is not None and not isinstance(out.lost, BrokenPipeError):
-        _leave(prog, 2, f"could not write to standard output ({getattr(out.lost, 'strerror', None) or out.lost})")
 
 
 def _leave(prog: str, code: int, line: str) -> None:

@@ -15,7 +15,7 @@ import sys
 from .. import __version__
 from ..errors import InputError, NoResult, UserFilterFailed, ViewerStalled, WorkerDied, one_line
 from .filtering import cmd_figures, cmd_run, cmd_slam, cmd_view
-from .guarded_stdout import GuardedStdout
+from .guarded_stdout import guarded_stdout
 from .simulation import cmd_export, cmd_scenarios, cmd_simulate, cmd_terrain
 from .studies import cmd_stress, cmd_table2
 
@@ -252,20 +252,14 @@ def _resumes(args) -> str:
 
 
 def _main(argv) -> int:
-    """Run a command with :class:`GuardedStdout`: a reader that went away is its business
+    """Run a command with its stdout guarded (:func:`.guarded_stdout.guarded_stdout`): a reader that went away is its business
     (the exit status is the command's own); another failure to write the output is said on
     stderr, after the command, with exit status 2."""
-    if sys.stdout is None:  # no stdout at all (closed at start): print() writes nothing
-        return _command(argv)
-    out = sys.stdout = GuardedStdout(sys.stdout)
-    try:
+    with guarded_stdout() as out:
         code = _command(argv)
-    finally:
-        out.flush()  # guarded: a reader gone is not said at exit either
-        sys.stdout = out.inner
-    if out.lost is not None and not isinstance(out.lost, BrokenPipeError) and code == 0:
-        why = getattr(out.lost, "strerror", None) or out.lost
-        return _leave(2, f"error: could not write to standard output ({why}); the files asked for were written")
+    why = out.failure() if out is not None else None
+    if why is not None and code == 0:
+        return _leave(2, f"error: {why}; the files asked for were written")
     return code
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 
 
 class GuardedStdout:
@@ -48,3 +49,27 @@ class GuardedStdout:
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
+
+    def failure(self) -> str | None:
+        """What to say of the output lost, or None: nothing was lost, or the reader went
+        away (``| head``: its business, no error)."""
+        if self.lost is None or isinstance(self.lost, BrokenPipeError):
+            return None
+        return f"could not write to standard output ({getattr(self.lost, 'strerror', None) or self.lost})"
+
+
+@contextlib.contextmanager
+def guarded_stdout():
+    """``sys.stdout`` guarded (:class:`GuardedStdout`) for the block, flushed and put back
+    after it; yields the guard, or None where there is no stdout at all (fd 1 closed at
+    start: Python's ``print`` then writes nothing)."""
+    inner = sys.stdout
+    if inner is None:
+        yield None
+        return
+    guard = sys.stdout = GuardedStdout(inner)
+    try:
+        yield guard
+    finally:
+        guard.flush()  # guarded: a reader gone is not said at exit either
+        sys.stdout = inner

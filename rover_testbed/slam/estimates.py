@@ -156,9 +156,9 @@ def expect_run_and_estimates(run, estimates, what: str, one: bool = False):
     """For the Python API: ``run`` a Run and ``estimates`` an Estimates (``one``) or a list
     of them (a single one given for a list is refused: ``[est]``); returns the estimates
     (a list, unless ``one``). InputError, naming ``what``, otherwise."""
-    from ..run import Run
+    from ..run import expect_run
 
-    expect_instance(run, Run, f"{what}: run", "load_run(path), or simulate(scenario)")
+    expect_run(run, f"{what}: run")
     hint = "load_estimates(path), or run_filter(run, name)"
     if one:
         return expect_instance(estimates, Estimates, f"{what}: estimates", hint)

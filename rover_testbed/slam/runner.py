@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from ..errors import InputError, UserFilterFailed, expect_instance, one_line, safe_str
+from ..errors import InputError, UserFilterFailed, one_line, safe_str
 from ..progress import progress_bar
 from .ekf_core import CAPACITY_GROWTH, SCRATCH_ROOM, FilterDiverged
 from .estimates import MAX_ESTIMATE, Estimates
@@ -82,9 +82,9 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
     ``diverged=True`` and the reason in ``message``. ``progress``: a bar over the events
     on a terminal, moved at each camera frame (its cost, about 0.4 us a frame between
     refreshes, is in the steps' wall times)."""
-    from ..run import Run
+    from ..run import expect_run
 
-    expect_instance(run, Run, "run_filter: run", "load_run(path), or simulate(scenario)")
+    expect_run(run, "run_filter: run")
     if not isinstance(name, (str, type)):
         raise InputError(f"unknown filter {name!r}: a filter is a built-in's name, FILE.py:Class or a class")
     name = use_filter(name)
