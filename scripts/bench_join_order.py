@@ -70,7 +70,8 @@ class TreeJoinBodyFixed(BodyFixedSlam):
         self._pending, self._glob_submaps, self._base_cache = [], 0, None
         super().__init__(*args, **kwargs)
 
-    def _join_if_full(self) -> None:
+    def _join_if_full(self, readings: int) -> None:
+        self._count_frame(readings)
         if self.n_landmarks < self.submap_size:
             return
         self._pending.append((as_map(*self._local_map()), 1))

@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filters", default="ekf,submap,bodyfixed", help="comma-separated filter names (default: all three)")
     p.add_argument("--report", help="JSON report to write")
     p.add_argument("--save-run", help="also write the Run (.npz)")
+    p.add_argument("--online", action="store_true",
+                   help="run the filters beside the simulation, step by step, and with --spawn or --connect stream "
+                        "their estimates as they come; the same results as on the saved Run, except a submap "
+                        "filter's default size (it counts the frames so far); built-in filters only")
     _add_set_arg(p)
     _add_viewer_args(p)
     p.set_defaults(func=cmd_run)

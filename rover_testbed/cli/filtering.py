@@ -21,7 +21,6 @@ def _run_filters(run, names, settings=None, progress=False, label=None):
     """Run each filter on ``run`` (with a progress bar on a terminal if ``progress``);
     returns {name: (Estimates, summary dict)}. ``label``: the one filter's Estimates named
     so instead (``slam --label``)."""
-    from ..metrics import summarize
     from ..slam import run_filter
 
     results = {}
@@ -29,10 +28,25 @@ def _run_filters(run, names, settings=None, progress=False, label=None):
         est = run_filter(run, name, (settings or {}).get(name), progress=progress)
         if label is not None and label != est.filter_name:
             est = dataclasses.replace(est, filter_name=label, label_of=est.filter_name)
-        results[label or name] = (est, summarize(run, est))
-        if est.diverged:
-            print(f"warning: {one_line(est.message)}", file=sys.stderr)
+        results[label or name] = _scored(run, est)
     return results
+
+
+def _scored(run, est):
+    """``(est, its summary)``, with a warning if the filter diverged."""
+    from ..metrics import summarize
+
+    if est.diverged:
+        print(f"warning: {one_line(est.message)}", file=sys.stderr)
+    return est, summarize(run, est)
+
+
+ONLINE_TIMES = ("note: online, the wall times include each step's motion, computed as it comes (offline, ahead in "
+                "one batch), and the simulation between the steps disturbs the caches: compare the filters' times "
+                "offline, with `rover-testbed slam` on the Run")
+ONLINE_DEFAULT_SIZE = ("note: online, the default submap size of {names} counted the readings of the frames so far "
+                       "(offline: the whole Run's), so the filters on the saved Run can differ; "
+                       "--set FILTER.submap_size=N gives the same result both ways")
 
 
 def _fmt(v, digits=3):
@@ -152,7 +166,8 @@ class _LiveView:
         self.url = viewer.spawn_viewer() if args.spawn else viewer.viewer_url(args.connect)  # fail fast
         self.scenario = scenario
 
-    def simulate(self, quiet: bool):
+    def simulate(self, quiet: bool, online=None):
+        """Simulate and stream; ``online``: a LiveFilters run beside it, streamed too."""
         from ..viz.live import simulate_live
         from ..viz.recording import make_blueprint, new_recording
         from ..viz.viewer import open_viewer_stream
@@ -160,16 +175,21 @@ class _LiveView:
         self.rec = new_recording()
         open_viewer_stream(self.rec, self.url, make_blueprint())
         t0 = time.perf_counter()
-        run, _ = simulate_live(self.rec, self.scenario, progress=not quiet)
+        run, self.logger = simulate_live(self.rec, self.scenario, progress=not quiet, filters=online)
+        self.online = online is not None
         return run, time.perf_counter() - t0
 
     def finish(self, run, estimates, saved=None):
-        """The filters' results to the viewer, then close the stream; ``saved``: the .rrd
-        already written, for the message if the viewer fails."""
+        """The filters' results to the viewer (their final maps only, if they were
+        streamed as they ran), then close the stream; ``saved``: the .rrd already written,
+        for the message if the viewer fails."""
         from ..viz.recording import log_run
         from ..viz.viewer import flush_to_viewer
 
-        log_run(self.rec, run, estimates, truth_series=False)  # streamed as it was simulated
+        if self.online and self.logger is not None:
+            self.logger.on_filters_done(estimates)
+        else:
+            log_run(self.rec, run, estimates, truth_series=False)  # streamed as it was simulated
         flush_to_viewer(self.rec, self.url, saved)
 
 
@@ -191,20 +211,29 @@ def cmd_run(args):
     check_distinct(scenario_inputs(args, s), [(args.save_run, "--save-run"), (args.report, "--report"),
                                                 (args.rrd, "--rrd")])
     check_connect(args.connect)
+    online = None
+    if args.online:
+        from ..slam.live_filters import LiveFilters
+
+        online = LiveFilters(names, settings)  # a user's filter is refused here, before the simulation
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     with naming_the_scenario(args):
-        run, wall = live.simulate(args.quiet) if live else simulate_timed(args, s)
+        run, wall = live.simulate(args.quiet, online) if live else simulate_timed(args, s, online)
     print_sim_summary(run, wall)
-    check_periods(names, settings, run.duration)  # the Run's own length: ticks round the scenario's
-    for name in names:  # what could still stop the filters
-        check_memory(run, name)
+    if online is None:
+        check_periods(names, settings, run.duration)  # the Run's own length: ticks round the scenario's
+        for name in names:  # what could still stop the filters
+            check_memory(run, name)
     # a new file now, so that a user's filter that raises does not lose the simulation; over an
     # existing one only once the filters have run: a failing command replaces no file
     early = bool(args.save_run) and not Path(args.save_run).exists()
     if early:
         _save_run(run, args.save_run)
     try:
-        results = _run_filters(run, names, settings, progress=not args.quiet)
+        if online is not None:
+            results = {name: _scored(run, est) for name, est in online.finish(run).items()}
+        else:
+            results = _run_filters(run, names, settings, progress=not args.quiet)
     except UserFilterFailed as exc:
         if early:
             again = ["rover-testbed", "slam", args.save_run, "--filter", args.filters]
@@ -214,6 +243,11 @@ def cmd_run(args):
     if args.save_run and not early:
         _save_run(run, args.save_run)
     print_table({n: r[1] for n, r in results.items()})
+    if online is not None:
+        print(ONLINE_TIMES)
+        guessed = [n for n in names if getattr(online.settings[n], "submap_size", 0) is None]
+        if guessed:
+            print(ONLINE_DEFAULT_SIZE.format(names=" and ".join(guessed)))
     if args.report:
         _write_report(args.report, run, {n: r[1] for n, r in results.items()})
     estimates = [r[0] for r in results.values()]

@@ -10,11 +10,12 @@ from .options import (check_distinct, check_out, load_scenario_args, naming_the_
                       use_terrain_preset, validated)
 
 
-def simulate_timed(args, s):
+def simulate_timed(args, s, readings=None):
+    """Simulate ``s`` (``readings``: filters to run beside it); returns ``(run, wall s)``."""
     from ..sim.simulate import simulate
 
     t0 = time.perf_counter()
-    run = simulate(s, progress=not args.quiet)
+    run = simulate(s, progress=not args.quiet, readings=readings)
     wall = time.perf_counter() - t0
     return run, wall
 

@@ -138,23 +138,31 @@ def _unstable(what: str, said: list, hint: str = UNSTABLE_HINT) -> InputError:
     return InputError(f"{what}{why}; {hint}")
 
 
-def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | None = None) -> Run:
+def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | None = None,
+             readings=None) -> Run:
     """Run scenario ``s`` in physics and return the Run.
 
     Every IMU tick (50 ms at 20 Hz, 10 physics steps of 5 ms) the guidance sets the wheel
     and mast commands from the true pose; the IMU reports the mean of its sensors over the
     tick (single-step accelerometer readings carry contact spikes); the encoders report the
     wheel angles. Every camera tick the camera reports its visible landmarks and the mast
-    sensor its angles. ``on_tick(k, data)`` is called after each tick ``k`` if given,
-    and once before the first with ``k = 0`` (the initial state). ``world``:
-    the scenario's :func:`build_world`, if the caller has built it already. Raises
-    InputError for a scenario that does not validate.
+    sensor its angles. ``on_tick(k, data)`` is called after each tick ``k`` if given (after
+    ``readings.tick``), and once before the first with ``k = 0`` (the initial state, before
+    ``readings.start``). ``world``:
+    the scenario's :func:`build_world`, if the caller has built it already.
+    ``readings``: a listener that gets the readings as they are made (filters running
+    beside the simulation, :mod:`~rover_testbed.slam.live_filters`): ``readings.start(run)``
+    once, with the Run as it stands at t = 0 (its truth at the start, camera frame 0), then
+    ``readings.tick(t, gyro, enc_angles, frame)`` for the start (``gyro`` and
+    ``enc_angles`` None) and after each tick, ``frame`` that tick's camera frame as
+    ``(t, index, mast (2,), ids (m,), z (m, 3))`` or None. Raises InputError for a
+    scenario that does not validate.
     """
     with _mujoco_warnings() as said:
-        return _simulate(s, progress, on_tick, world, said)
+        return _simulate(s, progress, on_tick, world, said, readings)
 
 
-def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: list) -> Run:
+def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: list, readings=None) -> Run:
     """:func:`simulate`'s work; ``said`` collects MuJoCo's warnings."""
     digest = heightmap_digest(s.terrain.heightmap)  # of the file as it is read now
     if world is None:
@@ -215,10 +223,46 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
         cam_id.append(lm.astype(np.int32))
         cam_z.append(z)
 
+    # no wall time in the Run: the same seeds give the same file, byte for byte (the CLI prints it)
+    extra = {"mujoco_version": mujoco_version(), "numpy_version": numpy_version(),
+             "code_sha256": code_digest(), "readings_occluded": 0}
+    commit = git_commit()
+    if commit is not None:  # for people: which checkout made it
+        extra["commit"] = commit
+    if digest is not None:  # the scenario names its heightmap by path: its contents tell Runs apart
+        extra["heightmap_sha256"] = digest
+
+    def make_run(n: int) -> Run:
+        """The Run of the first ``n`` ticks."""
+        t = np.arange(n + 1) * tick
+        return Run(
+            truth_t=t, truth_pos=truth["pos"][: n + 1], truth_quat=truth["quat"][: n + 1],
+            truth_euler=truth["euler"][: n + 1], truth_vel=truth["vel"][: n + 1], truth_omega=truth["omega"][: n + 1],
+            truth_wheel_angles=truth["wheel"][: n + 1], truth_mast=truth["mast"][: n + 1],
+            imu_t=t[1:].copy(), imu_gyro=imu_gyro[:n], imu_accel=imu_accel[:n],
+            enc_t=t[1:].copy(), enc_angles=enc[:n],
+            mast_t=np.array(cam_t), mast_angles=np.array(mast_meas).reshape(-1, 2),
+            cam_t=np.array(cam_t), cam_frame=np.concatenate(cam_frame), cam_landmark=np.concatenate(cam_id),
+            cam_z=np.concatenate(cam_z).reshape(-1, 3),
+            landmarks=world.landmarks, path=world.path.points,
+            terrain_heights=world.terrain.heights.astype(np.float32),
+            geometry=geom, noise=noise, seed=s.seed, world_seed=s.world_seed, scenario_toml=s.to_toml(),
+            terrain_origin=tuple(world.terrain.origin), terrain_resolution=world.terrain.resolution,
+            package_version=__version__, extra={**extra, "readings_occluded": camera.occluded},
+        )
+
+    def last_frame():
+        """The last camera frame made, as ``readings.tick`` gets it."""
+        f = len(cam_t) - 1
+        return cam_t[f], f, mast_meas[f], cam_id[f], cam_z[f]
+
     record(0, d.qvel[3:6])
     camera_frame(0)
     if on_tick is not None:
         on_tick(0, d)  # the initial state: a live view draws the rover where it starts
+    if readings is not None:
+        readings.start(make_run(0))
+        readings.tick(0.0, None, None, last_frame())
     bar = progress_bar(progress, n_ticks, f"simulate {s.name}", "tick")
     ground_every = max(1, int(round(1.0 / tick)))  # check the rover is on the ground once a second
     check_imu_site(m, ids)
@@ -260,6 +304,8 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
                 _check_on_ground(world.terrain, d.xpos[ids.chassis], k * tick)
             if k % cam_every == 0:
                 camera_frame(k)
+            if readings is not None:
+                readings.tick(k * tick, imu_gyro[k - 1], enc[k - 1], last_frame() if k % cam_every == 0 else None)
             if on_tick is not None:
                 on_tick(k, d)
             if bar is not None and k % 20 == 0:
@@ -268,26 +314,4 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
         if bar is not None:
             bar.close()
 
-    t = np.arange(T) * tick
-    # no wall time here: the same seeds give the same file, byte for byte (the CLI prints it)
-    extra = {"mujoco_version": mujoco_version(), "numpy_version": numpy_version(),
-             "code_sha256": code_digest(), "readings_occluded": camera.occluded}
-    commit = git_commit()
-    if commit is not None:  # for people: which checkout made it
-        extra["commit"] = commit
-    if digest is not None:  # the scenario names its heightmap by path: its contents tell Runs apart
-        extra["heightmap_sha256"] = digest
-    return Run(
-        truth_t=t, truth_pos=truth["pos"], truth_quat=truth["quat"], truth_euler=truth["euler"],
-        truth_vel=truth["vel"], truth_omega=truth["omega"], truth_wheel_angles=truth["wheel"],
-        truth_mast=truth["mast"],
-        imu_t=t[1:].copy(), imu_gyro=imu_gyro, imu_accel=imu_accel,
-        enc_t=t[1:].copy(), enc_angles=enc,
-        mast_t=np.array(cam_t), mast_angles=np.array(mast_meas).reshape(-1, 2),
-        cam_t=np.array(cam_t), cam_frame=np.concatenate(cam_frame), cam_landmark=np.concatenate(cam_id),
-        cam_z=np.concatenate(cam_z).reshape(-1, 3),
-        landmarks=world.landmarks, path=world.path.points, terrain_heights=world.terrain.heights.astype(np.float32),
-        geometry=geom, noise=noise, seed=s.seed, world_seed=s.world_seed, scenario_toml=s.to_toml(),
-        terrain_origin=tuple(world.terrain.origin), terrain_resolution=world.terrain.resolution,
-        package_version=__version__, extra=extra,
-    )
+    return make_run(n_ticks)

@@ -109,7 +109,7 @@ class BodyFixedSlam(JoiningFilter):
         stats = core.observe_frame(self.buf, self.slots, self.counts, mast, ids, z, t.reading_noise, t.mast_var, t.geom,
                                    t.gate)
         self._compound(after_update=True)  # the frame's new landmarks sit in the old frame
-        self._join_if_full()
+        self._join_if_full(len(ids))
         return stats
 
     def _compound(self, after_update: bool = False) -> None:

@@ -19,7 +19,7 @@ from .joining import GlobalMap
 from .pending_motion import PreparedMotion
 from .readout import AnchoredPoses
 from .settings import EkfSettings, make_settings
-from .submap_size import grown_submap_size, readings_per_frame
+from .submap_size import ReadingsSoFar, grown_submap_size, readings_per_frame
 
 
 @dataclass(frozen=True)
@@ -68,14 +68,16 @@ class JoiningFilter(AnchoredPoses):
     Settings = SubmapSettings
 
     def __init__(self, template: EkfSlam, base_pose, base_cov, submap_size: int | None = None,
-                 per_frame: float | None = None):
+                 per_frame: float | ReadingsSoFar | None = None):
         """``submap_size``: every submap's threshold; or ``per_frame`` (the Run's readings a
-        frame): each submap's is :func:`grown_submap_size` for the global map it starts
-        with (the default rule)."""
+        frame; or a :class:`~.submap_size.ReadingsSoFar`, the frames' so far, for a filter
+        running beside a simulation): each submap's is :func:`grown_submap_size` for the
+        global map it starts with (the default rule)."""
         self._template = template  # noise models and geometry for every new submap
         self._per_frame = per_frame
+        self._global_at_start = 0  # landmarks in the global map when the current submap started
         # the current submap's threshold
-        self.submap_size = int(submap_size) if per_frame is None else grown_submap_size(per_frame, 0)
+        self.submap_size = int(submap_size) if per_frame is None else grown_submap_size(self._readings_a_frame(), 0)
         self.glob = GlobalMap(base_pose, base_cov)
         self._done = ReadingCounts()  # of the joined submaps
         self._prepared: PreparedMotion | None = None  # the Run's motion, by prepare()
@@ -86,32 +88,57 @@ class JoiningFilter(AnchoredPoses):
 
     @classmethod
     def from_run(cls, run, settings=None):
+        return cls._built(run, settings, lambda: readings_per_frame(run))
+
+    @classmethod
+    def from_start(cls, run, settings=None):
+        """As :meth:`from_run` for a filter that runs beside the simulation of ``run`` (the
+        Run as it stands at the start): the default size counts the readings of the frames
+        so far, not the whole Run's (which it cannot know), so it can differ from the
+        offline default's; a ``submap_size`` set gives the offline result."""
+        return cls._built(run, settings, ReadingsSoFar)
+
+    @classmethod
+    def _built(cls, run, settings, per_frame):
+        """The filter for ``run``: ``per_frame()`` gives the default size's readings a frame."""
         s = make_settings(cls.Settings, settings)
         template = EkfSlam.from_run(run, s)
         if s.submap_size is not None:
             return cls(template, *template.pose_estimate(), submap_size=s.submap_size)
-        return cls(template, *template.pose_estimate(), per_frame=readings_per_frame(run))
+        return cls(template, *template.pose_estimate(), per_frame=per_frame())
+
+    def _readings_a_frame(self) -> float:
+        per_frame = self._per_frame
+        return per_frame.value if isinstance(per_frame, ReadingsSoFar) else per_frame
 
     def prepare(self, events) -> None:
         """The Run's motion, computed ahead (:class:`.pending_motion.PreparedMotion`) for
         the pending motion of this and every later local map (``_motion()``)."""
         self._prepared = self._motion().prepared = PreparedMotion(events, self._template.motion_noise)
 
-    def _join_if_full(self) -> None:
-        """Join the local map into the global one once it holds ``submap_size`` landmarks;
-        the joined rover pose becomes the next submap's base."""
+    def _join_if_full(self, readings: int) -> None:
+        """After a frame of ``readings``: join the local map into the global one once it
+        holds ``submap_size`` landmarks; the joined rover pose becomes the next submap's base."""
+        self._count_frame(readings)
         if self.n_landmarks < self.submap_size:
             return
         self.glob.join(*self._local_map())
         self._start_next_submap(self.glob.n_landmarks)
+
+    def _count_frame(self, readings: int) -> None:
+        """A frame of ``readings``: the default size that counts the frames so far follows it."""
+        if isinstance(self._per_frame, ReadingsSoFar):
+            self._per_frame.add(readings)
+            self.submap_size = grown_submap_size(self._per_frame.value, self._global_at_start)
 
     def _start_next_submap(self, global_landmarks: int) -> None:
         """After a join: count the finished submap, start an empty one and set its threshold
         (the default rule's, for ``global_landmarks`` in the global map now)."""
         self._done.add(self._local_counts())
         self._reset_local()
+        self._global_at_start = global_landmarks
         if self._per_frame is not None:
-            self.submap_size = grown_submap_size(self._per_frame, global_landmarks)
+            self.submap_size = grown_submap_size(self._readings_a_frame(), global_landmarks)
         self._anchor_moved()
 
     # -- read-outs in G ------------------------------------------------------------------

@@ -75,5 +75,5 @@ class SubmapSlam(JoiningFilter):
 
     def update_frame(self, mast, ids, z):
         stats = self.local.update_frame(mast, ids, z)
-        self._join_if_full()
+        self._join_if_full(len(ids))
         return stats

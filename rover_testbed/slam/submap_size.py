@@ -4,6 +4,7 @@ frames' worth of readings, more once the global map is large)."""
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -25,6 +26,23 @@ def readings_per_frame(run) -> float:
     counts = np.bincount(run.cam_frame, minlength=len(run.cam_t))
     seen = counts[counts > 0]
     return float(np.median(seen)) if len(seen) else 0.0
+
+
+class ReadingsSoFar:
+    """The median number of readings of the camera frames given so far that have any (0
+    if none): :func:`readings_per_frame` of the Run as it stands, for a filter that runs
+    beside a simulation (:mod:`.live_filters`) and cannot read the whole Run's."""
+
+    def __init__(self):
+        self._counts: list[int] = []  # sorted
+
+    def add(self, readings: int) -> None:
+        if readings > 0:
+            bisect.insort(self._counts, int(readings))
+
+    @property
+    def value(self) -> float:
+        return float(np.median(self._counts)) if self._counts else 0.0
 
 
 def default_submap_size(run) -> int:

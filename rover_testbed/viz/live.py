@@ -39,6 +39,7 @@ class LiveLogger:
         self._trail_logged: dict[str, float] = {}
         self._colors: dict[str, tuple] = {}
         self._last_t: dict[str, float] = {}
+        self._maps: dict[str, dict] = {}  # each filter's latest landmark estimates, by id (on_filter_frame)
         log_rover_body(rec, "world/truth/rover", geometry, TRUTH_COLOR, mast=True)
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         log_fov(rec, fov, range_limits)
@@ -180,6 +181,26 @@ class LiveLogger:
                                                                   colors=[(*color, 200)], line_radii=[0.015],
                                                                   fill_mode=rr.components.FillMode.MajorWireframe))
 
+    def on_filter_frame(self, name: str, t: float, ids, pos, cov) -> None:
+        """A filter's estimates of a camera frame's landmarks (``ids``): its map as it
+        stands, the landmarks of earlier frames with their latest estimates, is logged with
+        :meth:`on_landmarks`."""
+        known = self._maps.setdefault(name, {})
+        for i, p, c in zip(np.asarray(ids).tolist(), np.asarray(pos, dtype=float), np.asarray(cov, dtype=float)):
+            known[int(i)] = (p, c)
+        ids = np.array(list(known), dtype=np.int64)
+        self.on_landmarks(name, t, ids, np.array([v[0] for v in known.values()]).reshape(-1, 3),
+                          np.array([v[1] for v in known.values()]).reshape(-1, 3, 3))
+
+    def on_filters_done(self, estimates) -> None:
+        """The filters' final maps (each Estimates' landmarks, at its last step), and the
+        trajectories as they stand."""
+        for est in estimates:
+            if len(est.t) and len(est.landmark_ids):
+                self.on_landmarks(est.filter_name, float(est.t[-1]), est.landmark_ids, est.landmark_pos,
+                                  est.landmark_cov)
+        self.flush()
+
     def sim_hook(self, tick_s: float):
         """A callable for ``simulate(..., on_tick=hook)``: reads the chassis pose and mast
         angles from MuJoCo's ``data`` after tick ``k`` (at ``k * tick_s`` s) and calls
@@ -201,24 +222,42 @@ class LiveLogger:
         return hook
 
 
-def simulate_live(rec: rr.RecordingStream, scenario, progress: bool = False):
+def simulate_live(rec: rr.RecordingStream, scenario, progress: bool = False, filters=None):
     """Simulate ``scenario`` while logging it to ``rec`` (a viewer or a file): the scene
-    first, then the rover as it drives. Returns ``(run, logger)``; log the filters'
-    results with :func:`log_run` afterwards."""
-    from ..sim.model import rover_geometry
+    first, then the rover as it drives. ``filters``: a
+    :class:`~rover_testbed.slam.live_filters.LiveFilters` to run beside the simulation, its
+    estimates logged as they come (each step's errors against the true pose of its tick,
+    the nearest one at or after it where a step does not end on a tick; the landmarks at
+    each camera frame, as estimated now); call :meth:`LiveLogger.on_filters_done` with its
+    Estimates. Returns ``(run, logger)``; otherwise log the filters' results with
+    :func:`log_run` afterwards."""
+    from ..geometry import matrix_to_euler
+    from ..sim.model import ModelIds, rover_geometry
     from ..sim.simulate import build_world, simulate
 
     world = build_world(scenario)
+    tick_s = 1.0 / scenario.imu.rate_hz
     state: dict = {}
+    truth: list = []  # the true pose [x, y, z, roll, pitch, yaw] of every tick so far, for the filters' errors
 
     def on_tick(k: int, d) -> None:
         if "hook" not in state:  # the rover's geometry comes from the model being simulated
             live = LiveLogger.for_scenario(rec, scenario, rover_geometry(d.model))
             live.log_scene(world.terrain, world.landmarks, world.path.points)
-            state["live"], state["hook"] = live, live.sim_hook(1.0 / scenario.imu.rate_hz)
+            state["live"], state["hook"], state["ids"] = live, live.sim_hook(tick_s), ModelIds.of(d.model)
         state["hook"](k, d)
+        if filters is not None:
+            body = state["ids"].chassis
+            truth.append(np.r_[d.xpos[body], matrix_to_euler(d.xmat[body].reshape(3, 3))])
 
-    run = simulate(scenario, progress=progress, on_tick=on_tick, world=world)
+    if filters is not None:
+        def on_step(name, t, pose, cov, n_lm, added, wall):
+            k = min(int(math.ceil(t / tick_s - 1e-6)), len(truth) - 1)
+            state["live"].on_estimate(name, t, pose, cov, truth_pose=truth[k], landmarks_in_state=n_lm,
+                                      features_added=added, step_wall_time=wall)
+
+        filters.on_step, filters.on_frame = on_step, lambda *a: state["live"].on_filter_frame(*a)
+    run = simulate(scenario, progress=progress, on_tick=on_tick, world=world, readings=filters)
     if "live" in state:
         state["live"].flush()
     return run, state.get("live")

@@ -1,0 +1,89 @@
+"""Filters running beside a simulation: the readings listener of
+:func:`~rover_testbed.sim.simulate.simulate` (``readings=``), which turns the readings into
+filter events as they come (:class:`~.live_events.LiveEvents`) and feeds them to each
+filter (:class:`~.filter_steps.FilterSteps`), so that estimates can be shown while the
+rover drives (``rover-testbed run --online``).
+
+The events are those of the finished Run, and the filters the same code, so the Estimates
+equal :func:`~.runner.run_filter`'s on the Run bit for bit (``tests/test_live_filters.py``;
+the steps' wall times aside), with one exception: a submap filter's default size reads the
+whole Run's readings a frame, which are not known while it is made; beside the simulation
+it counts the frames so far (:meth:`.joining_filter.JoiningFilter.from_start`). Give
+``submap_size`` to have the offline result. Only the built-in filters run here: a user's
+filter is handed the whole Run's readings when it starts (:mod:`.sensor_log`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from .events import FrameEvent, PredictEvent
+from .filter_steps import FilterSteps
+from .live_events import LiveEvents
+from .registry import FILTERS
+from .runner import check_memory, period_too_long
+from .settings import make_settings
+
+
+class LiveFilters:
+    """Built-in filters ``names`` (with ``settings``: {name: settings}) fed a simulation's
+    readings: pass it as ``simulate(..., readings=live)``, then :meth:`finish` with the
+    Run it returns. ``on_step(name, t, pose, cov, landmarks_in_state, features_added,
+    wall)`` and ``on_frame(name, t, ids, pos, cov)``: as :class:`~.filter_steps.FilterSteps`
+    calls them, with the filter's name first (a live view)."""
+
+    def __init__(self, names, settings=None, on_step=None, on_frame=None):
+        for name in names:
+            if name not in FILTERS:
+                raise InputError(f"filter {name!r}: only the built-in filters ({', '.join(FILTERS)}) run beside the "
+                                 "simulation (a user's filter gets the whole Run's readings at its start); run it "
+                                 "on the Run afterwards")
+        self.names = list(names)
+        self.settings = {n: make_settings(FILTERS[n].Settings, (settings or {}).get(n)) for n in self.names}
+        self.on_step, self.on_frame = on_step, on_frame
+        self.steps: dict[str, FilterSteps] = {}
+        self.sources: dict[float, LiveEvents] = {}  # one event source for each filter period
+        self._fed: dict[float, int] = {}  # prediction events of each source
+
+    def start(self, run) -> None:
+        """The Run at the start (its start pose, noise and geometry; the world's landmarks
+        stand for those the Run will see in the memory check)."""
+        for name in self.names:
+            cls, s = FILTERS[name], self.settings[name]
+            check_memory(run, name, landmarks=len(run.landmarks))
+            flt = (cls.from_start if hasattr(cls, "from_start") else cls.from_run)(run, s)
+            self.steps[name] = FilterSteps(flt, name, s, run.start_time, on_step=self._named(self.on_step, name),
+                                           on_frame=self._named(self.on_frame, name))
+            if s.period not in self.sources:
+                self.sources[s.period] = LiveEvents(run.start_time, s.period, run.geometry.wheel_radius)
+                self._fed[s.period] = 0
+
+    @staticmethod
+    def _named(callback, name):
+        return None if callback is None else (lambda *a: callback(name, *a))
+
+    def tick(self, t, gyro, enc_angles, frame) -> None:
+        """One tick's readings, as :func:`~rover_testbed.sim.simulate.simulate` gives them."""
+        ev = None if frame is None else FrameEvent(float(frame[0]), int(frame[1]), np.asarray(frame[2], dtype=float),
+                                                   np.asarray(frame[3]), np.asarray(frame[4], dtype=float))
+        for period, source in self.sources.items():
+            self._feed(period, source.push(t, gyro, enc_angles, ev))
+
+    @np.errstate(all="ignore")  # as run_filter: the filters' own checks say what went bad
+    def _feed(self, period: float, events: list) -> None:
+        self._fed[period] += sum(isinstance(ev, PredictEvent) for ev in events)
+        for name in self.names:
+            if self.settings[name].period == period:
+                steps = self.steps[name]
+                for ev in events:
+                    steps.feed(ev)
+
+    def finish(self, run) -> dict:
+        """The Estimates of each filter ({name: Estimates}) for the finished ``run``."""
+        for period, source in self.sources.items():
+            self._feed(period, source.close())
+            if not self._fed[period]:
+                raise period_too_long(period, run.duration)
+        with np.errstate(all="ignore"):
+            return {name: self.steps[name].finish(run) for name in self.names}

@@ -1,0 +1,165 @@
+"""Filters beside a running simulation (slam/live_events.py, slam/live_filters.py): the
+same events as offline, the same Estimates, a live view of them, and ``run --online``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import scenario
+from rover_testbed.cli import main
+from rover_testbed.errors import InputError
+from rover_testbed.sim.simulate import simulate
+from rover_testbed.slam import run_filter
+from rover_testbed.slam.events import FrameEvent, PredictEvent, filter_events
+from rover_testbed.slam.live_events import LiveEvents
+from rover_testbed.slam.live_filters import LiveFilters
+from rover_testbed.slam.submap_size import ReadingsSoFar, readings_per_frame
+from test_cli import _fails
+
+PERIODS = (0.2, 0.3, 0.05, 0.07)  # the paper's; frames off the grid; one tick; steps off the ticks (and frames off the grid)
+
+
+class EventRecorder:
+    """A readings listener that makes the live events of several filter periods."""
+
+    def start(self, run):
+        self.sources = {p: (LiveEvents(run.start_time, p, run.geometry.wheel_radius), []) for p in PERIODS}
+
+    def tick(self, t, gyro, enc_angles, frame):
+        ev = None if frame is None else FrameEvent(float(frame[0]), int(frame[1]), np.asarray(frame[2], float),
+                                                   frame[3], frame[4])
+        for source, out in self.sources.values():
+            out += source.push(t, gyro, enc_angles, ev)
+
+
+def same_event(a, b) -> bool:
+    if type(a) is not type(b) or a.t != b.t:
+        return False
+    if isinstance(a, FrameEvent):
+        return a.index == b.index and all(np.array_equal(x, y) for x, y in ((a.mast, b.mast), (a.ids, b.ids), (a.z, b.z)))
+    sa, sb = a.step, b.step
+    return (a.record == b.record and (sa.t_start, sa.t_end) == (sb.t_start, sb.t_end)
+            and all(np.array_equal(x, y) for x, y in ((sa.dt, sb.dt), (sa.v, sb.v), (sa.omega, sb.omega),
+                                                      (sa.spans, sb.spans))))
+
+
+@pytest.mark.parametrize("duration", [13.0, 1.0])  # 1 s: the shortest Run, whose last step ends at its end
+def test_live_events_are_the_finished_runs_events_bit_for_bit(duration):
+    rec = EventRecorder()
+    run = simulate(scenario(duration_s=duration), readings=rec)
+    for period, (source, live) in rec.sources.items():
+        live = live + source.close()
+        offline = list(filter_events(run, period))
+        assert len(live) == len(offline), period
+        assert all(same_event(a, b) for a, b in zip(offline, live)), period
+    if duration > 1:
+        for period, (_, live) in rec.sources.items():
+            assert any(isinstance(ev, PredictEvent) and not ev.record for ev in live) == (period in (0.3, 0.07))
+
+
+def test_live_events_refuse_readings_apart_or_out_of_order():
+    source = LiveEvents(0.0, 0.2, 0.2)
+    with pytest.raises(ValueError, match="together"):
+        source.push(0.05, np.ones(3))
+    source.push(0.05, np.ones(3), np.ones(4))
+    with pytest.raises(ValueError, match="out of time order"):
+        source.push(0.05, np.ones(3), np.ones(4))
+
+
+@pytest.fixture(scope="module")
+def online():
+    """60 s of the paper scenario with the three filters beside it (submaps of 20, the
+    body-fixed filter at its own period) and what the live view was given."""
+    settings = {"submap": {"submap_size": 20}, "bodyfixed": {"submap_size": 20, "period": 0.3}}
+    steps, frames = [], []
+    live = LiveFilters(["ekf", "submap", "bodyfixed"], settings, on_step=lambda *a: steps.append(a),
+                       on_frame=lambda *a: frames.append(a))
+    run = simulate(scenario(duration_s=60.0), readings=live)
+    return run, settings, live.finish(run), steps, frames
+
+
+@pytest.mark.parametrize("name", ["ekf", "submap", "bodyfixed"])
+def test_filters_beside_the_simulation_give_the_offline_estimates(online, name):
+    run, settings, estimates, _, _ = online
+    offline, live = run_filter(run, name, settings.get(name)), estimates[name]
+    for field in ("t", "pose", "pose_cov", "landmarks_in_state", "features_added", "readings_used", "landmark_ids",
+                  "landmark_pos", "landmark_cov", "seen_frame", "seen_landmark", "seen_pos", "seen_cov"):
+        assert np.array_equal(getattr(offline, field), getattr(live, field)), field
+    assert live.settings == offline.settings and live.run_fingerprint == run.fingerprint
+    assert np.all(live.step_wall_time > 0)
+    if name != "ekf":
+        assert live.landmarks_in_state.max() < offline.features_added[-1]  # submaps were joined
+
+
+def test_the_live_view_gets_each_step_and_frame_as_the_estimates_have_them(online):
+    run, _, estimates, steps, frames = online
+    for name, est in estimates.items():
+        mine = [s for s in steps if s[0] == name]
+        assert [s[1] for s in mine] == est.t.tolist()
+        assert np.array_equal(np.array([s[2] for s in mine]), est.pose)
+        assert np.array_equal(np.array([s[3] for s in mine]), est.pose_cov)
+        assert [s[4] for s in mine] == est.landmarks_in_state.tolist()
+        seen = [f for f in frames if f[0] == name]
+        assert len(seen) == len(run.cam_t)
+        assert np.array_equal(np.concatenate([f[2] for f in seen]), est.seen_landmark)
+
+
+def test_the_online_default_submap_size_counts_the_frames_so_far():
+    so_far = ReadingsSoFar()
+    assert so_far.value == 0.0
+    for n in (5, 0, 9, 7, 1):
+        so_far.add(n)
+    assert so_far.value == 6.0  # the frames with readings: 1, 5, 7, 9
+    run = simulate(scenario(duration_s=30.0))
+    live = LiveFilters(["submap"])
+    run_live = simulate(scenario(duration_s=30.0), readings=live)
+    est = live.finish(run_live)["submap"]
+    flt = live.steps["submap"].filter
+    assert flt._per_frame.value == readings_per_frame(run)  # every frame's median, once they are in
+    assert est.features_added[-1] > flt.submap_size > 10  # it joined, at the frames rule's size
+
+
+def test_only_built_in_filters_run_beside_the_simulation(capsys):
+    with pytest.raises(InputError, match="only the built-in filters"):
+        LiveFilters(["ekf", "examples/dead_reckoning.py:DeadReckoning"])
+    _fails(capsys, ["run", "--online", "--duration", "2", "--filters", "examples/dead_reckoning.py:DeadReckoning"],
+           None, "only the built-in filters")
+
+
+def test_run_online_prints_the_table_and_says_when_the_default_size_can_differ(tmp_path, capsys):
+    saved = tmp_path / "r.npz"
+    assert main(["run", "--online", "--duration", "10", "--quiet", "--filters", "ekf,bodyfixed",
+                 "--save-run", str(saved)]) == 0
+    out = capsys.readouterr().out
+    assert "max pos error norm" in out and "default submap size of bodyfixed" in out
+    assert main(["run", "--online", "--duration", "10", "--quiet", "--filters", "ekf,bodyfixed",
+                 "--set", "bodyfixed.submap_size=30"]) == 0
+    assert "default submap size" not in capsys.readouterr().out
+
+
+def test_the_filters_estimates_stream_live_while_the_rover_drives(tmp_path):
+    from rover_testbed.viz import live as vl
+    from rover_testbed.viz import recording as vr
+    from test_viz import column, read_rrd
+
+    rec = vr.new_recording()
+    rec.save(str(tmp_path / "live.rrd"))
+    filters = LiveFilters(["ekf", "bodyfixed"], {"bodyfixed": {"submap_size": 20}})
+    run, logger = vl.simulate_live(rec, scenario(duration_s=20.0), filters=filters)
+    estimates = filters.finish(run)
+    logger.on_filters_done(estimates.values())
+    rec.flush()
+    rec.disconnect()
+    data = read_rrd(tmp_path / "live.rrd")
+    for name, est in estimates.items():
+        rows, t = column(data, f"/world/{name}/rover", "Transform3D:translation")
+        np.testing.assert_allclose(t, est.t, atol=1e-9)
+        np.testing.assert_allclose(np.array(rows).reshape(-1, 3), est.pose[:, :3], atol=1e-4)  # float32 in the file
+        errors, _ = column(data, f"/plots/position_error_m/x/{name}", "Scalars:scalars")
+        truth_x = np.interp(est.t, run.truth_t, run.truth_pos[:, 0])  # the steps end on ticks
+        np.testing.assert_allclose([e[0] for e in errors], est.pose[:, 0] - truth_x, atol=1e-6)
+        maps, _ = column(data, f"/world/{name}/landmarks", "Points3D:positions")
+        assert len(maps) == len(run.cam_t) + 1  # the map at every frame, then the final one
+        assert len(maps[-1]) == len(est.landmark_ids)
+        assert len(maps[0]) == len(run.frame_readings(0)[0])
