@@ -163,3 +163,13 @@ def test_the_filters_estimates_stream_live_while_the_rover_drives(tmp_path):
         assert len(maps) == len(run.cam_t) + 1  # the map at every frame, then the final one
         assert len(maps[-1]) == len(est.landmark_ids)
         assert len(maps[0]) == len(run.frame_readings(0)[0])
+
+
+def test_run_online_streams_to_a_running_viewer(tmp_path, capsys):
+    from test_viz import running_server
+
+    rrd = tmp_path / "online.rrd"
+    with running_server() as port:
+        assert main(["run", "--online", "--duration", "6", "--quiet", "--filters", "ekf,submap",
+                     "--connect", f"127.0.0.1:{port}", "--rrd", str(rrd)]) == 0
+    assert "max pos error norm" in capsys.readouterr().out and rrd.stat().st_size > 100_000

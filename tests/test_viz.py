@@ -408,11 +408,13 @@ def test_an_empty_connect_url_is_refused(capsys):
         _fails(capsys, cmd, None, "--connect: the URL is empty")
 
 
-def test_connect_to_a_running_server(short, tmp_path):
+@contextlib.contextmanager
+def running_server():
+    """A Rerun gRPC server (``rerun --serve-grpc``) on a free port, yielded; the test is
+    skipped where it cannot start."""
     exe = vv.viewer_executable()
     if exe is None:
         pytest.skip("no rerun binary")
-    run, est = short
     port = free_port()
     # in a session of its own: `rerun` may be a Python script that starts the real binary,
     # and terminating the script alone would leave the server running after the tests
@@ -424,8 +426,7 @@ def test_connect_to_a_running_server(short, tmp_path):
             if time.monotonic() > deadline or proc.poll() is not None:
                 pytest.skip("rerun --serve-grpc did not start")
             time.sleep(0.1)
-        out = record(run, [est], tmp_path / "both.rrd", connect_url=f"127.0.0.1:{port}")
-        assert out.is_file() and out.stat().st_size > 100_000
+        yield port
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(timeout=10)
@@ -433,6 +434,13 @@ def test_connect_to_a_running_server(short, tmp_path):
         while vv._probe("127.0.0.1", port, 0.2) is None and time.monotonic() < deadline:
             time.sleep(0.1)
         assert vv._probe("127.0.0.1", port, 0.2) is not None, "the server outlived the test"
+
+
+def test_connect_to_a_running_server(short, tmp_path):
+    run, est = short
+    with running_server() as port:
+        out = record(run, [est], tmp_path / "both.rrd", connect_url=f"127.0.0.1:{port}")
+        assert out.is_file() and out.stat().st_size > 100_000
 
 
 def test_camera_images_or_a_clear_error(short, monkeypatch):

@@ -11,6 +11,7 @@ interval with :func:`~.motion.encoder_speeds` (element-wise arithmetic: the same
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -35,10 +36,12 @@ class LiveEvents:
         if period <= 0:
             raise ValueError(f"filter period must be > 0 s, got {period}")
         self.t0, self.period, self.wheel_radius = float(start_time), float(period), float(wheel_radius)
+        # the readings still needed (older ones are dropped as the steps go by)
         self._t: list[float] = []  # reading stamps (s)
         self._gyro: list[np.ndarray] = []
         self._angles: list[np.ndarray] = []
         self._speed: list[float] = []  # encoder speed of each reading once its interval is known
+        self.readings = 0  # readings pushed in all
         self._frames: list[FrameEvent] = []  # frames not yet handed out, in time order
         self._cuts: list[float] = []  # off-grid frame times after the start: edges of the steps
         self._next = 0  # the next grid step to hand out ends at grid(self._next + 1)
@@ -60,11 +63,11 @@ class LiveEvents:
             self._t.append(float(t))
             self._gyro.append(np.asarray(gyro, dtype=float))
             self._angles.append(np.asarray(enc_angles, dtype=float))
-            n = len(self._t)
-            if n >= 2:  # this interval's speed; the first reading takes the second's (encoder_speeds)
+            self.readings += 1
+            if self.readings >= 2:  # this interval's speed; the first reading takes the second's (encoder_speeds)
                 v = float(encoder_speeds(self._t[-2:], np.array(self._angles[-2:]), self.wheel_radius)[1])
                 self._speed.append(v)
-                if n == 2:
+                if self.readings == 2:
                     self._speed[0] = v
             else:
                 self._speed.append(0.0)
@@ -83,7 +86,7 @@ class LiveEvents:
     def close(self) -> list:
         """The events still owed at the end of the Run (see the class doc)."""
         out: list = []
-        while len(self._t) >= 2 and self._in_grid(self._next + 1):  # a last step whose end no reading reaches
+        while self.readings >= 2 and self._in_grid(self._next + 1):  # a last step whose end no reading reaches
             out += self._next_step()
         self._frames.clear()
         return out
@@ -96,7 +99,7 @@ class LiveEvents:
     def _step_ready(self) -> bool:
         """Whether the next step's readings are all in: two at least (the first's speed and
         interval are the second's), the last at or after the step's end (within 1 ns)."""
-        return (len(self._t) >= 2 and self._in_grid(self._next + 1)
+        return (self.readings >= 2 and self._in_grid(self._next + 1)
                 and self._t[-1] >= self.grid(self._next + 1) - 1e-9)
 
     def _edges(self, i0: int, i1: int) -> list[float]:
@@ -114,11 +117,11 @@ class LiveEvents:
         i = self._next
         first = max(i - 1, 0)  # a step of context before: its cuts, and the readings before them
         edges = self._edges(first, i + 1)
-        stamps = np.array(self._t)
-        lo = max(int(np.searchsorted(stamps, edges[0] - 1e-9, side="left")) - 1, 0)
-        hi = min(int(np.searchsorted(stamps, edges[-1] - 1e-9, side="left")), len(stamps) - 1)
+        stamps = self._t  # sorted: bisect_left is np.searchsorted(side="left")
+        lo = max(bisect.bisect_left(stamps, edges[0] - 1e-9) - 1, 0)
+        hi = min(bisect.bisect_left(stamps, edges[-1] - 1e-9), len(stamps) - 1)
         hi = max(hi, lo + 1)  # two readings at least: a lone reading's interval would be taken as 1 s
-        t = stamps[lo : hi + 1]
+        t = np.array(stamps[lo : hi + 1])
         steps = inputs_between(edges, t, np.array(self._gyro[lo : hi + 1]), t, np.array(self._speed[lo : hi + 1]))
         start = self.grid(i)
         keep = [k for k, e in enumerate(edges[:-1]) if e >= start] if i > 0 else range(len(steps))
@@ -130,6 +133,10 @@ class LiveEvents:
             self.steps += 1
             out += self._frames_until(step.t_end)
         self._next += 1
+        # the next step's window starts at grid(i): what lies before this one's is not needed again
+        for buf in (self._t, self._gyro, self._angles, self._speed):
+            del buf[:lo]
+        self._cuts = [c for c in self._cuts if c > start]
         return out
 
     def _frames_until(self, t: float) -> list:

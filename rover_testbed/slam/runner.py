@@ -64,7 +64,8 @@ def check_memory(run, name: str, landmarks: int | None = None) -> None:
     except (ValueError, OSError, AttributeError):  # not on this platform: no check
         return
     if need > MEMORY_FRACTION * total:
-        raise InputError(f"filter '{name}': {n_seen} landmarks seen need about {need / 2**30:.0f} GiB for the "
+        seen = "seen" if landmarks is None else "in the world (the Run's are not known yet)"
+        raise InputError(f"filter '{name}': {n_seen} landmarks {seen} need about {need / 2**30:.0f} GiB for the "
                          f"covariance, more than the {MEMORY_FRACTION * total / 2**30:.0f} GiB a filter may use "
                          f"({MEMORY_FRACTION:.0%} of this machine's {total / 2**30:.0f} GiB); use fewer landmarks")
 
