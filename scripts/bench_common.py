@@ -8,8 +8,22 @@ import argparse
 import os
 import sys
 
+from rover_testbed.cli import mujoco_problem
 from rover_testbed.cli.guarded_stdout import guarded_stdout
 from rover_testbed.errors import InputError, UserFilterFailed, one_line
+
+
+def _leave_if_mujoco_cannot_import() -> None:
+    """A MuJoCo that does not import (a MUJOCO_GL it refuses, a broken install) ends the
+    script with one line and exit 2, as the CLI says it: the scripts import it (through the
+    package) before they parse their options, so this runs when they import this module."""
+    why = mujoco_problem()
+    if why is not None:
+        print(f"{os.path.basename(sys.argv[0])}: error: {why}", file=sys.stderr)
+        sys.exit(2)
+
+
+_leave_if_mujoco_cannot_import()
 
 
 class Parser(argparse.ArgumentParser):

@@ -11,10 +11,10 @@ from __future__ import annotations
 import time
 
 import rover_testbed  # noqa: F401  first: single-threaded BLAS, as the CLI runs
-import mujoco
 import numpy as np
 
-from bench_common import Parser, positive_int, run_main
+from bench_common import Parser, positive_int, run_main  # first: a MuJoCo that does not import is one line
+import mujoco
 
 from rover_testbed.config import load_scenario
 from rover_testbed.sim.model import ModelIds, build_model

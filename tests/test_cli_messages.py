@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -433,6 +434,17 @@ def test_a_mujoco_gl_that_mujoco_refuses_is_one_line(tmp_path):
                           env={**os.environ, "MUJOCO_GL": "bogus"})
     assert proc.returncode == 2 and not out.exists()
     assert proc.stderr.strip() == ("rover-testbed: error: MUJOCO_GL='bogus' is not a value MuJoCo takes (egl or "
+                                   "osmesa for headless rendering, glfw for a window); set one of them or unset it")
+
+
+@pytest.mark.parametrize("script", ["bench_simulate.py", "bench_filters.py", "bench_arithmetic.py",
+                                    "bench_join_order.py", "bench_recording.py", "compare_runs.py"])
+def test_a_mujoco_gl_that_mujoco_refuses_is_one_line_in_the_scripts_too(script):
+    scripts = Path(__file__).resolve().parent.parent / "scripts"
+    proc = subprocess.run([sys.executable, str(scripts / script), "--help"], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "MUJOCO_GL": "bogus"})
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip() == (f"{script}: error: MUJOCO_GL='bogus' is not a value MuJoCo takes (egl or "
                                    "osmesa for headless rendering, glfw for a window); set one of them or unset it")
 
 

@@ -303,10 +303,7 @@ def _command(argv) -> int:
         if isinstance(exc, ImportError) and (fault := _mujoco_import_fault()) is not None:
             return _leave(2, f"error: {fault}")  # MuJoCo itself does not import: not a bug of ours
         if isinstance(exc, RuntimeError) and str(exc).startswith(_BAD_MUJOCO_GL):  # MuJoCo's import refuses it
-            import os
-
-            return _leave(2, f"error: MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} is not a value MuJoCo takes "
-                             "(egl or osmesa for headless rendering, glfw for a window); set one of them or unset it")
+            return _leave(2, f"error: {_bad_mujoco_gl()}")
         if not _viewer_stream_open():
             raise
         import traceback
@@ -317,6 +314,25 @@ def _command(argv) -> int:
 
 
 _BAD_MUJOCO_GL = "invalid value for environment variable MUJOCO_GL"  # mujoco's RuntimeError when it is imported
+
+
+def _bad_mujoco_gl() -> str:
+    import os
+
+    return (f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} is not a value MuJoCo takes (egl or osmesa for "
+            "headless rendering, glfw for a window); set one of them or unset it")
+
+
+def mujoco_problem() -> str | None:
+    """One line for a MuJoCo that this process cannot import (not installed, broken, or a
+    ``MUJOCO_GL`` it refuses), with the fix; None if it imports. For the scripts, which
+    import it before they parse their options."""
+    try:
+        return _mujoco_import_fault()
+    except RuntimeError as exc:
+        if str(exc).startswith(_BAD_MUJOCO_GL):
+            return _bad_mujoco_gl()
+        raise
 
 
 def _mujoco_import_fault() -> str | None:
