@@ -1067,3 +1067,20 @@ def test_the_set_settings_message_is_unchanged_by_the_sources(tmp_path, capsys):
     capsys.readouterr()
     _fails(capsys, base + ["--set", "ekf.speed_sd=0.2"],
            match='--set settings (there: {"ekf": {"speed_sd": 0.1}}, here: {"ekf": {"speed_sd": 0.2}})')
+
+
+def test_a_filter_that_diverges_or_fails_in_prepare_is_handled_as_in_its_steps(short_run, tmp_path):
+    """prepare() is the filter's work too: FilterDiverged there is a diverged run, any other
+    exception the user's failure, named with the time."""
+    from rover_testbed.errors import UserFilterFailed
+
+    diverges = PROBE.replace("            Probe.prepared = [(s.t_end, s.dt.copy()) for s in steps]",
+                             "            from rover_testbed.slam.ekf_core import FilterDiverged\n"
+                             "            raise FilterDiverged('no motion for this run')")
+    est = run_filter(short_run, f"{_filter_file(tmp_path, diverges, 'prep_diverges.py')}:Probe")
+    assert est.diverged and len(est.t) == 0
+    assert est.message.endswith("diverged at t = 0.000 s: no motion for this run")
+    fails = PROBE.replace("            Probe.prepared = [(s.t_end, s.dt.copy()) for s in steps]",
+                          "            raise ValueError('bad steps')")
+    with pytest.raises(UserFilterFailed, match=r"bad steps.*\(at t = 0\.000 s\)"):
+        run_filter(short_run, f"{_filter_file(tmp_path, fails, 'prep_fails.py')}:Probe")

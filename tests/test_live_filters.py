@@ -12,25 +12,32 @@ from rover_testbed.errors import InputError
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import run_filter
 from rover_testbed.slam.events import FrameEvent, PredictEvent, filter_events
-from rover_testbed.slam.live_events import LiveEvents
+from rover_testbed.slam.live_events import LiveEvents, frame_event
 from rover_testbed.slam.live_filters import LiveFilters
 from rover_testbed.slam.submap_size import ReadingsSoFar, readings_per_frame
 from test_cli import _fails
 
-PERIODS = (0.2, 0.3, 0.05, 0.07)  # the paper's; frames off the grid; one tick; steps off the ticks (and frames off the grid)
+# the paper's; frames off the grid; one tick; steps off the ticks (and frames off the grid); shorter than a tick
+PERIODS = (0.2, 0.3, 0.05, 0.07, 0.02, 0.01)
+TICK = 0.05  # s, the IMU's at 20 Hz
 
 
 class EventRecorder:
-    """A readings listener that makes the live events of several filter periods."""
+    """A readings listener that makes the live events of several filter periods, noting
+    when each came out (the tick's time) and how many readings each source held."""
 
     def start(self, run):
         self.sources = {p: (LiveEvents(run.start_time, p, run.geometry.wheel_radius), []) for p in PERIODS}
+        self.when = {p: [] for p in PERIODS}
+        self.held = {p: 0 for p in PERIODS}
 
     def tick(self, t, gyro, enc_angles, frame):
-        ev = None if frame is None else FrameEvent(float(frame[0]), int(frame[1]), np.asarray(frame[2], float),
-                                                   frame[3], frame[4])
-        for source, out in self.sources.values():
-            out += source.push(t, gyro, enc_angles, ev)
+        ev = None if frame is None else frame_event(frame)
+        for p, (source, out) in self.sources.items():
+            new = source.push(t, gyro, enc_angles, ev)
+            out += new
+            self.when[p] += [t] * len(new)
+            self.held[p] = max(self.held[p], len(source._t))
 
 
 def same_event(a, b) -> bool:
@@ -53,6 +60,13 @@ def test_live_events_are_the_finished_runs_events_bit_for_bit(duration):
         offline = list(filter_events(run, period))
         assert len(live) == len(offline), period
         assert all(same_event(a, b) for a, b in zip(offline, live)), period
+        # each filter step as soon as the reading at its end is in (and the second reading,
+        # which gives the first its speed), and the readings held bounded
+        for ev, t in zip(live, rec.when[period]):
+            if isinstance(ev, PredictEvent) and ev.record:
+                due = max(TICK * np.ceil(ev.t / TICK - 1e-6), 2 * TICK)
+                assert abs(t - due) < 1e-9, (period, ev.t, t)
+        assert rec.held[period] <= 3 * max(period, TICK) / TICK + 3, period  # not the Run's 20 a second
     if duration > 1:
         for period, (_, live) in rec.sources.items():
             assert any(isinstance(ev, PredictEvent) and not ev.record for ev in live) == (period in (0.3, 0.07))
@@ -62,9 +76,13 @@ def test_live_events_refuse_readings_apart_or_out_of_order():
     source = LiveEvents(0.0, 0.2, 0.2)
     with pytest.raises(ValueError, match="together"):
         source.push(0.05, np.ones(3))
-    source.push(0.05, np.ones(3), np.ones(4))
+    for k in range(1, 6):
+        source.push(0.05 * k, np.ones(3), np.ones(4))
     with pytest.raises(ValueError, match="out of time order"):
         source.push(0.05, np.ones(3), np.ones(4))
+    late = FrameEvent(0.1, 0, np.zeros(2), np.zeros(0, np.int32), np.zeros((0, 3)))  # its step was handed out
+    with pytest.raises(ValueError, match="camera frame at 0.1 s"):
+        source.push(0.3, np.ones(3), np.ones(4), late)
 
 
 @pytest.fixture(scope="module")
@@ -123,32 +141,82 @@ def test_the_online_default_submap_size_counts_the_frames_so_far():
 def test_only_built_in_filters_run_beside_the_simulation(capsys):
     with pytest.raises(InputError, match="only the built-in filters"):
         LiveFilters(["ekf", "examples/dead_reckoning.py:DeadReckoning"])
-    _fails(capsys, ["run", "--online", "--duration", "2", "--filters", "examples/dead_reckoning.py:DeadReckoning"],
-           None, "only the built-in filters")
+    spec = "examples/dead_reckoning.py:DeadReckoning"
+    _fails(capsys, ["run", "--online", "--duration", "2", "--filters", f"ekf,{spec}"], None,
+           f"--filters: {spec}: with --online, only the built-in filters")
+
+
+def test_run_online_refuses_a_map_too_large_before_it_simulates(capsys):
+    err = _fails(capsys, ["run", "--online", "--duration", "2", "--landmarks", "20000", "--filters", "submap"], None,
+                 "--online: filter 'submap': 20000 landmarks in the world")
+    assert "scenario" not in err and "run the filters on the finished Run" in err
+
+
+def test_a_live_filters_object_runs_one_simulation_after_another():
+    live = LiveFilters(["ekf"])
+    first = simulate(scenario(duration_s=4.0), readings=live)
+    a = live.finish(first)["ekf"]
+    second = simulate(scenario(duration_s=6.0), readings=live)
+    b = live.finish(second)["ekf"]
+    assert np.array_equal(a.pose, run_filter(first, "ekf").pose) and np.array_equal(b.pose, run_filter(second, "ekf").pose)
+    with pytest.raises(InputError, match="no filter step fits"):
+        simulate(scenario(duration_s=2.0), readings=LiveFilters(["ekf"], {"ekf": {"period": 3.0}}))
+
+
+def test_a_filter_that_diverges_online_diverges_as_offline():
+    class BadGyro:
+        """Passes the readings on, the gyro NaN at tick 100 (t = 5 s)."""
+
+        def __init__(self, inner):
+            self.inner = inner
+
+        def start(self, run):
+            self.inner.start(run)
+
+        def tick(self, t, gyro, enc_angles, frame):
+            if gyro is not None and abs(t - 5.0) < 1e-9:
+                gyro = np.full(3, np.nan)
+            self.inner.tick(t, gyro, enc_angles, frame)
+
+    live = LiveFilters(["ekf", "bodyfixed"], {"bodyfixed": {"submap_size": 20}})
+    run = simulate(scenario(duration_s=12.0), readings=BadGyro(live))
+    online = live.finish(run)
+    run.imu_gyro[99] = np.nan  # the reading at t = 5 s
+    for name, est in online.items():
+        offline = run_filter(run, name, live.settings[name])
+        assert est.diverged and offline.diverged and est.message == offline.message
+        assert np.array_equal(est.t, offline.t) and np.array_equal(est.pose, offline.pose)
 
 
 def test_run_online_prints_the_table_and_says_when_the_default_size_can_differ(tmp_path, capsys):
-    saved = tmp_path / "r.npz"
-    assert main(["run", "--online", "--duration", "10", "--quiet", "--filters", "ekf,bodyfixed",
-                 "--save-run", str(saved)]) == 0
+    import json
+
+    report = tmp_path / "r.json"
+    assert main(["run", "--online", "--duration", "40", "--quiet", "--filters", "ekf,bodyfixed",
+                 "--report", str(report)]) == 0
     out = capsys.readouterr().out
-    assert "max pos error norm" in out and "default submap size of bodyfixed" in out
-    assert main(["run", "--online", "--duration", "10", "--quiet", "--filters", "ekf,bodyfixed",
+    assert "max pos error norm" in out and "note: online, the default submap size of bodyfixed" in out
+    assert "the filters beside it included" in out
+    saved = json.loads(report.read_text())
+    assert saved["online"] is True and any("default submap size of bodyfixed" in n for n in saved["notes"])
+    assert main(["run", "--online", "--duration", "40", "--quiet", "--filters", "ekf,bodyfixed",
                  "--set", "bodyfixed.submap_size=30"]) == 0
-    assert "default submap size" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "default submap size" not in out and "note: online, the wall times" in out
 
 
 def test_the_filters_estimates_stream_live_while_the_rover_drives(tmp_path):
+    from rover_testbed.metrics import pose_errors
     from rover_testbed.viz import live as vl
     from rover_testbed.viz import recording as vr
     from test_viz import column, read_rrd
 
     rec = vr.new_recording()
     rec.save(str(tmp_path / "live.rrd"))
-    filters = LiveFilters(["ekf", "bodyfixed"], {"bodyfixed": {"submap_size": 20}})
+    # a period shorter than a tick: a step's estimate comes out in the tick its end falls in
+    filters = LiveFilters(["ekf", "bodyfixed"], {"bodyfixed": {"submap_size": 20, "period": 0.02}})
     run, logger = vl.simulate_live(rec, scenario(duration_s=20.0), filters=filters)
     estimates = filters.finish(run)
-    logger.on_filters_done(estimates.values())
     rec.flush()
     rec.disconnect()
     data = read_rrd(tmp_path / "live.rrd")
@@ -157,15 +225,14 @@ def test_the_filters_estimates_stream_live_while_the_rover_drives(tmp_path):
         np.testing.assert_allclose(t, est.t, atol=1e-9)
         np.testing.assert_allclose(np.array(rows).reshape(-1, 3), est.pose[:, :3], atol=1e-4)  # float32 in the file
         errors, _ = column(data, f"/plots/position_error_m/x/{name}", "Scalars:scalars")
-        truth_x = np.interp(est.t, run.truth_t, run.truth_pos[:, 0])  # the steps end on ticks
-        np.testing.assert_allclose([e[0] for e in errors], est.pose[:, 0] - truth_x, atol=1e-6)
+        np.testing.assert_allclose([e[0] for e in errors], pose_errors(run, est).error[:, 0], atol=1e-9)
         maps, _ = column(data, f"/world/{name}/landmarks", "Points3D:positions")
-        assert len(maps) == len(run.cam_t) + 1  # the map at every frame, then the final one
-        assert len(maps[-1]) == len(est.landmark_ids)
+        assert len(maps) == len(run.cam_t)  # the map at every frame
         assert len(maps[0]) == len(run.frame_readings(0)[0])
+        assert len(maps[-1]) == len(np.unique(est.seen_landmark))
 
 
-def test_run_online_streams_to_a_running_viewer(tmp_path, capsys):
+def test_run_online_to_a_running_viewer_ends_cleanly(tmp_path, capsys):
     from test_viz import running_server
 
     rrd = tmp_path / "online.rrd"

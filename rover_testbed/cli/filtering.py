@@ -41,12 +41,39 @@ def _scored(run, est):
     return est, summarize(run, est)
 
 
-ONLINE_TIMES = ("note: online, the wall times include each step's motion, computed as it comes (offline, ahead in "
+ONLINE_TIMES = ("online, the wall times include each step's motion, computed as it comes (offline, ahead in "
                 "one batch), and the simulation between the steps disturbs the caches: compare the filters' times "
                 "offline, with `rover-testbed slam` on the Run")
-ONLINE_DEFAULT_SIZE = ("note: online, the default submap size of {names} counted the readings of the frames so far "
+ONLINE_DEFAULT_SIZE = ("online, the default submap size of {names} counted the readings of the frames so far "
                        "(offline: the whole Run's), so the filters on the saved Run can differ; "
                        "--set FILTER.submap_size=N gives the same result both ways")
+
+
+def _online_filters(args, names, settings, scenario):
+    """The LiveFilters of ``run --online``, or InputError before the simulation: a user's
+    filter (named as typed), a map too large for memory counted over every landmark of the
+    world (the Run's are not known yet)."""
+    from ..slam.live_filters import ONLY_BUILT_INS, LiveFilters
+    from ..slam.registry import FILTERS
+    from ..slam.runner import check_memory
+
+    users = [t.strip() for t in args.filters.split(",") if t.strip() not in FILTERS]  # as typed
+    if users:
+        raise InputError(f"--filters: {users[0]}: with --online, {ONLY_BUILT_INS}")
+    for name in names:
+        try:
+            check_memory(None, name, landmarks=scenario.landmarks.count)
+        except InputError as exc:
+            raise InputError(f"--online: {exc}") from None
+    return LiveFilters(names, settings)
+
+
+def _online_notes(online) -> list[str]:
+    """What the table of an online run does not say: how its times compare, and which
+    submap filters took the online default size and joined (their results may differ)."""
+    guessed = [n for n in online.names if getattr(online.settings[n], "submap_size", 0) is None
+               and online.steps[n].filter.glob.n_landmarks > 0]
+    return [ONLINE_TIMES] + ([ONLINE_DEFAULT_SIZE.format(names=" and ".join(guessed))] if guessed else [])
 
 
 def _fmt(v, digits=3):
@@ -100,13 +127,17 @@ def print_table(summaries: dict) -> None:
         print("  ".join([label.ljust(w0)] + [cols[n][i].rjust(widths[n]) for n in names]))
 
 
-def _write_report(path, run, summaries):
+def _write_report(path, run, summaries, online_notes=None):
+    """The JSON report; ``online_notes``: for filters run beside the simulation, the notes
+    printed under the table (then ``"online": true`` and ``"notes"``)."""
     import json
 
     from ..atomic import atomic_path
 
     report = {"scenario": run.scenario.name, "seed": run.seed, "world_seed": run.world_seed,
               "version": __version__, "mujoco": run.extra.get("mujoco_version"), "filters": summaries}
+    if online_notes is not None:
+        report.update(online=True, notes=list(online_notes))
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(report, indent=2, allow_nan=False))
     print(f"wrote {path}")
@@ -175,21 +206,18 @@ class _LiveView:
         self.rec = new_recording()
         open_viewer_stream(self.rec, self.url, make_blueprint())
         t0 = time.perf_counter()
-        run, self.logger = simulate_live(self.rec, self.scenario, progress=not quiet, filters=online)
-        self.online = online is not None
+        run, _ = simulate_live(self.rec, self.scenario, progress=not quiet, filters=online)
         return run, time.perf_counter() - t0
 
     def finish(self, run, estimates, saved=None):
-        """The filters' results to the viewer (their final maps only, if they were
-        streamed as they ran), then close the stream; ``saved``: the .rrd already written,
+        """The filters' results to the viewer (the whole recording but the true pose, which
+        was streamed: with ``--online`` what was streamed of the filters again, the same
+        rows at the same times), then close the stream; ``saved``: the .rrd already written,
         for the message if the viewer fails."""
         from ..viz.recording import log_run
         from ..viz.viewer import flush_to_viewer
 
-        if self.online and self.logger is not None:
-            self.logger.on_filters_done(estimates)
-        else:
-            log_run(self.rec, run, estimates, truth_series=False)  # streamed as it was simulated
+        log_run(self.rec, run, estimates, truth_series=False)
         flush_to_viewer(self.rec, self.url, saved)
 
 
@@ -211,15 +239,11 @@ def cmd_run(args):
     check_distinct(scenario_inputs(args, s), [(args.save_run, "--save-run"), (args.report, "--report"),
                                                 (args.rrd, "--rrd")])
     check_connect(args.connect)
-    online = None
-    if args.online:
-        from ..slam.live_filters import LiveFilters
-
-        online = LiveFilters(names, settings)  # a user's filter is refused here, before the simulation
+    online = _online_filters(args, names, settings, s) if args.online else None
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     with naming_the_scenario(args):
         run, wall = live.simulate(args.quiet, online) if live else simulate_timed(args, s, online)
-    print_sim_summary(run, wall)
+    print_sim_summary(run, wall, filters_beside=online is not None)
     if online is None:
         check_periods(names, settings, run.duration)  # the Run's own length: ticks round the scenario's
         for name in names:  # what could still stop the filters
@@ -243,13 +267,11 @@ def cmd_run(args):
     if args.save_run and not early:
         _save_run(run, args.save_run)
     print_table({n: r[1] for n, r in results.items()})
-    if online is not None:
-        print(ONLINE_TIMES)
-        guessed = [n for n in names if getattr(online.settings[n], "submap_size", 0) is None]
-        if guessed:
-            print(ONLINE_DEFAULT_SIZE.format(names=" and ".join(guessed)))
+    notes = _online_notes(online) if online is not None else []
+    for note in notes:
+        print(f"note: {note}")
     if args.report:
-        _write_report(args.report, run, {n: r[1] for n, r in results.items()})
+        _write_report(args.report, run, {n: r[1] for n, r in results.items()}, notes if online is not None else None)
     estimates = [r[0] for r in results.values()]
     if args.rrd:  # every file before the viewer, which may fail or stall
         from ..viz import record

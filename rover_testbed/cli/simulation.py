@@ -20,7 +20,9 @@ def simulate_timed(args, s, readings=None):
     return run, wall
 
 
-def print_sim_summary(run, wall):
+def print_sim_summary(run, wall, filters_beside: bool = False):
+    """The one-line summary of a simulation (``filters_beside``: its wall time includes the
+    filters run beside it)."""
     from ..metrics import run_facts
 
     f = run_facts(run)
@@ -28,7 +30,7 @@ def print_sim_summary(run, wall):
     hidden = f" (the terrain hid {hidden} more)" if isinstance(hidden, int) else ""  # not in older Runs
     print(f"simulated {round(run.duration, 6)!r} s, drove {f['distance_m']:.1f} m, {f['camera_frames']} camera frames, "
           f"{f['readings']} readings{hidden}, {f['landmarks_seen']}/{len(run.landmarks)} landmarks seen, "
-          f"{run.duration / wall:.0f}x real time ({wall:.2f} s wall)")
+          f"{run.duration / wall:.0f}x real time ({wall:.2f} s wall{', the filters beside it included' if filters_beside else ''})")
 
 
 def cmd_simulate(args):

@@ -146,9 +146,9 @@ def simulate(s: Scenario, progress: bool = False, on_tick=None, world: World | N
     and mast commands from the true pose; the IMU reports the mean of its sensors over the
     tick (single-step accelerometer readings carry contact spikes); the encoders report the
     wheel angles. Every camera tick the camera reports its visible landmarks and the mast
-    sensor its angles. ``on_tick(k, data)`` is called after each tick ``k`` if given (after
-    ``readings.tick``), and once before the first with ``k = 0`` (the initial state, before
-    ``readings.start``). ``world``:
+    sensor its angles. ``on_tick(k, data)`` is called after each tick ``k`` if given (before
+    ``readings.tick``, so a live view has the true pose of a tick before any filter's
+    estimate of it), and once before the first with ``k = 0`` (the initial state). ``world``:
     the scenario's :func:`build_world`, if the caller has built it already.
     ``readings``: a listener that gets the readings as they are made (filters running
     beside the simulation, :mod:`~rover_testbed.slam.live_filters`): ``readings.start(run)``
@@ -304,10 +304,10 @@ def _simulate(s: Scenario, progress: bool, on_tick, world: World | None, said: l
                 _check_on_ground(world.terrain, d.xpos[ids.chassis], k * tick)
             if k % cam_every == 0:
                 camera_frame(k)
-            if readings is not None:
-                readings.tick(k * tick, imu_gyro[k - 1], enc[k - 1], last_frame() if k % cam_every == 0 else None)
             if on_tick is not None:
                 on_tick(k, d)
+            if readings is not None:
+                readings.tick(k * tick, imu_gyro[k - 1], enc[k - 1], last_frame() if k % cam_every == 0 else None)
             if bar is not None and k % 20 == 0:
                 bar.update(20)
     finally:  # closed before any error is printed, so the error gets its own line

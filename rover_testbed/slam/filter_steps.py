@@ -20,17 +20,21 @@ PERIOD_TOL = 1e-6  # s: a filter step's length against the period (the grid's ti
 
 class FilterSteps:
     """Filter ``flt`` (built, with its settings ``settings``; ``name`` for the Estimates)
-    fed the events of a Run that starts at ``start_time`` (s) with :meth:`feed`;
+    fed the events of a Run that starts at ``start_time`` (s) with :meth:`feed`
+    (:meth:`prepare` first, for what it computes ahead of a Run's events);
     :meth:`finish` gives the Estimates.
 
-    A step's wall time is the time spent in :meth:`feed` since the last step ended (the
+    A step's wall time is the time spent in the calls since the last step ended (the
     filter's ``own_time`` if it keeps one: see :mod:`.runner`), without the read-outs made
-    for the record; time between the calls (the simulation, a progress bar) is left out.
-    ``on_step(t, pose (6,), cov (6, 6), landmarks_in_state, features_added, wall)`` is
-    called at each step's end and ``on_frame(t, ids, pos, cov)`` after each camera frame
-    with the frame's landmarks as estimated now (both for a live view: their read-outs are
-    left out of the wall times, and change nothing in the filter). After a divergence
-    (``diverged`` True, the reason in ``message``) the events are ignored.
+    for the record; time between the calls (the simulation, a progress bar) is left out,
+    and the first step also counts what was done since this object was made (``run_filter``'s
+    events, and what the filter prepares of them). ``on_step(t, pose (6,), cov (6, 6),
+    landmarks_in_state, features_added, wall)`` is called when a step is recorded (at the
+    next prediction, once the step's frames are in, or at :meth:`finish`) and
+    ``on_frame(t, ids, pos, cov)`` after each camera frame with the frame's landmarks as
+    estimated now (both for a live view: their read-outs are left out of the wall times,
+    and change nothing in the filter). A divergence (``diverged`` True, the reason in
+    ``message``) ends the filter's work: later events are ignored.
     """
 
     def __init__(self, flt, name: str, settings, start_time: float, on_step=None, on_frame=None):
@@ -43,33 +47,28 @@ class FilterSteps:
         self.pending = None  # time of a finished step, recorded once its frames are in
         # a user's filter is timed in its own methods (own_time), the testbed's checks of it left out
         self.clock = (lambda: flt.own_time) if hasattr(flt, "own_time") else time.perf_counter
-        self.tick = self.clock()  # the clock at the last step's end, less the time outside feed()
-        self._left = None  # the clock when feed() last returned
+        self._step_began = self.clock()  # the clock when the step began, moved on by the time not the filter's
+        self._left = None  # the clock when a call last returned
         self.peak = 0  # landmarks in the filtered state at the step's frames (before any join)
         self.timed = bool(getattr(flt, "takes_time", False))
 
-    def _record(self, t: float) -> None:
-        flt, rows = self.filter, self.rows
-        rows["pose"].append(flt.pose_later())  # a token: resolved with the others at the end
-        now = self.clock()
-        for key, val in (("t", t), ("n_lm", max(self.peak, flt.n_landmarks)), ("added", flt.features_added),
-                         ("used", flt.readings_used), ("wall", now - self.tick)):
-            rows[key].append(val)
-        self.tick = now
-        self.peak = 0
-        if self.on_step is not None:
-            pose, cov = flt.pose_estimate()
-            self.on_step(t, pose, cov, rows["n_lm"][-1], rows["added"][-1], rows["wall"][-1])
-            self.tick += self.clock() - now  # a read-out for the live view, not the filter's work
+    def prepare(self, events) -> None:
+        """The filter's ``prepare(events)``: what it computes ahead of a Run's events."""
+        self._guarded(self.filter.prepare, events)
 
     def feed(self, ev) -> None:
         """One event (:class:`~.events.PredictEvent` or :class:`~.events.FrameEvent`)."""
+        self._guarded(self._feed, ev)
+
+    def _guarded(self, work, *args) -> None:
+        """``work(*args)`` in the filter's time; a divergence ends the filter's work, a user's
+        filter that fails is named with the time."""
         if self.diverged:
             return
         if self._left is not None:
-            self.tick += self.clock() - self._left  # time between the calls is not the filter's
+            self._step_began += self.clock() - self._left  # time between the calls is not the filter's
         try:
-            self._feed(ev)
+            work(*args)
         except FilterDiverged as exc:
             self.diverged = True
             self.message = f"{self.name} diverged at t = {self.t_now:.3f} s: {one_line(safe_str(exc))}"
@@ -79,10 +78,26 @@ class FilterSteps:
         finally:
             self._left = self.clock()
 
+    def _record(self, t: float) -> None:
+        flt, rows = self.filter, self.rows
+        self.t_now = t  # a read-out that fails names its step's time
+        rows["pose"].append(flt.pose_later())  # a token: resolved with the others at the end
+        now = self.clock()
+        for key, val in (("t", t), ("n_lm", max(self.peak, flt.n_landmarks)), ("added", flt.features_added),
+                         ("used", flt.readings_used), ("wall", now - self._step_began)):
+            rows[key].append(val)
+        self._step_began = now
+        self.peak = 0
+        self.pending = None
+        if self.on_step is not None:
+            pose, cov = flt.pose_estimate()
+            self.on_step(t, pose, cov, rows["n_lm"][-1], rows["added"][-1], rows["wall"][-1])
+            self._step_began += self.clock() - now  # a read-out for the live view, not the filter's work
+
     def _feed(self, ev) -> None:
         flt, s = self.filter, self.settings
-        self.t_now = ev.t
         if isinstance(ev, FrameEvent):
+            self.t_now = ev.t
             stats = flt.update_frame(ev.mast, ev.ids, ev.z, t=ev.t) if self.timed else \
                 flt.update_frame(ev.mast, ev.ids, ev.z)
             self.peak = max(self.peak, stats.landmarks)
@@ -92,12 +107,11 @@ class FilterSteps:
                 self.seen[key].append(val)
             if self.on_frame is not None:
                 self.on_frame(ev.t, ids, pos, cov)
-            self.tick += self.clock() - before  # a read-out for the record, not the filter's work
+            self._step_began += self.clock() - before  # a read-out for the record, not the filter's work
             return
         if self.pending is not None:
-            self.t_now = self.pending  # a read-out that fails names its step's time
             self._record(self.pending)
-            self.pending, self.t_now = None, ev.t
+        self.t_now = ev.t
         step = ev.step
         if self.timed:
             flt.predict(step.dt, step.v, step.omega, step.spans, t=ev.t)
@@ -115,21 +129,14 @@ class FilterSteps:
         fingerprint go into them)."""
         flt, rows, name = self.filter, self.rows, self.name
         if self._left is not None:
-            self.tick += self.clock() - self._left
-        if self.pending is not None and not self.diverged:
-            self.t_now = self.pending
-            try:
-                self._record(self.pending)
-            except FilterDiverged as exc:
-                self.diverged = True
-                self.message = f"{name} diverged at t = {self.t_now:.3f} s: {one_line(safe_str(exc))}"
-            except UserFilterFailed as exc:
-                exc.message = f"{exc.message} (at t = {self.t_now:.3f} s)"
-                raise
+            self._step_began += self.clock() - self._left
+            self._left = None
+        if self.pending is not None:
+            self._guarded(self._record, self.pending)
         t_now = self.t_now
         if rows["pose"]:  # the batched read-outs' time is spread over the steps
             rows["pose"], rows["pose_cov"] = flt.resolve_poses(rows["pose"])
-            spent = self.clock() - self.tick
+            spent = self.clock() - self._step_began
             rows["wall"] = [w + spent / len(rows["wall"]) for w in rows["wall"]]
         diverged, message = self.diverged, self.message
         try:

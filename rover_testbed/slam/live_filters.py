@@ -18,12 +18,18 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .events import FrameEvent, PredictEvent
+from .events import PredictEvent
 from .filter_steps import FilterSteps
-from .live_events import LiveEvents
+from .live_events import LiveEvents, frame_event
+from .motion import grid_steps
 from .registry import FILTERS
 from .runner import check_memory, period_too_long
 from .settings import make_settings
+
+
+ONLY_BUILT_INS = (f"only the built-in filters ({', '.join(FILTERS)}) run beside the simulation (a user's filter "
+                  "gets the whole Run's readings at its start); run it on the finished Run: run_filter(run, ...), "
+                  "or `rover-testbed run` without --online")
 
 
 class LiveFilters:
@@ -36,9 +42,7 @@ class LiveFilters:
     def __init__(self, names, settings=None, on_step=None, on_frame=None):
         for name in names:
             if name not in FILTERS:
-                raise InputError(f"filter {name!r}: only the built-in filters ({', '.join(FILTERS)}) run beside the "
-                                 "simulation (a user's filter gets the whole Run's readings at its start); run it "
-                                 "on the Run afterwards")
+                raise InputError(f"filter {name!r}: {ONLY_BUILT_INS}")
         self.names = list(names)
         self.settings = {n: make_settings(FILTERS[n].Settings, (settings or {}).get(n)) for n in self.names}
         self.on_step, self.on_frame = on_step, on_frame
@@ -48,9 +52,14 @@ class LiveFilters:
 
     def start(self, run) -> None:
         """The Run at the start (its start pose, noise and geometry; the world's landmarks
-        stand for those the Run will see in the memory check)."""
+        stand for those the Run will see in the memory check; its scenario's duration for
+        the filter periods'): the filters start afresh, each simulation its own."""
+        self.steps, self.sources, self._fed = {}, {}, {}
+        duration = run.scenario.duration_s
         for name in self.names:
             cls, s = FILTERS[name], self.settings[name]
+            if grid_steps(0.0, duration, s.period) < 1:
+                raise period_too_long(s.period, duration)
             check_memory(run, name, landmarks=len(run.landmarks))
             flt = (cls.from_start if hasattr(cls, "from_start") else cls.from_run)(run, s)
             self.steps[name] = FilterSteps(flt, name, s, run.start_time, on_step=self._named(self.on_step, name),
@@ -65,8 +74,7 @@ class LiveFilters:
 
     def tick(self, t, gyro, enc_angles, frame) -> None:
         """One tick's readings, as :func:`~rover_testbed.sim.simulate.simulate` gives them."""
-        ev = None if frame is None else FrameEvent(float(frame[0]), int(frame[1]), np.asarray(frame[2], dtype=float),
-                                                   np.asarray(frame[3]), np.asarray(frame[4], dtype=float))
+        ev = None if frame is None else frame_event(frame)
         for period, source in self.sources.items():
             self._feed(period, source.push(t, gyro, enc_angles, ev))
 

@@ -334,7 +334,13 @@ def step_inputs(run, period: float = 0.2) -> list[StepInput]:
 
 def step_times(run, period: float) -> np.ndarray:
     """Filter step edges ``t0, t0 + period, ...`` (s) covered by the IMU and encoder data."""
-    t0 = run.start_time
+    t0, period = run.start_time, float(period)
     t_last = min(float(run.imu_t[-1]), float(run.enc_t[-1]))
-    k = int(np.floor((t_last - t0) / period + 1e-9))
-    return t0 + period * np.arange(k + 1)
+    return t0 + period * np.arange(grid_steps(t0, t_last, period) + 1)
+
+
+def grid_steps(t0: float, t_last: float, period: float) -> int:
+    """How many filter steps of ``period`` s from ``t0`` the readings up to ``t_last`` cover
+    (a step within 1e-9 of a period of its end counts): :func:`step_times`' grid is
+    ``t0 + period * arange(k + 1)``."""
+    return int(np.floor((t_last - t0) / period + 1e-9))

@@ -64,10 +64,12 @@ def check_memory(run, name: str, landmarks: int | None = None) -> None:
     except (ValueError, OSError, AttributeError):  # not on this platform: no check
         return
     if need > MEMORY_FRACTION * total:
-        seen = "seen" if landmarks is None else "in the world (the Run's are not known yet)"
+        seen, fix = ("seen", "use fewer landmarks") if landmarks is None else (
+            "in the world (the Run's are not known yet)",
+            "use fewer landmarks, or run the filters on the finished Run, where only the landmarks it sees count")
         raise InputError(f"filter '{name}': {n_seen} landmarks {seen} need about {need / 2**30:.0f} GiB for the "
                          f"covariance, more than the {MEMORY_FRACTION * total / 2**30:.0f} GiB a filter may use "
-                         f"({MEMORY_FRACTION:.0%} of this machine's {total / 2**30:.0f} GiB); use fewer landmarks")
+                         f"({MEMORY_FRACTION:.0%} of this machine's {total / 2**30:.0f} GiB); {fix}")
 
 
 @np.errstate(all="ignore")  # a Run's extreme values overflow in places: the filters' checks say so, once
@@ -93,7 +95,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
             events = list(filter_events(run, s.period))
             if not any(not isinstance(ev, FrameEvent) for ev in events):
                 raise period_too_long(s.period, run.duration)
-            steps.filter.prepare(events)  # the state-free motion, computed ahead
+            steps.prepare(events)  # the state-free motion, computed ahead
         bar = progress_bar(progress, len(events) if isinstance(events, list) else None, name, "event")
         shown = 0  # events the bar has counted
         for i, ev in enumerate(events):

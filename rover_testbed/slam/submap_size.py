@@ -4,7 +4,6 @@ frames' worth of readings, more once the global map is large)."""
 
 from __future__ import annotations
 
-import bisect
 import math
 
 import numpy as np
@@ -31,18 +30,37 @@ def readings_per_frame(run) -> float:
 class ReadingsSoFar:
     """The median number of readings of the camera frames given so far that have any (0
     if none): :func:`readings_per_frame` of the Run as it stands, for a filter that runs
-    beside a simulation (:mod:`.live_filters`) and cannot read the whole Run's."""
+    beside a simulation (:mod:`.live_filters`) and cannot read the whole Run's. Kept as a
+    histogram: O(largest count) a frame."""
 
     def __init__(self):
-        self._counts: list[int] = []  # sorted
+        self._hist: list[int] = [0]  # frames by their count of readings
+        self._frames = 0  # frames with readings
 
     def add(self, readings: int) -> None:
-        if readings > 0:
-            bisect.insort(self._counts, int(readings))
+        n = int(readings)
+        if n > 0:
+            if n >= len(self._hist):
+                self._hist.extend([0] * (n + 1 - len(self._hist)))
+            self._hist[n] += 1
+            self._frames += 1
+
+    def _nth(self, k: int) -> int:
+        """The ``k``-th smallest count (from 0)."""
+        for n, frames in enumerate(self._hist):
+            k -= frames
+            if k < 0:
+                return n
+        raise IndexError(k)
 
     @property
     def value(self) -> float:
-        return float(np.median(self._counts)) if self._counts else 0.0
+        m = self._frames
+        if m == 0:
+            return 0.0
+        if m % 2:
+            return float(self._nth(m // 2))
+        return (self._nth(m // 2 - 1) + self._nth(m // 2)) / 2  # as np.median of the counts
 
 
 def default_submap_size(run) -> int:

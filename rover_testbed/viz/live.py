@@ -192,15 +192,6 @@ class LiveLogger:
         self.on_landmarks(name, t, ids, np.array([v[0] for v in known.values()]).reshape(-1, 3),
                           np.array([v[1] for v in known.values()]).reshape(-1, 3, 3))
 
-    def on_filters_done(self, estimates) -> None:
-        """The filters' final maps (each Estimates' landmarks, at its last step), and the
-        trajectories as they stand."""
-        for est in estimates:
-            if len(est.t) and len(est.landmark_ids):
-                self.on_landmarks(est.filter_name, float(est.t[-1]), est.landmark_ids, est.landmark_pos,
-                                  est.landmark_cov)
-        self.flush()
-
     def sim_hook(self, tick_s: float):
         """A callable for ``simulate(..., on_tick=hook)``: reads the chassis pose and mast
         angles from MuJoCo's ``data`` after tick ``k`` (at ``k * tick_s`` s) and calls
@@ -226,34 +217,47 @@ def simulate_live(rec: rr.RecordingStream, scenario, progress: bool = False, fil
     """Simulate ``scenario`` while logging it to ``rec`` (a viewer or a file): the scene
     first, then the rover as it drives. ``filters``: a
     :class:`~rover_testbed.slam.live_filters.LiveFilters` to run beside the simulation, its
-    estimates logged as they come (each step's errors against the true pose of its tick,
-    the nearest one at or after it where a step does not end on a tick; the landmarks at
-    each camera frame, as estimated now); call :meth:`LiveLogger.on_filters_done` with its
-    Estimates. Returns ``(run, logger)``; otherwise log the filters' results with
-    :func:`log_run` afterwards."""
+    estimates logged as they come (each step's errors against the true pose at the step's
+    time, interpolated between ticks as :func:`~rover_testbed.metrics.truth_at` does; the
+    landmarks at each camera frame, as estimated now). Returns ``(run, logger)``; log the
+    filters' results with :func:`log_run` afterwards (``truth_series=False``): the
+    whole recording, what was streamed of it again."""
+    from types import SimpleNamespace
+
     from ..geometry import matrix_to_euler
+    from ..metrics import truth_at
     from ..sim.model import ModelIds, rover_geometry
     from ..sim.simulate import build_world, simulate
 
     world = build_world(scenario)
     tick_s = 1.0 / scenario.imu.rate_hz
-    state: dict = {}
-    truth: list = []  # the true pose [x, y, z, roll, pitch, yaw] of every tick so far, for the filters' errors
+    state: dict = {"tick": tick_s}
+    truth: dict[str, list] = {"pos": [], "euler": []}  # of every tick so far, for the filters' errors
 
     def on_tick(k: int, d) -> None:
         if "hook" not in state:  # the rover's geometry comes from the model being simulated
             live = LiveLogger.for_scenario(rec, scenario, rover_geometry(d.model))
             live.log_scene(world.terrain, world.landmarks, world.path.points)
             state["live"], state["hook"], state["ids"] = live, live.sim_hook(tick_s), ModelIds.of(d.model)
+            dt = d.model.opt.timestep  # the tick as the simulation counts it, for the Run's truth times
+            state["tick"] = int(round(1.0 / (scenario.imu.rate_hz * dt))) * dt
         state["hook"](k, d)
         if filters is not None:
             body = state["ids"].chassis
-            truth.append(np.r_[d.xpos[body], matrix_to_euler(d.xmat[body].reshape(3, 3))])
+            truth["pos"].append(np.array(d.xpos[body]))
+            truth["euler"].append(matrix_to_euler(d.xmat[body].reshape(3, 3)))
+
+    def truth_of_step(t: float) -> np.ndarray:
+        """The true pose at ``t``, from the two ticks around it (all ticks up to t are in)."""
+        tick = state["tick"]
+        k = min(max(int(math.ceil(t / tick - 1e-9)), 1), len(truth["pos"]) - 1)
+        ticks = SimpleNamespace(truth_t=np.arange(k - 1, k + 1) * tick, truth_pos=np.array(truth["pos"][k - 1 : k + 1]),
+                                truth_euler=np.array(truth["euler"][k - 1 : k + 1]))
+        return truth_at(ticks, [t])[0]
 
     if filters is not None:
         def on_step(name, t, pose, cov, n_lm, added, wall):
-            k = min(int(math.ceil(t / tick_s - 1e-6)), len(truth) - 1)
-            state["live"].on_estimate(name, t, pose, cov, truth_pose=truth[k], landmarks_in_state=n_lm,
+            state["live"].on_estimate(name, t, pose, cov, truth_pose=truth_of_step(t), landmarks_in_state=n_lm,
                                       features_added=added, step_wall_time=wall)
 
         filters.on_step, filters.on_frame = on_step, lambda *a: state["live"].on_filter_frame(*a)
