@@ -80,20 +80,37 @@ def test_live_events_refuse_readings_apart_or_out_of_order():
         source.push(0.05 * k, np.ones(3), np.ones(4))
     with pytest.raises(ValueError, match="out of time order"):
         source.push(0.05, np.ones(3), np.ones(4))
-    late = FrameEvent(0.1, 0, np.zeros(2), np.zeros(0, np.int32), np.zeros((0, 3)))  # its step was handed out
-    with pytest.raises(ValueError, match="camera frame at 0.1 s"):
-        source.push(0.3, np.ones(3), np.ones(4), late)
+    for t in (0.1, 0.2):  # their step (to 0.2 s) was handed out
+        late = FrameEvent(t, 0, np.zeros(2), np.zeros(0, np.int32), np.zeros((0, 3)))
+        with pytest.raises(ValueError, match=f"camera frame at {t} s"):
+            source.push(0.3, np.ones(3), np.ones(4), late)
+
+
+class Clocked:
+    """A readings listener passing the readings on to ``inner``, keeping the tick's time."""
+
+    def __init__(self, inner):
+        self.inner, self.now = inner, None
+
+    def start(self, run):
+        self.inner.start(run)
+
+    def tick(self, t, gyro, enc_angles, frame):
+        self.now = t
+        self.inner.tick(t, gyro, enc_angles, frame)
 
 
 @pytest.fixture(scope="module")
 def online():
     """60 s of the paper scenario with the three filters beside it (submaps of 20, the
-    body-fixed filter at its own period) and what the live view was given."""
+    body-fixed filter at its own period) and what the live view was given, with the tick
+    at which each step's estimate came out."""
     settings = {"submap": {"submap_size": 20}, "bodyfixed": {"submap_size": 20, "period": 0.3}}
     steps, frames = [], []
-    live = LiveFilters(["ekf", "submap", "bodyfixed"], settings, on_step=lambda *a: steps.append(a),
+    live = LiveFilters(["ekf", "submap", "bodyfixed"], settings, on_step=lambda *a: steps.append(a + (clock.now,)),
                        on_frame=lambda *a: frames.append(a))
-    run = simulate(scenario(duration_s=60.0), readings=live)
+    clock = Clocked(live)
+    run = simulate(scenario(duration_s=60.0), readings=clock)
     return run, settings, live.finish(run), steps, frames
 
 
@@ -118,6 +135,8 @@ def test_the_live_view_gets_each_step_and_frame_as_the_estimates_have_them(onlin
         assert np.array_equal(np.array([s[2] for s in mine]), est.pose)
         assert np.array_equal(np.array([s[3] for s in mine]), est.pose_cov)
         assert [s[4] for s in mine] == est.landmarks_in_state.tolist()
+        # each as soon as its frames are in: in the tick its end falls in, not a step later
+        assert all(abs(s[-1] - TICK * np.ceil(s[1] / TICK - 1e-6)) < 1e-9 for s in mine), name
         seen = [f for f in frames if f[0] == name]
         assert len(seen) == len(run.cam_t)
         assert np.array_equal(np.concatenate([f[2] for f in seen]), est.seen_landmark)
@@ -152,6 +171,11 @@ def test_run_online_refuses_a_map_too_large_before_it_simulates(capsys):
     assert "scenario" not in err and "run the filters on the finished Run" in err
 
 
+def test_live_filters_refuse_a_filter_named_twice():
+    with pytest.raises(InputError, match="named more than once"):
+        LiveFilters(["ekf", "bodyfixed", "ekf"])
+
+
 def test_a_live_filters_object_runs_one_simulation_after_another():
     live = LiveFilters(["ekf"])
     first = simulate(scenario(duration_s=4.0), readings=live)
@@ -159,6 +183,8 @@ def test_a_live_filters_object_runs_one_simulation_after_another():
     second = simulate(scenario(duration_s=6.0), readings=live)
     b = live.finish(second)["ekf"]
     assert np.array_equal(a.pose, run_filter(first, "ekf").pose) and np.array_equal(b.pose, run_filter(second, "ekf").pose)
+    with pytest.raises(RuntimeError, match="no simulation to finish"):
+        live.finish(second)
     with pytest.raises(InputError, match="no filter step fits"):
         simulate(scenario(duration_s=2.0), readings=LiveFilters(["ekf"], {"ekf": {"period": 3.0}}))
 
@@ -203,6 +229,8 @@ def test_run_online_prints_the_table_and_says_when_the_default_size_can_differ(t
                  "--set", "bodyfixed.submap_size=30"]) == 0
     out = capsys.readouterr().out
     assert "default submap size" not in out and "note: online, the wall times" in out
+    assert main(["run", "--online", "--duration", "10", "--quiet", "--filters", "bodyfixed"]) == 0
+    assert "default submap size" not in capsys.readouterr().out  # no submap joined in 10 s: no difference
 
 
 def test_the_filters_estimates_stream_live_while_the_rover_drives(tmp_path):
@@ -213,19 +241,27 @@ def test_the_filters_estimates_stream_live_while_the_rover_drives(tmp_path):
 
     rec = vr.new_recording()
     rec.save(str(tmp_path / "live.rrd"))
-    # a period shorter than a tick: a step's estimate comes out in the tick its end falls in
-    filters = LiveFilters(["ekf", "bodyfixed"], {"bodyfixed": {"submap_size": 20, "period": 0.02}})
-    run, logger = vl.simulate_live(rec, scenario(duration_s=20.0), filters=filters)
+    # a period shorter than a tick; the heading crosses +-180 deg on the way
+    mine = []
+    filters = LiveFilters(["ekf", "bodyfixed"], {"bodyfixed": {"submap_size": 20, "period": 0.02}},
+                          on_step=lambda *a: mine.append(a[0]))
+    run, logger = vl.simulate_live(rec, scenario(duration_s=20.0, path__heading_deg=175.0), filters=filters)
     estimates = filters.finish(run)
     rec.flush()
+    assert np.ptp(run.truth_euler[:, 2]) > np.pi  # the yaw wrapped
+    assert len(mine) == sum(len(e.t) for e in estimates.values()) and filters.on_step is not None  # still the caller's
     rec.disconnect()
     data = read_rrd(tmp_path / "live.rrd")
     for name, est in estimates.items():
         rows, t = column(data, f"/world/{name}/rover", "Transform3D:translation")
         np.testing.assert_allclose(t, est.t, atol=1e-9)
         np.testing.assert_allclose(np.array(rows).reshape(-1, 3), est.pose[:, :3], atol=1e-4)  # float32 in the file
-        errors, _ = column(data, f"/plots/position_error_m/x/{name}", "Scalars:scalars")
-        np.testing.assert_allclose([e[0] for e in errors], pose_errors(run, est).error[:, 0], atol=1e-9)
+        want = pose_errors(run, est).error
+        for j, path in enumerate([f"position_error_m/{a}" for a in "xyz"] + [f"attitude_error_deg/{a}" for a in
+                                                                             ("roll", "pitch", "yaw")]):
+            errors, _ = column(data, f"/plots/{path}/{name}", "Scalars:scalars")
+            scale = 1.0 if j < 3 else 180.0 / np.pi
+            np.testing.assert_allclose([e[0] for e in errors], scale * want[:, j], atol=1e-9, err_msg=path)
         maps, _ = column(data, f"/world/{name}/landmarks", "Points3D:positions")
         assert len(maps) == len(run.cam_t)  # the map at every frame
         assert len(maps[0]) == len(run.frame_readings(0)[0])
@@ -240,3 +276,23 @@ def test_run_online_to_a_running_viewer_ends_cleanly(tmp_path, capsys):
         assert main(["run", "--online", "--duration", "6", "--quiet", "--filters", "ekf,submap",
                      "--connect", f"127.0.0.1:{port}", "--rrd", str(rrd)]) == 0
     assert "max pos error norm" in capsys.readouterr().out and rrd.stat().st_size > 100_000
+
+
+def test_time_between_the_calls_is_not_the_filters(monkeypatch):
+    """A step's wall time counts the filter's calls only: a clock that the event source
+    moves on by 1 s an event, and nothing else, gives steps of no time."""
+    import types
+
+    from rover_testbed.slam import filter_steps
+
+    now = [0.0]
+    monkeypatch.setattr(filter_steps, "time", types.SimpleNamespace(perf_counter=lambda: now[0]))
+    run = simulate(scenario(duration_s=4.0))
+
+    def slow_source():
+        for ev in filter_events(run, 0.2):
+            now[0] += 1.0  # the source's own time (a simulation, a reader)
+            yield ev
+
+    est = run_filter(run, "ekf", events=slow_source())
+    assert len(est.t) == 20 and np.all(est.step_wall_time == 0.0)

@@ -49,17 +49,23 @@ ONLINE_DEFAULT_SIZE = ("online, the default submap size of {names} counted the r
                        "--set FILTER.submap_size=N gives the same result both ways")
 
 
-def _online_filters(args, names, settings, scenario):
-    """The LiveFilters of ``run --online``, or InputError before the simulation: a user's
-    filter (named as typed), a map too large for memory counted over every landmark of the
-    world (the Run's are not known yet)."""
-    from ..slam.live_filters import ONLY_BUILT_INS, LiveFilters
-    from ..slam.registry import FILTERS
-    from ..slam.runner import check_memory
+def _check_online_filters(text: str) -> None:
+    """InputError for a user's filter in ``--filters`` (as typed) with ``--online``."""
+    from ..slam.external import is_spec
+    from ..slam.live_filters import ONLY_BUILT_INS
 
-    users = [t.strip() for t in args.filters.split(",") if t.strip() not in FILTERS]  # as typed
+    users = [t.strip() for t in text.split(",") if is_spec(t.strip())]
     if users:
         raise InputError(f"--filters: {users[0]}: with --online, {ONLY_BUILT_INS}")
+
+
+def _online_filters(args, names, settings, scenario):
+    """The LiveFilters of ``run --online``, or InputError before the simulation for a map
+    too large for memory counted over every landmark of the world (the Run's are not known
+    yet)."""
+    from ..slam.live_filters import LiveFilters
+    from ..slam.runner import check_memory
+
     for name in names:
         try:
             check_memory(None, name, landmarks=scenario.landmarks.count)
@@ -229,6 +235,8 @@ def _save_run(run, path) -> None:
 def cmd_run(args):
     from ..slam.runner import check_memory
 
+    if args.online:
+        _check_online_filters(args.filters)  # before parse_filters loads (runs) a user's file
     names = parse_filters(args.filters)
     settings = parse_filter_settings(args.set, names)
     s = load_scenario_args(args)

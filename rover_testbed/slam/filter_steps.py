@@ -26,11 +26,11 @@ class FilterSteps:
 
     A step's wall time is the time spent in the calls since the last step ended (the
     filter's ``own_time`` if it keeps one: see :mod:`.runner`), without the read-outs made
-    for the record; time between the calls (the simulation, a progress bar) is left out,
-    and the first step also counts what was done since this object was made (``run_filter``'s
-    events, and what the filter prepares of them). ``on_step(t, pose (6,), cov (6, 6),
+    for the record; time between the calls (making the events, the simulation, a progress
+    bar) is left out; :meth:`prepare` counts in the first step. ``on_step(t, pose (6,), cov (6, 6),
     landmarks_in_state, features_added, wall)`` is called when a step is recorded (at the
-    next prediction, once the step's frames are in, or at :meth:`finish`) and
+    next prediction, once the step's frames are in, at :meth:`record_pending` or at
+    :meth:`finish`) and
     ``on_frame(t, ids, pos, cov)`` after each camera frame with the frame's landmarks as
     estimated now (both for a live view: their read-outs are left out of the wall times,
     and change nothing in the filter). A divergence (``diverged`` True, the reason in
@@ -48,7 +48,7 @@ class FilterSteps:
         # a user's filter is timed in its own methods (own_time), the testbed's checks of it left out
         self.clock = (lambda: flt.own_time) if hasattr(flt, "own_time") else time.perf_counter
         self._step_began = self.clock()  # the clock when the step began, moved on by the time not the filter's
-        self._left = None  # the clock when a call last returned
+        self._left = self._step_began  # the clock when a call last returned (or this object was made)
         self.peak = 0  # landmarks in the filtered state at the step's frames (before any join)
         self.timed = bool(getattr(flt, "takes_time", False))
 
@@ -59,6 +59,13 @@ class FilterSteps:
     def feed(self, ev) -> None:
         """One event (:class:`~.events.PredictEvent` or :class:`~.events.FrameEvent`)."""
         self._guarded(self._feed, ev)
+
+    def record_pending(self) -> None:
+        """Record the step that ended last now, if it waits for its frames and they are all
+        in (the caller knows: a live source hands out a step's frames with it). The same
+        record as at the next prediction: nothing happens to the filter in between."""
+        if self.pending is not None:
+            self._guarded(self._record, self.pending)
 
     def _guarded(self, work, *args) -> None:
         """``work(*args)`` in the filter's time; a divergence ends the filter's work, a user's

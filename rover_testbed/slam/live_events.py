@@ -49,7 +49,7 @@ class LiveEvents:
         self._cuts: list[float] = []  # off-grid frame times after the start: edges of the steps
         self._next = 0  # the next grid step to hand out ends at grid(self._next + 1)
         self._started = False  # the frames at or before the start have been handed out
-        self.steps = 0  # prediction events handed out
+        self.steps = 0  # prediction events handed out (LiveFilters: none at the end, no step fits)
 
     def grid(self, i: int) -> float:
         """Grid time ``i`` (s), as :func:`~.motion.step_times` computes it."""
@@ -60,9 +60,12 @@ class LiveEvents:
         neither), and its camera ``frame``. Returns the events complete now, in order."""
         if (gyro is None) != (enc_angles is None):
             raise ValueError("LiveEvents.push: give the gyro and encoder readings together")
+        if gyro is not None and self._t and t <= self._t[-1]:
+            raise ValueError(f"LiveEvents.push: readings out of time order ({t} s after {self._t[-1]} s)")
+        if frame is not None and frame.t <= self._handed_to + _TOL:
+            raise ValueError(f"LiveEvents.push: camera frame at {frame.t} s after the predictions up to "
+                             f"{self._handed_to} s were handed out; push each frame with its tick")
         if gyro is not None:
-            if self._t and t <= self._t[-1]:
-                raise ValueError(f"LiveEvents.push: readings out of time order ({t} s after {self._t[-1]} s)")
             self._t.append(float(t))
             self._gyro.append(np.asarray(gyro, dtype=float))
             self._angles.append(np.asarray(enc_angles, dtype=float))
@@ -75,9 +78,6 @@ class LiveEvents:
             else:
                 self._speed.append(0.0)
         if frame is not None:
-            if frame.t < self._handed_to - _TOL:
-                raise ValueError(f"LiveEvents.push: camera frame at {frame.t} s after the predictions up to "
-                                 f"{self._handed_to} s were handed out; push each frame with its tick")
             self._frames.append(frame)
             if frame.t > self.t0 + _TOL:
                 self._cuts.append(frame.t)

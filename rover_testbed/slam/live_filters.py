@@ -18,7 +18,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .events import PredictEvent
 from .filter_steps import FilterSteps
 from .live_events import LiveEvents, frame_event
 from .motion import grid_steps
@@ -43,30 +42,35 @@ class LiveFilters:
         for name in names:
             if name not in FILTERS:
                 raise InputError(f"filter {name!r}: {ONLY_BUILT_INS}")
+        if len(set(names)) < len(names):
+            raise InputError(f"filters {list(names)}: a filter is named more than once; name each once")
         self.names = list(names)
         self.settings = {n: make_settings(FILTERS[n].Settings, (settings or {}).get(n)) for n in self.names}
         self.on_step, self.on_frame = on_step, on_frame
         self.steps: dict[str, FilterSteps] = {}
         self.sources: dict[float, LiveEvents] = {}  # one event source for each filter period
-        self._fed: dict[float, int] = {}  # prediction events of each source
 
     def start(self, run) -> None:
         """The Run at the start (its start pose, noise and geometry; the world's landmarks
         stand for those the Run will see in the memory check; its scenario's duration for
         the filter periods'): the filters start afresh, each simulation its own."""
-        self.steps, self.sources, self._fed = {}, {}, {}
         duration = run.scenario.duration_s
         for name in self.names:
-            cls, s = FILTERS[name], self.settings[name]
+            s = self.settings[name]
             if grid_steps(0.0, duration, s.period) < 1:
                 raise period_too_long(s.period, duration)
             check_memory(run, name, landmarks=len(run.landmarks))
-            flt = (cls.from_start if hasattr(cls, "from_start") else cls.from_run)(run, s)
-            self.steps[name] = FilterSteps(flt, name, s, run.start_time, on_step=self._named(self.on_step, name),
-                                           on_frame=self._named(self.on_frame, name))
-            if s.period not in self.sources:
-                self.sources[s.period] = LiveEvents(run.start_time, s.period, run.geometry.wheel_radius)
-                self._fed[s.period] = 0
+        built = {name: (FILTERS[name].from_start if hasattr(FILTERS[name], "from_start") else FILTERS[name].from_run)(
+            run, self.settings[name]) for name in self.names}
+        # every filter built before any is timed: a step's time is its own filter's
+        self.steps = {name: FilterSteps(flt, name, self.settings[name], run.start_time,
+                                        on_step=self._named(self.on_step, name),
+                                        on_frame=self._named(self.on_frame, name)) for name, flt in built.items()}
+        self.sources = {}
+        for name in self.names:
+            period = self.settings[name].period
+            if period not in self.sources:
+                self.sources[period] = LiveEvents(run.start_time, period, run.geometry.wheel_radius)
 
     @staticmethod
     def _named(callback, name):
@@ -80,18 +84,25 @@ class LiveFilters:
 
     @np.errstate(all="ignore")  # as run_filter: the filters' own checks say what went bad
     def _feed(self, period: float, events: list) -> None:
-        self._fed[period] += sum(isinstance(ev, PredictEvent) for ev in events)
+        """The events of one source to its filters; a step whose frames are all in (the
+        last of a batch: the events up to its end are) is recorded at once, for a live view."""
         for name in self.names:
             if self.settings[name].period == period:
                 steps = self.steps[name]
                 for ev in events:
                     steps.feed(ev)
+                if events:
+                    steps.record_pending()
 
     def finish(self, run) -> dict:
         """The Estimates of each filter ({name: Estimates}) for the finished ``run``."""
+        if not self.sources:
+            raise RuntimeError("LiveFilters.finish: no simulation to finish; pass this object to "
+                               "simulate(..., readings=...) first (each simulation is finished once)")
         for period, source in self.sources.items():
             self._feed(period, source.close())
-            if not self._fed[period]:
+            if not source.steps:
                 raise period_too_long(period, run.duration)
+        self.sources = {}
         with np.errstate(all="ignore"):
             return {name: self.steps[name].finish(run) for name in self.names}

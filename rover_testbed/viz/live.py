@@ -231,7 +231,7 @@ def simulate_live(rec: rr.RecordingStream, scenario, progress: bool = False, fil
 
     world = build_world(scenario)
     tick_s = 1.0 / scenario.imu.rate_hz
-    state: dict = {"tick": tick_s}
+    state: dict = {}
     truth: dict[str, list] = {"pos": [], "euler": []}  # of every tick so far, for the filters' errors
 
     def on_tick(k: int, d) -> None:
@@ -255,13 +255,25 @@ def simulate_live(rec: rr.RecordingStream, scenario, progress: bool = False, fil
                                 truth_euler=np.array(truth["euler"][k - 1 : k + 1]))
         return truth_at(ticks, [t])[0]
 
+    callbacks = None if filters is None else (filters.on_step, filters.on_frame)  # the caller's, called too
     if filters is not None:
         def on_step(name, t, pose, cov, n_lm, added, wall):
             state["live"].on_estimate(name, t, pose, cov, truth_pose=truth_of_step(t), landmarks_in_state=n_lm,
                                       features_added=added, step_wall_time=wall)
+            if callbacks[0] is not None:
+                callbacks[0](name, t, pose, cov, n_lm, added, wall)
 
-        filters.on_step, filters.on_frame = on_step, lambda *a: state["live"].on_filter_frame(*a)
-    run = simulate(scenario, progress=progress, on_tick=on_tick, world=world, readings=filters)
+        def on_frame(*args):
+            state["live"].on_filter_frame(*args)
+            if callbacks[1] is not None:
+                callbacks[1](*args)
+
+        filters.on_step, filters.on_frame = on_step, on_frame
+    try:
+        run = simulate(scenario, progress=progress, on_tick=on_tick, world=world, readings=filters)
+    finally:
+        if filters is not None:
+            filters.on_step, filters.on_frame = callbacks
     if "live" in state:
         state["live"].flush()
     return run, state.get("live")
