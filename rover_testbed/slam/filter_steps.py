@@ -27,14 +27,15 @@ class FilterSteps:
     A step's wall time is the time spent in the calls since the last step ended (the
     filter's ``own_time`` if it keeps one: see :mod:`.runner`), without the read-outs made
     for the record; time between the calls (making the events, the simulation, a progress
-    bar) is left out; :meth:`prepare` counts in the first step. ``on_step(t, pose (6,), cov (6, 6),
-    landmarks_in_state, features_added, wall)`` is called when a step is recorded (at the
-    next prediction, once the step's frames are in, at :meth:`record_pending` or at
-    :meth:`finish`) and
-    ``on_frame(t, ids, pos, cov)`` after each camera frame with the frame's landmarks as
-    estimated now (both for a live view: their read-outs are left out of the wall times,
-    and change nothing in the filter). A divergence (``diverged`` True, the reason in
-    ``message``) ends the filter's work: later events are ignored.
+    bar) is left out; :meth:`prepare` counts in the first step.
+
+    ``on_step(t, pose (6,), cov (6, 6), landmarks_in_state, features_added, wall)`` is
+    called when a step is recorded (at the next prediction, once the step's frames are in,
+    at :meth:`record_pending` or at :meth:`finish`) and ``on_frame(t, ids, pos, cov)`` after
+    each camera frame with the frame's landmarks as estimated now: both for a live view,
+    their read-outs left out of the wall times, and changing nothing in the filter. A
+    divergence (``diverged`` True, the reason in ``message``) ends the filter's work: later
+    events are ignored.
     """
 
     def __init__(self, flt, name: str, settings, start_time: float, on_step=None, on_frame=None):
