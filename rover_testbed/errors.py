@@ -127,11 +127,25 @@ def expect_instance(value, cls: type, what: str, hint: str):
         import os
 
         plain = isinstance(value, (str, bytes, int, float, os.PathLike)) or value is None  # worth quoting
-        raise InputError(f"{what}: expected {_a(cls.__name__)} ({hint}), "
-                         f"got {short_repr(value) if plain else _a(type(value).__name__)}")
+        raise InputError(f"{what}: expected {with_article(cls.__name__)} ({hint}), "
+                         f"got {short_repr(value) if plain else with_article(type(value).__name__)}")
     return value
 
 
-def _a(noun: str) -> str:
+def with_article(noun: str) -> str:
     """``noun`` with its indefinite article: "a Run", "an Estimates"."""
     return f"{'an' if noun[:1].lower() in 'aeiou' else 'a'} {noun}"
+
+
+def failure_line(exc: BaseException) -> str:
+    """The one line a command (the CLI's, a script's) ends with, exit status 2, for bad
+    input (InputError), a user's filter that failed (UserFilterFailed: its traceback is
+    printed to stderr first) or a file it could not foresee (OSError: the file and why)."""
+    import sys
+
+    if isinstance(exc, UserFilterFailed):
+        print(exc.trace, end="", file=sys.stderr)
+    if isinstance(exc, OSError):
+        where = f"'{exc.filename}': " if exc.filename else ""
+        return f"{where}{exc.strerror or exc}"
+    return str(exc)

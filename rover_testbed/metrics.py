@@ -156,10 +156,9 @@ def summarize(run, est, errors: PoseErrors | None = None) -> dict:
     ``errors``: its :func:`pose_errors` where the caller has them already. Raises InputError
     if ``est`` was not made from ``run``.
     """
-    from .slam.estimates import check_matches_run, expect_run_and_estimates
+    from .slam.estimates import expect_run_and_estimates
 
-    expect_run_and_estimates(run, est, "summarize", one=True)
-    check_matches_run(est, run, f"scoring: Estimates of '{est.filter_name}'")
+    expect_run_and_estimates(run, est, "summarize", one=True, matching="scoring")
     pe = pose_errors(run, est) if errors is None else errors
     K = len(pe.t)
     pos, att = pe.error[:, :3], pe.error[:, 3:]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path
-from .errors import InputError, not_a_file
+from .errors import InputError, not_a_file, with_article
 
 ESTIMATES_KIND = "rover_testbed.estimates"  # the meta "kind" of an Estimates file (slam/estimates.py)
 
@@ -60,7 +60,7 @@ def read_npz(path, what: str, remake: str, required=(), version: int | None = No
     meta keys that must be there; ``version``: the ``format_version`` this code reads;
     ``other_kinds``: {meta ``kind``: message} for files of another kind given instead."""
     path = Path(path)
-    a_what = f"{'an' if what[:1] in 'AEIOU' else 'a'} {what}"
+    a_what = with_article(what)
     if path.is_dir():
         raise InputError(f"{path}: is a folder, not {a_what} file; {remake}")
     if not path.is_file():

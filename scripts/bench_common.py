@@ -10,7 +10,7 @@ import sys
 
 from rover_testbed.cli import mujoco_problem
 from rover_testbed.cli.guarded_stdout import guarded_stdout
-from rover_testbed.errors import InputError, UserFilterFailed, one_line
+from rover_testbed.errors import InputError, UserFilterFailed, failure_line, one_line
 
 
 def _leave_if_mujoco_cannot_import() -> None:
@@ -68,7 +68,7 @@ def run_main(main, argv=None) -> None:
     prog = os.path.basename(sys.argv[0])  # as argparse names it in its errors
     with guarded_stdout() as out:
         _run_as_the_cli(main, argv, prog)
-    why = out.failure() if out is not None else None
+    why = out.failure()
     if why is not None:
         _leave(prog, 2, why)
 
@@ -76,14 +76,8 @@ def run_main(main, argv=None) -> None:
 def _run_as_the_cli(main, argv, prog: str) -> None:
     try:
         main(argv)
-    except InputError as exc:
-        _leave(prog, 2, str(exc))
-    except UserFilterFailed as exc:  # a bug in the user's filter: its traceback, then the line
-        print(exc.trace, end="", file=sys.stderr)
-        _leave(prog, 2, str(exc))
-    except OSError as exc:
-        where = f"'{exc.filename}': " if exc.filename else ""
-        _leave(prog, 2, f"{where}{exc.strerror or exc}")
+    except (InputError, UserFilterFailed, OSError) as exc:  # as the package's CLI says them
+        _leave(prog, 2, failure_line(exc))
     except MemoryError:
         _leave(prog, 2, "out of memory; use smaller sizes, fewer landmarks or a shorter run")
     except KeyboardInterrupt:

@@ -282,24 +282,20 @@ def test_bodyfixed_covariance_stays_exactly_symmetric(noisy):
 def _prepared_bodyfixed(run, after_predict=None):
     """A body-fixed filter (submaps of 10) through ``run``'s events, its motion prepared
     ahead; ``after_predict(flt, i, event)`` is called after each prediction."""
-    from rover_testbed.slam.events import FrameEvent, filter_events
+    from rover_testbed.slam.events import filter_events
 
     flt = BodyFixedSlam.from_run(run, {"submap_size": 10})
     events = list(filter_events(run, 0.2))
     flt.prepare(events)
-    for i, ev in enumerate(events):
-        if isinstance(ev, FrameEvent):
-            flt.update_frame(ev.mast, ev.ids, ev.z)
-        else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
-            if after_predict is not None:
-                after_predict(flt, i, ev)
+    for i, (ev, stats) in enumerate(feed(flt, events)):
+        if stats is None and after_predict is not None:
+            after_predict(flt, i, ev)
     return flt
 
 
 def test_reading_the_rover_frame_map_leaves_the_filter_as_it_was(noisy):
-    """Between frames (motion pending) the landmarks in the rover frame are read from a
-    copy: the run's estimates are bit-identical with and without such reads."""
+    """Between frames (motion pending) the landmarks in the rover frame are read without
+    moving the map: the run's estimates are bit-identical with and without such reads."""
     seen = []
     plain = _prepared_bodyfixed(noisy)
     read = _prepared_bodyfixed(noisy, lambda flt, i, ev: seen.append(flt.landmarks_in_rover_frame()) if i % 7 == 3
@@ -321,11 +317,8 @@ def test_copied_inputs_still_take_the_prepared_steps(noisy):
     events = list(filter_events(noisy, 0.2))
     flt = BodyFixedSlam.from_run(noisy, {"submap_size": 10})
     flt.prepare(events)
-    for ev in copy.deepcopy(events):
-        if isinstance(ev, FrameEvent):
-            flt.update_frame(ev.mast, ev.ids, ev.z)
-        else:
-            flt.predict(ev.step.dt, ev.step.v, ev.step.omega, ev.step.spans)
+    for _ in feed(flt, copy.deepcopy(events)):
+        pass
     ahead = flt._prepared.ahead
     assert ahead.next == len(ahead.steps)
     step = [ev.step for ev in events if not isinstance(ev, FrameEvent)][1]  # the second prepared step

@@ -13,7 +13,7 @@ import shlex
 import sys
 
 from .. import __version__
-from ..errors import InputError, NoResult, UserFilterFailed, ViewerStalled, WorkerDied, one_line
+from ..errors import InputError, NoResult, UserFilterFailed, ViewerStalled, WorkerDied, failure_line, one_line
 from .filtering import cmd_figures, cmd_run, cmd_slam, cmd_view
 from .guarded_stdout import guarded_stdout
 from .simulation import cmd_export, cmd_scenarios, cmd_simulate, cmd_terrain
@@ -261,7 +261,7 @@ def _main(argv) -> int:
     stderr, after the command, with exit status 2."""
     with guarded_stdout() as out:
         code = _command(argv)
-    why = out.failure() if out is not None else None
+    why = out.failure()
     if why is not None and code == 0:
         return _leave(2, f"error: {why}; the files asked for were written")
     return code
@@ -283,16 +283,12 @@ def _command(argv) -> int:
     # each handler leaves from inside its except block: see _leave
     except ViewerStalled as exc:  # rerun's gRPC client would wait for the viewer without end
         return _leave(2, f"error: {exc}", hard=True)
-    except (InputError, WorkerDied) as exc:
-        return _leave(2, f"error: {exc}")
+    # bad input; a user's filter that failed (its traceback, then the line); a file the checks
+    # up front could not foresee (a full disk, a vanished folder)
+    except (InputError, WorkerDied, UserFilterFailed, OSError) as exc:
+        return _leave(2, f"error: {failure_line(exc)}")
     except NoResult as exc:
         return _leave(1, f"error: {exc}")
-    except UserFilterFailed as exc:  # a bug in the user's filter: its traceback, then the line
-        print(exc.trace, end="", file=sys.stderr)
-        return _leave(2, f"error: {exc}")
-    except OSError as exc:  # a file the checks up front could not foresee (a full disk, a vanished folder)
-        where = f"'{exc.filename}': " if exc.filename else ""
-        return _leave(2, f"error: {where}{exc.strerror or exc}")
     except MemoryError:
         return _leave(2, "error: out of memory; reduce --duration, --landmarks or the terrain's size")
     except Terminated:

@@ -59,7 +59,7 @@ def _check_online_filters(text: str) -> None:
         raise InputError(f"--filters: {users[0]}: with --online, {ONLY_BUILT_INS}")
 
 
-def _online_filters(args, names, settings, scenario):
+def _online_filters(names, settings, scenario):
     """The LiveFilters of ``run --online``, or InputError before the simulation for a map
     too large for memory counted over every landmark of the world (the Run's are not known
     yet)."""
@@ -247,7 +247,7 @@ def cmd_run(args):
     check_distinct(scenario_inputs(args, s), [(args.save_run, "--save-run"), (args.report, "--report"),
                                                 (args.rrd, "--rrd")])
     check_connect(args.connect)
-    online = _online_filters(args, names, settings, s) if args.online else None
+    online = _online_filters(names, settings, s) if args.online else None
     live = _LiveView(args, s) if (args.spawn or args.connect) else None
     with naming_the_scenario(args):
         run, wall = live.simulate(args.quiet, online) if live else simulate_timed(args, s, online)
@@ -279,7 +279,7 @@ def cmd_run(args):
     for note in notes:
         print(f"note: {note}")
     if args.report:
-        _write_report(args.report, run, {n: r[1] for n, r in results.items()}, notes if online is not None else None)
+        _write_report(args.report, run, {n: r[1] for n, r in results.items()}, notes or None)
     estimates = [r[0] for r in results.values()]
     if args.rrd:  # every file before the viewer, which may fail or stall
         from ..viz import record

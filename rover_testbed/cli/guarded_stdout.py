@@ -58,14 +58,23 @@ class GuardedStdout:
         return f"could not write to standard output ({getattr(self.lost, 'strerror', None) or self.lost})"
 
 
+class _NoStdout:
+    """The guard where there is no stdout at all (fd 1 closed at start: Python's ``print``
+    then writes nothing): nothing to lose."""
+
+    @staticmethod
+    def failure() -> None:
+        return None
+
+
 @contextlib.contextmanager
 def guarded_stdout():
     """``sys.stdout`` guarded (:class:`GuardedStdout`) for the block, flushed and put back
-    after it; yields the guard, or None where there is no stdout at all (fd 1 closed at
-    start: Python's ``print`` then writes nothing)."""
+    after it; yields the guard (where there is no stdout at all, one whose ``failure()``
+    is None)."""
     inner = sys.stdout
     if inner is None:
-        yield None
+        yield _NoStdout()
         return
     guard = sys.stdout = GuardedStdout(inner)
     try:

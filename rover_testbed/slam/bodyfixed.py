@@ -208,10 +208,13 @@ class BodyFixedSlam(JoiningFilter):
 
     def landmarks_in_rover_frame(self):
         """``(ids, ^R m (k, 3))``: the local landmarks in the current rover frame. Does not
-        change the filter: with motion pending, a copy of the local map is moved into the
-        rover frame (moving the live one between frames would change later estimates at
-        second order, as :meth:`landmark_estimates` notes)."""
-        src = self if self.motion.empty else self._copy_local()
-        src._compound()
-        ids = sorted(src.slots)
-        return ids, np.array([src.buf.x[src.slots[i] : src.slots[i] + 3] for i in ids]).reshape(-1, 3)
+        change the filter: with motion pending, the means are moved into the rover frame as
+        :meth:`_compound` moves them (Eq. (71), the same call), the map itself left as it
+        is (moving it between frames would change later estimates at second order, as
+        :meth:`landmark_estimates` notes); no covariance is needed for them."""
+        k = len(self.slots)
+        lm = self.buf.x[FIRST_LANDMARK:].reshape(k, 3)  # in state order, as _compound takes them
+        if not self.motion.empty:
+            lm = inverse_compose_points(self.motion.value()[0], lm)[0]
+        ids = sorted(self.slots)
+        return ids, lm[[(self.slots[i] - FIRST_LANDMARK) // 3 for i in ids]].reshape(-1, 3)

@@ -152,23 +152,27 @@ class Estimates:
         return write_tum(path, self.t, self.pose[:, :3], euler_to_quat(self.pose[:, 3:6]).reshape(-1, 4))
 
 
-def expect_run_and_estimates(run, estimates, what: str, one: bool = False):
+def expect_run_and_estimates(run, estimates, what: str, one: bool = False, matching: str | None = None):
     """For the Python API: ``run`` a Run and ``estimates`` an Estimates (``one``) or a list
-    of them (a single one given for a list is refused: ``[est]``); returns the estimates
-    (a list, unless ``one``). InputError, naming ``what``, otherwise."""
+    of them (a single one given for a list is refused: ``[est]``), each made from ``run``
+    (:func:`check_matches_run`, its message led by ``matching``, else ``what``); returns
+    the estimates (a list, unless ``one``). InputError, naming ``what``, otherwise."""
     from ..run import expect_run
 
     expect_run(run, f"{what}: run")
     hint = "load_estimates(path), or run_filter(run, name)"
     if one:
-        return expect_instance(estimates, Estimates, f"{what}: estimates", hint)
-    if isinstance(estimates, (Estimates, str, bytes)) or not hasattr(estimates, "__iter__"):
+        out = [expect_instance(estimates, Estimates, f"{what}: estimates", hint)]
+    elif isinstance(estimates, (Estimates, str, bytes)) or not hasattr(estimates, "__iter__"):
         raise InputError(f"{what}: estimates must be a list of Estimates (one: [est]; {hint}), got "
                          f"{type(estimates).__name__}")
-    out = list(estimates)
-    for i, e in enumerate(out):
-        expect_instance(e, Estimates, f"{what}: estimates[{i}]", hint)
-    return out
+    else:
+        out = list(estimates)
+        for i, e in enumerate(out):
+            expect_instance(e, Estimates, f"{what}: estimates[{i}]", hint)
+    for e in out:
+        check_matches_run(e, run, f"{matching or what}: Estimates of '{e.filter_name}'")
+    return out[0] if one else out
 
 
 def load_estimates(path, run_hint: str = "pass it to `rover-testbed slam` instead") -> Estimates:

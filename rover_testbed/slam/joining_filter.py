@@ -76,8 +76,8 @@ class JoiningFilter(AnchoredPoses):
         self._template = template  # noise models and geometry for every new submap
         self._per_frame = per_frame
         self._global_at_start = 0  # landmarks in the global map when the current submap started
-        # the current submap's threshold
-        self.submap_size = int(submap_size) if per_frame is None else grown_submap_size(self._readings_a_frame(), 0)
+        self.submap_size = int(submap_size) if per_frame is None else 0  # the current submap's threshold
+        self._set_threshold()
         self.glob = GlobalMap(base_pose, base_cov)
         self._done = ReadingCounts()  # of the joined submaps
         self._prepared: PreparedMotion | None = None  # the Run's motion, by prepare()
@@ -129,7 +129,12 @@ class JoiningFilter(AnchoredPoses):
         """A frame of ``readings``: the default size that counts the frames so far follows it."""
         if isinstance(self._per_frame, ReadingsSoFar):
             self._per_frame.add(readings)
-            self.submap_size = grown_submap_size(self._per_frame.value, self._global_at_start)
+            self._set_threshold()
+
+    def _set_threshold(self) -> None:
+        """The default rule's threshold for the current submap (a set size stays)."""
+        if self._per_frame is not None:
+            self.submap_size = grown_submap_size(self._readings_a_frame(), self._global_at_start)
 
     def _start_next_submap(self, global_landmarks: int) -> None:
         """After a join: count the finished submap, start an empty one and set its threshold
@@ -137,8 +142,7 @@ class JoiningFilter(AnchoredPoses):
         self._done.add(self._local_counts())
         self._reset_local()
         self._global_at_start = global_landmarks
-        if self._per_frame is not None:
-            self.submap_size = grown_submap_size(self._readings_a_frame(), global_landmarks)
+        self._set_threshold()
         self._anchor_moved()
 
     # -- read-outs in G ------------------------------------------------------------------

@@ -100,7 +100,7 @@ class LiveEvents:
     # -- the steps ------------------------------------------------------------------------
     def _in_grid(self, i: int) -> bool:
         """Whether grid time ``i`` is within the readings so far (:func:`~.motion.step_times`)."""
-        return bool(self._t) and i <= grid_steps(self.t0, self._t[-1], self.period)
+        return i <= grid_steps(self.t0, self._t[-1], self.period)  # (called with two readings in, at least)
 
     def _step_ready(self) -> bool:
         """Whether the next step's readings are all in: two at least (the first's speed and
@@ -131,12 +131,12 @@ class LiveEvents:
         hi = max(hi, lo + 1)  # two readings at least: a lone reading's interval would be taken as 1 s
         t = np.array(stamps[lo : hi + 1])
         steps = inputs_between(edges, t, np.array(self._gyro[lo : hi + 1]), t, np.array(self._speed[lo : hi + 1]))
-        start = self.grid(i)
+        start, end = self.grid(i), self.grid(i + 1)
         keep = [k for k, e in enumerate(edges[:-1]) if e >= start] if i > 0 else range(len(steps))
         out = []
         for k in keep:
             step = steps[k]
-            rec = abs(edges[k + 1] - self.grid(i + 1)) <= _TOL
+            rec = abs(edges[k + 1] - end) <= _TOL
             out.append(PredictEvent(step.t_end, step, bool(rec)))
             self.steps += 1
             self._handed_to = step.t_end

@@ -60,8 +60,9 @@ class LiveFilters:
             if grid_steps(0.0, duration, s.period) < 1:
                 raise period_too_long(s.period, duration)
             check_memory(run, name, landmarks=len(run.landmarks))
-        built = {name: (FILTERS[name].from_start if hasattr(FILTERS[name], "from_start") else FILTERS[name].from_run)(
-            run, self.settings[name]) for name in self.names}
+        # a submap filter's own start for a Run in the making (its default size), EKF-SLAM's from_run
+        built = {name: getattr(FILTERS[name], "from_start", FILTERS[name].from_run)(run, self.settings[name])
+                 for name in self.names}
         # every filter built before any is timed: a step's time is its own filter's
         self.steps = {name: FilterSteps(flt, name, self.settings[name], run.start_time,
                                         on_step=self._named(self.on_step, name),

@@ -65,7 +65,9 @@ class ReadingsSoFar:
 
 def default_submap_size(run) -> int:
     """The default threshold of the first submap (the global map empty):
-    ``FRAMES_PER_SUBMAP`` frames' worth of readings (median over the Run's frames)."""
+    ``FRAMES_PER_SUBMAP`` frames' worth of readings (median over the Run's frames). What a
+    submap filter starts with (it applies the rule itself, :func:`grown_submap_size`, from
+    the Run's :func:`readings_per_frame`); for the benchmarks and tests that report it."""
     return grown_submap_size(readings_per_frame(run), 0)
 
 

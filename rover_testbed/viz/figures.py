@@ -97,16 +97,13 @@ def write_figures(run, estimates_list, out_dir) -> list[Path]:
     """Write the figures listed in the module doc for ``run`` and every Estimates in
     ``estimates_list`` into ``out_dir`` (created if needed), each file atomically; returns
     their paths (:func:`remove_stale_figures` then clears an earlier call's others)."""
-    from ..slam.estimates import check_matches_run, expect_run_and_estimates
+    from ..slam.estimates import expect_run_and_estimates
 
-    ests = _check(expect_run_and_estimates(run, estimates_list, "write_figures"))
-    out_dir = expect_path(out_dir, "write_figures: out_dir")
+    ests = _check(expect_run_and_estimates(run, estimates_list, "write_figures", matching="figures"))
+    out = expect_path(out_dir, "write_figures: out_dir")
     if not ests:
         raise InputError("write_figures: no Estimates; the figures compare estimates with the truth: give at least one")
     Figure = _mpl()
-    for e in ests:
-        check_matches_run(e, run, f"figures: Estimates of '{e.filter_name}'")
-    out = Path(out_dir)
     errs = [pose_errors(run, e) if len(e.t) else None for e in ests]
     paths = [_fig_trajectory_3d(Figure, run, ests, out / "fig05_trajectory_3d.png")]
     for i, (e, pe) in enumerate(zip(ests, errs)):

@@ -395,12 +395,10 @@ def record(run, estimates=(), rrd_path=None, spawn: bool = False, connect_url: s
     if rrd_path is None and not spawn and connect_url is None:
         raise InputError("recording: give an .rrd path, spawn=True or a connect URL; there is nowhere to send it")
     check_one_viewer(spawn, connect_url)
-    from ..slam.estimates import check_matches_run, expect_run_and_estimates
+    from ..slam.estimates import expect_run_and_estimates
 
-    estimates = expect_run_and_estimates(run, estimates, "record")
+    estimates = expect_run_and_estimates(run, estimates, "record", matching="recording")
     rrd_path = None if rrd_path is None else expect_path(rrd_path, "record: rrd_path", ".rrd")
-    for e in estimates:
-        check_matches_run(e, run, f"recording: Estimates of '{e.filter_name}'")
     check_filter_names(estimates)  # before any stream opens (rerun warns of a stream dropped unread)
     renderer = MastCameraRenderer(run) if camera_images else None  # no EGL: said at once
     try:
