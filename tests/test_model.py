@@ -37,7 +37,8 @@ def test_geometry_is_read_from_the_compiled_model():
     assert 1.0 / m.opt.timestep == pytest.approx(physics_rate_hz())  # what scenarios are checked against
 
 
-@pytest.mark.parametrize("change", ["rotated site", "tilted platform", "pan axis", "camera off the stick"])
+@pytest.mark.parametrize("change", ["rotated site", "tilted platform", "pan axis", "tilt hinge off its origin",
+                                    "camera off the stick"])
 def test_a_mast_that_camera_model_cannot_describe_is_refused(change):
     m = build_model(generate("flat", 0, (0, 0)))
     body = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
@@ -49,6 +50,8 @@ def test_a_mast_that_camera_model_cannot_describe_is_refused(change):
         m.body_quat[body("mast_platform")] = q
     elif change == "pan axis":
         m.jnt_axis[m.body_jntadr[body("mast_pan")]] = [0, 1, 0]
+    elif change == "tilt hinge off its origin":
+        m.jnt_pos[m.body_jntadr[body("mast_tilt")]] = [0.0, 0.0, 0.05]
     else:
         m.site_pos[site][0] = 0.05
     with pytest.raises(ValueError, match="as camera_model assumes"):

@@ -94,13 +94,17 @@ def rover_geometry(m: mujoco.MjModel) -> RoverGeometry:
     if m.site_bodyid[cam] != tilt or np.any(m.body_pos[body("mast_pan")]) or np.any(m.body_pos[tilt]):
         raise ValueError("models/rover.xml: the camera site must sit in body mast_tilt, with mast_pan and mast_tilt at the platform origin")
     # what camera_model assumes of the mast chain (Sec. 2.3): no rotation between the
-    # frames, pan about z, tilt about y, and the camera on the stick's axis
+    # frames, pan about z and tilt about y through their frames' origins, and the camera on
+    # the stick's axis
+    hinges = [m.body_jntadr[body("mast_pan")], m.body_jntadr[tilt]]
     unrotated = [m.body_quat[body(name)] for name in ("mast_platform", "mast_pan", "mast_tilt")]
     if (not all(np.allclose(q, [1, 0, 0, 0]) for q in unrotated + [m.site_quat[cam]])
             or not np.allclose(m.jnt_axis[m.body_jntadr[body("mast_pan")]], [0, 0, 1])
-            or not np.allclose(m.jnt_axis[m.body_jntadr[tilt]], [0, 1, 0]) or np.any(m.site_pos[cam][:2])):
+            or not np.allclose(m.jnt_axis[m.body_jntadr[tilt]], [0, 1, 0]) or np.any(m.jnt_pos[hinges])
+            or np.any(m.site_pos[cam][:2])):
         raise ValueError("models/rover.xml: the mast frames and the camera site must be unrotated, the pan axis z, "
-                         "the tilt axis y and the camera on the stick (x = y = 0), as camera_model assumes")
+                         "the tilt axis y, both hinges at their frames' origins and the camera on the stick "
+                         "(x = y = 0), as camera_model assumes")
     return RoverGeometry(
         wheel_radius=float(m.geom_size[geom("wheel_front_left")][0]),
         track_width=float(fl[1] - fr[1]),
