@@ -312,6 +312,11 @@ def test_settings_and_registry_errors(noisy):
         run_filter(noisy, "ekf", {"speed_sd": -1.0})
     with pytest.raises(InputError, match="'gate_probability'"):
         run_filter(noisy, "ekf", {"gate_probability": 1.5})
+    from rover_testbed.slam.joining_filter import SubmapSettings
+
+    with pytest.raises(InputError, match="SubmapSettings: submap_size is not a setting of this filter"):
+        run_filter(noisy, "ekf", SubmapSettings(submap_size=10))
+    assert run_filter(noisy, "bodyfixed", SubmapSettings(submap_size=10)).settings["submap_size"] == 10
 
 
 def test_chi2_quantile_matches_scipy():

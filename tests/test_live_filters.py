@@ -171,9 +171,20 @@ def test_run_online_refuses_a_map_too_large_before_it_simulates(capsys):
     assert "scenario" not in err and "run the filters on the finished Run" in err
 
 
-def test_live_filters_refuse_a_filter_named_twice():
+def test_live_filters_refuse_a_filter_named_twice_or_settings_for_one_not_named():
     with pytest.raises(InputError, match="named more than once"):
         LiveFilters(["ekf", "bodyfixed", "ekf"])
+    with pytest.raises(InputError, match="settings for 'bodyfixd', not among the filters"):
+        LiveFilters(["ekf", "bodyfixed"], {"bodyfixd": {"submap_size": 10}})
+
+
+@pytest.mark.parametrize("other", ["seed", "shorter"])
+def test_live_filters_finish_refuses_a_run_other_than_the_one_simulated(other):
+    live = LiveFilters(["ekf"])
+    simulate(scenario(duration_s=4.0), readings=live)
+    wrong = simulate(scenario(duration_s=4.0, seed=7) if other == "seed" else scenario(duration_s=3.0))
+    with pytest.raises(InputError, match="not the one simulated beside these filters"):
+        live.finish(wrong)
 
 
 def test_a_live_filters_object_runs_one_simulation_after_another():

@@ -45,6 +45,10 @@ class LiveFilters:
         if len(set(names)) < len(names):
             raise InputError(f"filters {list(names)}: a filter is named more than once; name each once")
         self.names = list(names)
+        stray = [key for key in (settings or {}) if key not in self.names]
+        if stray:
+            raise InputError(f"LiveFilters: settings for {', '.join(map(repr, stray))}, not among the filters "
+                             f"({', '.join(self.names)}); give settings only for the filters named")
         self.settings = {n: make_settings(FILTERS[n].Settings, (settings or {}).get(n)) for n in self.names}
         self.on_step, self.on_frame = on_step, on_frame
         self.steps: dict[str, FilterSteps] = {}
@@ -68,6 +72,7 @@ class LiveFilters:
                                         on_step=self._named(self.on_step, name),
                                         on_frame=self._named(self.on_frame, name)) for name, flt in built.items()}
         self.sources = {}
+        self._simulated = (run.fingerprint, run.start_time)  # the Run that finish() must be given
         for name in self.names:
             period = self.settings[name].period
             if period not in self.sources:
@@ -80,6 +85,7 @@ class LiveFilters:
     def tick(self, t, gyro, enc_angles, frame) -> None:
         """One tick's readings, as :func:`~rover_testbed.sim.simulate.simulate` gives them."""
         ev = None if frame is None else frame_event(frame)
+        self._last_tick = t
         for period, source in self.sources.items():
             self._feed(period, source.push(t, gyro, enc_angles, ev))
 
@@ -100,6 +106,9 @@ class LiveFilters:
         if not self.sources:
             raise RuntimeError("LiveFilters.finish: no simulation to finish; pass this object to "
                                "simulate(..., readings=...) first (each simulation is finished once)")
+        if (run.fingerprint, run.start_time) != self._simulated or float(run.imu_t[-1]) != self._last_tick:
+            raise InputError("LiveFilters.finish: the Run given is not the one simulated beside these filters (its "
+                             "scenario, seed or length differs); pass the Run that simulate(..., readings=...) returned")
         for period, source in self.sources.items():
             self._feed(period, source.close())
             if not source.steps:

@@ -91,6 +91,10 @@ def make_settings(cls, settings=None):
 def build_settings(cls, settings):
     """:func:`make_settings`'s work: ``settings`` (an instance or a mapping) as a validated ``cls``."""
     if isinstance(settings, cls):
+        extra = sorted({f.name for f in fields(settings)} - {f.name for f in fields(cls)})
+        if extra:  # a subclass's (SubmapSettings given to EKF-SLAM): the Estimates would record settings unused
+            raise InputError(f"filter settings {type(settings).__name__}: {', '.join(extra)} is not a setting of this "
+                             f"filter ({cls.__name__}); give a {cls.__name__} or a mapping")
         out = settings
     elif isinstance(settings, Mapping):
         known = {f.name for f in fields(cls)}
