@@ -114,7 +114,7 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
         "world_seed": None if new_worlds else scenario.world_seed,
         "scenario_toml": base.to_toml(),
         "filters": list(filters),
-        "settings": {k: v for k, v in (settings or {}).items() if v},
+        "settings": settings_not_default(settings),
         "new_worlds": bool(new_worlds),
         "version": __version__,
         "mujoco": mujoco_version(),
@@ -132,6 +132,28 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
     plan["id"] = plan_id(plan)
     plan["digest"] = _digest({k: v for k, v in plan.items() if k != "digest"})
     return plan
+
+
+def settings_not_default(settings) -> dict:
+    """``{filter: {key: value}}`` without the values that equal the filter's default (as its
+    Settings resolve them): restating a default plans the same cases, and names the same plan
+    (the scenario is compared by its resolved values too). A filter left with none is left out."""
+    from .slam import filter_class
+    from .slam.settings import make_settings
+
+    out = {}
+    for name, values in (settings or {}).items():
+        cls = filter_class(name).Settings
+        try:
+            default, given = make_settings(cls), make_settings(cls, values)
+        except InputError:  # a user's Settings without defaults: every value as given
+            out[name] = dict(values)
+            continue
+        kept = {k: v for k, v in values.items()
+                if not (type(getattr(given, k)) is type(getattr(default, k)) and getattr(given, k) == getattr(default, k))}
+        if kept:
+            out[name] = kept
+    return out
 
 
 def filter_sources(filters) -> tuple[dict, dict, dict]:

@@ -188,6 +188,15 @@ def test_another_plan_in_the_folder_is_refused(whole, tmp_path, capsys):
     err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), "--duration", "11", "--quiet"],
                  match="another plan")
     assert "scenario (duration_s 10.0 there, 11.0 here);" in err
+    err = _fails(capsys, ["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), "--set", "ekf.speed_sd=0.06",
+                          *SHORT], match="another plan")
+    assert '--set settings (there: {}, here: {"ekf": {"speed_sd": 0.06}})' in err
+
+
+def test_a_default_restated_with_set_is_the_same_plan(whole, capsys):
+    assert main(["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), "--set", "ekf.speed_sd=0.05",
+                 "--set", "bodyfixed.submap_size=none", *SHORT]) == 0
+    assert "ran 0 cases, 3 already done" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("patched, key, name, why", [
