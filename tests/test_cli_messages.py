@@ -413,6 +413,31 @@ def test_output_that_cannot_be_written_does_not_stop_the_files(files, tmp_path, 
                        "the files asked for were written")
 
 
+@pytest.mark.parametrize("argv", [["--version"], ["slam", "--help"], ["--help"]])
+def test_help_and_version_to_a_full_device_are_an_error(monkeypatch, capsys, argv):
+    """argparse's own output is guarded too: a full stdout is one line and exit 2 (it had
+    ended with exit 0 and nothing said); to a good stdout, --help ends as argparse ends it."""
+    monkeypatch.setattr(sys, "stdout", _FailingStdout(OSError(errno.ENOSPC, "No space left on device")))
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip() == "rover-testbed: error: could not write to standard output (No space left on device)"
+    monkeypatch.setattr(sys, "stdout", io.StringIO())
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    assert done.value.code in (0, None) and sys.stdout.getvalue().startswith(("usage:", "rover-testbed "))
+
+
+def test_a_scripts_help_to_a_full_device_is_an_error(monkeypatch, capsys):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    monkeypatch.setattr(sys, "argv", ["scripts/bench_x.py"])
+    from bench_common import Parser, run_main
+
+    monkeypatch.setattr(sys, "stdout", _FailingStdout(OSError(errno.ENOSPC, "No space left on device")))
+    with pytest.raises(SystemExit) as caught:
+        run_main(lambda argv: Parser(description="x").parse_args(argv), ["--help"])
+    assert caught.value.code == 2
+    assert capsys.readouterr().err == "bench_x.py: error: could not write to standard output (No space left on device)\n"
+
+
 def test_a_reader_that_leaves_at_once(files, tmp_path):
     """A real pipe closed before the command writes: no traceback and no "Exception
     ignored" at exit, the files written, exit status 0."""

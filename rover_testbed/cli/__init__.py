@@ -15,7 +15,7 @@ import sys
 from .. import __version__
 from ..errors import InputError, NoResult, UserFilterFailed, ViewerStalled, WorkerDied, failure_line, one_line
 from .filtering import cmd_figures, cmd_run, cmd_slam, cmd_view
-from .guarded_stdout import guarded_stdout
+from .guarded_stdout import exit_status, guarded_stdout
 from .simulation import cmd_export, cmd_scenarios, cmd_simulate, cmd_terrain
 from .studies import cmd_stress, cmd_table2
 
@@ -259,11 +259,17 @@ def _main(argv) -> int:
     """Run a command with its stdout guarded (:func:`.guarded_stdout.guarded_stdout`): a reader that went away is its business
     (the exit status is the command's own); another failure to write the output is said on
     stderr, after the command, with exit status 2."""
+    ended = None  # argparse's SystemExit: --help and --version (0), a usage error (2)
     with guarded_stdout() as out:
-        code = _command(argv)
+        try:
+            code = _command(argv)
+        except SystemExit as exc:
+            ended, code = exc, exit_status(exc)
     why = out.failure()
     if why is not None and code == 0:
-        return _leave(2, f"error: {why}; the files asked for were written")
+        return _leave(2, f"error: {why}" + ("" if ended else "; the files asked for were written"))
+    if ended is not None:
+        raise ended
     return code
 
 

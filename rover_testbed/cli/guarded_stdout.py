@@ -82,3 +82,8 @@ def guarded_stdout():
     finally:
         guard.flush()  # guarded: a reader gone is not said at exit either
         sys.stdout = inner
+
+
+def exit_status(ended: SystemExit) -> int:
+    """The exit status a SystemExit gives (argparse's --help: 0; None is 0, a message 1)."""
+    return ended.code if isinstance(ended.code, int) else int(ended.code is not None)
