@@ -28,7 +28,8 @@ import numpy as np
 from bench_common import Parser, positive_ints, run_main
 from bench_filters import instrumented
 
-from rover_testbed.config import load_scenario, validate
+from rover_testbed.cli.options import validated
+from rover_testbed.config import load_scenario
 from rover_testbed.sim.simulate import simulate
 from rover_testbed.slam import bodyfixed, ekf_core, joining, joining_filter, run_filter
 
@@ -155,7 +156,7 @@ def main(argv=None):
     scenario = dataclasses.replace(load_scenario("paper"), seed=args.seed)
     if args.landmarks is not None:
         scenario.landmarks.count = args.landmarks
-    validate(scenario)  # before any work
+    scenario = validated(scenario, args)  # before any work; a bad option named as typed
     print(f"peak: {peak_rate():.0f} GFlop/s (1000 x 1000 dgemm, one core)")
     run = simulate(scenario)
     run_filter(run, "ekf")  # warm-up

@@ -39,8 +39,7 @@ def best(fn, repeat):
 
 
 def main(argv=None) -> None:
-    from rover_testbed.cli.options import parse_filters
-    from rover_testbed.config import validate
+    from rover_testbed.cli.options import parse_filters, validated
 
     ap = Parser(doc=__doc__)
     ap.add_argument("--duration", type=float, default=400.0, help="simulated seconds (default 400, the paper's run)")
@@ -53,7 +52,7 @@ def main(argv=None) -> None:
 
     s = load_scenario("paper")
     s.duration_s = args.duration
-    validate(s)  # before any work
+    s = validated(s, args)  # before any work; a bad option named as typed
     if args.camera_images:
         check_egl()  # no EGL: said before any work
     tmp = Path(tempfile.mkdtemp(prefix="bench_recording."))

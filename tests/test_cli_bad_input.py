@@ -871,13 +871,16 @@ def test_benchmark_scripts_refuse_bad_arguments_in_one_line():
                  ["bench_simulate.py", "--scenario", "nope"], ["bench_recording.py", "--repeat", "0"],
                  ["bench_recording.py", "--filters", "ekf,nope"],
                  ["bench_filters.py", "growth", "--plot", "growth.txt"], ["bench_join_order.py", "--seeds", "0"],
-                 ["bench_filters.py", "update", "--seeds", "2"], ["bench_filters.py", "breakdown", "--repeat", "2"]):
+                 ["bench_filters.py", "update", "--seeds", "2"], ["bench_filters.py", "breakdown", "--repeat", "2"],
+                 ["bench_recording.py", "--duration", "-1"], ["bench_arithmetic.py", "--seed", "-1"]):
         procs.append((args, subprocess.Popen([sys.executable, str(scripts / args[0]), *args[1:]], text=True,
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)))  # side by side
     for args, proc in procs:
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 2, (args, err)
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
+        if args[1] in ("--duration", "--landmarks", "--seed"):  # the option named as typed, not the scenario's field
+            assert f"error: {args[1]}: must be within" in err, (args, err)
 
 
 def test_a_benchmark_needing_matplotlib_or_egl_says_so_before_its_work(tmp_path):
