@@ -360,11 +360,13 @@ def test_settings_not_frozen_say_so(run_file, tmp_path, capsys):
         "a filter file is loaded as a script is: import a module beside it by its name (import helper)")
 
 
-def test_bad_spec_and_module(capsys, run_file, tmp_path):
+def test_bad_spec_and_module(capsys, run_file, tmp_path, monkeypatch):
     (tmp_path / "mine.txt").write_text(GOOD)
+    monkeypatch.chdir(tmp_path)
     for spec, match in (("nosuchpackage.filters:Mine", "no module nosuchpackage"), ("x.py:", "expected FILE.py:Class"),
                         ("nope", "unknown filter 'nope'"), (f"{tmp_path}/mine.txt:Mine", "is not a .py file"),
-                        (f"{tmp_path}:Mine", "is a folder")):
+                        (f"{tmp_path}:Mine", "is a folder"),
+                        ("mine.txt:Mine", "mine.txt is not a .py file")):  # a file here, not a module 'mine'
         _fails(capsys, ["slam", str(run_file), "--filter", spec], match=match)
 
 
