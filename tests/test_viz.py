@@ -739,7 +739,8 @@ def test_a_viewer_url_names_a_port_and_an_endpoint_rerun_takes():
             rr.GrpcSink(url)  # rerun takes it
         for given, match in ((f"127.0.0.1:{port}/bogus", "ends in /proxy or /relay, not '/bogus'"),
                              (f"127.0.0.1:{port}/proxy?x=1", "not '/proxy\\?x=1'"),
-                             ("127.0.0.1:0", "port 0 names no viewer")):
+                             ("127.0.0.1:0", "port 0 names no viewer"), ("-1", "-1: not a port"),
+                             ("+9876", "not a port")):
             with pytest.raises(InputError, match=match):
                 vv.viewer_url(given)
 

@@ -39,6 +39,9 @@ def viewer_url(connect_url: str, timeout: float = 1.0) -> str:
     InputError (one line) if the URL names no viewer's endpoint or none answers within
     ``timeout`` s."""
     url = connect_url.strip()
+    if url.isascii() and url.lstrip("+-").isdigit() and not url.isdigit():  # a signed number: no host, no port
+        raise InputError(f"--connect {connect_url}: not a port; use the viewer's port (1 to 65535, default "
+                         f"{DEFAULT_PORT}) or rerun+http://HOST:PORT/proxy")
     if url.isascii() and url.isdigit():  # a bare port, as `rerun --connect` takes it
         url = f"127.0.0.1:{url}"
     if "://" not in url:
