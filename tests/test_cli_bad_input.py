@@ -744,14 +744,18 @@ def test_figures_say_which_they_leave_out_for_estimates_without_steps(files, tmp
     def boom(self, *args, **kwargs):
         raise FilterDiverged("covariance not finite")
 
+    good, est = tmp_path / "good.npz", tmp_path / "gone.npz"
+    assert main(["slam", str(files["run"]), "--filter", "ekf", "--out", str(good), "--quiet"]) == 0
+    assert main(["figures", str(files["run"]), str(good), "--out", str(tmp_path / "f")]) == 0  # a set with fig07
     monkeypatch.setattr(FILTERS["ekf"], "predict", boom)
-    est = tmp_path / "gone.npz"
     assert main(["slam", str(files["run"]), "--filter", "ekf", "--out", str(est), "--quiet"]) == 0
     capsys.readouterr()
     assert main(["figures", str(files["run"]), str(est), "--out", str(tmp_path / "f")]) == 0
     out = capsys.readouterr().out
     assert "no fig07 / fig08 for 'ekf': its Estimates have no steps (it diverged: " in out
     assert not list((tmp_path / "f").glob("fig07*"))
+    assert f"removed {tmp_path / 'f' / 'fig07_position_error_ekf.png'} (an earlier call's: 'ekf' has no steps in " \
+           "this one)" in out and "not in this call" not in out
 
 
 def test_table2_says_which_scenario_and_starts_at_its_seed(tmp_path):

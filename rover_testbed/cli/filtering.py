@@ -320,7 +320,7 @@ def cmd_view(args):
 
 def cmd_figures(args):
     from ..viz import write_figures
-    from ..viz.figures import remove_stale_figures
+    from ..viz.figures import figure_filter, remove_stale_figures
 
     if not args.estimates:
         raise InputError("figures: give the Run and at least one Estimates file (from `rover-testbed slam RUN "
@@ -334,5 +334,8 @@ def cmd_figures(args):
         if not len(est.t):  # it stopped before its first step: nothing over time to draw
             print(f"no fig07 / fig08 for '{est.filter_name}': its Estimates have no steps"
                   + (f" (it diverged: {est.message})" if est.diverged else ""))
+    in_call = {est.filter_name for est in estimates}
     for path in remove_stale_figures(args.out, written):
-        print(f"removed {path} (of a filter not in this call)")
+        name = figure_filter(path)
+        print(f"removed {path} " + (f"(an earlier call's: '{name}' has no steps in this one)" if name in in_call
+                                    else "(of a filter not in this call)"))

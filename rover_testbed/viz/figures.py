@@ -137,6 +137,17 @@ def remove_stale_figures(out_dir, written) -> list[Path]:
     return stale
 
 
+def figure_filter(path) -> str | None:
+    """The filter name in a per-filter figure's file name (``fig07_position_error_ekf.png``:
+    ``ekf``), or None for another file."""
+    name = Path(path).name
+    for pattern in PER_FILTER:
+        prefix = pattern.split("*")[0]
+        if name.startswith(prefix) and name.endswith(".png"):
+            return name[len(prefix):-len(".png")]
+    return None
+
+
 def _written_here(path: Path) -> bool:
     """Whether ``path`` is a PNG that :func:`write_figures` wrote (its Software text)."""
     from PIL import Image, UnidentifiedImageError  # matplotlib's own dependency
