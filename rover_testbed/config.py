@@ -273,10 +273,27 @@ def _plain_numbers(obj) -> None:
             setattr(obj, f.name, plain(v))
 
 
+def _check_types(obj, where: str = "") -> None:
+    """Each field of the (nested) dataclass ``obj`` of its default's type, as a scenario
+    file's are checked (:func:`_coerce`; an integer where a number goes becomes a float), in
+    place: a Scenario built in Python gets the file's one-line errors, not a TypeError."""
+    default = type(obj)()
+    for f in dataclasses.fields(obj):
+        v, d = getattr(obj, f.name), getattr(default, f.name)
+        key = f"{where}.{f.name}" if where else f.name
+        if dataclasses.is_dataclass(d):
+            if not isinstance(v, type(d)):
+                raise InputError(f"{key}: expected a {type(d).__name__}, got {type(v).__name__}")
+            _check_types(v, key)
+        else:
+            setattr(obj, f.name, _coerce(v, d, key))
+
+
 def validate(s: Scenario) -> Scenario:
-    """Check ranges; raise InputError naming the field and the fix. numpy numbers become
-    Python's (in place)."""
+    """Check types and ranges; raise InputError naming the field and the fix. numpy numbers
+    become Python's (in place)."""
     _plain_numbers(s)
+    _check_types(s)
 
     def positive(where, v):
         if not v > 0:

@@ -976,7 +976,16 @@ def test_a_scenario_is_stored_as_toml_that_reads_back():
     import datetime
 
     s.name = datetime.date(1979, 5, 27)
+    with pytest.raises(InputError, match="name: expected a string, got datetime.date"):
+        validate(s)
+    s.name, s.terrain.params = "paper", {"when": datetime.date(1979, 5, 27)}
     with pytest.raises(InputError, match="cannot be stored"):
+        validate(s)
+    s.terrain.params, s.duration_s, s.path = {}, "5", None  # built in Python: the file's one-line errors
+    with pytest.raises(InputError, match="duration_s: expected a number, got '5'"):
+        validate(s)
+    s.duration_s = 5
+    with pytest.raises(InputError, match="path: expected a PathConfig, got NoneType"):
         validate(s)
 
 

@@ -312,6 +312,8 @@ def test_settings_and_registry_errors(noisy):
         run_filter(noisy, "ekf", {"speed_sd": -1.0})
     with pytest.raises(InputError, match="'gate_probability'"):
         run_filter(noisy, "ekf", {"gate_probability": 1.5})
+    with pytest.raises(InputError, match="'init_ang_sd' = 1000000.0: an angle's SD above pi rad"):
+        run_filter(noisy, "ekf", {"init_ang_sd": 1e6})
     from rover_testbed.slam.joining_filter import SubmapSettings
 
     with pytest.raises(InputError, match="SubmapSettings: submap_size is not a setting of this filter"):

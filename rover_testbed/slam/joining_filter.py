@@ -6,7 +6,7 @@ read-outs in G."""
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -102,7 +102,7 @@ class JoiningFilter(AnchoredPoses):
     def _built(cls, run, settings, per_frame):
         """The filter for ``run``: ``per_frame()`` gives the default size's readings a frame."""
         s = make_settings(cls.Settings, settings)
-        template = EkfSlam.from_run(run, {f.name: getattr(s, f.name) for f in fields(EkfSettings)})  # the EKF's part
+        template = EkfSlam.from_run(run, s)
         if s.submap_size is not None:
             return cls(template, *template.pose_estimate(), submap_size=s.submap_size)
         return cls(template, *template.pose_estimate(), per_frame=per_frame())

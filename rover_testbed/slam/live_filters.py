@@ -23,7 +23,7 @@ from .live_events import LiveEvents, frame_event
 from .motion import grid_steps
 from .registry import FILTERS
 from .runner import check_memory, period_too_long
-from .settings import make_settings
+from .settings import settings_of_filter
 
 
 ONLY_BUILT_INS = (f"only the built-in filters ({', '.join(FILTERS)}) run beside the simulation (a user's filter "
@@ -49,7 +49,7 @@ class LiveFilters:
         if stray:
             raise InputError(f"LiveFilters: settings for {', '.join(map(repr, stray))}, not among the filters "
                              f"({', '.join(self.names)}); give settings only for the filters named")
-        self.settings = {n: make_settings(FILTERS[n].Settings, (settings or {}).get(n)) for n in self.names}
+        self.settings = {n: settings_of_filter(FILTERS[n].Settings, (settings or {}).get(n)) for n in self.names}
         self.on_step, self.on_frame = on_step, on_frame
         self.steps: dict[str, FilterSteps] = {}
         self.sources: dict[float, LiveEvents] = {}  # one event source for each filter period

@@ -30,7 +30,7 @@ from .estimates import Estimates
 from .events import FrameEvent, filter_events
 from .filter_steps import FilterSteps
 from .registry import FILTERS, filter_class, use_filter
-from .settings import make_settings
+from .settings import settings_of_filter
 
 
 def period_too_long(period: float, duration: float) -> InputError:
@@ -86,7 +86,7 @@ def run_filter(run, name: str = "ekf", settings=None, events=None, progress: boo
         raise InputError(f"unknown filter {name!r}: a filter is a built-in's name, FILE.py:Class or a class")
     name = use_filter(name)
     cls = filter_class(name)
-    s = make_settings(cls.Settings, settings)
+    s = settings_of_filter(cls.Settings, settings)
     check_memory(run, name)
     steps = FilterSteps(cls.from_run(run, s), name, s, run.start_time)
     bar = None

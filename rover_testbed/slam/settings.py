@@ -6,6 +6,7 @@ edge. Inside, every angle is in rad and every SD in SI units.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Mapping
 
@@ -49,6 +50,11 @@ class EkfSettings:
             elif not 0 <= val <= MAX_SETTING:
                 raise InputError(f"filter setting '{f.name}' = {val!r}: must be within 0 to {MAX_SETTING:g} "
                                  "(SI units: m, rad, s)")
+        for name in ANGLE_SDS:
+            val = getattr(self, name)
+            if val is not None and val > math.pi:
+                raise InputError(f"filter setting '{name}' = {val!r}: an angle's SD above pi rad (180 deg) is no "
+                                 "uncertainty a linearised filter can carry; use at most pi (the settings are in rad)")
         for name, floor in READING_SD_FLOORS.items():
             val = getattr(self, name)
             if val is not None and val < floor:
@@ -67,6 +73,7 @@ RANGE_SD_FLOOR = 1e-3  # m
 ANGLE_SD_FLOOR = 1e-4  # rad, on azimuth, elevation and the mast angles
 READING_SD_FLOORS = {"range_sd": RANGE_SD_FLOOR, "azimuth_sd": ANGLE_SD_FLOOR, "elevation_sd": ANGLE_SD_FLOOR,
                      "mast_sd": ANGLE_SD_FLOOR}
+ANGLE_SDS = ("init_ang_sd", "mast_sd", "azimuth_sd", "elevation_sd")  # rad: at most pi
 PERIOD_RANGE_S = (1e-3, 1e4)  # a filter period outside this is a typo, not a design
 MAX_SETTING = 1e6  # no SD or fraction in SI units is this large; squares must stay finite
 _OPTIONAL = {"gate_probability", "gyro_sd", "encoder_sd", "mast_sd", "range_sd", "azimuth_sd", "elevation_sd"}
@@ -88,13 +95,23 @@ def make_settings(cls, settings=None):
     return guarded(settings) if guarded is not None else build_settings(cls, settings)
 
 
+def settings_of_filter(cls, settings=None):
+    """:func:`make_settings` where a caller picks a filter by name (``run_filter``,
+    ``LiveFilters``): an instance of a subclass of ``cls`` with settings ``cls`` lacks
+    (SubmapSettings given to EKF-SLAM) is refused, as a mapping with them is: the Estimates
+    would record settings the filter never read. (A filter's own code may hand its
+    subclass on: a user's ``Settings(EkfSettings, FilterSettings)`` to ``EkfSlam.from_run``.)"""
+    if isinstance(settings, cls) and type(settings) is not cls:
+        extra = sorted({f.name for f in fields(settings)} - {f.name for f in fields(cls)})
+        if extra:
+            raise InputError(f"filter settings {type(settings).__name__}: {', '.join(extra)} is not a setting of this "
+                             f"filter ({cls.__name__}); give a {cls.__name__} or a mapping")
+    return make_settings(cls, settings)
+
+
 def build_settings(cls, settings):
     """:func:`make_settings`'s work: ``settings`` (an instance or a mapping) as a validated ``cls``."""
     if isinstance(settings, cls):
-        extra = sorted({f.name for f in fields(settings)} - {f.name for f in fields(cls)})
-        if extra:  # a subclass's (SubmapSettings given to EKF-SLAM): the Estimates would record settings unused
-            raise InputError(f"filter settings {type(settings).__name__}: {', '.join(extra)} is not a setting of this "
-                             f"filter ({cls.__name__}); give a {cls.__name__} or a mapping")
         out = settings
     elif isinstance(settings, Mapping):
         known = {f.name for f in fields(cls)}
