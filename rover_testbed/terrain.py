@@ -434,7 +434,11 @@ def load_heightmap(path, center, resolution_m=0.25, size_m=(), height_range_m=()
         res_x = float(size_m[0]) / (Z.shape[1] - 1)
         res_y = float(size_m[1]) / (Z.shape[0] - 1)
         if not (res_x > 0 and abs(res_x - res_y) < 1e-6 * res_x):
-            raise InputError(f"{where}: size_m {list(size_m)} gives unequal x and y spacing for a {Z.shape[1]} x {Z.shape[0]} image; use square cells")
+            nx, ny = Z.shape[1] - 1, Z.shape[0] - 1
+            raise InputError(f"{where}: size_m {list(size_m)} gives unequal x and y spacing for a {Z.shape[1]} x "
+                             f"{Z.shape[0]} image ({res_x:.6g} m and {res_y:.6g} m: size_m spans the first pixel's "
+                             f"centre to the last's, (pixels - 1) x spacing); for square cells of d m use "
+                             f"size_m = [{nx} d, {ny} d]")
         res = res_x
     else:
         raise InputError(f"{where}: unknown heightmap format '{path.suffix}'; use .npy (metres) or a 16-bit (or 8-bit) greyscale .png")

@@ -99,6 +99,10 @@ def test_a_heightmap_too_big_or_too_fine_is_refused_before_it_is_read(tmp_path, 
     monkeypatch.undo()
     with pytest.raises(InputError, match="grid spacing is 0.001 m.*terrain.size_m"):
         load_heightmap(tmp_path / "h.png", (0, 0), size_m=(0.01, 0.011), height_range_m=(0.0, 1.0))
+    # 11 x 12 pixels of 1 m cells span 10 x 11 m; the pixel count is not the size
+    with pytest.raises(InputError, match=r"\(1.1 m and 1 m: size_m spans .* use size_m = \[10 d, 11 d\]"):
+        load_heightmap(tmp_path / "h.png", (0, 0), size_m=(11.0, 11.0), height_range_m=(0.0, 1.0))
+    assert load_heightmap(tmp_path / "h.png", (0, 0), size_m=(10.0, 11.0), height_range_m=(0.0, 1.0)).resolution == 1.0
 
 
 def test_line_of_sight_in_chunks_and_to_a_target_at_the_eye(monkeypatch):
