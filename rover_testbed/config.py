@@ -275,8 +275,9 @@ def _plain_numbers(obj) -> None:
 
 def _check_types(obj, where: str = "") -> None:
     """Each field of the (nested) dataclass ``obj`` of its default's type, as a scenario
-    file's are checked (:func:`_coerce`; an integer where a number goes becomes a float), in
-    place: a Scenario built in Python gets the file's one-line errors, not a TypeError."""
+    file's are checked (:func:`_coerce`): a Scenario built in Python gets the file's one-line
+    errors, not a TypeError. Nothing is changed (an integer where a number goes stays one:
+    the caller's scenario, and the text of it a Run or a stress plan stores, are as given)."""
     default = type(obj)()
     for f in dataclasses.fields(obj):
         v, d = getattr(obj, f.name), getattr(default, f.name)
@@ -286,7 +287,7 @@ def _check_types(obj, where: str = "") -> None:
                 raise InputError(f"{key}: expected a {type(d).__name__}, got {type(v).__name__}")
             _check_types(v, key)
         else:
-            setattr(obj, f.name, _coerce(v, d, key))
+            _coerce(v, d, key)
 
 
 def validate(s: Scenario) -> Scenario:
@@ -344,6 +345,11 @@ def validate(s: Scenario) -> Scenario:
         _check_numbers(f"imu.{name}", getattr(s.imu, name), n=3, limit=MAX_NOISE)
     nonneg("encoders.noise_deg", s.encoders.noise_deg)
     nonneg("mast_sensor.noise_deg", s.mast_sensor.noise_deg)
+    for where, v in (("mast_sensor.noise_deg", s.mast_sensor.noise_deg),
+                     ("camera.azimuth_noise_deg", s.camera.azimuth_noise_deg),
+                     ("camera.elevation_noise_deg", s.camera.elevation_noise_deg)):
+        if v > 180.0:  # the filters take it as their SD, which an angle's cannot exceed (slam/settings.py)
+            raise InputError(f"{where}: {v} deg is no angle's SD; use <= 180")
     c = s.camera
     nonneg("camera.range_noise_m", c.range_noise_m)
     if c.range_noise_ref_m != 0:  # 0: off; below 0.1 m every range noise would be enormous

@@ -143,12 +143,10 @@ def settings_not_default(settings) -> dict:
 
     out = {}
     for name, values in (settings or {}).items():
-        cls = filter_class(name).Settings
-        try:
-            default, given = make_settings(cls), make_settings(cls, values)
-        except InputError:  # a user's Settings without defaults: every value as given
-            out[name] = dict(values)
+        if not values:  # None or {}: the defaults
             continue
+        cls = filter_class(name).Settings
+        default, given = make_settings(cls), make_settings(cls, values)  # a user's Settings has defaults (external.py)
         kept = {k: v for k, v in values.items()
                 if not (type(getattr(given, k)) is type(getattr(default, k)) and getattr(given, k) == getattr(default, k))}
         if kept:

@@ -146,6 +146,8 @@ def test_a_duration_of_whole_ticks_is_taken_as_given(capsys, tmp_path):
     ("[imu]\ngyro_noise_deg_s = 1e300\n", "gyro_noise_deg_s"),
     ("[mast_sensor]\nnoise_deg = 1e300\n", "mast_sensor.noise_deg"),
     ("[camera]\nrange_noise_m = 1e155\n", "range_noise_m"),
+    ("[mast_sensor]\nnoise_deg = 400.0\n", "mast_sensor.noise_deg: 400.0 deg is no angle's SD; use <= 180"),
+    ("[camera]\nelevation_noise_deg = 181.0\n", "camera.elevation_noise_deg: 181.0 deg"),
     ("[imu]\ngyro_bias_deg_s = [1e300, 0.0, 0.0]\n", "gyro_bias_deg_s"),
     ("[imu]\nrate_hz = 0.5\n[encoders]\nrate_hz = 0.5\n[camera]\nrate_hz = 0.5\n", "imu.rate_hz: must be within"),
     ("[imu]\nrate_hz = 1e-300\n", "imu.rate_hz: must be within"),
@@ -987,6 +989,17 @@ def test_a_scenario_is_stored_as_toml_that_reads_back():
     s.duration_s = 5
     with pytest.raises(InputError, match="path: expected a PathConfig, got NoneType"):
         validate(s)
+
+
+def test_validate_checks_a_scenario_built_in_python_without_changing_it():
+    """An integer where a number goes is valid and stays as given: the scenario's text (a
+    Run's fingerprint, a stress plan's id) is the same before and after validating it."""
+    from rover_testbed.config import load_scenario, validate
+
+    s = load_scenario("paper")
+    s.path.radius_m, s.landmarks.margin_m = 20, 25
+    text = s.to_toml()
+    assert validate(s).to_toml() == text and s.path.radius_m == 20 and type(s.path.radius_m) is int
 
 
 def test_crafted_runs_that_used_to_load(capsys, files, tmp_path):

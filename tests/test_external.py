@@ -366,7 +366,8 @@ def test_bad_spec_and_module(capsys, run_file, tmp_path, monkeypatch):
     for spec, match in (("nosuchpackage.filters:Mine", "no module nosuchpackage"), ("x.py:", "expected FILE.py:Class"),
                         ("nope", "unknown filter 'nope'"), (f"{tmp_path}/mine.txt:Mine", "is not a .py file"),
                         (f"{tmp_path}:Mine", "is a folder"),
-                        ("mine.txt:Mine", "mine.txt is not a .py file")):  # a file here, not a module 'mine'
+                        ("mine.txt:Mine", "mine.txt is not a .py file"),  # a file here, not a module 'mine'
+                        ("a" * 300 + ".x:C", "no module " + "a" * 300 + ";")):  # a name no file system takes
         _fails(capsys, ["slam", str(run_file), "--filter", spec], match=match)
 
 

@@ -197,6 +197,12 @@ def test_a_default_restated_with_set_is_the_same_plan(whole, capsys):
     assert main(["stress", "--seeds", "3", "--new-worlds", "--out", str(whole), "--set", "ekf.speed_sd=0.05",
                  "--set", "bodyfixed.submap_size=none", *SHORT]) == 0
     assert "ran 0 cases, 3 already done" in capsys.readouterr().out
+    from rover_testbed.config import load_scenario
+    from rover_testbed.stress import make_plan
+
+    paper = load_scenario("paper")
+    assert make_plan(paper, settings={"ekf": None, "submap": {}})["id"] == make_plan(paper)["id"]  # run_filter's "defaults"
+    assert make_plan(paper, settings={"ekf": {"speed_sd": 0.06}})["settings"] == {"ekf": {"speed_sd": 0.06}}
 
 
 @pytest.mark.parametrize("patched, key, name, why", [

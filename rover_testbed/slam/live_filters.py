@@ -85,7 +85,6 @@ class LiveFilters:
     def tick(self, t, gyro, enc_angles, frame) -> None:
         """One tick's readings, as :func:`~rover_testbed.sim.simulate.simulate` gives them."""
         ev = None if frame is None else frame_event(frame)
-        self._last_tick = t
         for period, source in self.sources.items():
             self._feed(period, source.push(t, gyro, enc_angles, ev))
 
@@ -106,7 +105,7 @@ class LiveFilters:
         if not self.sources:
             raise RuntimeError("LiveFilters.finish: no simulation to finish; pass this object to "
                                "simulate(..., readings=...) first (each simulation is finished once)")
-        if (run.fingerprint, run.start_time) != self._simulated or float(run.imu_t[-1]) != self._last_tick:
+        if (run.fingerprint, run.start_time) != self._simulated:  # the fingerprint holds the seeds and the duration
             raise InputError("LiveFilters.finish: the Run given is not the one simulated beside these filters (its "
                              "scenario, seed or length differs); pass the Run that simulate(..., readings=...) returned")
         for period, source in self.sources.items():

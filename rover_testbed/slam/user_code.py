@@ -266,7 +266,7 @@ def _import_module(spec: str, target: str):
         return importlib.import_module(target)
     except ModuleNotFoundError as exc:
         if exc.name and (exc.name == target or target.startswith(exc.name + ".")):
-            if Path(target).is_file():  # a file meant, read as a dotted module name (pyproject.toml: module toml)
+            if os.path.isfile(target):  # a file meant, read as a dotted module name (pyproject.toml: module toml)
                 raise InputError(f"filter '{spec}': {target} is not a .py file; give FILE.py:Class") from None
             raise InputError(f"filter '{spec}': no module {exc.name}; give FILE.py:Class, or install or add to "
                              "PYTHONPATH the package it is in") from None
