@@ -6,11 +6,18 @@ from __future__ import annotations
 import re
 
 
+NO_EXPONENT_BELOW = 1e6  # counts and times up to this are written whole
+
+
 def format_number(v, digits: int = 3) -> str:
-    """``v`` to ``digits`` significant digits, but no exponent for large values (10150 landmark
-    insertions, not 1.015e+04); None as "-"."""
+    """``v`` to ``digits`` significant digits, but no exponent for large values below
+    NO_EXPONENT_BELOW (10150 landmark insertions, not 1.015e+04); from it on, an exponent
+    (an overconfident filter's NEES of 2.81e+15, not 16 digits that are not all its own);
+    None as "-"."""
     if v is None:
         return "-"
+    if abs(v) >= NO_EXPONENT_BELOW:
+        return f"{v:.{digits}g}"
     return f"{v:.0f}" if abs(float(f"{v:.{digits}g}")) >= 10**digits else f"{v:.{digits}g}"
 
 
