@@ -60,10 +60,12 @@ def nees_bounds(dof: int, runs: int = 1) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+@np.errstate(over="ignore")  # a NEES beyond the float range is inf, as it is
 def _nees(err, cov) -> np.ndarray:
     """``e^T P^-1 e`` per step for errors (K, d) and covariances (K, d, d); ``nan`` where P
-    is not positive definite. All steps in one batched factorisation; step by step only
-    when one of them has no Cholesky factor (a broken covariance)."""
+    is not positive definite, ``inf`` where it is but the NEES is beyond the float range (a
+    covariance near 0). All steps in one batched factorisation; step by step only when one
+    of them has no Cholesky factor (a broken covariance)."""
     try:
         L = np.linalg.cholesky(cov)
     except np.linalg.LinAlgError:
@@ -130,10 +132,12 @@ def _f(x):
     return x if np.isfinite(x) else None
 
 
+@np.errstate(over="ignore")
 def _mean(values):
-    """Mean of the finite ``values``, or None when none is."""
-    finite = values[np.isfinite(values)]
-    return _f(finite.mean()) if len(finite) else None
+    """Mean of the defined (not nan) ``values``; None when none is, or when the mean is
+    beyond the float range (a step's is inf: a covariance near 0 for its error)."""
+    defined = values[~np.isnan(values)]
+    return _f(defined.mean()) if len(defined) else None
 
 
 def summarize(run, est, errors: PoseErrors | None = None) -> dict:
@@ -141,7 +145,8 @@ def summarize(run, est, errors: PoseErrors | None = None) -> dict:
 
     Keys: position_error_max_m [x, y, z], position_error_max_norm_m, position_rmse_m
     (RMS of the 3-D error norm), position_error_final_m, attitude_error_max_deg
-    [roll, pitch, yaw], nees_pose_mean (over the steps that have one), nees_pose_in_bounds_fraction
+    [roll, pitch, yaw], nees_pose_mean (over the steps that have one; None where it is beyond
+    the float range), nees_pose_in_bounds_fraction
     (of all the steps: one whose covariance is not positive definite has no NEES and is not
     within the bounds), nees_pose_undefined_steps (those steps), nees_pose_bounds,
     nees_position_mean and nees_attitude_mean (3 dof each, 3 expected),
@@ -163,7 +168,7 @@ def summarize(run, est, errors: PoseErrors | None = None) -> dict:
     K = len(pe.t)
     pos, att = pe.error[:, :3], pe.error[:, 3:]
     norm = np.linalg.norm(pos, axis=1)
-    finite = pe.nees[np.isfinite(pe.nees)]
+    defined = pe.nees[~np.isnan(pe.nees)]  # inf: beyond the float range, outside the bounds
     lo, hi = pe.nees_bounds
     lm = np.linalg.norm(landmark_errors(run, est), axis=1)
     none3 = [None, None, None]
@@ -177,8 +182,8 @@ def summarize(run, est, errors: PoseErrors | None = None) -> dict:
         "position_error_final_m": _f(norm[-1]) if K else None,
         "attitude_error_max_deg": [_f(v) for v in np.degrees(np.max(np.abs(att), axis=0))] if K else none3,
         "nees_pose_mean": _mean(pe.nees),
-        "nees_pose_in_bounds_fraction": _f(np.sum((finite >= lo) & (finite <= hi)) / K) if K else None,
-        "nees_pose_undefined_steps": int(K - len(finite)),
+        "nees_pose_in_bounds_fraction": _f(np.sum((defined >= lo) & (defined <= hi)) / K) if K else None,
+        "nees_pose_undefined_steps": int(K - len(defined)),
         "nees_pose_bounds": [lo, hi],
         "nees_position_mean": _mean(pe.nees_position),
         "nees_attitude_mean": _mean(pe.nees_attitude),

@@ -110,6 +110,25 @@ def test_summarize_on_hand_case(run):
     assert np.isclose(s["wall_time_s"], 0.02) and np.isclose(s["step_time_ms_median"], 2.0)
 
 
+def test_a_nees_beyond_the_float_range_is_infinite_not_undefined(run):
+    """A positive definite covariance near 0 (1e-311 I) for a real error: the NEES is beyond
+    the float range, inf, which is no step "without a NEES" (P is positive definite), lies
+    outside the bounds, and leaves no finite mean; no numpy warning."""
+    import warnings
+
+    t = 0.2 * np.arange(1, 11)
+    est = hand_estimates(run, t)
+    est.pose_cov[5:] = 1e-311 * np.eye(6)  # half the steps: e^2 / P of 1e309 and more
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pe = pose_errors(run, est)
+        s = summarize(run, est)
+    assert np.all(np.isinf(pe.nees[5:])) and np.allclose(pe.nees[:5], 9.0)
+    assert s["nees_pose_undefined_steps"] == 0 and s["nees_pose_mean"] is None
+    assert s["nees_pose_in_bounds_fraction"] == 0.5
+    json.dumps(s, allow_nan=False)
+
+
 def test_steps_without_a_nees_are_counted_and_not_within_the_bounds(run):
     """A covariance that is not positive definite (a filter's bug) has no NEES: the mean is
     over the other steps, the in-bounds fraction over all of them, and the count is said."""
