@@ -324,6 +324,9 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
     (GOOD.replace("class Mine:", "class Mine:\n        name = 'truth'"), "Mine", "its name 'truth' names part of the "
      "recording"),
     (GOOD.replace("np.eye(6)", "np.eye(6) + np.triu(np.ones((6, 6)), 1)"), "Mine", "covariance that is not symmetric"),
+    (GOOD.replace("class Mine:", "class Mine:\n        def landmarks(self):\n"
+                                 "            return [1], np.zeros((1, 3)), (np.eye(3) + np.triu(np.ones((3, 3)), 1))[None]\n"),
+     "Mine", "landmarks() returned a covariance that is not symmetric"),
     (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("@dataclasses.dataclass(frozen=True, kw_only=True)\n    ", "")
                   .replace("gain: float", "gain: float = 1.0")), "Mine", "must be a @dataclasses.dataclass(frozen=True)"),
     (GOOD.replace("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "period: float = 0.0\n\n"
@@ -336,7 +339,7 @@ SETTINGS_ARRAY = SETTINGS_NO_DEFAULT.replace("gain: float", "gain: object = 1j")
         "huge-count", "settings-no-default", "settings-array", "settings-huge-int", "settings-colliding-keys",
         "settings-lone-surrogate", "settings-too-deep", "bad-signature", "landmark-id", "landmark-id-past-the-last",
         "landmark-ids-repeated", "bad-rejected", "complex-pose",
-        "reserved-name", "asymmetric-cov", "settings-undecorated", "period-unchecked-by-its-validate",
+        "reserved-name", "asymmetric-cov", "asymmetric-landmark-cov", "settings-undecorated", "period-unchecked-by-its-validate",
         "prepare-signature", "prepare-not-a-method"])
 def test_bad_filter_is_one_line(run_file, tmp_path, capsys, body, cls, match):
     path = tmp_path / "absent.py" if body is None else _filter_file(tmp_path, body, f"f_{cls}_{len(body)}.py")

@@ -583,6 +583,21 @@ def test_the_figures_draw_the_estimates_data(short, tmp_path, monkeypatch):
     assert truth[0].get_zorder() > estimates[0].get_zorder() and truth[0].get_linewidth() < estimates[0].get_linewidth()
 
 
+def test_a_landmark_covariance_without_a_positive_trace_is_said_not_drawn(short, tmp_path):
+    """A user filter's broken landmark covariances (negative definite) on Fig. 9's log axis:
+    left out and counted in the legend, with no matplotlib warning."""
+    pytest.importorskip("matplotlib")
+    import warnings
+
+    run, est = short
+    broken = dataclasses.replace(est, filter_name="broken", landmark_cov=-np.asarray(est.landmark_cov))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        write_figures(run, [broken], tmp_path / "one")  # none positive: a linear axis
+        write_figures(run, [est, broken], tmp_path / "two")
+    assert (tmp_path / "two" / "fig09_landmark_cov_trace.png").is_file()
+
+
 def test_coinciding_filters_both_show_and_a_folder_holds_one_set(short, tmp_path):
     """Two filters with the same curves (the submap and body-fixed filters often agree to
     a few mm) must both be visible; a later call's folder holds only its own filters."""

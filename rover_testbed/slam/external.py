@@ -355,7 +355,7 @@ class ExternalFilter:
             raise FilterDiverged("its pose covariance is not finite")
         if np.abs(pose).max() > MAX_POSE:
             raise FilterDiverged(f"its pose estimate is beyond {MAX_POSE:g} m or rad")
-        if np.abs(cov - cov.T).max() > SYMMETRY_TOL * max(np.abs(cov).max(), np.finfo(float).tiny):
+        if not _symmetric(cov):
             raise self._fault("pose_estimate() returned a covariance that is not symmetric; symmetrise it "
                               "(0.5 * (P + P.T))")
         return pose, cov
@@ -433,6 +433,9 @@ class ExternalFilter:
             raise FilterDiverged("its landmark estimates are not finite")
         if k and np.abs(pos).max() > MAX_POSE:
             raise FilterDiverged(f"its landmark estimates are beyond {MAX_POSE:g} m")
+        if k and not _symmetric(cov):
+            raise self._fault("landmarks() returned a covariance that is not symmetric; symmetrise each "
+                              "(0.5 * (P + P.T))")
         return ids.astype(np.int64), pos, cov
 
     def current_landmarks(self, ids):
@@ -471,6 +474,12 @@ def _described(out) -> str:
         return f"shape {a.shape} of {a.dtype}"
 
     return f"{len(out)} parts: " + ", ".join(one(p) for p in out[:3]) + (", ..." if len(out) > 3 else "")
+
+
+def _symmetric(cov: np.ndarray) -> bool:
+    """Each (.., d, d) matrix of ``cov`` symmetric within SYMMETRY_TOL of its largest entry."""
+    scale = np.maximum(np.abs(cov).max(axis=(-2, -1)), np.finfo(float).tiny)
+    return bool(np.all(np.abs(cov - np.swapaxes(cov, -1, -2)).max(axis=(-2, -1)) <= SYMMETRY_TOL * scale))
 
 
 def _real(a: np.ndarray) -> bool:

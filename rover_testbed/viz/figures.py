@@ -296,12 +296,16 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
         ids = np.asarray(e.landmark_ids, dtype=int)
         if len(ids):
             tr = np.trace(np.asarray(e.landmark_cov), axis1=1, axis2=2)
-            ax_f.scatter(first[ids], tr, alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks)", **filter_points(i))
+            drawn = tr > 0  # a log axis: a trace <= 0 (a user filter's broken covariance) is said, not drawn
+            left = "" if drawn.all() else f"; {int(np.sum(~drawn))} with a trace <= 0 not drawn"
+            ax_f.scatter(first[ids][drawn], tr[drawn], alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks{left})",
+                         **filter_points(i))
     ax_t.set_xlabel("time (s)")
     ax_t.set_ylabel("sum of landmark covariance traces (m²)")
     ax_t.set_title("Trace of the landmarks' covariance in the map over time (Fig. 9): a new landmark raises it,\n"
                    "seeing one again lowers it (each landmark as last read)", fontsize=10)
-    ax_f.set_yscale("log")
+    if any(np.any(c.get_offsets()[:, 1] > 0) for c in ax_f.collections if len(c.get_offsets())):
+        ax_f.set_yscale("log")  # (without a positive trace, a log axis has nothing to span)
     ax_f.set_xlabel("time the landmark was first seen (s)")
     ax_f.set_ylabel("trace of final covariance (m²)")
     ax_f.set_title("Each landmark's final covariance trace", fontsize=10)
