@@ -594,6 +594,12 @@ def test_set_values_must_be_of_the_fields_types(run_file, tmp_path, capsys):
     (("class Mine:", SETTINGS_NO_DEFAULT.replace("gain: float", "gain: float = 1.0\n\n"
                                                  "        def __post_init__(self):\n            raise SystemExit(4)")),
      "filter settings S raised SystemExit: 4"),
+    (("class Mine:", "class Mine:\n        import dataclasses\n"
+                     "        from rover_testbed.slam.external import FilterSettings\n\n"
+                     "        @dataclasses.dataclass(frozen=True)\n"
+                     "        class Settings(FilterSettings):\n"
+                     "            def validate(self):\n                raise KeyError('oops')\n"),
+     "filter settings Mine.Settings raised KeyError: 'oops'"),  # a nested Settings: named by its filter's class
     (("class Mine:", "class Mine:\n        landmarks = property(lambda self: {}['x'])"),
      "Mine.landmarks raised KeyError: 'x'"),
     (("def __init__(self, run, settings):\n            pass",
@@ -603,7 +609,7 @@ def test_set_values_must_be_of_the_fields_types(run_file, tmp_path, capsys):
      "Mine.n_landmarks raised AttributeError: 'Mine' object has no attribute 'idz'"),
     (("class Mine:", "class Mine:\n        landmarks = property(lambda self: self.idz)"),
      "Mine.landmarks raised AttributeError"),
-], ids=["system-exit", "property-raises", "diverged-at-start", "validate-raises", "post-init-exits",
+], ids=["system-exit", "property-raises", "diverged-at-start", "validate-raises", "post-init-exits", "nested-settings",
         "landmarks-property-raises", "run-is-read-only", "counter-attribute-error", "landmarks-attribute-error"])
 def test_what_a_filter_raises_is_its_traceback_and_one_line(run_file, tmp_path, capsys, change, last):
     path = _filter_file(tmp_path, GOOD.replace(*change), "raises.py")

@@ -45,7 +45,7 @@ class FilterSettings:
         except (InputError, KeyboardInterrupt):
             raise
         except BaseException as exc:
-            raise UserFilterFailed(f"filter settings {cls.__name__} raised {type(exc).__name__}: {safe_str(exc)}",
+            raise UserFilterFailed(f"filter settings {cls.__qualname__} raised {type(exc).__name__}: {safe_str(exc)}",
                                    user_trace(exc)) from None
         FilterSettings.validate(out)
         values = out  # what the message shows, as a table once it is one
