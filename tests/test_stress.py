@@ -161,6 +161,22 @@ def test_a_rerun_resumes_and_more_seeds_reuse_the_cases(whole, tmp_path, monkeyp
     assert json.loads((folder / "stress.json").read_text())["seeds"] == [0, 1, 2, 3]
 
 
+def test_a_filter_diverged_in_every_case_says_so_where_its_monte_carlo_nees_would_be(tmp_path, monkeypatch):
+    from rover_testbed.slam import FILTERS
+    from rover_testbed.slam.ekf_core import FilterDiverged
+
+    def boom(self, *args, **kwargs):
+        raise FilterDiverged("x")
+
+    monkeypatch.setattr(FILTERS["ekf"], "update_frame", boom)  # its steps before the first frame have a NEES
+    folder = tmp_path / "gone"
+    assert main(["stress", "--seeds", "2", "--filters", "ekf,bodyfixed", "--jobs", "1", "--out", str(folder), *SHORT]) == 0
+    report = json.loads((folder / "stress.json").read_text())
+    assert report["filters"]["ekf"]["mc_nees"] is None and report["filters"]["ekf"]["diverged_runs"] == 2
+    assert report["filters"]["bodyfixed"]["mc_nees"]["runs"] == 2
+    assert "| ekf | - | - | every case diverged (left out) | 0 |" in (folder / "stress.md").read_text()
+
+
 def test_a_failed_simulation_is_reported_and_the_others_run(tmp_path, monkeypatch, capsys):
     real = stress_mod.run_seed
 
