@@ -563,6 +563,15 @@ def test_the_figure_counts_a_diverged_run_as_beyond_every_value():
     assert y[-1] == 1 / 3 and label == "mine (1 of 3 diverged, 1 without one)"
 
 
+def test_the_figure_writes_large_and_small_ticks_short():
+    """An overconfident filter's NEES spans 1e4 and more: 10000 and 20000 side by side ran
+    into each other."""
+    from rover_testbed.viz.stress_figure import tick_label
+
+    assert [tick_label(v) for v in (0.0005, 0.001, 0.5, 20.0, 5000.0, 1e4, 2e4, 5e6)] == \
+        ["5e-4", "0.001", "0.5", "20", "5000", "1e4", "2e4", "5e6"]
+
+
 def test_the_same_heightmap_at_another_path_joins_the_folder(tmp_path, capsys):
     """A cluster node with its own copy of the data: the heightmap counts by its contents."""
     heights = 0.1 * np.add.outer(np.sin(np.linspace(0, 6, 120)), np.cos(np.linspace(0, 6, 120)))

@@ -33,6 +33,15 @@ def distribution(cases: list, name: str, field: str):
     return np.r_[vals[0], vals], np.arange(len(vals) + 1) / len(cases), label
 
 
+def tick_label(v: float) -> str:
+    """A log axis' tick: ``0.5``, ``20``, ``5000``; from 1e4 on (and below 1e-3) short,
+    ``2e4`` (``10000`` and ``20000`` side by side ran into each other)."""
+    if v == 0 or 1e-3 <= abs(v) < 1e4:
+        return f"{v:g}"
+    mantissa, exponent = f"{v:.0e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
 def stress_figure_png(report: dict) -> bytes | None:
     """``stress.png`` of a stress report (:func:`..stress.make_report`), as PNG bytes, or
     None when matplotlib is missing or no case completed."""
@@ -61,7 +70,7 @@ def stress_figure_png(report: dict) -> bytes | None:
         # labels at 1, 2 and 5 of each decade only: matplotlib labels the minor ticks too when
         # the data span less than a decade, and those run into each other
         ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: tick_label(v)))
         ax.xaxis.set_minor_formatter(NullFormatter())
     ax_err.set_xlabel("max 3-D position error of a run (m)")
     ax_nees.set_xlabel("mean pose NEES of a run")
