@@ -16,7 +16,7 @@ def format_number(v, digits: int = 3) -> str:
     None as "-"."""
     if v is None:
         return "-"
-    if abs(v) >= NO_EXPONENT_BELOW:
+    if abs(v) >= NO_EXPONENT_BELOW - 0.5:  # as it would be written whole: 999999.6 is 1e+06 too
         return f"{v:.{digits}g}"
     return f"{v:.0f}" if abs(float(f"{v:.{digits}g}")) >= 10**digits else f"{v:.{digits}g}"
 

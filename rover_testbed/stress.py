@@ -134,6 +134,18 @@ def make_plan(scenario, filters=FILTER_NAMES, settings=None, new_worlds: bool = 
     return plan
 
 
+NEES_BEYOND = float(f"{np.finfo(float).max:.6g}")  # a case file's NEES beyond the float range (JSON has no inf)
+
+
+def _stored_nees(v: float) -> float | None:
+    """A step's NEES as a case file keeps it: 6 significant digits; None where the step has
+    none (nan); NEES_BEYOND where it is beyond the float range (inf), which averages to inf
+    again (outside the bounds, :func:`..table2.mc_nees`)."""
+    if np.isnan(v):
+        return None
+    return NEES_BEYOND if np.isinf(v) else float(f"{v:.6g}")
+
+
 def settings_not_default(settings) -> dict:
     """``{filter: {key: value}}`` without the values that equal the filter's default (as its
     Settings resolve them): restating a default plans the same cases, and names the same plan
@@ -320,8 +332,7 @@ def run_case(scenario, seed: int, filters=FILTER_NAMES, settings=None, new_world
         raise UserFilterFailed(f"{exc.message} (in the case of seed {seed}, world seed {world})", exc.trace) from None
     case["run"] = result["run"]
     case["filters"] = result["filters"]
-    case["nees"] = {name: [float(f"{v:.6g}") if np.isfinite(v) else None for v in series]
-                    for name, series in result["nees"].items()}
+    case["nees"] = {name: [_stored_nees(v) for v in series] for name, series in result["nees"].items()}
     return case
 
 

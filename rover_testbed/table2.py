@@ -125,17 +125,20 @@ def mc_nees(series, stopped, dof: int = 6) -> dict | None:
     the chi-square 95 % bounds of that mean, chi2(dof n) / n (independent runs). A run that
     stopped early (``stopped[i]`` true: a diverged filter keeps only the steps before it
     stopped) is left out (``left_out``) rather than cutting every run to its length. None
-    when no full run is left or no step has a NEES in every one."""
+    when no full run is left or no step has a NEES in every one. A NEES beyond the float range
+    (inf) is a NEES, outside the bounds; a mean beyond it is None."""
     full = [np.asarray(s, dtype=float) for s, gone in zip(series, stopped) if not gone and len(s)]
     if not full or len({len(s) for s in full}) != 1:  # the runs of one table share their steps
         return None
     n = len(full)
-    avg = np.mean(full, axis=0)
-    avg = avg[np.isfinite(avg)]  # steps where a run's covariance is singular have no NEES
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond the float range: inf, as it is
+        avg = np.mean(full, axis=0)
+        avg = avg[~np.isnan(avg)]  # steps where a run's covariance is not positive definite have no NEES
+        mean = float(avg.mean()) if len(avg) else None
     if not len(avg):
         return None
     lo, hi = nees_bounds(dof, n)
-    return {"mean": float(avg.mean()), "bounds": [lo, hi], "dof": dof,
+    return {"mean": mean if np.isfinite(mean) else None, "bounds": [lo, hi], "dof": dof,
             "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))), "runs": n,
             "left_out": len(series) - n, "steps": len(avg)}
 

@@ -230,6 +230,27 @@ def test_mc_nees_leaves_out_a_run_that_stopped_early():
     assert mc_nees([np.full(20, 1e6)], [True]) is None
 
 
+def test_mc_nees_counts_a_nees_beyond_the_float_range_outside_the_bounds():
+    """A step's NEES beyond the float range (inf; a stress case file's 1.79769e+308) is a
+    NEES, outside the bounds, not a step without one (None, nan); a mean beyond the float
+    range is None (JSON has no inf); no numpy warning."""
+    import json
+    import warnings
+
+    from rover_testbed.stress import NEES_BEYOND, _stored_nees
+    from rover_testbed.table2 import mc_nees
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mc = mc_nees([[np.inf, 6.0, None], [6.0, 6.0, 6.0]], [False, False])
+        assert (mc["steps"], mc["in_bounds_fraction"], mc["mean"]) == (2, 0.5, None)
+        stored = [_stored_nees(v) for v in (np.inf, np.nan, 6.123456789)]
+        assert stored == [NEES_BEYOND, None, 6.12346] and np.isfinite(NEES_BEYOND)
+        mc = mc_nees([[stored[0], 6.0], [1e307, 6.0]], [False, False])  # finite values whose mean overflows
+        assert (mc["steps"], mc["in_bounds_fraction"], mc["mean"]) == (2, 0.5, None)
+        json.dumps(mc, allow_nan=False)
+
+
 def test_mc_nees_counts_the_steps_within_both_bounds_and_skips_steps_without_a_nees():
     """Two runs, five steps; per-step means 1 (below chi2(12)/2's 2.20), 6 (within), 6,
     50 (above 11.67) and one step a run has no NEES for (nan): left out of the mean and

@@ -557,6 +557,18 @@ TYPED_SETTINGS = """import dataclasses
 """
 
 
+def test_a_nested_settings_is_named_with_its_filters_class(run_file, tmp_path, capsys):
+    body = GOOD.replace("class Mine:", "class Mine:\n        import dataclasses\n"
+                        "        from rover_testbed.slam.external import FilterSettings\n\n"
+                        "        @dataclasses.dataclass(frozen=True)\n"
+                        "        class Settings(FilterSettings):\n            gain: float = 1.0\n")
+    spec = f"{_filter_file(tmp_path, body, 'nested.py')}:Mine"
+    _fails(capsys, ["slam", str(run_file), "--filter", spec, "--set", 'mine.gain="x"'],
+           match="Mine.Settings.gain takes a number")
+    _fails(capsys, ["slam", str(run_file), "--filter", spec, "--set", "mine.gain=none"],
+           match="Mine.Settings.gain is not optional")
+
+
 def test_set_values_must_be_of_the_fields_types(run_file, tmp_path, capsys):
     """`--set` on a user's Settings: each value of its field's annotated type, before any
     of its code runs; a list for a tuple becomes a tuple, an integer passes for a float."""

@@ -532,6 +532,7 @@ def test_report_numbers_have_no_exponent_where_a_reader_would_not_expect_one():
     assert format_number(10150.0, 4) == "10150" and format_number(1121, 4) == "1121"  # Table 2's counts
     # an overconfident filter's NEES: digits that are its own, not 16 or 302 of them
     assert [format_number(v) for v in (999_999.0, 2.807899157592159e15, -1e302)] == ["999999", "2.81e+15", "-1e+302"]
+    assert format_number(999_999.6) == format_number(1e6) == "1e+06"  # the rounded value decides
     from rover_testbed.cli.filtering import _fmt  # the run table's cells, alike
 
     assert [_fmt(v) for v in (12345.6, 0.0512345, [1.5, 2000.4], None, True)] == ["12346", "0.0512", "1.5/2000", "-",

@@ -90,7 +90,7 @@ def _fmt(v, digits=3):
     if isinstance(v, (list, tuple)):
         return "/".join(_fmt(x, digits) for x in v)
     if isinstance(v, float):
-        return format_number(v, digits)  # as the reports write it: no exponent for large values
+        return format_number(v, digits)  # as the reports write it: no exponent for large values below 1e6
     return str(v)
 
 

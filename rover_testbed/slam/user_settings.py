@@ -58,7 +58,7 @@ class FilterSettings:
         except (TypeError, ValueError, RecursionError):  # UnicodeEncodeError is a ValueError
             same = False
         if not same:
-            raise InputError(f"filter settings {cls.__name__}: {short_repr(values, 300)} holds a value JSON cannot "
+            raise InputError(f"filter settings {cls.__qualname__}: {short_repr(values, 300)} holds a value JSON cannot "
                              "store as it is (not a finite number, a valid string, a bool or None; lists and tables "
                              "of them, nested a few deep, with string keys that stay distinct)") from None
         return out
@@ -118,7 +118,7 @@ def _typed_values(cls, values: Mapping) -> dict:
         if value is None:
             if not optional:
                 fix = "" if key in _BASE_FIELDS else f", or annotate it '{kind.__name__} | None'"
-                raise InputError(f"filter setting '{key}' = none: {cls.__name__}.{key} is not optional; give "
+                raise InputError(f"filter setting '{key}' = none: {cls.__qualname__}.{key} is not optional; give "
                                  f"{_TAKES[kind]}{fix}")
             continue
         if kind is tuple and isinstance(value, list):
@@ -128,5 +128,5 @@ def _typed_values(cls, values: Mapping) -> dict:
         else:
             ok = isinstance(value, kind)
         if not ok:
-            raise InputError(f"filter setting '{key}' = {value!r}: {cls.__name__}.{key} takes {_TAKES[kind]}")
+            raise InputError(f"filter setting '{key}' = {value!r}: {cls.__qualname__}.{key} takes {_TAKES[kind]}")
     return out
