@@ -22,7 +22,7 @@ import numpy as np
 from . import __version__
 from .atomic import write_together
 from .config import seeded_world
-from .formatting import code_span, format_number
+from .formatting import NO_EXPONENT_BELOW, code_span, format_number
 from .metrics import nees_bounds  # here, not when the table is made: an interrupt may land in a late import
 from .pool import in_workers
 from .progress import progress_bar
@@ -117,6 +117,12 @@ def _stat(values, worst="max"):
         with np.errstate(divide="ignore"):  # a mean of 0 is infinitely far
             far = arr[np.argmax(np.abs(np.log(arr / worst)))]
     return {"median": float(np.median(arr)), "worst": float(far)}
+
+
+def _mc_mean(v) -> str:
+    """A Monte Carlo NEES mean in the table: two decimals; an exponent from 1e6 on; "-" where
+    it is beyond the float range (None)."""
+    return format_number(v) if v is None or abs(v) >= NO_EXPONENT_BELOW else f"{v:.2f}"
 
 
 def mc_nees(series, stopped, dof: int = 6) -> dict | None:
@@ -246,7 +252,7 @@ def to_markdown(table: dict) -> str:
         cells = []
         for key, _, _ in _MC_SERIES:
             mc = F[n].get(key)
-            cells.append(f"{mc['mean']:.2f}, {100 * mc['in_bounds_fraction']:.0f}% of {mc['steps']} in "
+            cells.append(f"{_mc_mean(mc['mean'])}, {100 * mc['in_bounds_fraction']:.0f}% of {mc['steps']} in "
                          f"[{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}]" if mc else "- (no step has one)")
         runs = next((F[n][key]["runs"] for key, _, _ in _MC_SERIES if F[n].get(key)), 0)
         out.append(f"| {n} | " + " | ".join(cells) + f" | {runs} | {F[n]['diverged_runs']} |")

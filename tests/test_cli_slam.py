@@ -303,6 +303,21 @@ def test_table2_aggregates_median_and_worst_and_puts_them_in_their_rows():
     assert rows["| max triaxial angle error (deg)"] == ["8 / 8", "0.3 / 0.3 |"]
 
 
+def test_table2_writes_a_monte_carlo_nees_beyond_the_float_range():
+    """aggregate() takes a caller's results too: a NEES whose mean is beyond the float range
+    (None) or huge is written, not a TypeError or 16 digits."""
+    from rover_testbed.table2 import aggregate, to_markdown
+
+    results = _hand_results()
+    for r, v in zip(results, (np.inf, 6.0, 6.0)):
+        r["nees"]["bodyfixed"] = [v, 6.0]
+        r["nees"]["ekf"] = [3e15, 3e15]
+    table = aggregate(results, filters=("ekf", "bodyfixed"))
+    assert table["filters"]["bodyfixed"]["mc_nees"]["mean"] is None
+    text = to_markdown(table)
+    assert "| bodyfixed | -, 50% of 2 in [" in text and "| ekf | 3e+15, 0% of 2 in [" in text
+
+
 def test_a_diverged_run_is_left_out_of_the_times_and_the_ratio():
     from rover_testbed.table2 import aggregate, to_markdown
 
