@@ -118,7 +118,11 @@ def test_a_diverged_filter_is_said_so_and_the_nees_bounds_come_once(short, tmp_p
     gone.filter_name, gone.diverged, gone.message = "gone", True, "pose covariance not finite"
     data = read_rrd(record(run, [est, gone], tmp_path / "r.rrd"))
     ((text,),), t = column(data, "/status", "TextLog:text")
-    assert text == f"gone diverged at {est.t[-1]:.1f} s and stopped there: pose covariance not finite"
+    assert text == f"gone's estimate stops at its last step, {est.t[-1]:.1f} s: diverged: pose covariance not finite"
+    again = copy.deepcopy(gone)
+    again.message = "gone diverged at t = 1.200 s: boom"  # the runner's message names the time once
+    ((said,),), _ = column(read_rrd(record(run, [again], tmp_path / "r2.rrd")), "/status", "TextLog:text")
+    assert said == f"gone's estimate stops at its last step, {est.t[-1]:.1f} s: gone diverged at t = 1.200 s: boom"
     assert t[0] == pytest.approx(est.t[-1])
     from rover_testbed.metrics import nees_bounds
 

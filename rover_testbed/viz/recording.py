@@ -201,7 +201,8 @@ def _log_divergences(rec, estimates) -> int:
     for e in gone:
         at = float(e.t[-1]) if len(e.t) else 0.0
         rec.set_time(TIMELINE, duration=at)
-        rec.log(STATUS_ENTITY, rr.TextLog(f"{e.filter_name} diverged at {at:.1f} s and stopped there: {e.message}",
+        why = e.message if "diverged" in e.message else f"diverged: {e.message}"  # the runner's names the time
+        rec.log(STATUS_ENTITY, rr.TextLog(f"{e.filter_name}'s estimate stops at its last step, {at:.1f} s: {why}",
                                           level=rr.TextLogLevel.ERROR))
     if gone:
         rec.reset_time()
