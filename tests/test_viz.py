@@ -110,6 +110,20 @@ def ends_within(proc: subprocess.Popen, seconds: float):
 
 # -- the recording ---------------------------------------------------------------------------
 
+def test_a_nees_beyond_the_float_range_is_said_in_the_log_not_left_a_silent_gap(short, tmp_path):
+    import copy
+
+    run, est = short
+    tiny = copy.deepcopy(est)
+    tiny.filter_name = "tiny"
+    tiny.pose_cov[3:] = 1e-320 * np.eye(6)  # mm errors: e^2 / P beyond 1e308
+    data = read_rrd(record(run, [tiny], tmp_path / "r.rrd"))
+    ((text,),), t = column(data, "/status", "TextLog:text")
+    assert text == (f"tiny's pose NEES is beyond the float range at {len(est.t) - 3} of its {len(est.t)} steps, from "
+                    f"{est.t[3]:.1f} s (a covariance near 0 for its error; outside the bounds): not drawn")
+    assert t[0] == pytest.approx(est.t[3])
+
+
 def test_a_diverged_filter_is_said_so_and_the_nees_bounds_come_once(short, tmp_path):
     import copy
 

@@ -31,7 +31,8 @@ Entity paths (S = static, T = on ``sim_time``)::
     plots/attitude_error_deg/{roll,pitch,yaw}/<filter> T  Scalars [error, +3 sigma, -3 sigma]
     plots/pose_nees/<filter>               T  Scalars, the pose NEES
     plots/pose_nees/chi2_95                T  Scalars [lower, upper 95 % bound], once for all filters
-    status                                 T  TextLog: a filter that diverged, when and why
+    status                                 T  TextLog: a filter that diverged, when and why; one whose
+                                              NEES is beyond the float range (not drawn)
     plots/state_size/<filter>              T  Scalars [landmarks_in_state, features_added]
     plots/step_time_ms/<filter>            T  Scalars
 
@@ -355,6 +356,13 @@ def log_error_series(rec, run, est, color, width: float = 1.5) -> None:
                                      names=[f"{name}", f"{name} +3σ", f"{name} −3σ"]), static=True)
     nees = np.where(np.isfinite(pe.nees), pe.nees, np.nan)
     rec.send_columns(f"plots/pose_nees/{name}", time_column(t), rr.Scalars.columns(scalars=nees))
+    beyond = np.flatnonzero(np.isinf(pe.nees))
+    if len(beyond):  # no point of the plot can show it: said in the log, where a gap would read as no NEES
+        rec.set_time(TIMELINE, duration=float(t[beyond[0]]))
+        rec.log(STATUS_ENTITY, rr.TextLog(f"{name}'s pose NEES is beyond the float range at {len(beyond)} of its "
+                                          f"{len(t)} steps, from {t[beyond[0]]:.1f} s (a covariance near 0 for its "
+                                          "error; outside the bounds): not drawn", level=rr.TextLogLevel.WARN))
+        rec.reset_time()
     rec.log(f"plots/pose_nees/{name}", rr.SeriesLines(colors=[color], widths=[width], names=[f"{name} NEES"]),
             static=True)
     rec.send_columns(f"plots/state_size/{name}", time_column(t),
