@@ -149,9 +149,12 @@ def to_markdown(report: dict) -> str:
         for n in names:
             mc = scores[n]["mc_nees"]
             gone = scores[n]["diverged_runs"]
-            why = (f"{'every case' if gone == report['completed'] else f'{gone} of the cases'} diverged (left out)"
-                   + ("" if gone == report["completed"] else "; no step has a NEES in all the others")
-                   if gone else "no step has a NEES in every case")
+            if gone == report["completed"]:
+                why = "every case diverged (left out)"
+            elif gone:
+                why = f"{gone} of the cases diverged (left out); no step has a NEES in all the others"
+            else:
+                why = "no step has a NEES in every case"
             out.append(f"| {n} | {format_number(mc['mean'])} | [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}] | "
                        f"{100 * mc['in_bounds_fraction']:.0f} % of {mc['steps']} | {mc['runs']} |" if mc
                        else f"| {n} | - | - | {why} | 0 |")

@@ -140,9 +140,9 @@ def mc_nees(series, stopped, dof: int = 6) -> dict | None:
     with np.errstate(over="ignore", invalid="ignore"):  # beyond the float range: inf, as it is
         avg = np.mean(full, axis=0)
         avg = avg[~np.isnan(avg)]  # steps where a run's covariance is not positive definite have no NEES
-        mean = float(avg.mean()) if len(avg) else None
-    if not len(avg):
-        return None
+        if not len(avg):
+            return None
+        mean = float(avg.mean())
     lo, hi = nees_bounds(dof, n)
     return {"mean": mean if np.isfinite(mean) else None, "bounds": [lo, hi], "dof": dof,
             "in_bounds_fraction": float(np.mean((avg >= lo) & (avg <= hi))), "runs": n,

@@ -9,7 +9,7 @@ import os
 import sys
 
 from rover_testbed.cli import mujoco_problem
-from rover_testbed.cli.guarded_stdout import exit_status, guarded_stdout
+from rover_testbed.cli.guarded_stdout import exit_status, run_guarded
 from rover_testbed.errors import InputError, UserFilterFailed, failure_line, one_line
 
 
@@ -66,13 +66,7 @@ def run_main(main, argv=None) -> None:
     its traceback and one line (exit 2), Ctrl-C with one line (exit 130); a reader of the
     output that leaves early (``| head``) stops nothing, and is no error."""
     prog = os.path.basename(sys.argv[0])  # as argparse names it in its errors
-    ended = None  # argparse's SystemExit: --help (0), a usage error (2)
-    with guarded_stdout() as out:
-        try:
-            _run_as_the_cli(main, argv, prog)
-        except SystemExit as exc:
-            ended = exc
-    why = out.failure()
+    _, ended, why = run_guarded(_run_as_the_cli, main, argv, prog)  # ended: argparse's --help, a usage error
     if why is not None and (ended is None or exit_status(ended) == 0):
         _leave(prog, 2, why)
     if ended is not None:

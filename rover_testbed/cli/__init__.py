@@ -15,7 +15,7 @@ import sys
 from .. import __version__
 from ..errors import InputError, NoResult, UserFilterFailed, ViewerStalled, WorkerDied, failure_line, one_line
 from .filtering import cmd_figures, cmd_run, cmd_slam, cmd_view
-from .guarded_stdout import exit_status, guarded_stdout
+from .guarded_stdout import exit_status, run_guarded
 from .simulation import cmd_export, cmd_scenarios, cmd_simulate, cmd_terrain
 from .studies import cmd_stress, cmd_table2
 
@@ -68,7 +68,7 @@ class _VersionAction(argparse.Action):
 
     def __call__(self, parser, namespace, values, option_string=None):
         release = _pip_mujoco_release()
-        fault = _mujoco_import_fault()
+        fault = mujoco_problem()
         if fault is None:
             import mujoco
 
@@ -256,16 +256,12 @@ def _resumes(args) -> str:
 
 
 def _main(argv) -> int:
-    """Run a command with its stdout guarded (:func:`.guarded_stdout.guarded_stdout`): a reader that went away is its business
+    """Run a command with its stdout guarded (:func:`.guarded_stdout.run_guarded`): a reader that went away is its business
     (the exit status is the command's own); another failure to write the output is said on
     stderr, after the command, with exit status 2."""
-    ended = None  # argparse's SystemExit: --help and --version (0), a usage error (2)
-    with guarded_stdout() as out:
-        try:
-            code = _command(argv)
-        except SystemExit as exc:
-            ended, code = exc, exit_status(exc)
-    why = out.failure()
+    code, ended, why = run_guarded(_command, argv)
+    if ended is not None:  # argparse's --help and --version (0), a usage error (2)
+        code = exit_status(ended)
     if why is not None and code == 0:
         return _leave(2, f"error: {why}" + ("" if ended else "; the files asked for were written"))
     if ended is not None:
@@ -302,10 +298,8 @@ def _command(argv) -> int:
     except KeyboardInterrupt:
         return _leave(130, "interrupted" + _resumes(args))
     except BaseException as exc:  # a bug of ours or rerun's: its traceback, and no wait for a viewer
-        if isinstance(exc, ImportError) and (fault := _mujoco_import_fault()) is not None:
-            return _leave(2, f"error: {fault}")  # MuJoCo itself does not import: not a bug of ours
-        if isinstance(exc, RuntimeError) and str(exc).startswith(_BAD_MUJOCO_GL):  # MuJoCo's import refuses it
-            return _leave(2, f"error: {_bad_mujoco_gl()}")
+        if isinstance(exc, (ImportError, RuntimeError)) and (fault := mujoco_problem()) is not None:
+            return _leave(2, f"error: {fault}")  # MuJoCo itself does not import (or refuses MUJOCO_GL): not ours
         if not _viewer_stream_open():
             raise
         import traceback

@@ -84,6 +84,19 @@ def guarded_stdout():
         sys.stdout = inner
 
 
+def run_guarded(fn, *args):
+    """``fn(*args)`` with stdout guarded: ``(result, ended, why)``, ``ended`` the SystemExit
+    it raised (argparse's --help and --version, a usage error; None where it returned) and
+    ``why`` what :meth:`GuardedStdout.failure` says of the output."""
+    result = ended = None
+    with guarded_stdout() as out:
+        try:
+            result = fn(*args)
+        except SystemExit as exc:
+            ended = exc
+    return result, ended, out.failure()
+
+
 def exit_status(ended: SystemExit) -> int:
     """The exit status a SystemExit gives (argparse's --help: 0; None is 0, a message 1)."""
     return ended.code if isinstance(ended.code, int) else int(ended.code is not None)

@@ -55,6 +55,13 @@ def _on_grid(times: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return np.minimum(np.abs(times - grid[i - 1]), np.abs(times - grid[i])) <= _TOL
 
 
+def step_edges(grid: np.ndarray, cam: np.ndarray) -> np.ndarray:
+    """The filter steps' edges (s): the ``grid`` times and the camera-frame times ``cam``
+    within it that are not on it (such a frame splits its step). Offline and live alike."""
+    cam = np.asarray(cam, dtype=float)
+    return np.unique(np.concatenate([grid, cam[~_on_grid(cam, grid)]])) if len(cam) else np.unique(grid)
+
+
 def frame_events(run) -> list[FrameEvent]:
     """All camera frames of a Run, in time order."""
     by_frame = np.argsort(run.cam_frame, kind="stable")
@@ -78,8 +85,7 @@ def filter_events(run, period: float = 0.2) -> Iterator[PredictEvent | FrameEven
     grid = step_times(run, period)
     frames = [f for f in frame_events(run) if f.t <= grid[-1] + _TOL]
     # edges: grid times plus frame times that are not on the grid
-    cam = np.array([f.t for f in frames if f.t > grid[0] + _TOL])
-    edges = np.unique(np.concatenate([grid, cam[~_on_grid(cam, grid)]]))
+    edges = step_edges(grid, [f.t for f in frames if f.t > grid[0] + _TOL])
     on_grid = _on_grid(edges, grid)
     v = encoder_speeds(run.enc_t, run.enc_angles, run.geometry.wheel_radius)
     steps = inputs_between(edges, run.imu_t, run.imu_gyro, run.enc_t, v)

@@ -139,8 +139,7 @@ class FilterSteps:
         if self._left is not None:
             self._step_began += self.clock() - self._left
             self._left = None
-        if self.pending is not None:
-            self._guarded(self._record, self.pending)
+        self.record_pending()
         t_now = self.t_now
         if rows["pose"]:  # the batched read-outs' time is spread over the steps
             rows["pose"], rows["pose_cov"] = flt.resolve_poses(rows["pose"])

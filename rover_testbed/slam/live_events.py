@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from .events import _TOL, FrameEvent, PredictEvent, _on_grid
+from .events import _TOL, FrameEvent, PredictEvent, step_edges
 from .motion import encoder_speeds, grid_steps, inputs_between
 
 
@@ -41,7 +41,7 @@ class LiveEvents:
         # the readings still needed (older ones are dropped as the steps go by)
         self._t: list[float] = []  # reading stamps (s)
         self._gyro: list[np.ndarray] = []
-        self._angles: list[np.ndarray] = []
+        self._last_angles = None  # the last reading's encoder angles: the next interval's speed needs them
         self._speed: list[float] = []  # encoder speed of each reading once its interval is known
         self.n_readings = 0  # readings pushed in all
         self._handed_to = -math.inf  # the end of the last prediction handed out (s)
@@ -53,7 +53,7 @@ class LiveEvents:
 
     def grid(self, i: int) -> float:
         """Grid time ``i`` (s), as :func:`~.motion.step_times` computes it."""
-        return float((self.t0 + self.period * np.arange(i, i + 1))[0])
+        return self.t0 + self.period * i  # the same IEEE operations as step_times' arrays
 
     def push(self, t: float, gyro=None, enc_angles=None, frame: FrameEvent | None = None) -> list:
         """One tick at ``t`` (s): ``gyro`` (3,) rad/s and ``enc_angles`` (4,) rad (both or
@@ -68,15 +68,16 @@ class LiveEvents:
         if gyro is not None:
             self._t.append(float(t))
             self._gyro.append(np.asarray(gyro, dtype=float))
-            self._angles.append(np.asarray(enc_angles, dtype=float))
+            angles = np.asarray(enc_angles, dtype=float)
             self.n_readings += 1
             if self.n_readings >= 2:  # this interval's speed; the first reading takes the second's (encoder_speeds)
-                v = float(encoder_speeds(self._t[-2:], np.array(self._angles[-2:]), self.wheel_radius)[1])
+                v = float(encoder_speeds(self._t[-2:], np.array([self._last_angles, angles]), self.wheel_radius)[1])
                 self._speed.append(v)
                 if self.n_readings == 2:
                     self._speed[0] = v
             else:
                 self._speed.append(0.0)
+            self._last_angles = angles
         if frame is not None:
             self._frames.append(frame)
             if frame.t > self.t0 + _TOL:
@@ -111,11 +112,8 @@ class LiveEvents:
     def _edges(self, i0: int, i1: int) -> list[float]:
         """Edges from grid time ``i0`` to ``i1``: those grid times and the off-grid frame
         times between them (as :func:`.events.filter_events` adds them)."""
-        grid = [self.grid(i) for i in range(i0, i1 + 1)]
-        cam = np.array([c for c in self._cuts if grid[0] < c < grid[-1]])
-        if len(cam):
-            cam = cam[~_on_grid(cam, np.array(grid))]
-        return np.unique(np.concatenate([grid, cam])).tolist()
+        grid = np.array([self.grid(i) for i in range(i0, i1 + 1)])
+        return step_edges(grid, [c for c in self._cuts if grid[0] < c < grid[-1]]).tolist()
 
     def _next_step(self) -> list:
         """The events of the next grid step: its predictions (split at off-grid frames),
@@ -143,7 +141,7 @@ class LiveEvents:
             out += self._frames_until(step.t_end)
         self._next += 1
         # the next step's window starts at grid(i): what lies before this one's is not needed again
-        for buf in (self._t, self._gyro, self._angles, self._speed):
+        for buf in (self._t, self._gyro, self._speed):
             del buf[:lo]
         self._cuts = [c for c in self._cuts if c > start]
         return out

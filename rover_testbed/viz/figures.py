@@ -289,6 +289,7 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
     fig = Figure(figsize=(9.0, 8.0))
     ax_t, ax_f = fig.subplots(2, 1)
     first = landmark_first_seen(run)
+    any_drawn = False  # a positive trace for the log axis to span
     for i, e in enumerate(ests):
         series = map_trace_over_time(run, e)
         if series is not None:
@@ -298,14 +299,15 @@ def _fig_landmark_trace(Figure, run, ests, path: Path) -> tuple[Path, bytes]:
             tr = np.trace(np.asarray(e.landmark_cov), axis1=1, axis2=2)
             drawn = tr > 0  # a log axis: a trace <= 0 (a user filter's broken covariance) is said, not drawn
             left = "" if drawn.all() else f"; {int(np.sum(~drawn))} with a trace <= 0 not drawn"
+            any_drawn |= bool(drawn.any())
             ax_f.scatter(first[ids][drawn], tr[drawn], alpha=0.8, label=f"{e.filter_name} ({len(ids)} landmarks{left})",
                          **filter_points(i))
     ax_t.set_xlabel("time (s)")
     ax_t.set_ylabel("sum of landmark covariance traces (m²)")
     ax_t.set_title("Trace of the landmarks' covariance in the map over time (Fig. 9): a new landmark raises it,\n"
                    "seeing one again lowers it (each landmark as last read)", fontsize=10)
-    if any(np.any(c.get_offsets()[:, 1] > 0) for c in ax_f.collections if len(c.get_offsets())):
-        ax_f.set_yscale("log")  # (without a positive trace, a log axis has nothing to span)
+    if any_drawn:
+        ax_f.set_yscale("log")
     ax_f.set_xlabel("time the landmark was first seen (s)")
     ax_f.set_ylabel("trace of final covariance (m²)")
     ax_f.set_title("Each landmark's final covariance trace", fontsize=10)
